@@ -1,0 +1,19 @@
+"""egotrack: automotive target tracking in ego-relative coordinates.
+
+Derives relative target dynamics from any global target model, ego model and coordinate map
+(Altendorfer, "Observable dynamics and coordinate systems for automotive target tracking"),
+compiles their discrete transitions and Jacobians to batched NumPy, and runs them in EKFs.
+"""
+
+from .derive import PAPER_MODELS, VARIANTS, RelativeDynamics, Variant, derive
+from .errors import EgotrackError, InputError, ModelError, UnknownNameError
+from .frames import FRAMES, CoordinateMap, FunctionMap, get_frame
+from .models import MODELS, GlobalModel, Kinematics, Layout, get_model
+from .relative import RelativeModel, relative_model
+
+__version__ = "0.1.0"
+__all__ = [
+    "FRAMES", "MODELS", "PAPER_MODELS", "VARIANTS", "CoordinateMap", "EgotrackError", "FunctionMap",
+    "GlobalModel", "InputError", "Kinematics", "Layout", "ModelError", "RelativeDynamics", "RelativeModel",
+    "UnknownNameError", "Variant", "__version__", "derive", "get_frame", "get_model", "relative_model",
+]

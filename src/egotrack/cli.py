@@ -1,0 +1,86 @@
+"""The ``egotrack`` command line: thin wrappers that parse arguments and call the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+import sympy as sp
+
+from .derive import PAPER_MODELS, derive, derived_fields
+from .errors import EgotrackError
+from .frames import FRAMES
+from .models import MODELS
+
+_FORMS = {"general": "general form (eq_cont_dynamics); ego state at time t",
+          "exact": "ego trajectory inserted (eq_cont_dynamics_general), frame following the ego's actual "
+                   "rotation; ego symbols are the values at the start of the step, t the time since",
+          "paper": "ego trajectory inserted, frame turning at the constant initial yaw rate (the paper's "
+                   "closed forms); ego symbols are the values at the start of the step"}
+
+
+def _derive(args: argparse.Namespace) -> int:
+    if args.model is not None and (args.target or args.frame):
+        raise EgotrackError("give a paper model (A, B, C) or --target/--frame, not both")
+    if args.model is not None:
+        dyn = derive(args.model, ego=args.ego)
+    elif args.target and args.frame:
+        dyn = derive(target=args.target, ego=args.ego or "ctra", frame=args.frame)
+    else:
+        raise EgotrackError("derive needs a paper model (A, B, C) or both --target and --frame")
+    fields = derived_fields(dyn)
+    forms = list(_FORMS) if args.form == "all" else [args.form]
+    if args.format == "json":
+        out = {"model": dyn.name, "target": dyn.target.name, "ego": dyn.ego.name, "frame": dyn.frame.name,
+               "state_names": list(dyn.state_names), "ego_state_names": list(dyn.ego_state_names),
+               "noise_names": list(dyn.noise_names), "time": "t",
+               "fields": {f: [str(e) for e in fields[f]] for f in forms}}
+        print(json.dumps(out, indent=2))
+        return 0
+    if args.format == "latex":
+        for f in forms:
+            print(f"% {dyn.name}: {_FORMS[f]}")
+            print(sp.latex(sp.Eq(sp.Matrix([sp.Symbol(rf"\dot{{{sp.latex(s)}}}") for s in dyn.state]),
+                                 fields[f], evaluate=False)))
+        return 0
+    print(f"model {dyn.name}: target {dyn.target.name}, ego {dyn.ego.name}, frame {dyn.frame.name}")
+    print(f"  relative state: {', '.join(dyn.state_names)}")
+    print(f"  ego state:      {', '.join(dyn.ego_state_names)}")
+    print(f"  noise:          {', '.join(dyn.noise_names)}")
+    for f in forms:
+        print(f"\n{_FORMS[f]}:")
+        for s, e in zip(dyn.state_names, fields[f], strict=True):
+            print(f"  d/dt {s} = {e}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="egotrack", description="Target tracking in ego-relative coordinates.")
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("derive", help="derive and print a relative vector field",
+                       description="Derive the continuous relative dynamics of a paper model or any "
+                                   "target/ego/frame combination.")
+    d.add_argument("model", nargs="?", help=f"paper model: {', '.join(PAPER_MODELS)}")
+    d.add_argument("--target", help=f"target model: {', '.join(MODELS)}")
+    d.add_argument("--ego", help=f"ego model (default ctra): {', '.join(MODELS)}")
+    d.add_argument("--frame", help=f"coordinate map: {', '.join(FRAMES)}")
+    d.add_argument("--form", choices=[*_FORMS, "all"], default="all", help="which form to print (default all)")
+    d.add_argument("--format", choices=["text", "latex", "json"], default="text")
+    d.set_defaults(func=_derive)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except EgotrackError as exc:
+        print(f"egotrack: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

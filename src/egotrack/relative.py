@@ -1,0 +1,134 @@
+"""The compiled relative model: the object the filters use.
+
+``relative_model("A")`` (or ``relative_model(target=..., ego=..., frame=...)``) derives the
+discrete transition F_rel of eq_discrete_time_solution (``egotrack.derive``), differentiates it
+symbolically into A_k, B_k, G_k, generates batched NumPy code (``egotrack.codegen``) and caches
+that code on disk. Every method takes a leading batch axis N; one target is N = 1.
+
+Input noise and process noise (section "Solution"):
+``Q_input = B_k P_ego B_k^T`` and ``Q_process = G_k V G_k^T``, with V the covariance of the
+noise vector (target noises, then ego noises), held constant over the step in global axes.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from . import validation as check
+from .cache import cached_text
+from .codegen import compile_source, generate
+from .derive import RelativeDynamics, Variant, derive, get_variant
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class _Compiled:
+    transition: object
+    mean: object
+    linearize: object
+    meta: dict
+
+
+def _build(dyn: RelativeDynamics, variant: Variant) -> str:
+    f = dyn.transition(variant)
+    zero = {s: 0 for s in dyn.noise}
+    inputs = [("xr", list(dyn.state)), ("xe", list(dyn.ego_state)), ("dt", dyn.dt)]
+    f0 = f.xreplace(zero)
+    a = f.jacobian(dyn.state).xreplace(zero)
+    b = f.jacobian(dyn.ego_state).xreplace(zero)
+    g = f.jacobian(dyn.noise).xreplace(zero)
+    parts = [
+        generate("transition", [*inputs, ("nu", list(dyn.noise))], [("F", f)]),
+        generate("mean", inputs, [("F", f0)]),
+        generate("linearize", inputs, [("F", f0), ("A", a), ("B", b), ("G", g)]),
+    ]
+    meta = {"name": dyn.name, "variant": variant.name, "state_names": list(dyn.state_names),
+            "ego_state_names": list(dyn.ego_state_names), "noise_names": list(dyn.noise_names)}
+    return "# egotrack generated code; do not edit\n# META " + json.dumps(meta) + "\n" + "\n\n".join(parts)
+
+
+@lru_cache(maxsize=64)
+def _compiled(dyn_key: str, dyn: RelativeDynamics, variant: Variant) -> _Compiled:
+    source = cached_text(dyn_key, ".py", lambda: _build(dyn, variant))
+    meta = json.loads(source.splitlines()[1].removeprefix("# META "))
+    return _Compiled(*(compile_source(source, n) for n in ("transition", "mean", "linearize")), meta=meta)
+
+
+class RelativeModel:
+    """Discrete relative target dynamics with Jacobians and noise covariances, batched.
+
+    Attributes: ``state_names`` (relative state), ``ego_state_names`` (global ego state),
+    ``noise_names`` (target noises, then ego noises), ``n``, ``n_ego``, ``n_noise``.
+    """
+
+    def __init__(self, dynamics: RelativeDynamics, variant: str | Variant = "exact"):
+        self.dynamics = dynamics
+        self.variant = get_variant(variant)
+        self.name = dynamics.name
+        self._fn = _compiled(dynamics.key(self.variant), dynamics, self.variant)
+        self.state_names = tuple(dynamics.state_names)
+        self.ego_state_names = tuple(dynamics.ego_state_names)
+        self.noise_names = tuple(dynamics.noise_names)
+        self.n, self.n_ego, self.n_noise = len(self.state_names), len(self.ego_state_names), len(self.noise_names)
+        #: Indices of angle components of the relative state (wrapped to (-pi, pi] by filters).
+        self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if s.startswith("psi") and not s.startswith("psi_dot"))
+
+    def __repr__(self) -> str:
+        return f"RelativeModel({self.name!r}, variant={self.variant.name!r}, state={self.state_names})"
+
+    def _args(self, x_rel, x_ego, dt):
+        xr = check.batch("x_rel", x_rel, self.n)
+        xe = check.batch("x_ego", x_ego, self.n_ego, xr.shape[0])
+        return xr, xe, check.steps("dt", dt, xr.shape[0])
+
+    def transition(self, x_rel, x_ego, dt, noise=None) -> np.ndarray:
+        """F_rel(x_rel, x_ego, dt, noise) of eq_discrete_time_solution, shape (N, n).
+
+        ``noise`` (N, n_noise) is held constant over the step; None means zero noise."""
+        xr, xe, h = self._args(x_rel, x_ego, dt)
+        if noise is None:
+            return self._fn.mean(xr, xe, h)[0]
+        nu = check.batch("noise", noise, self.n_noise, xr.shape[0])
+        return self._fn.transition(xr, xe, h, nu)[0]
+
+    def linearize(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(F, A, B, G) at zero noise in one pass: the predicted mean and the three Jacobians."""
+        return self._fn.linearize(*self._args(x_rel, x_ego, dt))
+
+    def jacobians(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A_k (N, n, n), B_k (N, n, n_ego), G_k (N, n, n_noise) at zero noise."""
+        return self.linearize(x_rel, x_ego, dt)[1:]
+
+    def noise_covariances(self, x_rel, x_ego, dt, P_ego, V) -> tuple[np.ndarray, np.ndarray]:
+        """Q_input = B P_ego B^T and Q_process = G V G^T, each (N, n, n).
+
+        ``P_ego``: (n_ego, n_ego) or (N, n_ego, n_ego); ``V``: (n_noise, n_noise) or
+        (N, n_noise, n_noise); both symmetric positive semi-definite."""
+        xr, xe, h = self._args(x_rel, x_ego, dt)
+        n = xr.shape[0]
+        p_ego = check.covariance("P_ego", P_ego, self.n_ego, n)
+        v = check.covariance("V", V, self.n_noise, n)
+        _, _, b, g = self._fn.linearize(xr, xe, h)
+        return b @ p_ego @ np.swapaxes(b, 1, 2), g @ v @ np.swapaxes(g, 1, 2)
+
+    def index(self, name: str) -> int:
+        """Position of the relative state component *name*."""
+        try:
+            return self.state_names.index(name)
+        except ValueError:
+            raise InputError(f"no state {name!r}; states: {', '.join(self.state_names)}") from None
+
+
+def relative_model(model: str | None = None, *, target=None, ego=None, frame=None,
+                   variant: str | Variant = "exact") -> RelativeModel:
+    """Compiled relative model: ``"A"``, ``"B"``, ``"C"``, or ``target=``, ``ego=``, ``frame=``.
+
+    ``variant``: ``"exact"`` (default) or ``"paper"``, see ``egotrack.derive.Variant``."""
+    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant)
+
+
+__all__ = ["RelativeModel", "relative_model"]

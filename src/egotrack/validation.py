@@ -1,0 +1,58 @@
+"""Checks on numeric inputs: shapes, finiteness, positive steps, symmetric PSD covariances.
+
+Every check raises :class:`egotrack.errors.InputError` naming the argument, and never modifies
+its input.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+
+def batch(name: str, value, width: int, n: int | None = None) -> np.ndarray:
+    """An ``(N, width)`` float array; a 1-D ``(width,)`` input is not accepted (be explicit)."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise InputError(f"{name}: expected shape (N, {width}), got {arr.shape}")
+    if n is not None and arr.shape[0] != n:
+        raise InputError(f"{name}: expected {n} rows (one per track), got {arr.shape[0]}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise InputError(f"{name}: non-finite entry {arr[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+    return arr
+
+
+def steps(name: str, value, n: int) -> np.ndarray:
+    """Time steps as an ``(N,)`` array of finite, strictly positive seconds."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise InputError(f"{name}: expected a scalar or shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise InputError(f"{name}: time steps must be finite and > 0 s, got min {np.min(arr)!r}")
+    return arr
+
+
+def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9) -> np.ndarray:
+    """An ``(N, dim, dim)`` (or broadcast ``(dim, dim)``) symmetric positive semi-definite array."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape == (dim, dim):
+        arr = np.broadcast_to(arr, (n, dim, dim))
+    if arr.shape != (n, dim, dim):
+        raise InputError(f"{name}: expected shape ({dim}, {dim}) or ({n}, {dim}, {dim}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name}: covariance has non-finite entries")
+    scale = np.maximum(np.max(np.abs(arr), axis=(1, 2)), 1e-300)
+    asym = np.max(np.abs(arr - np.swapaxes(arr, 1, 2)), axis=(1, 2)) / scale
+    if np.any(asym > tol):
+        i = int(np.argmax(asym))
+        raise InputError(f"{name}: covariance {i} is not symmetric (relative asymmetry {asym[i]:.2e})")
+    eig_min = np.linalg.eigvalsh(arr).min(axis=1) / scale
+    if np.any(eig_min < -tol):
+        i = int(np.argmin(eig_min))
+        raise InputError(f"{name}: covariance {i} is not positive semi-definite "
+                         f"(smallest eigenvalue {eig_min[i] * scale[i]:.3e})")
+    return arr
