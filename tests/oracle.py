@@ -51,9 +51,10 @@ def ego_cartesian(e):
 
 # -- coordinate maps ----------------------------------------------------------------------
 
-def m_pure(xt, e):
+def m_pure(xt, e, frame=None):
     order = len(xt) // 2
-    r, dr, w = rot(e[2]), drot(e[2]), e[3]
+    th, w = frame if frame is not None else (e[2], e[3])
+    r, dr = rot(th), drot(th)
     d = [xt[2 * j:2 * j + 2] - ego_cartesian(e)[j] for j in range(order)]
     out = [r @ d[0]]
     if order >= 2:
@@ -75,8 +76,8 @@ def m_pure_inv(xr, e):
     return delta + np.concatenate(ego_cartesian(e)[:order])
 
 
-def m_mixed(xt, e):
-    r = rot(e[2])
+def m_mixed(xt, e, frame=None):
+    r = rot(frame[0] if frame is not None else e[2])
     return np.concatenate([r @ (xt[:2] - e[:2])] + [r @ xt[2 * j:2 * j + 2] for j in range(1, len(xt) // 2)])
 
 
@@ -85,13 +86,17 @@ def m_mixed_inv(xr, e):
     return np.concatenate([rt @ xr[:2] + e[:2]] + [rt @ xr[2 * j:2 * j + 2] for j in range(1, len(xr) // 2)])
 
 
-def m_mixed_ctra(xt, e):
-    return np.concatenate([rot(e[2]) @ (xt[:2] - e[:2]), [xt[2] - e[2]], xt[3:]])
+def m_mixed_ctra(xt, e, frame=None):
+    r = rot(frame[0] if frame is not None else e[2])
+    return np.concatenate([r @ (xt[:2] - e[:2]), [xt[2] - e[2]], xt[3:]])
 
 
 def m_mixed_ctra_inv(xr, e):
     return np.concatenate([rot(e[2]).T @ xr[:2] + e[:2], [xr[2] + e[2]], xr[3:]])
 
+
+# ``frame=(theta, omega)`` expresses the coordinates in axes at heading theta turning at omega
+# instead of the ego's own (the paper's closed forms use theta = psi0 + psi_dot0 t, omega = psi_dot0).
 
 MAPS = {"pure_relative": (m_pure, m_pure_inv), "mixed": (m_mixed, m_mixed_inv),
         "mixed_ctra": (m_mixed_ctra, m_mixed_ctra_inv)}

@@ -68,5 +68,5 @@ def generate(fname: str, inputs: Inputs, outputs: Outputs) -> str:
 def compile_source(source: str, fname: str):
     """Compile generated source and return the function called *fname*."""
     namespace: dict[str, object] = {"numpy": np}
-    exec(compile(source, f"<egotrack generated {fname}>", "exec"), namespace)  # noqa: S102 - our own generated code
+    exec(compile(source, f"<egotrack generated {fname}>", "exec"), namespace)
     return namespace[fname]

@@ -121,7 +121,7 @@ def first_order(expr: sp.Matrix, symbols: list[sp.Symbol]) -> sp.Matrix:
     """Taylor expansion of *expr* to first order jointly in *symbols* (about 0)."""
     if not symbols:
         return expr
-    zero = {s: 0 for s in symbols}
+    zero = dict.fromkeys(symbols, 0)
     out = expr.xreplace(zero)
     for s in symbols:
         out += s * sp.diff(expr, s).xreplace(zero)
@@ -234,7 +234,8 @@ class RelativeDynamics:
         xt1 = self.target.solution(xt0, self.dt, self.target_noise)
         kin1 = self.ego.kinematics(self.ego.solution(xe0, self.dt, self.ego_noise))
         if v.frame_rotation == "nominal":
-            nominal = self.ego.kinematics(self.ego.solution(xe0, self.dt, self.ego_noise.xreplace(self._ego_angular_zero())))
+            calm = self.ego_noise.xreplace(self._ego_angular_zero())
+            nominal = self.ego.kinematics(self.ego.solution(xe0, self.dt, calm))
             kin1 = kin1.with_frame(nominal.heading, nominal.yaw_rate)
         f = self.frame.forward(self.target, xt1, kin1)
         if v.angular_noise_order == 1:

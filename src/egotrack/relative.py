@@ -35,7 +35,7 @@ class _Compiled:
 
 def _build(dyn: RelativeDynamics, variant: Variant) -> str:
     f = dyn.transition(variant)
-    zero = {s: 0 for s in dyn.noise}
+    zero = dict.fromkeys(dyn.noise, 0)
     inputs = [("xr", list(dyn.state)), ("xe", list(dyn.ego_state)), ("dt", dyn.dt)]
     f0 = f.xreplace(zero)
     a = f.jacobian(dyn.state).xreplace(zero)
@@ -75,7 +75,8 @@ class RelativeModel:
         self.noise_names = tuple(dynamics.noise_names)
         self.n, self.n_ego, self.n_noise = len(self.state_names), len(self.ego_state_names), len(self.noise_names)
         #: Indices of angle components of the relative state (wrapped to (-pi, pi] by filters).
-        self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if s.startswith("psi") and not s.startswith("psi_dot"))
+        self.angle_indices = tuple(i for i, s in enumerate(self.state_names)
+                                   if s.startswith("psi") and not s.startswith("psi_dot"))
 
     def __repr__(self) -> str:
         return f"RelativeModel({self.name!r}, variant={self.variant.name!r}, state={self.state_names})"

@@ -19,7 +19,8 @@ _SUFFIX = ("", "_dot", "_ddot", "_dddot")
 
 class Mixed(CoordinateMap):
     name = "mixed"
-    description = "needs a Cartesian target model (wna, wnj); state: ego-frame position, over-ground derivatives in ego axes"
+    description = ("needs a Cartesian target model (wna, wnj); "
+                   "state: ego-frame position, over-ground derivatives in ego axes")
 
     def accepts(self, target: GlobalModel) -> bool:
         return target.layout.kind == "cartesian" and target.layout.order >= 1
@@ -44,7 +45,8 @@ class Mixed(CoordinateMap):
 
 class MixedCTRA(CoordinateMap):
     name = "mixed_ctra"
-    description = "needs a heading-type target model (ctra, ctrv); state: ego-frame position, relative heading, the rest over ground"
+    description = ("needs a heading-type target model (ctra, ctrv); "
+                   "state: ego-frame position, relative heading, the rest over ground")
 
     def accepts(self, target: GlobalModel) -> bool:
         return target.layout.kind == "heading"

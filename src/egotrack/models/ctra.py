@@ -39,7 +39,8 @@ QUADRATURE_NODES = 8
 def _gauss_legendre_unit(n: int) -> list[tuple[sp.Float, sp.Float]]:
     """Nodes and weights of the n-point Gauss-Legendre rule on [0, 1] as SymPy floats."""
     nodes, weights = np.polynomial.legendre.leggauss(n)
-    return [(sp.Float(repr(float((x + 1.0) / 2.0)), 17), sp.Float(repr(float(w / 2.0)), 17)) for x, w in zip(nodes, weights, strict=True)]
+    return [(sp.Float(repr(float((x + 1.0) / 2.0)), 17), sp.Float(repr(float(w / 2.0)), 17))
+            for x, w in zip(nodes, weights, strict=True)]
 
 
 _RULE = _gauss_legendre_unit(QUADRATURE_NODES)
@@ -117,7 +118,8 @@ CTRV = GlobalModel(
     solution_fn=_ctrv_solution,
     kinematics_fn=_ctrv_kinematics,
     angular_noise_names=("psi_ddot",),
-    description="constant turn rate and velocity (CTRA with a = 0), state (x, y, psi, psi_dot, v), noise (psi_ddot, v_dot)",
+    description="constant turn rate and velocity (CTRA with a = 0), state (x, y, psi, psi_dot, v), "
+                "noise (psi_ddot, v_dot)",
 )
 
 
@@ -127,14 +129,16 @@ def ctra_to_cartesian(x: sp.Matrix) -> sp.Matrix:
     return sp.Matrix([*k.position, *k.velocity, *k.acceleration])
 
 
-def closed_form_displacement(psi, psi_dot, v, a, t, *, taylor_below: float = 1e-3):
+def closed_form_displacement(psi, psi_dot, v, a, t, *, taylor_below: float = 0.05, taylor_order: int = 9):
     """Closed-form CTRA displacement (no psi_ddot noise) in NumPy, a reference for tests.
 
     ``int_0^t (v + a s)(cos, sin)(psi + w s) ds`` is, for w != 0,
     ``((v + a t) sin(psi + w t) - v sin psi)/w + a (cos(psi + w t) - cos psi)/w^2`` (x) and
-    ``-((v + a t) cos(psi + w t) - v cos psi)/w + a (sin(psi + w t) - sin psi)/w^2`` (y),
-    singular but bounded at w = 0; for |w t| < ``taylor_below`` the Taylor expansion in w
-    to third order is used (error O((w t)^4 v t)).
+    ``-((v + a t) cos(psi + w t) - v cos psi)/w + a (sin(psi + w t) - sin psi)/w^2`` (y).
+    Both are bounded at w = 0 but lose about eps / (w t)^2 of relative precision to
+    cancellation there (the paper's "inessential singularity"). For |w t| < ``taylor_below``
+    the Taylor series in w is used instead, ``sum_k w^k/k! cos^(k)(psi) int (v + a s) s^k ds``
+    up to ``taylor_order`` (error below (w t)^(order+1)/(order+1)! |v t|).
     """
     psi, w, v, a, t = np.broadcast_arrays(*(np.asarray(q, dtype=float) for q in (psi, psi_dot, v, a, t)))
     small = np.abs(w * t) < taylor_below
@@ -142,12 +146,12 @@ def closed_form_displacement(psi, psi_dot, v, a, t, *, taylor_below: float = 1e-
     p1 = psi + ws * t
     dx = ((v + a * t) * np.sin(p1) - v * np.sin(psi)) / ws + a * (np.cos(p1) - np.cos(psi)) / ws**2
     dy = (-(v + a * t) * np.cos(p1) + v * np.cos(psi)) / ws + a * (np.sin(p1) - np.sin(psi)) / ws**2
-    # Taylor in w: int (v + a s)(c - w s sn - w^2 s^2 c/2 + w^3 s^3 sn/6) ds, c = cos psi, sn = sin psi.
-    c, sn = np.cos(psi), np.sin(psi)
-    m0 = v * t + a * t**2 / 2
-    m1 = v * t**2 / 2 + a * t**3 / 3
-    m2 = v * t**3 / 3 + a * t**4 / 4
-    m3 = v * t**4 / 4 + a * t**5 / 5
-    tx = c * m0 - w * sn * m1 - w**2 * c * m2 / 2 + w**3 * sn * m3 / 6
-    ty = sn * m0 + w * c * m1 - w**2 * sn * m2 / 2 - w**3 * c * m3 / 6
+    tx, ty = np.zeros_like(dx), np.zeros_like(dy)
+    fact = 1.0
+    for k in range(taylor_order + 1):
+        fact *= max(k, 1)
+        moment = v * t ** (k + 1) / (k + 1) + a * t ** (k + 2) / (k + 2)
+        coef = w**k / fact * moment
+        tx += coef * np.cos(psi + k * np.pi / 2)
+        ty += coef * np.sin(psi + k * np.pi / 2)
     return np.where(small, tx, dx), np.where(small, ty, dy)

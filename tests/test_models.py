@@ -1,0 +1,75 @@
+"""Global models: CTRA/CTRV solutions against closed forms and integration, Lie series, registry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import sympy as sp
+from scipy.integrate import solve_ivp
+
+import egotrack as et
+from egotrack.models import CTRA, CTRV, WHITE_NOISE_JERK, closed_form_displacement, ctra_to_cartesian
+from oracle import f_ctra, f_ctrv
+
+
+def _numeric_solution(model: et.GlobalModel):
+    x, nu = model.symbols("_s")
+    t = sp.Symbol("t", positive=True)
+    return sp.lambdify([*x, *nu, t], model.solution(x, t, nu), "numpy")
+
+
+@pytest.mark.parametrize("yaw_rate", [0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.3, -1.0, 2.0])
+@pytest.mark.parametrize("dt", [0.04, 0.5, 1.0])
+def test_ctra_quadrature_matches_closed_form_without_yaw_noise(yaw_rate, dt):
+    sol = _numeric_solution(CTRA)
+    x0 = {"psi": 0.7, "v": 17.0, "a": -2.5}
+    got = np.asarray(sol(3.0, -4.0, x0["psi"], yaw_rate, x0["v"], x0["a"], 0.0, 0.0, dt), float).ravel()
+    dx, dy = closed_form_displacement(x0["psi"], yaw_rate, x0["v"], x0["a"], dt)
+    scale = x0["v"] * dt
+    # The closed form itself carries ~eps/(0.05)^2 = 1e-13 relative cancellation error at the switch.
+    assert abs(got[0] - 3.0 - dx) < 1e-12 * scale
+    assert abs(got[1] + 4.0 - dy) < 1e-12 * scale
+
+
+@pytest.mark.parametrize("model, field", [(CTRA, f_ctra), (CTRV, f_ctrv)])
+def test_ctra_ctrv_solutions_match_integration_with_constant_noise(model, field):
+    """The Fresnel-type case (psi_ddot noise != 0) against DOP853; |Omega t| up to ~4 rad."""
+    sol = _numeric_solution(model)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        x0 = np.array([rng.uniform(-100, 100), rng.uniform(-100, 100), rng.uniform(-np.pi, np.pi),
+                       rng.uniform(-2, 2), rng.uniform(0, 40), rng.uniform(-5, 5)])[:model.n_states]
+        nu = rng.normal(size=2) * [1.0, 5.0]
+        dt = rng.choice([0.04, 0.5, 1.0, 1.5])
+        want = solve_ivp(lambda _, z, nu=nu: field(z, nu), (0, dt), x0,
+                         method="DOP853", rtol=1e-13, atol=1e-13).y[:, -1]
+        got = np.asarray(sol(*x0, *nu, dt), float).ravel()
+        assert np.max(np.abs(got - want)) < 1e-9 * (1 + np.max(np.abs(want)))
+
+
+def test_lie_series_reproduces_the_polynomial_solution_of_white_noise_jerk():
+    x, nu = WHITE_NOISE_JERK.symbols("_l")
+    t = sp.Symbol("t", positive=True)
+    lie = et.models.lie_series_solution(WHITE_NOISE_JERK, x, t, nu, order=6)
+    assert (sp.expand(lie - WHITE_NOISE_JERK.solution(x, t, nu))).is_zero_matrix
+
+
+def test_ctra_to_cartesian_is_the_ego_of_models_a_and_b():
+    psi, w, v, a = sp.symbols("psi w v a", real=True)
+    cart = ctra_to_cartesian(sp.Matrix([0, 0, psi, w, v, a]))
+    # d/dt of the velocity (v cos psi, v sin psi) along CTRA (no noise) is the acceleration entry.
+    vel = sp.Matrix([v * sp.cos(psi), v * sp.sin(psi)])
+    dvel = vel.diff(psi) * w + vel.diff(v) * a
+    assert sp.simplify(cart[4:, 0] - dvel).is_zero_matrix
+
+
+def test_registry_and_errors():
+    assert set(et.MODELS) == {"wnj", "wna", "ctra", "ctrv"}
+    assert set(et.FRAMES) == {"pure_relative", "mixed", "mixed_ctra"}
+    with pytest.raises(et.UnknownNameError, match="valid vehicle models: ctra, ctrv, wna, wnj"):
+        et.get_model("cv")
+    with pytest.raises(et.UnknownNameError, match="valid coordinate maps: mixed, mixed_ctra, pure_relative"):
+        et.get_frame("polar")
+    with pytest.raises(et.ModelError, match="neither states nor noises"):
+        x, q = sp.symbols("x q")
+        et.GlobalModel.from_expressions("bad", [x], [], [q * x])
