@@ -11,7 +11,7 @@ Methods, all timed in the same run on the same random targets:
   P_ego and V are per-run constants, so their PSD validation is *skipped* here (this is the
   headline path).
 * ``+ covariance validation``: the same plus the PSD checks ``m.noise_covariances`` runs on
-  P_ego and V every call (``egotrack.validation.covariance``, an ``eigvalsh`` per target).
+  P_ego and V every call (``egotrack.validation.covariance`` on the broadcast (N, ., .) stacks).
 * ``m.noise_covariances``: the public call alone, timed separately for reference; it validates
   everything and runs its own ``linearize`` pass, but does not return F, A, B, G.
 * ``per-target loop``: the headline path called once per target with N = 1 slices.
@@ -103,6 +103,12 @@ def make_covariances(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --- the methods --------------------------------------------------------------------------------
+
+
+def generated_linearize(m) -> Callable:
+    """The generated, unvalidated ``linearize`` of *m* (a private attribute; its name has moved)."""
+    fn = getattr(m, "_linearize", None)
+    return fn if fn is not None else m._fn.linearize
 
 
 def covariances(B, G, P, V) -> tuple[np.ndarray, np.ndarray]:
@@ -212,9 +218,10 @@ def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V) ->
         "loop": Case("per-target loop", lambda: loop_step(m, x_rel, x_ego, DT, P, V, n_loop), n_loop),
         "numdiff": Case("numerical diff. (batched)", lambda: numdiff_step(m, xr_nd, xe_nd, DT, P, V), n_nd),
     }
+    raw_linearize = generated_linearize(m)
     parts = {
         "validate_inputs": Case("input validation (x_rel, x_ego, dt)", lambda: m._args(x_rel, x_ego, DT), n),
-        "generated": Case("generated code (m._fn.linearize)", lambda: m._fn.linearize(x_rel, x_ego, dt_arr), n),
+        "generated": Case("generated code (linearize only)", lambda: raw_linearize(x_rel, x_ego, dt_arr), n),
         "matmul": Case("covariance matmuls", lambda: covariances(B, G, P, V), n),
         "validate_cov": Case("covariance validation (P_ego, V)", lambda: (
             validation.covariance("P_ego", P, m.n_ego, n), validation.covariance("V", V, m.n_noise, n)), n),
@@ -299,7 +306,7 @@ def report(results: list[dict], settings: Settings, stats: dict | None, m) -> No
     for r in results:
         n = r["n"]
         print(f"\nN = {n}")
-        print(f"  {'method':<38}{'timed':>7}{'per call':>11}{'µs/target-step':>16}{'target-steps/s':>16}{'share':>6}")
+        print(f"  {'method':<40}{'timed':>7}{'per call':>11}{'µs/target-step':>16}{'target-steps/s':>16}{'share':>6}")
         total = sum(b["best_s_per_call"] for b in r["breakdown"].values())
         for key, f in (*r["methods"].items(), *r["breakdown"].items()):
             label, share = f["label"], ""
@@ -308,7 +315,7 @@ def report(results: list[dict], settings: Settings, stats: dict | None, m) -> No
                     print(f"  breakdown of the validated batched path (parts timed alone, sum {_time(total).strip()}):")
                 label, share = f"  {label}", f"{f['best_s_per_call'] / total:6.0%}"
             star = "*" if f["extrapolated"] else " "
-            print(f"  {label:<38}{f['targets_timed']:>6}{star}{_time(f['best_s_per_call']):>11}"
+            print(f"  {label:<40}{f['targets_timed']:>6}{star}{_time(f['best_s_per_call']):>11}"
                   f"{f['best_s_per_target_step'] * 1e6:>16.3f}{_rate(f['target_steps_per_s']):>16}{share}")
         d, s = r["max_abs_diff_vs_numdiff"], r["max_abs_value"]
         keys = ("A", "B", "G", "Q_in", "Q_proc")

@@ -10,11 +10,13 @@ function over NumPy arrays whose every operation is vectorised over the batch ax
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
+
+from .cache import cached_text
 
 Inputs = Sequence[tuple[str, Sequence[sp.Symbol] | sp.Symbol]]
 Outputs = Sequence[tuple[str, sp.Matrix]]
@@ -70,3 +72,16 @@ def compile_source(source: str, fname: str):
     namespace: dict[str, object] = {"numpy": np}
     exec(compile(source, f"<egotrack generated {fname}>", "exec"), namespace)
     return namespace[fname]
+
+
+_LOADED: dict[str, dict[str, object]] = {}
+
+
+def cached_functions(key: str, build: Callable[[], str], names: Sequence[str]) -> dict[str, object]:
+    """The functions *names* of the generated source cached under *key* (memory, then disk).
+
+    *build* runs only on a cold miss; it returns source text that defines every name."""
+    if key not in _LOADED:
+        source = cached_text(key, ".py", build)
+        _LOADED[key] = {n: compile_source(source, n) for n in names} | {"__source__": source}
+    return _LOADED[key]

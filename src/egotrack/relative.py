@@ -13,24 +13,14 @@ noise vector (target noises, then ego noises), held constant over the step in gl
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
+import sympy as sp
 
 from . import validation as check
-from .cache import cached_text
-from .codegen import compile_source, generate
+from .codegen import cached_functions, generate
 from .derive import RelativeDynamics, Variant, derive, get_variant
 from .errors import InputError
-
-
-@dataclass(frozen=True)
-class _Compiled:
-    transition: object
-    mean: object
-    linearize: object
-    meta: dict
 
 
 def _build(dyn: RelativeDynamics, variant: Variant) -> str:
@@ -41,21 +31,17 @@ def _build(dyn: RelativeDynamics, variant: Variant) -> str:
     a = f.jacobian(dyn.state).xreplace(zero)
     b = f.jacobian(dyn.ego_state).xreplace(zero)
     g = f.jacobian(dyn.noise).xreplace(zero)
+    q = len(dyn.noise)
+    hess = sp.Matrix(len(dyn.state), q * q, lambda k, ij: sp.diff(f[k], dyn.noise[ij // q], dyn.noise[ij % q]))
     parts = [
         generate("transition", [*inputs, ("nu", list(dyn.noise))], [("F", f)]),
         generate("mean", inputs, [("F", f0)]),
         generate("linearize", inputs, [("F", f0), ("A", a), ("B", b), ("G", g)]),
+        generate("noise_hessian", inputs, [("H", hess.xreplace(zero))]),
     ]
     meta = {"name": dyn.name, "variant": variant.name, "state_names": list(dyn.state_names),
             "ego_state_names": list(dyn.ego_state_names), "noise_names": list(dyn.noise_names)}
     return "# egotrack generated code; do not edit\n# META " + json.dumps(meta) + "\n" + "\n\n".join(parts)
-
-
-@lru_cache(maxsize=64)
-def _compiled(dyn_key: str, dyn: RelativeDynamics, variant: Variant) -> _Compiled:
-    source = cached_text(dyn_key, ".py", lambda: _build(dyn, variant))
-    meta = json.loads(source.splitlines()[1].removeprefix("# META "))
-    return _Compiled(*(compile_source(source, n) for n in ("transition", "mean", "linearize")), meta=meta)
 
 
 class RelativeModel:
@@ -69,7 +55,10 @@ class RelativeModel:
         self.dynamics = dynamics
         self.variant = get_variant(variant)
         self.name = dynamics.name
-        self._fn = _compiled(dynamics.key(self.variant), dynamics, self.variant)
+        fns = cached_functions(dynamics.key(self.variant), lambda: _build(dynamics, self.variant),
+                               ("transition", "mean", "linearize", "noise_hessian"))
+        self._transition, self._mean, self._linearize = fns["transition"], fns["mean"], fns["linearize"]
+        self._noise_hessian = fns["noise_hessian"]
         self.state_names = tuple(dynamics.state_names)
         self.ego_state_names = tuple(dynamics.ego_state_names)
         self.noise_names = tuple(dynamics.noise_names)
@@ -92,17 +81,23 @@ class RelativeModel:
         ``noise`` (N, n_noise) is held constant over the step; None means zero noise."""
         xr, xe, h = self._args(x_rel, x_ego, dt)
         if noise is None:
-            return self._fn.mean(xr, xe, h)[0]
+            return self._mean(xr, xe, h)[0]
         nu = check.batch("noise", noise, self.n_noise, xr.shape[0])
-        return self._fn.transition(xr, xe, h, nu)[0]
+        return self._transition(xr, xe, h, nu)[0]
 
     def linearize(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(F, A, B, G) at zero noise in one pass: the predicted mean and the three Jacobians."""
-        return self._fn.linearize(*self._args(x_rel, x_ego, dt))
+        return self._linearize(*self._args(x_rel, x_ego, dt))
 
     def jacobians(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A_k (N, n, n), B_k (N, n, n_ego), G_k (N, n, n_noise) at zero noise."""
         return self.linearize(x_rel, x_ego, dt)[1:]
+
+    def noise_hessian(self, x_rel, x_ego, dt) -> np.ndarray:
+        """d^2 F / d nu_i d nu_j at zero noise, shape (N, n, n_noise, n_noise): the second-order
+        noise terms that a first-order EKF leaves out (see RelativeProcess.second_order)."""
+        xr, xe, h = self._args(x_rel, x_ego, dt)
+        return self._noise_hessian(xr, xe, h)[0].reshape(xr.shape[0], self.n, self.n_noise, self.n_noise)
 
     def noise_covariances(self, x_rel, x_ego, dt, P_ego, V) -> tuple[np.ndarray, np.ndarray]:
         """Q_input = B P_ego B^T and Q_process = G V G^T, each (N, n, n).
@@ -113,7 +108,7 @@ class RelativeModel:
         n = xr.shape[0]
         p_ego = check.covariance("P_ego", P_ego, self.n_ego, n)
         v = check.covariance("V", V, self.n_noise, n)
-        _, _, b, g = self._fn.linearize(xr, xe, h)
+        _, _, b, g = self._linearize(xr, xe, h)
         return b @ p_ego @ np.swapaxes(b, 1, 2), g @ v @ np.swapaxes(g, 1, 2)
 
     def index(self, name: str) -> int:

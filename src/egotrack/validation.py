@@ -36,11 +36,15 @@ def steps(name: str, value, n: int) -> np.ndarray:
     return arr
 
 
-def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9) -> np.ndarray:
-    """An ``(N, dim, dim)`` (or broadcast ``(dim, dim)``) symmetric positive semi-definite array."""
+def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definite: bool = False) -> np.ndarray:
+    """An ``(N, dim, dim)`` (or broadcast ``(dim, dim)``) symmetric positive semi-definite array
+    (positive definite with ``definite=True``).
+
+    The PSD test is a batched Cholesky factorisation of ``P + tol * scale * I``; only when it
+    fails are the eigenvalues computed, to name the offending matrix."""
     arr = np.asarray(value, dtype=float)
-    if arr.shape == (dim, dim):
-        arr = np.broadcast_to(arr, (n, dim, dim))
+    if arr.shape == (dim, dim):  # one matrix for every track: check it once, then broadcast
+        return np.broadcast_to(covariance(name, arr[None], dim, 1, tol=tol, definite=definite)[0], (n, dim, dim))
     if arr.shape != (n, dim, dim):
         raise InputError(f"{name}: expected shape ({dim}, {dim}) or ({n}, {dim}, {dim}), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -50,9 +54,13 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9) -> np.n
     if np.any(asym > tol):
         i = int(np.argmax(asym))
         raise InputError(f"{name}: covariance {i} is not symmetric (relative asymmetry {asym[i]:.2e})")
-    eig_min = np.linalg.eigvalsh(arr).min(axis=1) / scale
-    if np.any(eig_min < -tol):
+    shift = 0.0 if definite else tol
+    try:
+        np.linalg.cholesky(arr + (shift * scale)[:, None, None] * np.eye(dim))
+    except np.linalg.LinAlgError:
+        eig_min = np.linalg.eigvalsh(arr).min(axis=1) / scale
         i = int(np.argmin(eig_min))
-        raise InputError(f"{name}: covariance {i} is not positive semi-definite "
-                         f"(smallest eigenvalue {eig_min[i] * scale[i]:.3e})")
+        kind = "positive definite" if definite else "positive semi-definite"
+        raise InputError(f"{name}: covariance {i} is not {kind} "
+                         f"(smallest eigenvalue {eig_min[i] * scale[i]:.3e})") from None
     return arr

@@ -1,0 +1,82 @@
+"""The extended Kalman filter's two equations, batched over N tracks, with no model inside.
+
+``predict``: P' = A P A^T + Q (Q = B P_ego B^T + G V G^T for relative models, section
+"Solution"). ``update``: Joseph form, which keeps P symmetric positive semi-definite even
+when the gain is not optimal (after linearisation it never is exactly); angle components of
+the innovation and of the state are wrapped to (-pi, pi]. Tracks whose mask is False keep
+their state and covariance and report NaN NIS.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def wrap(angle: np.ndarray) -> np.ndarray:
+    """Angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - angle, 2 * np.pi)
+
+
+def symmetric(P: np.ndarray) -> np.ndarray:
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+@dataclass(frozen=True)
+class Gaussian:
+    """Batched Gaussian estimate: mean (N, n), covariance (N, n, n)."""
+
+    x: np.ndarray
+    P: np.ndarray
+
+    @property
+    def n_tracks(self) -> int:
+        return self.x.shape[0]
+
+
+@dataclass(frozen=True)
+class Update:
+    """Result of a measurement update."""
+
+    state: Gaussian
+    innovation: np.ndarray  # (N, m), angles wrapped
+    S: np.ndarray  # (N, m, m) innovation covariance
+    nis: np.ndarray  # (N,) normalised innovation squared; NaN where masked
+    log_likelihood: np.ndarray  # (N,) log N(innovation; 0, S); NaN where masked
+    mask: np.ndarray  # (N,) bool, True where a measurement was used
+
+
+def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
+            angle_indices: Sequence[int] = ()) -> Gaussian:
+    x = mean.copy()
+    for i in angle_indices:
+        x[:, i] = wrap(x[:, i])
+    return Gaussian(x, symmetric(A @ P @ np.swapaxes(A, 1, 2) + Q))
+
+
+def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R: np.ndarray,
+           mask: np.ndarray, angle_z: Sequence[int] = (), angle_x: Sequence[int] = ()) -> Update:
+    x, P = prior.x, prior.P
+    innov = np.where(mask[:, None], z, z_pred) - z_pred
+    for i in angle_z:
+        innov[:, i] = wrap(innov[:, i])
+    Ht = np.swapaxes(H, 1, 2)
+    S = symmetric(H @ P @ Ht + R)
+    K = np.swapaxes(np.linalg.solve(S, H @ P), 1, 2)  # P H^T S^-1, S symmetric
+    x_new = x + np.einsum("nij,nj->ni", K, innov)
+    for i in angle_x:
+        x_new[:, i] = wrap(x_new[:, i])
+    I_KH = np.eye(P.shape[1]) - K @ H
+    P_new = symmetric(I_KH @ P @ np.swapaxes(I_KH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2))  # Joseph form
+    keep = ~mask
+    if np.any(keep):
+        x_new[keep], P_new[keep] = x[keep], P[keep]
+    sol = np.linalg.solve(S, innov[:, :, None])[:, :, 0]
+    nis = np.einsum("ni,ni->n", innov, sol)
+    _, logdet = np.linalg.slogdet(S)
+    loglik = -0.5 * (nis + logdet + z.shape[1] * np.log(2 * np.pi))
+    nis = np.where(mask, nis, np.nan)
+    loglik = np.where(mask, loglik, np.nan)
+    return Update(Gaussian(x_new, P_new), innov, S, nis, loglik, mask.copy())

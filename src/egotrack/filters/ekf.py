@@ -1,0 +1,150 @@
+"""One extended Kalman filter for every model, batched over N tracks.
+
+:class:`ExtendedKalmanFilter` is model-free: a *process* supplies the predicted mean, the state
+Jacobian and the predicted noise covariance; a :class:`~egotrack.sensors.Sensor` supplies the
+measurement prediction and its Jacobians. Two processes exist:
+
+* :class:`RelativeProcess` — a compiled relative model (A, B, C, ...) with the ego estimate as
+  input: Q = B_k P_ego B_k^T (input noise) + G_k V G_k^T (process noise);
+* :class:`GlobalProcess` — a compiled global model (the ego's CTRA): Q = G_k V G_k^T.
+
+The filter never mutates its inputs and validates everything it is given; a rejected call
+leaves every track as it was.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import validation as check
+from ..errors import InputError
+from ..global_transition import GlobalTransition
+from ..relative import RelativeModel
+from ..sensors import Sensor
+from .core import Gaussian, Update, predict, update
+
+
+@dataclass(frozen=True)
+class RelativeProcess:
+    """Relative target dynamics with ego input noise (eq_discrete_time_solution)."""
+
+    model: RelativeModel
+    V: np.ndarray  # (n_noise, n_noise): target noises, then ego noises
+    input_noise: bool = True  # False drops B P_ego B^T (to show what it does)
+    #: Add the second-order noise terms: mean + 1/2 sum_ij d2F/dnu_i dnu_j V_ij and covariance
+    #: + 1/2 tr(H_k V H_l V). Pure relative coordinates need them: the centrifugal term -omega^2 p
+    #: is quadratic in the ego's yaw-rate change nu_psi_ddot dt over the step.
+    second_order: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "V", check.covariance("V", self.V, self.model.n_noise, 1)[0].copy())
+
+    @property
+    def n(self) -> int:
+        return self.model.n
+
+    @property
+    def angle_indices(self) -> tuple[int, ...]:
+        return self.model.angle_indices
+
+    def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
+        if x_ego is None or P_ego is None:
+            raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
+        n = x.shape[0]
+        xe = check.batch("x_ego", x_ego, self.model.n_ego, n)
+        pe = check.covariance("P_ego", P_ego, self.model.n_ego, n)
+        F, A, B, G = self.model.linearize(x, xe, dt)
+        Q = G @ self.V @ np.swapaxes(G, 1, 2)
+        if self.input_noise:
+            Q = Q + B @ pe @ np.swapaxes(B, 1, 2)
+        if self.second_order:
+            hess = self.model.noise_hessian(x, xe, dt)
+            F = F + 0.5 * np.einsum("nkij,ij->nk", hess, self.V)
+            hv = np.einsum("nkij,jl->nkil", hess, self.V)
+            Q = Q + 0.5 * np.einsum("nkij,nlji->nkl", hv, hv)
+        return F, A, Q
+
+
+@dataclass(frozen=True)
+class GlobalProcess:
+    """A global model (the ego's CTRA) with process noise only."""
+
+    transition: GlobalTransition
+    V: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "V", check.covariance("V", self.V, self.transition.n_noise, 1)[0].copy())
+
+    @property
+    def n(self) -> int:
+        return self.transition.n
+
+    @property
+    def angle_indices(self) -> tuple[int, ...]:
+        return self.transition.angle_indices
+
+    def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
+        F, A, G = self.transition.linearize(x, dt)
+        return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
+
+
+class ExtendedKalmanFilter:
+    """Batched EKF over any process and any sensor (see the module docstring)."""
+
+    def __init__(self, process: RelativeProcess | GlobalProcess):
+        self.process = process
+        self.n = process.n
+        self.angle_indices = tuple(process.angle_indices)
+
+    def check_state(self, state: Gaussian) -> Gaussian:
+        x = check.batch("state.x", state.x, self.n)
+        P = check.covariance("state.P", state.P, self.n, x.shape[0])
+        return Gaussian(x, P)
+
+    def predict(self, state: Gaussian, dt, x_ego=None, P_ego=None) -> Gaussian:
+        """Time update over per-track steps ``dt`` (scalar or (N,), seconds, > 0)."""
+        state = self.check_state(state)
+        h = check.steps("dt", dt, state.n_tracks)
+        F, A, Q = self.process.terms(state.x, h, x_ego, P_ego)
+        return predict(F, A, state.P, Q, self.angle_indices)
+
+    def update(self, state: Gaussian, z, sensor: Sensor, x_ego=None, P_ego=None, mask=None) -> Update:
+        """Measurement update; ``mask`` (N,) bool marks tracks that have a measurement (default
+        all). Non-finite measurements are allowed only where the mask is False. If the sensor
+        depends on the ego state, pass ``x_ego``; with ``P_ego`` its uncertainty is added to R."""
+        state = self.check_state(state)
+        n = state.n_tracks
+        m = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
+        if m.shape != (n,) or m.dtype != bool:
+            raise InputError(f"mask: expected a boolean array of shape ({n},), got {m.dtype} {m.shape}")
+        z_arr = np.asarray(z, dtype=float)
+        if z_arr.ndim != 2 or z_arr.shape != (n, sensor.dim):
+            raise InputError(f"z: expected shape ({n}, {sensor.dim}), got {z_arr.shape}")
+        if not np.all(np.isfinite(z_arr[m])):
+            bad = int(np.flatnonzero(~np.all(np.isfinite(z_arr), axis=1) & m)[0])
+            raise InputError(f"z: non-finite measurement for track {bad}; mark it missing with mask")
+        z_arr = np.where(m[:, None], z_arr, 0.0)
+        z_pred, H, H_aux = sensor.evaluate(state.x, x_ego)
+        R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))
+        if sensor.n_aux and P_ego is not None:
+            pe = check.covariance("P_ego", P_ego, sensor.n_aux, n)
+            R = R + H_aux @ pe @ np.swapaxes(H_aux, 1, 2)
+        return update(state, z_arr, z_pred, H, R, m, sensor.angle_components, self.angle_indices)
+
+
+def relative_ekf(model: RelativeModel, V, *, input_noise: bool = True, second_order: bool = False
+                 ) -> ExtendedKalmanFilter:
+    """EKF for a compiled relative model with noise covariance V (target noises, ego noises)."""
+    return ExtendedKalmanFilter(RelativeProcess(model, np.asarray(V, dtype=float), input_noise, second_order))
+
+
+def global_ekf(model="ctra", V=None) -> ExtendedKalmanFilter:
+    """EKF for a global model (the ego estimator's CTRA); V is the model's noise covariance."""
+    transition = GlobalTransition(model)
+    v = np.eye(transition.n_noise) if V is None else np.asarray(V, dtype=float)
+    return ExtendedKalmanFilter(GlobalProcess(transition, v))
+
+
+__all__ = ["ExtendedKalmanFilter", "GlobalProcess", "RelativeProcess", "Update", "global_ekf", "relative_ekf"]

@@ -1,0 +1,54 @@
+"""A compiled global model: its discrete-time-counterpart solution with Jacobians, batched.
+
+Used by the ego estimator (CTRA in global coordinates) and by the simulator. The same code
+generation path as the relative models (``egotrack.codegen``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import sympy as sp
+
+from . import validation as check
+from .codegen import cached_functions, generate
+from .derive import DERIVATION_VERSION
+from .models import GlobalModel, get_model
+
+
+class GlobalTransition:
+    """F(x, dt, nu) of a global model, and (F, A = dF/dx, G = dF/dnu) at nu = 0."""
+
+    def __init__(self, model: GlobalModel | str = "ctra"):
+        self.model = get_model(model)
+        self.state_names = self.model.state_names
+        self.noise_names = self.model.noise_names
+        self.n, self.n_noise = self.model.n_states, self.model.n_noises
+        key = "global-" + hashlib.sha256((DERIVATION_VERSION + self.model.definition()).encode()).hexdigest()[:20]
+        fns = cached_functions(key, self._build, ("transition", "linearize"))
+        self._transition, self._linearize = fns["transition"], fns["linearize"]
+        self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if s == "psi")
+
+    def _build(self) -> str:
+        x, nu = self.model.symbols()
+        dt = sp.Symbol("dt", positive=True)
+        f = self.model.solution(x, dt, nu)
+        zero = dict.fromkeys(nu, 0)
+        return "\n\n".join([
+            generate("transition", [("x", list(x)), ("dt", dt), ("nu", list(nu))], [("F", f)]),
+            generate("linearize", [("x", list(x)), ("dt", dt)],
+                     [("F", f.xreplace(zero)), ("A", f.jacobian(x).xreplace(zero)),
+                      ("G", f.jacobian(nu).xreplace(zero))]),
+        ])
+
+    def transition(self, x, dt, noise=None) -> np.ndarray:
+        xs = check.batch("x", x, self.n)
+        h = check.steps("dt", dt, xs.shape[0])
+        nu = np.zeros((xs.shape[0], self.n_noise)) if noise is None else check.batch("noise", noise, self.n_noise,
+                                                                                     xs.shape[0])
+        return self._transition(xs, h, nu)[0]
+
+    def linearize(self, x, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        xs = check.batch("x", x, self.n)
+        return self._linearize(xs, check.steps("dt", dt, xs.shape[0]))

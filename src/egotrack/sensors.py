@@ -1,0 +1,176 @@
+"""Measurement models: exteroceptive (relative position, radar) and proprioceptive (ego).
+
+A :class:`Sensor` is ``z = h(x, aux) + w``, ``w ~ N(0, R)``, with ``x`` the filter's state and
+``aux`` an optional second input (the ego state, for exteroceptive sensors whose output depends
+on the ego's motion). Its functions are SymPy expressions compiled by ``egotrack.codegen``,
+so ``h``, ``H = dh/dx`` and ``H_aux = dh/daux`` are exact and batched.
+
+Exteroceptive sensors are written against the *relative kinematics* of a model (target position
+relative to the ego, in ego axes, and target-minus-ego velocity over ground, in ego axes),
+which :func:`relative_kinematics` derives from the map, so the same radar serves A, B and C:
+
+* :func:`relative_position` — Cartesian (x, y) in ego axes (lidar/camera-like, the paper's);
+* :func:`radar` — range, azimuth and range rate. The range rate is d|p|/dt; the frame's
+  rotation term (-omega x p) is perpendicular to p and drops out, so it equals the projection of
+  the over-ground velocity difference on the line of sight: it depends on the ego's speed in
+  mixed coordinates (models B, C), which is why radar has an ego Jacobian ``H_aux``.
+
+Proprioceptive sensors (:func:`proprioceptive`) act on the global CTRA ego state: yaw rate,
+speed, longitudinal acceleration and lateral acceleration v * psi_dot, each optional.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import sympy as sp
+
+from . import validation as check
+from .codegen import cached_functions, generate
+from .derive import DERIVATION_VERSION, RelativeDynamics, tidy
+from .errors import InputError, ModelError
+from .frames import rotation
+from .models import CTRA, GlobalModel
+
+
+@dataclass(frozen=True, eq=False)
+class Sensor:
+    """A compiled measurement model over batched states."""
+
+    name: str
+    component_names: tuple[str, ...]
+    R: np.ndarray
+    n_state: int
+    n_aux: int
+    angle_components: tuple[int, ...] = ()
+    _fn: object = field(default=None, repr=False)
+
+    @property
+    def dim(self) -> int:
+        return len(self.component_names)
+
+    def _inputs(self, x, aux):
+        xs = check.batch("x", x, self.n_state)
+        if self.n_aux:
+            if aux is None:
+                raise InputError(f"sensor {self.name!r} needs the ego state (aux) as well")
+            au = check.batch("x_ego", aux, self.n_aux, xs.shape[0])
+        else:
+            au = np.zeros((xs.shape[0], 0))
+        return xs, au
+
+    def evaluate(self, x, aux=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(h, H, H_aux): the prediction (N, m) and Jacobians (N, m, n), (N, m, n_aux)."""
+        return self._fn(*self._inputs(x, aux))
+
+    def h(self, x, aux=None) -> np.ndarray:
+        return self.evaluate(x, aux)[0]
+
+    def simulate(self, x, aux=None, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Measurements drawn from true states: h(x, aux) + N(0, R)."""
+        rng = rng or np.random.default_rng()
+        z = self.h(x, aux)
+        z = z + rng.multivariate_normal(np.zeros(self.dim), self.R, size=z.shape[0])
+        for i in self.angle_components:
+            z[:, i] = np.angle(np.exp(1j * z[:, i]))
+        return z
+
+
+def _noise_matrix(name: str, sigmas: Sequence[float]) -> np.ndarray:
+    s = np.asarray(sigmas, dtype=float)
+    if s.ndim != 1 or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise InputError(f"{name}: noise standard deviations must be finite and > 0, got {sigmas!r}")
+    return np.diag(s**2)
+
+
+def compile_sensor(name: str, names: Sequence[str], exprs: Sequence[sp.Expr], state: Sequence[sp.Symbol],
+                   aux: Sequence[sp.Symbol], R: np.ndarray, angle_components: Sequence[int] = (),
+                   key_extra: str = "") -> Sensor:
+    """Compile ``h(state, aux)`` into a :class:`Sensor` (cached on disk by its definition)."""
+    z = sp.Matrix(list(exprs))
+    if z.shape[0] != len(names) or R.shape != (len(names), len(names)):
+        raise ModelError(f"sensor {name!r}: {z.shape[0]} outputs, {len(names)} names, R of shape {R.shape}")
+    state, aux = list(state), list(aux)
+    text = "\n".join([DERIVATION_VERSION, name, repr(tuple(names)), sp.srepr(z), repr(state), repr(aux), key_extra])
+    key = "sensor-" + hashlib.sha256(text.encode()).hexdigest()[:20]
+
+    def build() -> str:
+        outputs = [("z", z), ("H", z.jacobian(state)),
+                   ("Haux", z.jacobian(aux) if aux else sp.zeros(z.shape[0], 0))]
+        return generate("sensor", [("x", state), ("aux", aux)], outputs)
+
+    fn = cached_functions(key, build, ("sensor",))["sensor"]
+    return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn)
+
+
+def relative_kinematics(dyn: RelativeDynamics) -> tuple[sp.Matrix, sp.Matrix]:
+    """Target position relative to the ego and target-minus-ego velocity over ground, both in
+    ego axes, as expressions in the relative state and the ego state."""
+    if dyn.target.kinematics_fn is None:
+        raise ModelError(f"target model {dyn.target.name!r} defines no kinematics")
+    ego0 = sp.Matrix([0, 0, *dyn.ego_state[2:]])
+    kin_e = dyn.ego.kinematics(ego0)
+    xt = dyn.frame.inverse(dyn.target, dyn.state, kin_e)
+    kin_t = dyn.target.kinematics(xt)
+    r = rotation(kin_e.heading)
+    p = (r * (sp.Matrix(kin_t.position) - sp.Matrix(kin_e.position))).applyfunc(tidy)
+    dv = (r * (sp.Matrix(kin_t.velocity) - sp.Matrix(kin_e.velocity))).applyfunc(tidy)
+    return p, dv
+
+
+def _model_dynamics(model) -> RelativeDynamics:
+    dyn = getattr(model, "dynamics", model)
+    if not isinstance(dyn, RelativeDynamics):
+        raise InputError(f"expected a RelativeModel or RelativeDynamics, got {type(model).__name__}")
+    return dyn
+
+
+def relative_position(model, sigma: float | Sequence[float] = 0.5) -> Sensor:
+    """Relative Cartesian position (x, y) in ego axes; ``sigma`` in m (one value or two)."""
+    dyn = _model_dynamics(model)
+    sig = [sigma, sigma] if np.isscalar(sigma) else list(sigma)
+    p, _ = relative_kinematics(dyn)
+    return compile_sensor("relative_position", ("x", "y"), list(p), dyn.state, [], _noise_matrix("sigma", sig),
+                          key_extra=dyn.key())
+
+
+def radar(model, sigma_range: float = 0.5, sigma_azimuth: float = 0.01,
+          sigma_range_rate: float | None = 0.2) -> Sensor:
+    """Radar: range (m), azimuth (rad, from the ego's x axis, left positive) and, unless
+    ``sigma_range_rate`` is None, range rate (m/s). Depends on the ego state (see module doc)."""
+    dyn = _model_dynamics(model)
+    p, dv = relative_kinematics(dyn)
+    rho = sp.sqrt(p[0] ** 2 + p[1] ** 2)
+    names, exprs, sig = ["range", "azimuth"], [rho, sp.atan2(p[1], p[0])], [sigma_range, sigma_azimuth]
+    if sigma_range_rate is not None:
+        names.append("range_rate")
+        exprs.append((p[0] * dv[0] + p[1] * dv[1]) / rho)
+        sig.append(sigma_range_rate)
+    return compile_sensor("radar", names, exprs, dyn.state, dyn.ego_state, _noise_matrix("sigma", sig),
+                          angle_components=(1,), key_extra=dyn.key())
+
+
+#: Proprioceptive quantities of a CTRA ego state (x, y, psi, psi_dot, v, a).
+PROPRIOCEPTIVE = ("yaw_rate", "speed", "longitudinal_acceleration", "lateral_acceleration")
+
+
+def proprioceptive(yaw_rate: float | None = 0.01, speed: float | None = 0.1,
+                   longitudinal_acceleration: float | None = 0.1, lateral_acceleration: float | None = 0.1,
+                   ego: GlobalModel = CTRA) -> Sensor:
+    """Vehicle-stability-control sensors on the CTRA ego: each argument is the noise standard
+    deviation of that channel (rad/s, m/s, m/s^2), or None to leave the channel out."""
+    if ego.name != "ctra":
+        raise ModelError("proprioceptive sensors are defined for the CTRA ego state")
+    x, _ = ego.symbols("_ego")
+    _, _, _, w, v, a = x
+    channels = {"yaw_rate": w, "speed": v, "longitudinal_acceleration": a, "lateral_acceleration": v * w}
+    sig = {"yaw_rate": yaw_rate, "speed": speed, "longitudinal_acceleration": longitudinal_acceleration,
+           "lateral_acceleration": lateral_acceleration}
+    used = [c for c in PROPRIOCEPTIVE if sig[c] is not None]
+    if not used:
+        raise InputError("proprioceptive: at least one channel is needed")
+    return compile_sensor("proprioceptive", used, [channels[c] for c in used], list(x), [],
+                          _noise_matrix("sigma", [sig[c] for c in used]))

@@ -1,0 +1,348 @@
+"""The batched EKF, the ego estimator, sensors and initialisation.
+
+Consistency follows Bar-Shalom (Estimation with Applications to Tracking and Navigation,
+sec. 5.4), on data simulated from the filter's own model with M independent runs of K steps:
+
+* NIS: the innovations of a consistent filter are white, so M*K times the Monte Carlo and time
+  average of NIS is chi-square with M*K*m degrees of freedom: it must lie in that 95% interval.
+* NEES: estimation errors are correlated in time, so the M*K*n interval would be too narrow.
+  At each step, M times the Monte Carlo average is chi-square with M*n degrees of freedom; the
+  time average of those averages must lie in that (wider, valid) 95% interval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import chi2
+
+import egotrack as et
+from egotrack import sensors
+from egotrack.filters import (EgoEstimator, Gaussian, PAPER_CTRA_NOISE, global_ekf, initialize_paper,
+                              initialize_two_point, relative_ekf, run_filter, wrap)
+from egotrack.global_transition import GlobalTransition
+
+DT = 0.04
+P_EGO = np.diag([0.0, 0.0, 1e-4, 0.01**2, 0.1**2, 0.2**2])  # ego estimate error (truth + white noise)
+V_EGO = PAPER_CTRA_NOISE
+V_TARGET = {"A": np.diag([50.0, 50.0]), "B": np.diag([50.0, 50.0]), "C": np.diag([0.3, 4.0])}
+R_POS = np.diag([0.3**2, 0.3**2])
+
+
+def chi2_interval(dof: int, samples: int) -> tuple[float, float]:
+    return chi2.ppf(0.025, dof) / samples, chi2.ppf(0.975, dof) / samples
+
+
+def initial_truth(name: str, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    ego = np.column_stack([np.zeros(n), np.zeros(n), rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.2, 0.2, n),
+                           rng.uniform(12, 25, n), rng.uniform(-1, 1, n)])
+    if name == "C":
+        rel = np.column_stack([rng.uniform(15, 50, n), rng.uniform(-8, 8, n), rng.uniform(-0.3, 0.3, n),
+                               rng.uniform(-0.2, 0.2, n), rng.uniform(12, 25, n), rng.uniform(-1, 1, n)])
+    elif name == "B":
+        rel = np.column_stack([rng.uniform(15, 50, n), rng.uniform(-8, 8, n), ego[:, 4] + rng.normal(0, 2, n),
+                               rng.normal(0, 1, n), rng.normal(0, 0.5, n), rng.normal(0, 0.5, n)])
+    else:
+        rel = np.column_stack([rng.uniform(15, 50, n), rng.uniform(-8, 8, n), rng.normal(0, 2, n),
+                               rng.normal(0, 1, n), rng.normal(0, 0.5, n), rng.normal(0, 0.5, n)])
+    return rel, ego
+
+
+def simulate_own_model(name: str, n: int, k: int, rng, ego_error=P_EGO):
+    """Truth from the filter's own discrete model: the ego by CTRA, the target by F_rel with the
+    same ego noise; the ego estimate is truth plus N(0, ego_error), drawn anew each step."""
+    model = et.relative_model(name)
+    ego_model = GlobalTransition("ctra")
+    rel, ego = initial_truth(name, n, rng)
+    rels, egos, ego_est = [rel], [ego], []
+    chol_e = np.linalg.cholesky(ego_error + 1e-15 * np.eye(6))
+    for _ in range(k - 1):
+        nu_t = rng.multivariate_normal(np.zeros(2), V_TARGET[name], n)
+        nu_e = rng.multivariate_normal(np.zeros(2), V_EGO, n)
+        rels.append(model.transition(rels[-1], egos[-1], DT, np.column_stack([nu_t, nu_e])))
+        egos.append(ego_model.transition(egos[-1], DT, nu_e))
+    egos_a = np.stack(egos)
+    ego_est = egos_a + rng.normal(size=egos_a.shape) @ chol_e.T
+    return model, np.stack(rels), egos_a, ego_est
+
+
+def nees(truth: np.ndarray, est: np.ndarray, P: np.ndarray, angles=()) -> np.ndarray:
+    e = truth - est
+    for i in angles:
+        e[..., i] = wrap(e[..., i])
+    return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
+
+
+def run_target_filter(name, rel, ego_est, rng, p_ego_told=P_EGO, second_order=None):
+    model = et.relative_model(name)
+    sensor = sensors.relative_position(model, [0.3, 0.3])
+    k, n, _ = rel.shape
+    z = rel[:, :, :2] + rng.normal(size=(k, n, 2)) * 0.3
+    second = (name == "A") if second_order is None else second_order
+    ekf = relative_ekf(model, np.diag([*np.diag(V_TARGET[name]), *np.diag(V_EGO)]), second_order=second)
+    # Start consistent: truth at step 0 is a draw from the initial estimate.
+    P0 = np.diag([0.3, 0.3, 1.0, 0.5, 0.5, 0.5]) ** 2 if name != "C" else np.diag([0.3, 0.3, 0.05, 0.05, 0.5, 0.5]) ** 2
+    x0 = rel[0] + rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0).T
+    hist = run_filter(ekf, Gaussian(x0, np.broadcast_to(P0, (n, 6, 6)).copy()), np.full(k, DT), z, sensor,
+                      x_ego=ego_est, P_ego=np.broadcast_to(p_ego_told, (k, n, 6, 6)))
+    return model, hist
+
+
+M_RUNS, K_STEPS = 100, 150
+
+
+@pytest.mark.parametrize("name", ["A", "B", "C"])
+def test_target_filters_are_consistent_with_ego_input_noise(name):
+    """A needs the second-order noise terms (see the next test); B and C are consistent as
+    plain first-order EKFs."""
+    rng = np.random.default_rng({"A": 1, "B": 2, "C": 3}[name])
+    n, k = M_RUNS, K_STEPS
+    model, rel, _, ego_est = simulate_own_model(name, n, k, rng)
+    _, hist = run_target_filter(name, rel, ego_est, rng)
+    e = nees(rel, hist.x, hist.P, model.angle_indices)
+    lo, hi = chi2_interval(n * 6, n)
+    assert lo < e.mean() < hi, (e.mean(), lo, hi)
+    nis = hist.nis[1:]
+    lo, hi = chi2_interval(nis.size * 2, nis.size)
+    assert lo < nis.mean() < hi, (nis.mean(), lo, hi)
+
+
+def test_first_order_ekf_on_pure_relative_coordinates_is_inconsistent():
+    """Pure relative acceleration contains -omega^2 p, quadratic in the ego's yaw-rate change
+    nu_psi_ddot dt: a first-order EKF misses the mean shift -sigma^2 dt^2 p per step. With the
+    paper's ego noise (1 rad^2/s^4) NEES exceeds the bound; the second-order terms restore it."""
+    rng = np.random.default_rng(1)
+    n, k = M_RUNS, K_STEPS
+    model, rel, _, ego_est = simulate_own_model("A", n, k, rng)
+    _, first = run_target_filter("A", rel, ego_est, np.random.default_rng(5), second_order=False)
+    _, second = run_target_filter("A", rel, ego_est, np.random.default_rng(5), second_order=True)
+    lo, hi = chi2_interval(n * 6, n)
+    assert nees(rel, first.x, first.P).mean() > hi
+    assert lo < nees(rel, second.x, second.P).mean() < hi
+
+
+def test_without_input_noise_the_filter_is_overconfident():
+    """Ego estimate noisier than usual, and the filter told P_ego = 0: NEES far above the bound."""
+    rng = np.random.default_rng(9)
+    n, k = M_RUNS, K_STEPS
+    noisy = np.diag([0.0, 0.0, 1e-4, 0.05**2, 1.0**2, 0.5**2])
+    model, rel, _, ego_est = simulate_own_model("B", n, k, rng, ego_error=noisy)
+    _, told = run_target_filter("B", rel, ego_est, rng, p_ego_told=noisy)
+    _, ignored = run_target_filter("B", rel, ego_est, rng, p_ego_told=np.zeros((6, 6)))
+    lo, hi = chi2_interval(n * 6, n)
+    with_input = nees(rel, told.x, told.P).mean()
+    without = nees(rel, ignored.x, ignored.P).mean()
+    assert lo < with_input < hi
+    assert without > 1.5 * hi, without
+
+
+def regulate(ego: np.ndarray) -> np.ndarray:
+    """Keep a long CTRA run drivable: yaw rate and acceleration decay, speed returns to 20 m/s
+    (CTRA's random walks would otherwise reach yaw rates of several rad/s within a minute)."""
+    out = ego.copy()
+    out[:, 3] *= 0.99
+    out[:, 5] = 0.98 * out[:, 5] + DT * 0.2 * (20.0 - out[:, 4])
+    return out
+
+
+def simulate_ego(n, k, rng, sensor, regulated: bool = False):
+    tr = GlobalTransition("ctra")
+    e = np.column_stack([np.zeros(n), np.zeros(n), np.zeros(n), rng.uniform(-0.2, 0.2, n), rng.uniform(10, 25, n),
+                         rng.uniform(-1, 1, n)])
+    truth = [e]
+    for _ in range(k - 1):
+        nxt = tr.transition(truth[-1], DT, rng.multivariate_normal([0, 0], V_EGO, n))
+        truth.append(regulate(nxt) if regulated else nxt)
+    truth = np.stack(truth)
+    z = np.stack([sensor.simulate(t, rng=rng) for t in truth])
+    return truth, z
+
+
+def test_ego_estimator_is_consistent_and_its_pose_is_unobservable():
+    rng = np.random.default_rng(4)
+    n, k = 80, 150
+    est = EgoEstimator()
+    truth, z = simulate_ego(n, k, rng, est.sensor)
+    init = est.initial_state(z[0])
+    # consistent start: truth is a draw from the initial estimate
+    d0 = rng.normal(size=(n, 6)) @ np.linalg.cholesky(init.P[0]).T
+    init = Gaussian(truth[0] + d0, init.P)  # consistent start: the truth is a draw from the estimate
+    hist = run_filter(est.ekf, init, np.full(k, DT), z, est.sensor)
+    e = nees(truth, hist.x, hist.P, (2,))
+    lo, hi = chi2_interval(n * 6, n)
+    assert lo < e.mean() < hi, (e.mean(), lo, hi)
+    nis = hist.nis[1:]
+    lo, hi = chi2_interval(nis.size * est.sensor.dim, nis.size)
+    assert lo < nis.mean() < hi, (nis.mean(), lo, hi)
+    var_pos = hist.P[:, :, 0, 0].mean(axis=1)
+    var_heading = hist.P[:, :, 2, 2].mean(axis=1)
+    assert np.all(np.diff(var_pos[10:]) > 0) and np.all(np.diff(var_heading[10:]) > 0)
+    assert hist.P[-1, :, 4, 4].max() < 0.1**2  # speed is observed
+
+
+def test_target_covariance_stays_bounded_while_the_ego_pose_covariance_grows():
+    """The real ego estimator feeds model C for 60 s: P_ego's position and heading grow without
+    bound, the target's covariance settles."""
+    rng = np.random.default_rng(6)
+    n, k = 20, 1500
+    est = EgoEstimator()
+    model = et.relative_model("C")
+    ego_truth, z_ego = simulate_ego(n, k, rng, est.sensor, regulated=True)
+    ego_hist = run_filter(est.ekf, Gaussian(ego_truth[0], est.initial_state(z_ego[0]).P), np.full(k, DT), z_ego,
+                          est.sensor)
+    # A car ahead, driven like the ego (both regulated), mapped to mixed CTRA coordinates.
+    tr = GlobalTransition("ctra")
+    target = ego_truth[0] + np.column_stack([rng.uniform(20, 40, n), rng.uniform(-4, 4, n), np.zeros((n, 4))])
+    rel = []
+    for j in range(k):
+        e = ego_truth[j]
+        c, s = np.cos(e[:, 2]), np.sin(e[:, 2])
+        dx, dy = target[:, 0] - e[:, 0], target[:, 1] - e[:, 1]
+        rel.append(np.column_stack([c * dx + s * dy, -s * dx + c * dy, wrap(target[:, 2] - e[:, 2]), target[:, 3:]]))
+        target = regulate(tr.transition(target, DT, rng.multivariate_normal([0, 0], V_TARGET["C"], n)))
+    rel = np.stack(rel)
+    sensor = sensors.relative_position(model, [0.3, 0.3])
+    z = rel[:, :, :2] + rng.normal(size=(k, n, 2)) * 0.3
+    ekf = relative_ekf(model, np.diag([*np.diag(V_TARGET["C"]), *np.diag(V_EGO)]))
+    hist = run_filter(ekf, initialize_paper(model, z[0], sensor.R), np.full(k, DT), z, sensor,
+                      x_ego=ego_hist.x, P_ego=ego_hist.P)
+    p_pos_ego = (ego_hist.P[:, :, 0, 0] + ego_hist.P[:, :, 1, 1]).mean(axis=1)
+    p_heading_ego = ego_hist.P[:, :, 2, 2].mean(axis=1)
+    assert np.all(np.diff(p_heading_ego[k // 10:]) > 0)
+    assert p_pos_ego[-k // 10:].mean() > 10 * p_pos_ego[k // 10:k // 5].mean()
+    tr = np.trace(hist.P, axis1=2, axis2=3).mean(axis=1)
+    assert np.all(np.isfinite(tr)) and tr[k // 2:].max() < 2 * tr[k // 10:k // 2].max()
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["A", "B", "C"]), st.floats(0.0, 0.6))
+def test_covariances_stay_symmetric_positive_definite(seed, name, dropout):
+    rng = np.random.default_rng(seed)
+    n, k = 8, 400
+    model, rel, _, ego_est = simulate_own_model(name, n, k, rng)
+    sensor = sensors.radar(model, 0.5, 0.01, 0.3)
+    z = np.stack([sensor.simulate(r, e, rng) for r, e in zip(rel, ego_est, strict=True)])
+    mask = rng.uniform(size=(k, n)) > dropout
+    z[~mask] = np.nan
+    ekf = relative_ekf(model, np.diag([*np.diag(V_TARGET[name]), *np.diag(V_EGO)]))
+    p = rel[0, :, :2]
+    init = initialize_paper(model, p, R_POS)
+    dts = rng.uniform(0.02, 0.1, size=(k, n))
+    hist = run_filter(ekf, init, dts, z, sensor, x_ego=ego_est, P_ego=np.broadcast_to(P_EGO, (k, n, 6, 6)),
+                      mask=mask)
+    assert np.all(np.isfinite(hist.x))
+    np.testing.assert_array_equal(hist.P, np.swapaxes(hist.P, 2, 3))
+    assert np.all(np.linalg.eigvalsh(hist.P) > 0)
+
+
+def test_masked_tracks_keep_their_state_and_nan_is_allowed_there():
+    model = et.relative_model("B")
+    sensor = sensors.relative_position(model)
+    ekf = relative_ekf(model, np.eye(4))
+    prior = initialize_paper(model, np.array([[10.0, 1.0], [20.0, -2.0]]), R_POS)
+    z = np.array([[10.5, 1.2], [np.nan, np.nan]])
+    up = ekf.update(prior, z, sensor, mask=np.array([True, False]))
+    np.testing.assert_array_equal(up.state.x[1], prior.x[1])
+    np.testing.assert_array_equal(up.state.P[1], prior.P[1])
+    assert np.isnan(up.nis[1]) and np.isfinite(up.nis[0])
+    assert not np.array_equal(up.state.x[0], prior.x[0])
+
+
+class TestBadInput:
+    model = et.relative_model("C")
+    sensor = sensors.relative_position(model)
+    ekf = relative_ekf(model, np.eye(4))
+    prior = initialize_paper(model, np.array([[10.0, 1.0], [20.0, -2.0]]), R_POS)
+    ego = np.array([[0, 0, 0.3, 0.1, 10, 0.0]] * 2)
+
+    def test_nan_measurement_without_mask(self):
+        x_before, p_before = self.prior.x.copy(), self.prior.P.copy()
+        with pytest.raises(et.InputError, match="z: non-finite measurement for track 1"):
+            self.ekf.update(self.prior, np.array([[10.5, 1.2], [np.nan, 0.0]]), self.sensor)
+        np.testing.assert_array_equal(self.prior.x, x_before)
+        np.testing.assert_array_equal(self.prior.P, p_before)
+
+    def test_shapes_and_values(self):
+        with pytest.raises(et.InputError, match="z: expected shape"):
+            self.ekf.update(self.prior, np.zeros((2, 3)), self.sensor)
+        with pytest.raises(et.InputError, match="mask"):
+            self.ekf.update(self.prior, np.zeros((2, 2)), self.sensor, mask=np.array([1, 0]))
+        with pytest.raises(et.InputError, match="dt"):
+            self.ekf.predict(self.prior, -0.04, self.ego, P_EGO)
+        with pytest.raises(et.InputError, match="x_ego"):
+            self.ekf.predict(self.prior, 0.04, self.ego[:1], P_EGO)
+        with pytest.raises(et.InputError, match="P_ego"):
+            self.ekf.predict(self.prior, 0.04, self.ego, -P_EGO - np.eye(6))
+        with pytest.raises(et.InputError, match="ego estimate"):
+            self.ekf.predict(self.prior, 0.04)
+        bad = Gaussian(self.prior.x, -self.prior.P)
+        with pytest.raises(et.InputError, match="state.P"):
+            self.ekf.predict(bad, 0.04, self.ego, P_EGO)
+        with pytest.raises(et.InputError, match="V"):
+            relative_ekf(self.model, np.eye(3))
+        with pytest.raises(et.InputError, match="sigma"):
+            sensors.radar(self.model, -1.0)
+
+
+def test_radar_range_rate_includes_the_ego_motion_correctly():
+    """Range rate from the sensor equals d|p_rel|/dt along the exact transition."""
+    rng = np.random.default_rng(12)
+    for name in "ABC":
+        model = et.relative_model(name)
+        radar = sensors.radar(model)
+        rel, ego = initial_truth(name, 5, rng)
+        h = 1e-5
+        fwd = model.transition(rel, ego, h)
+        bwd_ego = GlobalTransition("ctra").transition(ego, h)
+        rate = (np.hypot(fwd[:, 0], fwd[:, 1]) - np.hypot(rel[:, 0], rel[:, 1])) / h
+        got = radar.h(rel, ego)[:, 2]
+        np.testing.assert_allclose(got, rate, atol=1e-3)
+        assert np.all(np.isfinite(bwd_ego))
+
+
+@pytest.mark.parametrize("name", ["A", "B", "C"])
+def test_two_point_initialisation_recovers_the_velocity(name):
+    rng = np.random.default_rng(21)
+    model = et.relative_model(name)
+    rel, ego = initial_truth(name, 50, rng)
+    nxt = model.transition(rel, ego, 0.1)
+    ego1 = GlobalTransition("ctra").transition(ego, 0.1)
+    init = initialize_two_point(model, rel[:, :2], nxt[:, :2], 0.1, ego1, np.eye(2) * 1e-12)
+    idx = [model.index(s) for s in (("psi_rel", "v") if name == "C" else ("x_dot", "y_dot"))]
+    err = np.abs(init.x[:, idx] - nxt[:, idx])
+    # differencing is first-order: error ~ dt/2 * acceleration (+ rotation terms)
+    assert np.median(err) < 0.5 and np.all(np.isfinite(init.P))
+    paper = initialize_paper(model, nxt[:, :2], np.eye(2))
+    assert np.all(paper.x[:, 2:] == 0)
+    assert np.all(np.linalg.eigvalsh(init.P + 1e-9 * np.eye(6)) > 0)
+
+
+@pytest.mark.slow
+def test_an_hour_at_25_hz_with_dropouts_stays_finite_and_consistent():
+    """90,000 steps of model C for 10 tracks (30% dropouts), truth from the model itself."""
+    rng = np.random.default_rng(90)
+    n, k = 10, 90_000
+    model = et.relative_model("C")
+    sensor = sensors.relative_position(model, [0.3, 0.3])
+    ekf = relative_ekf(model, np.diag([*np.diag(V_TARGET["C"]), *np.diag(V_EGO)]))
+    ego_tr = GlobalTransition("ctra")
+    rel, ego = initial_truth("C", n, rng)
+    P0 = np.diag([0.3, 0.3, 0.05, 0.05, 0.5, 0.5]) ** 2
+    state = Gaussian(rel + rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0).T, np.broadcast_to(P0, (n, 6, 6)).copy())
+    total, count = 0.0, 0
+    for _ in range(k - 1):
+        nu_t = rng.multivariate_normal([0, 0], V_TARGET["C"], n)
+        nu_e = rng.multivariate_normal([0, 0], V_EGO, n)
+        rel = model.transition(rel, ego, DT, np.column_stack([nu_t, nu_e]))
+        ego = regulate(ego_tr.transition(ego, DT, nu_e))
+        ego_est = ego + rng.normal(size=(n, 6)) @ np.sqrt(P_EGO)
+        prior = ekf.predict(state, DT, ego_est, P_EGO)
+        mask = rng.uniform(size=n) > 0.3
+        z = rel[:, :2] + rng.normal(size=(n, 2)) * 0.3
+        state = ekf.update(prior, np.where(mask[:, None], z, np.nan), sensor, mask=mask).state
+        total += nees(rel, state.x, state.P, model.angle_indices).sum()
+        count += n
+    assert np.all(np.isfinite(state.x)) and np.all(np.isfinite(state.P))
+    assert 5.0 < total / count < 7.5, total / count
