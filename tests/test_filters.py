@@ -20,8 +20,16 @@ from scipy.stats import chi2
 
 import egotrack as et
 from egotrack import sensors
-from egotrack.filters import (EgoEstimator, Gaussian, PAPER_CTRA_NOISE, global_ekf, initialize_paper,
-                              initialize_two_point, relative_ekf, run_filter, wrap)
+from egotrack.filters import (
+    PAPER_CTRA_NOISE,
+    EgoEstimator,
+    Gaussian,
+    initialize_paper,
+    initialize_two_point,
+    relative_ekf,
+    run_filter,
+    wrap,
+)
 from egotrack.global_transition import GlobalTransition
 
 DT = 0.04
@@ -115,7 +123,7 @@ def test_first_order_ekf_on_pure_relative_coordinates_is_inconsistent():
     paper's ego noise (1 rad^2/s^4) NEES exceeds the bound; the second-order terms restore it."""
     rng = np.random.default_rng(1)
     n, k = M_RUNS, K_STEPS
-    model, rel, _, ego_est = simulate_own_model("A", n, k, rng)
+    _model, rel, _, ego_est = simulate_own_model("A", n, k, rng)
     _, first = run_target_filter("A", rel, ego_est, np.random.default_rng(5), second_order=False)
     _, second = run_target_filter("A", rel, ego_est, np.random.default_rng(5), second_order=True)
     lo, hi = chi2_interval(n * 6, n)
@@ -128,7 +136,7 @@ def test_without_input_noise_the_filter_is_overconfident():
     rng = np.random.default_rng(9)
     n, k = M_RUNS, K_STEPS
     noisy = np.diag([0.0, 0.0, 1e-4, 0.05**2, 1.0**2, 0.5**2])
-    model, rel, _, ego_est = simulate_own_model("B", n, k, rng, ego_error=noisy)
+    _model, rel, _, ego_est = simulate_own_model("B", n, k, rng, ego_error=noisy)
     _, told = run_target_filter("B", rel, ego_est, rng, p_ego_told=noisy)
     _, ignored = run_target_filter("B", rel, ego_est, rng, p_ego_told=np.zeros((6, 6)))
     lo, hi = chi2_interval(n * 6, n)
