@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import time
 from collections.abc import Sequence
 
 import sympy as sp
@@ -56,6 +58,44 @@ def _derive(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Progress:
+    """A plain progress bar on stderr (no dependency)."""
+
+    def __init__(self, label: str, enabled: bool):
+        self.label, self.enabled, self.t0 = label, enabled, time.perf_counter()
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        width = 30
+        filled = int(width * done / total)
+        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
+                         f"{time.perf_counter() - self.t0:5.1f}s")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from .config import default_config_text, load_config
+    from .report import check_output_dir, table, write_outputs
+    from .study import run_study
+
+    if args.print_config:
+        print(default_config_text(), end="")
+        return 0
+    cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
+    if args.workers < 1:
+        raise EgotrackError(f"--workers: expected an integer >= 1, got {args.workers}")
+    check_output_dir(args.out)
+    show = not args.quiet and sys.stderr.isatty()
+    result = run_study(cfg, workers=args.workers, progress=_Progress("trajectories", show))
+    print(table(result))
+    written = write_outputs(result, args.out, figures=not args.no_figures)
+    print(f"wrote {len(written)} files to {args.out}/ ({', '.join(p.name for p in written)})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="egotrack", description="Target tracking in ego-relative coordinates.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -69,6 +109,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--form", choices=[*_FORMS, "all"], default="all", help="which form to print (default all)")
     d.add_argument("--format", choices=["text", "latex", "json"], default="text")
     d.set_defaults(func=_derive)
+    r = sub.add_parser("reproduce", help="run the paper's numerical study and print Table I",
+                       description="Run the paper's Monte Carlo study (section Numerical results) and write "
+                                   "results.json, errors.csv, figures and report.md.")
+    r.add_argument("--config", help="TOML configuration (default: the paper's setup; see --print-config)")
+    r.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
+    r.add_argument("--seed", type=int, help="random seed (overrides the configuration)")
+    r.add_argument("--trajectories", type=int, help="number of trajectories (overrides the configuration)")
+    r.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="worker processes (default: up to 2)")
+    r.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
+    r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_reproduce)
     return p
 
 

@@ -40,7 +40,7 @@ from .frames import CoordinateMap, get_frame
 from .models import KINEMATIC_NAMES, GlobalModel, Kinematics, get_model
 
 #: Bump when the derivation or code generation changes, so that disk caches are rebuilt.
-DERIVATION_VERSION = "2"
+DERIVATION_VERSION = "3"
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,15 @@ def _build(dyn: RelativeDynamics, variant: Variant) -> str:
         generate("linearize", inputs, [("F", f0), ("A", a), ("B", b), ("G", g)]),
         generate("noise_hessian", inputs, [("H", hess.xreplace(zero))]),
     ]
+    # The coordinate map itself (eq_general_relative_state), at the ego's actual pose.
+    xt = dyn._target_state
+    kin = dyn.ego.kinematics(dyn.ego_state)
+    parts += [
+        generate("to_relative", [("xt", list(xt)), ("xe", list(dyn.ego_state))],
+                 [("m", dyn.frame.forward(dyn.target, xt, kin))]),
+        generate("to_global", [("xr", list(dyn.state)), ("xe", list(dyn.ego_state))],
+                 [("minv", dyn.frame.inverse(dyn.target, dyn.state, kin))]),
+    ]
     meta = {"name": dyn.name, "variant": variant.name, "state_names": list(dyn.state_names),
             "ego_state_names": list(dyn.ego_state_names), "noise_names": list(dyn.noise_names)}
     return "# egotrack generated code; do not edit\n# META " + json.dumps(meta) + "\n" + "\n\n".join(parts)
@@ -56,9 +65,11 @@ class RelativeModel:
         self.variant = get_variant(variant)
         self.name = dynamics.name
         fns = cached_functions(dynamics.key(self.variant), lambda: _build(dynamics, self.variant),
-                               ("transition", "mean", "linearize", "noise_hessian"))
+                               ("transition", "mean", "linearize", "noise_hessian", "to_relative", "to_global"))
         self._transition, self._mean, self._linearize = fns["transition"], fns["mean"], fns["linearize"]
         self._noise_hessian = fns["noise_hessian"]
+        self._to_relative, self._to_global = fns["to_relative"], fns["to_global"]
+        self.target_state_names = tuple(dynamics.target.state_names)
         self.state_names = tuple(dynamics.state_names)
         self.ego_state_names = tuple(dynamics.ego_state_names)
         self.noise_names = tuple(dynamics.noise_names)
@@ -110,6 +121,17 @@ class RelativeModel:
         v = check.covariance("V", V, self.n_noise, n)
         _, _, b, g = self._linearize(xr, xe, h)
         return b @ p_ego @ np.swapaxes(b, 1, 2), g @ v @ np.swapaxes(g, 1, 2)
+
+    def to_relative(self, x_target, x_ego) -> np.ndarray:
+        """m(xi_t, xi_ego): global target states (the target model's own coordinates) to
+        relative states, with the ego at its actual global pose."""
+        xt = check.batch("x_target", x_target, len(self.target_state_names))
+        return self._to_relative(xt, check.batch("x_ego", x_ego, self.n_ego, xt.shape[0]))[0]
+
+    def to_global(self, x_rel, x_ego) -> np.ndarray:
+        """m^-1(xi_rel, xi_ego): relative states to global target states."""
+        xr = check.batch("x_rel", x_rel, self.n)
+        return self._to_global(xr, check.batch("x_ego", x_ego, self.n_ego, xr.shape[0]))[0]
 
     def index(self, name: str) -> int:
         """Position of the relative state component *name*."""

@@ -1,0 +1,183 @@
+"""Study outputs: the printed Table I, results.json, per-trajectory CSV, figures, report.md.
+
+:func:`write_outputs` writes everything into a fresh temporary folder inside the output folder
+and moves the files into place only when all of them exist, results.json last: an interrupted
+or failed run never leaves a partial set that looks like a result.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import EgotrackError
+from .study import PAPER_GRAMIAN, PAPER_TABLE, StudyResult
+
+
+class OutputError(EgotrackError, OSError):
+    """The output folder cannot be created or written."""
+
+
+def check_output_dir(out: str | Path) -> Path:
+    """Create *out* if needed and prove it writable, before any work is done."""
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".egotrack-probe-"):
+            pass
+    except OSError as exc:
+        raise OutputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    return path
+
+
+def _fmt(x: float | None, spec: str = ".2f") -> str:
+    return "—" if x is None else format(x, spec)
+
+
+def table(result: StudyResult) -> str:
+    """Table I side by side: paper | egotrack-paper | egotrack-exact (as far as configured)."""
+    s = result.summary()["variants"]
+    cols = [v for v in ("paper", "exact") if v in s]
+    head = f"{'model':<6}{'metric':<24}{'paper':>10}" + "".join(f"{'egotrack-' + v:>17}" for v in cols)
+    lines = [head, "-" * len(head)]
+    for m in result.config.models:
+        rows = [("av_j max_k Δ [m]", "av_max_error_m", PAPER_TABLE[m][0], ".2f"),
+                ("av_j av_k Δ [m]", "av_mean_error_m", PAPER_TABLE[m][1], ".2f"),
+                ("RMSE [m]", "rmse_m", None, ".2f"), ("ANEES", "anees", None, ".1f"), ("ANIS", "anis", None, ".2f")]
+        if any("gramian_det_min" in s[v][m] for v in cols):
+            lo, hi = PAPER_GRAMIAN[m]
+            rows.append(("|G| min", "gramian_det_min", lo, ".2e"))
+            rows.append(("|G| max", "gramian_det_max", hi, ".2e"))
+        for i, (label, key, paper, spec) in enumerate(rows):
+            lines.append(f"{m if i == 0 else '':<6}{label:<24}{_fmt(paper, spec):>10}"
+                         + "".join(f"{_fmt(s[v][m].get(key), spec):>17}" for v in cols))
+    n = result.config
+    lines.append(f"({n.trajectories} trajectories x {n.steps} steps, seed {n.seed}, scenario {n.scenario.kind}, "
+                 f"jerk noise {result.jerk_noise:.0f} m^2/s^6; paper: ~325)")
+    return "\n".join(lines)
+
+
+def _figures(result: StudyResult, folder: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = result.config
+    t = np.arange(cfg.steps) * cfg.dt_s
+    names = []
+    ex = result.examples
+    if ex:
+        n_show = min(3, ex["ego"].shape[1])
+        fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+        for j in range(n_show):
+            (line,) = axes[0].plot(ex["ego"][:, j, 0], ex["ego"][:, j, 1], "-", lw=1.5, label=f"ego {j}")
+            axes[0].plot(ex["target"][:, j, 0], ex["target"][:, j, 1], "--", color=line.get_color(), lw=1.2,
+                         label=f"target {j} ({ex['kinds'][j]})")
+            axes[1].plot(ex["relative"][:, j, 0], ex["relative"][:, j, 1], "-", color=line.get_color(), lw=1.5,
+                         label=f"true {j}")
+            for key, style in (("exact/C", ":"), ("exact/A", "-.")):
+                if key in ex.get("estimates", {}):
+                    est = ex["estimates"][key][:, j]
+                    axes[1].plot(est[:, 0], est[:, 1], style, color=line.get_color(), lw=0.8,
+                                 label=f"{key} {j}" if j == 0 else None)
+        axes[0].set(title="global frame (reference trajectories)", xlabel="x [m]", ylabel="y [m]", aspect="equal")
+        axes[1].set(title="ego frame: true and estimated relative position", xlabel="x_rel [m]", ylabel="y_rel [m]")
+        for ax in axes:
+            ax.legend(fontsize=7)
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(folder / "trajectories.png", dpi=110)
+        plt.close(fig)
+        names.append("trajectories.png")
+    fig, axes = plt.subplots(1, len(cfg.variants), figsize=(6 * len(cfg.variants), 4.5), sharey=True, squeeze=False)
+    for ax, v in zip(axes[0], cfg.variants, strict=True):
+        for m in cfg.models:
+            d = result.delta[f"{v}/{m}"]
+            lo, med, hi = np.percentile(d, [10, 50, 90], axis=0)
+            (line,) = ax.plot(t, med, lw=1.3, label=f"{m} median")
+            ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.2, label=f"{m} 10-90%")
+        ax.set(title=f"Δ over time, variant {v}", xlabel="t [s]", ylabel="Δ [m]", yscale="log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(folder / "error_over_time.png", dpi=110)
+    plt.close(fig)
+    names.append("error_over_time.png")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    keys = [f"{v}/{m}" for v in cfg.variants for m in cfg.models]
+    ax.boxplot([result.delta[k].max(axis=1) for k in keys], tick_labels=keys)
+    ax.set(title="per-trajectory maximum error max_k Δ_jk", ylabel="[m]")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(folder / "max_error_distribution.png", dpi=110)
+    plt.close(fig)
+    names.append("max_error_distribution.png")
+    return names
+
+
+def _csv(result: StudyResult, path: Path) -> None:
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["trajectory", "target_kind", "variant", "model", "max_error_m", "mean_error_m", "rmse_m",
+                    "mean_nees", "mean_nis"])
+        for key, d in result.delta.items():
+            v, m = key.split("/")
+            for j in range(d.shape[0]):
+                w.writerow([j, result.kinds[j], v, m, f"{d[j].max():.6f}", f"{d[j].mean():.6f}",
+                            f"{np.sqrt(np.mean(d[j] ** 2)):.6f}", f"{result.nees[key][j].mean():.6f}",
+                            f"{np.nanmean(result.nis[key][j]):.6f}"])
+
+
+def _report(result: StudyResult, figures: list[str]) -> str:
+    cfg = result.config
+    lines = [
+        "# egotrack reproduce: the paper's numerical study",
+        "",
+        f"{cfg.trajectories} trajectories of {cfg.duration_s:g} s at Δt = {cfg.dt_s * 1000:g} ms, seed {cfg.seed}, "
+        f"scenario `{cfg.scenario.kind}`, targets {', '.join(cfg.scenario.targets)}; run time {result.seconds:.1f} s.",
+        "",
+        "```",
+        table(result),
+        "```",
+        "",
+        "The paper's columns are Table I (tab_estimation_errors). The `paper` variant uses the paper's closed",
+        "forms (frame turning at the initial yaw rate, first order in ψ̈ noise), the `exact` variant the true",
+        "discrete-time counterpart. See docs/study.md for every choice the paper leaves open.",
+        "",
+    ]
+    captions = {"trajectories.png": "Example reference trajectories in the global frame, and in the ego frame "
+                                    "with estimates.",
+                "error_over_time.png": "Δ_jk over time: median and 10–90 % band over trajectories.",
+                "max_error_distribution.png": "Distribution of the per-trajectory maximum error."}
+    for f in figures:
+        lines += [f"![{captions.get(f, f)}]({f})", "", captions.get(f, ""), ""]
+    return "\n".join(lines)
+
+
+def write_outputs(result: StudyResult, out: str | Path, *, figures: bool = True) -> list[Path]:
+    """Write results.json, errors.csv, figures and report.md into *out* (atomically as a set)."""
+    out = check_output_dir(out)
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
+    try:
+        names = _figures(result, tmp) if figures else []
+        _csv(result, tmp / "errors.csv")
+        (tmp / "report.md").write_text(_report(result, names), encoding="utf-8")
+        summary = result.summary()
+        summary["seconds"] = result.seconds
+        (tmp / "results.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+        written = []
+        for name in [*names, "errors.csv", "report.md", "results.json"]:  # results.json last
+            os.replace(tmp / name, out / name)
+            written.append(out / name)
+        return written
+    except OSError as exc:
+        raise OutputError(f"writing results to {out} failed: {exc}") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,190 @@
+"""The paper's numerical study as a configured pipeline (section "Numerical results").
+
+reference trajectories (CTRA, ``egotrack.sim``) -> proprioceptive and relative position
+measurements -> ego EKF -> target EKFs A, B, C for each transition variant -> Delta_jk, NEES,
+NIS -> Table I (tab_estimation_errors).
+
+Trajectories are processed in fixed chunks of :data:`CHUNK` through any Executor; every
+trajectory draws from its own random stream, so results do not depend on the number of
+workers.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import StudyConfig
+from .filters import EgoEstimator, initialize_paper, initialize_two_point, relative_ekf, run_filter
+from .metrics import canonical_heading, nees, position_error, summarize
+from .relative import relative_model
+from .sensors import proprioceptive, relative_position
+from .sim.runner import Progress, map_tasks
+from .sim.scenarios import cartesian, generate
+
+#: Trajectories per task. Fixed, so that results are the same for any number of workers.
+CHUNK = 5
+
+#: Table I of the paper: av_j(max_k Delta_jk), av_j(av_k Delta_jk) in m.
+PAPER_TABLE = {"A": (7.60, 1.52), "B": (4.35, 1.02), "C": (4.17, 0.95)}
+#: Table I's determinant of the observability Gramian (local form).
+PAPER_GRAMIAN = {"A": (1.6e-11, 1.6e-11), "B": (1.6e-11, 1.6e-11), "C": (0.0, 3.2e-3)}
+
+
+def _seeds(cfg: StudyConfig) -> list[np.random.SeedSequence]:
+    return np.random.SeedSequence(cfg.seed).spawn(cfg.trajectories)
+
+
+def _child(seed: np.random.SeedSequence, stream: int) -> np.random.SeedSequence:
+    """A fixed sub-stream of a trajectory's seed (no spawn counters: the same every call)."""
+    return np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, stream))
+
+
+def _kinds(cfg: StudyConfig) -> list[str]:
+    t = cfg.scenario.targets
+    return [t[j % len(t)] for j in range(cfg.trajectories)]
+
+
+def _chunks(cfg: StudyConfig) -> list[tuple[int, int]]:
+    return [(a, min(a + CHUNK, cfg.trajectories)) for a in range(0, cfg.trajectories, CHUNK)]
+
+
+def _trajectories(cfg: StudyConfig, lo: int, hi: int):
+    seeds = _seeds(cfg)[lo:hi]
+    return generate(cfg.scenario, cfg.steps, cfg.dt_s, [_child(s, 0) for s in seeds], _kinds(cfg)[lo:hi])
+
+
+def _jerk_task(cfg: StudyConfig, lo: int, hi: int) -> tuple[float, int]:
+    """Sum of squared target jerk components over ground and their count (finite differences
+    of the CTRA acceleration along the reference trajectories)."""
+    acc = cartesian(_trajectories(cfg, lo, hi).target)[..., 4:6]
+    jerk = np.diff(acc, axis=0) / cfg.dt_s
+    return float(np.sum(jerk**2)), int(jerk.size)
+
+
+def estimate_jerk_noise(cfg: StudyConfig, executor: Executor | None = None, workers: int = 1) -> float:
+    """The isotropic white-noise-jerk variance (m^2/s^6) of models A and B, estimated from the
+    reference trajectories as the paper does (it reports ~325)."""
+    parts = map_tasks(_jerk_task, [(cfg, lo, hi) for lo, hi in _chunks(cfg)], executor=executor, workers=workers)
+    return sum(p[0] for p in parts) / sum(p[1] for p in parts)
+
+
+def _relative_truth(model, traj) -> np.ndarray:
+    target = traj.target if model.dynamics.target.name == "ctra" else cartesian(traj.target)
+    k, n, _ = target.shape
+    return model.to_relative(target.reshape(k * n, -1), traj.ego.reshape(k * n, -1)).reshape(k, n, -1)
+
+
+def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool) -> dict:
+    traj = _trajectories(cfg, lo, hi)
+    k, n = cfg.steps, hi - lo
+    rngs = [np.random.default_rng(_child(s, 1)) for s in _seeds(cfg)[lo:hi]]
+    s = cfg.sensors
+    ego_sensor = proprioceptive(*(None if v == 0 else v for v in (
+        s.yaw_rate_std_radps, s.speed_std_mps, s.longitudinal_acceleration_std_mps2, s.lateral_acceleration_std_mps2)))
+    noise = np.stack([r.standard_normal((k, 2 + ego_sensor.dim)) for r in rngs], axis=1)  # (K, n, 2 + m_ego)
+    e = traj.ego
+    c, sn = np.cos(e[..., 2]), np.sin(e[..., 2])
+    dx, dy = traj.target[..., 0] - e[..., 0], traj.target[..., 1] - e[..., 1]
+    p_true = np.stack([c * dx + sn * dy, -sn * dx + c * dy], axis=-1)
+    z = p_true + noise[..., :2] * np.asarray(s.position_std_m)
+    h_ego = ego_sensor.h(e.reshape(k * n, 6)).reshape(k, n, -1)
+    z_ego = h_ego + noise[..., 2:] * np.sqrt(np.diag(ego_sensor.R))
+    ego_est = EgoEstimator(ego_sensor, np.diag(cfg.filters.ego_noise))
+    ego_hist = run_filter(ego_est.ekf, ego_est.initial_state(z_ego[0]), np.full(k, cfg.dt_s), z_ego, ego_sensor)
+    out: dict = {"delta": {}, "nees": {}, "nis": {}, "estimates": {},
+                 "realism": {"ego": e[..., 3:6].astype(np.float32), "target": traj.target[..., 3:6].astype(np.float32)}}
+    R = np.diag(np.asarray(s.position_std_m) ** 2)
+    v_ego = np.diag(cfg.filters.ego_noise)
+    for variant in cfg.variants:
+        for name in cfg.models:
+            m = relative_model(name, variant=variant)
+            v_t = np.diag(cfg.filters.ctra_target_noise) if name == "C" else jerk_noise * np.eye(2)
+            V = np.block([[v_t, np.zeros((2, 2))], [np.zeros((2, 2)), v_ego]])
+            ekf = relative_ekf(m, V, second_order=cfg.filters.second_order_noise)
+            sensor = relative_position(m, list(s.position_std_m))
+            first = initialize_paper(m, z[0], R)
+            if cfg.filters.initialization == "two_point":
+                start = initialize_two_point(m, z[0], z[1], cfg.dt_s, ego_hist.x[1], R)
+                hist = run_filter(ekf, start, np.full(k - 1, cfg.dt_s), z[1:], sensor, x_ego=ego_hist.x[1:],
+                                  P_ego=ego_hist.P[1:])
+                x = np.concatenate([first.x[None], hist.x])
+                P = np.concatenate([first.P[None], hist.P])
+                nis = np.concatenate([np.full((1, n), np.nan), hist.nis])
+            else:
+                hist = run_filter(ekf, first, np.full(k, cfg.dt_s), z, sensor, x_ego=ego_hist.x, P_ego=ego_hist.P)
+                x, P, nis = hist.x, hist.P, hist.nis
+            truth = _relative_truth(m, traj)
+            key = f"{variant}/{name}"
+            out["delta"][key] = position_error(x, p_true).T  # (n, K)
+            truth_c, _ = canonical_heading(truth, None, m.state_names)
+            x_c, P_c = canonical_heading(x, P, m.state_names)
+            out["nees"][key] = nees(truth_c, x_c, P_c, m.angle_indices).T
+            out["nis"][key] = nis.T
+            if keep_examples:
+                out["estimates"][key] = x[..., :2]
+    if keep_examples:
+        out["examples"] = {"ego": e[..., :3], "target": traj.target[..., :3], "relative": p_true,
+                           "kinds": list(traj.kinds)}
+    return out
+
+
+@dataclass
+class StudyResult:
+    """Everything the study measured; :meth:`summary` is the content of results.json."""
+
+    config: StudyConfig
+    jerk_noise: float
+    delta: dict[str, np.ndarray]  # "variant/model" -> (J, K) position errors, m
+    nees: dict[str, np.ndarray]
+    nis: dict[str, np.ndarray]
+    kinds: list[str]
+    examples: dict = field(default_factory=dict)
+    realism: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)  # other columns (observability) keyed by "variant/model"
+
+    def metrics(self, variant: str, model: str) -> dict:
+        key = f"{variant}/{model}"
+        out = summarize(self.delta[key], self.nees[key], self.nis[key])
+        out.update(self.extra.get(key, {}))
+        return out
+
+    def summary(self) -> dict:
+        cfg = self.config
+        variants = {v: {m: self.metrics(v, m) for m in cfg.models} for v in cfg.variants}
+        top = variants.get("exact") or variants[cfg.variants[0]]
+        return {"seed": cfg.seed, "trajectories": cfg.trajectories, "config": cfg.to_dict(),
+                "jerk_noise_m2ps6": self.jerk_noise, "models": top, "variants": variants,
+                "paper": {m: {"av_max_error_m": PAPER_TABLE[m][0], "av_mean_error_m": PAPER_TABLE[m][1],
+                              "gramian_det_min": PAPER_GRAMIAN[m][0], "gramian_det_max": PAPER_GRAMIAN[m][1]}
+                          for m in cfg.models}}
+
+
+def warm_up(cfg: StudyConfig) -> None:
+    """Build (or load) every compiled model the study needs, before any worker starts."""
+    for v in cfg.variants:
+        for m in cfg.models:
+            model = relative_model(m, variant=v)
+            relative_position(model, list(cfg.sensors.position_std_m))
+
+
+def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
+              progress: Progress | None = None) -> StudyResult:
+    """Run the study of *cfg*; trajectories go through *executor* (or a process pool of
+    *workers*) in chunks of :data:`CHUNK`."""
+    t0 = time.perf_counter()
+    warm_up(cfg)
+    jerk = (estimate_jerk_noise(cfg, executor, workers) if cfg.filters.jerk_noise == "estimate"
+            else float(cfg.filters.jerk_noise))
+    tasks = [(cfg, lo, hi, jerk, lo == 0) for lo, hi in _chunks(cfg)]
+    parts = map_tasks(_study_task, tasks, executor=executor, workers=workers, progress=progress)
+    keys = parts[0]["delta"].keys()
+    cat = {f: {key: np.concatenate([p[f][key] for p in parts]) for key in keys} for f in ("delta", "nees", "nis")}
+    realism = {who: np.concatenate([p["realism"][who] for p in parts], axis=1) for who in ("ego", "target")}
+    examples = dict(parts[0].get("examples", {}), estimates=parts[0]["estimates"])
+    return StudyResult(cfg, jerk, cat["delta"], cat["nees"], cat["nis"], _kinds(cfg), examples, realism,
+                       time.perf_counter() - t0)

@@ -1,0 +1,165 @@
+"""The study pipeline and `egotrack reproduce`: determinism, outputs, configuration errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from egotrack.cli import main
+from egotrack.config import ConfigError, default_config_text, load_config
+from egotrack.study import estimate_jerk_noise, run_study
+
+SMALL = {"trajectories": 6}
+
+
+def small(duration_s: float = 4.0, **kw):
+    cfg = load_config(**SMALL)
+    return replace(cfg, duration_s=duration_s, **kw)
+
+
+def test_results_do_not_depend_on_workers_or_executor():
+    cfg = small(duration_s=2.0)
+    one = run_study(cfg, workers=1)
+    two = run_study(cfg, workers=2)
+    with ThreadPoolExecutor(3) as pool:
+        threads = run_study(cfg, executor=pool)
+    for other in (two, threads):
+        assert other.summary() == one.summary()
+        for key in one.delta:
+            np.testing.assert_array_equal(other.delta[key], one.delta[key])
+
+
+def test_seed_changes_results_and_summary_has_the_documented_fields():
+    a, b = run_study(small()), run_study(replace(small(), seed=1))
+    sa = a.summary()
+    assert sa != b.summary()
+    assert {"seed", "trajectories", "config", "models", "variants"} <= set(sa)
+    for variant in ("paper", "exact"):
+        for m in "ABC":
+            assert {"av_max_error_m", "av_mean_error_m", "rmse_m", "anees"} <= set(sa["variants"][variant][m])
+    assert sa["models"] == sa["variants"]["exact"]
+    for key, d in a.delta.items():
+        assert d.shape == (6, a.config.steps) and np.all(np.isfinite(d)) and np.all(d >= 0), key
+
+
+def test_jerk_noise_estimate_is_of_the_papers_order():
+    """The paper reports ~325 m^2/s^6 for its 50 trajectories; the estimate is the mean square
+    of finite-difference jerk over ground along the reference trajectories. It is dominated by
+    v^2 nu_psi_ddot^2 and so by the fastest trajectories: 360, 1215 and 955 m^2/s^6 for the first
+    5, 20 and 50 trajectories of seed 0 (measured), 150 for the realistic scenario."""
+    cfg = load_config(trajectories=20)
+    q = estimate_jerk_noise(cfg)
+    assert 100 < q < 3000
+    from egotrack.sim.scenarios import cartesian
+    from egotrack.study import _trajectories
+
+    traj = _trajectories(cfg, 0, 20).target
+    # independent route: third difference of the velocity-implied positions is noisier; use the
+    # second difference of the velocity over ground instead
+    vel = cartesian(traj)[..., 2:4]
+    jerk2 = np.diff(vel, n=2, axis=0) / cfg.dt_s**2
+    assert abs(np.mean(jerk2**2) / q - 1) < 0.2
+
+
+def test_errors_are_reasonable_against_measurement_noise():
+    """Sanity: the filters beat the raw measurements on average (sigma = 1 m per axis gives a
+    mean raw error of sqrt(pi/2) ~ 1.25 m)."""
+    r = run_study(small())
+    for key, d in r.delta.items():
+        if not key.endswith("A"):
+            assert d[:, 25:].mean() < 1.25, key
+
+
+def test_reproduce_cli_writes_everything(tmp_path, capsys):
+    out = tmp_path / "res"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(default_config_text().replace("duration_s = 20.0", "duration_s = 2.0"))
+    rc = main(["reproduce", "--config", str(cfg), "--trajectories", "3", "--out", str(out), "--workers", "1"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "egotrack-paper" in printed and "egotrack-exact" in printed and "7.60" in printed
+    names = {p.name for p in out.iterdir()}
+    assert {"results.json", "errors.csv", "report.md", "trajectories.png", "error_over_time.png",
+            "max_error_distribution.png"} <= names
+    data = json.loads((out / "results.json").read_text())
+    assert data["trajectories"] == 3 and data["seed"] == 0
+    assert "![" in (out / "report.md").read_text()
+    assert not [p for p in out.iterdir() if p.name.startswith(".partial")]
+
+
+def test_print_config_round_trips(capsys):
+    assert main(["reproduce", "--print-config"]) == 0
+    text = capsys.readouterr().out
+    assert load_config() == load_config_from_text(text)
+
+
+def load_config_from_text(text):
+    import tomllib
+
+    from egotrack.config import parse_config
+
+    return parse_config(tomllib.loads(text))
+
+
+BAD_EDITS = [
+    (("trajectories = 50", "trajectories = 0"), "trajectories"),
+    (('models = ["A", "B", "C"]', 'models = ["A", "D"]'), r"models\[1\]: expected one of A, B, C"),
+    (('kind = "paper"', 'kind = "sunny"'), "scenario.kind"),
+    (("dt_s = 0.04", "dt_s = -0.04"), "dt_s"),
+    (("position_std_m = [1.0, 1.0]", "position_std_m = [1.0]"), "sensors.position_std_m"),
+    (('jerk_noise = "estimate"', 'jerk_noise = "guess"'), "filters.jerk_noise"),
+    (("seed = 0", "seed = 0\ncolour = 3"), "unknown field.*colour"),
+]
+
+
+@pytest.mark.parametrize("edit, message", BAD_EDITS)
+def test_bad_config_values_are_named(tmp_path, edit, message):
+    (old, new) = edit
+    text = default_config_text()
+    assert old in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError, match=message):
+        load_config(path)
+
+
+def _cli(*args, cwd=None):
+    env = dict(os.environ)
+    return subprocess.run([sys.executable, "-m", "egotrack.cli", *args], capture_output=True, text=True, env=env,
+                          cwd=cwd, timeout=120)
+
+
+def test_cli_errors_exit_2_and_write_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("trajectories = -3\n")
+    out = tmp_path / "out"
+    r = _cli("reproduce", "--config", str(bad), "--out", str(out))
+    assert r.returncode == 2 and "trajectories" in r.stderr and not out.exists()
+    r = _cli("reproduce", "--config", str(tmp_path / "missing.toml"))
+    assert r.returncode == 2 and "cannot read" in r.stderr
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if os.access(locked, os.W_OK):
+            pytest.skip("running as a user who can write anywhere (root): cannot make a read-only folder")
+        r = _cli("reproduce", "--trajectories", "2", "--out", str(locked / "x"))
+        assert r.returncode == 2 and "cannot write" in r.stderr
+    finally:
+        locked.chmod(0o700)
+    r = _cli("derive", "Z")
+    assert r.returncode == 2 and "valid paper models: A, B, C" in r.stderr
+
+
+def test_unwritable_output_is_refused_before_any_work(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    r = _cli("reproduce", "--trajectories", "2", "--out", str(blocker / "sub"))
+    assert r.returncode == 2 and "cannot write" in r.stderr
