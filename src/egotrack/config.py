@@ -177,7 +177,7 @@ def parse_config(data: dict) -> StudyConfig:
     if not isinstance(second, bool):
         raise ConfigError(f"filters.second_order_noise: expected true or false, got {second!r}")
     filters = FilterConfig(
-        ego_noise=_pair("filters.ego_noise", fi.get("ego_noise", d_f.ego_noise)),
+        ego_noise=_pair("filters.ego_noise", fi.get("ego_noise", d_f.ego_noise), allow_zero=True),
         ctra_target_noise=_pair("filters.ctra_target_noise", fi.get("ctra_target_noise", d_f.ctra_target_noise)),
         jerk_noise=jerk, second_order_noise=second,
         initialization=_choice("filters.initialization", fi.get("initialization", d_f.initialization),

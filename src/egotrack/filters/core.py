@@ -10,7 +10,7 @@ their state and covariance and report NaN NIS.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,10 +30,19 @@ class Gaussian:
 
     x: np.ndarray
     P: np.ndarray
+    #: Set on estimates the filter produced (their arrays are read-only, so they stay valid):
+    #: the filter does not validate them again. User-made Gaussians are always validated.
+    checked: bool = field(default=False, compare=False, repr=False)
 
     @property
     def n_tracks(self) -> int:
         return self.x.shape[0]
+
+
+def _frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
+    x.flags.writeable = False
+    P.flags.writeable = False
+    return Gaussian(x, P, checked=True)
 
 
 @dataclass(frozen=True)
@@ -50,10 +59,10 @@ class Update:
 
 def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
             angle_indices: Sequence[int] = ()) -> Gaussian:
-    x = mean.copy()
+    x = np.array(mean, dtype=float)
     for i in angle_indices:
         x[:, i] = wrap(x[:, i])
-    return Gaussian(x, symmetric(A @ P @ np.swapaxes(A, 1, 2) + Q))
+    return _frozen(x, symmetric(A @ P @ np.swapaxes(A, 1, 2) + Q))
 
 
 def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R: np.ndarray,
@@ -63,8 +72,11 @@ def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R:
     for i in angle_z:
         innov[:, i] = wrap(innov[:, i])
     Ht = np.swapaxes(H, 1, 2)
-    S = symmetric(H @ P @ Ht + R)
-    K = np.swapaxes(np.linalg.solve(S, H @ P), 1, 2)  # P H^T S^-1, S symmetric
+    HP = H @ P
+    S = symmetric(HP @ Ht + R)
+    # One solve for the gain K = P H^T S^-1 (S symmetric) and for S^-1 innovation (NIS).
+    sol = np.linalg.solve(S, np.concatenate([HP, innov[:, :, None]], axis=2))
+    K = np.swapaxes(sol[:, :, :-1], 1, 2)
     x_new = x + np.einsum("nij,nj->ni", K, innov)
     for i in angle_x:
         x_new[:, i] = wrap(x_new[:, i])
@@ -73,10 +85,9 @@ def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R:
     keep = ~mask
     if np.any(keep):
         x_new[keep], P_new[keep] = x[keep], P[keep]
-    sol = np.linalg.solve(S, innov[:, :, None])[:, :, 0]
-    nis = np.einsum("ni,ni->n", innov, sol)
+    nis = np.einsum("ni,ni->n", innov, sol[:, :, -1])
     _, logdet = np.linalg.slogdet(S)
     loglik = -0.5 * (nis + logdet + z.shape[1] * np.log(2 * np.pi))
     nis = np.where(mask, nis, np.nan)
     loglik = np.where(mask, loglik, np.nan)
-    return Update(Gaussian(x_new, P_new), innov, S, nis, loglik, mask.copy())
+    return Update(_frozen(x_new, P_new), innov, S, nis, loglik, mask.copy())

@@ -99,6 +99,8 @@ class ExtendedKalmanFilter:
         self.angle_indices = tuple(process.angle_indices)
 
     def check_state(self, state: Gaussian) -> Gaussian:
+        if state.checked and state.x.shape[1:] == (self.n,):
+            return state
         x = check.batch("state.x", state.x, self.n)
         P = check.covariance("state.P", state.P, self.n, x.shape[0])
         return Gaussian(x, P)
