@@ -330,28 +330,29 @@ def test_two_point_initialisation_recovers_the_velocity(name):
 
 @pytest.mark.slow
 def test_an_hour_at_25_hz_with_dropouts_stays_finite_and_consistent():
-    """90,000 steps of model C for 10 tracks (30% dropouts). Ego and target are driven by CTRA
-    with the filter's noise, kept drivable by `regulate` (an unregulated CTRA random walk reaches
-    absurd speeds within an hour); the ego estimate is truth plus N(0, P_ego)."""
+    """90,000 steps of model C for 10 tracks (30% dropouts). The target drives the ego's own
+    road 1.6 s ahead (its state at step k is the ego's at step k + 40), so both are CTRA with
+    the filter's noise and stay a car length apart for the whole hour; `regulate` keeps the
+    CTRA random walks drivable. The ego estimate is truth plus N(0, P_ego)."""
     rng = np.random.default_rng(90)
-    n, k = 10, 90_000
+    n, k, lead = 10, 90_000, 40
     model = et.relative_model("C")
     sensor = sensors.relative_position(model, [0.3, 0.3])
-    ekf = relative_ekf(model, np.diag([*np.diag(V_TARGET["C"]), *np.diag(V_EGO)]))
+    ekf = relative_ekf(model, np.diag([*np.diag(V_EGO), *np.diag(V_EGO)]))
     ctra = GlobalTransition("ctra")
-    ego = np.column_stack([np.zeros((n, 3)), np.zeros(n), np.full(n, 20.0), np.zeros(n)])
-    target = ego + np.column_stack([rng.uniform(20, 40, n), rng.uniform(-4, 4, n), np.zeros((n, 4))])
+    path = np.empty((k + lead, n, 6))
+    path[0] = np.column_stack([np.zeros((n, 4)), rng.uniform(15, 25, n), np.zeros(n)])
+    for j in range(k + lead - 1):
+        path[j + 1] = regulate(ctra.transition(path[j], DT, rng.multivariate_normal([0, 0], V_EGO, n)))
     P0 = np.diag([0.3, 0.3, 0.05, 0.05, 0.5, 0.5]) ** 2
-    rel = model.to_relative(target, ego)
+    rel = model.to_relative(path[lead], path[0])
     state = Gaussian(rel + rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0).T, np.broadcast_to(P0, (n, 6, 6)).copy())
     total, count = 0.0, 0
     sd_ego = np.sqrt(np.diag(P_EGO))
-    for _ in range(k - 1):
-        ego_est = ego + rng.normal(size=(n, 6)) * sd_ego
+    for j in range(1, k):
+        ego_est = path[j - 1] + rng.normal(size=(n, 6)) * sd_ego
         prior = ekf.predict(state, DT, ego_est, P_EGO)
-        ego = regulate(ctra.transition(ego, DT, rng.multivariate_normal([0, 0], V_EGO, n)))
-        target = regulate(ctra.transition(target, DT, rng.multivariate_normal([0, 0], V_TARGET["C"], n)))
-        rel = model.to_relative(target, ego)
+        rel = model.to_relative(path[j + lead], path[j])
         mask = rng.uniform(size=n) > 0.3
         z = rel[:, :2] + rng.normal(size=(n, 2)) * 0.3
         state = ekf.update(prior, np.where(mask[:, None], z, np.nan), sensor, mask=mask).state
@@ -359,5 +360,5 @@ def test_an_hour_at_25_hz_with_dropouts_stays_finite_and_consistent():
         total += nees(canonical_heading(rel, None, model.state_names)[0], x_c, p_c, model.angle_indices).sum()
         count += n
     assert np.all(np.isfinite(state.x)) and np.all(np.isfinite(state.P))
-    # regulate() is not the filter's model (relaxation, clipping): allow a 25% margin over n = 6
+    # regulate() is not the filter's model (relaxation): allow a 25% margin over n = 6
     assert 5.0 < total / count < 7.5, total / count
