@@ -1,0 +1,55 @@
+"""The global-frame baseline of eq_target_dyn_global: target and ego estimated jointly over ground.
+
+The joint state is (target CTRA, ego CTRA), 12 components over ground; proprioceptive sensors
+see the ego half, the relative position measurement r(psi_ego) (p_t - p_ego) sees both. Without
+GPS the ego's position and heading are unobservable, so the joint covariance — the target's
+global position included — grows without bound, while the relative models' covariance stays
+bounded on the same data (tests/test_global_baseline.py, `egotrack observability`). This is the
+paper's argument for relative coordinates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sympy as sp
+
+from ..frames import rotation
+from ..models import CTRA, GlobalModel, Layout
+from ..sensors import Sensor, _noise_matrix, compile_sensor
+from .ekf import ExtendedKalmanFilter, global_ekf
+
+
+def _pair_model() -> GlobalModel:
+    xt, nt = CTRA.symbols("_t")
+    xe, ne = CTRA.symbols("_ego")
+    t = sp.Symbol("t", positive=True)
+    field = [*CTRA.field(xt, nt), *CTRA.field(xe, ne)]
+    solution = [*CTRA.solution(xt, t, nt), *CTRA.solution(xe, t, ne)]
+    return GlobalModel.from_expressions(
+        "ctra_target_and_ego", [*xt, *xe], [*nt, *ne], field, solution=solution, time=t, layout=Layout("custom"),
+        angular_noises=[nt[0], ne[0]], description="target CTRA and ego CTRA over ground, jointly")
+
+
+PAIR = _pair_model()
+
+
+def joint_sensor(position_sigma: float, ego_sensor: Sensor) -> Sensor:
+    """Relative position of the target plus the ego's proprioceptive channels, on the joint state."""
+    x = [sp.Symbol(n, real=True) for n in PAIR.state_names]
+    xt, xe = sp.Matrix(x[:6]), sp.Matrix(x[6:])
+    p = rotation(xe[2]) * (xt[0:2, :] - xe[0:2, :])
+    _, _, _, w, v, a = xe
+    channels = {"yaw_rate": w, "speed": v, "longitudinal_acceleration": a, "lateral_acceleration": v * w}
+    names = ["x", "y", *ego_sensor.component_names]
+    exprs = [*p, *(channels[c] for c in ego_sensor.component_names)]
+    R = np.zeros((len(names), len(names)))
+    R[:2, :2] = _noise_matrix("position_sigma", [position_sigma, position_sigma])
+    R[2:, 2:] = ego_sensor.R
+    return compile_sensor("joint_global", names, exprs, x, [], R)
+
+
+def joint_global_ekf(V_target=None, V_ego=None) -> ExtendedKalmanFilter:
+    """EKF over (target, ego) in global coordinates; V_* default to the paper's diag(1, 25)."""
+    vt = np.diag([1.0, 25.0]) if V_target is None else np.asarray(V_target, float)
+    ve = np.diag([1.0, 25.0]) if V_ego is None else np.asarray(V_ego, float)
+    return global_ekf(PAIR, np.block([[vt, np.zeros((2, 2))], [np.zeros((2, 2)), ve]]))
