@@ -163,3 +163,25 @@ def test_unwritable_output_is_refused_before_any_work(tmp_path):
     blocker.write_text("not a folder")
     r = _cli("reproduce", "--trajectories", "2", "--out", str(blocker / "sub"))
     assert r.returncode == 2 and "cannot write" in r.stderr
+
+
+def test_observability_columns_and_command(tmp_path, capsys):
+    """Table I's |G| column: 960400 dt^12 for A and B along the study (W = I, at the estimates);
+    the observability command writes its figure and JSON."""
+    r = run_study(small(duration_s=2.0))
+    for variant in ("paper", "exact"):
+        for m in "AB":
+            d = r.metrics(variant, m)
+            assert abs(d["gramian_det_min"] / (960400 * 0.04**12) - 1) < 1e-9
+            assert abs(d["gramian_det_max"] / (960400 * 0.04**12) - 1) < 1e-9
+        c = r.metrics(variant, "C")
+        assert 0 <= c["gramian_det_min"] < c["gramian_det_max"]
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(default_config_text().replace("duration_s = 20.0", "duration_s = 14.0"))
+    assert main(["observability", "--config", str(cfg), "--trajectories", "2", "--out", str(tmp_path / "o"),
+                 "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "stopping target" in out and "global frame" in out
+    data = json.loads((tmp_path / "o" / "observability.json").read_text())
+    assert data["global_vs_relative"]["global_final_median_m2"] > data["global_vs_relative"]["relative_C_final_median_m2"]
+    assert (tmp_path / "o" / "observability.png").stat().st_size > 1000

@@ -96,6 +96,21 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _observability(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .observability_study import run_observability, table, write
+    from .report import check_output_dir
+
+    cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
+    check_output_dir(args.out)
+    summary = run_observability(cfg, workers=args.workers,
+                                progress=_Progress("trajectories", not args.quiet and sys.stderr.isatty()))
+    print(table(summary))
+    written = write(summary, args.out)
+    print(f"wrote {', '.join(p.name for p in written)} to {args.out}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="egotrack", description="Target tracking in ego-relative coordinates.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -122,6 +137,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_reproduce)
+    o = sub.add_parser("observability", help="observability along the study; where model C goes blind",
+                       description="det of the observability Gramian along the study, a stopping target, and "
+                                   "the global-frame baseline's covariance growth.")
+    o.add_argument("--config", help="TOML configuration (default: the paper's setup)")
+    o.add_argument("--seed", type=int)
+    o.add_argument("--trajectories", type=int, default=10, help="trajectories per part (default 10)")
+    o.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    o.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
+    o.add_argument("--quiet", action="store_true")
+    o.set_defaults(func=_observability)
     return p
 
 

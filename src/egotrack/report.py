@@ -54,6 +54,7 @@ def table(result: StudyResult) -> str:
             lo, hi = PAPER_GRAMIAN[m]
             rows.append(("|G| min", "gramian_det_min", lo, ".2e"))
             rows.append(("|G| max", "gramian_det_max", hi, ".2e"))
+            rows.append(("poorly observable", "poorly_observable_fraction", None, ".1%"))
         for i, (label, key, paper, spec) in enumerate(rows):
             lines.append(f"{m if i == 0 else '':<6}{label:<24}{_fmt(paper, spec):>10}"
                          + "".join(f"{_fmt(s[v][m].get(key), spec):>17}" for v in cols))

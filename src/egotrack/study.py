@@ -18,8 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import StudyConfig
-from .filters import EgoEstimator, initialize_paper, initialize_two_point, relative_ekf, run_filter
+from .filters import EgoEstimator, Gaussian, initialize_paper, initialize_two_point, relative_ekf, run_filter
+from .filters.global_baseline import joint_global_ekf, joint_sensor
 from .metrics import canonical_heading, nees, position_error, summarize
+from .observability import analyze
 from .relative import relative_model
 from .sensors import proprioceptive, relative_position
 from .sim.runner import Progress, map_tasks
@@ -78,7 +80,13 @@ def _relative_truth(model, traj) -> np.ndarray:
     return model.to_relative(target.reshape(k * n, -1), traj.ego.reshape(k * n, -1)).reshape(k, n, -1)
 
 
-def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool) -> dict:
+#: A step counts as poorly observable when the condition number of its (W = I) observability
+#: matrix exceeds this (eigenvalues of the Gramian spread over more than 1e12).
+POOR_CONDITION = 1e6
+
+
+def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool,
+                global_baseline: bool = False) -> dict:
     traj = _trajectories(cfg, lo, hi)
     k, n = cfg.steps, hi - lo
     rngs = [np.random.default_rng(_child(s, 1)) for s in _seeds(cfg)[lo:hi]]
@@ -95,7 +103,8 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
     z_ego = h_ego + noise[..., 2:] * np.sqrt(np.diag(ego_sensor.R))
     ego_est = EgoEstimator(ego_sensor, np.diag(cfg.filters.ego_noise))
     ego_hist = run_filter(ego_est.ekf, ego_est.initial_state(z_ego[0]), np.full(k, cfg.dt_s), z_ego, ego_sensor)
-    out: dict = {"delta": {}, "nees": {}, "nis": {}, "estimates": {},
+    out: dict = {"delta": {}, "nees": {}, "nis": {}, "estimates": {}, "gramian_det": {}, "condition": {},
+                 "position_var": {},
                  "realism": {"ego": e[..., 3:6].astype(np.float32), "target": traj.target[..., 3:6].astype(np.float32)}}
     R = np.diag(np.asarray(s.position_std_m) ** 2)
     v_ego = np.diag(cfg.filters.ego_noise)
@@ -124,8 +133,25 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
             x_c, P_c = canonical_heading(x, P, m.state_names)
             out["nees"][key] = nees(truth_c, x_c, P_c, m.angle_indices).T
             out["nis"][key] = nis.T
+            # Local observability (sec_numerical_observability_analysis) at the filter's estimates,
+            # W = I as in the paper's Table I.
+            rep = analyze(m, x.reshape(k * n, -1), ego_hist.x.reshape(k * n, -1), cfg.dt_s, sensor)
+            out["gramian_det"][key] = rep.determinant.reshape(k, n).T
+            out["condition"][key] = rep.condition.reshape(k, n).T
+            out["position_var"][key] = (P[:, :, 0, 0] + P[:, :, 1, 1]).T
             if keep_examples:
                 out["estimates"][key] = x[..., :2]
+    if global_baseline:
+        js = joint_sensor(float(np.mean(s.position_std_m)), ego_sensor)
+        x0 = np.concatenate([traj.target[0] + 0.0, ego_hist.x[0]], axis=1)
+        x0[:, :6] = relative_model("C").to_global(np.column_stack([z[0], np.zeros((n, 4))]), ego_hist.x[0])
+        P0 = np.zeros((n, 12, 12))
+        P0[:, :2, :2] = R
+        P0[:, 2:6, 2:6] = np.diag([np.pi, 0.5, 30.0, 5.0]) ** 2
+        P0[:, 6:, 6:] = ego_hist.P[0]
+        glob = run_filter(joint_global_ekf(np.diag(cfg.filters.ctra_target_noise), v_ego), Gaussian(x0, P0),
+                          np.full(k, cfg.dt_s), np.concatenate([z, z_ego], axis=2), js)
+        out["position_var"]["global"] = (glob.P[:, :, 0, 0] + glob.P[:, :, 1, 1]).T
     if keep_examples:
         out["examples"] = {"ego": e[..., :3], "target": traj.target[..., :3], "relative": p_true,
                            "kinds": list(traj.kinds)}
@@ -145,11 +171,18 @@ class StudyResult:
     examples: dict = field(default_factory=dict)
     realism: dict = field(default_factory=dict)
     seconds: float = 0.0
-    extra: dict = field(default_factory=dict)  # other columns (observability) keyed by "variant/model"
+    extra: dict = field(default_factory=dict)  # other columns keyed by "variant/model"
+    gramian_det: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K), local form, at the estimates
+    condition: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) condition number of O
+    position_var: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) P_xx + P_yy; "global" baseline
 
     def metrics(self, variant: str, model: str) -> dict:
         key = f"{variant}/{model}"
         out = summarize(self.delta[key], self.nees[key], self.nis[key])
+        if key in self.gramian_det:
+            det, cond = self.gramian_det[key], self.condition[key]
+            out.update({"gramian_det_min": float(det.min()), "gramian_det_max": float(det.max()),
+                        "poorly_observable_fraction": float(np.mean(cond > POOR_CONDITION))})
         out.update(self.extra.get(key, {}))
         return out
 
@@ -173,18 +206,19 @@ def warm_up(cfg: StudyConfig) -> None:
 
 
 def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
-              progress: Progress | None = None) -> StudyResult:
+              progress: Progress | None = None, global_baseline: bool = False) -> StudyResult:
     """Run the study of *cfg*; trajectories go through *executor* (or a process pool of
     *workers*) in chunks of :data:`CHUNK`."""
     t0 = time.perf_counter()
     warm_up(cfg)
     jerk = (estimate_jerk_noise(cfg, executor, workers) if cfg.filters.jerk_noise == "estimate"
             else float(cfg.filters.jerk_noise))
-    tasks = [(cfg, lo, hi, jerk, lo == 0) for lo, hi in _chunks(cfg)]
+    tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg)]
     parts = map_tasks(_study_task, tasks, executor=executor, workers=workers, progress=progress)
-    keys = parts[0]["delta"].keys()
-    cat = {f: {key: np.concatenate([p[f][key] for p in parts]) for key in keys} for f in ("delta", "nees", "nis")}
+    fields_ = ("delta", "nees", "nis", "gramian_det", "condition", "position_var")
+    cat = {f: {key: np.concatenate([p[f][key] for p in parts]) for key in parts[0][f]} for f in fields_}
     realism = {who: np.concatenate([p["realism"][who] for p in parts], axis=1) for who in ("ego", "target")}
     examples = dict(parts[0].get("examples", {}), estimates=parts[0]["estimates"])
     return StudyResult(cfg, jerk, cat["delta"], cat["nees"], cat["nis"], _kinds(cfg), examples, realism,
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, gramian_det=cat["gramian_det"], condition=cat["condition"],
+                       position_var=cat["position_var"])

@@ -1,0 +1,142 @@
+"""`egotrack observability`: the observability analysis along the study's trajectories.
+
+Three parts (sec_numerical_observability_analysis and the paper's outlook):
+
+1. det G (local form, W = I, at the filter's estimates), the smallest singular value and the
+   fraction of poorly observable steps for every model, along the configured study;
+2. a *stopping* scenario (realistic motion, a followed car that brakes to a standstill, waits
+   4 s and pulls away): model C's error and det G around the standstill, where C loses
+   observability (v = a = 0: psi_rel and psi_dot unobservable, docs/observability.md);
+3. the global-frame baseline (eq_target_dyn_global): the target's position covariance when it is
+   estimated jointly with a dead-reckoned ego, against the relative models' on the same data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from concurrent.futures import Executor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from .config import StudyConfig
+from .report import OutputError, check_output_dir
+from .study import POOR_CONDITION, StudyResult, run_study
+
+
+def stopping_config(cfg: StudyConfig) -> StudyConfig:
+    """The study's configuration with only stopping targets in realistic motion."""
+    return replace(cfg, scenario=replace(cfg.scenario, kind="realistic", targets=("stopping",)))
+
+
+def _table_rows(res: StudyResult, variant: str) -> list[dict]:
+    rows = []
+    for m in res.config.models:
+        key = f"{variant}/{m}"
+        det, cond = res.gramian_det[key], res.condition[key]
+        rows.append({"model": m, "gramian_det_min": float(det.min()), "gramian_det_max": float(det.max()),
+                     "gramian_det_median": float(np.median(det)),
+                     "poorly_observable_fraction": float(np.mean(cond > POOR_CONDITION)),
+                     "condition_median": float(np.median(cond)),
+                     "final_position_variance_m2": float(np.median(res.position_var[key][:, -1]))})
+    return rows
+
+
+def _stop_window(res: StudyResult, dt: float) -> dict:
+    """Model C's error and det around the standstill (t in [7, 11) s for the stopping profile)."""
+    t = np.arange(res.config.steps) * dt
+    out = {}
+    for key, d in res.delta.items():
+        if not key.endswith("/C"):
+            continue
+        stop, before, after = (t >= 7.0) & (t < 11.0), (t >= 1.0) & (t < 3.0), (t >= 13.0) & (t < 17.0)
+        out[key] = {"error_before_m": float(d[:, before].mean()), "error_standstill_m": float(d[:, stop].mean()),
+                    "error_after_m": float(d[:, after].mean()),
+                    "gramian_det_standstill_median": float(np.median(res.gramian_det[key][:, stop])),
+                    "gramian_det_moving_median": float(np.median(res.gramian_det[key][:, before]))}
+    return out
+
+
+def run_observability(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
+                      progress=None) -> dict:
+    """Run the three parts; returns a JSON-ready dict and keeps the two StudyResults."""
+    main = run_study(cfg, executor=executor, workers=workers, progress=progress, global_baseline=True)
+    stop = run_study(stopping_config(cfg), executor=executor, workers=workers, global_baseline=True)
+    variant = "exact" if "exact" in cfg.variants else cfg.variants[0]
+    g, r = main.position_var["global"], main.position_var[f"{variant}/C"]
+    return {"variant": variant, "study": _table_rows(main, variant), "stopping": _stop_window(stop, cfg.dt_s),
+            "global_vs_relative": {
+                "global_final_median_m2": float(np.median(g[:, -1])),
+                "relative_C_final_median_m2": float(np.median(r[:, -1])),
+                "global_growth_factor_second_half": float(np.median(g[:, -1] / g[:, g.shape[1] // 2]))},
+            "_results": (main, stop)}
+
+
+def table(summary: dict) -> str:
+    lines = [f"observability along the study (variant {summary['variant']}, local form, W = I, at the estimates)",
+             f"{'model':<6}{'det min':>12}{'det median':>12}{'det max':>12}{'poorly obs.':>13}{'median cond':>13}"]
+    for row in summary["study"]:
+        lines.append(f"{row['model']:<6}{row['gramian_det_min']:>12.2e}{row['gramian_det_median']:>12.2e}"
+                     f"{row['gramian_det_max']:>12.2e}{row['poorly_observable_fraction']:>13.1%}"
+                     f"{row['condition_median']:>13.2e}")
+    lines.append(f"(poorly observable: condition number of O above {POOR_CONDITION:.0e})")
+    lines.append("stopping target, model C: mean error before / at standstill / after, det moving -> standstill")
+    for key, s in summary["stopping"].items():
+        lines.append(f"  {key}: {s['error_before_m']:.2f} / {s['error_standstill_m']:.2f} / {s['error_after_m']:.2f} m,"
+                     f" det {s['gramian_det_moving_median']:.2e} -> {s['gramian_det_standstill_median']:.2e}")
+    gv = summary["global_vs_relative"]
+    lines.append(f"position variance after {summary['_results'][0].config.duration_s:g} s (median): global frame "
+                 f"{gv['global_final_median_m2']:.3g} m^2 (x{gv['global_growth_factor_second_half']:.1f} over the "
+                 f"second half), relative C {gv['relative_C_final_median_m2']:.3g} m^2")
+    return "\n".join(lines)
+
+
+def write(summary: dict, out: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = check_output_dir(out)
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
+    main, stop = summary["_results"]
+    v = summary["variant"]
+    t = np.arange(main.config.steps) * main.config.dt_s
+    try:
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+        s = t >= 0.5  # skip the initialisation, where every unmeasured entry is zero (v = 0: det = 0)
+        for m in main.config.models:
+            det = stop.gramian_det[f"{v}/{m}"]
+            axes[0].semilogy(t[s], np.median(det, axis=0)[s], label=f"{m} det G (median)")
+        ax2 = axes[0].twinx()
+        ax2.plot(t[s], np.median(stop.delta[f"{v}/C"], axis=0)[s], "k:", lw=0.8, label="C error (median)")
+        ax2.set_ylabel("Δ [m]")
+        axes[0].axvspan(7, 11, color="grey", alpha=0.15, label="target at standstill")
+        axes[0].set(title="stopping target: det G and C's error", xlabel="t [s]", ylabel="det G")
+        axes[0].legend(fontsize=7, loc="lower left")
+        for key, label in (("global", "global frame (joint with ego)"), (f"{v}/C", "relative C"),
+                           (f"{v}/B", "relative B"), (f"{v}/A", "relative A")):
+            if key in main.position_var:
+                axes[1].semilogy(t, np.median(main.position_var[key], axis=0), label=label)
+        axes[1].set(title="target position variance P_xx + P_yy (median)", xlabel="t [s]", ylabel="[m²]")
+        axes[1].legend(fontsize=7)
+        for ax in axes:
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(tmp / "observability.png", dpi=110)
+        plt.close(fig)
+        data = {k: val for k, val in summary.items() if not k.startswith("_")}
+        (tmp / "observability.json").write_text(json.dumps(data, indent=2), encoding="utf-8")
+        written = []
+        for name in ("observability.png", "observability.json"):
+            os.replace(tmp / name, out / name)
+            written.append(out / name)
+        return written
+    except OSError as exc:
+        raise OutputError(f"writing results to {out} failed: {exc}") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
