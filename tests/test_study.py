@@ -183,5 +183,6 @@ def test_observability_columns_and_command(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "stopping target" in out and "global frame" in out
     data = json.loads((tmp_path / "o" / "observability.json").read_text())
-    assert data["global_vs_relative"]["global_final_median_m2"] > data["global_vs_relative"]["relative_C_final_median_m2"]
+    gv = data["global_vs_relative"]
+    assert gv["global_final_median_m2"] > gv["relative_C_final_median_m2"]
     assert (tmp_path / "o" / "observability.png").stat().st_size > 1000
