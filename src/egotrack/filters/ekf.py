@@ -55,10 +55,10 @@ class RelativeProcess:
         n = x.shape[0]
         xe = check.batch("x_ego", x_ego, self.model.n_ego, n)
         pe = check.covariance("P_ego", P_ego, self.model.n_ego, n)
-        F, A, B, G = self.model.linearize(x, xe, dt)
-        Q = G @ self.V @ np.swapaxes(G, 1, 2)
+        F, A, B, G = self.model._linearize(x, xe, dt)  # x and dt were validated by the filter
+        Q = np.einsum("nij,jk,nlk->nil", G, self.V, G)
         if self.input_noise:
-            Q = Q + B @ pe @ np.swapaxes(B, 1, 2)
+            Q = Q + np.einsum("nij,njk,nlk->nil", B, pe, B)
         if self.second_order:
             hess = self.model.noise_hessian(x, xe, dt)
             F = F + 0.5 * np.einsum("nkij,ij->nk", hess, self.V)
@@ -86,8 +86,8 @@ class GlobalProcess:
         return self.transition.angle_indices
 
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
-        F, A, G = self.transition.linearize(x, dt)
-        return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
+        F, A, G = self.transition._linearize(x, dt)  # x and dt were validated by the filter
+        return F, A, np.einsum("nij,jk,nlk->nil", G, self.V, G)
 
 
 class ExtendedKalmanFilter:
@@ -128,7 +128,10 @@ class ExtendedKalmanFilter:
             bad = int(np.flatnonzero(~np.all(np.isfinite(z_arr), axis=1) & m)[0])
             raise InputError(f"z: non-finite measurement for track {bad}; mark it missing with mask")
         z_arr = np.where(m[:, None], z_arr, 0.0)
-        z_pred, H, H_aux = sensor.evaluate(state.x, x_ego)
+        if sensor.n_aux:
+            z_pred, H, H_aux = sensor.evaluate(state.x, x_ego)
+        else:  # the state was validated above
+            z_pred, H, H_aux = sensor._fn(state.x, np.zeros((n, 0)))
         R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))
         if sensor.n_aux and P_ego is not None:
             pe = check.covariance("P_ego", P_ego, sensor.n_aux, n)
