@@ -50,11 +50,9 @@ from __future__ import annotations
 import argparse
 import datetime
 import functools
-import gc
 import json
 import os
 import platform
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -75,6 +73,7 @@ from stonesoup.types.state import GaussianState
 from stonesoup.updater.kalman import ExtendedKalmanUpdater, KalmanUpdater
 
 import egotrack as et
+from _harness import Case, fmt_rate, fmt_time, run_cases
 from egotrack import sensors
 from egotrack import validation as check
 from egotrack.filters import Gaussian, global_ekf, relative_ekf
@@ -407,50 +406,12 @@ BREAKDOWN_LABELS = {
 # --- timing -------------------------------------------------------------------------------------
 
 
-@dataclass
-class Case:
-    label: str
-    fn: Callable[[], object]
-    track_steps: int  # track-steps handled by one call of fn
-    number: int = 1
-    samples: list[float] | None = None
-
-    def best(self) -> float:
-        return min(self.samples)
-
-    def median(self) -> float:
-        return statistics.median(self.samples)
-
-    def figures(self, extrapolated: bool = False) -> dict:
-        per_best, per_median = self.best() / self.track_steps, self.median() / self.track_steps
-        return {"label": self.label.strip(), "track_steps_per_call": self.track_steps, "extrapolated": extrapolated,
-                "calls_per_sample": self.number, "best_s_per_call": self.best(), "median_s_per_call": self.median(),
-                "best_s_per_track_step": per_best, "median_s_per_track_step": per_median,
-                "track_steps_per_s": 1.0 / per_best}
-
-
-def run_cases(cases: dict[str, Case], settings: Settings) -> None:
-    """Warm up and calibrate every case, then time them interleaved, ``repeats`` times each."""
-    for case in cases.values():
-        t0 = time.perf_counter()
-        case.fn()
-        once = time.perf_counter() - t0
-        case.number = max(1, int(np.ceil(settings.min_time / max(once, 1e-9))))
-        case.samples = []
-    enabled = gc.isenabled()
-    gc.disable()
-    try:
-        for _ in range(settings.repeats):
-            for case in cases.values():
-                fn, number = case.fn, case.number
-                t0 = time.perf_counter()
-                for _ in range(number):
-                    fn()
-                case.samples.append((time.perf_counter() - t0) / number)
-            gc.collect()  # between repeats, untimed: Stone Soup's per-step objects
-    finally:
-        if enabled:
-            gc.enable()
+def figures(case: Case, extrapolated: bool = False) -> dict:
+    per_best, per_median = case.best() / case.units, case.median() / case.units
+    return {"label": case.label.strip(), "track_steps_per_call": case.units, "extrapolated": extrapolated,
+            "calls_per_sample": case.number, "best_s_per_call": case.best(), "median_s_per_call": case.median(),
+            "best_s_per_track_step": per_best, "median_s_per_track_step": per_median,
+            "track_steps_per_s": 1.0 / per_best}
 
 
 # --- the run ------------------------------------------------------------------------------------
@@ -519,7 +480,7 @@ def bench(settings: Settings) -> dict:
     cases = {**peers, **{("ego", n): c for n, c in ego_cases.items()}, **{("ref", n): c for n, c in ref_cases.items()},
              **{("c", n): c for n, c in c_cases.items()}, **{("step", n): c for n, c in step_cases.items()},
              **parts_cases}
-    run_cases(cases, settings)
+    run_cases(cases, settings.repeats, settings.min_time, collect=True)  # gc between repeats: Stone Soup's objects
 
     # sanity check: final estimates after K steps vs egotrack on the same tracks
     x_ego, P_ego = run_egotrack(ekf, sensor, data, n_max, k)
@@ -535,25 +496,25 @@ def bench(settings: Settings) -> dict:
                  for key, ((x, P), n) in finals.items()}
     scale = {"x": float(np.max(np.abs(x_ego))), "P": float(np.max(np.abs(P_ego)))}
 
-    fp_rate = 1.0 / (peers["filterpy_kf"].best() / peers["filterpy_kf"].track_steps)
+    fp_rate = 1.0 / (peers["filterpy_kf"].best() / peers["filterpy_kf"].units)
     per_n = {}
     for n in settings.sizes:
         ego, ref, cc, step = ego_cases[n], ref_cases[n], c_cases[n], step_cases[n]
-        parts = {key: parts_cases[n, key].figures() for key in BREAKDOWN_LABELS if (n, key) in parts_cases}
+        parts = {key: figures(parts_cases[n, key]) for key in BREAKDOWN_LABELS if (n, key) in parts_cases}
         per_n[str(n)] = {
             "n": n,
-            "egotrack": ego.figures(),
-            "numpy_batched": ref.figures(),
-            "model_c": cc.figures(),
-            "one_step": step.figures(),
+            "egotrack": figures(ego),
+            "numpy_batched": figures(ref),
+            "model_c": figures(cc),
+            "one_step": figures(step),
             "breakdown": parts,
             "breakdown_sub_parts": sorted(sub_parts),
-            "speedup_vs_filterpy": ego.figures()["track_steps_per_s"] / fp_rate,
-            "model_c_speedup_vs_filterpy": cc.figures()["track_steps_per_s"] / fp_rate,
-            "numpy_batched_speedup_vs_filterpy": ref.figures()["track_steps_per_s"] / fp_rate,
+            "speedup_vs_filterpy": figures(ego)["track_steps_per_s"] / fp_rate,
+            "model_c_speedup_vs_filterpy": figures(cc)["track_steps_per_s"] / fp_rate,
+            "numpy_batched_speedup_vs_filterpy": figures(ref)["track_steps_per_s"] / fp_rate,
         }
     return {
-        "peers": {key: c.figures(extrapolated=True) for key, c in peers.items()},
+        "peers": {key: figures(c, extrapolated=True) for key, c in peers.items()},
         "peer_tracks": {"filterpy": n_fp, "numpy_loop": n_fp, "stonesoup": n_ss},
         "sizes": per_n,
         "speedup_vs_filterpy": {str(n): per_n[str(n)]["speedup_vs_filterpy"] for n in settings.sizes},
@@ -566,24 +527,10 @@ def bench(settings: Settings) -> dict:
 # --- reporting ----------------------------------------------------------------------------------
 
 
-def _rate(per_s: float) -> str:
-    for div, unit in ((1e6, "M"), (1e3, "k")):
-        if per_s >= div:
-            return f"{per_s / div:7.2f} {unit}/s"
-    return f"{per_s:7.2f}  /s"
-
-
-def _time(s: float) -> str:
-    for mult, unit in ((1e6, "µs"), (1e3, "ms")):
-        if s * mult < 1000:
-            return f"{s * mult:7.1f} {unit}"
-    return f"{s:7.2f} s "
-
-
 def _row(label: str, f: dict, ref_rate: float | None, star: str = " ") -> str:
     ratio = f"{f['track_steps_per_s'] / ref_rate:11.2f}x" if ref_rate else ""
-    return (f"  {label:<44}{f['track_steps_per_call']:>8}{star}{_time(f['best_s_per_call']):>11}"
-            f"{f['best_s_per_track_step'] * 1e6:>13.3f}{_rate(f['track_steps_per_s']):>15}{ratio}")
+    return (f"  {label:<44}{f['track_steps_per_call']:>8}{star}{fmt_time(f['best_s_per_call']):>11}"
+            f"{f['best_s_per_track_step'] * 1e6:>13.3f}{fmt_rate(f['track_steps_per_s']):>15}{ratio}")
 
 
 def report(res: dict, settings: Settings) -> None:
@@ -640,7 +587,7 @@ def report(res: dict, settings: Settings) -> None:
     if any(not r["breakdown"] for r in res["sizes"].values()):
         rows = rows[:1]
     for label, get in rows:
-        print(f"  {label:<44}" + "".join(f"{_time(get(r)):>13}" for r in res["sizes"].values()))
+        print(f"  {label:<44}" + "".join(f"{fmt_time(get(r)):>13}" for r in res["sizes"].values()))
 
     print("\nspeed-up of egotrack batched per track-step over FilterPy KalmanFilter, same run (the headline):")
     print(f"  {'N':>7}{'WNJ':>11}{'model C':>11}{'NumPy batched ref.':>21}")

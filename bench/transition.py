@@ -40,11 +40,9 @@ from __future__ import annotations
 
 import argparse
 import ast
-import gc
 import json
 import os
 import platform
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -53,6 +51,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import egotrack as et
+from _harness import Case, fmt_rate, fmt_time, run_cases
 from egotrack import validation
 from egotrack.cache import cache_dir
 
@@ -165,44 +164,6 @@ def numdiff_step(m, x_rel, x_ego, dt, P, V):
 # --- timing -------------------------------------------------------------------------------------
 
 
-@dataclass
-class Case:
-    label: str
-    fn: Callable[[], object]
-    targets: int  # targets handled by one call of fn
-    number: int = 1
-    samples: list[float] | None = None
-
-    def best(self) -> float:
-        return min(self.samples)
-
-    def median(self) -> float:
-        return statistics.median(self.samples)
-
-
-def run_cases(cases: dict[str, Case], settings: Settings) -> None:
-    """Warm up and calibrate every case, then time them interleaved, ``repeats`` times each."""
-    for case in cases.values():
-        t0 = time.perf_counter()
-        case.fn()
-        once = time.perf_counter() - t0
-        case.number = max(1, int(np.ceil(settings.min_time / max(once, 1e-9))))
-        case.samples = []
-    enabled = gc.isenabled()
-    gc.disable()
-    try:
-        for _ in range(settings.repeats):
-            for case in cases.values():
-                fn, number = case.fn, case.number
-                t0 = time.perf_counter()
-                for _ in range(number):
-                    fn()
-                case.samples.append((time.perf_counter() - t0) / number)
-    finally:
-        if enabled:
-            gc.enable()
-
-
 def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V) -> dict:
     x_rel, x_ego = make_inputs(rng, n)
     dt_arr = np.full(n, DT)
@@ -226,7 +187,7 @@ def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V) ->
         "validate_cov": Case("covariance validation (P_ego, V)", lambda: (
             validation.covariance("P_ego", P, m.n_ego, n), validation.covariance("V", V, m.n_noise, n)), n),
     }
-    run_cases(methods | parts, settings)
+    run_cases(methods | parts, settings.repeats, settings.min_time)
 
     # sanity check: analytic vs numerical Jacobians and covariances on the numdiff subset
     ours = egotrack_step(m, xr_nd, xe_nd, DT, P, V)
@@ -236,8 +197,8 @@ def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V) ->
     scale = {k: float(np.max(np.abs(a))) for k, a in zip(names, ours, strict=True)}
 
     def figures(case: Case) -> dict:
-        per_best, per_median = case.best() / case.targets, case.median() / case.targets
-        return {"label": case.label.strip(), "targets_timed": case.targets, "extrapolated": case.targets < n,
+        per_best, per_median = case.best() / case.units, case.median() / case.units
+        return {"label": case.label.strip(), "targets_timed": case.units, "extrapolated": case.units < n,
                 "calls_per_sample": case.number, "best_s_per_call": case.best(), "median_s_per_call": case.median(),
                 "best_s_per_target_step": per_best, "median_s_per_target_step": per_median,
                 "target_steps_per_s": 1.0 / per_best}
@@ -275,20 +236,6 @@ def generated_code_stats(m) -> dict | None:
             "other_calls": len(calls) - trig, "column_stores": stores}
 
 
-def _rate(per_s: float) -> str:
-    for div, unit in ((1e6, "M"), (1e3, "k")):
-        if per_s >= div:
-            return f"{per_s / div:7.2f} {unit}/s"
-    return f"{per_s:7.2f}  /s"
-
-
-def _time(s: float) -> str:
-    for mult, unit in ((1e6, "µs"), (1e3, "ms")):
-        if s * mult < 1000:
-            return f"{s * mult:7.1f} {unit}"
-    return f"{s:7.2f} s "
-
-
 def report(results: list[dict], settings: Settings, stats: dict | None, m) -> None:
     print(f"egotrack benchmark: model {m.name} ({m.variant.name}), dt = {DT} s, "
           f"state {', '.join(m.state_names)}")
@@ -312,11 +259,12 @@ def report(results: list[dict], settings: Settings, stats: dict | None, m) -> No
             label, share = f["label"], ""
             if key in r["breakdown"]:
                 if key == "validate_inputs":
-                    print(f"  breakdown of the validated batched path (parts timed alone, sum {_time(total).strip()}):")
+                    print("  breakdown of the validated batched path (parts timed alone, "
+                          f"sum {fmt_time(total).strip()}):")
                 label, share = f"  {label}", f"{f['best_s_per_call'] / total:6.0%}"
             star = "*" if f["extrapolated"] else " "
-            print(f"  {label:<40}{f['targets_timed']:>6}{star}{_time(f['best_s_per_call']):>11}"
-                  f"{f['best_s_per_target_step'] * 1e6:>16.3f}{_rate(f['target_steps_per_s']):>16}{share}")
+            print(f"  {label:<40}{f['targets_timed']:>6}{star}{fmt_time(f['best_s_per_call']):>11}"
+                  f"{f['best_s_per_target_step'] * 1e6:>16.3f}{fmt_rate(f['target_steps_per_s']):>16}{share}")
         d, s = r["max_abs_diff_vs_numdiff"], r["max_abs_value"]
         keys = ("A", "B", "G", "Q_in", "Q_proc")
         print(f"  analytic vs numerical ({r['methods']['numdiff']['targets_timed']} targets), max |diff|: "

@@ -250,7 +250,11 @@ class RelativeDynamics:
                           self.target.definition(), self.ego.definition(), self.frame.definition(self.target)])
 
     def key(self, variant: str | Variant = "exact") -> str:
-        return hashlib.sha256(self.definition(variant).encode()).hexdigest()[:20]
+        v = get_variant(variant)
+        keys = self.__dict__.setdefault("_keys", {})
+        if v not in keys:
+            keys[v] = hashlib.sha256(self.definition(v).encode()).hexdigest()[:20]
+        return keys[v]
 
 
 def derive(model: str | None = None, *, target: GlobalModel | str | None = None, ego: GlobalModel | str | None = None,

@@ -13,6 +13,7 @@ noise vector (target noises, then ego noises), held constant over the step in gl
 from __future__ import annotations
 
 import json
+from functools import lru_cache
 
 import numpy as np
 import sympy as sp
@@ -145,7 +146,16 @@ def relative_model(model: str | None = None, *, target=None, ego=None, frame=Non
                    variant: str | Variant = "exact") -> RelativeModel:
     """Compiled relative model: ``"A"``, ``"B"``, ``"C"``, or ``target=``, ``ego=``, ``frame=``.
 
-    ``variant``: ``"exact"`` (default) or ``"paper"``, see ``egotrack.derive.Variant``."""
+    ``variant``: ``"exact"`` (default) or ``"paper"``, see ``egotrack.derive.Variant``. Models
+    named by strings are built once per process (they are immutable)."""
+    args = (model, target, ego, frame, variant)
+    if all(a is None or isinstance(a, str) for a in args):
+        return _named_model(*args)
+    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant)
+
+
+@lru_cache(maxsize=None)
+def _named_model(model, target, ego, frame, variant) -> RelativeModel:
     return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant)
 
 

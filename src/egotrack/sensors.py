@@ -106,9 +106,19 @@ def compile_sensor(name: str, names: Sequence[str], exprs: Sequence[sp.Expr], st
     return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn)
 
 
+_KINEMATICS: dict[str, tuple[sp.Matrix, sp.Matrix]] = {}
+
+
 def relative_kinematics(dyn: RelativeDynamics) -> tuple[sp.Matrix, sp.Matrix]:
     """Target position relative to the ego and target-minus-ego velocity over ground, both in
-    ego axes, as expressions in the relative state and the ego state."""
+    ego axes, as expressions in the relative state and the ego state (memoised per model)."""
+    key = dyn.key()
+    if key not in _KINEMATICS:
+        _KINEMATICS[key] = _relative_kinematics(dyn)
+    return _KINEMATICS[key]
+
+
+def _relative_kinematics(dyn: RelativeDynamics) -> tuple[sp.Matrix, sp.Matrix]:
     if dyn.target.kinematics_fn is None:
         raise ModelError(f"target model {dyn.target.name!r} defines no kinematics")
     ego0 = sp.Matrix([0, 0, *dyn.ego_state[2:]])
