@@ -147,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
     o.add_argument("--quiet", action="store_true")
     o.set_defaults(func=_observability)
+    from .evaluate import add_evaluate_parser
+
+    add_evaluate_parser(sub)
     return p
 
 

@@ -50,7 +50,7 @@ class Update:
     """Result of a measurement update."""
 
     state: Gaussian
-    innovation: np.ndarray  # (N, m), angles wrapped
+    innovation: np.ndarray  # (N, m), angles wrapped; NaN where masked
     S: np.ndarray  # (N, m, m) innovation covariance
     nis: np.ndarray  # (N,) normalised innovation squared; NaN where masked
     log_likelihood: np.ndarray  # (N,) log N(innovation; 0, S); NaN where masked
@@ -90,4 +90,5 @@ def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R:
     loglik = -0.5 * (nis + logdet + z.shape[1] * np.log(2 * np.pi))
     nis = np.where(mask, nis, np.nan)
     loglik = np.where(mask, loglik, np.nan)
+    innov[~mask] = np.nan  # no measurement, no innovation
     return Update(_frozen(x_new, P_new), innov, S, nis, loglik, mask.copy())
