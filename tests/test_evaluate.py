@@ -4,9 +4,7 @@ Runs on the real data beside the checkout (``../shared/data`` or ``$EGOTRACK_DAT
 skips when it is absent. Figures are left out except in one command test, to stay fast."""
 
 import argparse
-import importlib.util
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -24,14 +22,11 @@ from egotrack.evaluate import (
     nis_metrics,
 )
 from egotrack.recordings import Track, load
+from shared_data import AV2_LOGS, COMMA, HAS_PYARROW, NGSIM_DIR
 
-DATA = Path(os.environ.get("EGOTRACK_DATA_DIR") or Path(__file__).resolve().parents[2] / "shared" / "data")
-AV2_LOGS = DATA / "argoverse2-api-testdata" / "sensor_logs"
 AV2 = [AV2_LOGS / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede", AV2_LOGS / "3b3570b4-7b0b-3268-a571-b0889dbf40b6"]
-NGSIM = [DATA / "commonroad-ngsim" / f"{n}.xml"
+NGSIM = [NGSIM_DIR / f"{n}.xml"
          for n in ("USA_Lanker-1_1_T-1", "USA_Peach-4_8_T-1", "USA_US101-3_3_T-1", "USA_US101-4_1_T-1")]
-COMMA = DATA / "comma2k19" / "Example_1" / "b0c9d2329ad1606b_2018-08-02--08-34-47" / "40"
-HAS_PYARROW = importlib.util.find_spec("pyarrow") is not None
 
 
 def _needs(path: Path, pyarrow: bool = False):

@@ -7,8 +7,6 @@ build small synthetic files, or corrupt a copy of one real file, under pytest's 
 
 from __future__ import annotations
 
-import importlib.util
-import os
 import shutil
 from pathlib import Path
 
@@ -33,12 +31,8 @@ from egotrack.recordings import (
     local_poly_derivatives,
     yaw_from_quaternion,
 )
-
-DATA = Path(os.environ.get("EGOTRACK_DATA_DIR") or Path(__file__).resolve().parents[2] / "shared" / "data")
-AV2_LOGS = DATA / "argoverse2-api-testdata" / "sensor_logs"
-NGSIM = DATA / "commonroad-ngsim"
-COMMA = DATA / "comma2k19" / "Example_1" / "b0c9d2329ad1606b_2018-08-02--08-34-47" / "40"
-HAS_PYARROW = importlib.util.find_spec("pyarrow") is not None
+from shared_data import AV2_LOGS, COMMA, HAS_PYARROW
+from shared_data import NGSIM_DIR as NGSIM
 
 needs_pyarrow = pytest.mark.skipif(not HAS_PYARROW, reason="pyarrow is not installed (AV2 .feather files need it)")
 

@@ -27,10 +27,7 @@ range are masked (predict only).
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -667,23 +664,15 @@ def _report(res: EvaluationResult, figures: list[str]) -> str:
 
 def write_evaluation(res: EvaluationResult, out: str | Path, *, figures: bool = True) -> list[Path]:
     """results.json, report.md and figures into *out*, atomically as a set (results.json last)."""
-    from .report import OutputError, check_output_dir
+    from .report import write_atomically
 
-    out = check_output_dir(out)
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
-    try:
+    def write(tmp: Path) -> list[str]:
         names = _figures(res, tmp) if figures else []
         (tmp / "report.md").write_text(_report(res, names), encoding="utf-8")
         (tmp / "results.json").write_text(json.dumps(res.summary(), indent=2), encoding="utf-8")
-        written = []
-        for name in [*names, "report.md", "results.json"]:
-            os.replace(tmp / name, out / name)
-            written.append(out / name)
-        return written
-    except OSError as exc:
-        raise OutputError(f"writing results to {out} failed: {exc}") from None
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        return [*names, "report.md", "results.json"]
+
+    return write_atomically(out, write)
 
 
 def _evaluate_command(args) -> int:

@@ -14,9 +14,6 @@ Three parts (sec_numerical_observability_analysis and the paper's outlook):
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from concurrent.futures import Executor
 from dataclasses import replace
 from pathlib import Path
@@ -24,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import StudyConfig
-from .report import OutputError, check_output_dir
+from .report import write_atomically
 from .study import POOR_CONDITION, StudyResult, run_study
 
 
@@ -96,17 +93,17 @@ def table(summary: dict) -> str:
 
 
 def write(summary: dict, out: str | Path) -> list[Path]:
+    """observability.png and observability.json into *out*, atomically as a set."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = check_output_dir(out)
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
     main, stop = summary["_results"]
     v = summary["variant"]
     t = np.arange(main.config.steps) * main.config.dt_s
-    try:
+
+    def write_files(tmp: Path) -> list[str]:
         fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
         s = t >= 0.5  # skip the initialisation, where every unmeasured entry is zero (v = 0: det = 0)
         for m in main.config.models:
@@ -131,12 +128,6 @@ def write(summary: dict, out: str | Path) -> list[Path]:
         plt.close(fig)
         data = {k: val for k, val in summary.items() if not k.startswith("_")}
         (tmp / "observability.json").write_text(json.dumps(data, indent=2), encoding="utf-8")
-        written = []
-        for name in ("observability.png", "observability.json"):
-            os.replace(tmp / name, out / name)
-            written.append(out / name)
-        return written
-    except OSError as exc:
-        raise OutputError(f"writing results to {out} failed: {exc}") from None
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        return ["observability.png", "observability.json"]
+
+    return write_atomically(out, write_files)

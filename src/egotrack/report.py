@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,28 @@ def check_output_dir(out: str | Path) -> Path:
     except OSError as exc:
         raise OutputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     return path
+
+
+def write_atomically(out: str | Path, write: Callable[[Path], list[str]]) -> list[Path]:
+    """Write a set of files into *out* so that it appears whole or not at all.
+
+    ``write(tmp)`` writes the files into a fresh temporary folder inside *out* and returns their
+    names in publishing order (the file that marks a complete result, results.json, last); they
+    are then moved into *out* one by one. On any error nothing is left but what was already
+    there."""
+    out = check_output_dir(out)
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
+    try:
+        names = write(tmp)
+        written = []
+        for name in names:
+            os.replace(tmp / name, out / name)
+            written.append(out / name)
+        return written
+    except OSError as exc:
+        raise OutputError(f"writing results to {out} failed: {exc}") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
@@ -164,21 +187,14 @@ def _report(result: StudyResult, figures: list[str]) -> str:
 
 def write_outputs(result: StudyResult, out: str | Path, *, figures: bool = True) -> list[Path]:
     """Write results.json, errors.csv, figures and report.md into *out* (atomically as a set)."""
-    out = check_output_dir(out)
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
-    try:
+
+    def write(tmp: Path) -> list[str]:
         names = _figures(result, tmp) if figures else []
         _csv(result, tmp / "errors.csv")
         (tmp / "report.md").write_text(_report(result, names), encoding="utf-8")
         summary = result.summary()
         summary["seconds"] = result.seconds
         (tmp / "results.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-        written = []
-        for name in [*names, "errors.csv", "report.md", "results.json"]:  # results.json last
-            os.replace(tmp / name, out / name)
-            written.append(out / name)
-        return written
-    except OSError as exc:
-        raise OutputError(f"writing results to {out} failed: {exc}") from None
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        return [*names, "errors.csv", "report.md", "results.json"]
+
+    return write_atomically(out, write)
