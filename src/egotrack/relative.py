@@ -13,7 +13,7 @@ noise vector (target noises, then ego noises), held constant over the step in gl
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import sympy as sp
@@ -154,7 +154,7 @@ def relative_model(model: str | None = None, *, target=None, ego=None, frame=Non
     return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _named_model(model, target, ego, frame, variant) -> RelativeModel:
     return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant)
 
