@@ -15,6 +15,7 @@ from .derive import PAPER_MODELS, derive, derived_fields
 from .errors import EgotrackError
 from .frames import FRAMES
 from .models import MODELS
+from .sim.executors import add_executor_arguments, check_executor_arguments, make_executor
 
 _FORMS = {"general": "general form (eq_cont_dynamics); ego state at time t",
           "exact": "ego trajectory inserted (eq_cont_dynamics_general), frame following the ego's actual "
@@ -85,11 +86,11 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(default_config_text(), end="")
         return 0
     cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
-    if args.workers < 1:
-        raise EgotrackError(f"--workers: expected an integer >= 1, got {args.workers}")
+    check_executor_arguments(args)
     check_output_dir(args.out)
     show = not args.quiet and sys.stderr.isatty()
-    result = run_study(cfg, workers=args.workers, progress=_Progress("trajectories", show))
+    with make_executor(args) as executor:
+        result = run_study(cfg, executor=executor, workers=args.workers, progress=_Progress("trajectories", show))
     print(table(result))
     written = write_outputs(result, args.out, figures=not args.no_figures)
     print(f"wrote {len(written)} files to {args.out}/ ({', '.join(p.name for p in written)})")
@@ -102,9 +103,11 @@ def _observability(args: argparse.Namespace) -> int:
     from .report import check_output_dir
 
     cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
+    check_executor_arguments(args)
     check_output_dir(args.out)
-    summary = run_observability(cfg, workers=args.workers,
-                                progress=_Progress("trajectories", not args.quiet and sys.stderr.isatty()))
+    with make_executor(args) as executor:
+        summary = run_observability(cfg, executor=executor, workers=args.workers,
+                                    progress=_Progress("trajectories", not args.quiet and sys.stderr.isatty()))
     print(table(summary))
     written = write(summary, args.out)
     print(f"wrote {', '.join(p.name for p in written)} to {args.out}/")
@@ -136,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_executor_arguments(r)
     r.set_defaults(func=_reproduce)
     o = sub.add_parser("observability", help="observability along the study; where model C goes blind",
                        description="det of the observability Gramian along the study, a stopping target, and "
@@ -146,10 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     o.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
     o.add_argument("--quiet", action="store_true")
+    add_executor_arguments(o)
     o.set_defaults(func=_observability)
     from .evaluate import add_evaluate_parser
+    from .sweep import add_sweep_parser
 
     add_evaluate_parser(sub)
+    add_sweep_parser(sub)
     return p
 
 
