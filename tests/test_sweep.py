@@ -15,6 +15,7 @@ from dataclasses import replace
 import pytest
 
 from egotrack import sweep as sweep_mod
+from egotrack.cli import main as cli_main
 from egotrack.config import load_config
 from egotrack.errors import EgotrackError
 from egotrack.sim.executors import ExecutorError, make_executor
@@ -90,7 +91,7 @@ def test_cli_errors_before_running_anything(small_toml, tmp_path, monkeypatch, c
                  ["--param", "scenario.heading_perturbation_std_rad=0,-1"], [],
                  ["--param", "trajectories=2", "--seeds", "0"],
                  ["--param", "trajectories=2", "--executor", "process", "--scheduler", "tcp://x:1"]):
-        assert sweep_mod.main(["--config", str(small_toml), "--out", str(out), *argv]) == 2, argv
+        assert cli_main(["sweep", "--config", str(small_toml), "--out", str(out), *argv]) == 2, argv
         assert "egotrack: error:" in capsys.readouterr().err
     assert not out.exists()
 
@@ -139,7 +140,7 @@ def test_dask_local_cluster_cli_equals_process_pool(reference, small_toml, tmp_p
     argv = ["--config", str(small_toml), "--param", "sensors.position_std_m=0.5,1",
             "--param", "filters.jerk_noise=estimate,325", "--seeds", str(SEEDS), "--executor", "dask",
             "--workers", "2", "--out", str(out), "--no-figures", "--quiet"]
-    assert sweep_mod.main(argv) == 0
+    assert cli_main(["sweep", *argv]) == 0
     ref = tmp_path / "ref.csv"
     reference.write_csv(ref)
     assert (out / "sweep.csv").read_text(encoding="utf-8") == ref.read_text(encoding="utf-8")

@@ -21,12 +21,9 @@ import itertools
 import json
 import os
 import re
-import shutil
 import sys
-import tempfile
 import time
 import tomllib
-from collections.abc import Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
@@ -342,25 +339,17 @@ class SweepResult:
     def write(self, out: str | Path, *, figures: bool = True) -> list[Path]:
         """sweep.csv, sweep.parquet (with pyarrow), figures and sweep.json into *out*, moved into place
         together (sweep.json last) so that an interrupted run leaves no partial set."""
-        from .report import OutputError, check_output_dir
+        from .report import write_atomically
 
-        out = check_output_dir(out)
-        tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
-        try:
+        def write_files(tmp: Path) -> list[str]:
             names = [p.name for p in self.figures(tmp)] if figures else []
             self.write_csv(tmp / "sweep.csv")
             if self.write_parquet(tmp / "sweep.parquet"):
                 names.append("sweep.parquet")
             (tmp / "sweep.json").write_text(json.dumps(self.summary(), indent=2), encoding="utf-8")
-            written = []
-            for name in [*names, "sweep.csv", "sweep.json"]:
-                os.replace(tmp / name, out / name)
-                written.append(out / name)
-            return written
-        except OSError as exc:
-            raise OutputError(f"writing the sweep to {out} failed: {exc}") from None
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+            return [*names, "sweep.csv", "sweep.json"]
+
+        return write_atomically(out, write_files)
 
 
 def run_sweep(base_cfg: StudyConfig, grid: dict[str, list], seeds: int, executor: Executor | None = None,
@@ -470,19 +459,3 @@ def add_sweep_parser(subparsers) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(func=_sweep_command)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m egotrack.sweep ...`` (the same as ``egotrack sweep ...`` once wired into the CLI)."""
-    parser = argparse.ArgumentParser(prog="egotrack")
-    add_sweep_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["sweep", *(argv if argv is not None else sys.argv[1:])])
-    try:
-        return args.func(args)
-    except EgotrackError as exc:
-        print(f"egotrack: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
