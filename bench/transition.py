@@ -111,7 +111,7 @@ def generated_linearize(m) -> Callable:
 
 
 def covariances(B, G, P, V) -> tuple[np.ndarray, np.ndarray]:
-    """Q_in = B P Bᵀ, Q_proc = G V Gᵀ, written as in ``RelativeModel.noise_covariances``."""
+    """Q_in = B P Bᵀ, Q_proc = G V Gᵀ, as the EKF computes them."""
     return B @ P @ np.swapaxes(B, 1, 2), G @ V @ np.swapaxes(G, 1, 2)
 
 
@@ -164,7 +164,7 @@ def numdiff_step(m, x_rel, x_ego, dt, P, V):
 # --- timing -------------------------------------------------------------------------------------
 
 
-def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V) -> dict:
+def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V, m_numba=None) -> dict:
     x_rel, x_ego = make_inputs(rng, n)
     dt_arr = np.full(n, DT)
     n_loop = min(n, settings.loop_cap)
@@ -179,6 +179,9 @@ def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V) ->
         "loop": Case("per-target loop", lambda: loop_step(m, x_rel, x_ego, DT, P, V, n_loop), n_loop),
         "numdiff": Case("numerical diff. (batched)", lambda: numdiff_step(m, xr_nd, xe_nd, DT, P, V), n_nd),
     }
+    if m_numba is not None:  # the optional compiled backend: the same generated statements, in a loop
+        methods["numba"] = Case("egotrack batched, numba backend", lambda: egotrack_step(m_numba, x_rel, x_ego, DT,
+                                                                                         P, V), n)
     raw_linearize = generated_linearize(m)
     parts = {
         "validate_inputs": Case("input validation (x_rel, x_ego, dt)", lambda: m._args(x_rel, x_ego, DT), n),
@@ -210,6 +213,7 @@ def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V) ->
         "breakdown": {k: figures(c) for k, c in parts.items()},
         "speedup_vs_loop": methods["loop"].best() / n_loop / ego,
         "speedup_vs_numdiff": methods["numdiff"].best() / n_nd / ego,
+        "numba_speedup_vs_numpy": (ego / (methods["numba"].best() / n)) if "numba" in methods else None,
         "max_abs_diff_vs_numdiff": diff,
         "max_abs_value": scale,
     }
@@ -274,6 +278,12 @@ def report(results: list[dict], settings: Settings, stats: dict | None, m) -> No
     print(f"  {'N':>7}{'vs per-target loop':>20}{'vs numerical diff.':>20}")
     for r in results:
         print(f"  {r['n']:>7}{r['speedup_vs_loop']:>19.1f}x{r['speedup_vs_numdiff']:>19.1f}x")
+    if results and results[0].get("numba_speedup_vs_numpy"):
+        print("\noptional numba backend (EGOTRACK_BACKEND=numba), same run:")
+        print(f"  {'N':>7}{'numba vs numpy backend':>24}{'numba target-steps/s':>22}")
+        for r in results:
+            rate = r["methods"]["numba"]["target_steps_per_s"]
+            print(f"  {r['n']:>7}{r['numba_speedup_vs_numpy']:>23.1f}x{fmt_rate(rate):>22}")
     one = next((r for r in results if r["n"] == 1), None)
     if one:
         mm = one["methods"]
@@ -297,8 +307,13 @@ def main(argv: list[str] | None = None) -> int:
     egotrack_step_checked(m, x_rel, x_ego, DT, P, V)
     numdiff_step(m, x_rel, x_ego, DT, P, V)
 
+    try:
+        m_numba = et.relative_model(MODEL, backend="numba")
+        egotrack_step(m_numba, x_rel, x_ego, DT, P, V)  # compiles (or loads Numba's cache)
+    except et.ModelError:
+        m_numba = None  # numba is optional
     t0 = time.perf_counter()
-    results = [bench_size(m, n, settings, rng, P, V) for n in settings.sizes]
+    results = [bench_size(m, n, settings, rng, P, V, m_numba) for n in settings.sizes]
     stats = generated_code_stats(m)
     report(results, settings, stats, m)
     print(f"\n(benchmark wall time {time.perf_counter() - t0:.0f} s)")

@@ -10,13 +10,17 @@ function over NumPy arrays whose every operation is vectorised over the batch ax
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
-from .cache import cached_text
+from .cache import cache_dir, cached_text
+from .errors import ModelError, unknown
 
 Inputs = Sequence[tuple[str, Sequence[sp.Symbol] | sp.Symbol]]
 Outputs = Sequence[tuple[str, sp.Matrix]]
@@ -74,14 +78,97 @@ def compile_source(source: str, fname: str):
     return namespace[fname]
 
 
-_LOADED: dict[str, dict[str, object]] = {}
+_LOADED: dict[tuple[str, str], dict[str, object]] = {}
+
+#: Backends for generated code: "numpy" (vectorised over the batch; the default, always there)
+#: and "numba" (the same statements in a loop over the batch, compiled by Numba when it is
+#: installed: optional, opt in with ``EGOTRACK_BACKEND=numba`` or ``backend="numba"``).
+BACKENDS = ("numpy", "numba")
 
 
-def cached_functions(key: str, build: Callable[[], str], names: Sequence[str]) -> dict[str, object]:
+def default_backend() -> str:
+    return os.environ.get("EGOTRACK_BACKEND", "numpy") or "numpy"
+
+
+def cached_functions(key: str, build: Callable[[], str], names: Sequence[str],
+                     backend: str | None = None) -> dict[str, object]:
     """The functions *names* of the generated source cached under *key* (memory, then disk).
 
-    *build* runs only on a cold miss; it returns source text that defines every name."""
-    if key not in _LOADED:
+    *build* runs only on a cold miss; it returns source text that defines every name. With the
+    ``numba`` backend each function is rewritten into a per-element loop (:func:`loop_source`)
+    and compiled by Numba, with Numba's own on-disk cache next to the source."""
+    backend = backend or default_backend()
+    if backend not in BACKENDS:
+        raise unknown("backend", backend, BACKENDS)
+    if (key, backend) not in _LOADED:
         source = cached_text(key, ".py", build)
-        _LOADED[key] = {n: compile_source(source, n) for n in names} | {"__source__": source}
-    return _LOADED[key]
+        if backend == "numpy":
+            fns = {n: compile_source(source, n) for n in names}
+        else:
+            fns = {n: _numba_function(key, source, n) for n in names}
+        _LOADED[key, backend] = fns | {"__source__": source}
+    return _LOADED[key, backend]
+
+
+_MATH = {"numpy.cos": "math.cos", "numpy.sin": "math.sin", "numpy.sqrt": "math.sqrt", "numpy.exp": "math.exp",
+         "numpy.log": "math.log", "numpy.arctan2": "math.atan2", "numpy.tan": "math.tan", "numpy.arctan": "math.atan"}
+
+
+def loop_source(source: str, fname: str) -> tuple[str, str]:
+    """Rewrite the vectorised function *fname* of :func:`generate`'s output into (kernel, wrapper):
+    ``<fname>_kernel(args..., outputs...)`` computes element by element, and ``<fname>`` allocates
+    the outputs, calls the kernel and returns what the vectorised function returns."""
+    lines = source.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(f"def {fname}("))
+    body = []
+    for ln in lines[start + 1:]:
+        if not ln.startswith("    "):
+            break
+        body.append(ln.strip())
+    args = lines[start][len(f"def {fname}("):-2]
+    allocs = [b for b in body if b.startswith("_o") and "numpy.zeros" in b]
+    ret = next(b for b in body if b.startswith("return "))
+    outs = [b.split(" = ")[0] for b in allocs]
+    loop = []
+    for b in body:
+        if b.startswith("_n = ") or b in allocs or b is ret:
+            continue
+        b = b.replace("[:, ", "[_i, ")
+        for old, new in _MATH.items():
+            b = b.replace(old, new)
+        if "numpy." in b:
+            raise ValueError(f"{fname}: no scalar form for {b!r}")
+        loop.append(b)
+    # a whole-batch input (a lone symbol passed as an (N,) array) is read element-wise
+    loop = [f"{b.split(' = ')[0]} = {b.split(' = ')[1]}[_i]" if b.startswith("_a") and "[" not in b else b
+            for b in loop]
+    first = args.split(",")[0].strip()
+    kernel = "\n".join([f"def {fname}_kernel({args}, {', '.join(outs)}):",
+                        f"    for _i in range({first}.shape[0]):", *("        " + b for b in loop)])
+    wrapper = "\n".join([f"def {fname}({args}):", f"    _n = {first}.shape[0]", *("    " + a for a in allocs),
+                         f"    _kernel({args}, {', '.join(outs)})", f"    {ret}"])
+    return "import math\n\n\n" + kernel + "\n", wrapper + "\n"
+
+
+def _numba_function(key: str, source: str, fname: str):
+    try:
+        import numba
+    except ImportError:
+        raise ModelError("backend 'numba' needs numba: pip install 'egotrack[numba]'") from None
+    import importlib.util
+    import tempfile
+
+    kernel_src, wrapper_src = loop_source(source, fname)
+    folder = cache_dir() or Path(tempfile.mkdtemp(prefix="egotrack-numba-"))
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"nb_{key.replace('-', '_')}_{fname}.py"
+    if not path.is_file() or path.read_text(encoding="utf-8") != kernel_src:
+        path.write_text(kernel_src, encoding="utf-8")
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = module  # Numba's on-disk cache finds the module by name
+    spec.loader.exec_module(module)
+    kernel = numba.njit(cache=True)(getattr(module, f"{fname}_kernel"))
+    namespace: dict[str, object] = {"numpy": np, "_kernel": kernel}
+    exec(compile(wrapper_src, f"<egotrack numba wrapper {fname}>", "exec"), namespace)  # our own generated code
+    return namespace[fname]

@@ -19,7 +19,7 @@ import numpy as np
 import sympy as sp
 
 from . import validation as check
-from .codegen import cached_functions, generate
+from .codegen import cached_functions, default_backend, generate
 from .derive import RelativeDynamics, Variant, derive, get_variant
 from .errors import InputError
 
@@ -61,12 +61,14 @@ class RelativeModel:
     ``noise_names`` (target noises, then ego noises), ``n``, ``n_ego``, ``n_noise``.
     """
 
-    def __init__(self, dynamics: RelativeDynamics, variant: str | Variant = "exact"):
+    def __init__(self, dynamics: RelativeDynamics, variant: str | Variant = "exact", backend: str | None = None):
         self.dynamics = dynamics
         self.variant = get_variant(variant)
         self.name = dynamics.name
+        self.backend = backend or default_backend()
         fns = cached_functions(dynamics.key(self.variant), lambda: _build(dynamics, self.variant),
-                               ("transition", "mean", "linearize", "noise_hessian", "to_relative", "to_global"))
+                               ("transition", "mean", "linearize", "noise_hessian", "to_relative", "to_global"),
+                               backend=self.backend)
         self._transition, self._mean, self._linearize = fns["transition"], fns["mean"], fns["linearize"]
         self._noise_hessian = fns["noise_hessian"]
         self._to_relative, self._to_global = fns["to_relative"], fns["to_global"]
@@ -143,20 +145,21 @@ class RelativeModel:
 
 
 def relative_model(model: str | None = None, *, target=None, ego=None, frame=None,
-                   variant: str | Variant = "exact") -> RelativeModel:
+                   variant: str | Variant = "exact", backend: str | None = None) -> RelativeModel:
     """Compiled relative model: ``"A"``, ``"B"``, ``"C"``, or ``target=``, ``ego=``, ``frame=``.
 
-    ``variant``: ``"exact"`` (default) or ``"paper"``, see ``egotrack.derive.Variant``. Models
+    ``variant``: ``"exact"`` (default) or ``"paper"``, see ``egotrack.derive.Variant``.
+    ``backend``: ``"numpy"`` (default) or ``"numba"`` (optional, see ``egotrack.codegen``). Models
     named by strings are built once per process (they are immutable)."""
-    args = (model, target, ego, frame, variant)
+    args = (model, target, ego, frame, variant, backend or default_backend())
     if all(a is None or isinstance(a, str) for a in args):
         return _named_model(*args)
-    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant)
+    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant, args[-1])
 
 
 @cache
-def _named_model(model, target, ego, frame, variant) -> RelativeModel:
-    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant)
+def _named_model(model, target, ego, frame, variant, backend) -> RelativeModel:
+    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant, backend)
 
 
 __all__ = ["RelativeModel", "relative_model"]

@@ -56,9 +56,9 @@ class RelativeProcess:
         xe = check.batch("x_ego", x_ego, self.model.n_ego, n)
         pe = check.covariance("P_ego", P_ego, self.model.n_ego, n)
         F, A, B, G = self.model._linearize(x, xe, dt)  # x and dt were validated by the filter
-        Q = np.einsum("nij,jk,nlk->nil", G, self.V, G)
+        Q = G @ self.V @ np.swapaxes(G, 1, 2)
         if self.input_noise:
-            Q = Q + np.einsum("nij,njk,nlk->nil", B, pe, B)
+            Q = Q + B @ pe @ np.swapaxes(B, 1, 2)
         if self.second_order:
             hess = self.model.noise_hessian(x, xe, dt)
             F = F + 0.5 * np.einsum("nkij,ij->nk", hess, self.V)
@@ -87,7 +87,7 @@ class GlobalProcess:
 
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         F, A, G = self.transition._linearize(x, dt)  # x and dt were validated by the filter
-        return F, A, np.einsum("nij,jk,nlk->nil", G, self.V, G)
+        return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
 
 
 class ExtendedKalmanFilter:
