@@ -38,6 +38,11 @@ def _table_rows(res: StudyResult, variant: str) -> list[dict]:
         rows.append({"model": m, "gramian_det_min": float(det.min()), "gramian_det_max": float(det.max()),
                      "gramian_det_median": float(np.median(det)),
                      "poorly_observable_fraction": float(np.mean(cond > POOR_CONDITION)),
+                     "min_singular_value": float(res.min_singular[key].min()),
+                     "gramian_det_true_min": float(res.gramian_det_true[key].min()),
+                     "gramian_det_true_max": float(res.gramian_det_true[key].max()),
+                     "estimate_vs_true_det_ratio_median": float(np.median(det / np.maximum(
+                         res.gramian_det_true[key], 1e-300))),
                      "condition_median": float(np.median(cond)),
                      "final_position_variance_m2": float(np.median(res.position_var[key][:, -1]))})
     return rows
@@ -75,11 +80,14 @@ def run_observability(cfg: StudyConfig, *, executor: Executor | None = None, wor
 
 def table(summary: dict) -> str:
     lines = [f"observability along the study (variant {summary['variant']}, local form, W = I, at the estimates)",
-             f"{'model':<6}{'det min':>12}{'det median':>12}{'det max':>12}{'poorly obs.':>13}{'median cond':>13}"]
+             f"{'model':<6}{'det min':>11}{'det median':>12}{'det max':>11}{'min s.v.':>11}{'poorly obs.':>13}"
+             f"{'median cond':>13}{'det at truth: min':>19}{'max':>10}{'est/true':>10}"]
     for row in summary["study"]:
-        lines.append(f"{row['model']:<6}{row['gramian_det_min']:>12.2e}{row['gramian_det_median']:>12.2e}"
-                     f"{row['gramian_det_max']:>12.2e}{row['poorly_observable_fraction']:>13.1%}"
-                     f"{row['condition_median']:>13.2e}")
+        lines.append(f"{row['model']:<6}{row['gramian_det_min']:>11.2e}{row['gramian_det_median']:>12.2e}"
+                     f"{row['gramian_det_max']:>11.2e}{row['min_singular_value']:>11.2e}"
+                     f"{row['poorly_observable_fraction']:>13.1%}{row['condition_median']:>13.2e}"
+                     f"{row['gramian_det_true_min']:>19.2e}{row['gramian_det_true_max']:>10.2e}"
+                     f"{row['estimate_vs_true_det_ratio_median']:>10.3f}")
     lines.append(f"(poorly observable: condition number of O above {POOR_CONDITION:.0e})")
     lines.append("stopping target, model C: mean error before / at standstill / after, det moving -> standstill")
     for key, s in summary["stopping"].items():

@@ -104,7 +104,7 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
     ego_est = EgoEstimator(ego_sensor, np.diag(cfg.filters.ego_noise))
     ego_hist = run_filter(ego_est.ekf, ego_est.initial_state(z_ego[0]), np.full(k, cfg.dt_s), z_ego, ego_sensor)
     out: dict = {"delta": {}, "nees": {}, "nis": {}, "estimates": {}, "gramian_det": {}, "condition": {},
-                 "position_var": {},
+                 "position_var": {}, "min_singular": {}, "gramian_det_true": {},
                  "realism": {"ego": e[..., 3:6].astype(np.float32), "target": traj.target[..., 3:6].astype(np.float32)}}
     R = np.diag(np.asarray(s.position_std_m) ** 2)
     v_ego = np.diag(cfg.filters.ego_noise)
@@ -138,6 +138,10 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
             rep = analyze(m, x.reshape(k * n, -1), ego_hist.x.reshape(k * n, -1), cfg.dt_s, sensor)
             out["gramian_det"][key] = rep.determinant.reshape(k, n).T
             out["condition"][key] = rep.condition.reshape(k, n).T
+            out["min_singular"][key] = rep.singular_values[:, -1].reshape(k, n).T
+            # ... and at the true states (what an oracle would see), for comparison
+            true_rep = analyze(m, truth.reshape(k * n, -1), e.reshape(k * n, -1), cfg.dt_s, sensor)
+            out["gramian_det_true"][key] = true_rep.determinant.reshape(k, n).T
             out["position_var"][key] = (P[:, :, 0, 0] + P[:, :, 1, 1]).T
             if keep_examples:
                 out["estimates"][key] = x[..., :2]
@@ -175,6 +179,8 @@ class StudyResult:
     gramian_det: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K), local form, at the estimates
     condition: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) condition number of O
     position_var: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) P_xx + P_yy; "global" baseline
+    min_singular: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) smallest singular value of O
+    gramian_det_true: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) det at the true states
 
     def metrics(self, variant: str, model: str) -> dict:
         key = f"{variant}/{model}"
@@ -182,7 +188,9 @@ class StudyResult:
         if key in self.gramian_det:
             det, cond = self.gramian_det[key], self.condition[key]
             out.update({"gramian_det_min": float(det.min()), "gramian_det_max": float(det.max()),
-                        "poorly_observable_fraction": float(np.mean(cond > POOR_CONDITION))})
+                        "poorly_observable_fraction": float(np.mean(cond > POOR_CONDITION)),
+                        "gramian_det_true_min": float(self.gramian_det_true[key].min()),
+                        "gramian_det_true_max": float(self.gramian_det_true[key].max())})
         out.update(self.extra.get(key, {}))
         return out
 
@@ -215,10 +223,12 @@ def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: in
             else float(cfg.filters.jerk_noise))
     tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg)]
     parts = map_tasks(_study_task, tasks, executor=executor, workers=workers, progress=progress)
-    fields_ = ("delta", "nees", "nis", "gramian_det", "condition", "position_var")
+    fields_ = ("delta", "nees", "nis", "gramian_det", "condition", "position_var", "min_singular",
+               "gramian_det_true")
     cat = {f: {key: np.concatenate([p[f][key] for p in parts]) for key in parts[0][f]} for f in fields_}
     realism = {who: np.concatenate([p["realism"][who] for p in parts], axis=1) for who in ("ego", "target")}
     examples = dict(parts[0].get("examples", {}), estimates=parts[0]["estimates"])
     return StudyResult(cfg, jerk, cat["delta"], cat["nees"], cat["nis"], _kinds(cfg), examples, realism,
                        time.perf_counter() - t0, gramian_det=cat["gramian_det"], condition=cat["condition"],
-                       position_var=cat["position_var"])
+                       position_var=cat["position_var"], min_singular=cat["min_singular"],
+                       gramian_det_true=cat["gramian_det_true"])
