@@ -3,19 +3,18 @@
 Runs on the real data beside the checkout (``../shared/data`` or ``$EGOTRACK_DATA_DIR``) and
 skips when it is absent. Figures are left out except in one command test, to stay fast."""
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from egotrack.cli import _evaluate as _evaluate_command
+from egotrack.cli import build_parser
 from egotrack.errors import EgotrackError
 from egotrack.evaluate import (
     EvaluationConfig,
     EvaluationError,
-    _evaluate_command,
-    add_evaluate_parser,
     error_metrics,
     estimate_position_noise,
     evaluate_recording,
@@ -97,9 +96,7 @@ def test_comma2k19_real_sensors(path):
 
 
 def _args(path, out, **kw):
-    p = argparse.ArgumentParser()
-    sub = p.add_subparsers(dest="command")
-    add_evaluate_parser(sub)
+    p = build_parser()
     argv = ["evaluate", str(path), "--out", str(out)]
     for k, v in kw.items():
         argv += [f"--{k.replace('_', '-')}"] + ([] if v is True else [str(v)])
@@ -109,7 +106,7 @@ def _args(path, out, **kw):
 @pytest.mark.parametrize("path", [pytest.param(NGSIM[2], marks=_needs(NGSIM[2]), id="ngsim")])
 def test_command_writes_results(path, tmp_path, capsys):
     args = _args(path, tmp_path / "out")
-    assert args.func is _evaluate_command
+    assert args.func is _evaluate_command  # the CLI's evaluate command
     assert args.func(args) == 0
     out = capsys.readouterr().out
     assert "exact/C" in out and "measurement" in out

@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import sympy as sp
 
 from .derive import PAPER_MODELS, derive, derived_fields
-from .errors import EgotrackError
+from .errors import EgotrackError, InputError
 from .frames import FRAMES
 from .models import MODELS
 from .sim.executors import add_executor_arguments, check_executor_arguments, make_executor
@@ -114,6 +116,54 @@ def _observability(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import EvaluationConfig, evaluate_recording, write_evaluation
+    from .recordings import FORMATS, load
+
+    if args.format is not None and args.format not in FORMATS:
+        raise InputError(f"unknown recording format {args.format!r}; known: {', '.join(FORMATS)}")
+    variants = {"exact": ("exact",), "paper": ("paper",), "both": ("paper", "exact")}.get(args.variant)
+    if variants is None:
+        raise InputError(f"--variant: expected exact, paper or both, got {args.variant!r}")
+    cfg = EvaluationConfig(variants=variants, position_std_m=args.position_std, seed=args.seed, egos=args.egos,
+                           max_range_m=args.max_range, min_track_s=args.min_track)
+    res = evaluate_recording(load(args.path, args.format), cfg)
+    out = args.out or str(Path("egotrack-results") / "evaluate" / re.sub(r"[^A-Za-z0-9_.-]+", "_", res.name))
+    print(res.table())
+    written = write_evaluation(res, out, figures=not args.no_figures)
+    print(f"wrote {', '.join(p.name for p in written)} to {Path(out)}")
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .report import check_output_dir
+    from .sweep import SweepError, format_table, grid_configs, parse_param, run_sweep
+
+    base = load_config(args.config, trajectories=args.trajectories)
+    grid: dict[str, list] = {}
+    for spec in args.param or []:
+        name, values = parse_param(spec, base)
+        if name in grid:
+            raise SweepError(f"--param {name}: given twice")
+        grid[name] = values
+    if not grid:
+        raise SweepError("egotrack sweep needs at least one --param NAME=V1,V2,...")
+    if args.seeds < 1:
+        raise SweepError(f"--seeds: expected an integer >= 1, got {args.seeds}")
+    grid_configs(base, grid)  # validates every grid point before anything runs
+    check_executor_arguments(args)
+    check_output_dir(args.out)
+    with make_executor(args) as executor:
+        result = run_sweep(base, grid, args.seeds, executor=executor, workers=args.workers,
+                           progress=_Progress("studies", not args.quiet and sys.stderr.isatty()))
+    print(format_table(result))
+    written = result.write(args.out, figures=not args.no_figures)
+    print(f"wrote {len(written)} files to {args.out}/ ({', '.join(p.name for p in written)}) "
+          f"in {result.seconds:.1f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="egotrack", description="Target tracking in ego-relative coordinates.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -152,11 +202,41 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--quiet", action="store_true")
     add_executor_arguments(o)
     o.set_defaults(func=_observability)
-    from .evaluate import add_evaluate_parser
-    from .sweep import add_sweep_parser
-
-    add_evaluate_parser(sub)
-    add_sweep_parser(sub)
+    e = sub.add_parser("evaluate", help="evaluate models A, B, C on a real recording (AV2, comma2k19, CommonRoad)",
+                       description="Run the ego EKF and the relative target filters A, B, C on a real recording: "
+                                   "against the labels (AV2, CommonRoad/NGSIM, synthetic measurement noise) or on "
+                                   "the car's own radar (comma2k19, NIS consistency). See docs/real-data.md.")
+    e.add_argument("path", help="recording: AV2 log folder, comma2k19 segment folder or CommonRoad .xml")
+    e.add_argument("--format", default=None, help="av2, comma2k19 or commonroad (default: detected)")
+    e.add_argument("--out", default=None, help="output folder (default egotrack-results/evaluate/<name>)")
+    e.add_argument("--variant", default="exact", help="transition variant: exact (default), paper or both")
+    e.add_argument("--position-std", type=float, default=None,
+                   help="position measurement noise in m (default 0.3 synthetic; comma2k19: estimated from the radar)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the synthetic noise (default 0)")
+    e.add_argument("--egos", type=int, default=3, help="CommonRoad: how many of the longest vehicles act as ego")
+    e.add_argument("--max-range", type=float, default=60.0, help="targets farther than this (m) are not measured")
+    e.add_argument("--min-track", type=float, default=3.0, help="minimum in-range track span in s (default 3)")
+    e.add_argument("--no-figures", action="store_true", help="skip the figures")
+    e.set_defaults(func=_evaluate)
+    w = sub.add_parser("sweep", help="run the study over a grid of configuration values and seeds",
+                       description="Run the study for every combination of --param values and seeds 0..K-1 and "
+                                   "write one table (sweep.csv, sweep.parquet with pyarrow) of mean/std/min/max "
+                                   "over seeds per grid point, model and variant, plus one figure per parameter. "
+                                   "See docs/sweeps.md.")
+    w.add_argument("--param", action="append", metavar="NAME=V1,V2,...",
+                   help="a configuration field by dotted name and its values, e.g. "
+                        "sensors.position_std_m=0.5,1,2 (a number sets both entries of a pair; "
+                        "[0.5,1];[1,2] gives pairs), filters.jerk_noise=estimate,325; repeat for a grid")
+    w.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per grid point (default 3)")
+    w.add_argument("--config", help="base TOML configuration (default: the paper's setup)")
+    w.add_argument("--trajectories", type=int, help="trajectories per study (overrides the configuration)")
+    w.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="worker processes (default: up to 2)")
+    add_executor_arguments(w)
+    w.add_argument("--out", default="egotrack-sweep", help="output folder (default egotrack-sweep/)")
+    w.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(func=_sweep)
     return p
 
 

@@ -27,17 +27,16 @@ range are masked (predict only).
 from __future__ import annotations
 
 import json
-import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .errors import EgotrackError, InputError
+from .errors import EgotrackError
 from .filters import EgoEstimator, Gaussian, initialize_paper, relative_ekf, run_filter
 from .metrics import nees, position_error
-from .recordings import FORMATS, EgoMotion, Recording, load
+from .recordings import EgoMotion, Recording
 from .relative import relative_model
 from .sensors import proprioceptive, relative_position
 
@@ -675,50 +674,11 @@ def write_evaluation(res: EvaluationResult, out: str | Path, *, figures: bool = 
     return write_atomically(out, write)
 
 
-def _evaluate_command(args) -> int:
-    if args.format is not None and args.format not in FORMATS:
-        raise InputError(f"unknown recording format {args.format!r}; known: {', '.join(FORMATS)}")
-    variants = {"exact": ("exact",), "paper": ("paper",), "both": ("paper", "exact")}.get(args.variant)
-    if variants is None:
-        raise InputError(f"--variant: expected exact, paper or both, got {args.variant!r}")
-    cfg = EvaluationConfig(variants=variants, position_std_m=args.position_std, seed=args.seed, egos=args.egos,
-                           max_range_m=args.max_range, min_track_s=args.min_track)
-    rec = load(args.path, args.format)
-    res = evaluate_recording(rec, cfg)
-    out = args.out or str(Path("egotrack-results") / "evaluate" / re.sub(r"[^A-Za-z0-9_.-]+", "_", res.name))
-    print(res.table())
-    written = write_evaluation(res, out, figures=not args.no_figures)
-    print(f"wrote {', '.join(p.name for p in written)} to {Path(out)}")
-    return 0
-
-
-def add_evaluate_parser(subparsers) -> None:
-    """Register ``egotrack evaluate PATH [--format F] [--out DIR] [--variant V] ...``."""
-    p = subparsers.add_parser(
-        "evaluate", help="evaluate models A, B, C on a real recording (AV2, comma2k19, CommonRoad)",
-        description="Run the ego EKF and the relative target filters A, B, C on a real recording: against the "
-                    "labels (AV2, CommonRoad/NGSIM, synthetic measurement noise) or on the car's own radar "
-                    "(comma2k19, NIS consistency). See docs/real-data.md.")
-    p.add_argument("path", help="recording: AV2 log folder, comma2k19 segment folder or CommonRoad .xml")
-    p.add_argument("--format", default=None, help=f"one of {', '.join(FORMATS)} (default: detected)")
-    p.add_argument("--out", default=None, help="output folder (default egotrack-results/evaluate/<name>)")
-    p.add_argument("--variant", default="exact", help="transition variant: exact (default), paper or both")
-    p.add_argument("--position-std", type=float, default=None,
-                   help="position measurement noise in m (default 0.3 synthetic; comma2k19: estimated from the radar)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic noise (default 0)")
-    p.add_argument("--egos", type=int, default=3, help="CommonRoad: how many of the longest vehicles act as ego")
-    p.add_argument("--max-range", type=float, default=60.0, help="targets farther than this (m) are not measured")
-    p.add_argument("--min-track", type=float, default=3.0, help="minimum in-range track span in s (default 3)")
-    p.add_argument("--no-figures", action="store_true", help="skip the figures")
-    p.set_defaults(func=_evaluate_command)
-
-
 __all__ = [
     "VEHICLE_CATEGORIES",
     "EvaluationConfig",
     "EvaluationError",
     "EvaluationResult",
-    "add_evaluate_parser",
     "error_metrics",
     "estimate_position_noise",
     "evaluate_recording",

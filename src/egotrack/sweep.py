@@ -15,13 +15,10 @@ stored by (point, seed) and each key must arrive exactly once).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import itertools
 import json
-import os
 import re
-import sys
 import time
 import tomllib
 from concurrent.futures import Executor
@@ -31,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import ConfigError, StudyConfig, load_config, parse_config
+from .config import ConfigError, StudyConfig, parse_config
 from .errors import EgotrackError
 from .sim.runner import Progress, map_tasks
 
@@ -379,16 +376,14 @@ def run_sweep(base_cfg: StudyConfig, grid: dict[str, list], seeds: int, executor
     return SweepResult(base_cfg, grid, seeds, points, cfgs, runs, jerk, time.perf_counter() - t0)
 
 
-# --- command line ---------------------------------------------------------------------------------
-
-def _print_table(result: SweepResult) -> None:
+def format_table(result: SweepResult) -> str:
+    """The sweep's table as text: per grid point, each model's av max / av mean error (mean ± std over seeds)."""
     rows = result.table()
     variant = "exact" if any(r["variant"] == "exact" for r in rows) else rows[0]["variant"]
     names = result.names
-    print(f"sweep: {len(result.points)} grid points x {result.seeds} seeds, variant {variant}; "
-          f"av_max_error_m / av_mean_error_m, mean ± std over seeds")
-    head = "  ".join(f"{n:>24}" for n in names) + "".join(f"{'model ' + m:>22}" for m in result.base.models)
-    print(head)
+    lines = [f"sweep: {len(result.points)} grid points x {result.seeds} seeds, variant {variant}; "
+             f"av_max_error_m / av_mean_error_m, mean ± std over seeds",
+             "  ".join(f"{n:>24}" for n in names) + "".join(f"{'model ' + m:>22}" for m in result.base.models)]
     for i in range(len(result.points)):
         sel = {r["model"]: r for r in rows if r["point"] == i and r["variant"] == variant}
         vals = next(r for r in rows if r["point"] == i)
@@ -398,64 +393,5 @@ def _print_table(result: SweepResult) -> None:
                 r = sel[m]
                 line += (f"{r['av_max_error_m_mean']:>9.2f}±{r['av_max_error_m_std']:<4.2f}"
                          f"/{r['av_mean_error_m_mean']:.2f}")
-        print(line)
-
-
-def _sweep_command(args: argparse.Namespace) -> int:
-    from .report import check_output_dir
-    from .sim.executors import check_executor_arguments, make_executor
-
-    base = load_config(args.config, trajectories=args.trajectories)
-    grid: dict[str, list] = {}
-    for spec in args.param or []:
-        name, values = parse_param(spec, base)
-        if name in grid:
-            raise SweepError(f"--param {name}: given twice")
-        grid[name] = values
-    if not grid:
-        raise SweepError("egotrack sweep needs at least one --param NAME=V1,V2,...")
-    if args.seeds < 1:
-        raise SweepError(f"--seeds: expected an integer >= 1, got {args.seeds}")
-    grid_configs(base, grid)  # validates every grid point before anything runs
-    check_executor_arguments(args)
-    check_output_dir(args.out)
-    show = not args.quiet and sys.stderr.isatty()
-
-    def progress(done: int, total: int) -> None:
-        if show:
-            sys.stderr.write(f"\rsweep: {done}/{total} studies")
-            sys.stderr.write("\n" if done == total else "")
-            sys.stderr.flush()
-
-    with make_executor(args) as executor:
-        result = run_sweep(base, grid, args.seeds, executor=executor, workers=args.workers, progress=progress)
-    _print_table(result)
-    written = result.write(args.out, figures=not args.no_figures)
-    print(f"wrote {len(written)} files to {args.out}/ ({', '.join(p.name for p in written)}) "
-          f"in {result.seconds:.1f} s")
-    return 0
-
-
-def add_sweep_parser(subparsers) -> None:
-    """Register ``egotrack sweep`` on the sub-command parsers of ``egotrack.cli``."""
-    from .sim.executors import add_executor_arguments
-
-    p = subparsers.add_parser(
-        "sweep", help="run the study over a grid of configuration values and seeds",
-        description="Run the study for every combination of --param values and seeds 0..K-1 and write one "
-                    "table (sweep.csv, sweep.parquet with pyarrow) of mean/std/min/max over seeds per grid "
-                    "point, model and variant, plus one figure per parameter. See docs/sweeps.md.")
-    p.add_argument("--param", action="append", metavar="NAME=V1,V2,...",
-                   help="a configuration field by dotted name and its values, e.g. "
-                        "sensors.position_std_m=0.5,1,2 (a number sets both entries of a pair; "
-                        "[0.5,1];[1,2] gives pairs), filters.jerk_noise=estimate,325; repeat for a grid")
-    p.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per grid point (default 3)")
-    p.add_argument("--config", help="base TOML configuration (default: the paper's setup)")
-    p.add_argument("--trajectories", type=int, help="trajectories per study (overrides the configuration)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="worker processes (default: up to 2)")
-    add_executor_arguments(p)
-    p.add_argument("--out", default="egotrack-sweep", help="output folder (default egotrack-sweep/)")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--quiet", action="store_true", help="no progress")
-    p.set_defaults(func=_sweep_command)
+        lines.append(line)
+    return "\n".join(lines)
