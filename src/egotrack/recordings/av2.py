@@ -40,7 +40,7 @@ def _read_table(path: Path, required: tuple[str, ...], optional: tuple[str, ...]
         import pyarrow as pa
         import pyarrow.feather as feather
     except ImportError as exc:  # pragma: no cover - pyarrow is a dependency of this loader
-        raise fail(path, "reading AV2 .feather files needs pyarrow (pip install pyarrow)") from exc
+        raise fail(path, "reading AV2 .feather files needs pyarrow (pip install 'egotrack[data]')") from exc
     if not path.is_file():
         raise fail(path, "file not found")
     try:
