@@ -17,7 +17,7 @@ def test_loop_form_equals_vectorised_form_in_plain_python():
     """The rewrite into a loop is checked without numba: exec both and compare."""
     x, y = sp.symbols("x y", real=True)
     t = sp.Symbol("t", positive=True)
-    outputs = [("F", sp.Matrix([x * sp.cos(t * y), sp.sqrt(x**2 + 1) + sp.atan2(y, x)])),
+    outputs = [("F", sp.Matrix([x * sp.cos(t * y), sp.sqrt(x**2 + 1) + sp.atan2(y, x) + sp.pi * t])),
                ("J", sp.Matrix([[sp.sin(x), 0], [t, x * y]]))]
     src = generate("f", [("v", [x, y]), ("t", t)], outputs)
     vectorised = compile_source(src, "f")

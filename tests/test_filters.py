@@ -259,6 +259,60 @@ def test_masked_tracks_keep_their_state_and_nan_is_allowed_there():
     assert not np.array_equal(up.state.x[0], prior.x[0])
 
 
+class TestBadInputMore:
+    """Validation the reviewer asked for: mismatched sensors, initialisation, run_filter."""
+
+    def test_sensor_of_another_model_is_refused(self):
+        a, c = et.relative_model("A"), et.relative_model("C")
+        ekf = relative_ekf(a, np.eye(4))
+        prior = initialize_paper(a, np.array([[10.0, 1.0]]), R_POS)
+        with pytest.raises(et.InputError, match="sensor: 'relative_position' was built for another model"):
+            ekf.update(prior, np.array([[10.0, 1.0]]), sensors.relative_position(c))
+        with pytest.raises(et.InputError, match="sensor: 'proprioceptive' was built for another model"):
+            ekf.update(prior, np.array([[0.1, 10.0, 0.0, 1.0]]), sensors.proprioceptive())
+        cv = et.relative_model(target="wna", frame="pure_relative")
+        cv_ekf = relative_ekf(cv, np.eye(4))
+        cv_prior = initialize_paper(cv, np.array([[10.0, 1.0]]), R_POS)
+        with pytest.raises(et.InputError, match="sensor: expected a Sensor on this filter's 4-component state"):
+            cv_ekf.update(cv_prior, np.array([[10.0, 1.0]]), sensors.relative_position(a))
+
+    def test_initialisation_checks_its_arguments(self):
+        m = et.relative_model("B")
+        z = np.array([[10.0, 1.0], [20.0, 2.0]])
+        ego = np.array([[0, 0, 0.0, 0.1, 10, 0]] * 2, dtype=float)
+        with pytest.raises(et.InputError, match="dt"):
+            initialize_two_point(m, z, z, np.inf, ego, R_POS)
+        with pytest.raises(et.InputError, match="dt"):
+            initialize_two_point(m, z, z, [0.1, 0.1], ego, R_POS)
+        bad = ego.copy()
+        bad[1, 4] = np.nan
+        with pytest.raises(et.InputError, match="x_ego"):
+            initialize_two_point(m, z, z, 0.1, bad, R_POS)
+        with pytest.raises(et.InputError, match="z0, z1"):
+            initialize_two_point(m, z[:1], z, 0.1, ego, R_POS)
+        with pytest.raises(et.InputError, match="R"):
+            initialize_paper(m, z, np.full((2, 2), np.nan))
+        with pytest.raises(et.InputError, match="R"):
+            initialize_paper(m, z, -np.eye(2))
+
+    def test_run_filter_checks_mask_and_ego_lengths(self):
+        m = et.relative_model("B")
+        ekf = relative_ekf(m, np.eye(4))
+        k, n = 5, 2
+        z = np.zeros((k, n, 2))
+        init = initialize_paper(m, z[0] + [10.0, 1.0], R_POS)
+        ego = np.zeros((k, n, 6))
+        p_ego = np.zeros((k, n, 6, 6))
+        with pytest.raises(et.InputError, match="mask"):
+            run_filter(ekf, init, np.full(k, DT), z, sensors.relative_position(m), x_ego=ego, P_ego=p_ego,
+                       mask=np.full((k, n), 0.5))
+        with pytest.raises(et.InputError, match="x_ego"):
+            run_filter(ekf, init, np.full(k, DT), z, sensors.relative_position(m), x_ego=ego[:3], P_ego=p_ego)
+        with pytest.raises(et.InputError, match="initial"):
+            run_filter(ekf, initialize_paper(m, np.zeros((3, 2)), R_POS), np.full(k, DT), z,
+                       sensors.relative_position(m), x_ego=ego, P_ego=p_ego)
+
+
 class TestBadInput:
     model = et.relative_model("C")
     sensor = sensors.relative_position(model)
@@ -304,11 +358,9 @@ def test_radar_range_rate_includes_the_ego_motion_correctly():
         rel, ego = initial_truth(name, 5, rng)
         h = 1e-5
         fwd = model.transition(rel, ego, h)
-        bwd_ego = GlobalTransition("ctra").transition(ego, h)
         rate = (np.hypot(fwd[:, 0], fwd[:, 1]) - np.hypot(rel[:, 0], rel[:, 1])) / h
         got = radar.h(rel, ego)[:, 2]
         np.testing.assert_allclose(got, rate, atol=1e-3)
-        assert np.all(np.isfinite(bwd_ego))
 
 
 @pytest.mark.parametrize("name", ["A", "B", "C"])
@@ -321,8 +373,11 @@ def test_two_point_initialisation_recovers_the_velocity(name):
     init = initialize_two_point(model, rel[:, :2], nxt[:, :2], 0.1, ego1, np.eye(2) * 1e-12)
     idx = [model.index(s) for s in (("psi_rel", "v") if name == "C" else ("x_dot", "y_dot"))]
     err = np.abs(init.x[:, idx] - nxt[:, idx])
-    # differencing is first-order: error ~ dt/2 * acceleration (+ rotation terms)
-    assert np.median(err) < 0.5 and np.all(np.isfinite(init.P))
+    # differencing gives the mean velocity over the interval, i.e. at its middle: error ~ dt/2 *
+    # acceleration (|a| <= 1 m/s^2 here) plus rotation terms; measured medians <= 0.11 per component,
+    # a sign error in the yaw-rate term gives ~0.5
+    assert np.all(np.median(err, axis=0) < 0.2), np.median(err, axis=0)
+    assert np.all(np.isfinite(init.P))
     paper = initialize_paper(model, nxt[:, :2], np.eye(2))
     assert np.all(paper.x[:, 2:] == 0)
     assert np.all(np.linalg.eigvalsh(init.P + 1e-9 * np.eye(6)) > 0)

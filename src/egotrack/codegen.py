@@ -11,6 +11,7 @@ function over NumPy arrays whose every operation is vectorised over the batch ax
 from __future__ import annotations
 
 import os
+import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -110,8 +111,18 @@ def cached_functions(key: str, build: Callable[[], str], names: Sequence[str],
     return _LOADED[key, backend]
 
 
-_MATH = {"numpy.cos": "math.cos", "numpy.sin": "math.sin", "numpy.sqrt": "math.sqrt", "numpy.exp": "math.exp",
-         "numpy.log": "math.log", "numpy.arctan2": "math.atan2", "numpy.tan": "math.tan", "numpy.arctan": "math.atan"}
+_MATH = {"cos": "cos", "sin": "sin", "sqrt": "sqrt", "exp": "exp", "log": "log", "arctan2": "atan2", "tan": "tan",
+         "arctan": "atan", "pi": "pi", "e": "e"}
+_NUMPY_NAME = re.compile(r"\bnumpy\.(\w+)")
+
+
+def _to_math(statement: str) -> str:
+    def repl(m: re.Match) -> str:
+        if m.group(1) not in _MATH:
+            raise ValueError(f"no scalar form for numpy.{m.group(1)} in {statement!r}")
+        return "math." + _MATH[m.group(1)]
+
+    return _NUMPY_NAME.sub(repl, statement)
 
 
 def loop_source(source: str, fname: str) -> tuple[str, str]:
@@ -133,12 +144,7 @@ def loop_source(source: str, fname: str) -> tuple[str, str]:
     for b in body:
         if b.startswith("_n = ") or b in allocs or b is ret:
             continue
-        b = b.replace("[:, ", "[_i, ")
-        for old, new in _MATH.items():
-            b = b.replace(old, new)
-        if "numpy." in b:
-            raise ValueError(f"{fname}: no scalar form for {b!r}")
-        loop.append(b)
+        loop.append(_to_math(b.replace("[:, ", "[_i, ")))
     # a whole-batch input (a lone symbol passed as an (N,) array) is read element-wise
     loop = [f"{b.split(' = ')[0]} = {b.split(' = ')[1]}[_i]" if b.startswith("_a") and "[" not in b else b
             for b in loop]
@@ -168,7 +174,8 @@ def _numba_function(key: str, source: str, fname: str):
     module = importlib.util.module_from_spec(spec)
     sys.modules[path.stem] = module  # Numba's on-disk cache finds the module by name
     spec.loader.exec_module(module)
-    kernel = numba.njit(cache=True)(getattr(module, f"{fname}_kernel"))
+    # error_model="numpy": 0/0 gives nan and x/0 inf, as in the NumPy backend (not ZeroDivisionError)
+    kernel = numba.njit(cache=True, error_model="numpy")(getattr(module, f"{fname}_kernel"))
     namespace: dict[str, object] = {"numpy": np, "_kernel": kernel}
     exec(compile(wrapper_src, f"<egotrack numba wrapper {fname}>", "exec"), namespace)  # our own generated code
     return namespace[fname]

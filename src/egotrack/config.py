@@ -188,6 +188,8 @@ def parse_config(data: dict) -> StudyConfig:
     duration = _positive("duration_s", data.get("duration_s", d.duration_s))
     if duration < 2 * dt:
         raise ConfigError(f"duration_s: must cover at least two steps of dt_s = {dt}, got {duration}")
+    if abs(duration / dt - round(duration / dt)) > 1e-9 * duration / dt:
+        raise ConfigError(f"duration_s: must be a whole number of steps of dt_s = {dt}, got {duration}")
     return StudyConfig(
         seed=_integer("seed", data.get("seed", d.seed), 0),
         trajectories=_integer("trajectories", data.get("trajectories", d.trajectories), 1, 1_000_000),

@@ -14,7 +14,7 @@ import sympy as sp
 from . import validation as check
 from .codegen import cached_functions, generate
 from .derive import DERIVATION_VERSION
-from .models import GlobalModel, get_model
+from .models import GlobalModel, get_model, is_angle_name
 
 
 class GlobalTransition:
@@ -28,8 +28,7 @@ class GlobalTransition:
         key = "global-" + hashlib.sha256((DERIVATION_VERSION + self.model.definition()).encode()).hexdigest()[:20]
         fns = cached_functions(key, self._build, ("transition", "linearize"))
         self._transition, self._linearize = fns["transition"], fns["linearize"]
-        self.angle_indices = tuple(i for i, s in enumerate(self.state_names)
-                                   if s == "psi" or (s.startswith("psi_") and not s.startswith("psi_dot")))
+        self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if is_angle_name(s))
 
     def _build(self) -> str:
         x, nu = self.model.symbols()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .filters.core import wrap
+from .models import is_angle_name
 
 
 def position_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -32,10 +33,10 @@ def canonical_heading(x: np.ndarray, P: np.ndarray | None, state_names) -> tuple
     mapped to v >= 0 (covariance by the same linear map), so that errors compare like with
     like; states without a speed component pass through."""
     names = list(state_names)
-    if "v" not in names or not any(n.startswith("psi") and not n.startswith("psi_dot") for n in names):
+    if "v" not in names or not any(is_angle_name(n) for n in names):
         return x, P
     iv = names.index("v")
-    ipsi = next(i for i, n in enumerate(names) if n.startswith("psi") and not n.startswith("psi_dot"))
+    ipsi = next(i for i, n in enumerate(names) if is_angle_name(n))
     flip = x[..., iv] < 0
     if not np.any(flip):
         return x, P

@@ -22,6 +22,7 @@ from . import validation as check
 from .codegen import cached_functions, default_backend, generate
 from .derive import RelativeDynamics, Variant, derive, get_variant
 from .errors import InputError
+from .models import is_angle_name
 
 
 def _build(dyn: RelativeDynamics, variant: Variant) -> str:
@@ -78,8 +79,7 @@ class RelativeModel:
         self.noise_names = tuple(dynamics.noise_names)
         self.n, self.n_ego, self.n_noise = len(self.state_names), len(self.ego_state_names), len(self.noise_names)
         #: Indices of angle components of the relative state (wrapped to (-pi, pi] by filters).
-        self.angle_indices = tuple(i for i, s in enumerate(self.state_names)
-                                   if s.startswith("psi") and not s.startswith("psi_dot"))
+        self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if is_angle_name(s))
 
     def __repr__(self) -> str:
         return f"RelativeModel({self.name!r}, variant={self.variant.name!r}, state={self.state_names})"

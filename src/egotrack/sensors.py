@@ -47,6 +47,8 @@ class Sensor:
     n_aux: int
     angle_components: tuple[int, ...] = ()
     _fn: object = field(default=None, repr=False)
+    #: What the state x is: a relative model's key, or a global model's name (None: unchecked).
+    model: str | None = None
 
     @property
     def dim(self) -> int:
@@ -88,8 +90,9 @@ def _noise_matrix(name: str, sigmas: Sequence[float]) -> np.ndarray:
 
 def compile_sensor(name: str, names: Sequence[str], exprs: Sequence[sp.Expr], state: Sequence[sp.Symbol],
                    aux: Sequence[sp.Symbol], R: np.ndarray, angle_components: Sequence[int] = (),
-                   key_extra: str = "") -> Sensor:
-    """Compile ``h(state, aux)`` into a :class:`Sensor` (cached on disk by its definition)."""
+                   key_extra: str = "", model: str | None = None) -> Sensor:
+    """Compile ``h(state, aux)`` into a :class:`Sensor` (cached on disk by its definition).
+    ``model`` names what the state is (see :attr:`Sensor.model`); filters refuse a mismatch."""
     z = sp.Matrix(list(exprs))
     if z.shape[0] != len(names) or R.shape != (len(names), len(names)):
         raise ModelError(f"sensor {name!r}: {z.shape[0]} outputs, {len(names)} names, R of shape {R.shape}")
@@ -103,7 +106,7 @@ def compile_sensor(name: str, names: Sequence[str], exprs: Sequence[sp.Expr], st
         return generate("sensor", [("x", state), ("aux", aux)], outputs)
 
     fn = cached_functions(key, build, ("sensor",))["sensor"]
-    return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn)
+    return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn, model)
 
 
 _KINEMATICS: dict[str, tuple[sp.Matrix, sp.Matrix]] = {}
@@ -141,10 +144,12 @@ def _model_dynamics(model) -> RelativeDynamics:
 def relative_position(model, sigma: float | Sequence[float] = 0.5) -> Sensor:
     """Relative Cartesian position (x, y) in ego axes; ``sigma`` in m (one value or two)."""
     dyn = _model_dynamics(model)
-    sig = [sigma, sigma] if np.isscalar(sigma) else list(sigma)
+    sig = [float(sigma)] * 2 if np.ndim(sigma) == 0 else list(np.asarray(sigma, dtype=float))
+    if len(sig) != 2:
+        raise InputError(f"sigma: expected one value or two (x, y), got {len(sig)}")
     p, _ = relative_kinematics(dyn)
     return compile_sensor("relative_position", ("x", "y"), list(p), dyn.state, [], _noise_matrix("sigma", sig),
-                          key_extra=dyn.key())
+                          key_extra=dyn.key(), model=dyn.key())
 
 
 def radar(model, sigma_range: float = 0.5, sigma_azimuth: float = 0.01,
@@ -160,7 +165,7 @@ def radar(model, sigma_range: float = 0.5, sigma_azimuth: float = 0.01,
         exprs.append((p[0] * dv[0] + p[1] * dv[1]) / rho)
         sig.append(sigma_range_rate)
     return compile_sensor("radar", names, exprs, dyn.state, dyn.ego_state, _noise_matrix("sigma", sig),
-                          angle_components=(1,), key_extra=dyn.key())
+                          angle_components=(1,), key_extra=dyn.key(), model=dyn.key())
 
 
 #: Proprioceptive quantities of a CTRA ego state (x, y, psi, psi_dot, v, a).
@@ -183,4 +188,4 @@ def proprioceptive(yaw_rate: float | None = 0.01, speed: float | None = 0.1,
     if not used:
         raise InputError("proprioceptive: at least one channel is needed")
     return compile_sensor("proprioceptive", used, [channels[c] for c in used], list(x), [],
-                          _noise_matrix("sigma", [sig[c] for c in used]))
+                          _noise_matrix("sigma", [sig[c] for c in used]), model=ego.name)

@@ -49,6 +49,10 @@ class RelativeProcess:
     def angle_indices(self) -> tuple[int, ...]:
         return self.model.angle_indices
 
+    @property
+    def identity(self) -> str:
+        return self.model.dynamics.key()
+
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         if x_ego is None or P_ego is None:
             raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
@@ -85,6 +89,10 @@ class GlobalProcess:
     def angle_indices(self) -> tuple[int, ...]:
         return self.transition.angle_indices
 
+    @property
+    def identity(self) -> str:
+        return self.transition.model.name
+
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         F, A, G = self.transition._linearize(x, dt)  # x and dt were validated by the filter
         return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
@@ -116,6 +124,12 @@ class ExtendedKalmanFilter:
         """Measurement update; ``mask`` (N,) bool marks tracks that have a measurement (default
         all). Non-finite measurements are allowed only where the mask is False. If the sensor
         depends on the ego state, pass ``x_ego``; with ``P_ego`` its uncertainty is added to R."""
+        if not isinstance(sensor, Sensor) or sensor.n_state != self.n:
+            raise InputError(f"sensor: expected a Sensor on this filter's {self.n}-component state, got "
+                             f"{getattr(sensor, 'name', type(sensor).__name__)!r} on {getattr(sensor, 'n_state', '?')}")
+        if sensor.model is not None and sensor.model != self.process.identity:
+            raise InputError(f"sensor: {sensor.name!r} was built for another model than this filter's "
+                             f"({self.process.identity})")
         state = self.check_state(state)
         n = state.n_tracks
         m = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)

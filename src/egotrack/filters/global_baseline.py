@@ -45,7 +45,7 @@ def joint_sensor(position_sigma: float, ego_sensor: Sensor) -> Sensor:
     R = np.zeros((len(names), len(names)))
     R[:2, :2] = _noise_matrix("position_sigma", [position_sigma, position_sigma])
     R[2:, 2:] = ego_sensor.R
-    return compile_sensor("joint_global", names, exprs, x, [], R)
+    return compile_sensor("joint_global", names, exprs, x, [], R, model=PAIR.name)
 
 
 def joint_global_ekf(V_target=None, V_ego=None) -> ExtendedKalmanFilter:

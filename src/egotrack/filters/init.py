@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import validation as check
 from ..errors import InputError, ModelError
 from ..relative import RelativeModel
 from .core import Gaussian
@@ -26,15 +27,9 @@ UNMEASURED_SIGMA = {
 }
 
 
-def _position_only(model: RelativeModel, z, R) -> tuple[np.ndarray, np.ndarray]:
-    z = np.asarray(z, dtype=float)
-    if z.ndim != 2 or z.shape[1] != 2:
-        raise InputError(f"z: expected relative positions of shape (N, 2), got {z.shape}")
-    if not np.all(np.isfinite(z)):
-        raise InputError("z: non-finite initial measurement")
-    R = np.asarray(R, dtype=float)
-    if R.shape != (2, 2):
-        raise InputError(f"R: expected shape (2, 2), got {R.shape}")
+def _position_only(model: RelativeModel, z, R, name: str = "z") -> tuple[np.ndarray, np.ndarray]:
+    z = check.batch(name, z, 2)
+    R = check.covariance("R", R, 2, 1, definite=True)[0]
     return z, R
 
 
@@ -54,12 +49,14 @@ def initialize_paper(model: RelativeModel, z, R) -> Gaussian:
 def initialize_two_point(model: RelativeModel, z0, z1, dt: float, x_ego, R) -> Gaussian:
     """Initialise at the time of ``z1`` from two relative positions ``dt`` apart; ``x_ego`` is
     the ego estimate (N, 6) at that time (yaw rate and speed are used)."""
-    z0, R = _position_only(model, z0, R)
-    z1, _ = _position_only(model, z1, R)
-    if not dt > 0:
-        raise InputError(f"dt: must be > 0, got {dt!r}")
-    xe = np.asarray(x_ego, dtype=float)
+    z0, R = _position_only(model, z0, R, "z0")
+    z1, _ = _position_only(model, z1, R, "z1")
+    if z0.shape != z1.shape:
+        raise InputError(f"z0, z1: expected the same shape (one row per track), got {z0.shape} and {z1.shape}")
+    if np.ndim(dt) != 0 or not np.isfinite(dt) or not dt > 0:
+        raise InputError(f"dt: expected one finite step > 0 s, got {dt!r}")
     n = z1.shape[0]
+    xe = check.batch("x_ego", x_ego, model.n_ego, n)
     w, v_e = xe[:, 3], xe[:, 4]
     v_rel = (z1 - z0) / dt  # d/dt of the ego-frame position: the pure relative velocity
     cov_p, cov_v, cov_pv = R, 2 * R / dt**2, R / dt  # cov(p1), cov(v_rel), cov(p1, v_rel)

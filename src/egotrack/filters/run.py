@@ -38,7 +38,18 @@ def run_filter(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, sensor: Sens
     dts = np.asarray(dt, dtype=float)
     if dts.shape not in ((K,), (K, N)):
         raise InputError(f"dt: expected shape ({K},) or ({K}, {N}), got {dts.shape}")
-    masks = np.ones((K, N), dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if mask is None:
+        masks = np.ones((K, N), dtype=bool)
+    else:
+        masks = np.asarray(mask)
+        if masks.shape != (K, N) or masks.dtype != bool:
+            raise InputError(f"mask: expected a boolean array of shape ({K}, {N}), got {masks.dtype} {masks.shape}")
+    for name, arr in (("x_ego", x_ego), ("P_ego", P_ego)):
+        if arr is not None and (np.ndim(arr) < 3 or len(arr) != K or np.shape(arr)[1] != N):
+            raise InputError(f"{name}: expected one entry per step and track, shape ({K}, {N}, ...), "
+                             f"got {np.shape(arr)}")
+    if np.shape(initial.x)[0] != N:
+        raise InputError(f"initial: {np.shape(initial.x)[0]} tracks, but z has {N}")
     state = initial
     xs = np.empty((K, N, ekf.n))
     Ps = np.empty((K, N, ekf.n, ekf.n)) if record_covariance else None

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..errors import unknown
-from .base import KINEMATIC_NAMES, GlobalModel, Kinematics, Layout, lie_series_solution
+from .base import KINEMATIC_NAMES, GlobalModel, Kinematics, Layout, is_angle_name, lie_series_solution
 from .cartesian import WHITE_NOISE_ACCELERATION, WHITE_NOISE_JERK, cartesian_chain
 from .ctra import CTRA, CTRV, closed_form_displacement, ctra_to_cartesian
 
@@ -23,5 +23,5 @@ def get_model(name: str | GlobalModel) -> GlobalModel:
 __all__ = [
     "CTRA", "CTRV", "KINEMATIC_NAMES", "MODELS", "WHITE_NOISE_ACCELERATION", "WHITE_NOISE_JERK",
     "GlobalModel", "Kinematics", "Layout", "cartesian_chain", "closed_form_displacement",
-    "ctra_to_cartesian", "get_model", "lie_series_solution",
+    "ctra_to_cartesian", "get_model", "is_angle_name", "lie_series_solution",
 ]

@@ -71,6 +71,14 @@ class Kinematics:
         return (self.position, self.velocity, self.acceleration)[order]
 
 
+def is_angle_name(name: str) -> bool:
+    """Whether a state component is a heading angle (wrapped to (-pi, pi] by the filters):
+    ``psi`` or ``psi_<suffix>`` (psi_rel, psi_ego, ...), but not its rates psi_dot, psi_ddot."""
+    if name == "psi":
+        return True
+    return name.startswith("psi_") and not name.startswith(("psi_dot", "psi_ddot"))
+
+
 Field = Callable[[sp.Matrix, sp.Matrix], sp.Matrix]
 Solution = Callable[[sp.Matrix, sp.Symbol, sp.Matrix], sp.Matrix]
 KinematicsFn = Callable[[sp.Matrix], Kinematics]
