@@ -435,6 +435,13 @@ def bench(settings: Settings) -> dict:
     sensor_c = sensors.relative_position(m_c, SIGMA_POS)
     ekf_c = relative_ekf(m_c, V_C)
 
+    # the optional numba backend: generated code and EKF equations compiled (same data, same sensors)
+    try:
+        ekf_nb = global_ekf(WHITE_NOISE_JERK, V=Q_JERK * np.eye(2), backend="numba")
+        ekf_c_nb = relative_ekf(et.relative_model("C", backend="numba"), V_C)
+    except et.ModelError:
+        ekf_nb = ekf_c_nb = None
+
     data = make_wnj_data(rng, n_max, k)
     data_c = make_c_data(m_c, rng, n_max, k)
 
@@ -457,12 +464,18 @@ def bench(settings: Settings) -> dict:
         "numpy_loop": Case("NumPy loop", lambda: run_numpy_loop(data, n_fp, k), n_fp * k),
     }
     ego_cases, ref_cases, c_cases, parts_cases, sub_parts = {}, {}, {}, {}, set()
+    nb_cases, nb_c_cases = {}, {}
     for n in settings.sizes:
         ego_cases[n] = Case(f"egotrack batched, N = {n}", functools.partial(run_egotrack, ekf, sensor, data, n, k),
                             n * k)
         ref_cases[n] = Case(f"NumPy batched, N = {n}", functools.partial(run_numpy_batched, data, n, k), n * k)
         c_cases[n] = Case(f"egotrack model C, N = {n}",
                           functools.partial(run_egotrack_c, ekf_c, sensor_c, data_c, n, k), n * k)
+        if ekf_nb is not None:
+            nb_cases[n] = Case(f"egotrack numba backend, N = {n}",
+                               functools.partial(run_egotrack, ekf_nb, sensor, data, n, k), n * k)
+            nb_c_cases[n] = Case(f"egotrack numba backend, model C, N = {n}",
+                                 functools.partial(run_egotrack_c, ekf_c_nb, sensor_c, data_c, n, k), n * k)
         try:  # private names: if they have moved, skip the breakdown rather than the benchmark
             fns, subs = breakdown_parts(ekf, sensor, data, n)
             for fn in fns.values():
@@ -479,11 +492,17 @@ def bench(settings: Settings) -> dict:
 
     cases = {**peers, **{("ego", n): c for n, c in ego_cases.items()}, **{("ref", n): c for n, c in ref_cases.items()},
              **{("c", n): c for n, c in c_cases.items()}, **{("step", n): c for n, c in step_cases.items()},
+             **{("nb", n): c for n, c in nb_cases.items()}, **{("nbc", n): c for n, c in nb_c_cases.items()},
              **parts_cases}
     run_cases(cases, settings.repeats, settings.min_time, collect=True)  # gc between repeats: Stone Soup's objects
 
     # sanity check: final estimates after K steps vs egotrack on the same tracks
     x_ego, P_ego = run_egotrack(ekf, sensor, data, n_max, k)
+    if ekf_nb is not None:
+        x_nb, P_nb = run_egotrack(ekf_nb, sensor, data, n_max, k)
+        numba_agreement = {"x": max_abs(x_nb, x_ego), "P": max_abs(P_nb, P_ego)}
+    else:
+        numba_agreement = None
     finals = {
         "filterpy_kf": (run_filterpy(fp["kf"], "kf", data, k), n_fp),
         "filterpy_ekf": (run_filterpy(fp["ekf"], "ekf", data, k), n_fp),
@@ -513,6 +532,12 @@ def bench(settings: Settings) -> dict:
             "model_c_speedup_vs_filterpy": figures(cc)["track_steps_per_s"] / fp_rate,
             "numpy_batched_speedup_vs_filterpy": figures(ref)["track_steps_per_s"] / fp_rate,
         }
+        if n in nb_cases:
+            per_n[str(n)]["numba"] = figures(nb_cases[n])
+            per_n[str(n)]["numba_model_c"] = figures(nb_c_cases[n])
+            per_n[str(n)]["numba_speedup_vs_filterpy"] = figures(nb_cases[n])["track_steps_per_s"] / fp_rate
+            per_n[str(n)]["numba_model_c_speedup_vs_filterpy"] = (figures(nb_c_cases[n])["track_steps_per_s"]
+                                                                   / fp_rate)
     return {
         "peers": {key: figures(c, extrapolated=True) for key, c in peers.items()},
         "peer_tracks": {"filterpy": n_fp, "numpy_loop": n_fp, "stonesoup": n_ss},
@@ -521,6 +546,7 @@ def bench(settings: Settings) -> dict:
         "matrices_max_abs_diff_vs_egotrack": matrices,
         "final_estimates_max_abs_diff_vs_egotrack": agreement,
         "final_estimates_max_abs_value": scale,
+        "numba_final_estimates_max_abs_diff_vs_numpy": numba_agreement,
     }
 
 
@@ -594,6 +620,13 @@ def report(res: dict, settings: Settings) -> None:
     for n, r in res["sizes"].items():
         print(f"  {n:>7}{r['speedup_vs_filterpy']:>10.2f}x{r['model_c_speedup_vs_filterpy']:>10.2f}x"
               f"{r['numpy_batched_speedup_vs_filterpy']:>20.2f}x")
+    if any("numba" in r for r in res["sizes"].values()):
+        nb = res["numba_final_estimates_max_abs_diff_vs_numpy"]
+        print("optional numba backend (generated code and EKF equations compiled), same run; final estimates vs "
+              f"the NumPy backend: mean {nb['x']:.1e}, covariance {nb['P']:.1e}")
+        print(f"  {'N':>7}{'WNJ':>11}{'model C':>11}")
+        for n, r in res["sizes"].items():
+            print(f"  {n:>7}{r['numba_speedup_vs_filterpy']:>10.2f}x{r['numba_model_c_speedup_vs_filterpy']:>10.2f}x")
     one = res["sizes"].get("1")
     if one:
         pe = res["peers"]

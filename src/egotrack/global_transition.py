@@ -12,7 +12,7 @@ import numpy as np
 import sympy as sp
 
 from . import validation as check
-from .codegen import cached_functions, generate
+from .codegen import cached_functions, default_backend, generate
 from .derive import DERIVATION_VERSION
 from .models import GlobalModel, get_model, is_angle_name
 
@@ -20,13 +20,14 @@ from .models import GlobalModel, get_model, is_angle_name
 class GlobalTransition:
     """F(x, dt, nu) of a global model, and (F, A = dF/dx, G = dF/dnu) at nu = 0."""
 
-    def __init__(self, model: GlobalModel | str = "ctra"):
+    def __init__(self, model: GlobalModel | str = "ctra", backend: str | None = None):
         self.model = get_model(model)
+        self.backend = backend or default_backend()
         self.state_names = self.model.state_names
         self.noise_names = self.model.noise_names
         self.n, self.n_noise = self.model.n_states, self.model.n_noises
         key = "global-" + hashlib.sha256((DERIVATION_VERSION + self.model.definition()).encode()).hexdigest()[:20]
-        fns = cached_functions(key, self._build, ("transition", "linearize"))
+        fns = cached_functions(key, self._build, ("transition", "linearize"), backend=self.backend)
         self._transition, self._linearize = fns["transition"], fns["linearize"]
         self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if is_angle_name(s))
 

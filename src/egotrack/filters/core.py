@@ -58,7 +58,14 @@ class Update:
 
 
 def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
-            angle_indices: Sequence[int] = ()) -> Gaussian:
+            angle_indices: Sequence[int] = (), backend: str = "numpy") -> Gaussian:
+    if backend == "numba":
+        from . import _numba_core
+
+        x, P_new = np.empty_like(mean, dtype=float), np.empty_like(P, dtype=float)
+        _numba_core.predict_kernel(np.ascontiguousarray(mean, dtype=float), np.ascontiguousarray(A), P,
+                                   np.ascontiguousarray(Q), np.asarray(angle_indices, dtype=np.int64), x, P_new)
+        return _frozen(x, P_new)
     x = np.array(mean, dtype=float)
     for i in angle_indices:
         x[:, i] = wrap(x[:, i])
@@ -66,8 +73,20 @@ def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
 
 
 def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R: np.ndarray,
-           mask: np.ndarray, angle_z: Sequence[int] = (), angle_x: Sequence[int] = ()) -> Update:
+           mask: np.ndarray, angle_z: Sequence[int] = (), angle_x: Sequence[int] = (),
+           backend: str = "numpy") -> Update:
     x, P = prior.x, prior.P
+    if backend == "numba":
+        from . import _numba_core
+
+        n, m = x.shape[0], z.shape[1]
+        x_new, P_new = np.empty_like(x), np.empty_like(P)
+        innov, S = np.empty((n, m)), np.empty((n, m, m))
+        nis, loglik = np.empty(n), np.empty(n)
+        _numba_core.update_kernel(x, P, np.ascontiguousarray(z), np.ascontiguousarray(z_pred), np.ascontiguousarray(H),
+                                  np.ascontiguousarray(R), mask, np.asarray(angle_z, dtype=np.int64),
+                                  np.asarray(angle_x, dtype=np.int64), x_new, P_new, innov, S, nis, loglik)
+        return Update(_frozen(x_new, P_new), innov, S, nis, loglik, mask.copy())
     innov = np.where(mask[:, None], z, z_pred) - z_pred
     for i in angle_z:
         innov[:, i] = wrap(innov[:, i])

@@ -53,6 +53,10 @@ class RelativeProcess:
     def identity(self) -> str:
         return self.model.dynamics.key()
 
+    @property
+    def backend(self) -> str:
+        return self.model.backend
+
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         if x_ego is None or P_ego is None:
             raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
@@ -93,6 +97,10 @@ class GlobalProcess:
     def identity(self) -> str:
         return self.transition.model.name
 
+    @property
+    def backend(self) -> str:
+        return self.transition.backend
+
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         F, A, G = self.transition._linearize(x, dt)  # x and dt were validated by the filter
         return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
@@ -105,6 +113,9 @@ class ExtendedKalmanFilter:
         self.process = process
         self.n = process.n
         self.angle_indices = tuple(process.angle_indices)
+        #: The backend of the process's generated code; the numba backend also runs these
+        #: equations as Numba kernels (``filters/_numba_core.py``).
+        self.backend = process.backend
 
     def check_state(self, state: Gaussian) -> Gaussian:
         if state.checked and state.x.shape[1:] == (self.n,):
@@ -118,7 +129,7 @@ class ExtendedKalmanFilter:
         state = self.check_state(state)
         h = check.steps("dt", dt, state.n_tracks)
         F, A, Q = self.process.terms(state.x, h, x_ego, P_ego)
-        return predict(F, A, state.P, Q, self.angle_indices)
+        return predict(F, A, state.P, Q, self.angle_indices, self.backend)
 
     def update(self, state: Gaussian, z, sensor: Sensor, x_ego=None, P_ego=None, mask=None) -> Update:
         """Measurement update; ``mask`` (N,) bool marks tracks that have a measurement (default
@@ -150,7 +161,7 @@ class ExtendedKalmanFilter:
         if sensor.n_aux and P_ego is not None:
             pe = check.covariance("P_ego", P_ego, sensor.n_aux, n)
             R = R + H_aux @ pe @ np.swapaxes(H_aux, 1, 2)
-        return update(state, z_arr, z_pred, H, R, m, sensor.angle_components, self.angle_indices)
+        return update(state, z_arr, z_pred, H, R, m, sensor.angle_components, self.angle_indices, self.backend)
 
 
 def relative_ekf(model: RelativeModel, V, *, input_noise: bool = True, second_order: bool = False
@@ -159,9 +170,9 @@ def relative_ekf(model: RelativeModel, V, *, input_noise: bool = True, second_or
     return ExtendedKalmanFilter(RelativeProcess(model, np.asarray(V, dtype=float), input_noise, second_order))
 
 
-def global_ekf(model="ctra", V=None) -> ExtendedKalmanFilter:
+def global_ekf(model="ctra", V=None, backend: str | None = None) -> ExtendedKalmanFilter:
     """EKF for a global model (the ego estimator's CTRA); V is the model's noise covariance."""
-    transition = GlobalTransition(model)
+    transition = GlobalTransition(model, backend)
     v = np.eye(transition.n_noise) if V is None else np.asarray(V, dtype=float)
     return ExtendedKalmanFilter(GlobalProcess(transition, v))
 
