@@ -27,6 +27,28 @@ def _symmetrize_into(M, out, t):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _mm(X, Y, out):
+    """out = X Y"""
+    for i in range(X.shape[0]):
+        for j in range(Y.shape[1]):
+            s = 0.0
+            for k in range(X.shape[1]):
+                s += X[i, k] * Y[k, j]
+            out[i, j] = s
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _mmt(X, Y, out):
+    """out = X Y^T"""
+    for i in range(X.shape[0]):
+        for j in range(Y.shape[0]):
+            s = 0.0
+            for k in range(X.shape[1]):
+                s += X[i, k] * Y[j, k]
+            out[i, j] = s
+
+
+@numba.njit(cache=True, error_model="numpy")
 def predict_kernel(mean, A, P, Q, angles, x_out, P_out):
     N, n = mean.shape
     tmp = np.empty((n, n))
@@ -36,18 +58,9 @@ def predict_kernel(mean, A, P, Q, angles, x_out, P_out):
             x_out[t, i] = mean[t, i]
         for i in angles:
             x_out[t, i] = _wrap(x_out[t, i])
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for k in range(n):
-                    s += A[t, i, k] * P[t, k, j]
-                tmp[i, j] = s
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for k in range(n):
-                    s += tmp[i, k] * A[t, j, k]
-                M[i, j] = s + Q[t, i, j]
+        _mm(A[t], P[t], tmp)
+        _mmt(tmp, A[t], M)
+        M += Q[t]
         _symmetrize_into(M, P_out, t)
 
 
@@ -61,6 +74,7 @@ def update_kernel(x, P, z, z_pred, H, R, mask, angle_z, angle_x, x_out, P_out, i
     IKH = np.empty((n, n))
     T = np.empty((n, n))
     M = np.empty((n, n))
+    KR = np.empty((n, m))
     innov = np.empty(m)
     y = np.empty(m)
     for t in range(N):
@@ -78,18 +92,9 @@ def update_kernel(x, P, z, z_pred, H, R, mask, angle_z, angle_x, x_out, P_out, i
             innov[i] = z[t, i] - z_pred[t, i]
         for i in angle_z:
             innov[i] = _wrap(innov[i])
-        for i in range(m):
-            for j in range(n):
-                s = 0.0
-                for k in range(n):
-                    s += H[t, i, k] * P[t, k, j]
-                HP[i, j] = s
-        for i in range(m):
-            for j in range(m):
-                s = 0.0
-                for k in range(n):
-                    s += HP[i, k] * H[t, j, k]
-                S_out[t, i, j] = s + R[t, i, j]
+        _mm(H[t], P[t], HP)
+        _mmt(HP, H[t], S_out[t])
+        S_out[t] += R[t]
         for i in range(m):
             for j in range(i + 1, m):
                 v = 0.5 * (S_out[t, i, j] + S_out[t, j, i])
@@ -133,27 +138,15 @@ def update_kernel(x, P, z, z_pred, H, R, mask, angle_z, angle_x, x_out, P_out, i
                     x_out[t, i] = x[t, i] + s
         for i in angle_x:
             x_out[t, i] = _wrap(x_out[t, i])
+        _mm(K, H[t], IKH)  # I - K H
         for i in range(n):
             for j in range(n):
-                s = 0.0
-                for k in range(m):
-                    s += K[i, k] * H[t, k, j]
-                IKH[i, j] = (1.0 if i == j else 0.0) - s
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for k in range(n):
-                    s += IKH[i, k] * P[t, k, j]
-                T[i, j] = s
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for k in range(n):
-                    s += T[i, k] * IKH[j, k]
-                for a in range(m):
-                    for b in range(m):
-                        s += K[i, a] * R[t, a, b] * K[j, b]
-                M[i, j] = s
+                IKH[i, j] = (1.0 if i == j else 0.0) - IKH[i, j]
+        _mm(IKH, P[t], T)
+        _mmt(T, IKH, M)  # Joseph form: (I - KH) P (I - KH)^T + K R K^T
+        _mm(K, R[t], KR)
+        _mmt(KR, K, T)
+        M += T
         _symmetrize_into(M, P_out, t)
         for i in range(m):
             innov_out[t, i] = innov[i]
