@@ -110,7 +110,10 @@ class RelativeModel:
     def noise_hessian(self, x_rel, x_ego, dt) -> np.ndarray:
         """d^2 F / d nu_i d nu_j at zero noise, shape (N, n, n_noise, n_noise): the second-order
         noise terms that a first-order EKF leaves out (see RelativeProcess.second_order)."""
-        xr, xe, h = self._args(x_rel, x_ego, dt)
+        return self._hessian(*self._args(x_rel, x_ego, dt))
+
+    def _hessian(self, xr: np.ndarray, xe: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """noise_hessian on already validated arrays (the filter's hot path)."""
         return self._noise_hessian(xr, xe, h)[0].reshape(xr.shape[0], self.n, self.n_noise, self.n_noise)
 
     def noise_covariances(self, x_rel, x_ego, dt, P_ego, V) -> tuple[np.ndarray, np.ndarray]:

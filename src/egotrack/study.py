@@ -147,8 +147,8 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
                 out["estimates"][key] = x[..., :2]
     if global_baseline:
         js = joint_sensor(float(np.mean(s.position_std_m)), ego_sensor)
-        x0 = np.concatenate([traj.target[0] + 0.0, ego_hist.x[0]], axis=1)
-        x0[:, :6] = relative_model("C").to_global(np.column_stack([z[0], np.zeros((n, 4))]), ego_hist.x[0])
+        target0 = relative_model("C").to_global(np.column_stack([z[0], np.zeros((n, 4))]), ego_hist.x[0])
+        x0 = np.concatenate([target0, ego_hist.x[0]], axis=1)
         P0 = np.zeros((n, 12, 12))
         P0[:, :2, :2] = R
         P0[:, 2:6, 2:6] = np.diag([np.pi, 0.5, 30.0, 5.0]) ** 2

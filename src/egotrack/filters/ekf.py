@@ -68,7 +68,7 @@ class RelativeProcess:
         if self.input_noise:
             Q = Q + B @ pe @ np.swapaxes(B, 1, 2)
         if self.second_order:
-            hess = self.model.noise_hessian(x, xe, dt)
+            hess = self.model._hessian(x, xe, dt)  # validated above
             F = F + 0.5 * np.einsum("nkij,ij->nk", hess, self.V)
             hv = np.einsum("nkij,jl->nkil", hess, self.V)
             Q = Q + 0.5 * np.einsum("nkij,nlji->nkl", hv, hv)
