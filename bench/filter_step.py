@@ -76,11 +76,11 @@ import egotrack as et
 from _harness import Case, fmt_rate, fmt_time, run_cases
 from egotrack import sensors
 from egotrack import validation as check
+from egotrack.compiled.global_model import GlobalTransition
 from egotrack.filters import Gaussian, global_ekf, relative_ekf
 from egotrack.filters import core as ekf_core
-from egotrack.global_transition import GlobalTransition
-from egotrack.models import WHITE_NOISE_JERK
 from egotrack.sensors import compile_sensor
+from egotrack.symbolic.models import WHITE_NOISE_JERK
 
 DT = 0.04
 SEED = 20240614

@@ -53,7 +53,7 @@ import numpy as np
 import egotrack as et
 from _harness import Case, fmt_rate, fmt_time, run_cases
 from egotrack import validation
-from egotrack.cache import cache_dir
+from egotrack.codegen.cache import cache_dir
 
 MODEL = "C"
 DT = 0.04

@@ -9,8 +9,8 @@ the paper's ordering C < B < A holds on both metrics; then the count of seeds wh
 import argparse
 from dataclasses import replace
 
-from egotrack.config import load_config
-from egotrack.study import run_study
+from egotrack.experiments.config import load_config
+from egotrack.experiments.study import run_study
 
 
 def ordered(d: dict, key: str) -> bool:

@@ -9,8 +9,8 @@ av_j(max_k Delta) / av_j(av_k Delta) in m for A, B, C in both variants, and the 
 import argparse
 from dataclasses import replace
 
-from egotrack.config import load_config
-from egotrack.study import run_study
+from egotrack.experiments.config import load_config
+from egotrack.experiments.study import run_study
 
 
 def rows(base):

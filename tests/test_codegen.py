@@ -8,7 +8,7 @@ import pytest
 import sympy as sp
 
 import egotrack as et
-from egotrack.codegen import compile_source, generate, loop_source
+from egotrack.codegen.generate import compile_source, generate, loop_source
 
 HAS_NUMBA = importlib.util.find_spec("numba") is not None
 

@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import egotrack as et
-from egotrack.derive import canonical, derived_fields, first_order
-from egotrack.paper import PRINTED_FIELDS
+from egotrack.symbolic.derive import canonical, derived_fields, first_order
+from egotrack.symbolic.paper import PRINTED_FIELDS
 from oracle import MAPS, integrate
 
 COMBOS = {"A": ("wnj", "pure_relative"), "B": ("wnj", "mixed"), "C": ("ctra", "mixed_ctra"),

@@ -1,4 +1,4 @@
-"""Evaluation on real recordings (egotrack.evaluate, docs/real-data.md).
+"""Evaluation on real recordings (egotrack.experiments.evaluation, docs/real-data.md).
 
 Runs on the real data beside the checkout (``../shared/data`` or ``$EGOTRACK_DATA_DIR``) and
 skips when it is absent. Figures are left out except in one command test, to stay fast."""
@@ -12,7 +12,7 @@ import pytest
 from egotrack.cli import _evaluate as _evaluate_command
 from egotrack.cli import build_parser
 from egotrack.errors import EgotrackError
-from egotrack.evaluate import (
+from egotrack.experiments.evaluation import (
     EvaluationConfig,
     EvaluationError,
     error_metrics,

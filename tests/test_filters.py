@@ -20,6 +20,8 @@ from scipy.stats import chi2
 
 import egotrack as et
 from egotrack import sensors
+from egotrack.analysis.metrics import canonical_heading
+from egotrack.compiled.global_model import GlobalTransition
 from egotrack.filters import (
     PAPER_CTRA_NOISE,
     EgoEstimator,
@@ -30,8 +32,6 @@ from egotrack.filters import (
     run_filter,
     wrap,
 )
-from egotrack.global_transition import GlobalTransition
-from egotrack.metrics import canonical_heading
 
 DT = 0.04
 P_EGO = np.diag([0.0, 0.0, 1e-4, 0.01**2, 0.1**2, 0.2**2])  # ego estimate error (truth + white noise)

@@ -8,7 +8,14 @@ import sympy as sp
 from scipy.integrate import solve_ivp
 
 import egotrack as et
-from egotrack.models import CTRA, CTRV, WHITE_NOISE_JERK, closed_form_displacement, ctra_to_cartesian
+from egotrack.symbolic.models import (
+    CTRA,
+    CTRV,
+    WHITE_NOISE_JERK,
+    closed_form_displacement,
+    ctra_to_cartesian,
+    lie_series_solution,
+)
 from oracle import f_ctra, f_ctrv
 
 
@@ -50,7 +57,7 @@ def test_ctra_ctrv_solutions_match_integration_with_constant_noise(model, field)
 def test_lie_series_reproduces_the_polynomial_solution_of_white_noise_jerk():
     x, nu = WHITE_NOISE_JERK.symbols("_l")
     t = sp.Symbol("t", positive=True)
-    lie = et.models.lie_series_solution(WHITE_NOISE_JERK, x, t, nu, order=6)
+    lie = lie_series_solution(WHITE_NOISE_JERK, x, t, nu, order=6)
     assert (sp.expand(lie - WHITE_NOISE_JERK.solution(x, t, nu))).is_zero_matrix
 
 

@@ -16,8 +16,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import egotrack as et
-from egotrack import observability as ob
-from egotrack.global_transition import GlobalTransition
+from egotrack.analysis import observability as ob
+from egotrack.compiled.global_model import GlobalTransition
 from egotrack.sensors import compile_sensor, relative_position
 
 H_POS = np.hstack([np.eye(2), np.zeros((2, 4))])  # the paper's measurement: relative 2-D position

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from egotrack.cli import main
-from egotrack.config import ConfigError, default_config_text, load_config
-from egotrack.study import estimate_jerk_noise, run_study
+from egotrack.experiments.config import ConfigError, default_config_text, load_config
+from egotrack.experiments.study import estimate_jerk_noise, run_study
 
 SMALL = {"trajectories": 6}
 
@@ -57,8 +57,8 @@ def test_jerk_noise_estimate_is_of_the_papers_order():
     cfg = load_config(trajectories=20)
     q = estimate_jerk_noise(cfg)
     assert 100 < q < 3000
-    from egotrack.sim.scenarios import cartesian
-    from egotrack.study import _trajectories
+    from egotrack.experiments.study import _trajectories
+    from egotrack.simulation.scenarios import cartesian
 
     traj = _trajectories(cfg, 0, 20).target
     # independent route: third difference of the velocity-implied positions is noisier; use the
@@ -103,7 +103,7 @@ def test_print_config_round_trips(capsys):
 def load_config_from_text(text):
     import tomllib
 
-    from egotrack.config import parse_config
+    from egotrack.experiments.config import parse_config
 
     return parse_config(tomllib.loads(text))
 

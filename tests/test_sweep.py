@@ -1,4 +1,4 @@
-"""Sweeps (`egotrack sweep`, egotrack.sweep) and the executors (egotrack.sim.executors): the grid
+"""Sweeps (`egotrack sweep`, egotrack.experiments.sweep) and the executors (egotrack.experiments.executors): the grid
 syntax, errors before anything runs, identical tables from a process pool and a Dask cluster, and
 a Dask worker killed mid-sweep losing or duplicating nothing."""
 
@@ -14,12 +14,12 @@ from dataclasses import replace
 
 import pytest
 
-from egotrack import sweep as sweep_mod
 from egotrack.cli import main as cli_main
-from egotrack.config import load_config
 from egotrack.errors import EgotrackError
-from egotrack.sim.executors import ExecutorError, make_executor
-from egotrack.sweep import SweepError, grid_configs, parse_param, parse_value, run_sweep
+from egotrack.experiments import sweep as sweep_mod
+from egotrack.experiments.config import load_config
+from egotrack.experiments.executors import ExecutorError, make_executor
+from egotrack.experiments.sweep import SweepError, grid_configs, parse_param, parse_value, run_sweep
 
 GRID = {"sensors.position_std_m": [0.5, 1.0], "filters.jerk_noise": ["estimate", 325]}
 SEEDS = 2

@@ -27,7 +27,7 @@ from stonesoup.updater.kalman import ExtendedKalmanUpdater
 
 import egotrack as et
 from egotrack import sensors
-from egotrack.global_transition import GlobalTransition
+from egotrack.compiled.global_model import GlobalTransition
 from egotrack.interop.stonesoup import EgoRelativeTransitionModel, as_linear_gaussian
 
 rng = np.random.default_rng(7)

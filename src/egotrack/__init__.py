@@ -5,11 +5,11 @@ Derives relative target dynamics from any global target model, ego model and coo
 compiles their discrete transitions and Jacobians to batched NumPy, and runs them in EKFs.
 """
 
-from .derive import PAPER_MODELS, VARIANTS, RelativeDynamics, Variant, derive
+from .compiled.relative import RelativeModel, relative_model
 from .errors import EgotrackError, InputError, ModelError, UnknownNameError
-from .frames import FRAMES, CoordinateMap, FunctionMap, get_frame
-from .models import MODELS, GlobalModel, Kinematics, Layout, get_model
-from .relative import RelativeModel, relative_model
+from .symbolic.coordinates import FRAMES, CoordinateMap, FunctionMap, get_frame
+from .symbolic.derive import PAPER_MODELS, VARIANTS, RelativeDynamics, Variant, derive
+from .symbolic.models import MODELS, GlobalModel, Kinematics, Layout, get_model
 
 __version__ = "0.1.0"
 __all__ = [

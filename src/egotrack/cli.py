@@ -13,11 +13,11 @@ from pathlib import Path
 
 import sympy as sp
 
-from .derive import PAPER_MODELS, derive, derived_fields
 from .errors import EgotrackError, InputError
-from .frames import FRAMES
-from .models import MODELS
-from .sim.executors import add_executor_arguments, check_executor_arguments, make_executor
+from .experiments.executors import EXECUTORS, check_executor, make_executor
+from .symbolic.coordinates import FRAMES
+from .symbolic.derive import PAPER_MODELS, derive, derived_fields
+from .symbolic.models import MODELS
 
 _FORMS = {"general": "general form (eq_cont_dynamics); ego state at time t",
           "exact": "ego trajectory inserted (eq_cont_dynamics_general), frame following the ego's actual "
@@ -80,18 +80,19 @@ class _Progress:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from .config import default_config_text, load_config
-    from .report import check_output_dir, table, write_outputs
-    from .study import run_study
+    from .experiments.config import default_config_text, load_config
+    from .experiments.outputs import check_output_dir
+    from .experiments.study import run_study
+    from .experiments.study_report import table, write_outputs
 
     if args.print_config:
         print(default_config_text(), end="")
         return 0
     cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
-    check_executor_arguments(args)
+    check_executor(args.executor, args.workers, args.scheduler)
     check_output_dir(args.out)
     show = not args.quiet and sys.stderr.isatty()
-    with make_executor(args) as executor:
+    with make_executor(args.executor, args.workers, args.scheduler) as executor:
         result = run_study(cfg, executor=executor, workers=args.workers, progress=_Progress("trajectories", show))
     print(table(result))
     written = write_outputs(result, args.out, figures=not args.no_figures)
@@ -100,14 +101,14 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _observability(args: argparse.Namespace) -> int:
-    from .config import load_config
-    from .observability_study import run_observability, table, write
-    from .report import check_output_dir
+    from .experiments.config import load_config
+    from .experiments.observability_study import run_observability, table, write
+    from .experiments.outputs import check_output_dir
 
     cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
-    check_executor_arguments(args)
+    check_executor(args.executor, args.workers, args.scheduler)
     check_output_dir(args.out)
-    with make_executor(args) as executor:
+    with make_executor(args.executor, args.workers, args.scheduler) as executor:
         summary = run_observability(cfg, executor=executor, workers=args.workers,
                                     progress=_Progress("trajectories", not args.quiet and sys.stderr.isatty()))
     print(table(summary))
@@ -117,7 +118,7 @@ def _observability(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from .evaluate import EvaluationConfig, evaluate_recording, write_evaluation
+    from .experiments.evaluation import EvaluationConfig, evaluate_recording, write_evaluation
     from .recordings import FORMATS, load
 
     if args.format is not None and args.format not in FORMATS:
@@ -136,9 +137,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from .config import load_config
-    from .report import check_output_dir
-    from .sweep import SweepError, format_table, grid_configs, parse_param, run_sweep
+    from .experiments.config import load_config
+    from .experiments.outputs import check_output_dir
+    from .experiments.sweep import SweepError, format_table, grid_configs, parse_param, run_sweep
 
     base = load_config(args.config, trajectories=args.trajectories)
     grid: dict[str, list] = {}
@@ -152,9 +153,9 @@ def _sweep(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise SweepError(f"--seeds: expected an integer >= 1, got {args.seeds}")
     grid_configs(base, grid)  # validates every grid point before anything runs
-    check_executor_arguments(args)
+    check_executor(args.executor, args.workers, args.scheduler)
     check_output_dir(args.out)
-    with make_executor(args) as executor:
+    with make_executor(args.executor, args.workers, args.scheduler) as executor:
         result = run_sweep(base, grid, args.seeds, executor=executor, workers=args.workers,
                            progress=_Progress("studies", not args.quiet and sys.stderr.isatty()))
     print(format_table(result))
@@ -162,6 +163,15 @@ def _sweep(args: argparse.Namespace) -> int:
     print(f"wrote {len(written)} files to {args.out}/ ({', '.join(p.name for p in written)}) "
           f"in {result.seconds:.1f} s")
     return 0
+
+
+def _add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--executor {process,dask}`` and ``--scheduler ADDRESS`` (egotrack.experiments.executors)."""
+    parser.add_argument("--executor", choices=EXECUTORS, default=None,
+                        help="where tasks run: 'process' (a local process pool of --workers, the default) or "
+                             "'dask' (a local Dask cluster of --workers processes, or the cluster at --scheduler)")
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help="address of a running Dask scheduler, e.g. tcp://host:8786 (implies --executor dask)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -189,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_executor_arguments(r)
+    _add_executor_arguments(r)
     r.set_defaults(func=_reproduce)
     o = sub.add_parser("observability", help="observability along the study; where model C goes blind",
                        description="det of the observability Gramian along the study, a stopping target, and "
@@ -200,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     o.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
     o.add_argument("--quiet", action="store_true")
-    add_executor_arguments(o)
+    _add_executor_arguments(o)
     o.set_defaults(func=_observability)
     e = sub.add_parser("evaluate", help="evaluate models A, B, C on a real recording (AV2, comma2k19, CommonRoad)",
                        description="Run the ego EKF and the relative target filters A, B, C on a real recording: "
@@ -232,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--trajectories", type=int, help="trajectories per study (overrides the configuration)")
     w.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="worker processes (default: up to 2)")
-    add_executor_arguments(w)
+    _add_executor_arguments(w)
     w.add_argument("--out", default="egotrack-sweep", help="output folder (default egotrack-sweep/)")
     w.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     w.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -29,11 +29,11 @@ import numpy as np
 import sympy as sp
 
 from . import validation as check
-from .codegen import cached_functions, generate
-from .derive import DERIVATION_VERSION, RelativeDynamics, tidy
+from .codegen.generate import cached_functions, generate
 from .errors import InputError, ModelError
-from .frames import rotation
-from .models import CTRA, GlobalModel
+from .symbolic.coordinates import rotation
+from .symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
+from .symbolic.models import CTRA, GlobalModel
 
 
 @dataclass(frozen=True, eq=False)

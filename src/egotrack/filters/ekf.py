@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation as check
+from ..compiled.global_model import GlobalTransition
+from ..compiled.relative import RelativeModel
 from ..errors import InputError
-from ..global_transition import GlobalTransition
-from ..relative import RelativeModel
 from ..sensors import Sensor
 from .core import Gaussian, Update, predict, update
 

@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 import sympy as sp
 
-from ..frames import rotation
-from ..models import CTRA, GlobalModel, Layout
 from ..sensors import Sensor, _noise_matrix, compile_sensor
+from ..symbolic.coordinates import rotation
+from ..symbolic.models import CTRA, GlobalModel, Layout
 from .ekf import ExtendedKalmanFilter, global_ekf
 
 

@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 from .. import validation as check
+from ..compiled.relative import RelativeModel
 from ..errors import InputError, ModelError
-from ..relative import RelativeModel
 from .core import Gaussian
 
 #: Initial standard deviations of unmeasured components, by state name.

@@ -32,10 +32,10 @@ from collections.abc import Sequence
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
+from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..filters.core import wrap
 from ..filters.ekf import RelativeProcess
-from ..relative import RelativeModel
 from ..sensors import Sensor
 
 

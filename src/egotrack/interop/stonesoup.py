@@ -52,10 +52,10 @@ from stonesoup.types.array import CovarianceMatrix, StateVector, StateVectors
 from stonesoup.types.numeric import Probability
 from stonesoup.types.state import State
 
+from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..filters.core import wrap
 from ..filters.ekf import RelativeProcess
-from ..relative import RelativeModel
 from ..sensors import Sensor
 
 _EGO_KEYS = ("ego", "x_ego", "P_ego")

@@ -11,10 +11,10 @@ import hashlib
 import numpy as np
 import sympy as sp
 
-from . import validation as check
-from .codegen import cached_functions, default_backend, generate
-from .derive import DERIVATION_VERSION
-from .models import GlobalModel, get_model, is_angle_name
+from .. import validation as check
+from ..codegen.generate import cached_functions, default_backend, generate
+from ..symbolic.derive import DERIVATION_VERSION
+from ..symbolic.models import GlobalModel, get_model, is_angle_name
 
 
 class GlobalTransition:

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from .config import StudyConfig
-from .report import write_atomically
 from .study import POOR_CONDITION, StudyResult, run_study
+from .study_report import write_atomically
 
 
 def stopping_config(cfg: StudyConfig) -> StudyConfig:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import sympy as sp
 
-from ..errors import ModelError
+from ...errors import ModelError
 
 #: Names of the kinematic quantities of a vehicle, in the order of Kinematics.vector().
 KINEMATIC_NAMES = ("px", "py", "heading", "yaw_rate", "vx", "vy", "ax", "ay", "frame_heading", "frame_rate")

@@ -31,9 +31,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from . import validation as check
-from .errors import InputError
-from .sensors import Sensor
+from .. import validation as check
+from ..errors import InputError
+from ..sensors import Sensor
 
 Form = Literal["local", "time_varying"]
 

@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 
 import sympy as sp
 
-from ..errors import ModelError
+from ...errors import ModelError
 from ..models.base import GlobalModel, Kinematics
 
 

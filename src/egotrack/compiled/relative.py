@@ -18,11 +18,11 @@ from functools import cache
 import numpy as np
 import sympy as sp
 
-from . import validation as check
-from .codegen import cached_functions, default_backend, generate
-from .derive import RelativeDynamics, Variant, derive, get_variant
-from .errors import InputError
-from .models import is_angle_name
+from .. import validation as check
+from ..codegen.generate import cached_functions, default_backend, generate
+from ..errors import InputError
+from ..symbolic.derive import RelativeDynamics, Variant, derive, get_variant
+from ..symbolic.models import is_angle_name
 
 
 def _build(dyn: RelativeDynamics, variant: Variant) -> str:

@@ -17,15 +17,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..analysis.metrics import canonical_heading, nees, position_error, summarize
+from ..analysis.observability import analyze
+from ..compiled.relative import relative_model
+from ..filters import EgoEstimator, Gaussian, initialize_paper, initialize_two_point, relative_ekf, run_filter
+from ..filters.global_baseline import joint_global_ekf, joint_sensor
+from ..sensors import proprioceptive, relative_position
+from ..simulation.scenarios import cartesian, generate
 from .config import StudyConfig
-from .filters import EgoEstimator, Gaussian, initialize_paper, initialize_two_point, relative_ekf, run_filter
-from .filters.global_baseline import joint_global_ekf, joint_sensor
-from .metrics import canonical_heading, nees, position_error, summarize
-from .observability import analyze
-from .relative import relative_model
-from .sensors import proprioceptive, relative_position
-from .sim.runner import Progress, map_tasks
-from .sim.scenarios import cartesian, generate
+from .executors import Progress, map_tasks
 
 #: Trajectories per task. Fixed, so that results are the same for any number of workers.
 CHUNK = 5

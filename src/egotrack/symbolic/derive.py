@@ -35,8 +35,8 @@ from functools import cached_property
 
 import sympy as sp
 
-from .errors import ModelError, unknown
-from .frames import CoordinateMap, get_frame
+from ..errors import ModelError, unknown
+from .coordinates import CoordinateMap, get_frame
 from .models import KINEMATIC_NAMES, GlobalModel, Kinematics, get_model
 
 #: Bump when the derivation or code generation changes, so that disk caches are rebuilt.
@@ -281,7 +281,7 @@ def derived_fields(dyn: RelativeDynamics) -> dict[str, sp.Matrix]:
     """
     import json
 
-    from .cache import cached_text
+    from ..codegen.cache import cached_text
 
     def build() -> str:
         return json.dumps({"general": [sp.srepr(e) for e in dyn.field_general],

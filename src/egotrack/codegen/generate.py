@@ -20,8 +20,8 @@ import numpy as np
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
+from ..errors import ModelError, unknown
 from .cache import cache_dir, cached_text
-from .errors import ModelError, unknown
 
 Inputs = Sequence[tuple[str, Sequence[sp.Symbol] | sp.Symbol]]
 Outputs = Sequence[tuple[str, sp.Matrix]]

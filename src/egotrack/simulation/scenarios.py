@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ScenarioConfig
-from ..global_transition import GlobalTransition
+from ..compiled.global_model import GlobalTransition
+from ..experiments.config import ScenarioConfig
 
 _CTRA = None
 

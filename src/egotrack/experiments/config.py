@@ -14,8 +14,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .derive import PAPER_MODELS, VARIANTS
-from .errors import EgotrackError
+from ..errors import EgotrackError
+from ..symbolic.derive import PAPER_MODELS, VARIANTS
 
 TARGET_KINDS = ("followed", "oncoming", "crossing", "stopping")
 SCENARIO_KINDS = ("paper", "realistic")
@@ -27,7 +27,7 @@ class ConfigError(EgotrackError, ValueError):
 
 def default_config_text() -> str:
     """The embedded default configuration (the paper's setup), as TOML text."""
-    return resources.files("egotrack.data").joinpath("paper.toml").read_text(encoding="utf-8")
+    return resources.files("egotrack.experiments.data").joinpath("paper.toml").read_text(encoding="utf-8")
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..errors import unknown
+from ...errors import unknown
 from .base import CoordinateMap, FunctionMap, rotation
 from .mixed import Mixed, MixedCTRA
 from .pure_relative import PureRelative

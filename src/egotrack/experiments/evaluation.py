@@ -33,12 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import EgotrackError
-from .filters import EgoEstimator, Gaussian, initialize_paper, relative_ekf, run_filter
-from .metrics import nees, position_error
-from .recordings import EgoMotion, Recording
-from .relative import relative_model
-from .sensors import proprioceptive, relative_position
+from ..analysis.metrics import nees, position_error
+from ..compiled.relative import relative_model
+from ..errors import EgotrackError
+from ..filters import EgoEstimator, Gaussian, initialize_paper, relative_ekf, run_filter
+from ..recordings import EgoMotion, Recording
+from ..sensors import proprioceptive, relative_position
 
 #: Target categories that count as vehicles (AV2 labels, CommonRoad obstacle types, comma2k19 radar).
 VEHICLE_CATEGORIES = frozenset({
@@ -320,7 +320,7 @@ def _run_one(ego: EgoMotion, targets, grid: np.ndarray, cfg: EvaluationConfig, *
 
 def _global_baseline(run: _Run, cfg, sensor_e, sig, z_in, z_ego, mask, dt, x_ego, p_ego) -> None:
     """The joint (target, ego) CTRA EKF over ground, started per track at the ego's estimate."""
-    from .filters.global_baseline import joint_global_ekf, joint_sensor
+    from ..filters.global_baseline import joint_global_ekf, joint_sensor
 
     n = z_in.shape[1]
     x0 = np.zeros((n, 12))
@@ -663,7 +663,7 @@ def _report(res: EvaluationResult, figures: list[str]) -> str:
 
 def write_evaluation(res: EvaluationResult, out: str | Path, *, figures: bool = True) -> list[Path]:
     """results.json, report.md and figures into *out*, atomically as a set (results.json last)."""
-    from .report import write_atomically
+    from .study_report import write_atomically
 
     def write(tmp: Path) -> list[str]:
         names = _figures(res, tmp) if figures else []

@@ -1,7 +1,12 @@
-"""Executors for the study, sweeps and evaluations: a local process pool or a Dask cluster.
+"""Where an experiment's independent tasks run: inline, a local process pool, or a Dask cluster.
 
-:func:`make_executor` is a context manager that yields what :func:`egotrack.sim.runner.map_tasks`
-takes as ``executor``:
+:func:`map_tasks` runs ``fn(*task)`` for every task through any ``concurrent.futures.Executor``,
+in order, with progress; with no executor and ``workers > 1`` it creates and shuts down a
+process pool, with ``workers == 1`` it runs inline.
+
+:func:`make_executor` is a context manager that yields what :func:`map_tasks` takes as
+``executor``:
+
 
 - ``"process"``: ``None``; ``map_tasks`` then creates a process pool of ``workers`` (or runs
   inline for one worker).
@@ -19,14 +24,43 @@ still one result. Dask is imported only here, and only when asked for.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import os
-from collections.abc import Iterator
-from concurrent.futures import Executor
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from typing import Any
 
 from ..errors import EgotrackError
+
+Progress = Callable[[int, int], None]
+
+
+def map_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], *, executor: Executor | None = None, workers: int = 1,
+              progress: Progress | None = None) -> list[Any]:
+    """``[fn(*t) for t in tasks]``, possibly in parallel; results keep the order of *tasks*."""
+    total = len(tasks)
+    if executor is None and workers <= 1:
+        out = []
+        for i, t in enumerate(tasks):
+            out.append(fn(*t))
+            if progress:
+                progress(i + 1, total)
+        return out
+    own = executor is None
+    pool = ProcessPoolExecutor(max_workers=workers) if own else executor
+    try:
+        futures = {pool.submit(fn, *t): i for i, t in enumerate(tasks)}
+        results: list[Any] = [None] * total
+        for done, fut in enumerate(as_completed(futures), start=1):
+            results[futures[fut]] = fut.result()
+            if progress:
+                progress(done, total)
+        return results
+    finally:
+        if own:
+            pool.shutdown(cancel_futures=True)
+
 
 EXECUTORS = ("process", "dask")
 
@@ -35,25 +69,11 @@ class ExecutorError(EgotrackError, ValueError):
     """An executor cannot be created: unknown kind, bad worker count, Dask missing or unreachable."""
 
 
-def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--executor {process,dask}`` and ``--scheduler ADDRESS`` to a sub-command's parser."""
-    parser.add_argument("--executor", choices=EXECUTORS, default=None,
-                        help="where tasks run: 'process' (a local process pool of --workers, the default) or "
-                             "'dask' (a local Dask cluster of --workers processes, or the cluster at --scheduler)")
-    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                        help="address of a running Dask scheduler, e.g. tcp://host:8786 (implies --executor dask)")
-
-
-def check_executor_arguments(args_or_kind, workers=None, scheduler=None) -> tuple[str, int, str | None]:
-    """(kind, workers, scheduler) after validation; :class:`ExecutorError` for a bad combination.
+def check_executor(kind: str | None = None, workers: int | None = None,
+                   scheduler: str | None = None) -> tuple[str, int, str | None]:
+    """Validated ``(kind, workers, scheduler)``; kind None means ``"dask"`` with a scheduler, else
+    ``"process"``; workers None means up to 2. Raises :class:`ExecutorError` for a bad combination.
     Call it before any work to fail early; :func:`make_executor` calls it too."""
-    if isinstance(args_or_kind, argparse.Namespace):
-        ns = args_or_kind
-        kind = getattr(ns, "executor", None)
-        workers = getattr(ns, "workers", None) if workers is None else workers
-        scheduler = getattr(ns, "scheduler", None) if scheduler is None else scheduler
-    else:
-        kind = args_or_kind
     if kind is None:
         kind = "dask" if scheduler else "process"
     if kind not in EXECUTORS:
@@ -70,12 +90,12 @@ def check_executor_arguments(args_or_kind, workers=None, scheduler=None) -> tupl
 
 
 @contextlib.contextmanager
-def make_executor(args_or_kind: argparse.Namespace | str | None = "process", workers: int | None = None,
+def make_executor(kind: str | None = "process", workers: int | None = None,
                   scheduler: str | None = None) -> Iterator[Executor | None]:
-    """Yield the executor for *args_or_kind* (an argparse namespace with ``executor``,
-    ``workers`` and ``scheduler``, or the kind itself); ``None`` means "let ``map_tasks`` use a
-    process pool of *workers*". Dask clusters and clients made here are closed on exit."""
-    kind, workers, scheduler = check_executor_arguments(args_or_kind, workers, scheduler)
+    """Yield the executor for *kind* (see the module docstring); ``None`` means "let
+    :func:`map_tasks` use a process pool of *workers*". Dask clusters and clients made here are
+    closed on exit."""
+    kind, workers, scheduler = check_executor(kind, workers, scheduler)
     if kind == "process":
         yield None
         return

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..errors import unknown
+from ...errors import unknown
 from .base import KINEMATIC_NAMES, GlobalModel, Kinematics, Layout, is_angle_name, lie_series_solution
 from .cartesian import WHITE_NOISE_ACCELERATION, WHITE_NOISE_JERK, cartesian_chain
 from .ctra import CTRA, CTRV, closed_form_displacement, ctra_to_cartesian

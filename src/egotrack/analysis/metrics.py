@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .filters.core import wrap
-from .models import is_angle_name
+from ..filters.core import wrap
+from ..symbolic.models import is_angle_name
 
 
 def position_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:

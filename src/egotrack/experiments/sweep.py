@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import EgotrackError
 from .config import ConfigError, StudyConfig, parse_config
-from .errors import EgotrackError
-from .sim.runner import Progress, map_tasks
+from .executors import Progress, map_tasks
 
 #: The metrics reduced over seeds, in table order.
 METRICS = ("av_max_error_m", "av_mean_error_m", "rmse_m", "anees")
@@ -336,7 +336,7 @@ class SweepResult:
     def write(self, out: str | Path, *, figures: bool = True) -> list[Path]:
         """sweep.csv, sweep.parquet (with pyarrow), figures and sweep.json into *out*, moved into place
         together (sweep.json last) so that an interrupted run leaves no partial set."""
-        from .report import write_atomically
+        from .study_report import write_atomically
 
         def write_files(tmp: Path) -> list[str]:
             names = [p.name for p in self.figures(tmp)] if figures else []

@@ -1,0 +1,1 @@
+"""Analysis of estimates: error and consistency metrics, observability."""
