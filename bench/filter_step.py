@@ -333,13 +333,13 @@ def breakdown_parts(ekf, sensor, data: Data, n: int) -> tuple[dict[str, Callable
     state = Gaussian(data.x0[:n].copy(), data.P0[:n].copy())
     z = data.z[1, :n].copy()
     h = np.full(n, DT)
-    lin = ekf.process.transition._linearize
+    lin = ekf.process.transition.kernels.linearize
     V = ekf.process.V
     F, A, G = lin(state.x, h)
     Q = G @ V @ np.swapaxes(G, 1, 2)
     prior = ekf_core.predict(F, A, state.P, Q)
     aux0 = np.zeros((n, 0))
-    zp, H, _ = sensor._fn(prior.x, aux0)
+    zp, H, _ = sensor.kernel(prior.x, aux0)
     R = np.broadcast_to(sensor.R, (n, 2, 2))
     mask = np.ones(n, dtype=bool)
     S = ekf_core.symmetric(H @ prior.P @ np.swapaxes(H, 1, 2) + R)
@@ -363,7 +363,7 @@ def breakdown_parts(ekf, sensor, data: Data, n: int) -> tuple[dict[str, Callable
 
     def generated():
         lin(state.x, h)
-        sensor._fn(prior.x, aux0)
+        sensor.kernel(prior.x, aux0)
 
     def predict_linalg():
         ekf_core.predict(F, A, state.P, G @ V @ np.swapaxes(G, 1, 2))

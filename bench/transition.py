@@ -105,9 +105,8 @@ def make_covariances(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
 
 
 def generated_linearize(m) -> Callable:
-    """The generated, unvalidated ``linearize`` of *m* (a private attribute; its name has moved)."""
-    fn = getattr(m, "_linearize", None)
-    return fn if fn is not None else m._fn.linearize
+    """The generated, unvalidated ``linearize`` of *m*."""
+    return m.kernels.linearize
 
 
 def covariances(B, G, P, V) -> tuple[np.ndarray, np.ndarray]:

@@ -51,9 +51,9 @@ def ego_cartesian(e):
 
 # -- coordinate maps ----------------------------------------------------------------------
 
-def m_pure(xt, e, frame=None):
+def m_pure(xt, e, axes=None):
     order = len(xt) // 2
-    th, w = frame if frame is not None else (e[2], e[3])
+    th, w = axes if axes is not None else (e[2], e[3])
     r, dr = rot(th), drot(th)
     d = [xt[2 * j:2 * j + 2] - ego_cartesian(e)[j] for j in range(order)]
     out = [r @ d[0]]
@@ -76,8 +76,8 @@ def m_pure_inv(xr, e):
     return delta + np.concatenate(ego_cartesian(e)[:order])
 
 
-def m_mixed(xt, e, frame=None):
-    r = rot(frame[0] if frame is not None else e[2])
+def m_mixed(xt, e, axes=None):
+    r = rot(axes[0] if axes is not None else e[2])
     return np.concatenate([r @ (xt[:2] - e[:2])] + [r @ xt[2 * j:2 * j + 2] for j in range(1, len(xt) // 2)])
 
 
@@ -86,8 +86,8 @@ def m_mixed_inv(xr, e):
     return np.concatenate([rt @ xr[:2] + e[:2]] + [rt @ xr[2 * j:2 * j + 2] for j in range(1, len(xr) // 2)])
 
 
-def m_mixed_ctra(xt, e, frame=None):
-    r = rot(frame[0] if frame is not None else e[2])
+def m_mixed_ctra(xt, e, axes=None):
+    r = rot(axes[0] if axes is not None else e[2])
     return np.concatenate([r @ (xt[:2] - e[:2]), [xt[2] - e[2]], xt[3:]])
 
 
@@ -95,7 +95,7 @@ def m_mixed_ctra_inv(xr, e):
     return np.concatenate([rot(e[2]).T @ xr[:2] + e[:2], [xr[2] + e[2]], xr[3:]])
 
 
-# ``frame=(theta, omega)`` expresses the coordinates in axes at heading theta turning at omega
+# ``axes=(theta, omega)`` expresses the coordinates in axes at heading theta turning at omega
 # instead of the ego's own (the paper's closed forms use theta = psi0 + psi_dot0 t, omega = psi_dot0).
 
 MAPS = {"pure_relative": (m_pure, m_pure_inv), "mixed": (m_mixed, m_mixed_inv),
@@ -119,12 +119,12 @@ def integrate(target: str, xt0, e0, nu_t, nu_e, t_end: float, dense: bool = Fals
     return z[:n], z[n:]
 
 
-def relative_transition(target: str, frame: str, xr0, e0, nu_t, nu_e, dt: float):
+def relative_transition(target: str, coordinates: str, xr0, e0, nu_t, nu_e, dt: float):
     """The conjugation oracle: m(F_t(m^-1(xr0; e0)), F_ego(e0)) by fine-step integration."""
-    m, m_inv = MAPS[frame]
+    m, m_inv = MAPS[coordinates]
     xt0 = m_inv(np.asarray(xr0, float), np.asarray(e0, float))
     xt1, e1 = integrate(target, xt0, np.asarray(e0, float), nu_t, nu_e, dt)
     out = m(xt1, e1)
-    if frame == "mixed_ctra":
+    if coordinates == "mixed_ctra":
         out[2] = xr0[2] + np.angle(np.exp(1j * (out[2] - xr0[2])))  # no 2 pi ambiguity
     return out

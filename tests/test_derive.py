@@ -24,8 +24,8 @@ COMBOS = {"A": ("wnj", "pure_relative"), "B": ("wnj", "mixed"), "C": ("ctra", "m
 def dynamics(name: str) -> et.RelativeDynamics:
     if name in et.PAPER_MODELS:
         return et.derive(name)
-    target, frame = COMBOS[name]
-    return et.derive(target=target, frame=frame)
+    target, coordinates = COMBOS[name]
+    return et.derive(target=target, coordinates=coordinates)
 
 
 # -- against the printed equations --------------------------------------------------------
@@ -134,13 +134,13 @@ def test_derived_fields_equal_numerical_derivative_of_the_map(name, u, t1):
     Tolerance: the 4th-order stencil with h = 1e-2 s has truncation error h^4/30 |xi^(5)|
     (< 1e-7 for these bounded motions) and amplifies the integrator's 1e-13 relative error of
     global coordinates of magnitude <= 1e4 m by 1/h: about 1e-7. We allow 1e-5 (1 + |f|)."""
-    target, frame = COMBOS[name]
+    target, coordinates = COMBOS[name]
     e0 = np.array([5e3 * u[0], -5e3 * u[1], np.pi * u[2], 0.6 * u[3], 18 + 15 * u[4], 3 * u[5]])
     xt0 = _initial_target(u[6:12], target, e0)
     nu_t = np.array([u[12], u[13]]) * ([1.0, 5.0] if target in ("ctra", "ctrv") else [18.0, 18.0])
     nu_e = np.array([u[13], -u[12]]) * [1.0, 5.0]
     sol = integrate(target, xt0, e0, nu_t, nu_e, t1 + 0.1, dense=True)
-    m, _ = MAPS[frame]
+    m, _ = MAPS[coordinates]
     n = len(xt0)
 
     def rel(tt: float) -> np.ndarray:
@@ -164,19 +164,19 @@ def test_paper_frame_field_is_the_derivative_in_axes_turning_at_the_initial_rate
     still against the ego's own heading), checked numerically; the printed field misses that
     by the recorded residuals only, and both miss the ego-frame derivative by O(nu_psi_ddot t)."""
     rng = np.random.default_rng(17)
-    target, frame = COMBOS[name]
+    target, coordinates = COMBOS[name]
     e0 = np.array([300.0, -800.0, 2.2, 0.35, 22.0, 1.5])
     xt0 = _initial_target(rng.uniform(-1, 1, 6), target, e0)
     nu_t = np.array([0.4, -2.0]) if target == "ctra" else np.array([12.0, -7.0])
     nu_e = np.array([1.5, -4.0])
     t1 = 0.5
     sol = integrate(target, xt0, e0, nu_t, nu_e, t1 + 0.1, dense=True)
-    m, _ = MAPS[frame]
+    m, _ = MAPS[coordinates]
     n = len(xt0)
 
     def rel_paper_axes(tt: float) -> np.ndarray:
         z = sol(tt)
-        return m(z[:n], z[n:], frame=(e0[2] + e0[3] * tt, e0[3]))
+        return m(z[:n], z[n:], axes=(e0[2] + e0[3] * tt, e0[3]))
 
     numeric = _numeric_derivative(rel_paper_axes, t1, 1e-2)
     nu = np.concatenate([nu_t, nu_e])
@@ -206,7 +206,7 @@ def test_user_defined_target_model_goes_through_the_pipeline():
         "unicycle", [x, y, psi, v], [n_psi, n_v],
         [v * sp.cos(psi), v * sp.sin(psi), n_psi, (v_c - v) / tau + n_v],
         layout=et.Layout("heading"))
-    dyn = et.derive(target=model, frame="mixed_ctra")
+    dyn = et.derive(target=model, coordinates="mixed_ctra")
     assert dyn.state_names == ("x_rel", "y_rel", "psi_rel", "v")
     f = dyn.field_general
     assert canonical(f[2] - (sp.Symbol("nu_w_psi", real=True) - sp.Symbol("psi_dot_ego", real=True))) == 0
@@ -224,7 +224,7 @@ def test_translation_variant_model_is_refused():
     spring = et.GlobalModel.from_expressions("spring", [x, y, vx, vy], [ax, ay], [vx, vy, -x + ax, -y + ay],
                                              layout=et.Layout("cartesian", 2))
     with pytest.raises(et.ModelError, match="global position"):
-        _ = et.derive(target=spring, frame="mixed").field_general
+        _ = et.derive(target=spring, coordinates="mixed").field_general
 
 
 def test_derivation_is_cached_on_disk(tmp_path, monkeypatch):

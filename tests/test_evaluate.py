@@ -9,17 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from egotrack.analysis.metrics import error_metrics, estimate_position_noise, nis_metrics
 from egotrack.cli import _evaluate as _evaluate_command
 from egotrack.cli import build_parser
-from egotrack.errors import EgotrackError
-from egotrack.experiments.evaluation import (
-    EvaluationConfig,
-    EvaluationError,
-    error_metrics,
-    estimate_position_noise,
-    evaluate_recording,
-    nis_metrics,
-)
+from egotrack.errors import ConfigError, EgotrackError
+from egotrack.experiments.config import EvaluationConfig
+from egotrack.experiments.evaluation import EvaluationError, evaluate_recording
 from egotrack.recordings import Track, load
 from shared_data import AV2_LOGS, COMMA, HAS_PYARROW, NGSIM_DIR
 
@@ -135,9 +130,9 @@ def test_bad_path_and_format(tmp_path):
         _evaluate_command(_args(tmp_path, tmp_path / "o"))
     with pytest.raises(EgotrackError, match="variant"):
         _evaluate_command(_args(tmp_path, tmp_path / "o", variant="fast"))
-    with pytest.raises(EvaluationError):
+    with pytest.raises(ConfigError, match="variants"):
         EvaluationConfig(variants=("nope",))
-    with pytest.raises(EvaluationError):
+    with pytest.raises(ConfigError, match="dt_s"):
         EvaluationConfig(dt_s=0)
 
 

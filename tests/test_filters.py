@@ -22,20 +22,20 @@ import egotrack as et
 from egotrack import sensors
 from egotrack.analysis.metrics import canonical_heading
 from egotrack.compiled.global_model import GlobalTransition
+from egotrack.defaults import PAPER_CTRA_NOISE
 from egotrack.filters import (
-    PAPER_CTRA_NOISE,
     EgoEstimator,
     Gaussian,
     initialize_paper,
     initialize_two_point,
     relative_ekf,
     run_filter,
-    wrap,
 )
+from egotrack.geometry import wrap_angle as wrap
 
 DT = 0.04
 P_EGO = np.diag([0.0, 0.0, 1e-4, 0.01**2, 0.1**2, 0.2**2])  # ego estimate error (truth + white noise)
-V_EGO = PAPER_CTRA_NOISE
+V_EGO = np.diag(PAPER_CTRA_NOISE)
 V_TARGET = {"A": np.diag([50.0, 50.0]), "B": np.diag([50.0, 50.0]), "C": np.diag([0.3, 4.0])}
 R_POS = np.diag([0.3**2, 0.3**2])
 
@@ -270,7 +270,7 @@ class TestBadInputMore:
             ekf.update(prior, np.array([[10.0, 1.0]]), sensors.relative_position(c))
         with pytest.raises(et.InputError, match="sensor: 'proprioceptive' was built for another model"):
             ekf.update(prior, np.array([[0.1, 10.0, 0.0, 1.0]]), sensors.proprioceptive())
-        cv = et.relative_model(target="wna", frame="pure_relative")
+        cv = et.relative_model(target="wna", coordinates="pure_relative")
         cv_ekf = relative_ekf(cv, np.eye(4))
         cv_prior = initialize_paper(cv, np.array([[10.0, 1.0]]), R_POS)
         with pytest.raises(et.InputError, match="sensor: expected a Sensor on this filter's 4-component state"):

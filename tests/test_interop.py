@@ -19,7 +19,8 @@ import pytest
 import egotrack as et
 from egotrack import sensors
 from egotrack.compiled.global_model import GlobalTransition
-from egotrack.filters import Gaussian, relative_ekf, run_filter, wrap
+from egotrack.filters import Gaussian, relative_ekf, run_filter
+from egotrack.geometry import wrap_angle as wrap
 from test_filters import DT, P_EGO, V_EGO, V_TARGET, chi2_interval, nees, simulate_own_model
 
 K_STEPS, N_TARGETS = 100, 2

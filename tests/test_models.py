@@ -72,11 +72,11 @@ def test_ctra_to_cartesian_is_the_ego_of_models_a_and_b():
 
 def test_registry_and_errors():
     assert set(et.MODELS) == {"wnj", "wna", "ctra", "ctrv"}
-    assert set(et.FRAMES) == {"pure_relative", "mixed", "mixed_ctra"}
+    assert set(et.COORDINATE_MAPS) == {"pure_relative", "mixed", "mixed_ctra"}
     with pytest.raises(et.UnknownNameError, match="valid vehicle models: ctra, ctrv, wna, wnj"):
         et.get_model("cv")
     with pytest.raises(et.UnknownNameError, match="valid coordinate maps: mixed, mixed_ctra, pure_relative"):
-        et.get_frame("polar")
+        et.get_coordinate_map("polar")
     with pytest.raises(et.ModelError, match="neither states nor noises"):
         x, q = sp.symbols("x q")
         et.GlobalModel.from_expressions("bad", [x], [], [q * x])

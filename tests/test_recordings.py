@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from egotrack.errors import EgotrackError, UnknownNameError
+from egotrack.geometry import ego_to_global, global_to_ego
 from egotrack.recordings import (
     FORMATS,
     EgoMotion,
@@ -22,8 +23,6 @@ from egotrack.recordings import (
     Track,
     dedupe_times,
     detect_format,
-    ego_to_global,
-    global_to_ego,
     load,
     load_av2,
     load_comma2k19,

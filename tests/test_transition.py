@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 import egotrack as et
 from oracle import relative_transition
 
-COMBOS = {  # name -> (target, frame), all with the CTRA ego
+COMBOS = {  # name -> (target, coordinates), all with the CTRA ego
     "A": ("wnj", "pure_relative"), "B": ("wnj", "mixed"), "C": ("ctra", "mixed_ctra"),
     "wna/pure_relative": ("wna", "pure_relative"), "ctrv/mixed_ctra": ("ctrv", "mixed_ctra"),
 }
@@ -20,8 +20,8 @@ COMBOS = {  # name -> (target, frame), all with the CTRA ego
 def model(name: str, variant: str = "exact") -> et.RelativeModel:
     if name in et.PAPER_MODELS:
         return et.relative_model(name, variant=variant)
-    target, frame = COMBOS[name]
-    return et.relative_model(target=target, frame=frame, variant=variant)
+    target, coordinates = COMBOS[name]
+    return et.relative_model(target=target, coordinates=coordinates, variant=variant)
 
 
 def draw_rel(rng, name: str) -> np.ndarray:
@@ -229,6 +229,6 @@ def test_unknown_names():
     with pytest.raises(et.UnknownNameError, match="valid variants: exact, paper"):
         et.relative_model("A", variant="approx")
     with pytest.raises(et.UnknownNameError, match="valid vehicle models"):
-        et.relative_model(target="bicycle", frame="mixed")
+        et.relative_model(target="bicycle", coordinates="mixed")
     with pytest.raises(et.ModelError, match="cannot act on target model 'ctra'"):
-        et.relative_model(target="ctra", frame="pure_relative")
+        et.relative_model(target="ctra", coordinates="pure_relative")

@@ -24,7 +24,7 @@ unicycle = et.GlobalModel.from_expressions(
 )
 
 # 2. Relative dynamics against the paper's CTRA ego, in mixed CTRA coordinates.
-dyn = et.derive(target=unicycle, ego="ctra", frame="mixed_ctra")
+dyn = et.derive(target=unicycle, ego="ctra", coordinates="mixed_ctra")
 print("relative state:", dyn.state_names)
 for name, component in zip(dyn.state_names, dyn.field_general, strict=True):
     print(f"  d/dt {name} = {component}")

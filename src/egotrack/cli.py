@@ -15,30 +15,30 @@ import sympy as sp
 
 from .errors import EgotrackError, InputError
 from .experiments.executors import EXECUTORS, check_executor, make_executor
-from .symbolic.coordinates import FRAMES
+from .symbolic.coordinates import COORDINATE_MAPS
 from .symbolic.derive import PAPER_MODELS, derive, derived_fields
 from .symbolic.models import MODELS
 
 _FORMS = {"general": "general form (eq_cont_dynamics); ego state at time t",
-          "exact": "ego trajectory inserted (eq_cont_dynamics_general), frame following the ego's actual "
+          "exact": "ego trajectory inserted (eq_cont_dynamics_general), axes following the ego's actual "
                    "rotation; ego symbols are the values at the start of the step, t the time since",
-          "paper": "ego trajectory inserted, frame turning at the constant initial yaw rate (the paper's "
+          "paper": "ego trajectory inserted, axes turning at the constant initial yaw rate (the paper's "
                    "closed forms); ego symbols are the values at the start of the step"}
 
 
 def _derive(args: argparse.Namespace) -> int:
-    if args.model is not None and (args.target or args.frame):
-        raise EgotrackError("give a paper model (A, B, C) or --target/--frame, not both")
+    if args.model is not None and (args.target or args.coordinates):
+        raise EgotrackError("give a paper model (A, B, C) or --target/--coordinates, not both")
     if args.model is not None:
         dyn = derive(args.model, ego=args.ego)
-    elif args.target and args.frame:
-        dyn = derive(target=args.target, ego=args.ego or "ctra", frame=args.frame)
+    elif args.target and args.coordinates:
+        dyn = derive(target=args.target, ego=args.ego or "ctra", coordinates=args.coordinates)
     else:
-        raise EgotrackError("derive needs a paper model (A, B, C) or both --target and --frame")
+        raise EgotrackError("derive needs a paper model (A, B, C) or both --target and --coordinates")
     fields = derived_fields(dyn)
     forms = list(_FORMS) if args.form == "all" else [args.form]
     if args.format == "json":
-        out = {"model": dyn.name, "target": dyn.target.name, "ego": dyn.ego.name, "frame": dyn.frame.name,
+        out = {"model": dyn.name, "target": dyn.target.name, "ego": dyn.ego.name, "coordinates": dyn.coordinates.name,
                "state_names": list(dyn.state_names), "ego_state_names": list(dyn.ego_state_names),
                "noise_names": list(dyn.noise_names), "time": "t",
                "fields": {f: [str(e) for e in fields[f]] for f in forms}}
@@ -50,7 +50,7 @@ def _derive(args: argparse.Namespace) -> int:
             print(sp.latex(sp.Eq(sp.Matrix([sp.Symbol(rf"\dot{{{sp.latex(s)}}}") for s in dyn.state]),
                                  fields[f], evaluate=False)))
         return 0
-    print(f"model {dyn.name}: target {dyn.target.name}, ego {dyn.ego.name}, frame {dyn.frame.name}")
+    print(f"model {dyn.name}: target {dyn.target.name}, ego {dyn.ego.name}, coordinates {dyn.coordinates.name}")
     print(f"  relative state: {', '.join(dyn.state_names)}")
     print(f"  ego state:      {', '.join(dyn.ego_state_names)}")
     print(f"  noise:          {', '.join(dyn.noise_names)}")
@@ -118,7 +118,8 @@ def _observability(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from .experiments.evaluation import EvaluationConfig, evaluate_recording, write_evaluation
+    from .experiments.config import EvaluationConfig
+    from .experiments.evaluation import evaluate_recording, write_evaluation
     from .recordings import FORMATS, load
 
     if args.format is not None and args.format not in FORMATS:
@@ -179,11 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("derive", help="derive and print a relative vector field",
                        description="Derive the continuous relative dynamics of a paper model or any "
-                                   "target/ego/frame combination.")
+                                   "target/ego/coordinates combination.")
     d.add_argument("model", nargs="?", help=f"paper model: {', '.join(PAPER_MODELS)}")
     d.add_argument("--target", help=f"target model: {', '.join(MODELS)}")
     d.add_argument("--ego", help=f"ego model (default ctra): {', '.join(MODELS)}")
-    d.add_argument("--frame", help=f"coordinate map: {', '.join(FRAMES)}")
+    d.add_argument("--coordinates", help=f"coordinate map: {', '.join(COORDINATE_MAPS)}")
     d.add_argument("--form", choices=[*_FORMS, "all"], default="all", help="which form to print (default all)")
     d.add_argument("--format", choices=["text", "latex", "json"], default="text")
     d.set_defaults(func=_derive)

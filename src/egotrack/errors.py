@@ -29,3 +29,8 @@ class ModelError(EgotrackError, ValueError):
 def unknown(kind: str, name: object, valid: list[str] | tuple[str, ...]) -> UnknownNameError:
     """Build the error for an unknown *kind* called *name*, listing the *valid* names."""
     return UnknownNameError(f"unknown {kind} {name!r}; valid {kind}s: {', '.join(sorted(valid))}")
+
+
+class ConfigError(EgotrackError, ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range; the message
+    names the field (a dotted path in nested sections)."""

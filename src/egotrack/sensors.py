@@ -31,6 +31,7 @@ import sympy as sp
 from . import validation as check
 from .codegen.generate import cached_functions, generate
 from .errors import InputError, ModelError
+from .geometry import wrap_angle
 from .symbolic.coordinates import rotation
 from .symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
 from .symbolic.models import CTRA, GlobalModel
@@ -38,7 +39,16 @@ from .symbolic.models import CTRA, GlobalModel
 
 @dataclass(frozen=True, eq=False)
 class Sensor:
-    """A compiled measurement model over batched states."""
+    """A compiled measurement model over batched states.
+
+    Attributes: ``name``, ``component_names`` (m of them), ``R`` (m, m) the measurement noise
+    covariance (symmetric positive definite, checked), ``n_state`` and ``n_aux`` (the widths of
+    the state and of the second input, the ego state; 0 if none), ``angle_components`` (indices
+    wrapped to (-pi, pi]), ``kernel`` (the generated function ``(x, aux) -> (h, H, H_aux)`` on
+    arrays that are already validated: the filters' hot path) and ``state_space`` (the identity
+    of the state space x lives in, :attr:`egotrack.RelativeModel.state_space` or
+    :attr:`egotrack.compiled.GlobalTransition.state_space`; None: unchecked). Filters refuse a
+    sensor whose state space is not theirs."""
 
     name: str
     component_names: tuple[str, ...]
@@ -46,9 +56,14 @@ class Sensor:
     n_state: int
     n_aux: int
     angle_components: tuple[int, ...] = ()
-    _fn: object = field(default=None, repr=False)
-    #: What the state x is: a relative model's key, or a global model's name (None: unchecked).
-    model: str | None = None
+    kernel: object = field(default=None, repr=False)
+    state_space: str | None = None
+
+    def __post_init__(self) -> None:
+        R = check.covariance(f"sensor {self.name!r}: R", self.R, len(self.component_names), 1, definite=True)[0]
+        R = np.array(R, dtype=float)
+        R.flags.writeable = False
+        object.__setattr__(self, "R", R)
 
     @property
     def dim(self) -> int:
@@ -66,7 +81,7 @@ class Sensor:
 
     def evaluate(self, x, aux=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(h, H, H_aux): the prediction (N, m) and Jacobians (N, m, n), (N, m, n_aux)."""
-        return self._fn(*self._inputs(x, aux))
+        return self.kernel(*self._inputs(x, aux))
 
     def h(self, x, aux=None) -> np.ndarray:
         return self.evaluate(x, aux)[0]
@@ -77,11 +92,12 @@ class Sensor:
         z = self.h(x, aux)
         z = z + rng.multivariate_normal(np.zeros(self.dim), self.R, size=z.shape[0])
         for i in self.angle_components:
-            z[:, i] = np.angle(np.exp(1j * z[:, i]))
+            z[:, i] = wrap_angle(z[:, i])
         return z
 
 
-def _noise_matrix(name: str, sigmas: Sequence[float]) -> np.ndarray:
+def diagonal_covariance(name: str, sigmas: Sequence[float]) -> np.ndarray:
+    """diag(sigmas^2) after checking that every standard deviation is finite and > 0."""
     s = np.asarray(sigmas, dtype=float)
     if s.ndim != 1 or not np.all(np.isfinite(s)) or np.any(s <= 0):
         raise InputError(f"{name}: noise standard deviations must be finite and > 0, got {sigmas!r}")
@@ -90,9 +106,10 @@ def _noise_matrix(name: str, sigmas: Sequence[float]) -> np.ndarray:
 
 def compile_sensor(name: str, names: Sequence[str], exprs: Sequence[sp.Expr], state: Sequence[sp.Symbol],
                    aux: Sequence[sp.Symbol], R: np.ndarray, angle_components: Sequence[int] = (),
-                   key_extra: str = "", model: str | None = None) -> Sensor:
+                   key_extra: str = "", state_space: str | None = None) -> Sensor:
     """Compile ``h(state, aux)`` into a :class:`Sensor` (cached on disk by its definition).
-    ``model`` names what the state is (see :attr:`Sensor.model`); filters refuse a mismatch."""
+    ``state_space`` is the identity of the state space (see :class:`Sensor`); filters refuse a
+    mismatch."""
     z = sp.Matrix(list(exprs))
     if z.shape[0] != len(names) or R.shape != (len(names), len(names)):
         raise ModelError(f"sensor {name!r}: {z.shape[0]} outputs, {len(names)} names, R of shape {R.shape}")
@@ -106,7 +123,7 @@ def compile_sensor(name: str, names: Sequence[str], exprs: Sequence[sp.Expr], st
         return generate("sensor", [("x", state), ("aux", aux)], outputs)
 
     fn = cached_functions(key, build, ("sensor",))["sensor"]
-    return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn, model)
+    return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn, state_space)
 
 
 _KINEMATICS: dict[str, tuple[sp.Matrix, sp.Matrix]] = {}
@@ -126,7 +143,7 @@ def _relative_kinematics(dyn: RelativeDynamics) -> tuple[sp.Matrix, sp.Matrix]:
         raise ModelError(f"target model {dyn.target.name!r} defines no kinematics")
     ego0 = sp.Matrix([0, 0, *dyn.ego_state[2:]])
     kin_e = dyn.ego.kinematics(ego0)
-    xt = dyn.frame.inverse(dyn.target, dyn.state, kin_e)
+    xt = dyn.coordinates.inverse(dyn.target, dyn.state, kin_e)
     kin_t = dyn.target.kinematics(xt)
     r = rotation(kin_e.heading)
     p = (r * (sp.Matrix(kin_t.position) - sp.Matrix(kin_e.position))).applyfunc(tidy)
@@ -148,8 +165,8 @@ def relative_position(model, sigma: float | Sequence[float] = 0.5) -> Sensor:
     if len(sig) != 2:
         raise InputError(f"sigma: expected one value or two (x, y), got {len(sig)}")
     p, _ = relative_kinematics(dyn)
-    return compile_sensor("relative_position", ("x", "y"), list(p), dyn.state, [], _noise_matrix("sigma", sig),
-                          key_extra=dyn.key(), model=dyn.key())
+    return compile_sensor("relative_position", ("x", "y"), list(p), dyn.state, [], diagonal_covariance("sigma", sig),
+                          key_extra=dyn.key(), state_space=dyn.state_space)
 
 
 def radar(model, sigma_range: float = 0.5, sigma_azimuth: float = 0.01,
@@ -164,8 +181,8 @@ def radar(model, sigma_range: float = 0.5, sigma_azimuth: float = 0.01,
         names.append("range_rate")
         exprs.append((p[0] * dv[0] + p[1] * dv[1]) / rho)
         sig.append(sigma_range_rate)
-    return compile_sensor("radar", names, exprs, dyn.state, dyn.ego_state, _noise_matrix("sigma", sig),
-                          angle_components=(1,), key_extra=dyn.key(), model=dyn.key())
+    return compile_sensor("radar", names, exprs, dyn.state, dyn.ego_state, diagonal_covariance("sigma", sig),
+                          angle_components=(1,), key_extra=dyn.key(), state_space=dyn.state_space)
 
 
 #: Proprioceptive quantities of a CTRA ego state (x, y, psi, psi_dot, v, a).
@@ -188,4 +205,4 @@ def proprioceptive(yaw_rate: float | None = 0.01, speed: float | None = 0.1,
     if not used:
         raise InputError("proprioceptive: at least one channel is needed")
     return compile_sensor("proprioceptive", used, [channels[c] for c in used], list(x), [],
-                          _noise_matrix("sigma", [sig[c] for c in used]), model=ego.name)
+                          diagonal_covariance("sigma", [sig[c] for c in used]), state_space=ego.key())

@@ -1,4 +1,4 @@
-"""Estimation metrics of the study (section "Comparison of estimation errors").
+"""Estimation metrics (section "Comparison of estimation errors") and consistency statistics.
 
 Delta_jk = || p_rel_estimated - r (p_t - p_ego) ||, the Euclidean error of the estimated
 relative position at step k of trajectory j (the paper prints a square root of the norm;
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..filters.core import wrap
+from ..geometry import wrap_angle
 from ..symbolic.models import is_angle_name
 
 
@@ -23,7 +23,7 @@ def nees(truth: np.ndarray, estimate: np.ndarray, P: np.ndarray, angle_indices=(
     """Normalised estimation error squared e^T P^-1 e, angles wrapped; (..., n) -> (...)."""
     e = truth - estimate
     for i in angle_indices:
-        e[..., i] = wrap(e[..., i])
+        e[..., i] = wrap_angle(e[..., i])
     return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
 
 
@@ -46,7 +46,7 @@ def canonical_heading(x: np.ndarray, P: np.ndarray | None, state_names) -> tuple
         sign[names.index("a")] = -1.0
     x = x.copy()
     x[flip] *= sign
-    x[..., ipsi] = np.where(flip, wrap(x[..., ipsi] + np.pi), x[..., ipsi])
+    x[..., ipsi] = np.where(flip, wrap_angle(x[..., ipsi] + np.pi), x[..., ipsi])
     if P is not None:
         P = P.copy()
         P[flip] *= np.outer(sign, sign)
@@ -54,14 +54,75 @@ def canonical_heading(x: np.ndarray, P: np.ndarray | None, state_names) -> tuple
 
 
 def summarize(delta: np.ndarray, nees_values: np.ndarray | None = None, nis: np.ndarray | None = None) -> dict:
-    """Table I figures from Delta (J trajectories, K steps) and optional NEES/NIS (J, K)."""
-    out = {
-        "av_max_error_m": float(np.mean(np.max(delta, axis=1))),
-        "av_mean_error_m": float(np.mean(np.mean(delta, axis=1))),
-        "rmse_m": float(np.sqrt(np.mean(delta**2))),
-    }
+    """Table I figures from Delta (J trajectories, K steps) (:func:`error_metrics`) and the
+    averages of optional NEES and NIS (J, K)."""
+    m = error_metrics(np.asarray(delta).T)
+    out = {k: m[k] for k in ("av_max_error_m", "av_mean_error_m", "rmse_m")}
     if nees_values is not None:
         out["anees"] = float(np.mean(nees_values))
     if nis is not None:
         out["anis"] = float(np.nanmean(nis))
     return out
+
+
+def chi2_interval(dim: float, level: float = 0.95) -> tuple[float, float]:
+    """The two-sided *level* interval of a chi-square variable with *dim* degrees of freedom."""
+    from scipy.stats import chi2
+
+    a = (1 - level) / 2
+    return float(chi2.ppf(a, dim)), float(chi2.ppf(1 - a, dim))
+
+
+def error_metrics(delta: np.ndarray) -> dict:
+    """The study's figures from Δ (K steps, N tracks), NaN where a track was not evaluated:
+    av_n(max_k Δ), av_n(av_k Δ) over tracks, RMSE over all evaluated steps."""
+    ok = np.isfinite(delta)
+    keep = ok.any(axis=0)
+    if not np.any(keep):
+        return {"av_max_error_m": None, "av_mean_error_m": None, "rmse_m": None, "tracks": 0, "steps": 0}
+    d = delta if np.all(keep) else delta[:, keep]
+    if np.all(ok[:, keep]):  # nothing masked (the study): plain reductions, no copies
+        track_max, track_mean, mean_square = d.max(axis=0), d.mean(axis=0), np.mean(d**2)
+    else:
+        track_max, track_mean, mean_square = np.nanmax(d, axis=0), np.nanmean(d, axis=0), np.nanmean(d**2)
+    return {"av_max_error_m": float(np.mean(track_max)), "av_mean_error_m": float(np.mean(track_mean)),
+            "rmse_m": float(np.sqrt(mean_square)), "tracks": int(keep.sum()), "steps": int(ok.sum())}
+
+
+def nis_metrics(nis: np.ndarray, innovation: np.ndarray, dim: int) -> dict:
+    """Mean NIS against its dimension, the fraction inside the two-sided 95 % chi-square interval,
+    and the innovations' mean and standard deviation per component."""
+    v = nis[np.isfinite(nis)]
+    if v.size == 0:
+        return {"nis_mean": None, "nis_dim": dim, "nis_in_95_fraction": None, "samples": 0}
+    lo, hi = chi2_interval(dim)
+    inn = innovation[np.isfinite(nis)]  # the filter reports 0, not NaN, where nothing was measured
+    inn = inn[np.all(np.isfinite(inn), axis=1)]
+    return {"nis_mean": float(v.mean()), "nis_median": float(np.median(v)), "nis_dim": dim,
+            "nis_in_95_fraction": float(np.mean((v >= lo) & (v <= hi))), "chi2_95_interval": [lo, hi],
+            "innovation_mean": inn.mean(axis=0).tolist(), "innovation_std": inn.std(axis=0).tolist(),
+            "innovation_robust_std": (1.4826 * np.median(np.abs(inn - np.median(inn, axis=0)), axis=0)).tolist(),
+            "samples": int(v.size)}
+
+
+def estimate_position_noise(tracks, max_gap_s: float = 0.15) -> dict:
+    """Noise level of sampled positions from second differences: for a smooth motion sampled at
+    a near-constant step, ``z[i+1] - 2 z[i] + z[i-1]`` is dominated by white measurement noise,
+    whose variance it multiplies by 6 (the motion adds ``a Δt²``, ~1 cm at 10 Hz). Robust scale:
+    1.4826 · MAD / √6 per component, pooled over *tracks* (sequences of Track)."""
+    parts = []
+    for tr in tracks:
+        if len(tr) < 3:
+            continue
+        dt = np.diff(tr.t)
+        ok = (dt[:-1] <= max_gap_s) & (dt[1:] <= max_gap_s) & (np.abs(dt[1:] - dt[:-1]) <= 0.25 * dt[1:])
+        p = np.column_stack([tr.x, tr.y])
+        d2 = p[2:] - 2 * p[1:-1] + p[:-2]
+        parts.append(d2[ok])
+    d2 = np.concatenate(parts) if parts else np.zeros((0, 2))
+    if d2.shape[0] < 10:
+        return {"sigma_x_m": None, "sigma_y_m": None, "second_differences": int(d2.shape[0])}
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    sig = 1.4826 * mad / np.sqrt(6)
+    return {"sigma_x_m": float(sig[0]), "sigma_y_m": float(sig[1]), "second_differences": int(d2.shape[0]),
+            "method": "1.4826 * MAD(second differences) / sqrt(6), per component"}

@@ -7,6 +7,7 @@ generation path as the relative models (``egotrack.codegen``).
 from __future__ import annotations
 
 import hashlib
+from types import SimpleNamespace
 
 import numpy as np
 import sympy as sp
@@ -18,7 +19,11 @@ from ..symbolic.models import GlobalModel, get_model, is_angle_name
 
 
 class GlobalTransition:
-    """F(x, dt, nu) of a global model, and (F, A = dF/dx, G = dF/dnu) at nu = 0."""
+    """F(x, dt, nu) of a global model, and (F, A = dF/dx, G = dF/dnu) at nu = 0.
+
+    ``state_space`` is the model's identity (:meth:`GlobalModel.key`); ``kernels`` holds the
+    generated ``transition(x, dt, nu)`` and ``linearize(x, dt) -> (F, A, G)`` on already
+    validated arrays (the filters' hot path, no checks)."""
 
     def __init__(self, model: GlobalModel | str = "ctra", backend: str | None = None):
         self.model = get_model(model)
@@ -28,7 +33,8 @@ class GlobalTransition:
         self.n, self.n_noise = self.model.n_states, self.model.n_noises
         key = "global-" + hashlib.sha256((DERIVATION_VERSION + self.model.definition()).encode()).hexdigest()[:20]
         fns = cached_functions(key, self._build, ("transition", "linearize"), backend=self.backend)
-        self._transition, self._linearize = fns["transition"], fns["linearize"]
+        self.kernels = SimpleNamespace(transition=fns["transition"], linearize=fns["linearize"])
+        self.state_space = self.model.key()
         self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if is_angle_name(s))
 
     def _build(self) -> str:
@@ -48,8 +54,8 @@ class GlobalTransition:
         h = check.steps("dt", dt, xs.shape[0])
         nu = np.zeros((xs.shape[0], self.n_noise)) if noise is None else check.batch("noise", noise, self.n_noise,
                                                                                      xs.shape[0])
-        return self._transition(xs, h, nu)[0]
+        return self.kernels.transition(xs, h, nu)[0]
 
     def linearize(self, x, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         xs = check.batch("x", x, self.n)
-        return self._linearize(xs, check.steps("dt", dt, xs.shape[0]))
+        return self.kernels.linearize(xs, check.steps("dt", dt, xs.shape[0]))

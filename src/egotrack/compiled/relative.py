@@ -1,6 +1,6 @@
 """The compiled relative model: the object the filters use.
 
-``relative_model("A")`` (or ``relative_model(target=..., ego=..., frame=...)``) derives the
+``relative_model("A")`` (or ``relative_model(target=..., ego=..., coordinates=...)``) derives the
 discrete transition F_rel of eq_discrete_time_solution (``egotrack.derive``), differentiates it
 symbolically into A_k, B_k, G_k, generates batched NumPy code (``egotrack.codegen``) and caches
 that code on disk. Every method takes a leading batch axis N; one target is N = 1.
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 from functools import cache
+from types import SimpleNamespace
 
 import numpy as np
 import sympy as sp
@@ -42,24 +43,42 @@ def _build(dyn: RelativeDynamics, variant: Variant) -> str:
         generate("noise_hessian", inputs, [("H", hess.xreplace(zero))]),
     ]
     # The coordinate map itself (eq_general_relative_state), at the ego's actual pose.
-    xt = dyn._target_state
+    xt = dyn.target_state
     kin = dyn.ego.kinematics(dyn.ego_state)
     parts += [
         generate("to_relative", [("xt", list(xt)), ("xe", list(dyn.ego_state))],
-                 [("m", dyn.frame.forward(dyn.target, xt, kin))]),
+                 [("m", dyn.coordinates.forward(dyn.target, xt, kin))]),
         generate("to_global", [("xr", list(dyn.state)), ("xe", list(dyn.ego_state))],
-                 [("minv", dyn.frame.inverse(dyn.target, dyn.state, kin))]),
+                 [("minv", dyn.coordinates.inverse(dyn.target, dyn.state, kin))]),
     ]
     meta = {"name": dyn.name, "variant": variant.name, "state_names": list(dyn.state_names),
             "ego_state_names": list(dyn.ego_state_names), "noise_names": list(dyn.noise_names)}
+    if dyn.target.motion_fn is not None:  # starting a track from position and velocity (two-point)
+        p, vr, x_rel, M, measured = dyn.state_from_motion()
+        parts.append(generate("from_motion", [("p", list(p)), ("vr", list(vr)), ("xe", list(dyn.ego_state))],
+                              [("x", x_rel), ("J", x_rel.jacobian(sp.Matrix.vstack(p, vr))), ("M", M)]))
+        meta["motion_components"] = list(measured)
     return "# egotrack generated code; do not edit\n# META " + json.dumps(meta) + "\n" + "\n\n".join(parts)
+
+
+_KERNELS = ("transition", "mean", "linearize", "noise_hessian", "to_relative", "to_global")
+
+
+def _meta(source: str) -> dict:
+    line = next(ln for ln in source.splitlines() if ln.startswith("# META "))
+    return json.loads(line[len("# META "):])
 
 
 class RelativeModel:
     """Discrete relative target dynamics with Jacobians and noise covariances, batched.
 
     Attributes: ``state_names`` (relative state), ``ego_state_names`` (global ego state),
-    ``noise_names`` (target noises, then ego noises), ``n``, ``n_ego``, ``n_noise``.
+    ``noise_names`` (target noises, then ego noises), ``n``, ``n_ego``, ``n_noise``,
+    ``state_space`` (the identity of the relative state space, shared by its variants),
+    ``kernels`` (the generated functions on already validated arrays: ``linearize(xr, xe, dt)
+    -> (F, A, B, G)``, ``noise_hessian``, ``mean``, ``transition``, ``to_relative``,
+    ``to_global`` and, where the target model defines ``from_motion``, ``from_motion(p, vr, xe)
+    -> (x, J, M)``; the filters' hot path, no checks).
     """
 
     def __init__(self, dynamics: RelativeDynamics, variant: str | Variant = "exact", backend: str | None = None):
@@ -67,12 +86,13 @@ class RelativeModel:
         self.variant = get_variant(variant)
         self.name = dynamics.name
         self.backend = backend or default_backend()
-        fns = cached_functions(dynamics.key(self.variant), lambda: _build(dynamics, self.variant),
-                               ("transition", "mean", "linearize", "noise_hessian", "to_relative", "to_global"),
+        names = _KERNELS + (("from_motion",) if dynamics.target.motion_fn is not None else ())
+        fns = cached_functions(dynamics.key(self.variant), lambda: _build(dynamics, self.variant), names,
                                backend=self.backend)
-        self._transition, self._mean, self._linearize = fns["transition"], fns["mean"], fns["linearize"]
-        self._noise_hessian = fns["noise_hessian"]
-        self._to_relative, self._to_global = fns["to_relative"], fns["to_global"]
+        self.kernels = SimpleNamespace(**{n: fns[n] for n in names})
+        #: Indices of the target state that ``from_motion`` determines (empty if not defined).
+        self.motion_components = tuple(_meta(fns["__source__"]).get("motion_components", ()))
+        self.state_space = dynamics.state_space
         self.target_state_names = tuple(dynamics.target.state_names)
         self.state_names = tuple(dynamics.state_names)
         self.ego_state_names = tuple(dynamics.ego_state_names)
@@ -95,13 +115,13 @@ class RelativeModel:
         ``noise`` (N, n_noise) is held constant over the step; None means zero noise."""
         xr, xe, h = self._args(x_rel, x_ego, dt)
         if noise is None:
-            return self._mean(xr, xe, h)[0]
+            return self.kernels.mean(xr, xe, h)[0]
         nu = check.batch("noise", noise, self.n_noise, xr.shape[0])
-        return self._transition(xr, xe, h, nu)[0]
+        return self.kernels.transition(xr, xe, h, nu)[0]
 
     def linearize(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(F, A, B, G) at zero noise in one pass: the predicted mean and the three Jacobians."""
-        return self._linearize(*self._args(x_rel, x_ego, dt))
+        return self.kernels.linearize(*self._args(x_rel, x_ego, dt))
 
     def jacobians(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A_k (N, n, n), B_k (N, n, n_ego), G_k (N, n, n_noise) at zero noise."""
@@ -110,11 +130,8 @@ class RelativeModel:
     def noise_hessian(self, x_rel, x_ego, dt) -> np.ndarray:
         """d^2 F / d nu_i d nu_j at zero noise, shape (N, n, n_noise, n_noise): the second-order
         noise terms that a first-order EKF leaves out (see RelativeProcess.second_order)."""
-        return self._hessian(*self._args(x_rel, x_ego, dt))
-
-    def _hessian(self, xr: np.ndarray, xe: np.ndarray, h: np.ndarray) -> np.ndarray:
-        """noise_hessian on already validated arrays (the filter's hot path)."""
-        return self._noise_hessian(xr, xe, h)[0].reshape(xr.shape[0], self.n, self.n_noise, self.n_noise)
+        xr, xe, h = self._args(x_rel, x_ego, dt)
+        return self.kernels.noise_hessian(xr, xe, h)[0].reshape(xr.shape[0], self.n, self.n_noise, self.n_noise)
 
     def noise_covariances(self, x_rel, x_ego, dt, P_ego, V) -> tuple[np.ndarray, np.ndarray]:
         """Q_input = B P_ego B^T and Q_process = G V G^T, each (N, n, n).
@@ -125,19 +142,19 @@ class RelativeModel:
         n = xr.shape[0]
         p_ego = check.covariance("P_ego", P_ego, self.n_ego, n)
         v = check.covariance("V", V, self.n_noise, n)
-        _, _, b, g = self._linearize(xr, xe, h)
+        _, _, b, g = self.kernels.linearize(xr, xe, h)
         return b @ p_ego @ np.swapaxes(b, 1, 2), g @ v @ np.swapaxes(g, 1, 2)
 
     def to_relative(self, x_target, x_ego) -> np.ndarray:
         """m(xi_t, xi_ego): global target states (the target model's own coordinates) to
         relative states, with the ego at its actual global pose."""
         xt = check.batch("x_target", x_target, len(self.target_state_names))
-        return self._to_relative(xt, check.batch("x_ego", x_ego, self.n_ego, xt.shape[0]))[0]
+        return self.kernels.to_relative(xt, check.batch("x_ego", x_ego, self.n_ego, xt.shape[0]))[0]
 
     def to_global(self, x_rel, x_ego) -> np.ndarray:
         """m^-1(xi_rel, xi_ego): relative states to global target states."""
         xr = check.batch("x_rel", x_rel, self.n)
-        return self._to_global(xr, check.batch("x_ego", x_ego, self.n_ego, xr.shape[0]))[0]
+        return self.kernels.to_global(xr, check.batch("x_ego", x_ego, self.n_ego, xr.shape[0]))[0]
 
     def index(self, name: str) -> int:
         """Position of the relative state component *name*."""
@@ -147,22 +164,22 @@ class RelativeModel:
             raise InputError(f"no state {name!r}; states: {', '.join(self.state_names)}") from None
 
 
-def relative_model(model: str | None = None, *, target=None, ego=None, frame=None,
+def relative_model(model: str | None = None, *, target=None, ego=None, coordinates=None,
                    variant: str | Variant = "exact", backend: str | None = None) -> RelativeModel:
-    """Compiled relative model: ``"A"``, ``"B"``, ``"C"``, or ``target=``, ``ego=``, ``frame=``.
+    """Compiled relative model: ``"A"``, ``"B"``, ``"C"``, or ``target=``, ``ego=``, ``coordinates=``.
 
     ``variant``: ``"exact"`` (default) or ``"paper"``, see ``egotrack.derive.Variant``.
     ``backend``: ``"numpy"`` (default) or ``"numba"`` (optional, see ``egotrack.codegen``). Models
     named by strings are built once per process (they are immutable)."""
-    args = (model, target, ego, frame, variant, backend or default_backend())
+    args = (model, target, ego, coordinates, variant, backend or default_backend())
     if all(a is None or isinstance(a, str) for a in args):
         return _named_model(*args)
-    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant, args[-1])
+    return RelativeModel(derive(model, target=target, ego=ego, coordinates=coordinates), variant, args[-1])
 
 
 @cache
-def _named_model(model, target, ego, frame, variant, backend) -> RelativeModel:
-    return RelativeModel(derive(model, target=target, ego=ego, frame=frame), variant, backend)
+def _named_model(model, target, ego, coordinates, variant, backend) -> RelativeModel:
+    return RelativeModel(derive(model, target=target, ego=ego, coordinates=coordinates), variant, backend)
 
 
 __all__ = ["RelativeModel", "relative_model"]

@@ -1,220 +1,189 @@
-"""Study configuration: the paper's setup as an embedded TOML file, validated field by field.
+"""The experiments' configuration, in the one style of :mod:`egotrack.settings`.
 
-``load_config(path=None, overrides=...)`` returns a :class:`StudyConfig`; every value is
-checked and a bad one raises :class:`ConfigError` naming the field, the value and what is
-allowed. Unknown fields are errors too (a typo must not silently fall back to a default).
+* :class:`StudyConfig` — the paper's study (``egotrack reproduce``, sweeps, the observability
+  study), read from TOML: ``load_config(path=None, overrides=...)``; ``egotrack reproduce
+  --print-config`` prints :func:`default_config_text`, the defaults with their documentation.
+* :class:`EvaluationConfig` — ``egotrack evaluate`` on real recordings.
+
+Every value is checked when a configuration is built, including by ``dataclasses.replace``;
+a bad one raises :class:`~egotrack.errors.ConfigError` naming the field, the value and what is
+allowed, and unknown fields are errors too (a typo must not silently fall back to a default).
 """
 
 from __future__ import annotations
 
-import math
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
-from importlib import resources
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..errors import EgotrackError
+from ..defaults import PAPER_CTRA_NOISE, PAPER_DT_S, PAPER_DURATION_S, PAPER_JERK_NOISE, PAPER_TRAJECTORIES
+from ..errors import ConfigError
+from ..settings import (
+    Settings,
+    boolean,
+    choice,
+    either,
+    integer,
+    names,
+    optional,
+    pair,
+    positive,
+    setting,
+)
+from ..simulation.scenarios import Scenario
 from ..symbolic.derive import PAPER_MODELS, VARIANTS
 
-TARGET_KINDS = ("followed", "oncoming", "crossing", "stopping")
-SCENARIO_KINDS = ("paper", "realistic")
+#: The most steps one trajectory (or recording grid) may have: 10^6 steps of 1 ms are 17 minutes;
+#: a smaller step with the same duration is refused rather than run for hours.
+MAX_STEPS = 1_000_000
+#: The most trajectory-steps one study may run (50 trajectories x 501 steps is 2.5e4).
+MAX_TRAJECTORY_STEPS = 50_000_000
 
-
-class ConfigError(EgotrackError, ValueError):
-    """A configuration value is missing, unknown, of the wrong type or out of range."""
-
-
-def default_config_text() -> str:
-    """The embedded default configuration (the paper's setup), as TOML text."""
-    return resources.files("egotrack.experiments.data").joinpath("paper.toml").read_text(encoding="utf-8")
-
-
-@dataclass(frozen=True)
-class ScenarioConfig:
-    kind: str = "paper"
-    ctra_noise: tuple[float, float] = (1.0, 25.0)
-    heading_perturbation_std_rad: float = 0.0008
-    targets: tuple[str, ...] = ("followed", "oncoming", "crossing")
-    ego_speed_mps: tuple[float, float] = (10.0, 25.0)
-    relax_time_s: float = 2.0
-    max_speed_mps: float = 40.0
-    max_acceleration_mps2: float = 4.0
-    max_lateral_acceleration_mps2: float = 4.0
+_MODEL_NAMES = tuple(PAPER_MODELS)
+_VARIANT_NAMES = tuple(VARIANTS)
+_PROPRIOCEPTIVE = ("yaw_rate_std_radps", "speed_std_mps", "longitudinal_acceleration_std_mps2",
+                   "lateral_acceleration_std_mps2")
 
 
 @dataclass(frozen=True)
-class SensorConfig:
-    position_std_m: tuple[float, float] = (1.0, 1.0)
-    yaw_rate_std_radps: float = 0.01
-    speed_std_mps: float = 0.1
-    longitudinal_acceleration_std_mps2: float = 0.1
-    lateral_acceleration_std_mps2: float = 0.1
+class SensorConfig(Settings):
+    """Measurement noise of the study's sensors."""
+
+    title = "measurement noise; 0 switches a proprioceptive channel off"
+    position_std_m: tuple[float, float] = setting((1.0, 1.0), "CHOICE: relative position noise (x, y)", pair())
+    yaw_rate_std_radps: float = setting(0.01, "CHOICE: proprioceptive noise", positive(allow_zero=True))
+    speed_std_mps: float = setting(0.1, "", positive(allow_zero=True))
+    longitudinal_acceleration_std_mps2: float = setting(0.1, "", positive(allow_zero=True))
+    lateral_acceleration_std_mps2: float = setting(0.1, "", positive(allow_zero=True))
+
+    def validate(self) -> None:
+        if all(getattr(self, k) == 0 for k in _PROPRIOCEPTIVE):
+            raise ConfigError("sensors: at least one proprioceptive channel must be on (std > 0)")
+
+    def proprioceptive_sigmas(self) -> dict[str, float | None]:
+        """The ego sensor's channels and their noise (None: off), as :func:`egotrack.sensors.proprioceptive`
+        takes them."""
+        return {"yaw_rate": self.yaw_rate_std_radps or None, "speed": self.speed_std_mps or None,
+                "longitudinal_acceleration": self.longitudinal_acceleration_std_mps2 or None,
+                "lateral_acceleration": self.lateral_acceleration_std_mps2 or None}
 
 
 @dataclass(frozen=True)
-class FilterConfig:
-    ego_noise: tuple[float, float] = (1.0, 25.0)
-    ctra_target_noise: tuple[float, float] = (1.0, 25.0)
-    jerk_noise: float | str = "estimate"
-    second_order_noise: bool = False
-    initialization: str = "paper"
+class FilterConfig(Settings):
+    """The filters' noise models and initialisation."""
+
+    title = "the filters (the paper: the reference values)"
+    ego_noise: tuple[float, float] = setting(PAPER_CTRA_NOISE, "ego CTRA process noise", pair(allow_zero=True))
+    ctra_target_noise: tuple[float, float] = setting(PAPER_CTRA_NOISE, "model C target noise", pair())
+    jerk_noise: float | str = setting(
+        "estimate", 'models A, B: "estimate" from the reference trajectories (paper: ~325), or m^2/s^6',
+        either("estimate", positive(below=1e12)))
+    second_order_noise: bool = setting(False, "add second-order noise terms (docs/transitions.md); paper: first "
+                                              "order", boolean())
+    initialization: str = setting("paper", '"paper": measured entries from z_0, the rest zero; or "two_point"',
+                                  choice(("paper", "two_point")))
 
 
 @dataclass(frozen=True)
-class StudyConfig:
-    seed: int = 0
-    trajectories: int = 50
-    duration_s: float = 20.0
-    dt_s: float = 0.04
-    models: tuple[str, ...] = ("A", "B", "C")
-    variants: tuple[str, ...] = ("paper", "exact")
-    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
-    sensors: SensorConfig = field(default_factory=SensorConfig)
-    filters: FilterConfig = field(default_factory=FilterConfig)
+class StudyConfig(Settings):
+    """The paper's numerical study (section "Numerical results")."""
+
+    seed: int = setting(0, "random seed", integer(0))
+    trajectories: int = setting(PAPER_TRAJECTORIES, "the paper's 50 reference trajectories", integer(1, 1_000_000))
+    duration_s: float = setting(PAPER_DURATION_S, "20 s each", positive())
+    dt_s: float = setting(PAPER_DT_S, "measurements every 40 ms", positive())
+    models: tuple[str, ...] = setting(_MODEL_NAMES, "the paper's models", names(_MODEL_NAMES))
+    variants: tuple[str, ...] = setting(("paper", "exact"), "transition variants (docs/transitions.md)",
+                                        names(_VARIANT_NAMES))
+    scenario: Scenario = setting(Scenario, "")
+    sensors: SensorConfig = setting(SensorConfig, "")
+    filters: FilterConfig = setting(FilterConfig, "")
+
+    def validate(self) -> None:
+        dt, duration = self.dt_s, self.duration_s
+        if duration < 2 * dt:
+            raise ConfigError(f"duration_s: must cover at least two steps of dt_s = {dt}, got {duration}")
+        if duration / dt > MAX_STEPS:
+            raise ConfigError(f"dt_s: {duration:g} s in steps of {dt:g} s are {duration / dt:.3g} steps; "
+                              f"at most {MAX_STEPS} are allowed")
+        if abs(duration / dt - round(duration / dt)) > 1e-9 * duration / dt:
+            raise ConfigError(f"duration_s: must be a whole number of steps of dt_s = {dt}, got {duration}")
+        if self.steps * self.trajectories > MAX_TRAJECTORY_STEPS:
+            raise ConfigError(f"trajectories: {self.trajectories} x {self.steps} steps exceed the "
+                              f"{MAX_TRAJECTORY_STEPS:.0e} trajectory-steps one study may run")
 
     @property
     def steps(self) -> int:
         return round(self.duration_s / self.dt_s) + 1
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+
+_HEADER = (
+    "egotrack reproduce: the paper's numerical study (section \"Numerical results\", Table I).",
+    "Dump with `egotrack reproduce --print-config`, edit, pass back with --config FILE.",
+    "Values the paper does not give are marked CHOICE; docs/study.md explains each and measures",
+    "how much it matters.",
+)
 
 
-def _positive(path: str, v: Any, *, allow_zero: bool = False) -> float:
-    bad_type = isinstance(v, bool) or not isinstance(v, int | float)
-    if bad_type or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ConfigError(f"{path}: expected a finite number {'>= 0' if allow_zero else '> 0'}, got {v!r}")
-    return float(v)
-
-
-def _pair(path: str, v: Any, *, ordered: bool = False, allow_zero: bool = False) -> tuple[float, float]:
-    if not isinstance(v, list | tuple) or len(v) != 2:
-        raise ConfigError(f"{path}: expected a list of two numbers, got {v!r}")
-    a, b = (_positive(f"{path}[{i}]", x, allow_zero=allow_zero) for i, x in enumerate(v))
-    if ordered and a > b:
-        raise ConfigError(f"{path}: expected [low, high] with low <= high, got {v!r}")
-    return a, b
-
-
-def _choice(path: str, v: Any, allowed: tuple[str, ...]) -> str:
-    if v not in allowed:
-        raise ConfigError(f"{path}: expected one of {', '.join(allowed)}, got {v!r}")
-    return v
-
-
-def _names(path: str, v: Any, allowed: tuple[str, ...]) -> tuple[str, ...]:
-    if not isinstance(v, list | tuple) or not v:
-        raise ConfigError(f"{path}: expected a non-empty list from {', '.join(allowed)}, got {v!r}")
-    for i, x in enumerate(v):
-        _choice(f"{path}[{i}]", x, allowed)
-    if len(set(v)) != len(v):
-        raise ConfigError(f"{path}: repeated entries in {v!r}")
-    return tuple(v)
-
-
-def _check_keys(path: str, data: dict, cls) -> None:
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        where = f"[{path}]" if path else "top level"
-        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-
-
-def _section(data: dict, name: str) -> dict:
-    sec = data.get(name, {})
-    if not isinstance(sec, dict):
-        raise ConfigError(f"[{name}]: expected a table, got {sec!r}")
-    return sec
-
-
-def _integer(path: str, v: Any, low: int, high: int | None = None) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < low or (high is not None and v > high):
-        bound = f">= {low}" + (f" and <= {high}" if high is not None else "")
-        raise ConfigError(f"{path}: expected an integer {bound}, got {v!r}")
-    return v
+def default_config_text() -> str:
+    """The default configuration (the paper's setup) as TOML text, with every field documented."""
+    return StudyConfig().to_toml(_HEADER)
 
 
 def parse_config(data: dict) -> StudyConfig:
     """Validate a configuration mapping (as read from TOML) into a StudyConfig."""
-    _check_keys("", data, StudyConfig)
-    sc, se, fi = _section(data, "scenario"), _section(data, "sensors"), _section(data, "filters")
-    _check_keys("scenario", sc, ScenarioConfig)
-    _check_keys("sensors", se, SensorConfig)
-    _check_keys("filters", fi, FilterConfig)
-    d_s, d_se, d_f = ScenarioConfig(), SensorConfig(), FilterConfig()
-    scenario = ScenarioConfig(
-        kind=_choice("scenario.kind", sc.get("kind", d_s.kind), SCENARIO_KINDS),
-        ctra_noise=_pair("scenario.ctra_noise", sc.get("ctra_noise", d_s.ctra_noise), allow_zero=True),
-        heading_perturbation_std_rad=_positive("scenario.heading_perturbation_std_rad",
-                                               sc.get("heading_perturbation_std_rad",
-                                                      d_s.heading_perturbation_std_rad), allow_zero=True),
-        targets=_names("scenario.targets", sc.get("targets", d_s.targets), TARGET_KINDS),
-        ego_speed_mps=_pair("scenario.ego_speed_mps", sc.get("ego_speed_mps", d_s.ego_speed_mps), ordered=True,
-                            allow_zero=True),
-        relax_time_s=_positive("scenario.relax_time_s", sc.get("relax_time_s", d_s.relax_time_s)),
-        max_speed_mps=_positive("scenario.max_speed_mps", sc.get("max_speed_mps", d_s.max_speed_mps)),
-        max_acceleration_mps2=_positive("scenario.max_acceleration_mps2",
-                                        sc.get("max_acceleration_mps2", d_s.max_acceleration_mps2)),
-        max_lateral_acceleration_mps2=_positive("scenario.max_lateral_acceleration_mps2",
-                                                sc.get("max_lateral_acceleration_mps2",
-                                                       d_s.max_lateral_acceleration_mps2)),
-    )
-    sensors = SensorConfig(
-        position_std_m=_pair("sensors.position_std_m", se.get("position_std_m", d_se.position_std_m)),
-        **{k: _positive(f"sensors.{k}", se.get(k, getattr(d_se, k)), allow_zero=True)
-           for k in ("yaw_rate_std_radps", "speed_std_mps", "longitudinal_acceleration_std_mps2",
-                     "lateral_acceleration_std_mps2")})
-    if all(getattr(sensors, k) == 0 for k in ("yaw_rate_std_radps", "speed_std_mps",
-                                              "longitudinal_acceleration_std_mps2", "lateral_acceleration_std_mps2")):
-        raise ConfigError("sensors: at least one proprioceptive channel must be on (std > 0)")
-    jerk = fi.get("jerk_noise", d_f.jerk_noise)
-    if jerk != "estimate":
-        if isinstance(jerk, str):
-            raise ConfigError(f"filters.jerk_noise: expected \"estimate\" or a number > 0, got {jerk!r}")
-        jerk = _positive("filters.jerk_noise", jerk)
-    second = fi.get("second_order_noise", d_f.second_order_noise)
-    if not isinstance(second, bool):
-        raise ConfigError(f"filters.second_order_noise: expected true or false, got {second!r}")
-    filters = FilterConfig(
-        ego_noise=_pair("filters.ego_noise", fi.get("ego_noise", d_f.ego_noise), allow_zero=True),
-        ctra_target_noise=_pair("filters.ctra_target_noise", fi.get("ctra_target_noise", d_f.ctra_target_noise)),
-        jerk_noise=jerk, second_order_noise=second,
-        initialization=_choice("filters.initialization", fi.get("initialization", d_f.initialization),
-                               ("paper", "two_point")),
-    )
-    d = StudyConfig()
-    dt = _positive("dt_s", data.get("dt_s", d.dt_s))
-    duration = _positive("duration_s", data.get("duration_s", d.duration_s))
-    if duration < 2 * dt:
-        raise ConfigError(f"duration_s: must cover at least two steps of dt_s = {dt}, got {duration}")
-    if abs(duration / dt - round(duration / dt)) > 1e-9 * duration / dt:
-        raise ConfigError(f"duration_s: must be a whole number of steps of dt_s = {dt}, got {duration}")
-    return StudyConfig(
-        seed=_integer("seed", data.get("seed", d.seed), 0),
-        trajectories=_integer("trajectories", data.get("trajectories", d.trajectories), 1, 1_000_000),
-        duration_s=duration, dt_s=dt,
-        models=_names("models", data.get("models", d.models), tuple(PAPER_MODELS)),
-        variants=_names("variants", data.get("variants", d.variants), tuple(VARIANTS)),
-        scenario=scenario, sensors=sensors, filters=filters,
-    )
+    return StudyConfig.from_dict(data)
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> StudyConfig:
-    """Read a TOML configuration (default: the embedded paper setup) and apply top-level
-    ``overrides`` (e.g. ``seed=3``, ``trajectories=10``), then validate everything."""
+    """Read a TOML configuration (default: the paper's setup) and apply top-level ``overrides``
+    (e.g. ``seed=3``, ``trajectories=10``; None values are ignored), then validate everything."""
     if path is None:
-        text = default_config_text()
-        where = "the default configuration"
+        data: dict = {}
     else:
         try:
-            text = Path(path).read_text(encoding="utf-8")
+            raw = Path(path).read_bytes()
         except OSError as exc:
-            raise ConfigError(f"--config {path}: cannot read it ({exc.strerror})") from None
-        where = str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+            raise ConfigError(f"--config {path}: cannot read it ({exc.strerror or exc})") from None
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"--config {path}: not UTF-8 text (byte {exc.start}); TOML files are UTF-8") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     data.update({k: v for k, v in overrides.items() if v is not None})
     return parse_config(data)
+
+
+@dataclass(frozen=True)
+class EvaluationConfig(Settings):
+    """Every choice of ``egotrack evaluate`` (docs/real-data.md explains each)."""
+
+    dt_s: float = setting(0.1, "filter rate: 10 Hz (grid of the labels; comma2k19: uniform)", positive())
+    position_std_m: float | None = setting(
+        None, "None: 0.3 m synthetic (ground truth), estimated from the data (comma2k19)", optional(positive()))
+    yaw_rate_std_radps: float = setting(0.01, "synthetic proprioceptive noise and the ego EKF's R", positive())
+    speed_std_mps: float = setting(0.1, "", positive())
+    accel_lon_std_mps2: float = setting(0.1, "", positive())
+    accel_lat_std_mps2: float = setting(0.1, "", positive())
+    min_track_s: float = setting(3.0, "a target needs in-range samples spanning at least this", positive())
+    max_range_m: float = setting(60.0, "samples farther from the ego are not measured", positive())
+    models: tuple[str, ...] = setting(_MODEL_NAMES, "relative models", names(_MODEL_NAMES))
+    variants: tuple[str, ...] = setting(("exact",), "transition variants", names(_VARIANT_NAMES))
+    jerk_noise_m2ps6: float = setting(PAPER_JERK_NOISE, "models A, B: the paper's value (~325)",
+                                      positive(below=1e12))
+    ctra_target_noise: tuple[float, float] = setting(PAPER_CTRA_NOISE, "model C and the global baseline target",
+                                                     pair())
+    ego_noise: tuple[float, float] = setting(PAPER_CTRA_NOISE, "ego CTRA process noise", pair())
+    egos: int = setting(3, "CommonRoad: this many longest vehicles act as ego in turn", integer(1, 1000))
+    turning_yaw_rate_radps: float = setting(0.05, "|ego yaw rate| above this: the step counts as turning",
+                                            positive())
+    global_baseline: bool = setting(True, "the joint global-frame EKF (ground-truth runs only)", boolean())
+    seed: int = setting(0, "seed of the synthetic noise", integer(0, 2**63 - 1))
+
+
+__all__ = ["MAX_STEPS", "EvaluationConfig", "FilterConfig", "SensorConfig", "StudyConfig", "default_config_text",
+           "load_config", "parse_config"]

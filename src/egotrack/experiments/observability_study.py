@@ -15,19 +15,20 @@ from __future__ import annotations
 
 import json
 from concurrent.futures import Executor
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
+from ..simulation.scenarios import STOP_BRAKE_S, STOP_PULL_AWAY_S, STOP_STANDSTILL_S
 from .config import StudyConfig
+from .outputs import write_atomically
 from .study import POOR_CONDITION, StudyResult, run_study
-from .study_report import write_atomically
 
 
 def stopping_config(cfg: StudyConfig) -> StudyConfig:
     """The study's configuration with only stopping targets in realistic motion."""
-    return replace(cfg, scenario=replace(cfg.scenario, kind="realistic", targets=("stopping",)))
+    return cfg.replace(scenario=cfg.scenario.replace(kind="realistic", targets=("stopping",)))
 
 
 def _table_rows(res: StudyResult, variant: str) -> list[dict]:
@@ -49,13 +50,16 @@ def _table_rows(res: StudyResult, variant: str) -> list[dict]:
 
 
 def _stop_window(res: StudyResult, dt: float) -> dict:
-    """Model C's error and det around the standstill (t in [7, 11) s for the stopping profile)."""
+    """Model C's error and det around the standstill of the stopping profile: before braking (from
+    1 s on, after the start-up), at standstill, and from 2 s to 6 s after pulling away."""
     t = np.arange(res.config.steps) * dt
     out = {}
+    stop = (t >= STOP_STANDSTILL_S) & (t < STOP_PULL_AWAY_S)
+    before = (t >= 1.0) & (t < STOP_BRAKE_S)
+    after = (t >= STOP_PULL_AWAY_S + 2.0) & (t < STOP_PULL_AWAY_S + 6.0)
     for key, d in res.delta.items():
         if not key.endswith("/C"):
             continue
-        stop, before, after = (t >= 7.0) & (t < 11.0), (t >= 1.0) & (t < 3.0), (t >= 13.0) & (t < 17.0)
         out[key] = {"error_before_m": float(d[:, before].mean()), "error_standstill_m": float(d[:, stop].mean()),
                     "error_after_m": float(d[:, after].mean()),
                     "gramian_det_standstill_median": float(np.median(res.gramian_det[key][:, stop])),
@@ -102,17 +106,13 @@ def table(summary: dict) -> str:
 
 def write(summary: dict, out: str | Path) -> list[Path]:
     """observability.png and observability.json into *out*, atomically as a set."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     main, stop = summary["_results"]
     v = summary["variant"]
     t = np.arange(main.config.steps) * main.config.dt_s
 
     def write_files(tmp: Path) -> list[str]:
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+        fig = Figure(figsize=(12, 4.5))
+        axes = fig.subplots(1, 2)
         s = t >= 0.5  # skip the initialisation, where every unmeasured entry is zero (v = 0: det = 0)
         for m in main.config.models:
             det = stop.gramian_det[f"{v}/{m}"]
@@ -120,7 +120,7 @@ def write(summary: dict, out: str | Path) -> list[Path]:
         ax2 = axes[0].twinx()
         ax2.plot(t[s], np.median(stop.delta[f"{v}/C"], axis=0)[s], "k:", lw=0.8, label="C error (median)")
         ax2.set_ylabel("Δ [m]")
-        axes[0].axvspan(7, 11, color="grey", alpha=0.15, label="target at standstill")
+        axes[0].axvspan(STOP_STANDSTILL_S, STOP_PULL_AWAY_S, color="grey", alpha=0.15, label="target at standstill")
         axes[0].set(title="stopping target: det G and C's error", xlabel="t [s]", ylabel="det G")
         axes[0].legend(fontsize=7, loc="lower left")
         for key, label in (("global", "global frame (joint with ego)"), (f"{v}/C", "relative C"),
@@ -133,7 +133,6 @@ def write(summary: dict, out: str | Path) -> list[Path]:
             ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(tmp / "observability.png", dpi=110)
-        plt.close(fig)
         data = {k: val for k, val in summary.items() if not k.startswith("_")}
         (tmp / "observability.json").write_text(json.dumps(data, indent=2), encoding="utf-8")
         return ["observability.png", "observability.json"]

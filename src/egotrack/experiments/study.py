@@ -1,6 +1,6 @@
 """The paper's numerical study as a configured pipeline (section "Numerical results").
 
-reference trajectories (CTRA, ``egotrack.sim``) -> proprioceptive and relative position
+reference trajectories (CTRA, ``egotrack.simulation``) -> proprioceptive and relative position
 measurements -> ego EKF -> target EKFs A, B, C for each transition variant -> Delta_jk, NEES,
 NIS -> Table I (tab_estimation_errors).
 
@@ -20,12 +20,14 @@ import numpy as np
 from ..analysis.metrics import canonical_heading, nees, position_error, summarize
 from ..analysis.observability import analyze
 from ..compiled.relative import relative_model
-from ..filters import EgoEstimator, Gaussian, initialize_paper, initialize_two_point, relative_ekf, run_filter
-from ..filters.global_baseline import joint_global_ekf, joint_sensor
-from ..sensors import proprioceptive, relative_position
+from ..filters import run_filter
+from ..geometry import global_to_ego
+from ..sensors import relative_position
 from ..simulation.scenarios import cartesian, generate
 from .config import StudyConfig
 from .executors import Progress, map_tasks
+from .setup import NoiseModel, ego_estimator, ego_sensor, global_baseline_initial, initial_estimate, relative_filter
+from .setup import global_baseline as setup_global_baseline
 
 #: Trajectories per task. Fixed, so that results are the same for any number of workers.
 CHUNK = 5
@@ -85,39 +87,39 @@ def _relative_truth(model, traj) -> np.ndarray:
 POOR_CONDITION = 1e6
 
 
+def noise_model(cfg: StudyConfig, jerk_noise: float) -> NoiseModel:
+    """The filters' noise of the study: the configured CTRA noises and the jerk variance."""
+    return NoiseModel(heading=cfg.filters.ctra_target_noise, white=jerk_noise, ego=cfg.filters.ego_noise)
+
+
 def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool,
                 global_baseline: bool = False) -> dict:
     traj = _trajectories(cfg, lo, hi)
     k, n = cfg.steps, hi - lo
     rngs = [np.random.default_rng(_child(s, 1)) for s in _seeds(cfg)[lo:hi]]
     s = cfg.sensors
-    ego_sensor = proprioceptive(*(None if v == 0 else v for v in (
-        s.yaw_rate_std_radps, s.speed_std_mps, s.longitudinal_acceleration_std_mps2, s.lateral_acceleration_std_mps2)))
-    noise = np.stack([r.standard_normal((k, 2 + ego_sensor.dim)) for r in rngs], axis=1)  # (K, n, 2 + m_ego)
+    noise_cfg = noise_model(cfg, jerk_noise)
+    sensor_e = ego_sensor(s.proprioceptive_sigmas())
+    noise = np.stack([r.standard_normal((k, 2 + sensor_e.dim)) for r in rngs], axis=1)  # (K, n, 2 + m_ego)
     e = traj.ego
-    c, sn = np.cos(e[..., 2]), np.sin(e[..., 2])
-    dx, dy = traj.target[..., 0] - e[..., 0], traj.target[..., 1] - e[..., 1]
-    p_true = np.stack([c * dx + sn * dy, -sn * dx + c * dy], axis=-1)
+    p_true = np.stack(global_to_ego(traj.target[..., 0], traj.target[..., 1], e[..., 0], e[..., 1], e[..., 2]),
+                      axis=-1)
     z = p_true + noise[..., :2] * np.asarray(s.position_std_m)
-    h_ego = ego_sensor.h(e.reshape(k * n, 6)).reshape(k, n, -1)
-    z_ego = h_ego + noise[..., 2:] * np.sqrt(np.diag(ego_sensor.R))
-    ego_est = EgoEstimator(ego_sensor, np.diag(cfg.filters.ego_noise))
-    ego_hist = run_filter(ego_est.ekf, ego_est.initial_state(z_ego[0]), np.full(k, cfg.dt_s), z_ego, ego_sensor)
+    h_ego = sensor_e.h(e.reshape(k * n, 6)).reshape(k, n, -1)
+    z_ego = h_ego + noise[..., 2:] * np.sqrt(np.diag(sensor_e.R))
+    ego_est = ego_estimator(sensor_e, noise_cfg)
+    ego_hist = run_filter(ego_est.ekf, ego_est.initial_state(z_ego[0]), np.full(k, cfg.dt_s), z_ego, sensor_e)
     out: dict = {"delta": {}, "nees": {}, "nis": {}, "estimates": {}, "gramian_det": {}, "condition": {},
                  "position_var": {}, "min_singular": {}, "gramian_det_true": {},
                  "realism": {"ego": e[..., 3:6].astype(np.float32), "target": traj.target[..., 3:6].astype(np.float32)}}
     R = np.diag(np.asarray(s.position_std_m) ** 2)
-    v_ego = np.diag(cfg.filters.ego_noise)
     for variant in cfg.variants:
         for name in cfg.models:
-            m = relative_model(name, variant=variant)
-            v_t = np.diag(cfg.filters.ctra_target_noise) if name == "C" else jerk_noise * np.eye(2)
-            V = np.block([[v_t, np.zeros((2, 2))], [np.zeros((2, 2)), v_ego]])
-            ekf = relative_ekf(m, V, second_order=cfg.filters.second_order_noise)
-            sensor = relative_position(m, list(s.position_std_m))
-            first = initialize_paper(m, z[0], R)
+            m, ekf, sensor = relative_filter(name, variant, noise_cfg, s.position_std_m,
+                                             second_order=cfg.filters.second_order_noise)
+            first = initial_estimate(m, z[0], R)
             if cfg.filters.initialization == "two_point":
-                start = initialize_two_point(m, z[0], z[1], cfg.dt_s, ego_hist.x[1], R)
+                start = initial_estimate(m, z[0], R, "two_point", z_next=z[1], dt=cfg.dt_s, x_ego=ego_hist.x[1])
                 hist = run_filter(ekf, start, np.full(k - 1, cfg.dt_s), z[1:], sensor, x_ego=ego_hist.x[1:],
                                   P_ego=ego_hist.P[1:])
                 x = np.concatenate([first.x[None], hist.x])
@@ -146,15 +148,9 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
             if keep_examples:
                 out["estimates"][key] = x[..., :2]
     if global_baseline:
-        js = joint_sensor(float(np.mean(s.position_std_m)), ego_sensor)
-        target0 = relative_model("C").to_global(np.column_stack([z[0], np.zeros((n, 4))]), ego_hist.x[0])
-        x0 = np.concatenate([target0, ego_hist.x[0]], axis=1)
-        P0 = np.zeros((n, 12, 12))
-        P0[:, :2, :2] = R
-        P0[:, 2:6, 2:6] = np.diag([np.pi, 0.5, 30.0, 5.0]) ** 2
-        P0[:, 6:, 6:] = ego_hist.P[0]
-        glob = run_filter(joint_global_ekf(np.diag(cfg.filters.ctra_target_noise), v_ego), Gaussian(x0, P0),
-                          np.full(k, cfg.dt_s), np.concatenate([z, z_ego], axis=2), js)
+        ekf_g, sensor_g = setup_global_baseline(s.position_std_m, sensor_e, noise_cfg)
+        start = global_baseline_initial(z[0], R, ego_hist.x[0], ego_hist.P[0])
+        glob = run_filter(ekf_g, start, np.full(k, cfg.dt_s), np.concatenate([z, z_ego], axis=2), sensor_g)
         out["position_var"]["global"] = (glob.P[:, :, 0, 0] + glob.P[:, :, 1, 1]).T
     if keep_examples:
         out["examples"] = {"ego": e[..., :3], "target": traj.target[..., :3], "relative": p_true,

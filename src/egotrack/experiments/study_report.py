@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from .outputs import write_atomically
 from .study import PAPER_GRAMIAN, PAPER_TABLE, StudyResult
@@ -46,18 +47,14 @@ def table(result: StudyResult) -> str:
 
 
 def _figures(result: StudyResult, folder: Path) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     cfg = result.config
     t = np.arange(cfg.steps) * cfg.dt_s
     names = []
     ex = result.examples
     if ex:
         n_show = min(3, ex["ego"].shape[1])
-        fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+        fig = Figure(figsize=(12, 5))
+        axes = fig.subplots(1, 2)
         for j in range(n_show):
             (line,) = axes[0].plot(ex["ego"][:, j, 0], ex["ego"][:, j, 1], "-", lw=1.5, label=f"ego {j}")
             axes[0].plot(ex["target"][:, j, 0], ex["target"][:, j, 1], "--", color=line.get_color(), lw=1.2,
@@ -76,9 +73,9 @@ def _figures(result: StudyResult, folder: Path) -> list[str]:
             ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(folder / "trajectories.png", dpi=110)
-        plt.close(fig)
         names.append("trajectories.png")
-    fig, axes = plt.subplots(1, len(cfg.variants), figsize=(6 * len(cfg.variants), 4.5), sharey=True, squeeze=False)
+    fig = Figure(figsize=(6 * len(cfg.variants), 4.5))
+    axes = fig.subplots(1, len(cfg.variants), sharey=True, squeeze=False)
     for ax, v in zip(axes[0], cfg.variants, strict=True):
         for m in cfg.models:
             d = result.delta[f"{v}/{m}"]
@@ -90,16 +87,15 @@ def _figures(result: StudyResult, folder: Path) -> list[str]:
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(folder / "error_over_time.png", dpi=110)
-    plt.close(fig)
     names.append("error_over_time.png")
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     keys = [f"{v}/{m}" for v in cfg.variants for m in cfg.models]
     ax.boxplot([result.delta[k].max(axis=1) for k in keys], tick_labels=keys)
     ax.set(title="per-trajectory maximum error max_k Δ_jk", ylabel="[m]")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(folder / "max_error_distribution.png", dpi=110)
-    plt.close(fig)
     names.append("max_error_distribution.png")
     return names
 

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from ..errors import EgotrackError
 from .config import ConfigError, StudyConfig, parse_config
@@ -284,11 +285,6 @@ class SweepResult:
     def figures(self, folder: str | Path, dpi: int = 80) -> list[Path]:
         """One PNG per swept parameter: error (mean ± std over seeds) against that parameter, one
         panel per model and metric, one line per variant × combination of the other parameters."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         folder = Path(folder)
         rows = self.table()
         models = list(dict.fromkeys(r["model"] for r in rows))
@@ -299,8 +295,8 @@ class SweepResult:
             numeric = all(isinstance(x, int | float) for x in xs)
             pos = {x: (x if numeric else i) for i, x in enumerate(xs)}
             others = [n for n in self.names if n != name]
-            fig, axes = plt.subplots(2, len(models), figsize=(3.6 * len(models), 5.6), squeeze=False,
-                                     sharex=True)
+            fig = Figure(figsize=(3.6 * len(models), 5.6))
+            axes = fig.subplots(2, len(models), squeeze=False, sharex=True)
             for col, model in enumerate(models):
                 for ri, metric in enumerate(("av_max_error_m", "av_mean_error_m")):
                     ax = axes[ri][col]
@@ -329,14 +325,13 @@ class SweepResult:
             fig.tight_layout()
             path = folder / f"sweep_{name.replace('.', '_')}.png"
             fig.savefig(path, dpi=dpi)
-            plt.close(fig)
             out.append(path)
         return out
 
     def write(self, out: str | Path, *, figures: bool = True) -> list[Path]:
         """sweep.csv, sweep.parquet (with pyarrow), figures and sweep.json into *out*, moved into place
         together (sweep.json last) so that an interrupted run leaves no partial set."""
-        from .study_report import write_atomically
+        from .outputs import write_atomically
 
         def write_files(tmp: Path) -> list[str]:
             names = [p.name for p in self.figures(tmp)] if figures else []

@@ -14,10 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-def wrap(angle: np.ndarray) -> np.ndarray:
-    """Angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - angle, 2 * np.pi)
+from ..geometry import wrap_angle
 
 
 def symmetric(P: np.ndarray) -> np.ndarray:
@@ -68,7 +65,7 @@ def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
         return _frozen(x, P_new)
     x = np.array(mean, dtype=float)
     for i in angle_indices:
-        x[:, i] = wrap(x[:, i])
+        x[:, i] = wrap_angle(x[:, i])
     return _frozen(x, symmetric(A @ P @ np.swapaxes(A, 1, 2) + Q))
 
 
@@ -89,7 +86,7 @@ def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R:
         return Update(_frozen(x_new, P_new), innov, S, nis, loglik, mask.copy())
     innov = np.where(mask[:, None], z, z_pred) - z_pred
     for i in angle_z:
-        innov[:, i] = wrap(innov[:, i])
+        innov[:, i] = wrap_angle(innov[:, i])
     Ht = np.swapaxes(H, 1, 2)
     HP = H @ P
     S = symmetric(HP @ Ht + R)
@@ -98,7 +95,7 @@ def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R:
     K = np.swapaxes(sol[:, :, :-1], 1, 2)
     x_new = x + np.einsum("nij,nj->ni", K, innov)
     for i in angle_x:
-        x_new[:, i] = wrap(x_new[:, i])
+        x_new[:, i] = wrap_angle(x_new[:, i])
     I_KH = np.eye(P.shape[1]) - K @ H
     P_new = symmetric(I_KH @ P @ np.swapaxes(I_KH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2))  # Joseph form
     keep = ~mask

@@ -11,23 +11,23 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..defaults import EGO_INITIAL_SIGMA, EGO_POSE_SIGMA, PAPER_CTRA_NOISE
 from ..sensors import Sensor, proprioceptive
 from .core import Gaussian, Update
 from .ekf import ExtendedKalmanFilter, global_ekf
 
-#: The paper's CTRA process noise: cov(nu_psi_ddot, nu_a_dot) = diag(1 rad^2/s^4, 25 m^2/s^6).
-PAPER_CTRA_NOISE = np.diag([1.0, 25.0])
-
 
 class EgoEstimator:
-    """CTRA ego EKF. ``sensor`` defaults to all four proprioceptive channels."""
+    """CTRA ego EKF. ``sensor`` defaults to all four proprioceptive channels, ``V`` (the CTRA
+    noise covariance) to the paper's diag(PAPER_CTRA_NOISE)."""
 
-    def __init__(self, sensor: Sensor | None = None, V=PAPER_CTRA_NOISE):
+    def __init__(self, sensor: Sensor | None = None, V=None):
         self.sensor = sensor if sensor is not None else proprioceptive()
-        self.ekf: ExtendedKalmanFilter = global_ekf("ctra", V)
+        self.ekf: ExtendedKalmanFilter = global_ekf("ctra", np.diag(PAPER_CTRA_NOISE) if V is None else V)
 
-    def initial_state(self, z, *, speed_sigma: float = 1.0, yaw_rate_sigma: float = 0.05,
-                      acc_sigma: float = 1.0) -> Gaussian:
+    def initial_state(self, z, *, speed_sigma: float = EGO_INITIAL_SIGMA["v"],
+                      yaw_rate_sigma: float = EGO_INITIAL_SIGMA["psi_dot"],
+                      acc_sigma: float = EGO_INITIAL_SIGMA["a"]) -> Gaussian:
         """Start at the origin, heading 0 (the global pose is arbitrary and unobservable),
         with yaw rate, speed and acceleration from the first measurement where measured."""
         z = np.asarray(z, dtype=float)
@@ -37,7 +37,7 @@ class EgoEstimator:
         for name, col in (("yaw_rate", 3), ("speed", 4), ("longitudinal_acceleration", 5)):
             if name in names:
                 x[:, col] = z[:, names.index(name)]
-        sig = np.array([1e-3, 1e-3, 1e-3, yaw_rate_sigma, speed_sigma, acc_sigma])
+        sig = np.array([EGO_POSE_SIGMA] * 3 + [yaw_rate_sigma, speed_sigma, acc_sigma])
         return Gaussian(x, np.broadcast_to(np.diag(sig**2), (n, 6, 6)).copy())
 
     def predict(self, state: Gaussian, dt) -> Gaussian:

@@ -50,8 +50,8 @@ class RelativeProcess:
         return self.model.angle_indices
 
     @property
-    def identity(self) -> str:
-        return self.model.dynamics.key()
+    def state_space(self) -> str:
+        return self.model.state_space
 
     @property
     def backend(self) -> str:
@@ -63,12 +63,13 @@ class RelativeProcess:
         n = x.shape[0]
         xe = check.batch("x_ego", x_ego, self.model.n_ego, n)
         pe = check.covariance("P_ego", P_ego, self.model.n_ego, n)
-        F, A, B, G = self.model._linearize(x, xe, dt)  # x and dt were validated by the filter
+        F, A, B, G = self.model.kernels.linearize(x, xe, dt)  # x and dt were validated by the filter
         Q = G @ self.V @ np.swapaxes(G, 1, 2)
         if self.input_noise:
             Q = Q + B @ pe @ np.swapaxes(B, 1, 2)
         if self.second_order:
-            hess = self.model._hessian(x, xe, dt)  # validated above
+            hess = self.model.kernels.noise_hessian(x, xe, dt)[0].reshape(n, self.n, self.model.n_noise,
+                                                                         self.model.n_noise)  # validated above
             F = F + 0.5 * np.einsum("nkij,ij->nk", hess, self.V)
             hv = np.einsum("nkij,jl->nkil", hess, self.V)
             Q = Q + 0.5 * np.einsum("nkij,nlji->nkl", hv, hv)
@@ -94,15 +95,15 @@ class GlobalProcess:
         return self.transition.angle_indices
 
     @property
-    def identity(self) -> str:
-        return self.transition.model.name
+    def state_space(self) -> str:
+        return self.transition.state_space
 
     @property
     def backend(self) -> str:
         return self.transition.backend
 
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
-        F, A, G = self.transition._linearize(x, dt)  # x and dt were validated by the filter
+        F, A, G = self.transition.kernels.linearize(x, dt)  # x and dt were validated by the filter
         return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
 
 
@@ -138,9 +139,9 @@ class ExtendedKalmanFilter:
         if not isinstance(sensor, Sensor) or sensor.n_state != self.n:
             raise InputError(f"sensor: expected a Sensor on this filter's {self.n}-component state, got "
                              f"{getattr(sensor, 'name', type(sensor).__name__)!r} on {getattr(sensor, 'n_state', '?')}")
-        if sensor.model is not None and sensor.model != self.process.identity:
+        if sensor.state_space is not None and sensor.state_space != self.process.state_space:
             raise InputError(f"sensor: {sensor.name!r} was built for another model than this filter's "
-                             f"({self.process.identity})")
+                             f"(state space {sensor.state_space}, the filter's {self.process.state_space})")
         state = self.check_state(state)
         n = state.n_tracks
         m = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
@@ -156,7 +157,7 @@ class ExtendedKalmanFilter:
         if sensor.n_aux:
             z_pred, H, H_aux = sensor.evaluate(state.x, x_ego)
         else:  # the state was validated above
-            z_pred, H, H_aux = sensor._fn(state.x, np.zeros((n, 0)))
+            z_pred, H, H_aux = sensor.kernel(state.x, np.zeros((n, 0)))
         R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))
         if sensor.n_aux and P_ego is not None:
             pe = check.covariance("P_ego", P_ego, sensor.n_aux, n)

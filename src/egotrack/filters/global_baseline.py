@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 import sympy as sp
 
-from ..sensors import Sensor, _noise_matrix, compile_sensor
+from ..defaults import PAPER_CTRA_NOISE
+from ..sensors import Sensor, compile_sensor, diagonal_covariance
 from ..symbolic.coordinates import rotation
 from ..symbolic.models import CTRA, GlobalModel, Layout
 from .ekf import ExtendedKalmanFilter, global_ekf
@@ -33,8 +34,10 @@ def _pair_model() -> GlobalModel:
 PAIR = _pair_model()
 
 
-def joint_sensor(position_sigma: float, ego_sensor: Sensor) -> Sensor:
-    """Relative position of the target plus the ego's proprioceptive channels, on the joint state."""
+def joint_sensor(position_sigma, ego_sensor: Sensor) -> Sensor:
+    """Relative position of the target plus the ego's proprioceptive channels, on the joint state;
+    ``position_sigma`` (m): one value for x and y, or two."""
+    sig = [float(position_sigma)] * 2 if np.ndim(position_sigma) == 0 else [float(s) for s in position_sigma]
     x = [sp.Symbol(n, real=True) for n in PAIR.state_names]
     xt, xe = sp.Matrix(x[:6]), sp.Matrix(x[6:])
     p = rotation(xe[2]) * (xt[0:2, :] - xe[0:2, :])
@@ -43,13 +46,13 @@ def joint_sensor(position_sigma: float, ego_sensor: Sensor) -> Sensor:
     names = ["x", "y", *ego_sensor.component_names]
     exprs = [*p, *(channels[c] for c in ego_sensor.component_names)]
     R = np.zeros((len(names), len(names)))
-    R[:2, :2] = _noise_matrix("position_sigma", [position_sigma, position_sigma])
+    R[:2, :2] = diagonal_covariance("position_sigma", sig)
     R[2:, 2:] = ego_sensor.R
-    return compile_sensor("joint_global", names, exprs, x, [], R, model=PAIR.name)
+    return compile_sensor("joint_global", names, exprs, x, [], R, state_space=PAIR.key())
 
 
 def joint_global_ekf(V_target=None, V_ego=None) -> ExtendedKalmanFilter:
-    """EKF over (target, ego) in global coordinates; V_* default to the paper's diag(1, 25)."""
-    vt = np.diag([1.0, 25.0]) if V_target is None else np.asarray(V_target, float)
-    ve = np.diag([1.0, 25.0]) if V_ego is None else np.asarray(V_ego, float)
+    """EKF over (target, ego) in global coordinates; V_* default to the paper's diag(PAPER_CTRA_NOISE)."""
+    vt = np.diag(PAPER_CTRA_NOISE) if V_target is None else np.asarray(V_target, float)
+    ve = np.diag(PAPER_CTRA_NOISE) if V_ego is None else np.asarray(V_ego, float)
     return global_ekf(PAIR, np.block([[vt, np.zeros((2, 2))], [np.zeros((2, 2)), ve]]))

@@ -34,8 +34,8 @@ from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, Unscen
 
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
-from ..filters.core import wrap
 from ..filters.ekf import RelativeProcess
+from ..geometry import wrap_angle as wrap
 from ..sensors import Sensor
 
 

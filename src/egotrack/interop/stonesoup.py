@@ -54,8 +54,8 @@ from stonesoup.types.state import State
 
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
-from ..filters.core import wrap
 from ..filters.ekf import RelativeProcess
+from ..geometry import wrap_angle as wrap
 from ..sensors import Sensor
 
 _EGO_KEYS = ("ego", "x_ego", "P_ego")

@@ -19,15 +19,13 @@ from ..errors import unknown
 from . import av2, comma2k19, commonroad
 from .av2 import load_av2
 from .base import (
+    VEHICLE_CATEGORIES,
     EgoMotion,
     Recording,
     RecordingError,
     Track,
     dedupe_times,
-    ego_to_global,
-    global_to_ego,
     local_poly_derivatives,
-    wrap_angle,
     yaw_from_quaternion,
 )
 from .comma2k19 import load_comma2k19
@@ -81,7 +79,7 @@ def load(path: str | Path, format: str | None = None, **options) -> Recording:
 
 
 __all__ = [
-    "FORMATS", "EgoMotion", "Format", "Recording", "RecordingError", "Track", "dedupe_times", "detect_format",
-    "ego_to_global", "global_to_ego", "load", "load_av2", "load_comma2k19", "load_commonroad",
-    "local_poly_derivatives", "wrap_angle", "yaw_from_quaternion",
+    "FORMATS", "VEHICLE_CATEGORIES", "EgoMotion", "Format", "Recording", "RecordingError", "Track", "dedupe_times",
+    "detect_format", "load", "load_av2", "load_comma2k19", "load_commonroad", "local_poly_derivatives",
+    "yaw_from_quaternion",
 ]

@@ -1,6 +1,6 @@
 """The common recording type every loader returns, and the numeric helpers they share.
 
-Conventions (the project's, see ``egotrack.frames.rotation``):
+Conventions (the project's, see ``egotrack.geometry``):
 
 * times are float64 seconds from the recording's own origin (``Recording.metadata["t_origin"]``
   says what that origin is in the source's clock), strictly increasing within every array;
@@ -23,9 +23,17 @@ from typing import Literal
 import numpy as np
 
 from ..errors import EgotrackError
+from ..geometry import ego_to_global, global_to_ego, wrap_angle
 
 Frame = Literal["ego", "global"]
 FRAMES_OF_TARGETS: tuple[str, ...] = ("ego", "global")
+
+
+#: Target categories that count as vehicles (AV2 labels, CommonRoad obstacle types, comma2k19 radar).
+VEHICLE_CATEGORIES = frozenset({
+    "REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS", "BOX_TRUCK", "TRUCK", "TRUCK_CAB",
+    "MOTORCYCLE", "car", "truck", "bus", "motorcycle", "priorityVehicle", "radar_object",
+})
 
 
 class RecordingError(EgotrackError, ValueError):
@@ -43,11 +51,6 @@ def fail(path: Path | str, problem: str) -> RecordingError:
 # --------------------------------------------------------------------------------------------
 # numeric helpers
 # --------------------------------------------------------------------------------------------
-
-def wrap_angle(a):
-    """Angles wrapped to [-π, π)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
-
 
 def yaw_from_quaternion(qw, qx, qy, qz) -> np.ndarray:
     """Yaw (rotation about z, counter-clockwise) of Hamilton quaternions (w, x, y, z), as the
@@ -126,22 +129,6 @@ def local_poly_derivatives(t: np.ndarray, y: np.ndarray, half_window: float) -> 
     rhs = np.einsum("nka,nk->na", basis, yy)
     coef = np.linalg.solve(normal, rhs[..., None])[..., 0]
     return coef[:, 1] / scale, 2 * coef[:, 2] / scale**2
-
-
-def global_to_ego(x, y, ego_x, ego_y, ego_yaw) -> tuple[np.ndarray, np.ndarray]:
-    """Positions over ground -> ego frame (x forward, y left): ``r(yaw) (p - p_ego)``."""
-    dx = np.asarray(x, dtype=float) - ego_x
-    dy = np.asarray(y, dtype=float) - ego_y
-    c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-    return c * dx + s * dy, -s * dx + c * dy
-
-
-def ego_to_global(x, y, ego_x, ego_y, ego_yaw) -> tuple[np.ndarray, np.ndarray]:
-    """Ego-frame positions -> over ground: ``p_ego + r(yaw)ᵀ p``."""
-    x = np.asarray(x, dtype=float)
-    y = np.asarray(y, dtype=float)
-    c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-    return ego_x + c * x - s * y, ego_y + s * x + c * y
 
 
 def _nan(n: int) -> np.ndarray:

@@ -3,7 +3,7 @@
 Every trajectory has its own random stream (``numpy.random.SeedSequence(seed).spawn``), so a
 trajectory's content never depends on how trajectories are grouped into batches or workers.
 
-Scenario kinds (``ScenarioConfig.kind``):
+Scenario kinds (:attr:`Scenario.kind`):
 
 * ``paper`` — the paper as written: CTRA with the noise (nu_psi_ddot, nu_a_dot) redrawn every
   40 ms for 20 s, then white noise added to psi. Yaw rate and acceleration random-walk freely:
@@ -27,7 +27,35 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..compiled.global_model import GlobalTransition
-from ..experiments.config import ScenarioConfig
+from ..defaults import PAPER_CTRA_NOISE
+from ..settings import Settings, choice, names, pair, positive, setting
+
+TARGET_KINDS = ("followed", "oncoming", "crossing", "stopping")
+SCENARIO_KINDS = ("paper", "realistic")
+
+
+@dataclass(frozen=True)
+class Scenario(Settings):
+    """How the reference trajectories are generated (the ``[scenario]`` section of the study)."""
+
+    title = "reference trajectories (section Simulation setup); docs/study.md explains every CHOICE"
+    kind: str = setting("paper", '"paper": CTRA noise redrawn every step, as written; "realistic": bounded',
+                        choice(SCENARIO_KINDS))
+    ctra_noise: tuple[float, float] = setting(
+        PAPER_CTRA_NOISE, "cov(nu_psi_ddot, nu_a_dot) = diag(1 rad^2/s^4, 25 m^2/s^6), ego and target",
+        pair(allow_zero=True))
+    heading_perturbation_std_rad: float = setting(
+        0.0008, "CHOICE: white noise added to psi after every step; = sigma_psi_ddot dt^2 / 2",
+        positive(allow_zero=True))
+    targets: tuple[str, ...] = setting(("followed", "oncoming", "crossing"),
+                                       "CHOICE: target kinds, cycled over the trajectories", names(TARGET_KINDS))
+    ego_speed_mps: tuple[float, float] = setting((10.0, 25.0), "CHOICE: initial ego speed, uniform in this range",
+                                                 pair(ordered=True, allow_zero=True))
+    relax_time_s: float = setting(2.0, "realistic only: yaw rate and acceleration relax to zero with this time",
+                                  positive())
+    max_speed_mps: float = setting(40.0, "realistic only", positive())
+    max_acceleration_mps2: float = setting(4.0, "realistic only", positive())
+    max_lateral_acceleration_mps2: float = setting(4.0, "realistic only", positive())
 
 _CTRA = None
 
@@ -61,19 +89,24 @@ def _initial_target(kind: str, ego0: np.ndarray, rng: np.random.Generator) -> np
     return np.array([x + c * ahead - s * left, y + s * ahead + c * left, heading, 0.0, max(speed, 0.0), 0.0])
 
 
+#: The stopping target's profile (s): it brakes from STOP_BRAKE_S to a standstill at STOP_STANDSTILL_S,
+#: waits until STOP_PULL_AWAY_S, then pulls away at STOP_PULL_AWAY_MPS2.
+STOP_BRAKE_S, STOP_STANDSTILL_S, STOP_PULL_AWAY_S = 3.0, 7.0, 11.0
+STOP_PULL_AWAY_MPS2 = 1.5
+
+
 def _stopping_profile(t: float, v0: float) -> tuple[float, float]:
-    """(acceleration, yaw rate) of the stopping target: brake from t = 3 s to a standstill in
-    4 s, wait 4 s, then pull away at 1.5 m/s^2."""
-    if t < 3.0:
+    """(acceleration, yaw rate) of the stopping target at time *t* (see STOP_*)."""
+    if t < STOP_BRAKE_S:
         return 0.0, 0.0
-    if t < 7.0:
-        return -v0 / 4.0, 0.0
-    if t < 11.0:
+    if t < STOP_STANDSTILL_S:
+        return -v0 / (STOP_STANDSTILL_S - STOP_BRAKE_S), 0.0
+    if t < STOP_PULL_AWAY_S:
         return 0.0, 0.0
-    return 1.5, 0.0
+    return STOP_PULL_AWAY_MPS2, 0.0
 
 
-def generate(cfg: ScenarioConfig, steps: int, dt: float, seeds: list[np.random.SeedSequence],
+def generate(cfg: Scenario, steps: int, dt: float, seeds: list[np.random.SeedSequence],
              kinds: list[str]) -> Trajectories:
     """Reference trajectories for the given per-trajectory seeds and target kinds."""
     n = len(seeds)
@@ -109,7 +142,7 @@ def generate(cfg: ScenarioConfig, steps: int, dt: float, seeds: list[np.random.S
     return Trajectories(ego, tgt, tuple(kinds))
 
 
-def _bounded(x: np.ndarray, cfg: ScenarioConfig, dt: float) -> np.ndarray:
+def _bounded(x: np.ndarray, cfg: Scenario, dt: float) -> np.ndarray:
     out = x.copy()
     relax = np.exp(-dt / cfg.relax_time_s)
     out[:, 3] *= relax

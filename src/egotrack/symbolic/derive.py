@@ -20,8 +20,8 @@ Given a global target model f_t, a global ego model f_ego and a coordinate map m
   with the ego placed at the origin (every model here is translation invariant; this is
   checked). The tests verify it against fine-step integration of the global dynamics.
 
-Two :class:`Variant` s exist. ``exact``: the frame follows the ego's actual heading and yaw
-rate over the step. ``paper``: the frame turns at the constant initial yaw rate over the step
+Two :class:`Variant` s exist. ``exact``: the axes follow the ego's actual heading and yaw
+rate over the step. ``paper``: the axes turn at the constant initial yaw rate over the step
 (what the paper's printed fields eq_pure_relative_highest_derivative,
 eq_mixed_white_noise_jerk_vector_field and eq_CTRA_mixed_vector_field do) and the solution is
 expanded to first order in the angular (psi_ddot) noises, as the paper does.
@@ -36,7 +36,7 @@ from functools import cached_property
 import sympy as sp
 
 from ..errors import ModelError, unknown
-from .coordinates import CoordinateMap, get_frame
+from .coordinates import CoordinateMap, get_coordinate_map
 from .models import KINEMATIC_NAMES, GlobalModel, Kinematics, get_model
 
 #: Bump when the derivation or code generation changes, so that disk caches are rebuilt.
@@ -45,15 +45,15 @@ DERIVATION_VERSION = "3"
 
 @dataclass(frozen=True)
 class Variant:
-    """How the discrete transition treats the frame rotation and the angular noise.
+    """How the discrete transition treats the rotation of the axes and the angular noise.
 
-    ``frame_rotation``: ``"actual"`` (the frame heading and yaw rate are the ego's, noise
+    ``axes_rotation``: ``"actual"`` (the axes' heading and rate are the ego's, noise
     included) or ``"nominal"`` (they follow the ego's noise-free motion over the step).
     ``angular_noise_order``: ``None`` (exact) or ``1`` (first-order expansion in psi_ddot).
     """
 
     name: str
-    frame_rotation: str
+    axes_rotation: str
     angular_noise_order: int | None
 
 
@@ -81,7 +81,7 @@ PAPER_MODELS: dict[str, tuple[str, str, str]] = {
 
 _KAPPA = sp.Matrix([sp.Symbol(f"kappa_{n}", real=True) for n in KINEMATIC_NAMES])
 _KAPPA_DOT = sp.Matrix([sp.Symbol(f"kappa_dot_{n}", real=True) for n in KINEMATIC_NAMES])
-_FRAME = (KINEMATIC_NAMES.index("frame_heading"), KINEMATIC_NAMES.index("frame_rate"))
+_AXES = (KINEMATIC_NAMES.index("axes_heading"), KINEMATIC_NAMES.index("axes_rate"))
 
 
 def canonical(expr: sp.Expr) -> sp.Expr:
@@ -137,17 +137,17 @@ class RelativeDynamics:
     :attr:`dt` (the step).
     """
 
-    def __init__(self, target: GlobalModel | str, ego: GlobalModel | str, frame: CoordinateMap | str,
+    def __init__(self, target: GlobalModel | str, ego: GlobalModel | str, coordinates: CoordinateMap | str,
                  name: str | None = None):
-        self.target, self.ego, self.frame = get_model(target), get_model(ego), get_frame(frame)
-        self.frame.check(self.target)
+        self.target, self.ego, self.coordinates = get_model(target), get_model(ego), get_coordinate_map(coordinates)
+        self.coordinates.check(self.target)
         if self.ego.kinematics_fn is None:
             raise ModelError(f"ego model {self.ego.name!r} defines no kinematics")
-        self.name = name or f"{self.target.name}/{self.ego.name}/{self.frame.name}"
-        self.state_names = self.frame.state_names(self.target)
+        self.name = name or f"{self.target.name}/{self.ego.name}/{self.coordinates.name}"
+        self.state_names = self.coordinates.state_names(self.target)
         self.state = sp.Matrix([sp.Symbol(n, real=True) for n in self.state_names])
         self.ego_state, ego_noise = self.ego.symbols("_ego")
-        self._target_state, target_noise = self.target.symbols("_tg")
+        self.target_state, target_noise = self.target.symbols("_tg")
         target_noise = sp.Matrix([sp.Symbol("nu_" + n, real=True) for n in self.target.noise_names])
         self.target_noise, self.ego_noise = target_noise, ego_noise
         self.noise = sp.Matrix.vstack(target_noise, ego_noise)
@@ -163,11 +163,11 @@ class RelativeDynamics:
     @cached_property
     def _field_in_kinematics(self) -> sp.Matrix:
         """d/dt xi_rel as a function of xi_rel, ego kinematics kappa and their rates."""
-        xt = self._target_state
+        xt = self.target_state
         kin = Kinematics.from_vector(_KAPPA)
-        m = self.frame.forward(self.target, xt, kin)
+        m = self.coordinates.forward(self.target, xt, kin)
         f = m.jacobian(xt) * self.target.field(xt, self.target_noise) + m.jacobian(_KAPPA) * _KAPPA_DOT
-        xt_of_rel = self.frame.inverse(self.target, self.state, kin)
+        xt_of_rel = self.coordinates.inverse(self.target, self.state, kin)
         f = f.xreplace(dict(zip(xt, xt_of_rel, strict=True)))
         f = f.applyfunc(tidy)
         if f.has(_KAPPA[0]) or f.has(_KAPPA[1]):
@@ -204,7 +204,7 @@ class RelativeDynamics:
         """eq_cont_dynamics_general: the field with the ego trajectory F_ego(xi_ego, t, nu_ego)
         inserted; the ego symbols stand for the ego state at the start of the step.
 
-        With the ``paper`` variant the frame axes turn at the constant initial yaw rate; the
+        With the ``paper`` variant the axes turn at the constant initial yaw rate; the
         first-order expansion in the angular noise (which the paper applies when it solves
         the field) is applied here only if ``expand`` is true."""
         v = get_variant(variant)
@@ -212,10 +212,10 @@ class RelativeDynamics:
         kin, rate = self._ego_kinematics_and_rates(self.ego_state, self.ego_noise)
         along = dict(zip(self.ego_state, xe_t, strict=True))
         kin_t, rate_t = kin.xreplace(along), rate.xreplace(along)
-        if v.frame_rotation == "nominal":
+        if v.axes_rotation == "nominal":
             xe_nom = self.ego.solution(self._ego_at_origin(), self.t, self.ego_noise.xreplace(self._ego_angular_zero()))
             kin_nom = self.ego.kinematics(xe_nom).vector()
-            for i, source in zip(_FRAME, (2, 3), strict=True):  # frame axes turn with the noise-free ego
+            for i, source in zip(_AXES, (2, 3), strict=True):  # the axes turn with the noise-free ego
                 kin_t[i] = kin_nom[source]
                 rate_t[i] = sp.diff(kin_nom[source], self.t)
         mapping = dict(zip(_KAPPA, kin_t, strict=True)) | dict(zip(_KAPPA_DOT, rate_t, strict=True))
@@ -230,24 +230,60 @@ class RelativeDynamics:
         """eq_discrete_time_solution: F_rel(xi_rel, xi_ego, dt, nu) by the conjugation identity."""
         v = get_variant(variant)
         xe0 = self._ego_at_origin()
-        xt0 = self.frame.inverse(self.target, self.state, self.ego.kinematics(xe0))
+        xt0 = self.coordinates.inverse(self.target, self.state, self.ego.kinematics(xe0))
         xt1 = self.target.solution(xt0, self.dt, self.target_noise)
         kin1 = self.ego.kinematics(self.ego.solution(xe0, self.dt, self.ego_noise))
-        if v.frame_rotation == "nominal":
+        if v.axes_rotation == "nominal":
             calm = self.ego_noise.xreplace(self._ego_angular_zero())
             nominal = self.ego.kinematics(self.ego.solution(xe0, self.dt, calm))
-            kin1 = kin1.with_frame(nominal.heading, nominal.yaw_rate)
-        f = self.frame.forward(self.target, xt1, kin1)
+            kin1 = kin1.with_axes(nominal.heading, nominal.yaw_rate)
+        f = self.coordinates.forward(self.target, xt1, kin1)
         if v.angular_noise_order == 1:
             f = first_order(f, self._angular_noises())
         return f
+
+    # -- starting a track from a measured position and velocity ------------------------------
+
+    def state_from_motion(self) -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, sp.Matrix, tuple[int, ...]]:
+        """The relative state of a target seen at ego-frame position ``p`` moving with the
+        ego-frame velocity ``v_rel = dp/dt`` (what differencing two positions measures), with
+        every other component of its global state zero (the target model's ``from_motion``).
+
+        ``p = r(theta) (p_t - p_ego)`` gives ``v_t = v_ego + r^T (v_rel - omega r' r^T p)``
+        (r' = dr/dtheta, theta and omega the heading and rate of the axes): the velocity over
+        ground, from which the target model builds its state s, which the map takes to x_rel.
+
+        Returns ``(p, v_rel, x_rel, M, measured)``: the symbols of p and v_rel (each 2 x 1), the
+        relative state as an expression in them and the ego state, the map's Jacobian
+        ``d x_rel / d s`` at that state (n x n_target), and the indices of s that the motion
+        determines (the others are the zeros a prior must cover)."""
+        p = sp.Matrix(sp.symbols("p_x p_y", real=True))
+        vr = sp.Matrix(sp.symbols("v_rel_x v_rel_y", real=True))
+        kin = self.ego.kinematics(self._ego_at_origin())
+        th = sp.Dummy("theta", real=True)
+        r = sp.Matrix([[sp.cos(th), sp.sin(th)], [-sp.sin(th), sp.cos(th)]])
+        dr = sp.diff(r, th).xreplace({th: kin.axes_heading})
+        r = r.xreplace({th: kin.axes_heading})
+        v_t = sp.Matrix(kin.velocity) + r.T * (vr - kin.axes_rate * dr * r.T * p)
+        s_t = self.target.from_motion(r.T * p + sp.Matrix(kin.position), v_t)
+        xt = self.target_state
+        m = self.coordinates.forward(self.target, xt, kin)
+        at = dict(zip(xt, s_t, strict=True))
+        measured = tuple(i for i, e in enumerate(s_t) if e.free_symbols & (set(p) | set(vr)))
+        return p, vr, m.xreplace(at), m.jacobian(xt).xreplace(at), measured
 
     def definition(self, variant: str | Variant = "exact") -> str:
         """A canonical text of everything the compiled model depends on (the cache key)."""
         v = get_variant(variant)
         return "\n".join([DERIVATION_VERSION, self.name, repr(v), repr(self.state_names),
                           repr(self.ego_state_names), repr(self.noise_names),
-                          self.target.definition(), self.ego.definition(), self.frame.definition(self.target)])
+                          self.target.definition(), self.ego.definition(), self.coordinates.definition(self.target)])
+
+    @property
+    def state_space(self) -> str:
+        """Identity of the relative state space (the same for every variant): sensors built for
+        it carry it, and filters refuse a sensor of another state space."""
+        return self.key("exact")
 
     def key(self, variant: str | Variant = "exact") -> str:
         v = get_variant(variant)
@@ -258,26 +294,26 @@ class RelativeDynamics:
 
 
 def derive(model: str | None = None, *, target: GlobalModel | str | None = None, ego: GlobalModel | str | None = None,
-           frame: CoordinateMap | str | None = None) -> RelativeDynamics:
-    """Derive relative dynamics: a paper model ``"A"``, ``"B"``, ``"C"`` or target/ego/frame."""
+           coordinates: CoordinateMap | str | None = None) -> RelativeDynamics:
+    """Derive relative dynamics: a paper model ``"A"``, ``"B"``, ``"C"`` or target/ego/coordinates."""
     if model is not None:
-        if target is not None or frame is not None:
-            raise ModelError("give either a paper model name or target/ego/frame, not both")
+        if target is not None or coordinates is not None:
+            raise ModelError("give either a paper model name or target/ego/coordinates, not both")
         try:
             t, e, f = PAPER_MODELS[model]
         except (KeyError, TypeError):
             raise unknown("paper model", model, list(PAPER_MODELS)) from None
         return RelativeDynamics(t, e if ego is None else ego, f, name=model)
-    if target is None or frame is None:
-        raise ModelError("derive needs a paper model name, or target= and frame= (ego defaults to 'ctra')")
-    return RelativeDynamics(target, ego or "ctra", frame)
+    if target is None or coordinates is None:
+        raise ModelError("derive needs a paper model name, or target= and coordinates= (ego defaults to 'ctra')")
+    return RelativeDynamics(target, ego or "ctra", coordinates)
 
 
 def derived_fields(dyn: RelativeDynamics) -> dict[str, sp.Matrix]:
     """The continuous fields of *dyn*, cached on disk by model definition.
 
     Keys: ``general`` (eq_cont_dynamics), ``exact`` and ``paper`` (eq_cont_dynamics_general
-    with the ego trajectory inserted, frame following the actual / the nominal ego rotation).
+    with the ego trajectory inserted, axes following the actual / the nominal ego rotation).
     """
     import json
 

@@ -7,17 +7,20 @@ from .base import CoordinateMap, FunctionMap, rotation
 from .mixed import Mixed, MixedCTRA
 from .pure_relative import PureRelative
 
-FRAMES: dict[str, CoordinateMap] = {f.name: f for f in (PureRelative(), Mixed(), MixedCTRA())}
+COORDINATE_MAPS: dict[str, CoordinateMap] = {f.name: f for f in (PureRelative(), Mixed(), MixedCTRA())}
 
 
-def get_frame(name: str | CoordinateMap) -> CoordinateMap:
+def get_coordinate_map(name: str | CoordinateMap) -> CoordinateMap:
     """Return the registered coordinate map called *name* (a CoordinateMap passes through)."""
     if isinstance(name, CoordinateMap):
         return name
     try:
-        return FRAMES[name]
+        return COORDINATE_MAPS[name]
     except (KeyError, TypeError):
-        raise unknown("coordinate map", name, list(FRAMES)) from None
+        raise unknown("coordinate map", name, list(COORDINATE_MAPS)) from None
 
 
-__all__ = ["FRAMES", "CoordinateMap", "FunctionMap", "Mixed", "MixedCTRA", "PureRelative", "get_frame", "rotation"]
+__all__ = [
+    "COORDINATE_MAPS", "CoordinateMap", "FunctionMap", "Mixed", "MixedCTRA", "PureRelative", "get_coordinate_map",
+    "rotation",
+]

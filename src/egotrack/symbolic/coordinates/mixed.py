@@ -30,14 +30,14 @@ class Mixed(CoordinateMap):
 
     def forward(self, target: GlobalModel, xt: sp.Matrix, ego: Kinematics) -> sp.Matrix:
         self.check(target)
-        r = rotation(ego.frame_heading)
+        r = rotation(ego.axes_heading)
         blocks = [r * (sp.Matrix(xt[0:2]) - sp.Matrix(ego.position))]
         blocks += [r * sp.Matrix(xt[2 * j:2 * j + 2]) for j in range(1, target.layout.order)]
         return sp.Matrix.vstack(*blocks)
 
     def inverse(self, target: GlobalModel, xr: sp.Matrix, ego: Kinematics) -> sp.Matrix:
         self.check(target)
-        r_t = rotation(ego.frame_heading).T
+        r_t = rotation(ego.axes_heading).T
         blocks = [r_t * sp.Matrix(xr[0:2]) + sp.Matrix(ego.position)]
         blocks += [r_t * sp.Matrix(xr[2 * j:2 * j + 2]) for j in range(1, target.layout.order)]
         return sp.Matrix.vstack(*blocks)
@@ -56,10 +56,10 @@ class MixedCTRA(CoordinateMap):
 
     def forward(self, target: GlobalModel, xt: sp.Matrix, ego: Kinematics) -> sp.Matrix:
         self.check(target)
-        pos = rotation(ego.frame_heading) * (sp.Matrix(xt[0:2]) - sp.Matrix(ego.position))
+        pos = rotation(ego.axes_heading) * (sp.Matrix(xt[0:2]) - sp.Matrix(ego.position))
         return sp.Matrix([*pos, xt[2] - ego.heading, *xt[3:]])
 
     def inverse(self, target: GlobalModel, xr: sp.Matrix, ego: Kinematics) -> sp.Matrix:
         self.check(target)
-        pos = rotation(ego.frame_heading).T * sp.Matrix(xr[0:2]) + sp.Matrix(ego.position)
+        pos = rotation(ego.axes_heading).T * sp.Matrix(xr[0:2]) + sp.Matrix(ego.position)
         return sp.Matrix([*pos, xr[2] + ego.heading, *xr[3:]])

@@ -46,7 +46,7 @@ class PureRelative(CoordinateMap):
     def forward(self, target: GlobalModel, xt: sp.Matrix, ego: Kinematics) -> sp.Matrix:
         self.check(target)
         order = target.layout.order
-        rs = _rotation_derivatives(ego.frame_heading, ego.frame_rate, order)
+        rs = _rotation_derivatives(ego.axes_heading, ego.axes_rate, order)
         deltas = [sp.Matrix(xt[2 * j:2 * j + 2]) - sp.Matrix(ego.derivative(j)) for j in range(order)]
         blocks = [sp.Add(*[sp.binomial(i, j) * rs[i - j] * deltas[j] for j in range(i + 1)], evaluate=True)
                   if i else rs[0] * deltas[0] for i in range(order)]
@@ -55,7 +55,7 @@ class PureRelative(CoordinateMap):
     def inverse(self, target: GlobalModel, xr: sp.Matrix, ego: Kinematics) -> sp.Matrix:
         self.check(target)
         order = target.layout.order
-        rs = _rotation_derivatives(ego.frame_heading, ego.frame_rate, order)
+        rs = _rotation_derivatives(ego.axes_heading, ego.axes_rate, order)
         r_t = rs[0].T
         deltas: list[sp.Matrix] = []
         for i in range(order):

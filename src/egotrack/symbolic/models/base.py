@@ -7,7 +7,7 @@ global (earth-fixed, "inertial") frame, together with
   over the step (eq_solution_CTRA for CTRA); models without one fall back to a truncated Lie
   series (exact for polynomial fields, see :func:`lie_series_solution`);
 * its :class:`Kinematics`: planar position, heading, yaw rate, velocity and acceleration as
-  functions of the state. The coordinate maps (``egotrack.frames``) only see the ego through
+  functions of the state. The coordinate maps (``egotrack.symbolic.coordinates``) only see the ego through
   these, so any model with kinematics can play the ego.
 
 Models are immutable and symbolic; nothing numeric happens here.
@@ -15,15 +15,17 @@ Models are immutable and symbolic; nothing numeric happens here.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 
 import sympy as sp
 
 from ...errors import ModelError
 
 #: Names of the kinematic quantities of a vehicle, in the order of Kinematics.vector().
-KINEMATIC_NAMES = ("px", "py", "heading", "yaw_rate", "vx", "vy", "ax", "ay", "frame_heading", "frame_rate")
+KINEMATIC_NAMES = ("px", "py", "heading", "yaw_rate", "vx", "vy", "ax", "ay", "axes_heading", "axes_rate")
 
 
 @dataclass(frozen=True)
@@ -32,7 +34,7 @@ class Kinematics:
 
     ``heading`` is the angle of the body x axis against the global x axis, ``yaw_rate`` its
     time derivative; ``velocity`` and ``acceleration`` are over ground, in global axes.
-    ``frame_heading`` and ``frame_rate`` are the heading and rotation rate of the axes that the
+    ``axes_heading`` and ``axes_rate`` are the heading and rotation rate of the axes that the
     relative coordinates are expressed in: the ego's own (the default, and what a model's
     kinematics return), or, in the paper's closed forms, axes turning at the constant initial
     yaw rate over a step (see ``egotrack.derive.Variant``).
@@ -43,27 +45,27 @@ class Kinematics:
     yaw_rate: sp.Expr
     velocity: tuple[sp.Expr, sp.Expr]
     acceleration: tuple[sp.Expr, sp.Expr]
-    frame_heading: sp.Expr | None = None
-    frame_rate: sp.Expr | None = None
+    axes_heading: sp.Expr | None = None
+    axes_rate: sp.Expr | None = None
 
     def __post_init__(self) -> None:
-        if self.frame_heading is None:
-            object.__setattr__(self, "frame_heading", self.heading)
-        if self.frame_rate is None:
-            object.__setattr__(self, "frame_rate", self.yaw_rate)
+        if self.axes_heading is None:
+            object.__setattr__(self, "axes_heading", self.heading)
+        if self.axes_rate is None:
+            object.__setattr__(self, "axes_rate", self.yaw_rate)
 
     def vector(self) -> sp.Matrix:
         """The quantities as a column, in the order of :data:`KINEMATIC_NAMES`."""
         return sp.Matrix([*self.position, self.heading, self.yaw_rate, *self.velocity, *self.acceleration,
-                          self.frame_heading, self.frame_rate])
+                          self.axes_heading, self.axes_rate])
 
     @classmethod
     def from_vector(cls, v: Sequence[sp.Expr]) -> Kinematics:
         v = list(v)
         return cls((v[0], v[1]), v[2], v[3], (v[4], v[5]), (v[6], v[7]), *(v[8:10]))
 
-    def with_frame(self, heading: sp.Expr, rate: sp.Expr) -> Kinematics:
-        """The same kinematics with other frame axes."""
+    def with_axes(self, heading: sp.Expr, rate: sp.Expr) -> Kinematics:
+        """The same kinematics expressed in other axes."""
         return Kinematics(self.position, self.heading, self.yaw_rate, self.velocity, self.acceleration, heading, rate)
 
     def derivative(self, order: int) -> tuple[sp.Expr, sp.Expr]:
@@ -82,6 +84,7 @@ def is_angle_name(name: str) -> bool:
 Field = Callable[[sp.Matrix, sp.Matrix], sp.Matrix]
 Solution = Callable[[sp.Matrix, sp.Symbol, sp.Matrix], sp.Matrix]
 KinematicsFn = Callable[[sp.Matrix], Kinematics]
+MotionFn = Callable[[sp.Matrix, sp.Matrix], sp.Matrix]
 
 
 @dataclass(frozen=True)
@@ -113,6 +116,10 @@ class GlobalModel:
     field_fn: Field
     solution_fn: Solution | None = None
     kinematics_fn: KinematicsFn | None = None
+    #: The state of a vehicle at a position with a velocity over ground (both global axes) and
+    #: every other component zero (no acceleration, no turning): how a track is started from
+    #: a measured position and velocity (two-point initialisation). None: not defined.
+    motion_fn: MotionFn | None = None
     #: Noise inputs that enter through an angle (psi_ddot); the paper's closed forms expand
     #: the solution to first order in these.
     angular_noise_names: tuple[str, ...] = ()
@@ -154,6 +161,16 @@ class GlobalModel:
             raise ModelError(f"model {self.name!r} defines no kinematics, so it cannot be the ego")
         return self.kinematics_fn(sp.Matrix(x))
 
+    def from_motion(self, position: sp.Matrix, velocity: sp.Matrix) -> sp.Matrix:
+        """The state at *position* moving with *velocity* over ground, all else zero (see
+        :attr:`motion_fn`)."""
+        if self.motion_fn is None:
+            raise ModelError(f"model {self.name!r} defines no state from position and velocity (motion_fn)")
+        out = sp.Matrix(self.motion_fn(sp.Matrix(position), sp.Matrix(velocity)))
+        if out.shape != (self.n_states, 1):
+            raise ModelError(f"model {self.name!r}: motion_fn gives shape {out.shape}, expected ({self.n_states}, 1)")
+        return out
+
     def definition(self) -> str:
         """A canonical text of the model (field, solution, kinematics) used as a cache key."""
         x, nu = self.symbols("__k")
@@ -163,7 +180,14 @@ class GlobalModel:
                  repr(self.angular_noise_names)]
         if self.kinematics_fn is not None:
             parts.append(sp.srepr(self.kinematics(x).vector()))
+        if self.motion_fn is not None:
+            p, v = sp.Matrix(sp.symbols("px__k py__k", real=True)), sp.Matrix(sp.symbols("vx__k vy__k", real=True))
+            parts.append(sp.srepr(self.from_motion(p, v)))
         return "\n".join(parts)
+
+    def key(self) -> str:
+        """A short hash of :meth:`definition`: the identity of this model's state space."""
+        return _model_key(self)
 
     @classmethod
     def from_expressions(
@@ -180,6 +204,7 @@ class GlobalModel:
         angular_noises: Sequence[sp.Symbol] = (),
         description: str = "",
         lie_order: int = 6,
+        from_motion: MotionFn | None = None,
     ) -> GlobalModel:
         """Build a model from a user's own SymPy vector field.
 
@@ -217,7 +242,13 @@ class GlobalModel:
             angular_noise_names=tuple(str(s) for s in angular_noises),
             description=description,
             lie_order=lie_order,
+            motion_fn=from_motion,
         )
+
+
+@cache
+def _model_key(model: GlobalModel) -> str:
+    return hashlib.sha256(model.definition().encode()).hexdigest()[:20]
 
 
 def lie_series_solution(model: GlobalModel, x0: sp.Matrix, t: sp.Expr, nu: sp.Matrix, order: int) -> sp.Matrix:

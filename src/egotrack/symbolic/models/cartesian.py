@@ -49,6 +49,13 @@ def _kinematics(order: int):
     return kinematics
 
 
+def _from_motion(order: int):
+    def from_motion(p: sp.Matrix, v: sp.Matrix) -> sp.Matrix:
+        return sp.Matrix([*p, *v, *([sp.Integer(0)] * (2 * order - 4))])
+
+    return from_motion
+
+
 def cartesian_chain(order: int, name: str, noise: str, description: str) -> GlobalModel:
     """White-noise driven planar chain with ``order`` derivative blocks, noise ``<noise>_x/y``."""
     return GlobalModel(
@@ -59,6 +66,7 @@ def cartesian_chain(order: int, name: str, noise: str, description: str) -> Glob
         field_fn=_field(order),
         solution_fn=_solution(order),
         kinematics_fn=_kinematics(order),
+        motion_fn=_from_motion(order),
         description=description,
     )
 

@@ -97,6 +97,15 @@ def _ctrv_kinematics(x: sp.Matrix) -> Kinematics:
     return _ctra_kinematics(sp.Matrix([*x, sp.Integer(0)]))
 
 
+def _heading_from_motion(extra: int):
+    """(x, y, psi, psi_dot = 0, v, zeros...): heading and speed of the velocity over ground."""
+    def from_motion(p: sp.Matrix, vel: sp.Matrix) -> sp.Matrix:
+        vx, vy = vel
+        return sp.Matrix([*p, sp.atan2(vy, vx), 0, sp.sqrt(vx**2 + vy**2), *([sp.Integer(0)] * extra)])
+
+    return from_motion
+
+
 CTRA = GlobalModel(
     name="ctra",
     state_names=("x", "y", "psi", "psi_dot", "v", "a"),
@@ -105,6 +114,7 @@ CTRA = GlobalModel(
     field_fn=_ctra_field,
     solution_fn=_ctra_solution,
     kinematics_fn=_ctra_kinematics,
+    motion_fn=_heading_from_motion(1),
     angular_noise_names=("psi_ddot",),
     description="constant turn rate and acceleration, state (x, y, psi, psi_dot, v, a), noise (psi_ddot, a_dot)",
 )
@@ -117,6 +127,7 @@ CTRV = GlobalModel(
     field_fn=_ctrv_field,
     solution_fn=_ctrv_solution,
     kinematics_fn=_ctrv_kinematics,
+    motion_fn=_heading_from_motion(0),
     angular_noise_names=("psi_ddot",),
     description="constant turn rate and velocity (CTRA with a = 0), state (x, y, psi, psi_dot, v), "
                 "noise (psi_ddot, v_dot)",
