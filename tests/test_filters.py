@@ -417,3 +417,28 @@ def test_an_hour_at_25_hz_with_dropouts_stays_finite_and_consistent():
     assert np.all(np.isfinite(state.x)) and np.all(np.isfinite(state.P))
     # regulate() is not the filter's model (relaxation): allow a 25% margin over n = 6
     assert 5.0 < total / count < 7.5, total / count
+
+
+def test_predicted_measurement_is_what_the_update_uses_and_tracks_can_be_taken_and_joined():
+    """predict_measurement gives the S of the update (radar with the ego's uncertainty added to R);
+    take / concatenate select and join tracks without losing the filter's checked state."""
+    model = et.relative_model("C")
+    ekf = relative_ekf(model, np.diag([*np.diag(V_TARGET["C"]), *np.diag(V_EGO)]))
+    prior = initialize_paper(model, np.array([[10.0, 1.0], [20.0, -2.0], [35.0, 4.0]]), R_POS)
+    ego = np.tile([0.0, 0.0, 0.0, 0.05, 10.0, 0.2], (3, 1))
+    pred = ekf.predict(prior, DT, ego, P_EGO)
+    radar = sensors.radar(model)
+    mp = ekf.predict_measurement(pred, radar, ego, P_EGO)
+    z = mp.z + np.array([0.3, 0.01, -0.1])
+    up = ekf.update(pred, z, radar, ego, P_EGO)
+    np.testing.assert_allclose(mp.S, up.S, rtol=1e-12)
+    np.testing.assert_allclose(up.innovation, z - mp.z, atol=1e-12)
+    assert mp.H.shape == (3, 3, 6) and np.all(np.linalg.eigvalsh(mp.S) > 0)
+    sub = up.state.take([2, 0])
+    assert sub.checked and sub.n_tracks == 2
+    np.testing.assert_array_equal(sub.x, up.state.x[[2, 0]])
+    back = Gaussian.concatenate([up.state.take([0]), up.state.take(np.array([False, True, True]))])
+    np.testing.assert_array_equal(back.x, up.state.x)
+    np.testing.assert_array_equal(back.P, up.state.P)
+    with pytest.raises(et.InputError, match="another model"):
+        ekf.predict_measurement(pred, sensors.radar(et.relative_model("B")), ego, P_EGO)

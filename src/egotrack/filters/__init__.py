@@ -2,12 +2,22 @@
 
 from .core import Gaussian, Update
 from .ego import EgoEstimator
-from .ekf import ExtendedKalmanFilter, GlobalProcess, RelativeProcess, global_ekf, relative_ekf
+from .ekf import ExtendedKalmanFilter, GlobalProcess, MeasurementPrediction, RelativeProcess, global_ekf, relative_ekf
 from .init import initialize_paper, initialize_two_point
 from .run import History, run_filter
 
 __all__ = [
-    "EgoEstimator", "ExtendedKalmanFilter", "Gaussian", "GlobalProcess",
-    "History", "RelativeProcess", "Update", "global_ekf", "initialize_paper", "initialize_two_point",
-    "relative_ekf", "run_filter",
+    "EgoEstimator",
+    "ExtendedKalmanFilter",
+    "Gaussian",
+    "GlobalProcess",
+    "History",
+    "MeasurementPrediction",
+    "RelativeProcess",
+    "Update",
+    "global_ekf",
+    "initialize_paper",
+    "initialize_two_point",
+    "relative_ekf",
+    "run_filter",
 ]

@@ -35,6 +35,19 @@ class Gaussian:
     def n_tracks(self) -> int:
         return self.x.shape[0]
 
+    def take(self, index) -> Gaussian:
+        """The tracks at *index* (integer indices or a boolean mask), as a new estimate; a subset
+        of a checked estimate stays checked."""
+        x, P = self.x[index], self.P[index]
+        return _frozen(np.array(x), np.array(P)) if self.checked else Gaussian(x, P)
+
+    @classmethod
+    def concatenate(cls, states: Sequence[Gaussian]) -> Gaussian:
+        """The tracks of *states*, one after the other (all of the same state dimension)."""
+        x = np.concatenate([s.x for s in states])
+        P = np.concatenate([s.P for s in states])
+        return _frozen(x, P) if all(s.checked for s in states) else Gaussian(x, P)
+
 
 def _frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
     x.flags.writeable = False

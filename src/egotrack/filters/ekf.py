@@ -14,6 +14,7 @@ leaves every track as it was.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,16 @@ from .core import Gaussian, Update, predict, update
 
 
 @dataclass(frozen=True)
+class MeasurementPrediction:
+    """What a sensor is expected to see: ``z`` (N, m), its innovation covariance ``S`` (N, m, m)
+    and the measurement Jacobian ``H`` (N, m, n)."""
+
+    z: np.ndarray
+    S: np.ndarray
+    H: np.ndarray
+
+
+@dataclass(frozen=True)
 class RelativeProcess:
     """Relative target dynamics with ego input noise (eq_discrete_time_solution)."""
 
@@ -37,6 +48,10 @@ class RelativeProcess:
     #: + 1/2 tr(H_k V H_l V). Pure relative coordinates need them: the centrifugal term -omega^2 p
     #: is quadratic in the ego's yaw-rate change nu_psi_ddot dt over the step.
     second_order: bool = False
+    #: Further process noise added to Q after each step: a function ``(x, x_ego, dt) -> (N, n, n)``
+    #: of the (validated) state, ego state and steps, e.g. a white perturbation of global state
+    #: components mapped into relative coordinates. None: nothing added.
+    extra_noise: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "V", check.covariance("V", self.V, self.model.n_noise, 1)[0].copy())
@@ -73,6 +88,8 @@ class RelativeProcess:
             F = F + 0.5 * np.einsum("nkij,ij->nk", hess, self.V)
             hv = np.einsum("nkij,jl->nkil", hess, self.V)
             Q = Q + 0.5 * np.einsum("nkij,nlji->nkl", hv, hv)
+        if self.extra_noise is not None:
+            Q = Q + self.extra_noise(x, xe, dt)
         return F, A, Q
 
 
@@ -132,16 +149,61 @@ class ExtendedKalmanFilter:
         F, A, Q = self.process.terms(state.x, h, x_ego, P_ego)
         return predict(F, A, state.P, Q, self.angle_indices, self.backend)
 
-    def update(self, state: Gaussian, z, sensor: Sensor, x_ego=None, P_ego=None, mask=None) -> Update:
-        """Measurement update; ``mask`` (N,) bool marks tracks that have a measurement (default
-        all). Non-finite measurements are allowed only where the mask is False. If the sensor
-        depends on the ego state, pass ``x_ego``; with ``P_ego`` its uncertainty is added to R."""
+    def _check_sensor(self, sensor: Sensor) -> None:
         if not isinstance(sensor, Sensor) or sensor.n_state != self.n:
             raise InputError(f"sensor: expected a Sensor on this filter's {self.n}-component state, got "
                              f"{getattr(sensor, 'name', type(sensor).__name__)!r} on {getattr(sensor, 'n_state', '?')}")
         if sensor.state_space is not None and sensor.state_space != self.process.state_space:
             raise InputError(f"sensor: {sensor.name!r} was built for another model than this filter's "
                              f"(state space {sensor.state_space}, the filter's {self.process.state_space})")
+
+    def _measurement(self, state: Gaussian, sensor: Sensor, x_ego, P_ego):
+        """(z_pred, H, R_eff) on a validated state: R_eff adds H_ego P_ego H_egoᵀ for sensors
+        that depend on the ego state."""
+        n = state.n_tracks
+        if sensor.n_aux:
+            z_pred, H, H_aux = sensor.evaluate(state.x, x_ego)
+        else:  # the state was validated by the caller
+            z_pred, H, H_aux = sensor.kernel(state.x, np.zeros((n, 0)))
+        R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))
+        if sensor.n_aux and P_ego is not None:
+            pe = check.covariance("P_ego", P_ego, sensor.n_aux, n)
+            R = R + H_aux @ pe @ np.swapaxes(H_aux, 1, 2)
+        return z_pred, H, R
+
+    def predict_measurement(self, state: Gaussian, sensor: Sensor, x_ego=None, P_ego=None) -> MeasurementPrediction:
+        """The predicted measurement of every track and its innovation covariance (for gating).
+
+        Parameters
+        ----------
+        state : Gaussian
+            The (predicted) estimate, N tracks.
+        sensor : Sensor
+            A sensor built for this filter's model.
+        x_ego, P_ego : array_like, optional
+            The ego state (N, n_ego) and its covariance, for sensors that depend on the ego.
+
+        Returns
+        -------
+        MeasurementPrediction
+            ``z`` (N, m) = h(x), ``S`` (N, m, m) = H P Hᵀ + R (+ the ego's part), ``H`` (N, m, n).
+
+        Raises
+        ------
+        InputError
+            If the sensor belongs to another model or an argument is malformed.
+        """
+        self._check_sensor(sensor)
+        state = self.check_state(state)
+        z_pred, H, R = self._measurement(state, sensor, x_ego, P_ego)
+        S = H @ state.P @ np.swapaxes(H, 1, 2) + R
+        return MeasurementPrediction(z_pred, 0.5 * (S + np.swapaxes(S, 1, 2)), H)
+
+    def update(self, state: Gaussian, z, sensor: Sensor, x_ego=None, P_ego=None, mask=None) -> Update:
+        """Measurement update; ``mask`` (N,) bool marks tracks that have a measurement (default
+        all). Non-finite measurements are allowed only where the mask is False. If the sensor
+        depends on the ego state, pass ``x_ego``; with ``P_ego`` its uncertainty is added to R."""
+        self._check_sensor(sensor)
         state = self.check_state(state)
         n = state.n_tracks
         m = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
@@ -154,14 +216,7 @@ class ExtendedKalmanFilter:
             bad = int(np.flatnonzero(~np.all(np.isfinite(z_arr), axis=1) & m)[0])
             raise InputError(f"z: non-finite measurement for track {bad}; mark it missing with mask")
         z_arr = np.where(m[:, None], z_arr, 0.0)
-        if sensor.n_aux:
-            z_pred, H, H_aux = sensor.evaluate(state.x, x_ego)
-        else:  # the state was validated above
-            z_pred, H, H_aux = sensor.kernel(state.x, np.zeros((n, 0)))
-        R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))
-        if sensor.n_aux and P_ego is not None:
-            pe = check.covariance("P_ego", P_ego, sensor.n_aux, n)
-            R = R + H_aux @ pe @ np.swapaxes(H_aux, 1, 2)
+        z_pred, H, R = self._measurement(state, sensor, x_ego, P_ego)
         return update(state, z_arr, z_pred, H, R, m, sensor.angle_components, self.angle_indices, self.backend)
 
 
@@ -178,4 +233,5 @@ def global_ekf(model="ctra", V=None, backend: str | None = None) -> ExtendedKalm
     return ExtendedKalmanFilter(GlobalProcess(transition, v))
 
 
-__all__ = ["ExtendedKalmanFilter", "GlobalProcess", "RelativeProcess", "Update", "global_ekf", "relative_ekf"]
+__all__ = ["ExtendedKalmanFilter", "GlobalProcess", "MeasurementPrediction", "RelativeProcess", "Update", "global_ekf",
+           "relative_ekf"]
