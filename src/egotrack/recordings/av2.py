@@ -26,6 +26,9 @@ EGO_CATEGORY = "EGO_VEHICLE"
 POSE_DUPLICATE_S = 1e-3
 #: half-width of the local quadratic fit that differentiates the ego pose
 DERIVATIVE_HALF_WINDOW_S = 0.25
+#: the longest span of stamps a log may have (AV2 sensor logs last about 15 s); a stamp far outside
+#: it (0, INT64_MAX, a wrapped counter) is a corrupt file, not a recording of a day or more
+MAX_SPAN_S = 86400.0
 
 
 def detect(path: Path) -> bool:
@@ -68,9 +71,25 @@ def _read_table(path: Path, required: tuple[str, ...], optional: tuple[str, ...]
             bad = int(np.sum(~np.isfinite(arr)))
             raise fail(path, f"column {name!r} has {bad} non-finite value(s)")
         out[name] = arr
-    if out["timestamp_ns"].dtype.kind not in "iu":
-        raise fail(path, f"column 'timestamp_ns' holds {out['timestamp_ns'].dtype}, expected integer nanoseconds")
+    stamps = out["timestamp_ns"]
+    if stamps.dtype.kind not in "iu":
+        raise fail(path, f"column 'timestamp_ns' holds {stamps.dtype}, expected integer nanoseconds")
+    if stamps.dtype.kind == "u" and int(stamps.max()) > np.iinfo(np.int64).max:
+        raise fail(path, f"column 'timestamp_ns' has stamp {int(stamps.max())} >= 2^63, beyond the int64 "
+                         "nanoseconds of AV2 (a wrapped or corrupt stamp)")
+    if int(stamps.min()) < 0:
+        raise fail(path, f"column 'timestamp_ns' has a negative stamp {int(stamps.min())}; expected nanoseconds >= 0")
+    out["timestamp_ns"] = stamps.astype(np.int64)
+    _check_span(path, out["timestamp_ns"])
     return out
+
+
+def _check_span(path: Path, stamps: np.ndarray) -> None:
+    """Refuse stamps spanning more than :data:`MAX_SPAN_S` (naming the outermost ones)."""
+    lo, hi = int(stamps.min()), int(stamps.max())
+    if (hi - lo) * 1e-9 > MAX_SPAN_S:
+        raise fail(path, f"column 'timestamp_ns' spans {(hi - lo) * 1e-9:.3g} s (from {lo} to {hi}); a log "
+                         f"spans at most {MAX_SPAN_S:g} s, so a stamp is corrupt")
 
 
 def _ego(pose: dict[str, np.ndarray], t: np.ndarray, path: Path) -> tuple[EgoMotion, int]:
@@ -150,6 +169,7 @@ def load_av2(path: str | Path) -> Recording:
     ann_path, pose_path = ann_files[0], path / POSE_FILE
     pose = _read_table(pose_path, POSE_COLUMNS, ("tz_m",))
     ann = _read_table(ann_path, ANNOTATION_COLUMNS, ("tz_m", "num_interior_pts"))
+    _check_span(path, np.r_[pose["timestamp_ns"], ann["timestamp_ns"]])
     t0 = int(min(pose["timestamp_ns"].min(), ann["timestamp_ns"].min()))
     t_pose = (pose["timestamp_ns"].astype(np.int64) - t0).astype(np.float64) * 1e-9  # exact integer offset first
     t_ann = (ann["timestamp_ns"].astype(np.int64) - t0).astype(np.float64) * 1e-9

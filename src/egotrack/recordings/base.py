@@ -15,6 +15,7 @@ Conventions (the project's, see ``egotrack.geometry``):
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -103,7 +104,8 @@ def local_poly_derivatives(t: np.ndarray, y: np.ndarray, half_window: float) -> 
     At every sample a parabola in ``τ = t_j - t_i`` is fitted to the samples within
     ``|τ| <= half_window`` (at least the 3 nearest ones), which handles irregular stamps and
     one-sided windows at the ends; its coefficients give ``y'`` and ``y''`` at ``t_i``. With fewer
-    than 3 samples the derivatives are NaN."""
+    than 3 samples, or where a window is degenerate (its stamps equal to rounding), the
+    derivatives are NaN."""
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
     n = t.size
@@ -127,7 +129,13 @@ def local_poly_derivatives(t: np.ndarray, y: np.ndarray, half_window: float) -> 
     basis = np.stack([np.ones_like(tau), tau, tau * tau], -1) * mask[..., None]
     normal = np.einsum("nka,nkb->nab", basis, basis)
     rhs = np.einsum("nka,nk->na", basis, yy)
-    coef = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    try:
+        coef = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    except np.linalg.LinAlgError:  # a degenerate window (stamps equal to rounding): NaN there only
+        coef = np.full((n, 3), np.nan)
+        for i in range(n):
+            with contextlib.suppress(np.linalg.LinAlgError):
+                coef[i] = np.linalg.solve(normal[i], rhs[i])
     return coef[:, 1] / scale, 2 * coef[:, 2] / scale**2
 
 

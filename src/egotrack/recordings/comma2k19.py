@@ -24,6 +24,8 @@ RADAR_MAX_GAP_S = 1.0
 RADAR_INVALID_DISTANCE = 255.0
 #: half-width of the local quadratic fit that differentiates the CAN speed into accel_lon
 DERIVATIVE_HALF_WINDOW_S = 0.25
+#: the ego's signals: (column read, what it is); the value array needs more columns than the one read
+EGO_SIGNALS = {"CAN/speed": (0, "speed"), "IMU/gyro": (2, "yaw rate (gyro z)")}
 
 _WGS84_A = 6378137.0
 _WGS84_E2 = 6.69437999014e-3
@@ -81,6 +83,22 @@ def _signals(root: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list
         if name not in streams:
             raise fail(log / name, "required signal folder (with t and value) not found")
     return streams, skipped
+
+
+def _ego_column(root: Path, name: str, value: np.ndarray) -> np.ndarray:
+    """The ego signal *name*'s column (see EGO_SIGNALS) as float64, checked: the column exists and
+    holds at least two finite samples."""
+    column, what = EGO_SIGNALS[name]
+    path = root / "processed_log" / name / "value"
+    if value.ndim > 2 or value.reshape(value.shape[0], -1).shape[1] <= column:
+        raise fail(path, f"has shape {value.shape}; the ego's {what} is column {column}, so it needs at least "
+                         f"{column + 1} column(s)")
+    v = value.reshape(value.shape[0], -1)[:, column].astype(np.float64)
+    finite = int(np.sum(np.isfinite(v)))
+    if finite < 2:
+        raise fail(path, f"column {column} ({what}) has {finite} finite sample(s) of {v.size}; the ego needs at "
+                         "least 2")
+    return v
 
 
 def _ecef_to_geodetic(p: np.ndarray) -> tuple[float, float, float]:
@@ -181,19 +199,19 @@ def load_comma2k19(path: str | Path, *, radar_max_gap: float = RADAR_MAX_GAP_S) 
     forward = rotation_from_quaternion(pose["frame_orientations"][keep])[:, :, 0] @ r_enu.T  # camera x axis
     yaw = np.arctan2(forward[:, 1], forward[:, 0])
 
-    def at_pose(name: str, column: int | None = None, sign: float = 1.0) -> np.ndarray:
-        ts, v = streams[name]
-        v = v.reshape(v.shape[0], -1)[:, 0 if column is None else column].astype(np.float64) * sign
+    ego_values = {name: _ego_column(path, name, streams[name][1]) for name in EGO_SIGNALS}
+
+    def at_pose(name: str, sign: float = 1.0) -> np.ndarray:
+        ts, v = streams[name][0], ego_values[name] * sign
         k = dedupe_times(ts)  # equal stamps: the first sample wins
         ok = np.isfinite(v[k])
         return np.interp(t, ts[k][ok], v[k][ok], left=np.nan, right=np.nan)
 
     speed = at_pose("CAN/speed")
-    yaw_rate = at_pose("IMU/gyro", column=2, sign=-1.0)  # gyro z is about the down axis
-    ts, sv = streams["CAN/speed"]
+    yaw_rate = at_pose("IMU/gyro", sign=-1.0)  # gyro z is about the down axis
+    ts = streams["CAN/speed"][0]
     k = dedupe_times(ts)
-    dv, _ = local_poly_derivatives(ts[k], sv.reshape(sv.shape[0], -1)[k, 0].astype(np.float64),
-                                   DERIVATIVE_HALF_WINDOW_S)
+    dv, _ = local_poly_derivatives(ts[k], ego_values["CAN/speed"][k], DERIVATIVE_HALF_WINDOW_S)
     accel_lon = np.interp(t, ts[k], dv, left=np.nan, right=np.nan)
     interp = "linearly interpolated at the pose times (NaN outside the stream's span)"
     prov = {

@@ -17,6 +17,13 @@ import numpy as np
 from .base import Recording, RecordingError, Track, dedupe_times, fail
 
 ROOT_TAG = "commonRoad"
+#: The largest magnitude of each field, far beyond any road user's (positions in m, angles in rad,
+#: speeds in m/s, ...): a value above it is a corrupt file whose arithmetic would overflow
+#: downstream, and is refused here, naming the file, the obstacle, the state and the field.
+LIMITS = {"time": 1e9, "position x": 1e7, "position y": 1e7, "orientation": 1e4, "velocity": 1e3,
+          "acceleration": 1e3, "yawRate": 1e2, "length": 1e3, "width": 1e3, "radius": 1e3}
+#: timeStepSize bounds (s)
+TIME_STEP_RANGE_S = (1e-6, 3600.0)
 
 
 def detect(path: Path) -> bool:
@@ -45,6 +52,9 @@ def _number(elem: ET.Element | None, what: str, where: str, path: Path) -> float
         raise fail(path, f"{where}: {what} {text.strip()!r} is not a number") from None
     if not np.isfinite(value):
         raise fail(path, f"{where}: {what} is {value}")
+    limit = LIMITS.get(what, np.inf)
+    if abs(value) > limit:
+        raise fail(path, f"{where}: {what} {value:g} is out of range (|{what}| <= {limit:g} expected)")
     return value
 
 
@@ -106,8 +116,9 @@ def load_commonroad(path: str | Path) -> Recording:
         dt = float(root.get("timeStepSize", ""))
     except ValueError:
         raise fail(path, f"timeStepSize {root.get('timeStepSize')!r} is not a number") from None
-    if not (np.isfinite(dt) and dt > 0):
-        raise fail(path, f"timeStepSize must be > 0 s, got {dt}")
+    lo, hi = TIME_STEP_RANGE_S
+    if not (np.isfinite(dt) and lo <= dt <= hi):
+        raise fail(path, f"timeStepSize must be between {lo:g} s and {hi:g} s, got {dt:g}")
     obstacles = _dynamic_obstacles(root)
     if not obstacles:
         raise fail(path, "no dynamic obstacles (dynamicObstacle, or obstacle with role dynamic)")
