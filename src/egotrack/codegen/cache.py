@@ -1,42 +1,241 @@
-"""On-disk cache of derived expressions and generated code, keyed by model definition.
+"""On-disk cache of derived expressions and generated code, trusted only when an entry proves itself.
 
 The folder is ``$EGOTRACK_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/egotrack`` or
-``~/.cache/egotrack``. Entries are plain text files written atomically (write to a temporary
-file, then rename), so concurrent processes never read half an entry. Set
-``EGOTRACK_CACHE_DIR`` to an empty string to disable the disk cache.
+``~/.cache/egotrack``; ``EGOTRACK_CACHE_DIR=""`` disables the disk cache. The rules
+(docs/reliability.md):
+
+* **Every entry proves itself.** An entry is one UTF-8 text file: a header line
+  ``# egotrack-cache 1 name=<file name> generator=<fingerprint> sha256=<digest>`` and the body.
+  The digest is SHA-256 over the name, the generator fingerprint and the body, so an edited,
+  truncated, emptied, renamed or stale entry does not match. Such an entry is never used: it is
+  rebuilt, with a :class:`CacheWarning` that names the file and what was wrong. A caller may also
+  pass ``check`` (e.g. "it compiles and defines these names"); an entry that fails it is rebuilt
+  the same way. The header is a Python comment, so a ``.py`` entry stays an importable module.
+* **The generator is part of every key.** :func:`generator_fingerprint` hashes egotrack's version
+  and the source text of every module that derives or generates code (``symbolic/``,
+  ``codegen/``, ``compiled/``, ``sensors.py``, ``filters/global_baseline.py``), once per process;
+  ``egotrack.symbolic.derive.DERIVATION_VERSION`` *is* this fingerprint, so every cache key that
+  includes it changes whenever that code changes (no hand-bumped number).
+* **Writes are atomic and leave nothing behind.** The body goes to a temporary file in the
+  folder that is renamed over the entry; the temporary file is removed on every failure (a
+  folder in the way of the entry's name, a full disk, a read-only folder). A failed store costs
+  only speed, and says so with a :class:`CacheWarning`.
+* **Only a private folder is trusted.** A cache folder that is writable by group or others, or
+  that belongs to another user, is refused with :class:`CacheError` before anything in it is
+  read, since whoever can write there could place code that egotrack runs. egotrack creates the
+  folder with mode 0700. To use a shared folder anyway, set ``EGOTRACK_CACHE_SHARED=1`` (the hash
+  then still catches corruption, but not a deliberate forgery: anyone who can write the folder
+  can also write a matching header).
+
+For other writers of cached files (the numba kernels of :mod:`egotrack.codegen.generate`):
+:func:`cache_dir` applies the folder rule, :func:`write_verified` stores ``text`` under the same
+header rules and :func:`read_verified` returns the body of a verified file or ``None`` (with a
+:class:`CacheWarning` when the file exists but does not verify).
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import os
+import stat
 import tempfile
+import warnings
 from collections.abc import Callable
+from functools import cache
 from pathlib import Path
+
+from ..errors import EgotrackError
+
+#: Set to 1 to accept a cache folder that others can write (see the module docstring).
+SHARED_ENV = "EGOTRACK_CACHE_SHARED"
+#: The parts of the package whose source text the generator fingerprint covers.
+GENERATOR_SOURCES = ("symbolic", "codegen", "compiled", "sensors.py", "filters/global_baseline.py")
+_MAGIC = "# egotrack-cache 1"
+_PACKAGE = Path(__file__).resolve().parents[1]
+
+
+class CacheError(EgotrackError, OSError):
+    """The cache folder cannot be trusted (writable by others, or another user's)."""
+
+
+class CacheWarning(UserWarning):
+    """A cache entry was not used (it did not verify, or could not be stored): it is rebuilt."""
+
+
+@cache
+def generator_fingerprint() -> str:
+    """20 hex digits of SHA-256 over egotrack's version and the source of the code generators."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            ver = version("egotrack")
+        except PackageNotFoundError:
+            ver = "unknown"
+    except ImportError:  # pragma: no cover - importlib.metadata is in every supported Python
+        ver = "unknown"
+    digest = hashlib.sha256(f"egotrack {ver}\n".encode())
+    files: list[Path] = []
+    for part in GENERATOR_SOURCES:
+        path = _PACKAGE / part
+        files += sorted(path.rglob("*.py")) if path.is_dir() else [path]
+    for path in files:
+        digest.update(path.relative_to(_PACKAGE).as_posix().encode() + b"\0")
+        try:
+            digest.update(path.read_bytes())
+        except OSError:  # a file that cannot be read still changes the fingerprint
+            digest.update(b"<unreadable>")
+        digest.update(b"\0")
+    return digest.hexdigest()[:20]
+
+
+def _check_folder(folder: Path) -> None:
+    """Refuse a folder that others can write or that belongs to someone else (POSIX only)."""
+    if os.environ.get(SHARED_ENV, "") == "1" or os.name == "nt":
+        return
+    try:
+        st = os.stat(folder)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise CacheError(f"cache folder {folder}: cannot inspect it ({exc.strerror or exc})") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise CacheError(f"cache folder {folder}: exists and is not a folder; set EGOTRACK_CACHE_DIR to a folder "
+                         "(or to an empty string to disable the cache)")
+    problems = []
+    if st.st_uid != os.getuid():
+        problems.append(f"it belongs to user id {st.st_uid}, not to you ({os.getuid()})")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        problems.append(f"it is writable by {'group and others' if st.st_mode & stat.S_IWOTH else 'its group'} "
+                        f"(mode {stat.filemode(st.st_mode)})")
+    if problems:
+        raise CacheError(f"cache folder {folder}: refused because {' and '.join(problems)}; egotrack runs the code "
+                         f"cached there. Use a private folder (chmod go-w {folder}, or set EGOTRACK_CACHE_DIR), or "
+                         f"set {SHARED_ENV}=1 to accept it")
 
 
 def cache_dir() -> Path | None:
-    """The cache folder, or None when caching is disabled."""
+    """The cache folder (checked: see the module docstring), or None when caching is disabled.
+
+    Raises
+    ------
+    CacheError
+        If the folder exists and is writable by group or others or owned by another user
+        (unless ``EGOTRACK_CACHE_SHARED=1``)."""
     env = os.environ.get("EGOTRACK_CACHE_DIR")
     if env is not None:
-        return Path(env) if env else None
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "egotrack"
+        folder = Path(env) if env else None
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        folder = Path(base) / "egotrack"
+    if folder is not None:
+        _check_folder(folder)
+    return folder
 
 
-def cached_text(key: str, suffix: str, build: Callable[[], str]) -> str:
-    """Return the cached text for *key*, building and storing it on a miss."""
+def _digest(name: str, generator: str, body: str) -> str:
+    return hashlib.sha256(f"{name}\n{generator}\n".encode() + body.encode("utf-8")).hexdigest()
+
+
+def _header(name: str, body: str) -> str:
+    gen = generator_fingerprint()
+    return f"{_MAGIC} name={name} generator={gen} sha256={_digest(name, gen, body)}\n"
+
+
+def _warn(message: str) -> None:
+    warnings.warn(message, CacheWarning, stacklevel=3)
+
+
+def _verify(path: Path, raw: bytes) -> tuple[str | None, str]:
+    """(body, "") for a verified entry, else (None, what is wrong)."""
+    if not raw:
+        return None, "the entry is empty"
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return None, "the entry is not UTF-8 text"
+    head, newline, body = text.partition("\n")
+    if not newline or not head.startswith(_MAGIC + " "):
+        return None, "the entry has no egotrack-cache header (written by another version, or edited)"
+    fields = dict(f.partition("=")[::2] for f in head[len(_MAGIC) + 1:].split())
+    if fields.get("name") != path.name:
+        return None, f"the entry is for {fields.get('name')!r}, not {path.name!r}"
+    if fields.get("generator") != generator_fingerprint():
+        return None, "the entry was written by another version of the code generators"
+    if fields.get("sha256") != _digest(path.name, fields["generator"], body):
+        return None, "the entry's content does not match its hash (edited, truncated or corrupted)"
+    return body, ""
+
+
+def read_verified(path: str | Path) -> str | None:
+    """The body of the cache file *path* if it verifies; None if it is missing or does not verify
+    (then with a :class:`CacheWarning` naming the file and the reason). The folder is not
+    checked here: get it from :func:`cache_dir`."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        _warn(f"cache entry {path}: cannot be read ({exc.strerror or exc}); rebuilding it")
+        return None
+    body, problem = _verify(path, raw)
+    if body is None:
+        _warn(f"cache entry {path}: {problem}; not used, rebuilding it")
+    return body
+
+
+def write_verified(path: str | Path, text: str) -> bool:
+    """Store *text* at *path* with its verification header, atomically; True when stored.
+
+    The temporary file is removed whatever happens; a failure (e.g. a folder in the way of
+    *path*, a read-only or full disk) gives a :class:`CacheWarning` and False: the cache only
+    costs speed. The folder is created (mode 0700) if needed."""
+    path = Path(path)
+    tmp = None
+    try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(_header(path.name, text) + text)
+        os.replace(tmp, path)
+        tmp = None
+        return True
+    except OSError as exc:
+        _warn(f"cache entry {path}: cannot be stored ({exc.strerror or exc}); it is rebuilt in every process")
+        return False
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def cached_text(key: str, suffix: str, build: Callable[[], str],
+                check: Callable[[str], object] | None = None) -> str:
+    """The cached text for *key* (file ``<key><suffix>``), built and stored on a miss.
+
+    An entry that does not verify, or for which ``check(text)`` raises, is rebuilt with a
+    :class:`CacheWarning`; *check* is not applied to freshly built text (a failure there is a
+    bug in *build* and propagates from the caller's own use of the text).
+
+    Raises
+    ------
+    CacheError
+        If the cache folder cannot be trusted (see :func:`cache_dir`)."""
     folder = cache_dir()
     path = folder / f"{key}{suffix}" if folder is not None else None
-    if path is not None and path.is_file():
-        return path.read_text(encoding="utf-8")
+    if path is not None and not path.is_dir():  # a folder in the way: storing it warns below
+        text = read_verified(path)
+        if text is not None:
+            try:
+                if check is not None:
+                    check(text)
+                return text
+            except Exception as exc:  # any failure to load means: rebuild
+                _warn(f"cache entry {path}: verified but fails to load ({type(exc).__name__}: {exc}); "
+                      "rebuilding it")
     text = build()
     if path is not None:
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=suffix)
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(text)
-            os.replace(tmp, path)
-        except OSError:
-            pass  # a read-only cache folder only costs speed
+        write_verified(path, text)
     return text

@@ -35,12 +35,15 @@ from functools import cached_property
 
 import sympy as sp
 
+from ..codegen.cache import cached_text, generator_fingerprint
 from ..errors import ModelError, unknown
 from .coordinates import CoordinateMap, get_coordinate_map
 from .models import KINEMATIC_NAMES, GlobalModel, Kinematics, get_model
 
-#: Bump when the derivation or code generation changes, so that disk caches are rebuilt.
-DERIVATION_VERSION = "3"
+#: The generator fingerprint (egotrack's version and the source of the derivation and code
+#: generation, :func:`egotrack.codegen.cache.generator_fingerprint`): every cache key includes it,
+#: so a change to that code rebuilds the disk cache without a hand-bumped number.
+DERIVATION_VERSION = generator_fingerprint()
 
 
 @dataclass(frozen=True)
@@ -314,15 +317,27 @@ def derived_fields(dyn: RelativeDynamics) -> dict[str, sp.Matrix]:
 
     Keys: ``general`` (eq_cont_dynamics), ``exact`` and ``paper`` (eq_cont_dynamics_general
     with the ego trajectory inserted, axes following the actual / the nominal ego rotation).
+    The cache entry (``<key>-fields.json``) holds each expression's ``srepr``; it is verified by
+    its hash and read back by :func:`egotrack.symbolic.serialize.loads`, which parses it without
+    evaluating anything, so an edited entry is rebuilt (with a warning) and never executed.
     """
     import json
 
-    from ..codegen.cache import cached_text
+    from .serialize import dumps, loads
 
     def build() -> str:
-        return json.dumps({"general": [sp.srepr(e) for e in dyn.field_general],
-                           "exact": [sp.srepr(e) for e in dyn.field_along_ego("exact")],
-                           "paper": [sp.srepr(e) for e in dyn.field_along_ego("paper")]})
+        return json.dumps({"general": [dumps(e) for e in dyn.field_general],
+                           "exact": [dumps(e) for e in dyn.field_along_ego("exact")],
+                           "paper": [dumps(e) for e in dyn.field_along_ego("paper")]})
 
-    data = json.loads(cached_text(dyn.key("exact") + "-fields", ".json", build))
-    return {k: sp.Matrix([sp.sympify(e) for e in v]) for k, v in data.items()}
+    def parse(text: str) -> dict[str, sp.Matrix]:
+        data = json.loads(text)
+        if not isinstance(data, dict) or set(data) != {"general", "exact", "paper"} or any(
+                not isinstance(v, list) or len(v) != dyn.state.rows or not all(isinstance(e, str) for e in v)
+                for v in data.values()):
+            raise ModelError(f"expected the three fields of {dyn.state.rows} expressions each")
+        return {k: sp.Matrix([loads(e) for e in v]) for k, v in data.items()}
+
+    parsed: list[dict[str, sp.Matrix]] = []
+    text = cached_text(dyn.key("exact") + "-fields", ".json", build, check=lambda t: parsed.append(parse(t)))
+    return parsed[-1] if parsed else parse(text)
