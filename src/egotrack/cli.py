@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import sys
 import time
 from collections.abc import Sequence
@@ -83,43 +82,45 @@ def _reproduce(args: argparse.Namespace) -> int:
     from .experiments.config import default_config_text, load_config
     from .experiments.outputs import check_output_dir
     from .experiments.study import run_study
-    from .experiments.study_report import table, write_outputs
+    from .experiments.study_report import FILES, table, write_outputs
 
     if args.print_config:
         print(default_config_text(), end="")
         return 0
     cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
     check_executor(args.executor, args.workers, args.scheduler)
-    check_output_dir(args.out)
+    check_output_dir(args.out, "reproduce", FILES)
     show = not args.quiet and sys.stderr.isatty()
     with make_executor(args.executor, args.workers, args.scheduler) as executor:
         result = run_study(cfg, executor=executor, workers=args.workers, progress=_Progress("trajectories", show))
     print(table(result))
     written = write_outputs(result, args.out, figures=not args.no_figures)
-    print(f"wrote {len(written)} files to {args.out}/ ({', '.join(p.name for p in written)})")
+    print(f"wrote {len(written)} files to {Path(args.out)} ({', '.join(p.name for p in written)})")
     return 0
 
 
 def _observability(args: argparse.Namespace) -> int:
     from .experiments.config import load_config
-    from .experiments.observability_study import run_observability, table, write
+    from .experiments.observability_study import FILES, run_observability, table, write
     from .experiments.outputs import check_output_dir
 
     cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
     check_executor(args.executor, args.workers, args.scheduler)
-    check_output_dir(args.out)
+    check_output_dir(args.out, "observability", FILES)
     with make_executor(args.executor, args.workers, args.scheduler) as executor:
         summary = run_observability(cfg, executor=executor, workers=args.workers,
                                     progress=_Progress("trajectories", not args.quiet and sys.stderr.isatty()))
     print(table(summary))
     written = write(summary, args.out)
-    print(f"wrote {', '.join(p.name for p in written)} to {args.out}/")
+    print(f"wrote {', '.join(p.name for p in written)} to {Path(args.out)}")
     return 0
 
 
 def _evaluate(args: argparse.Namespace) -> int:
     from .experiments.config import EvaluationConfig
     from .experiments.evaluation import evaluate_recording, write_evaluation
+    from .experiments.evaluation.report import FILES
+    from .experiments.outputs import check_output_dir, safe_name
     from .recordings import FORMATS, load
 
     if args.format is not None and args.format not in FORMATS:
@@ -129,8 +130,13 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise InputError(f"--variant: expected exact, paper or both, got {args.variant!r}")
     cfg = EvaluationConfig(variants=variants, position_std_m=args.position_std, seed=args.seed, egos=args.egos,
                            max_range_m=args.max_range, min_track_s=args.min_track)
-    res = evaluate_recording(load(args.path, args.format), cfg)
-    out = args.out or str(Path("egotrack-results") / "evaluate" / re.sub(r"[^A-Za-z0-9_.-]+", "_", res.name))
+    if args.out is not None:
+        check_output_dir(args.out, "evaluate", FILES)
+    rec = load(args.path, args.format)
+    # the default folder is named after the recording: one safe path component, never ".." or "a/b"
+    out = args.out if args.out is not None else str(Path("egotrack-results") / "evaluate" / safe_name(rec.name))
+    check_output_dir(out, "evaluate", FILES)
+    res = evaluate_recording(rec, cfg)
     print(res.table())
     written = write_evaluation(res, out, figures=not args.no_figures)
     print(f"wrote {', '.join(p.name for p in written)} to {Path(out)}")
@@ -140,7 +146,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _sweep(args: argparse.Namespace) -> int:
     from .experiments.config import load_config
     from .experiments.outputs import check_output_dir
-    from .experiments.sweep import SweepError, format_table, grid_configs, parse_param, run_sweep
+    from .experiments.sweep import FILES, SweepError, format_table, grid_configs, parse_param, run_sweep
 
     base = load_config(args.config, trajectories=args.trajectories)
     grid: dict[str, list] = {}
@@ -155,13 +161,13 @@ def _sweep(args: argparse.Namespace) -> int:
         raise SweepError(f"--seeds: expected an integer >= 1, got {args.seeds}")
     grid_configs(base, grid)  # validates every grid point before anything runs
     check_executor(args.executor, args.workers, args.scheduler)
-    check_output_dir(args.out)
+    check_output_dir(args.out, "sweep", FILES)
     with make_executor(args.executor, args.workers, args.scheduler) as executor:
         result = run_sweep(base, grid, args.seeds, executor=executor, workers=args.workers,
                            progress=_Progress("studies", not args.quiet and sys.stderr.isatty()))
     print(format_table(result))
     written = result.write(args.out, figures=not args.no_figures)
-    print(f"wrote {len(written)} files to {args.out}/ ({', '.join(p.name for p in written)}) "
+    print(f"wrote {len(written)} files to {Path(args.out)} ({', '.join(p.name for p in written)}) "
           f"in {result.seconds:.1f} s")
     return 0
 
@@ -259,6 +265,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EgotrackError as exc:
         print(f"egotrack: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: a message, not a traceback; 130 = 128 + SIGINT, as shells do
+        print("egotrack: interrupted (Ctrl-C); output folders keep whole sets only (docs/reliability.md)",
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

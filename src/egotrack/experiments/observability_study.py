@@ -13,7 +13,6 @@ Three parts (sec_numerical_observability_analysis and the paper's outlook):
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import Executor
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from matplotlib.figure import Figure
 
 from ..simulation.scenarios import STOP_BRAKE_S, STOP_PULL_AWAY_S, STOP_STANDSTILL_S
 from .config import StudyConfig
-from .outputs import write_atomically
+from .outputs import json_text, write_atomically
 from .study import POOR_CONDITION, StudyResult, run_study
 
 
@@ -49,35 +48,55 @@ def _table_rows(res: StudyResult, variant: str) -> list[dict]:
     return rows
 
 
+def _window_mean(values: np.ndarray, steps: np.ndarray, reduce=np.mean) -> float | None:
+    """*reduce* over the steps selected by *steps*; None (null in JSON) when no step is selected."""
+    return float(reduce(values[:, steps])) if np.any(steps) else None
+
+
 def _stop_window(res: StudyResult, dt: float) -> dict:
     """Model C's error and det around the standstill of the stopping profile: before braking (from
-    1 s on, after the start-up), at standstill, and from 2 s to 6 s after pulling away."""
+    1 s on, after the start-up), at standstill, and from 2 s to 6 s after pulling away. A window
+    the configured duration does not reach is null, and ``windows_s`` says which span it needs."""
     t = np.arange(res.config.steps) * dt
     out = {}
-    stop = (t >= STOP_STANDSTILL_S) & (t < STOP_PULL_AWAY_S)
-    before = (t >= 1.0) & (t < STOP_BRAKE_S)
-    after = (t >= STOP_PULL_AWAY_S + 2.0) & (t < STOP_PULL_AWAY_S + 6.0)
+    spans = {"before": (1.0, STOP_BRAKE_S), "standstill": (STOP_STANDSTILL_S, STOP_PULL_AWAY_S),
+             "after": (STOP_PULL_AWAY_S + 2.0, STOP_PULL_AWAY_S + 6.0)}
+    sel = {w: (t >= lo) & (t < hi) for w, (lo, hi) in spans.items()}
     for key, d in res.delta.items():
         if not key.endswith("/C"):
             continue
-        out[key] = {"error_before_m": float(d[:, before].mean()), "error_standstill_m": float(d[:, stop].mean()),
-                    "error_after_m": float(d[:, after].mean()),
-                    "gramian_det_standstill_median": float(np.median(res.gramian_det[key][:, stop])),
-                    "gramian_det_moving_median": float(np.median(res.gramian_det[key][:, before]))}
+        out[key] = {"error_before_m": _window_mean(d, sel["before"]),
+                    "error_standstill_m": _window_mean(d, sel["standstill"]),
+                    "error_after_m": _window_mean(d, sel["after"]),
+                    "gramian_det_standstill_median": _window_mean(res.gramian_det[key], sel["standstill"], np.median),
+                    "gramian_det_moving_median": _window_mean(res.gramian_det[key], sel["before"], np.median),
+                    "windows_s": {w: list(span) for w, span in spans.items()},
+                    "windows_not_reached": [w for w in spans if not np.any(sel[w])]}
     return out
+
+
+def _relative_model(models: tuple[str, ...]) -> str:
+    """The relative model compared with the global baseline: C (the paper's best) if it is run."""
+    return "C" if "C" in models else models[-1]
 
 
 def run_observability(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
                       progress=None) -> dict:
-    """Run the three parts; returns a JSON-ready dict and keeps the two StudyResults."""
+    """Run the three parts; returns a JSON-ready dict and keeps the two StudyResults.
+
+    The stopping part reports model C only (the model that loses observability at standstill),
+    so it is empty without C; the global baseline is compared with C, or with the last
+    configured model without C (``global_vs_relative["relative_model"]`` says which)."""
     main = run_study(cfg, executor=executor, workers=workers, progress=progress, global_baseline=True)
     stop = run_study(stopping_config(cfg), executor=executor, workers=workers, global_baseline=True)
     variant = "exact" if "exact" in cfg.variants else cfg.variants[0]
-    g, r = main.position_var["global"], main.position_var[f"{variant}/C"]
+    model = _relative_model(cfg.models)
+    g, r = main.position_var["global"], main.position_var[f"{variant}/{model}"]
     return {"variant": variant, "study": _table_rows(main, variant), "stopping": _stop_window(stop, cfg.dt_s),
             "global_vs_relative": {
+                "relative_model": model,
                 "global_final_median_m2": float(np.median(g[:, -1])),
-                "relative_C_final_median_m2": float(np.median(r[:, -1])),
+                f"relative_{model}_final_median_m2": float(np.median(r[:, -1])),
                 "global_growth_factor_second_half": float(np.median(g[:, -1] / g[:, g.shape[1] // 2]))},
             "_results": (main, stop)}
 
@@ -94,18 +113,31 @@ def table(summary: dict) -> str:
                      f"{row['estimate_vs_true_det_ratio_median']:>10.3f}")
     lines.append(f"(poorly observable: condition number of O above {POOR_CONDITION:.0e})")
     lines.append("stopping target, model C: mean error before / at standstill / after, det moving -> standstill")
+    def f(x: float | None, spec: str) -> str:
+        return "—" if x is None else format(x, spec)
+
     for key, s in summary["stopping"].items():
-        lines.append(f"  {key}: {s['error_before_m']:.2f} / {s['error_standstill_m']:.2f} / {s['error_after_m']:.2f} m,"
-                     f" det {s['gramian_det_moving_median']:.2e} -> {s['gramian_det_standstill_median']:.2e}")
+        lines.append(f"  {key}: {f(s['error_before_m'], '.2f')} / {f(s['error_standstill_m'], '.2f')} / "
+                     f"{f(s['error_after_m'], '.2f')} m, det {f(s['gramian_det_moving_median'], '.2e')} -> "
+                     f"{f(s['gramian_det_standstill_median'], '.2e')}"
+                     + (f" (not reached: {', '.join(s['windows_not_reached'])})" if s["windows_not_reached"] else ""))
+    if not summary["stopping"]:
+        lines.append("  (model C is not configured)")
     gv = summary["global_vs_relative"]
+    m = gv["relative_model"]
     lines.append(f"position variance after {summary['_results'][0].config.duration_s:g} s (median): global frame "
                  f"{gv['global_final_median_m2']:.3g} m^2 (x{gv['global_growth_factor_second_half']:.1f} over the "
-                 f"second half), relative C {gv['relative_C_final_median_m2']:.3g} m^2")
+                 f"second half), relative {m} {gv[f'relative_{m}_final_median_m2']:.3g} m^2")
     return "\n".join(lines)
 
 
+#: The files ``egotrack observability`` writes (its output family, docs/reliability.md).
+FILES = ("observability.png", "observability.json")
+
+
 def write(summary: dict, out: str | Path) -> list[Path]:
-    """observability.png and observability.json into *out*, atomically as a set."""
+    """observability.png and observability.json into *out*, published as one set (family
+    ``observability``; NaN and infinities as null, listed under ``non_finite``)."""
     main, stop = summary["_results"]
     v = summary["variant"]
     t = np.arange(main.config.steps) * main.config.dt_s
@@ -117,9 +149,10 @@ def write(summary: dict, out: str | Path) -> list[Path]:
         for m in main.config.models:
             det = stop.gramian_det[f"{v}/{m}"]
             axes[0].semilogy(t[s], np.median(det, axis=0)[s], label=f"{m} det G (median)")
-        ax2 = axes[0].twinx()
-        ax2.plot(t[s], np.median(stop.delta[f"{v}/C"], axis=0)[s], "k:", lw=0.8, label="C error (median)")
-        ax2.set_ylabel("Δ [m]")
+        if f"{v}/C" in stop.delta:
+            ax2 = axes[0].twinx()
+            ax2.plot(t[s], np.median(stop.delta[f"{v}/C"], axis=0)[s], "k:", lw=0.8, label="C error (median)")
+            ax2.set_ylabel("Δ [m]")
         axes[0].axvspan(STOP_STANDSTILL_S, STOP_PULL_AWAY_S, color="grey", alpha=0.15, label="target at standstill")
         axes[0].set(title="stopping target: det G and C's error", xlabel="t [s]", ylabel="det G")
         axes[0].legend(fontsize=7, loc="lower left")
@@ -134,7 +167,7 @@ def write(summary: dict, out: str | Path) -> list[Path]:
         fig.tight_layout()
         fig.savefig(tmp / "observability.png", dpi=110)
         data = {k: val for k, val in summary.items() if not k.startswith("_")}
-        (tmp / "observability.json").write_text(json.dumps(data, indent=2), encoding="utf-8")
+        (tmp / "observability.json").write_text(json_text(data), encoding="utf-8")
         return ["observability.png", "observability.json"]
 
-    return write_atomically(out, write_files)
+    return write_atomically(out, write_files, "observability")

@@ -1,23 +1,141 @@
-"""Publishing an experiment's output files: the output folder is checked before any work, and a
-run's files appear together or not at all."""
+"""Publishing an experiment's output files: the folder is checked before any work, and a run's
+files appear as a whole set or not at all (docs/reliability.md).
+
+Several commands may share one output folder (``reproduce`` and ``observability`` both default to
+``egotrack-results/``), so a run cannot swap the whole folder. Instead every *family* of outputs
+(``reproduce``, ``observability``, ``evaluate``, ``sweep``) keeps a manifest,
+``<family>-manifest.json``, written last, that lists its files with their SHA-256; readers trust
+a set only when its manifest says ``"complete": true`` and the hashes match (:func:`published`).
+:func:`write_atomically` publishes like this:
+
+1. the files are written into a fresh hidden folder ``.partial-<family>-*`` inside the output
+   folder; every name is checked to be one plain file name, and every target name not to be
+   blocked (a folder in the way) nor to belong to another family's set, before anything in the
+   output folder changes;
+2. the manifest is replaced by one that says ``"complete": false`` and lists the old and the new
+   names, then each file is moved into place, the old one moved aside first; the files of the
+   previous set of the family that this run does not write (old figures after
+   ``--no-figures``) are moved aside too;
+3. the manifest is replaced by the complete one, and what was moved aside is deleted.
+
+An error or an interrupt (Ctrl-C) during step 2 moves everything back: the folder holds the old
+set and its manifest again. Only a hard kill or a power cut in step 2 can leave a mixed set, and
+that set's manifest then says it is incomplete; the family's next run removes what is left of it.
+"""
 
 from __future__ import annotations
 
+import fnmatch
+import hashlib
+import json
+import math
 import os
+import re
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from ..errors import EgotrackError
 
+MANIFEST_SUFFIX = "-manifest.json"
+_MAX_NAME = 100
+
 
 class OutputError(EgotrackError, OSError):
-    """The output folder cannot be created or written."""
+    """The output folder cannot be created or written, or a run's files cannot be published."""
 
 
-def check_output_dir(out: str | Path) -> Path:
-    """Create *out* if needed and prove it writable, before any work is done."""
+def safe_name(text: object, fallback: str = "recording") -> str:
+    """One safe path component made of *text* (e.g. a recording's name for a default folder).
+
+    Every run of characters other than letters, digits, ``_``, ``-`` and ``.`` becomes ``_``
+    (``/``, ``\\``, NUL, spaces, ...); leading and trailing dots and underscores are stripped, so
+    the result is never ``.``, ``..`` or hidden; an empty result is *fallback*. At most 100
+    characters.
+
+    >>> safe_name("../../etc"), safe_name(".."), safe_name("route/segment 40")
+    ('etc', 'recording', 'route_segment_40')
+    """
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(text)).strip("._")[:_MAX_NAME].strip("._")
+    return name or fallback
+
+
+def json_text(data: Any) -> str:
+    """*data* as JSON text (indent 2, keys in their order) that is valid JSON: every NaN or
+    infinity becomes ``null`` — JSON has no token for them, and ``NaN``/``Infinity`` break strict
+    readers — and, when *data* is a mapping, ``"non_finite"`` lists the path and the value of
+    every such entry (e.g. ``{"models.C.anis": "inf"}``), so a null is never unexplained."""
+    found: dict[str, str] = {}
+
+    def clean(x: Any, path: str) -> Any:
+        if isinstance(x, np.generic):
+            x = x.item()
+        if isinstance(x, float) and not math.isfinite(x):
+            found[path] = repr(x)
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v, f"{path}.{k}" if path else str(k)) for k, v in x.items()}
+        if isinstance(x, list | tuple | np.ndarray):
+            return [clean(v, f"{path}[{i}]") for i, v in enumerate(x)]
+        return x
+
+    out = clean(data, "")
+    if found and isinstance(out, dict):
+        out["non_finite"] = found
+    return json.dumps(out, indent=2, allow_nan=False) + "\n"
+
+
+def _manifest_path(out: Path, family: str) -> Path:
+    return out / f"{family}{MANIFEST_SUFFIX}"
+
+
+def _read_manifest(path: Path) -> dict | None:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or not isinstance(data.get("files"), dict):
+        return None
+    return data
+
+
+def _other_sets(out: Path, family: str) -> dict[str, set[str]]:
+    """Files claimed by the other families' manifests in *out*."""
+    sets = {}
+    for path in out.glob(f"*{MANIFEST_SUFFIX}"):
+        other = path.name[:-len(MANIFEST_SUFFIX)]
+        if other != family and (data := _read_manifest(path)) is not None:
+            sets[other] = set(data["files"])
+    return sets
+
+
+def _conflicts(out: Path, family: str, names: Iterable[str]) -> str | None:
+    patterns = list(names)
+    for other, files in sorted(_other_sets(out, family).items()):
+        taken = sorted(f for f in files if any(fnmatch.fnmatchcase(f, p) for p in patterns))
+        if taken:
+            return (f"{out} holds the files of an earlier '{other}' run ({', '.join(taken)}), which this "
+                    f"'{family}' run would overwrite; use another --out folder, or delete them and "
+                    f"{_manifest_path(out, other).name}")
+    return None
+
+
+def check_output_dir(out: str | Path, family: str | None = None, names: Iterable[str] = ()) -> Path:
+    """Create *out* if needed and prove it writable, before any work is done.
+
+    With *family* and the *names* (file names or glob patterns) its run may write, also refuse a
+    folder where another family's published set holds one of those names.
+
+    Raises
+    ------
+    OutputError
+        If *out* is empty, cannot be created or written, or holds another family's files."""
+    if not str(out).strip():
+        raise OutputError("--out: empty folder name; give a folder (e.g. --out results)")
     path = Path(out)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -25,26 +143,138 @@ def check_output_dir(out: str | Path) -> Path:
             pass
     except OSError as exc:
         raise OutputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    if family is not None and (problem := _conflicts(path, family, names)):
+        raise OutputError(f"--out {out}: {problem}")
     return path
 
 
-def write_atomically(out: str | Path, write: Callable[[Path], list[str]]) -> list[Path]:
-    """Write a set of files into *out* so that it appears whole or not at all.
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
-    ``write(tmp)`` writes the files into a fresh temporary folder inside *out* and returns their
-    names in publishing order (the file that marks a complete result, results.json, last); they
-    are then moved into *out* one by one. On any error nothing is left but what was already
-    there."""
+
+def _write_manifest(out: Path, family: str, data: dict, scratch: Path) -> None:
+    tmp = scratch / ".manifest.tmp"
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, _manifest_path(out, family))
+
+
+def published(out: str | Path, family: str) -> dict[str, Path] | None:
+    """The files of *family*'s set in *out* (name -> path, in publishing order) if its manifest
+    says complete and every file matches its hash; None otherwise (no set, or an incomplete or
+    altered one)."""
+    out = Path(out)
+    data = _read_manifest(_manifest_path(out, family))
+    if data is None or data.get("complete") is not True or data.get("family") != family:
+        return None
+    files = {}
+    for name, digest in data["files"].items():
+        path = out / name
+        try:
+            if not path.is_file() or _sha256(path) != digest:
+                return None
+        except OSError:
+            return None
+        files[name] = path
+    return files
+
+
+def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family: str | None = None) -> list[Path]:
+    """Publish the files ``write(tmp)`` writes as *family*'s set in *out*: whole or not at all.
+
+    ``write(tmp)`` writes the files into a fresh temporary folder and returns their names in
+    publishing order (the file that marks a complete result, e.g. results.json, last). *family*
+    names the kind of run (``reproduce``, ``evaluate``, ...; default: the stem of the last
+    name, e.g. ``tracks`` for tracks.json); two families may share a folder but not a file. The steps
+    are in the module docstring: nothing in *out* changes until every file is written and every
+    target name is free; an error or an interrupt while files are moved puts the old set back;
+    files of the family's previous set that this run does not write are removed; the manifest
+    ``<family>-manifest.json`` is written last.
+
+    Returns
+    -------
+    list of Path
+        The published files in publishing order, then the manifest.
+
+    Raises
+    ------
+    OutputError
+        If the folder cannot be written, a name is not a plain file name, a target name is
+        blocked or belongs to another family's set, or a move fails (the old set is restored)."""
+    if family is not None and safe_name(family, "") != family:
+        raise OutputError(f"output family {family!r}: expected a plain name such as 'reproduce'")
     out = check_output_dir(out)
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".partial-{family or 'run'}-"))
     try:
-        names = write(tmp)
-        written = []
+        names = list(write(tmp))
+        family = family or safe_name(Path(names[-1]).stem if names else "", "outputs")
+        manifest = _manifest_path(out, family)
+        old = _read_manifest(manifest)
+        if old is not None and old.get("complete") is not True and isinstance(old.get("partial"), str):
+            left = out / old["partial"]  # what an interrupted run of this family left behind
+            if old["partial"].startswith(".partial-") and safe_name(old["partial"], "") == old["partial"].lstrip(".") \
+                    and left.is_dir() and left != tmp:
+                shutil.rmtree(left, ignore_errors=True)
         for name in names:
-            os.replace(tmp / name, out / name)
-            written.append(out / name)
-        return written
+            if safe_name(name, "") != name or not (tmp / name).is_file() or name == manifest.name:
+                raise OutputError(f"output file name {name!r}: not a plain file name that was written")
+        if len(set(names)) != len(names):
+            raise OutputError(f"output file names repeat: {names}")
+        for name in names:
+            target = out / name
+            if target.is_symlink() or (target.exists() and not target.is_file()):
+                raise OutputError(f"cannot publish {name}: {target} is not a plain file and is in the way; "
+                                  "nothing was changed")
+        if problem := _conflicts(out, family, names):
+            raise OutputError(problem + "; nothing was changed")
+        digests = {name: _sha256(tmp / name) for name in names}
+        previous = [n for n in (old or {}).get("files", {}) if safe_name(n, "") == n and n != manifest.name]
+        stale = [n for n in previous if n not in digests and (out / n).is_file() and not (out / n).is_symlink()]
+        _publish(out, family, tmp, names, stale, digests, old)
+        return [out / n for n in names] + [manifest]
     except OSError as exc:
+        if isinstance(exc, OutputError):
+            raise
         raise OutputError(f"writing results to {out} failed: {exc}") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _publish(out: Path, family: str, tmp: Path, names: list[str], stale: list[str], digests: dict[str, str],
+             old: dict | None) -> None:
+    """Steps 2 and 3 of the module docstring, undone on any error or interrupt."""
+    aside = tmp / ".previous"
+    aside.mkdir()
+    moved_aside: list[str] = []
+    placed: list[str] = []
+    everything = list(dict.fromkeys([*(old or {}).get("files", {}), *names]))
+    _write_manifest(out, family, {"family": family, "complete": False, "partial": tmp.name,
+                                  "files": dict.fromkeys(everything)}, tmp)
+    try:
+        for name in names:
+            if (out / name).is_file():
+                os.replace(out / name, aside / name)
+                moved_aside.append(name)
+            os.replace(tmp / name, out / name)
+            placed.append(name)
+        for name in stale:
+            os.replace(out / name, aside / name)
+            moved_aside.append(name)
+        _write_manifest(out, family, {"family": family, "complete": True, "files": digests}, tmp)
+    except BaseException:
+        try:
+            for name in reversed(placed):
+                os.replace(out / name, tmp / name)
+            for name in reversed(moved_aside):
+                os.replace(aside / name, out / name)
+            if old is not None:
+                _write_manifest(out, family, old, tmp)
+            else:
+                _manifest_path(out, family).unlink(missing_ok=True)
+        except OSError as exc:
+            raise OutputError(f"publishing to {out} failed and could not be undone ({exc}); "
+                              f"{_manifest_path(out, family).name} marks the set as incomplete") from None
+        raise

@@ -1,20 +1,20 @@
 """Study outputs: the printed Table I, results.json, per-trajectory CSV, figures, report.md.
 
 :func:`write_outputs` writes everything into a fresh temporary folder inside the output folder
-and moves the files into place only when all of them exist, results.json last: an interrupted
-or failed run never leaves a partial set that looks like a result.
+and publishes it as one set (:mod:`egotrack.experiments.outputs`: moved into place only when all
+files exist, the old set restored on failure, ``reproduce-manifest.json`` last): an interrupted or
+failed run never leaves a partial set that looks like a result.
 """
 
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
-from .outputs import write_atomically
+from .outputs import json_text, write_atomically
 from .study import PAPER_GRAMIAN, PAPER_TABLE, StudyResult
 
 
@@ -139,16 +139,24 @@ def _report(result: StudyResult, figures: list[str]) -> str:
     return "\n".join(lines)
 
 
+#: The files ``egotrack reproduce`` may write (its output family, docs/reliability.md).
+FILES = ("trajectories.png", "error_over_time.png", "max_error_distribution.png", "errors.csv", "report.md",
+         "timings.json", "results.json")
+
+
 def write_outputs(result: StudyResult, out: str | Path, *, figures: bool = True) -> list[Path]:
-    """Write results.json, errors.csv, figures and report.md into *out* (atomically as a set)."""
+    """Write results.json, errors.csv, figures, report.md and timings.json into *out*, published as
+    one set (:func:`egotrack.experiments.outputs.write_atomically`, family ``reproduce``).
+
+    results.json holds only what the configuration and seed determine, so two runs with the same
+    configuration write it byte for byte the same; the wall-clock run time goes to timings.json."""
 
     def write(tmp: Path) -> list[str]:
         names = _figures(result, tmp) if figures else []
         _csv(result, tmp / "errors.csv")
         (tmp / "report.md").write_text(_report(result, names), encoding="utf-8")
-        summary = result.summary()
-        summary["seconds"] = result.seconds
-        (tmp / "results.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-        return [*names, "errors.csv", "report.md", "results.json"]
+        (tmp / "timings.json").write_text(json_text({"seconds": result.seconds}), encoding="utf-8")
+        (tmp / "results.json").write_text(json_text(result.summary()), encoding="utf-8")
+        return [*names, "errors.csv", "report.md", "timings.json", "results.json"]
 
-    return write_atomically(out, write)
+    return write_atomically(out, write, "reproduce")

@@ -37,6 +37,8 @@ from .executors import Progress, map_tasks
 METRICS = ("av_max_error_m", "av_mean_error_m", "rmse_m", "anees")
 #: The reductions over seeds (std: sample standard deviation, ddof = 1; 0 for one seed).
 STATS = ("mean", "std", "min", "max")
+#: The files ``egotrack sweep`` may write (its output family, docs/reliability.md).
+FILES = ("sweep_*.png", "sweep.csv", "sweep.parquet", "sweep_timings.json", "sweep.json")
 
 
 class SweepError(ConfigError):
@@ -280,7 +282,7 @@ class SweepResult:
         return {"grid": {n: [_display(v) if not isinstance(v, list) else v for v in vals]
                          for n, vals in self.grid.items()},
                 "seeds": list(range(self.seeds)), "points": len(self.points), "base_config": self.base.to_dict(),
-                "metrics": list(METRICS), "stats": list(STATS), "std_ddof": 1, "seconds": self.seconds}
+                "metrics": list(METRICS), "stats": list(STATS), "std_ddof": 1}
 
     def figures(self, folder: str | Path, dpi: int = 80) -> list[Path]:
         """One PNG per swept parameter: error (mean ± std over seeds) against that parameter, one
@@ -329,19 +331,21 @@ class SweepResult:
         return out
 
     def write(self, out: str | Path, *, figures: bool = True) -> list[Path]:
-        """sweep.csv, sweep.parquet (with pyarrow), figures and sweep.json into *out*, moved into place
-        together (sweep.json last) so that an interrupted run leaves no partial set."""
-        from .outputs import write_atomically
+        """sweep.csv, sweep.parquet (with pyarrow), figures, sweep_timings.json and sweep.json into
+        *out*, published as one set (family ``sweep``, sweep.json last; the run time in
+        sweep_timings.json, so that sweep.json depends only on the grid, seeds and configuration)."""
+        from .outputs import json_text, write_atomically
 
         def write_files(tmp: Path) -> list[str]:
             names = [p.name for p in self.figures(tmp)] if figures else []
             self.write_csv(tmp / "sweep.csv")
             if self.write_parquet(tmp / "sweep.parquet"):
                 names.append("sweep.parquet")
-            (tmp / "sweep.json").write_text(json.dumps(self.summary(), indent=2), encoding="utf-8")
-            return [*names, "sweep.csv", "sweep.json"]
+            (tmp / "sweep_timings.json").write_text(json_text({"seconds": self.seconds}), encoding="utf-8")
+            (tmp / "sweep.json").write_text(json_text(self.summary()), encoding="utf-8")
+            return [*names, "sweep.csv", "sweep_timings.json", "sweep.json"]
 
-        return write_atomically(out, write_files)
+        return write_atomically(out, write_files, "sweep")
 
 
 def run_sweep(base_cfg: StudyConfig, grid: dict[str, list], seeds: int, executor: Executor | None = None,
@@ -372,21 +376,25 @@ def run_sweep(base_cfg: StudyConfig, grid: dict[str, list], seeds: int, executor
 
 
 def format_table(result: SweepResult) -> str:
-    """The sweep's table as text: per grid point, each model's av max / av mean error (mean ± std over seeds)."""
+    """The sweep's table as text: per grid point, each model's av max / av mean error (mean ± std over
+    seeds). One column per model run at any grid point (in the order they first appear); a grid
+    point that does not run a model shows ``—`` in its column."""
     rows = result.table()
     variant = "exact" if any(r["variant"] == "exact" for r in rows) else rows[0]["variant"]
     names = result.names
+    models = list(dict.fromkeys(m for cfg in result.configs for m in cfg.models))
+    width = 22
     lines = [f"sweep: {len(result.points)} grid points x {result.seeds} seeds, variant {variant}; "
              f"av_max_error_m / av_mean_error_m, mean ± std over seeds",
-             "  ".join(f"{n:>24}" for n in names) + "".join(f"{'model ' + m:>22}" for m in result.base.models)]
+             "  ".join(f"{n:>24}" for n in names) + "".join(f"{'model ' + m:>{width}}" for m in models)]
     for i in range(len(result.points)):
         sel = {r["model"]: r for r in rows if r["point"] == i and r["variant"] == variant}
         vals = next(r for r in rows if r["point"] == i)
         line = "  ".join(f"{vals[n]!s:>24}" for n in names)
-        for m in result.base.models:
-            if m in sel:
-                r = sel[m]
-                line += (f"{r['av_max_error_m_mean']:>9.2f}±{r['av_max_error_m_std']:<4.2f}"
-                         f"/{r['av_mean_error_m_mean']:.2f}")
+        for m in models:
+            r = sel.get(m)
+            cell = "—" if r is None else (f"{r['av_max_error_m_mean']:.2f}±{r['av_max_error_m_std']:.2f}"
+                                          f"/{r['av_mean_error_m_mean']:.2f}")
+            line += f"{cell:>{width}}"
         lines.append(line)
     return "\n".join(lines)

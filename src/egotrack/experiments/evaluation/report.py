@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..outputs import write_atomically
+from ..outputs import json_text, write_atomically
 from .result import EvaluationResult
 
 
@@ -85,12 +84,19 @@ def _report(res: EvaluationResult, figures: list[str]) -> str:
     return "\n".join(lines)
 
 
+#: The files ``egotrack evaluate`` may write (its output family, docs/reliability.md).
+FILES = ("tracks_ego_frame.png", "errors_over_time.png", "report.md", "timings.json", "results.json")
+
+
 def write_evaluation(res: EvaluationResult, out: str | Path, *, figures: bool = True) -> list[Path]:
-    """results.json, report.md and figures into *out*, atomically as a set (results.json last)."""
+    """results.json, report.md, timings.json and figures into *out*, published as one set (family
+    ``evaluate``, results.json last; the run time in timings.json, so that results.json depends
+    only on the recording and the configuration)."""
     def write(tmp: Path) -> list[str]:
         names = _figures(res, tmp) if figures else []
         (tmp / "report.md").write_text(_report(res, names), encoding="utf-8")
-        (tmp / "results.json").write_text(json.dumps(res.summary(), indent=2), encoding="utf-8")
-        return [*names, "report.md", "results.json"]
+        (tmp / "timings.json").write_text(json_text({"seconds": res.seconds}), encoding="utf-8")
+        (tmp / "results.json").write_text(json_text(res.summary()), encoding="utf-8")
+        return [*names, "report.md", "timings.json", "results.json"]
 
-    return write_atomically(out, write)
+    return write_atomically(out, write, "evaluate")

@@ -91,7 +91,6 @@ class EvaluationResult:
             "models": top, "variants": variants,
             "baselines": {},
             "noise_estimate": self.noise_estimate,
-            "seconds": self.seconds,
             **self.meta,
         }
         if self.ground_truth:
