@@ -172,6 +172,38 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _track(args: argparse.Namespace) -> int:
+    from .experiments.config import TrackingConfig
+    from .experiments.outputs import check_output_dir, safe_name
+    from .experiments.tracking import run_tracking
+    from .experiments.tracking_report import FILES, report_text, write_tracking
+    from .recordings import load
+
+    if (args.path is None) == (args.scene is None):
+        raise InputError("egotrack track needs a recording PATH or --scene NAME (not both)")
+    base = TrackingConfig()
+    det = base.detections.replace(**{k: v for k, v in (("pd", args.pd), ("clutter_per_scan", args.clutter),
+                                                        ("fov_deg", args.fov_deg), ("range_m", args.range_m),
+                                                        ("position_std_m", args.position_std),
+                                                        ("sensor", args.sensor)) if v is not None})
+    cfg = base.replace(detections=det, seed=args.seed, egos=args.egos,
+                       compare_stonesoup=args.compare == "stonesoup",
+                       **{k: v for k, v in (("model", args.model), ("duration_s", args.duration),
+                                            ("associations", (args.association,) if args.association else None))
+                          if v is not None})
+    check_executor(args.executor, args.workers, args.scheduler)
+    rec = load(args.path) if args.path is not None else None
+    out = args.out or str(Path("egotrack-results") / "track" / safe_name(rec.name if rec else args.scene))
+    check_output_dir(out, "track", FILES)
+    with make_executor(args.executor, args.workers, args.scheduler) as executor:
+        res = run_tracking(cfg, rec, args.scene, executor=executor, workers=args.workers,
+                           progress=_Progress("tracker runs", not args.quiet and sys.stderr.isatty()))
+    print(report_text(res, [], None))
+    written = write_tracking(res, out, figures=not args.no_figures)
+    print(f"wrote {', '.join(p.name for p in written)} to {Path(out)}")
+    return 0
+
+
 def _add_executor_arguments(parser: argparse.ArgumentParser) -> None:
     """``--executor {process,dask}`` and ``--scheduler ADDRESS`` (egotrack.experiments.executors)."""
     parser.add_argument("--executor", choices=EXECUTORS, default=None,
@@ -254,6 +286,35 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(func=_sweep)
+    k = sub.add_parser("track", help="multi-target tracking from detections around a moving ego (GNN, JPDA)",
+                       description="Track every target of a scene from unlabelled detections (simulated from the "
+                                   "truth with a field of view, P_D and clutter, or comma2k19's own radar objects) "
+                                   "with egotrack's GNN and JPDA trackers, scored by GOSPA/OSPA against the truth; "
+                                   "--compare stonesoup adds Stone Soup's GNN tracker (naive CV, egotrack's model). "
+                                   "See docs/tracking.md.")
+    k.add_argument("path", nargs="?", help="recording: AV2 log folder, comma2k19 segment folder or CommonRoad .xml")
+    k.add_argument("--scene", default=None, help="a synthetic scene instead of a recording: synthetic")
+    k.add_argument("--pd", type=float, default=None, help="detection probability (default 0.9)")
+    k.add_argument("--clutter", type=float, default=None, help="mean false detections per scan (default 5)")
+    k.add_argument("--fov-deg", type=float, default=None, help="field of view opening angle (default 120)")
+    k.add_argument("--range-m", type=float, default=None, help="sensor range (default 80 m)")
+    k.add_argument("--position-std", type=float, default=None, help="position noise per axis (default 0.5 m)")
+    k.add_argument("--sensor", default=None, help="simulated sensor: position (default) or radar")
+    k.add_argument("--association", choices=("gnn", "jpda"), default=None,
+                   help="run only this egotrack tracker (default: both)")
+    k.add_argument("--model", default=None, help="relative model A, B or C (default C)")
+    k.add_argument("--duration", type=float, default=None, help="synthetic scene: duration in s (default 20)")
+    k.add_argument("--egos", type=int, default=3, help="CommonRoad: how many of the longest vehicles act as ego")
+    k.add_argument("--seed", type=int, default=0, help="seed of the detections and noise (default 0)")
+    k.add_argument("--compare", choices=("stonesoup",), default=None,
+                   help="also run Stone Soup's MultiTargetTracker on the same detections")
+    k.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="worker processes (default: up to 2)")
+    _add_executor_arguments(k)
+    k.add_argument("--out", default=None, help="output folder (default egotrack-results/track/<scene>)")
+    k.add_argument("--no-figures", action="store_true", help="skip the figures")
+    k.add_argument("--quiet", action="store_true", help="no progress bar")
+    k.set_defaults(func=_track)
     return p
 
 

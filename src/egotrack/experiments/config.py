@@ -31,8 +31,10 @@ from ..settings import (
     positive,
     setting,
 )
+from ..simulation.detections import DetectionSettings
 from ..simulation.scenarios import Scenario
 from ..symbolic.derive import PAPER_MODELS, VARIANTS
+from ..tracking.config import TrackerConfig
 
 #: The most steps one trajectory (or recording grid) may have: 10^6 steps of 1 ms are 17 minutes;
 #: a smaller step with the same duration is refused rather than run for hours.
@@ -185,5 +187,38 @@ class EvaluationConfig(Settings):
     seed: int = setting(0, "seed of the synthetic noise", integer(0, 2**63 - 1))
 
 
-__all__ = ["MAX_STEPS", "EvaluationConfig", "FilterConfig", "SensorConfig", "StudyConfig", "default_config_text",
-           "load_config", "parse_config"]
+@dataclass(frozen=True)
+class TrackingConfig(Settings):
+    """Every choice of ``egotrack track`` (docs/tracking.md explains each)."""
+
+    seed: int = setting(0, "seed of the simulated detections and proprioceptive noise", integer(0, 2**63 - 1))
+    duration_s: float = setting(20.0, "synthetic scene: duration", positive(below=3600.0))
+    targets: int = setting(12, "synthetic scene: number of targets (kinds cycled)", integer(1, 10_000))
+    model: str = setting("C", "the relative model every egotrack track runs", choice(_MODEL_NAMES))
+    variant: str = setting("exact", "its transition variant", choice(_VARIANT_NAMES))
+    associations: tuple[str, ...] = setting(("gnn", "jpda"), "egotrack trackers: gnn, jpda", names(("gnn", "jpda")))
+    compare_stonesoup: bool = setting(False, "also run Stone Soup's GNN tracker: naive CV and egotrack's model",
+                                      boolean())
+    egos: int = setting(3, "CommonRoad: this many longest vehicles act as ego in turn", integer(1, 1000))
+    dt_s: float = setting(0.1, "comma2k19: scan interval of the radar object list", positive())
+    gospa_cutoff_m: float = setting(5.0, "GOSPA / OSPA cut-off c (p = 2, alpha = 2)", positive())
+    turning_yaw_rate_radps: float = setting(0.05, "|ego yaw rate| above this: the scan counts as turning",
+                                            positive())
+    naive_cv_noise_m2ps3: float = setting(2.0, "Stone Soup naive CV: noise diffusion coefficient per axis",
+                                          positive())
+    stonesoup_min_points: int = setting(4, "Stone Soup: detections before its initiator confirms a track",
+                                        integer(1, 100))
+    yaw_rate_std_radps: float = setting(0.01, "synthetic proprioceptive noise and the ego EKF's R", positive())
+    speed_std_mps: float = setting(0.1, "", positive())
+    accel_lon_std_mps2: float = setting(0.1, "", positive())
+    accel_lat_std_mps2: float = setting(0.1, "", positive())
+    ego_pose_std_m: float = setting(0.2, "global-frame table: the recording's ego position uncertainty",
+                                    positive(allow_zero=True))
+    ego_heading_std_rad: float = setting(0.005, "global-frame table: the recording's ego heading uncertainty",
+                                         positive(allow_zero=True))
+    detections: DetectionSettings = setting(DetectionSettings, "")
+    tracker: TrackerConfig = setting(TrackerConfig, "")
+
+
+__all__ = ["MAX_STEPS", "EvaluationConfig", "FilterConfig", "IMMConfig", "SensorConfig", "StudyConfig",
+           "TrackingConfig", "default_config_text", "load_config", "parse_config"]

@@ -25,7 +25,8 @@ from ..compiled.relative import RelativeModel, relative_model
 from ..defaults import EGO_POSE_SIGMA, PAPER_CTRA_NOISE, PAPER_JERK_NOISE, unmeasured_sigma
 from ..filters import EgoEstimator, ExtendedKalmanFilter, Gaussian, initialize_paper, initialize_two_point, relative_ekf
 from ..filters.global_baseline import PAIR, joint_global_ekf, joint_sensor
-from ..sensors import Sensor, proprioceptive, relative_position
+from ..sensors import Sensor, proprioceptive, radar, relative_position
+from ..simulation.detections import DetectionSettings
 from ..symbolic.models import GlobalModel
 
 
@@ -115,5 +116,41 @@ def global_baseline_initial(z0, R, x_ego0, P_ego0) -> Gaussian:
     return Gaussian(x0, P0)
 
 
+def tracking_filter(name: str, variant: str, noise: NoiseModel, detections: DetectionSettings
+                    ) -> tuple[RelativeModel, ExtendedKalmanFilter, Sensor]:
+    """The tracker's model *name*, its EKF (as :func:`relative_filter`) and the sensor of the
+    simulated *detections*: relative position, or radar (range, azimuth, range rate) with their
+    noise."""
+    m, ekf, sensor = relative_filter(name, variant, noise, (detections.position_std_m,) * 2)
+    if detections.sensor == "radar":
+        sensor = radar(m, detections.range_std_m, detections.azimuth_std_rad, detections.range_rate_std_mps)
+    return m, ekf, sensor
+
+
+def imm_filter(cfg, noise: NoiseModel, position_std, *, second_order: bool = False
+               ) -> tuple[InteractingMultipleModel, ModeSensors]:
+    """The IMM of an :class:`~egotrack.experiments.config.IMMConfig` *cfg* and its sensors: mode j
+    is :func:`relative_filter` of ``cfg.models[j]`` (variant ``cfg.variant``) with the target
+    noise of *noise* scaled by ``cfg.noise_scales[j]``, measured by its own relative position
+    sensor (standard deviations *position_std*, m); ``cfg.markov``, ``cfg.initial_probabilities``
+    and ``cfg.output`` as :class:`~egotrack.filters.imm.InteractingMultipleModel` takes them."""
+    filters, sensors = [], []
+    for name, scale in zip(cfg.models, cfg.noise_scales, strict=True):
+        _, ekf, sensor = relative_filter(name, cfg.variant, noise.scaled_target(scale), position_std,
+                                         second_order=second_order)
+        filters.append(ekf)
+        sensors.append(sensor)
+    imm = InteractingMultipleModel(filters, cfg.markov, cfg.initial_probabilities, output=cfg.output)
+    return imm, ModeSensors(tuple(sensors))
+
+
+def imm_initial(imm: InteractingMultipleModel, z, R, method: str = "paper", *, z_next=None, dt: float | None = None,
+                x_ego=None, P_ego=None) -> IMMState:
+    """New IMM tracks: every mode from its own model's :func:`initial_estimate` (same arguments),
+    with the IMM's initial mode probabilities."""
+    starts = [initial_estimate(m, z, R, method, z_next=z_next, dt=dt, x_ego=x_ego) for m in imm.models]
+    return imm.initial_state(starts, x_ego=x_ego, P_ego=P_ego)
+
+
 __all__ = ["NoiseModel", "ego_estimator", "ego_sensor", "global_baseline", "global_baseline_initial",
-           "initial_estimate", "relative_filter"]
+           "initial_estimate", "relative_filter", "tracking_filter"]

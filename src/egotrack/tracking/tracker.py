@@ -1,0 +1,448 @@
+"""The multi-target tracker: scans of unlabelled detections from a moving ego → tracks.
+
+One :class:`Tracker` holds all its tracks in **one** filter state (N tracks), whatever the
+filter (:mod:`.protocol`). Per scan at time t with detections z_1..z_D and the ego estimate
+(x_ego, P_ego):
+
+1. **predict** every track over Δt = t - t_prev in one call, with the previous scan's ego
+   estimate (the start of the step, as :func:`egotrack.filters.run_filter` does);
+   with ``delete_outside_coverage``, tracks predicted outside the sensor's field of view die;
+2. **gate** (:mod:`.gating`): d²_ij of every detection against every track's predicted
+   measurement and innovation covariance, χ² gate;
+3. **associate** (:mod:`.association`): GNN (optimal 2-D assignment) or JPDA (joint events per
+   cluster);
+4. **update**: GNN — one masked update of all tracks; JPDA — one batched update of every gated
+   (track, detection) pair, merged with the prediction by the association probabilities
+   (``filter.merge``, or for Gaussian states moment matching, :func:`egotrack.filters.mixture.moment_match`:
+   for an EKF exactly the PDA update of Bar-Shalom & Fortmann 1988);
+5. **manage** (:class:`~.config.TrackerConfig`): the log-likelihood-ratio score (Blackman &
+   Popoli 1999, §6.2) gains ``ln(P_D g_ij / λ)`` for a detection (GNN),
+   ``ln(1 - P_D P_G + Σ_j P_D g_ij / λ)`` for a JPDA scan, ``ln(1 - P_D P_G)`` for a miss,
+   starting from ``ln(β_NT / λ)`` (two-point births of a Cartesian sensor add their second
+   detection's ``ln(P_D / (λ π (v_max Δt)²))``: uniform over the pairing disc for a target);
+   tentative → confirmed by the score thresholds or M-of-N counts, confirmed → deleted after
+   M misses in N scans or a score drop; a track also dies when its position standard deviation
+   (largest axis) passes ``max_position_std_m``;
+6. **births** (:mod:`.birth`) from the detections no track used (GNN: unassigned; JPDA: in no
+   gate): two-point (paired with the previous scan's unused detections) or the paper's one-point
+   start.
+
+A scan is checked before anything changes: a time not after the previous scan's, a malformed
+or non-finite detection, raises :class:`~egotrack.errors.InputError` and leaves every track as
+it was; an empty scan is a scan in which every track is missed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from ..filters import Gaussian
+from ..filters.mixture import moment_match
+from ..simulation.detections import FieldOfView
+from .association import gnn, jpda, pair_log_ratio
+from .birth import Initiator, detection_positions, pair_detections
+from .config import TrackerConfig
+from .gating import gate, gate_threshold
+
+TENTATIVE, CONFIRMED = 0, 1
+_ALL_BITS = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _window(n: int) -> np.uint64:
+    return np.uint64((1 << n) - 1)
+
+
+def _popcount(bits: np.ndarray) -> np.ndarray:
+    return np.bitwise_count(bits).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """What one scan produced.
+
+    ``t``; the confirmed tracks after the scan: ``ids`` (C,), ``x`` (C, n), ``P`` (C, n, n);
+    ``detection_track`` (D,): the track id each detection was assigned to (JPDA: its most
+    probable track when that probability is >= 0.5), -1 for none; counts ``n_tracks`` (all,
+    tentative included), ``births``, ``deaths``, ``births_dropped`` (over the caps); ``seconds``
+    spent in :meth:`Tracker.step`; ``approximated_clusters`` (JPDA clusters beyond the event cap),
+    ``gated_pairs``, and ``nis`` (C,): each confirmed track's d² to the detection it was assigned
+    (JPDA: its most probable one), NaN where none."""
+
+    t: float
+    ids: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
+    detection_track: np.ndarray
+    n_tracks: int
+    births: int
+    deaths: int
+    births_dropped: int
+    seconds: float
+    approximated_clusters: int = 0
+    gated_pairs: int = 0
+    nis: np.ndarray | None = None
+
+
+@dataclass
+class _Book:
+    """The tracks' bookkeeping, aligned with the filter state's batch."""
+
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    status: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    score: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    peak: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint64))
+    age: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    nis: np.ndarray = field(default_factory=lambda: np.zeros(0))  # this scan's, NaN without a detection
+
+    _FIELDS = ("ids", "status", "score", "peak", "hits", "age", "nis")
+
+    def take(self, keep) -> _Book:
+        return _Book(*(getattr(self, f)[keep] for f in self._FIELDS))
+
+    def append(self, other: _Book) -> _Book:
+        return _Book(*(np.concatenate([getattr(self, f), getattr(other, f)]) for f in self._FIELDS))
+
+
+class Tracker:
+    """Multi-target tracker over any filter with the :class:`~.protocol.TrackFilter` interface.
+
+    Parameters
+    ----------
+    filter : TrackFilter
+        The filter all tracks run (e.g. ``egotrack.filters.relative_ekf(model, V)``).
+    sensor : Sensor
+        The sensor whose detections arrive (built for the filter's model).
+    initiator : Initiator
+        How births start (two-point or the paper's).
+    config : TrackerConfig, optional
+        Gating, association and management (default ``TrackerConfig()``).
+    coverage : FieldOfView, optional
+        The sensor's field of view (tracks leaving it are deleted with
+        ``config.delete_outside_coverage``).
+    position_indices : tuple of int
+        The state components that are the relative position (x, y).
+
+    Examples
+    --------
+    >>> tracker = Tracker(ekf, sensor, Initiator(model, sensor))          # doctest: +SKIP
+    >>> for t, z, xe, pe in scans:                                         # doctest: +SKIP
+    ...     result = tracker.step(t, z, xe, pe)
+    """
+
+    def __init__(self, filter, sensor, initiator: Initiator, config: TrackerConfig | None = None, *,
+                 coverage: FieldOfView | None = None, position_indices: tuple[int, int] = (0, 1)):
+        self.filter, self.sensor, self.initiator = filter, sensor, initiator
+        self.config = config or TrackerConfig()
+        self.coverage = coverage
+        self.position_indices = tuple(position_indices)
+        self.gate = gate_threshold(self.config.gate_probability, sensor.dim)
+        self._state = None
+        self._book = _Book()
+        self._t: float | None = None
+        self._ego: tuple | None = None
+        self._pending = np.zeros((0, sensor.dim))
+        self._next_id = 0
+
+    # -- what it holds ---------------------------------------------------------------------------
+
+    @property
+    def n_tracks(self) -> int:
+        return int(self._book.ids.size)
+
+    @property
+    def state(self):
+        """The filter state of every track (None before the first birth)."""
+        return self._state
+
+    @property
+    def track_ids(self) -> np.ndarray:
+        return self._book.ids.copy()
+
+    @property
+    def status(self) -> np.ndarray:
+        """(N,) TENTATIVE (0) or CONFIRMED (1)."""
+        return self._book.status.copy()
+
+    @property
+    def scores(self) -> np.ndarray:
+        return self._book.score.copy()
+
+    # -- one scan --------------------------------------------------------------------------------
+
+    def _check_scan(self, t, detections, x_ego, P_ego):
+        if isinstance(t, bool) or not isinstance(t, int | float | np.integer | np.floating) or not np.isfinite(t):
+            raise InputError(f"t: expected a finite time in seconds, got {t!r}")
+        t = float(t)
+        if self._t is not None and not t > self._t:
+            raise InputError(f"t: scans must come in time order; got t = {t!r} after the scan at {self._t!r}")
+        z = np.asarray(detections, dtype=float)
+        if z.size == 0:
+            z = z.reshape(0, self.sensor.dim)
+        if z.ndim != 2 or z.shape[1] != self.sensor.dim:
+            raise InputError(f"detections: expected shape (D, {self.sensor.dim}) "
+                             f"({', '.join(self.sensor.component_names)}), got {z.shape}")
+        bad = ~np.all(np.isfinite(z), axis=1)
+        if np.any(bad):
+            raise InputError(f"detections: {int(bad.sum())} non-finite detection(s), the first at row "
+                             f"{int(np.flatnonzero(bad)[0])}: {z[bad][0].tolist()}; the scan was rejected")
+        if x_ego is not None:
+            x_ego = np.asarray(x_ego, dtype=float).reshape(-1)
+            if not np.all(np.isfinite(x_ego)):
+                raise InputError("x_ego: non-finite entries; the scan was rejected")
+        if P_ego is not None:
+            P_ego = np.asarray(P_ego, dtype=float)
+            if P_ego.ndim != 2 or not np.all(np.isfinite(P_ego)):
+                raise InputError(f"P_ego: expected one finite (n_ego, n_ego) covariance, got shape {P_ego.shape}")
+        return t, z, x_ego, P_ego
+
+    @staticmethod
+    def _tile(x_ego, P_ego, n):
+        xe = None if x_ego is None else np.broadcast_to(x_ego, (n, x_ego.size))
+        return xe, P_ego
+
+    def step(self, t: float, detections, x_ego=None, P_ego=None) -> ScanResult:
+        """Process one scan (module docstring).
+
+        Parameters
+        ----------
+        t : float
+            The scan's time (s), after the previous scan's.
+        detections : array_like, shape (D, m)
+            The scan's detections in the sensor's components (D may be 0).
+        x_ego : array_like, shape (n_ego,), optional
+            The ego estimate at *t* (needed by relative models).
+        P_ego : array_like, shape (n_ego, n_ego), optional
+            Its covariance.
+
+        Returns
+        -------
+        ScanResult
+
+        Raises
+        ------
+        InputError
+            If the scan is out of time order or its detections are malformed or non-finite; the
+            tracker is then unchanged.
+        """
+        tic = time.perf_counter()
+        t, z, x_ego, P_ego = self._check_scan(t, detections, x_ego, P_ego)
+        D = z.shape[0]
+        state, book = self._state, self._book
+        deaths = approximated = pairs = 0
+        used = np.zeros(D, dtype=bool)
+        detection_track = np.full(D, -1, dtype=np.int64)
+        if book.ids.size:
+            dt = t - self._t
+            prev_x, prev_P = self._ego
+            state = self.filter.predict(state, dt, *self._tile(prev_x, prev_P, book.ids.size))
+            state, book, gone = self._drop(state, book, self._outside(state))
+            deaths += gone
+        if book.ids.size:
+            state, book, used, detection_track, approximated, pairs = self._associate(state, book, z, x_ego, P_ego)
+            state, book, gone = self._drop(state, book, self._dead(state, book) | self._dying(book))
+            deaths += gone
+        births, dropped, state, book, pending = self._births(state, book, z, used, t, x_ego)
+        # commit: nothing above changed the tracker
+        self._state, self._book, self._t, self._ego, self._pending = state, book, t, (x_ego, P_ego), pending
+        self._next_id += births
+        conf = np.flatnonzero(book.status == CONFIRMED)
+        if conf.size:
+            sub = state.take(conf)
+            x, P = np.array(sub.x), np.array(sub.P)
+        else:
+            n = self.filter.n
+            x, P = np.zeros((0, n)), np.zeros((0, n, n))
+        return ScanResult(t, book.ids[conf].copy(), x, P, detection_track, int(book.ids.size), births, deaths,
+                          dropped, time.perf_counter() - tic, approximated, pairs, book.nis[conf].copy())
+
+    def run(self, times: Sequence[float], detections: Sequence, x_ego=None, P_ego=None,
+            progress: Callable[[int, int], None] | None = None) -> list[ScanResult]:
+        """:meth:`step` over a sequence of scans; ``x_ego`` (K, n_ego) and ``P_ego`` (K, n_ego,
+        n_ego) per scan, or None."""
+        if len(times) != len(detections):
+            raise InputError(f"times, detections: {len(times)} times but {len(detections)} scans")
+        out = []
+        for k, (t, z) in enumerate(zip(times, detections, strict=True)):
+            out.append(self.step(t, z, None if x_ego is None else x_ego[k], None if P_ego is None else P_ego[k]))
+            if progress is not None:
+                progress(k + 1, len(times))
+        return out
+
+    # -- the parts ---------------------------------------------------------------------------------
+
+    @staticmethod
+    def _drop(state, book: _Book, dead: np.ndarray):
+        if not np.any(dead):
+            return state, book, 0
+        keep = np.flatnonzero(~dead)
+        return state.take(keep), book.take(keep), int(dead.sum())
+
+    def _outside(self, state) -> np.ndarray:
+        if self.coverage is None or not self.config.delete_outside_coverage:
+            return np.zeros(state.n_tracks, dtype=bool)
+        return ~self.coverage.contains(np.asarray(state.x)[:, list(self.position_indices)])
+
+    def _dead(self, state, book: _Book) -> np.ndarray:
+        i, j = self.position_indices
+        P = np.asarray(state.P)
+        a, b, c = P[:, i, i], P[:, j, j], P[:, i, j]
+        largest = 0.5 * (a + b) + np.sqrt(0.25 * (a - b) ** 2 + c**2)
+        return largest > self.config.max_position_std_m**2
+
+    def _associate(self, prior, book: _Book, z, x_ego, P_ego):
+        cfg = self.config
+        n = book.ids.size
+        xe, pe = self._tile(x_ego, P_ego, n)
+        pred = self.filter.predict_measurement(prior, self.sensor, xe, pe)
+        g = gate(np.asarray(pred.z), np.asarray(pred.S), z, self.gate, self.sensor.angle_components)
+        r = pair_log_ratio(g, cfg.detection_probability, cfg.gate_probability, cfg.clutter_density)
+        log_miss = np.log1p(-cfg.detection_probability * cfg.gate_probability)
+        detection_track = np.full(z.shape[0], -1, dtype=np.int64)
+        approximated = 0
+        if cfg.association == "gnn":
+            assigned = gnn(g, r)
+            hit = assigned >= 0
+            z_in = np.zeros((n, z.shape[1]))
+            z_in[hit] = z[assigned[hit]]
+            post = self.filter.update(prior, z_in, self.sensor, xe, pe, hit).state
+            gain = np.full(n, log_miss)
+            if np.any(hit):  # the pairs are sorted by (track, detection)
+                key = g.track * z.shape[0] + g.detection
+                k = np.searchsorted(key, np.flatnonzero(hit) * z.shape[0] + assigned[hit])
+                gain[hit] = r[k] + log_miss
+            nis = np.full(n, np.nan)
+            if np.any(hit):
+                nis[hit] = g.d2[k]
+            used = np.zeros(z.shape[0], dtype=bool)
+            used[assigned[hit]] = True
+            detection_track[assigned[hit]] = book.ids[hit]
+        else:
+            res = jpda(g, r, cfg.jpda_max_events)
+            approximated = res.approximated
+            post = self._jpda_update(prior, g, res, z, xe, pe)
+            lse = np.zeros(n)
+            if g.track.size:
+                peak = np.zeros(n)
+                np.maximum.at(peak, g.track, r)
+                lse = peak + np.log(np.bincount(g.track, weights=np.exp(r - peak[g.track]), minlength=n)
+                                    + np.exp(-peak))
+            gain = log_miss + lse
+            hit = res.beta_missed <= 0.5
+            used = g.gated_detections
+            likely = np.flatnonzero(res.beta >= 0.5)  # at most one track per detection (Σ_i β_ij <= 1)
+            detection_track[g.detection[likely]] = book.ids[g.track[likely]]
+            nis = np.full(n, np.nan)
+            nis[g.track[likely]] = g.d2[likely]
+        return post, self._manage(book, hit, gain, nis), used, detection_track, approximated, int(g.track.size)
+
+    def _jpda_update(self, prior, g, res, z, xe, pe):
+        n = prior.n_tracks
+        keep = np.flatnonzero(res.beta > 1e-12)
+        if keep.size == 0:
+            return prior
+        tr = g.track[keep]
+        rep = prior.take(tr)
+        xr = None if xe is None else np.broadcast_to(xe[0], (tr.size, xe.shape[1]))
+        posts = self.filter.update(rep, z[g.detection[keep]], self.sensor, xr, pe).state
+        counts = 1 + np.bincount(tr, minlength=n)
+        # alternatives track after track: the prediction first, then its updates
+        owner = np.concatenate([np.arange(n), tr])
+        kind = np.concatenate([np.zeros(n), np.ones(tr.size)])
+        order = np.lexsort((kind, owner))
+        weights = np.concatenate([res.beta_missed, res.beta[keep]])[order]
+        starts = np.r_[0, np.cumsum(counts)[:-1]]
+        weights = weights / np.repeat(np.add.reduceat(weights, starts), counts)
+        both = type(prior).concatenate([prior, posts])
+        merge = getattr(self.filter, "merge", None)
+        if merge is not None:
+            return merge(both.take(order), weights, counts)
+        if type(prior) is not Gaussian:
+            raise InputError(f"JPDA: the filter's states are {type(prior).__name__}, not plain Gaussians, and the "
+                             "filter has no merge(components, weights, counts) to combine them")
+        # moment matching over (track, alternative), padded with zero-weight copies of the prediction
+        K = int(counts.max())
+        slot = np.arange(order.size) - np.repeat(starts, counts)
+        index = np.repeat(np.arange(n)[:, None], K, axis=1)
+        w = np.zeros((n, K))
+        index[owner[order], slot] = order
+        w[owner[order], slot] = weights
+        mean, cov = moment_match(w, both.x[index], both.P[index],
+                                 angle_indices=getattr(self.filter, "angle_indices", ()), reference=np.zeros(n, int))
+        return Gaussian(mean, cov)
+
+    def _manage(self, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray) -> _Book:
+        cfg = self.config
+        hits = ((book.hits << np.uint64(1)) | hit.astype(np.uint64)) & _ALL_BITS
+        age = book.age + 1
+        score = book.score + gain
+        peak = np.maximum(book.peak, score)
+        status = book.status.copy()
+        tentative = status == TENTATIVE
+        if cfg.confirmation == "score":
+            confirm = tentative & (score >= cfg.confirm_score)
+        else:
+            confirm = tentative & (_popcount(hits & _window(cfg.confirm_window)) >= cfg.confirm_hits)
+        status[confirm] = CONFIRMED
+        peak[confirm] = score[confirm]
+        return _Book(book.ids, status, score, peak, hits, age, nis)
+
+    def _dying(self, book: _Book) -> np.ndarray:
+        cfg = self.config
+        tentative = book.status == TENTATIVE
+        if cfg.confirmation == "score":
+            dead_t = book.score <= cfg.delete_score
+        else:  # it can no longer reach confirm_hits in its window
+            misses_t = np.minimum(book.age, cfg.confirm_window) - _popcount(book.hits & _window(cfg.confirm_window))
+            dead_t = misses_t > cfg.confirm_window - cfg.confirm_hits
+        if cfg.deletion == "score":
+            dead_c = book.peak - book.score >= cfg.score_drop
+        else:
+            misses_c = np.minimum(book.age, cfg.delete_window) - _popcount(book.hits & _window(cfg.delete_window))
+            dead_c = misses_c >= cfg.delete_misses
+        return np.where(tentative, dead_t, dead_c)
+
+    def _births(self, state, book: _Book, z, used, t, x_ego):
+        cfg = self.config
+        free = np.flatnonzero(~used)
+        room = max(0, min(cfg.max_births_per_scan, cfg.max_tracks - int(book.ids.size)))
+        init = self.initiator
+        if init.two_point:
+            if self._t is None or self._pending.shape[0] == 0 or free.size == 0:
+                return 0, 0, state, book, z[free]
+            p_prev, _ = detection_positions(self.sensor, self._pending)
+            p_now, _ = detection_positions(self.sensor, z[free])
+            i_prev, i_now = pair_detections(p_prev, p_now, cfg.max_birth_speed_mps * (t - self._t))
+            dropped = max(0, i_now.size - room)
+            i_prev, i_now = i_prev[:room], i_now[:room]
+            pending = z[np.setdiff1d(free, free[i_now])]
+            if i_now.size == 0:
+                return 0, dropped, state, book, pending
+            xe = None if x_ego is None else np.broadcast_to(x_ego, (i_now.size, x_ego.size))
+            born = init.start(z[free[i_now]], xe, z_previous=self._pending[i_prev], dt=t - self._t)
+        else:
+            pending = z[:0]
+            dropped = max(0, free.size - room)
+            take = free[:room]
+            if take.size == 0:
+                return 0, dropped, state, book, pending
+            xe = None if x_ego is None else np.broadcast_to(x_ego, (take.size, x_ego.size))
+            born = init.start(z[take], xe)
+        b = born.n_tracks
+        start = np.log(cfg.new_target_density / cfg.clutter_density)
+        if init.two_point and init.cartesian:
+            # the pair's second detection: uniform over the pairing disc for a target, clutter otherwise
+            disc = np.pi * (cfg.max_birth_speed_mps * (t - self._t)) ** 2
+            start += np.log(cfg.detection_probability / (cfg.clutter_density * disc))
+        new = _Book(self._next_id + np.arange(b, dtype=np.int64), np.zeros(b, dtype=np.int8), np.full(b, start),
+                    np.full(b, start), np.ones(b, dtype=np.uint64), np.ones(b, dtype=np.int64), np.full(b, np.nan))
+        state = born if state is None or state.n_tracks == 0 else type(state).concatenate([state, born])
+        return b, dropped, state, book.append(new), pending
+
+
+__all__ = ["CONFIRMED", "TENTATIVE", "ScanResult", "Tracker"]

@@ -1,0 +1,438 @@
+"""The multi-target tracker (egotrack.tracking) on hand-built cases, against independent truth:
+brute-force enumeration of assignments and joint events, the textbook PDA update, a plain loop
+for gating, and the truth of the targets."""
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+from egotrack.errors import ConfigError, InputError
+from egotrack.experiments.setup import NoiseModel, tracking_filter
+from egotrack.geometry import wrap_angle
+from egotrack.simulation.detections import DetectionSettings, FieldOfView
+from egotrack.tracking import (
+    CONFIRMED,
+    Initiator,
+    Tracker,
+    TrackerConfig,
+    gate,
+    gate_threshold,
+    global_positions,
+    gnn,
+    jpda,
+    pair_detections,
+    tracks_table,
+)
+from egotrack.tracking.association import clusters
+from egotrack.tracking.gating import Gating
+
+DT = 0.1
+X_EGO = np.array([0.0, 0.0, 0.0, 0.0, 15.0, 0.0])  # straight at 15 m/s
+P_EGO = np.diag([0.0, 0.0, 0.0, 1e-4, 0.01, 0.01])
+FOV = FieldOfView(80.0, 120.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def model_c():
+    return tracking_filter("C", "exact", NoiseModel(), DetectionSettings(position_std_m=0.3))
+
+
+def _tracker(model_c, **changes):
+    m, ekf, sensor = model_c
+    lam = 2.0 / FOV.area
+    cfg = TrackerConfig(clutter_density=lam, new_target_density=lam).replace(**changes)
+    return Tracker(ekf, sensor, Initiator(m, sensor, cfg.initiation), cfg, coverage=FOV)
+
+
+def _scan(rng, truth, pd=1.0, clutter=0.0, sigma=0.3):
+    """Detections of true relative positions (N, 2) (NaN rows: absent) plus clutter in FOV."""
+    truth = np.asarray(truth, dtype=float).reshape(-1, 2)
+    seen = FOV.contains(truth) & (rng.uniform(size=truth.shape[0]) < pd)
+    z = np.concatenate([truth[seen] + rng.normal(size=(int(seen.sum()), 2)) * sigma,
+                        FOV.sample(rng.poisson(clutter), rng)])
+    return z[rng.permutation(z.shape[0])]
+
+
+def _near(result, p, tol):
+    """Id of the confirmed track within tol of p, or None."""
+    if result.ids.size == 0:
+        return None
+    d = np.hypot(*(result.x[:, :2] - p).T)
+    i = int(np.argmin(d))
+    return int(result.ids[i]) if d[i] < tol else None
+
+
+# -- gating and association against brute force -----------------------------------------------
+
+def test_gating_equals_a_loop_over_pairs_with_wrapped_angles():
+    rng = np.random.default_rng(0)
+    T, D, m = 5, 40, 3
+    z_pred = rng.normal(size=(T, m)) * 5
+    z_pred[:, 1] = rng.uniform(-np.pi, np.pi, T)
+    A = rng.normal(size=(T, m, m))
+    S = A @ np.swapaxes(A, 1, 2) + np.eye(m)
+    dets = z_pred[rng.integers(0, T, D)] + rng.normal(size=(D, m)) * 1.5
+    dets[:, 1] = wrap_angle(dets[:, 1])
+    g = gate(z_pred, S, dets, 9.0, angle_components=(1,))
+    expect = []
+    for t in range(T):
+        for d in range(D):
+            nu = dets[d] - z_pred[t]
+            nu[1] = wrap_angle(nu[1])
+            d2 = float(nu @ np.linalg.solve(S[t], nu))
+            if d2 <= 9.0:
+                ll = -0.5 * (d2 + np.log(np.linalg.det(2 * np.pi * S[t])))
+                expect.append((t, d, d2, ll))
+    got = list(zip(g.track, g.detection, g.d2, g.log_g, strict=True))
+    assert len(got) == len(expect) > 5
+    for (t, d, d2, ll), (t2, d_2, e2, l2) in zip(got, expect, strict=True):
+        assert (t, d) == (t2, d_2)
+        assert d2 == pytest.approx(e2, rel=1e-10) and ll == pytest.approx(l2, rel=1e-10)
+
+
+def _random_gating(rng, T, D, density=0.5):
+    pairs = [(t, d) for t in range(T) for d in range(D) if rng.uniform() < density]
+    track = np.array([p[0] for p in pairs], dtype=np.intp)
+    det = np.array([p[1] for p in pairs], dtype=np.intp)
+    d2 = rng.uniform(0, 9, len(pairs))
+    return Gating(track, det, d2, -0.5 * d2 - 1.0, T, D), rng.normal(size=len(pairs)) * 2
+
+
+def _events(g, r):
+    """Every joint event (track -> pair index or None), and its log weight, by brute force."""
+    options = [[None] + [k for k in range(g.track.size) if g.track[k] == t] for t in range(g.n_tracks)]
+    for choice in itertools.product(*options):
+        dets = [g.detection[k] for k in choice if k is not None]
+        if len(dets) == len(set(dets)):
+            yield choice, sum(r[k] for k in choice if k is not None)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_gnn_is_the_most_likely_joint_event(seed):
+    rng = np.random.default_rng(seed)
+    g, r = _random_gating(rng, 4, 5)
+    best = max(_events(g, r), key=lambda e: e[1])
+    assigned = gnn(g, r)
+    got = sum(r[np.flatnonzero((g.track == t) & (g.detection == assigned[t]))[0]] for t in range(4)
+              if assigned[t] >= 0)
+    assert got == pytest.approx(best[1], abs=1e-12)
+    assert len(set(assigned[assigned >= 0])) == np.sum(assigned >= 0)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_exact_jpda_marginals_equal_enumeration(seed):
+    rng = np.random.default_rng(seed)
+    g, r = _random_gating(rng, 3, 4)
+    events = list(_events(g, r))
+    w = np.exp([lw for _, lw in events])
+    w /= w.sum()
+    beta = np.zeros(g.track.size)
+    for (choice, _), p in zip(events, w, strict=True):
+        for k in choice:
+            if k is not None:
+                beta[k] += p
+    res = jpda(g, r, max_events=10**6)
+    np.testing.assert_allclose(res.beta, beta, atol=1e-12)
+    assert res.approximated == 0
+    missed = [1 - beta[g.track == t].sum() for t in range(3)]
+    np.testing.assert_allclose(res.beta_missed, missed, atol=1e-12)
+
+
+def test_cheap_jpda_beyond_the_cap_exact_for_a_lone_track():
+    rng = np.random.default_rng(3)
+    g, r = _random_gating(rng, 3, 4, density=0.9)
+    res = jpda(g, r, max_events=1)
+    assert res.approximated == 1
+    assert np.all(res.beta >= 0) and np.all(res.beta_missed >= 0)
+    # one track: cheap JPDA is the exact single-track PDA weight
+    lone = Gating(np.zeros(3, np.intp), np.arange(3), np.ones(3), np.zeros(3), 1, 3)
+    rr = np.array([0.5, -1.0, 2.0])
+    np.testing.assert_allclose(jpda(lone, rr, max_events=1).beta, np.exp(rr) / (1 + np.exp(rr).sum()), rtol=1e-12)
+
+
+def test_clusters_are_connected_components():
+    # tracks 0-1 share detection 1; track 2 alone; track 3 without pairs; 4-5-6 chained by detections 4, 5
+    pairs = [(0, 0), (0, 1), (1, 1), (2, 2), (4, 4), (5, 4), (5, 5), (6, 5)]
+    g = Gating(np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]), np.zeros(8), np.zeros(8), 7, 6)
+    lab = clusters(g).track_label
+    assert lab[0] == lab[1] and lab[4] == lab[5] == lab[6]
+    assert len({lab[0], lab[2], lab[3], lab[4]}) == 4
+
+
+def test_pairing_is_nearest_first_and_one_to_one():
+    prev = np.array([[0.0, 0.0], [10.0, 0.0]])
+    cur = np.array([[0.5, 0.0], [0.2, 0.0], [30.0, 0.0]])
+    ip, ic = pair_detections(prev, cur, 2.0)
+    assert list(zip(ip, ic, strict=True)) == [(0, 1)]
+    big = np.random.default_rng(0).uniform(0, 100, size=(200, 2))  # the k-d tree path
+    ip, ic = pair_detections(big, big + 0.01, 0.5)
+    assert len(ip) == 200 and np.all(ip == ic)
+
+
+# -- the tracker on hand-built scenes ---------------------------------------------------------
+
+@pytest.mark.parametrize("association", ["gnn", "jpda"])
+def test_two_crossing_targets_keep_their_identities(model_c, association):
+    """Two cars cross in the ego frame (X-shaped, 4 m/s closing laterally) with P_D 0.95 and
+    clutter: the track on each car before the crossing is the track on it after."""
+    rng = np.random.default_rng(11)
+    tracker = _tracker(model_c, association=association)
+    ids_before, ids_after = None, None
+    for k in range(61):
+        t = k * DT
+        a, b = np.array([20 + 2 * t, -6 + 2 * t]), np.array([20 + 2 * t, 6 - 2 * t])
+        res = tracker.step(t, _scan(rng, [a, b], pd=0.95, clutter=2.0), X_EGO, P_EGO)
+        if k == 20:  # t = 2 s, 2 m apart laterally... 4 m
+            ids_before = (_near(res, a, 1.5), _near(res, b, 1.5))
+        if k == 60:  # t = 6 s, well after the crossing at t = 3 s
+            ids_after = (_near(res, a, 1.5), _near(res, b, 1.5))
+    assert None not in ids_before and ids_before[0] != ids_before[1]
+    assert ids_after == ids_before
+
+
+@pytest.mark.parametrize("association", ["gnn", "jpda"])
+def test_a_target_in_dense_clutter(model_c, association):
+    """50 false detections per scan (λ 7.5e-3 / m²): the target keeps one confirmed track within
+    1.5 m in nearly every scan once confirmed, and false tracks stay rare."""
+    rng = np.random.default_rng(5)
+    lam = 50.0 / FOV.area
+    tracker = _tracker(model_c, association=association, clutter_density=lam, new_target_density=lam)
+    on, false = [], []
+    for k in range(80):
+        t = k * DT
+        p = np.array([30.0 - 1.0 * t, 2.0])
+        res = tracker.step(t, _scan(rng, [p], pd=0.9, clutter=50.0), X_EGO, P_EGO)
+        if k >= 20:
+            on.append(_near(res, p, 1.5) is not None)
+            false.append(res.ids.size - int(on[-1]))
+    print(f"{association}: on target {np.mean(on):.3f}, false confirmed tracks per scan {np.mean(false):.3f}")
+    assert np.mean(on) >= 0.95
+    assert np.mean(false) < 0.3
+
+
+def test_a_missed_detection_is_a_prediction(model_c):
+    """Scans without the target's detection: the same track stays confirmed, and its estimate at a
+    missed scan is exactly the filter's prediction of the previous one."""
+    ekf = model_c[1]
+    rng = np.random.default_rng(2)
+    tracker = _tracker(model_c)
+    prev = None
+    for k in range(40):
+        t = k * DT
+        p = np.array([25.0 + 0.5 * t, -1.0])
+        missed = k in (25, 26)
+        res = tracker.step(t, np.zeros((0, 2)) if missed else _scan(rng, [p]), X_EGO, P_EGO)
+        if k == 24:
+            tid, prev = int(res.ids[0]), tracker.state
+        if k == 25:
+            expect = ekf.predict(prev, DT, X_EGO[None], P_EGO)
+            assert list(res.ids) == [tid]
+            np.testing.assert_allclose(res.x, expect.x, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(res.P, expect.P, rtol=1e-12, atol=1e-12)
+            assert np.isnan(res.nis[0])
+    assert list(res.ids) == [tid] and tracker.status[0] == CONFIRMED
+
+
+def test_a_birth_and_a_death(model_c):
+    rng = np.random.default_rng(4)
+    tracker = _tracker(model_c)
+    confirmed_at, gone_at, births = None, None, 0
+    for k in range(60):
+        t = k * DT
+        p = np.array([40.0 - 2 * t, 3.0]) if 10 <= k < 35 else np.full(2, np.nan)
+        res = tracker.step(t, _scan(rng, [p]), X_EGO, P_EGO)
+        births += res.births
+        if confirmed_at is None and res.ids.size:
+            confirmed_at = k
+        if confirmed_at is not None and gone_at is None and tracker.n_tracks == 0:
+            gone_at = k
+    assert births == 1
+    assert 12 <= confirmed_at <= 14  # born at the 2nd detection, confirmed at the 4th (3 of 4)
+    cfg = tracker.config
+    assert gone_at == 34 + cfg.delete_misses  # deleted at the third miss
+
+
+def test_a_target_leaving_the_field_of_view_is_deleted(model_c):
+    """A car overtaken on the left leaves the 120° field of view at 60° bearing; its track dies at
+    the first scan whose prediction lies outside."""
+    rng = np.random.default_rng(6)
+    tracker = _tracker(model_c)
+    died = None
+    for k in range(80):
+        t = k * DT
+        p = np.array([20.0 - 4 * t, 8.0])
+        res = tracker.step(t, _scan(rng, [p]), X_EGO, P_EGO)
+        if k > 10 and died is None and res.deaths:
+            died = k
+            predicted = p  # the track's prediction is near the truth
+    assert died is not None
+    bearing = np.degrees(np.arctan2(predicted[1], predicted[0]))
+    assert 55 < bearing < 70
+    assert tracker.n_tracks == 0
+
+
+# -- bad input -----------------------------------------------------------------------------------
+
+def _snapshot(tracker):
+    st = tracker.state
+    return (None if st is None else (st.x.copy(), st.P.copy()), tracker.track_ids, tracker.status, tracker.scores)
+
+
+def _same(a, b):
+    if a[0] is None or b[0] is None:
+        assert a[0] is b[0] is None
+    else:
+        np.testing.assert_array_equal(a[0][0], b[0][0])
+        np.testing.assert_array_equal(a[0][1], b[0][1])
+    for u, v in zip(a[1:], b[1:], strict=True):
+        np.testing.assert_array_equal(u, v)
+
+
+def test_rejected_scans_change_nothing(model_c):
+    """NaN detections, a scan out of time order, a wrong width: a clear InputError, and the run
+    goes on exactly as if the bad scan had never come."""
+    rng = np.random.default_rng(8)
+    scans = [(k * DT, _scan(rng, [[30.0 - k * 0.1, 1.0], [50.0, -4.0]], pd=0.9, clutter=2.0)) for k in range(30)]
+    clean = _tracker(model_c)
+    for t, z in scans:
+        ref = clean.step(t, z, X_EGO, P_EGO)
+    tracker = _tracker(model_c)
+    for k, (t, z) in enumerate(scans):
+        if k == 15:
+            before = _snapshot(tracker)
+            bad = z.copy()
+            bad[0, 1] = np.nan
+            with pytest.raises(InputError, match="non-finite detection.*row 0"):
+                tracker.step(t, bad, X_EGO, P_EGO)
+            with pytest.raises(InputError, match="time order"):
+                tracker.step(scans[k - 2][0], z, X_EGO, P_EGO)
+            with pytest.raises(InputError, match=r"expected shape \(D, 2\)"):
+                tracker.step(t, z[:, :1], X_EGO, P_EGO)
+            _same(before, _snapshot(tracker))
+        res = tracker.step(t, z, X_EGO, P_EGO)
+    np.testing.assert_array_equal(res.ids, ref.ids)
+    np.testing.assert_array_equal(res.x, ref.x)
+
+
+def test_an_empty_scan_is_a_scan_of_misses(model_c):
+    rng = np.random.default_rng(9)
+    tracker = _tracker(model_c)
+    for k in range(10):
+        tracker.step(k * DT, _scan(rng, [[30.0, 0.0]]), X_EGO, P_EGO)
+    n = tracker.n_tracks
+    res = tracker.step(1.0, np.zeros((0, 2)), X_EGO, P_EGO)
+    assert tracker.n_tracks == n and res.detection_track.size == 0
+    res = tracker.step(1.1, [], X_EGO, P_EGO)  # an empty list is an empty scan too
+    assert res.births == 0
+
+
+def test_ten_thousand_clutter_points_cost_a_bounded_time(model_c):
+    """One scan with 10⁴ clutter points among 20 tracked targets: no crash, the targets keep their
+    tracks, births are capped, and the scan's time is measured (gating is O(T·D), association
+    sees only the gated pairs)."""
+    rng = np.random.default_rng(10)
+    tracker = _tracker(model_c, max_births_per_scan=50)
+    targets = np.column_stack([np.linspace(10, 70, 20), np.tile([-6.0, 6.0], 10)])
+    for k in range(10):
+        res = tracker.step(k * DT, _scan(rng, targets), X_EGO, P_EGO)
+    before = set(res.ids.tolist())
+    assert len(before) == 20
+    z = np.concatenate([_scan(rng, targets), FOV.sample(10_000, rng)])
+    tic = time.perf_counter()
+    res = tracker.step(1.0, z, X_EGO, P_EGO)
+    seconds = time.perf_counter() - tic
+    print(f"scan with {z.shape[0]} detections and {tracker.n_tracks} tracks: {seconds * 1e3:.1f} ms, "
+          f"{res.gated_pairs} gated pairs")
+    assert seconds < 10.0
+    assert res.births <= 50
+    for k in range(11, 16):
+        res = tracker.step(k * DT, _scan(rng, targets), X_EGO, P_EGO)
+    assert before <= set(res.ids.tolist())  # no target lost its track
+
+
+# -- the PDA update, outputs, settings ----------------------------------------------------------
+
+def test_jpda_of_one_track_is_the_textbook_pda_update(model_c):
+    """One track, three detections in its gate: the merged estimate equals Bar-Shalom & Fortmann's
+    PDA update x + K Σ β_j ν_j, β_0 P⁻ + (1 - β_0) P⁺ + K (Σ β ν νᵀ - ν̄ ν̄ᵀ) Kᵀ."""
+    m, ekf, sensor = model_c
+    tracker = _tracker(model_c, association="jpda")
+    tracker.step(0.0, [[30.0, 1.0]], X_EGO, P_EGO)
+    tracker.step(DT, [[29.9, 1.0]], X_EGO, P_EGO)
+    state = tracker.state
+    prior = ekf.predict(state, DT, X_EGO[None], P_EGO)
+    pm = ekf.predict_measurement(prior, sensor, X_EGO[None], P_EGO)
+    z = pm.z[0] + np.array([[0.3, -0.2], [-0.5, 0.4], [0.1, 0.9]])
+    tracker.step(2 * DT, z, X_EGO, P_EGO)
+    cfg = tracker.config
+    S, H, P = pm.S[0], pm.H[0], prior.P[0]
+    K = P @ H.T @ np.linalg.inv(S)
+    nu = z - pm.z[0]
+    g = np.array([np.exp(-0.5 * v @ np.linalg.solve(S, v)) / np.sqrt(np.linalg.det(2 * np.pi * S)) for v in nu])
+    e = cfg.detection_probability * g / cfg.clutter_density
+    b0 = 1 - cfg.detection_probability * cfg.gate_probability
+    beta = e / (b0 + e.sum())
+    beta0 = b0 / (b0 + e.sum())
+    nu_bar = beta @ nu
+    P_c = (np.eye(m.n) - K @ H) @ P
+    spread = (nu * beta[:, None]).T @ nu - np.outer(nu_bar, nu_bar)
+    x_expect = prior.x[0] + K @ nu_bar
+    P_expect = beta0 * P + (1 - beta0) * P_c + K @ spread @ K.T
+    np.testing.assert_allclose(tracker.state.x[0], x_expect, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(tracker.state.P[0], P_expect, rtol=1e-7, atol=1e-9)
+
+
+def test_tracks_table_and_global_frame(model_c):
+    rng = np.random.default_rng(12)
+    tracker = _tracker(model_c)
+    results = [tracker.step(k * DT, _scan(rng, [[30.0, 2.0], [45.0, -3.0]]), X_EGO, P_EGO) for k in range(12)]
+    m = model_c[0]
+    cols = tracks_table(results, m.state_names)
+    rows = sum(r.ids.size for r in results)
+    assert rows > 0 and all(v.shape == (rows,) for v in cols.values())
+    assert {"scan", "t", "track_id", "x_rel", "psi_rel", "cov_x_rel_y_rel", "cov_a_a"} <= set(cols)
+    last = results[-1]
+    np.testing.assert_array_equal(cols[m.state_names[0]][-last.ids.size:], last.x[:, 0])
+    # global frame: mean by the rotation, covariance by finite differences of the map
+    p, P = np.array([[20.0, 5.0]]), np.array([[[0.3, 0.1], [0.1, 0.2]]])
+    pose, P_pose = np.array([[100.0, -50.0, 0.7]]), np.diag([0.04, 0.09, 0.01])
+    pg, Pg = global_positions(p, P, pose, P_pose)
+
+    def f(v):
+        c, s = np.cos(v[4]), np.sin(v[4])
+        return np.array([v[2] + c * v[0] - s * v[1], v[3] + s * v[0] + c * v[1]])
+
+    v0 = np.array([20.0, 5.0, 100.0, -50.0, 0.7])
+    J = np.column_stack([(f(v0 + h) - f(v0 - h)) / 2e-6 for h in np.eye(5) * 1e-6])
+    C = np.zeros((5, 5))
+    C[:2, :2], C[2:, 2:] = P[0], P_pose
+    np.testing.assert_allclose(pg[0], f(v0), rtol=1e-12)
+    np.testing.assert_allclose(Pg[0], J @ C @ J.T, rtol=1e-6)
+
+
+def test_score_thresholds_and_settings_are_checked():
+    cfg = TrackerConfig(false_confirmation_probability=1e-5, true_deletion_probability=1e-3)
+    assert cfg.confirm_score == pytest.approx(np.log((1 - 1e-3) / 1e-5))
+    assert cfg.delete_score == pytest.approx(np.log(1e-3 / (1 - 1e-5)))
+    with pytest.raises(ConfigError, match="confirm_hits"):
+        TrackerConfig(confirm_hits=5, confirm_window=4)
+    with pytest.raises(ConfigError, match="association"):
+        TrackerConfig(association="mht")
+    with pytest.raises(ConfigError, match="gate_probability"):
+        TrackerConfig(gate_probability=1.0)
+    assert gate_threshold(0.99, 2) == pytest.approx(-2 * np.log(0.01))
+
+
+def test_the_score_logic_confirms_and_deletes(model_c):
+    """Score confirmation: a steadily detected target is confirmed once its log-likelihood ratio
+    passes ln((1 - β)/α), and deleted once it has dropped ln((1 - α)/β) below its peak."""
+    rng = np.random.default_rng(13)
+    tracker = _tracker(model_c, confirmation="score")
+    for k in range(30):
+        p = np.array([30.0, 0.0]) if k < 20 else np.full(2, np.nan)
+        res = tracker.step(k * DT, _scan(rng, [p]), X_EGO, P_EGO)
+        if k == 19:
+            assert res.ids.size == 1 and tracker.scores[0] >= tracker.config.confirm_score
+    assert tracker.n_tracks == 0
