@@ -42,6 +42,8 @@ class GOSPA:
 
 def _points(name: str, value) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
+    if arr.size == 0:  # an empty set, whatever its shape ([] or (0, d))
+        return arr.reshape(0, arr.shape[-1] if arr.ndim == 2 else 0)
     if arr.ndim != 2:
         raise InputError(f"{name}: expected shape (N, d) points, got {arr.shape}")
     if not np.all(np.isfinite(arr)):

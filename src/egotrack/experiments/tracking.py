@@ -8,7 +8,8 @@ A run (:func:`run_tracking`):
 2. simulates each scene's detections from the truth (:mod:`egotrack.simulation.detections`: field
    of view, P_D, clutter, noise; seeded) and the ego estimate: the ego EKF of
    :mod:`egotrack.experiments.setup` on the ego's proprioception (speed, yaw rate, accelerations;
-   synthetic noise on ground-truth scenes, the car's own signals on comma2k19);
+   synthetic noise on ground-truth scenes, the car's own signals on comma2k19, whose radar noise
+   the tracker takes as estimated from the data, floored at ``MIN_SIGMA_M``);
 3. runs every tracker on the same detections and ego estimates, as independent tasks through
    :func:`~egotrack.experiments.executors.map_tasks` (inline, a process pool or Dask):
    ``egotrack-gnn`` and ``egotrack-jpda`` (:class:`egotrack.tracking.Tracker` over the relative
@@ -52,6 +53,8 @@ STONESOUP_TRACKERS = ("stonesoup-naive-cv", "stonesoup-egotrack-model")
 #: Ego channels and the recording fields they come from.
 EGO_FIELDS = {"yaw_rate": "yaw_rate", "speed": "speed", "longitudinal_acceleration": "accel_lon",
               "lateral_acceleration": "accel_lat"}
+#: Real detections: the floor of the noise level estimated from the data (m, as ``egotrack evaluate``).
+MIN_SIGMA_M = 0.05
 #: Scene names ``--scene`` accepts.
 SCENES = ("synthetic",)
 
@@ -75,6 +78,7 @@ class PreparedScene:
     visible: list[np.ndarray]
     turning: np.ndarray
     ego_nis: dict = field(default_factory=dict)
+    position_std_m: float | None = None  # real detections: the noise the tracker assumes (estimated)
 
 
 @dataclass(frozen=True)
@@ -127,8 +131,11 @@ def prepare(scene: Scene, cfg: TrackingConfig, seed: int) -> PreparedScene:
     yaw_rate = scene.ego.at(scene.t)["yaw_rate"]
     turning = np.abs(np.nan_to_num(yaw_rate)) > cfg.turning_yaw_rate_radps
     if not scene.ground_truth:
+        noise = scene.meta.get("position_noise", {})
+        sig = [noise.get("sigma_x_m"), noise.get("sigma_y_m")]
+        std = max(MIN_SIGMA_M, *sig) if None not in sig else cfg.detections.position_std_m
         return PreparedScene(scene, [np.asarray(d, dtype=float) for d in scene.detections], None, x_ego, P_ego,
-                             [np.zeros(0, dtype=np.intp)] * scene.steps, turning, ego_nis)
+                             [np.zeros(0, dtype=np.intp)] * scene.steps, turning, ego_nis, float(std))
     zs, origins, visible = [], [], []
     radar = cfg.detections.sensor == "radar"
     for k in range(scene.steps):
@@ -154,7 +161,9 @@ def tracker_config(cfg: TrackingConfig, association: str, real_detections: bool)
 def run_egotrack(prepared: PreparedScene, cfg: TrackingConfig, association: str,
                  progress: Callable[[int, int], None] | None = None) -> TrackerRun:
     """egotrack's tracker (*association* gnn or jpda) on a prepared scene."""
-    m, ekf, sensor = tracking_filter(cfg.model, cfg.variant, _noise(cfg), cfg.detections)
+    det = cfg.detections if prepared.position_std_m is None else \
+        cfg.detections.replace(position_std_m=prepared.position_std_m)
+    m, ekf, sensor = tracking_filter(cfg.model, cfg.variant, _noise(cfg), det)
     tcfg = tracker_config(cfg, association, not prepared.scene.ground_truth)
     def make() -> Tracker:
         return Tracker(ekf, sensor, Initiator(m, sensor, tcfg.initiation), tcfg, coverage=cfg.detections.field_of_view)

@@ -18,7 +18,8 @@ Sources:
   NGSIM (one vehicle is the ego — the longest few in turn — every other vehicle a target), AV2 (the
   labelled vehicles; the ego is the car), the synthetic one above, and comma2k19 (its radar object
   list as detections, linearly interpolated onto a uniform grid across gaps of at most
-  ``max_gap_s``; no truth).
+  ``max_gap_s``; no truth; ``meta["position_noise"]`` is the radar's noise level estimated from
+  second differences, :func:`egotrack.analysis.metrics.estimate_position_noise`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..analysis.metrics import estimate_position_noise
 from ..errors import InputError
 from ..recordings import VEHICLE_CATEGORIES, EgoMotion, Recording, Track
 
@@ -279,8 +281,9 @@ def recording_scenes(rec: Recording, *, egos: int = 1, dt_s: float = 0.1, max_ga
             grid = np.arange(r.ego.t[0], r.ego.t[-1] + 1e-9, dt_s)
             ids, pos, _ = _truth(r.targets, grid, max_gap_s)
             dets = [pos[k][np.isfinite(pos[k, :, 0])] for k in range(grid.size)]
+            noise = estimate_position_noise([r.targets[i] for i in ids])
             scenes.append(Scene(name, grid, r.ego, (), np.zeros((grid.size, 0, 2)), np.zeros((grid.size, 0, 2)),
-                                rec.format, dets, {"radar_tracks": len(ids), "ego": tid}))
+                                rec.format, dets, {"radar_tracks": len(ids), "ego": tid, "position_noise": noise}))
             continue
         stamps = r.t if rec.format == "av2" else r.ego.t  # AV2: the label stamps (its pose is 150 Hz)
         grid = stamps[(stamps >= r.ego.t[0] - STAMP_TOL) & (stamps <= r.ego.t[-1] + STAMP_TOL)]
