@@ -12,7 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import EgoMotion, Recording, Track, dedupe_times, fail, local_poly_derivatives, yaw_from_quaternion
+from .base import (
+    EgoMotion,
+    Recording,
+    Track,
+    check_magnitude,
+    check_unit_quaternions,
+    dedupe_times,
+    fail,
+    local_poly_derivatives,
+    yaw_from_quaternion,
+)
 
 POSE_FILE = "city_SE3_egovehicle.feather"
 ANNOTATION_FILES = ("annotations.feather", "annotations_with_ego.feather")
@@ -29,6 +39,8 @@ DERIVATIVE_HALF_WINDOW_S = 0.25
 #: the longest span of stamps a log may have (AV2 sensor logs last about 15 s); a stamp far outside
 #: it (0, INT64_MAX, a wrapped counter) is a corrupt file, not a recording of a day or more
 MAX_SPAN_S = 86400.0
+#: the largest |position| (m) in a city or ego frame; beyond it a value is corrupt
+MAX_POSITION_M = 1e7
 
 
 def detect(path: Path) -> bool:
@@ -58,10 +70,14 @@ def _read_table(path: Path, required: tuple[str, ...], optional: tuple[str, ...]
         raise fail(path, "the table has no rows")
     out: dict[str, np.ndarray] = {}
     for name in (*required, *(c for c in optional if c in names)):
-        col = table.column(name)
-        if col.null_count:
-            raise fail(path, f"column {name!r} has {col.null_count} null value(s)")
-        arr = np.asarray(col.to_numpy())
+        try:  # a corrupt file may read lazily: a column's buffers fail only here
+            col = table.column(name)
+            nulls = col.null_count
+            arr = np.asarray(col.to_numpy()) if not nulls else None
+        except (pa.ArrowException, OSError, ValueError) as exc:
+            raise fail(path, f"cannot read column {name!r} ({type(exc).__name__}: {exc})") from exc
+        if nulls:
+            raise fail(path, f"column {name!r} has {nulls} null value(s)")
         if name in STRING_COLUMNS:
             out[name] = arr.astype(str)
             continue
@@ -81,6 +97,11 @@ def _read_table(path: Path, required: tuple[str, ...], optional: tuple[str, ...]
         raise fail(path, f"column 'timestamp_ns' has a negative stamp {int(stamps.min())}; expected nanoseconds >= 0")
     out["timestamp_ns"] = stamps.astype(np.int64)
     _check_span(path, out["timestamp_ns"])
+    check_unit_quaternions(path, np.column_stack([out[k] for k in ("qw", "qx", "qy", "qz")]),
+                           "quaternion (columns qw, qx, qy, qz)")
+    for name in ("tx_m", "ty_m", "tz_m"):
+        if name in out:
+            check_magnitude(path, f"column {name!r}", out[name], MAX_POSITION_M)
     return out
 
 
@@ -99,8 +120,6 @@ def _ego(pose: dict[str, np.ndarray], t: np.ndarray, path: Path) -> tuple[EgoMot
     t = t[keep]
     x, y = pose["tx_m"][keep].astype(float), pose["ty_m"][keep].astype(float)
     q = [pose[k][keep].astype(float) for k in ("qw", "qx", "qy", "qz")]
-    if np.any(np.sqrt(sum(c * c for c in q)) < 1e-9):
-        raise fail(path, "a pose quaternion has zero norm")
     yaw = yaw_from_quaternion(*q)
     h = DERIVATIVE_HALF_WINDOW_S
     vx, ax = local_poly_derivatives(t, x, h)

@@ -49,6 +49,30 @@ def fail(path: Path | str, problem: str) -> RecordingError:
     return RecordingError(f"{path}: {problem}")
 
 
+#: How far a recorded orientation quaternion's norm may be from 1 (recordings store unit
+#: quaternions to ~1e-8; a norm far from 1 is a corrupt value, not a rotation).
+QUATERNION_NORM_TOLERANCE = 1e-2
+
+
+def check_unit_quaternions(path: Path | str, q: np.ndarray, what: str = "quaternion") -> None:
+    """Refuse rows of the ``(N, 4)`` array *q* (w, x, y, z) that are not unit quaternions."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        norm = np.sqrt(np.sum(np.square(np.asarray(q, dtype=float)), axis=-1))
+    bad = ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE)
+    if np.any(bad):
+        raise fail(path, f"{int(bad.sum())} {what}(s) are not unit quaternions (e.g. norm {norm[bad][0]:.6g}; "
+                         f"expected 1 within {QUATERNION_NORM_TOLERANCE:g})")
+
+
+def check_magnitude(path: Path | str, what: str, values: np.ndarray, limit: float) -> None:
+    """Refuse *values* whose magnitude exceeds *limit* (beyond anything a recording holds)."""
+    values = np.asarray(values, dtype=float)
+    bad = np.abs(values) > limit
+    if np.any(bad):
+        raise fail(path, f"{what}: {int(bad.sum())} value(s) out of range (e.g. {values[bad][0]:.6g}; "
+                         f"|{what}| <= {limit:g} expected)")
+
+
 # --------------------------------------------------------------------------------------------
 # numeric helpers
 # --------------------------------------------------------------------------------------------

@@ -11,7 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import EgoMotion, Recording, Track, dedupe_times, fail, local_poly_derivatives, rotation_from_quaternion
+from .base import (
+    EgoMotion,
+    Recording,
+    Track,
+    check_magnitude,
+    check_unit_quaternions,
+    dedupe_times,
+    fail,
+    local_poly_derivatives,
+    rotation_from_quaternion,
+)
 
 #: signals the recording cannot do without (the ego's speed and yaw rate, the targets)
 REQUIRED_SIGNALS = ("CAN/speed", "IMU/gyro", "CAN/radar")
@@ -24,8 +34,14 @@ RADAR_MAX_GAP_S = 1.0
 RADAR_INVALID_DISTANCE = 255.0
 #: half-width of the local quadratic fit that differentiates the CAN speed into accel_lon
 DERIVATIVE_HALF_WINDOW_S = 0.25
-#: the ego's signals: (column read, what it is); the value array needs more columns than the one read
-EGO_SIGNALS = {"CAN/speed": (0, "speed"), "IMU/gyro": (2, "yaw rate (gyro z)")}
+#: the largest |speed| (m/s) of the car and its pose velocities; beyond it a value is corrupt
+MAX_SPEED_MPS = 1e3
+#: the ego's signals: (column read, what it is, largest magnitude); the value array needs more
+#: columns than the one read
+EGO_SIGNALS = {"CAN/speed": (0, "speed", MAX_SPEED_MPS), "IMU/gyro": (2, "yaw rate (gyro z)", 1e2)}
+
+#: distance of an ECEF position from the Earth's centre that counts as on (or near) the surface, m
+ECEF_RADIUS_RANGE_M = (6.2e6, 6.5e6)
 
 _WGS84_A = 6378137.0
 _WGS84_E2 = 6.69437999014e-3
@@ -88,12 +104,13 @@ def _signals(root: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list
 def _ego_column(root: Path, name: str, value: np.ndarray) -> np.ndarray:
     """The ego signal *name*'s column (see EGO_SIGNALS) as float64, checked: the column exists and
     holds at least two finite samples."""
-    column, what = EGO_SIGNALS[name]
+    column, what, limit = EGO_SIGNALS[name]
     path = root / "processed_log" / name / "value"
     if value.ndim > 2 or value.reshape(value.shape[0], -1).shape[1] <= column:
         raise fail(path, f"has shape {value.shape}; the ego's {what} is column {column}, so it needs at least "
                          f"{column + 1} column(s)")
     v = value.reshape(value.shape[0], -1)[:, column].astype(np.float64)
+    check_magnitude(path, f"column {column} ({what})", v[np.isfinite(v)], limit)
     finite = int(np.sum(np.isfinite(v)))
     if finite < 2:
         raise fail(path, f"column {column} ({what}) has {finite} finite sample(s) of {v.size}; the ego needs at "
@@ -132,8 +149,15 @@ def _pose(root: Path) -> dict[str, np.ndarray]:
     for name, a in arrays.items():
         if not np.all(np.isfinite(a)):
             raise fail(folder / name, f"has {int(np.sum(~np.isfinite(a)))} non-finite value(s)")
-    if np.any(np.linalg.norm(arrays["frame_orientations"], axis=1) < 1e-9):
-        raise fail(folder / "frame_orientations", "a quaternion has zero norm")
+    check_unit_quaternions(folder / "frame_orientations", arrays["frame_orientations"])
+    check_magnitude(folder / "frame_velocities", "velocity", arrays["frame_velocities"], MAX_SPEED_MPS)
+    with np.errstate(over="ignore"):  # a corrupt 1e300 is refused below, as inf
+        radius = np.linalg.norm(arrays["frame_positions"], axis=1)
+    lo, hi = ECEF_RADIUS_RANGE_M
+    if np.any((radius < lo) | (radius > hi)):
+        raise fail(folder / "frame_positions", f"a position is {radius[(radius < lo) | (radius > hi)][0]:.4g} m from "
+                                              f"the Earth's centre; ECEF positions near the surface lie within "
+                                              f"{lo:.3g}..{hi:.3g} m")
     return {k: v.astype(np.float64) for k, v in arrays.items()}
 
 
@@ -191,6 +215,8 @@ def load_comma2k19(path: str | Path, *, radar_max_gap: float = RADAR_MAX_GAP_S) 
         streams[f"global_pose/{name}"] = (pose_t, pose[name])
 
     keep = dedupe_times(pose_t)
+    if keep.size < 3:
+        raise fail(path / "global_pose" / "frame_times", f"has {keep.size} distinct stamp(s); the ego needs at least 3")
     t = pose_t[keep]
     lat, lon, h = _ecef_to_geodetic(pose["frame_positions"][keep[0]])
     r_enu = _enu_rotation(lat, lon)
