@@ -42,6 +42,7 @@ nav:
   - Guide:
       - The paper's study: study.md
       - Architecture: architecture.md
+      - Reliability (cache, outputs): reliability.md
       - Discrete transitions: transitions.md
       - Where the paper's equations differ: paper-discrepancies.md
       - Observability: observability.md
