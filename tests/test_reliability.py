@@ -218,14 +218,27 @@ def test_blocked_cache_entry_leaks_no_tmp_file(private_cache):
 def test_cache_folder_writable_by_others_is_refused(private_cache, monkeypatch):
     private_cache.mkdir(mode=0o700)
     private_cache.chmod(0o777)
-    with pytest.raises(CacheError, match=f"{private_cache}.*writable by group and others.*EGOTRACK_CACHE_SHARED"):
+    with pytest.raises(CacheError, match=f"{private_cache}.*writable by others.*EGOTRACK_CACHE_SHARED"):
         cached_text("k5", ".py", lambda: "x = 1\n")
-    private_cache.chmod(0o770)
-    with pytest.raises(CacheError, match="writable by its group"):
-        cache.cache_dir()
     assert not list(private_cache.iterdir())  # refused before anything was read or written
     monkeypatch.setenv(cache.SHARED_ENV, "1")
     assert cached_text("k5", ".py", lambda: "x = 1\n") == "x = 1\n"
+
+
+@pytest.mark.skipif(os.name == "nt", reason="POSIX permissions")
+def test_cache_folder_writable_by_a_shared_group_is_refused(private_cache):
+    """Group-writable is refused unless the group is the user's private group (umask 002)."""
+    private_cache.mkdir(mode=0o700)
+    private_cache.chmod(0o770)
+    if not cache._private_group(private_cache.stat().st_gid, os.getuid()):
+        with pytest.raises(CacheError, match="writable by its group"):
+            cache.cache_dir()
+    try:
+        os.chown(private_cache, -1, 4242)  # a group that is nobody's private group
+    except PermissionError:
+        pytest.skip("cannot change the folder's group without root")
+    with pytest.raises(CacheError, match="writable by its group, gid 4242"):
+        cache.cache_dir()
 
 
 @pytest.mark.skipif(os.name == "nt", reason="POSIX ownership")

@@ -20,12 +20,13 @@ The folder is ``$EGOTRACK_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/egotrack`` 
   folder that is renamed over the entry; the temporary file is removed on every failure (a
   folder in the way of the entry's name, a full disk, a read-only folder). A failed store costs
   only speed, and says so with a :class:`CacheWarning`.
-* **Only a private folder is trusted.** A cache folder that is writable by group or others, or
-  that belongs to another user, is refused with :class:`CacheError` before anything in it is
-  read, since whoever can write there could place code that egotrack runs. egotrack creates the
-  folder with mode 0700. To use a shared folder anyway, set ``EGOTRACK_CACHE_SHARED=1`` (the hash
-  then still catches corruption, but not a deliberate forgery: anyone who can write the folder
-  can also write a matching header).
+* **Only a private folder is trusted.** A cache folder that is writable by others, or by a group
+  other than the user's private group (umask 002 systems), or that belongs to another user, is
+  refused with :class:`CacheError` before anything in it is read, since whoever can write there
+  could place code that egotrack runs. egotrack creates the folder with mode 0700. To use a
+  shared folder anyway, set ``EGOTRACK_CACHE_SHARED=1`` (the hash then still catches
+  corruption, but not a deliberate forgery: anyone who can write the folder can also write a
+  matching header).
 
 For other writers of cached files (the numba kernels of :mod:`egotrack.codegen.generate`):
 :func:`cache_dir` applies the folder rule, :func:`write_verified` stores ``text`` under the same
@@ -90,6 +91,19 @@ def generator_fingerprint() -> str:
     return digest.hexdigest()[:20]
 
 
+def _private_group(gid: int, uid: int) -> bool:
+    """Whether *gid* is the user-private group of *uid* (the Debian/Ubuntu convention behind umask
+    002: a group of the user's name with no other members), so that group-writable is private."""
+    try:
+        import grp
+        import pwd
+
+        group, user = grp.getgrgid(gid), pwd.getpwuid(uid)
+    except (ImportError, KeyError):
+        return False
+    return group.gr_name == user.pw_name and user.pw_gid == gid and set(group.gr_mem) <= {user.pw_name}
+
+
 def _check_folder(folder: Path) -> None:
     """Refuse a folder that others can write or that belongs to someone else (POSIX only)."""
     if os.environ.get(SHARED_ENV, "") == "1" or os.name == "nt":
@@ -106,9 +120,10 @@ def _check_folder(folder: Path) -> None:
     problems = []
     if st.st_uid != os.getuid():
         problems.append(f"it belongs to user id {st.st_uid}, not to you ({os.getuid()})")
-    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
-        problems.append(f"it is writable by {'group and others' if st.st_mode & stat.S_IWOTH else 'its group'} "
-                        f"(mode {stat.filemode(st.st_mode)})")
+    if st.st_mode & stat.S_IWOTH:
+        problems.append(f"it is writable by others (mode {stat.filemode(st.st_mode)})")
+    elif st.st_mode & stat.S_IWGRP and not _private_group(st.st_gid, st.st_uid):
+        problems.append(f"it is writable by its group, gid {st.st_gid} (mode {stat.filemode(st.st_mode)})")
     if problems:
         raise CacheError(f"cache folder {folder}: refused because {' and '.join(problems)}; egotrack runs the code "
                          f"cached there. Use a private folder (chmod go-w {folder}, or set EGOTRACK_CACHE_DIR), or "
