@@ -1,48 +1,93 @@
-"""Code generation: the vectorised NumPy functions and their per-element loop form (the optional
-numba backend) compute the same numbers."""
+"""Code generation: one IR, two printers. The NumPy (structure of arrays) and numba (per-track
+loop) forms of the same statements compute the same numbers; the cache serves what was built and
+rebuilds what it cannot load."""
 
-import importlib.util
+import warnings
 
 import numpy as np
 import pytest
 import sympy as sp
 
 import egotrack as et
-from egotrack.codegen.generate import compile_source, generate, loop_source
+from egotrack.codegen import generate as gen
+from egotrack.codegen.ir import Finite, KernelBuilder, Positive, Select, Wrap
+from egotrack.codegen.printers import numba_module, numpy_module
 
-HAS_NUMBA = importlib.util.find_spec("numba") is not None
+
+def _ir_probe():
+    """A kernel using every IR construct: elementary functions, Select, Wrap, Positive, Finite,
+    shared inputs, symmetric and conditional outputs."""
+    b = KernelBuilder("probe")
+    v = b.input("v", "rows", 2)
+    t = b.input("t", "vector")
+    M = b.input_matrix(b.input("M", "matrix", 2, symmetric=True))
+    c = b.input_matrix(b.input("c", "shared_matrix", 2, symmetric=True))
+    flag = b.input("flag", "vector").symbols[0]
+    x, y = v.symbols
+    tt = t.symbols[0]
+    e1 = b.let(x * sp.cos(tt * y) + sp.sqrt(x**2 + 1) + sp.atan2(y, x) + sp.pi * tt)
+    e2 = b.let(Wrap(7 * x) + Select(Positive(y), y**3, -(x**-2)) + Finite(x * 1e308 * 1e308))  # Finite(inf) = 0
+    S = b.let_matrix(M * c * M + sp.eye(2) * e1, "s", symmetric=True)
+    b.output("F", [e1, e2], (2,))
+    b.output_matrix("S", S, symmetric=True)
+    b.output("G", [e1 * e2, sp.log(abs(e1) + 1)], (2,), when=flag, otherwise=[sp.nan, 0])
+    b.output("k", [sp.Integer(3)], ())
+    return b.build()
 
 
-def test_loop_form_equals_vectorised_form_in_plain_python():
-    """The rewrite into a loop is checked without numba: exec both and compare."""
-    x, y = sp.symbols("x y", real=True)
-    t = sp.Symbol("t", positive=True)
-    outputs = [("F", sp.Matrix([x * sp.cos(t * y), sp.sqrt(x**2 + 1) + sp.atan2(y, x) + sp.pi * t])),
-               ("J", sp.Matrix([[sp.sin(x), 0], [t, x * y]]))]
-    src = generate("f", [("v", [x, y]), ("t", t)], outputs)
-    vectorised = compile_source(src, "f")
-    kernel_src, wrapper_src = loop_source(src, "f")
+def _run(text: str, name: str, args, outs):
     ns: dict = {}
-    exec(kernel_src, ns)
-    wrapper_ns = {"numpy": np, "_kernel": ns["f_kernel"]}
-    exec(wrapper_src, wrapper_ns)
+    exec(text, ns)  # the numba module text runs as plain Python too (it imports math itself)
+    ns[name](*args, *outs)
+    return outs
+
+
+def test_the_two_printers_of_one_ir_compute_the_same_numbers_in_plain_python():
+    """Without compiling anything: exec the NumPy form and the loop form (as plain Python) of one
+    kernel and compare every output, NaNs and masked entries included."""
+    k = _ir_probe()
     rng = np.random.default_rng(0)
-    v, tt = rng.normal(size=(7, 2)), rng.uniform(0.1, 1, 7)
-    for a, b in zip(vectorised(v, tt), wrapper_ns["f"](v, tt), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-15)
+    n = 9
+    v = rng.normal(size=(n, 2)) * 3
+    t = rng.uniform(0.1, 1, n)
+    A = rng.normal(size=(n, 2, 2))
+    M = A @ np.swapaxes(A, 1, 2)
+    c = np.array([[1.0, 0.3], [0.3, 2.0]])
+    flag = (rng.uniform(size=n) > 0.5).astype(float)
+    args = [v, t, M, c, flag]
+
+    def outs():
+        return [np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 2)), np.empty(n)]
+
+    with np.errstate(all="ignore"):
+        a = _run(numpy_module([k]), "probe", args, outs())
+    b = _run(numba_module([k]), "probe", args, outs())
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-14, atol=1e-14)
+    np.testing.assert_array_equal(a[1], np.swapaxes(a[1], 1, 2))  # symmetric by construction
+    assert np.all(np.isnan(a[2][flag == 0, 0])) and np.all(a[2][flag == 0, 1] == 0)
+    assert np.all(a[3] == 3)
+    wrapped = a[0][:, 1] - np.where(v[:, 1] > 0, v[:, 1] ** 3, -(v[:, 0] ** -2.0))
+    np.testing.assert_allclose(wrapped, np.angle(np.exp(7j * v[:, 0])), atol=1e-12)
 
 
-def test_unknown_backend_is_named():
+def test_unknown_backend_is_named(monkeypatch):
     with pytest.raises(et.UnknownNameError, match="valid backends: numba, numpy"):
         et.relative_model("B", backend="cuda")
+    monkeypatch.setenv("EGOTRACK_BACKEND", "fortran")
+    with pytest.raises(et.UnknownNameError, match="EGOTRACK_BACKEND"):
+        gen.default_backend()
+    monkeypatch.setenv("EGOTRACK_BACKEND", "numpy")
+    assert gen.default_backend() == "numpy"
+    monkeypatch.delenv("EGOTRACK_BACKEND")
+    assert gen.default_backend() == "numba"  # numba is the default (a core dependency)
 
 
-@pytest.mark.skipif(not HAS_NUMBA, reason="numba is not installed (it is an optional backend)")
 @pytest.mark.parametrize("name", ["B", "C"])
 def test_numba_backend_matches_numpy_backend(name):
     rng = np.random.default_rng(3)
     n = 50
-    fast, ref = et.relative_model(name, backend="numba"), et.relative_model(name)
+    fast, ref = et.relative_model(name, backend="numba"), et.relative_model(name, backend="numpy")
     xr = np.column_stack([rng.uniform(5, 60, n), rng.uniform(-10, 10, n), rng.uniform(-3, 3, n),
                           rng.uniform(-0.5, 0.5, n), rng.uniform(0, 30, n), rng.uniform(-3, 3, n)])
     xe = np.column_stack([np.zeros((n, 2)), rng.uniform(-3, 3, n), rng.uniform(-0.5, 0.5, n),
@@ -54,36 +99,48 @@ def test_numba_backend_matches_numpy_backend(name):
                                atol=1e-13)
 
 
-@pytest.mark.skipif(not HAS_NUMBA, reason="numba is not installed (it is an optional backend)")
-def test_numba_filter_kernels_match_the_numpy_filter():
-    """The numba backend also runs the EKF equations as kernels: same estimates, covariances, NIS,
-    log-likelihoods and masks as the NumPy equations, over a radar run with dropouts."""
-    from egotrack import sensors
-    from egotrack.filters import initialize_paper, relative_ekf, run_filter
+def test_the_cache_serves_what_was_built_and_both_backends_texts_are_stored(tmp_path, monkeypatch):
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    x = sp.Symbol("x", real=True)
+    builds = []
 
-    rng = np.random.default_rng(8)
-    k, n = 60, 7
-    ref_model = et.relative_model("C")
-    ref_radar = sensors.radar(ref_model, 0.5, 0.01, 0.3)
-    ego = np.tile([0.0, 0.0, 0.3, 0.05, 15.0, 0.2], (k, n, 1))
-    truth = [np.column_stack([rng.uniform(10, 40, n), rng.uniform(-5, 5, n), rng.uniform(-3, 3, n), np.zeros(n),
-                              rng.uniform(5, 20, n), np.zeros(n)])]
-    for _ in range(k - 1):
-        truth.append(ref_model.transition(truth[-1], ego[0], 0.04))
-    z = np.stack([ref_radar.h(t, ego[0]) for t in truth]) + rng.normal(size=(k, n, 3)) * [0.5, 0.01, 0.3]
-    mask = rng.uniform(size=(k, n)) > 0.3
-    p_ego = np.tile(np.diag([0, 0, 1e-4, 1e-4, 0.01, 0.04]), (k, n, 1, 1))
-    results = []
-    for backend in ("numpy", "numba"):
-        m = et.relative_model("C", backend=backend)
-        radar = sensors.radar(m, 0.5, 0.01, 0.3)
-        ekf = relative_ekf(m, np.diag([1.0, 25.0, 1.0, 25.0]))
-        assert ekf.backend == backend
-        init = initialize_paper(m, truth[0][:, :2], np.eye(2) * 0.25)
-        results.append(run_filter(ekf, init, np.full(k, 0.04), z, radar, x_ego=ego, P_ego=p_ego, mask=mask))
-    ref, fast = results
-    np.testing.assert_allclose(fast.x, ref.x, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(fast.P, ref.P, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(fast.nis, ref.nis, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(fast.log_likelihood, ref.log_likelihood, rtol=1e-9, atol=1e-12)
-    assert np.array_equal(np.isnan(fast.innovation), np.isnan(ref.innovation))
+    def build():
+        builds.append(1)
+        return [gen.kernel("sq", [("v", [x])], [("y", sp.Matrix([x**2 + 1]))])]
+
+    key = "probe-cache-test"
+    fns = gen.cached_functions(key, build, ["sq"], backend="numpy")
+    np.testing.assert_allclose(fns["sq"](np.array([[2.0], [3.0]]))[0], [[5.0], [10.0]])
+    assert len(builds) == 1
+    assert {p.name for p in tmp_path.glob(f"{key}.*.py")} == {f"{key}.numpy.py", f"{key}.numba.py"}
+    gen._LOADED.clear()  # a new process: the disk cache, no build
+    fns = gen.cached_functions(key, build, ["sq"], backend="numba")
+    np.testing.assert_allclose(fns["sq"](np.array([[2.0]]))[0], [[5.0]])
+    assert len(builds) == 1
+
+
+def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
+    """Garbage in numba's index or object files: the kernel is compiled again, with a
+    KernelCacheWarning, never an UnpicklingError."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    x = sp.Symbol("x", real=True)
+    key = "probe-numba-cache"
+
+    def build():
+        return [gen.kernel("cube", [("v", [x])], [("y", sp.Matrix([x**3]))])]
+
+    gen._LOADED.clear()
+    assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[2.0]]))[0][0, 0] == 8.0
+    cache_files = list((tmp_path / "__pycache__").glob("egotrack_kernels_probe_numba_cache.cube*"))
+    assert cache_files, "numba wrote no cache"
+    for p in cache_files:
+        p.write_bytes(b"\x80garbage, not a pickle")
+    gen._LOADED.clear()
+    with pytest.warns(gen.KernelCacheWarning, match="could not be loaded"):
+        out = gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[3.0]]))[0][0, 0]
+    assert out == 27.0
+    gen._LOADED.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # rebuilt and stored again: loads without a warning now
+        assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[1.5]]))[0][0, 0] \
+            == 3.375

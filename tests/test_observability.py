@@ -531,7 +531,7 @@ class TestBadInput:
             ob.gramian(O, np.eye(5))
         with pytest.raises(et.InputError, match=r"W: expected shape \(2, 2\) or \(2, 2, 2\)"):
             ob.gramian(O, np.broadcast_to(np.eye(2), (3, 2, 2)))
-        with pytest.raises(et.InputError, match="W: covariance has non-finite"):
+        with pytest.raises(et.InputError, match="W: covariance of track 0 has non-finite"):
             ob.gramian(O, np.full((2, 2), np.nan))
         with pytest.raises(et.InputError, match=r"O: expected shape \(N, rows, n\)"):
             ob.gramian(O[0])

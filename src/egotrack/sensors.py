@@ -29,12 +29,21 @@ import numpy as np
 import sympy as sp
 
 from . import validation as check
-from .codegen.generate import cached_functions, generate
+from .codegen.generate import cached_functions, kernel
 from .errors import InputError, ModelError
 from .geometry import wrap_angle
 from .symbolic.coordinates import rotation
 from .symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
 from .symbolic.models import CTRA, GlobalModel
+
+
+@dataclass(frozen=True)
+class SensorSymbols:
+    """h as SymPy expressions: ``h`` (m x 1) in the symbols ``state`` and ``aux``."""
+
+    h: sp.Matrix
+    state: tuple
+    aux: tuple
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,6 +67,10 @@ class Sensor:
     angle_components: tuple[int, ...] = ()
     kernel: object = field(default=None, repr=False)
     state_space: str | None = None
+    #: A hash of the sensor's definition (its measurement function and names).
+    key: str = ""
+    #: The measurement function h(x, aux) as SymPy expressions (for the fused filter kernels).
+    symbolic: SensorSymbols | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         R = check.covariance(f"sensor {self.name!r}: R", self.R, len(self.component_names), 1, definite=True)[0]
@@ -117,13 +130,14 @@ def compile_sensor(name: str, names: Sequence[str], exprs: Sequence[sp.Expr], st
     text = "\n".join([DERIVATION_VERSION, name, repr(tuple(names)), sp.srepr(z), repr(state), repr(aux), key_extra])
     key = "sensor-" + hashlib.sha256(text.encode()).hexdigest()[:20]
 
-    def build() -> str:
+    def build() -> list:
         outputs = [("z", z), ("H", z.jacobian(state)),
                    ("Haux", z.jacobian(aux) if aux else sp.zeros(z.shape[0], 0))]
-        return generate("sensor", [("x", state), ("aux", aux)], outputs)
+        return [kernel("sensor", [("x", state), ("aux", aux)], outputs)]
 
     fn = cached_functions(key, build, ("sensor",))["sensor"]
-    return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn, state_space)
+    return Sensor(name, tuple(names), R, len(state), len(aux), tuple(angle_components), fn, state_space,
+                  key=key, symbolic=SensorSymbols(z, tuple(state), tuple(aux)))
 
 
 _KINEMATICS: dict[str, tuple[sp.Matrix, sp.Matrix]] = {}

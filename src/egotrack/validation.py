@@ -13,26 +13,46 @@ from .errors import InputError
 
 def batch(name: str, value, width: int, n: int | None = None) -> np.ndarray:
     """An ``(N, width)`` float array; a 1-D ``(width,)`` input is not accepted (be explicit)."""
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected an array of numbers of shape (N, {width}), got {type(value).__name__}"
+                         ) from None
     if arr.ndim != 2 or arr.shape[1] != width:
         raise InputError(f"{name}: expected shape (N, {width}), got {arr.shape}")
     if n is not None and arr.shape[0] != n:
         raise InputError(f"{name}: expected {n} rows (one per track), got {arr.shape[0]}")
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
-        raise InputError(f"{name}: non-finite entry {arr[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+        raise InputError(f"{name}: non-finite entry {arr[tuple(bad)]} for track {int(bad[0])} "
+                         f"(index {tuple(int(i) for i in bad)})")
     return arr
 
 
+#: The longest time step a filter or a model accepts (s). The relative models are local: one
+#: prediction over more than this is not tracking any more, and the covariance of a 1e5 s step of
+#: a jerk or CTRA model (~dt^5 q) leaves double precision's useful range.
+MAX_STEP_S = 1000.0
+
+
 def steps(name: str, value, n: int) -> np.ndarray:
-    """Time steps as an ``(N,)`` array of finite, strictly positive seconds."""
-    arr = np.asarray(value, dtype=float)
+    """Time steps as an ``(N,)`` array of finite seconds in (0, MAX_STEP_S]."""
+    if type(value) is float and 0.0 < value <= MAX_STEP_S:  # the common case, checked in a few ns
+        return np.full(n, value)
+    if isinstance(value, str | bytes):
+        raise InputError(f"{name}: expected a number of seconds, got {value!r}")
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a number of seconds or an array of them, got {value!r}") from None
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
         raise InputError(f"{name}: expected a scalar or shape ({n},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise InputError(f"{name}: time steps must be finite and > 0 s, got min {np.min(arr)!r}")
+    bad = ~(np.isfinite(arr) & (arr > 0) & (arr <= MAX_STEP_S))
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{name}: time steps must be finite, > 0 and <= {MAX_STEP_S:g} s; track {i} has {arr[i]!r}")
     return arr
 
 
@@ -42,13 +62,17 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
 
     The PSD test is a batched Cholesky factorisation of ``P + tol * scale * I``; only when it
     fails are the eigenvalues computed, to name the offending matrix."""
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
     if arr.shape == (dim, dim):  # one matrix for every track: check it once, then broadcast
         return np.broadcast_to(covariance(name, arr[None], dim, 1, tol=tol, definite=definite)[0], (n, dim, dim))
     if arr.shape != (n, dim, dim):
         raise InputError(f"{name}: expected shape ({dim}, {dim}) or ({n}, {dim}, {dim}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{name}: covariance has non-finite entries")
+    finite = np.isfinite(arr).all(axis=(1, 2))
+    if not np.all(finite):
+        raise InputError(f"{name}: covariance of track {int(np.flatnonzero(~finite)[0])} has non-finite entries")
     scale = np.maximum(np.max(np.abs(arr), axis=(1, 2)), 1e-300)
     asym = np.max(np.abs(arr - np.swapaxes(arr, 1, 2)), axis=(1, 2)) / scale
     if np.any(asym > tol):

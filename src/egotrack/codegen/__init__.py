@@ -1,5 +1,5 @@
-"""Code generation: SymPy expressions into batched numeric functions, cached on disk."""
+"""Code generation: SymPy expressions -> one IR of scalar statements -> NumPy or numba code, cached on disk."""
 
-from .generate import BACKENDS, cached_functions, compile_source, default_backend, generate
+from .generate import BACKENDS, cached_functions, cached_kernels, default_backend, kernel
 
-__all__ = ["BACKENDS", "cached_functions", "compile_source", "default_backend", "generate"]
+__all__ = ["BACKENDS", "cached_functions", "cached_kernels", "default_backend", "kernel"]

@@ -1,181 +1,313 @@
-"""SymPy -> batched NumPy code generation: the one place that compiles anything.
+"""SymPy -> batched numeric code: the one place that compiles anything.
 
-:func:`generate` takes named input groups (each a list of symbols, passed at run time as an
-``(N, k)`` array, or a single symbol passed as an ``(N,)`` array) and named matrix outputs,
-runs common-subexpression elimination over all outputs together, and prints a plain Python
-function over NumPy arrays whose every operation is vectorised over the batch axis N.
-:func:`compile_source` turns that text into a callable. The text is what gets cached on disk
-(``egotrack.cache``), so a warm start never touches SymPy.
+:func:`kernel` turns named input groups (each a list of symbols, passed at run time as an
+``(N, k)`` array, or a single symbol passed as an ``(N,)`` array) and named matrix outputs into a
+:class:`~egotrack.codegen.ir.Kernel` (common-subexpression elimination over all outputs
+together). Kernels built elsewhere (the fused filter steps of :mod:`egotrack.filters.kernels`)
+go the same way. :func:`cached_kernels` prints a set of kernels with both printers of
+:mod:`egotrack.codegen.printers`, stores the two texts on disk (``egotrack.codegen.cache``), and
+compiles the one of the chosen backend:
+
+* ``numba`` (the default): the per-track loop, compiled by numba with explicit signatures
+  (float64, C-contiguous arrays) and numba's own on-disk cache beside the source file, so a
+  warm start neither runs SymPy nor compiles;
+* ``numpy``: the structure-of-arrays form, executed as plain Python over NumPy (no compiler);
+  ``EGOTRACK_BACKEND=numpy`` forces it everywhere.
+
+A compiled kernel writes into output arrays the caller allocates (``fn(*inputs, *outputs)``);
+:func:`cached_functions` wraps each in a function that allocates them and returns them, the form
+the compiled models use.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
-import re
 import sys
-from collections.abc import Callable, Sequence
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from sympy.printing.numpy import NumPyPrinter
 
-from ..errors import ModelError, unknown
+from ..errors import unknown
 from .cache import cache_dir, cached_text
+from .ir import Kernel, KernelBuilder
+from .printers import numba_module, numpy_module
 
 Inputs = Sequence[tuple[str, Sequence[sp.Symbol] | sp.Symbol]]
 Outputs = Sequence[tuple[str, sp.Matrix]]
 
-
-class _Printer(NumPyPrinter):
-    def _print_Float(self, expr: sp.Float) -> str:
-        return repr(float(expr))
-
-
-def generate(fname: str, inputs: Inputs, outputs: Outputs) -> str:
-    """Source text of ``def fname(<input names>) -> tuple of (N, rows, cols) arrays``."""
-    printer = _Printer({"fully_qualified_modules": True, "inline": True, "allow_unknown_functions": False})
-    rename: dict[sp.Symbol, sp.Symbol] = {}
-    head: list[str] = []
-    used = set().union(*(m.free_symbols for _, m in outputs)) if outputs else set()
-    for gi, (arg, syms) in enumerate(inputs):
-        if isinstance(syms, sp.Symbol):
-            local = sp.Symbol(f"_a{gi}")
-            rename[syms] = local
-            if syms in used:
-                head.append(f"    {local} = {arg}")
-            continue
-        for j, s in enumerate(syms):
-            local = sp.Symbol(f"_a{gi}_{j}")
-            rename[s] = local
-            if s in used:
-                head.append(f"    {local} = {arg}[:, {j}]")
-    flat = [e.xreplace(rename) for _, m in outputs for e in m]
-    unknown = set().union(*(e.free_symbols for e in flat)) - set(rename.values()) if flat else set()
-    if unknown:
-        raise ValueError(f"{fname}: outputs use symbols that are not inputs: {sorted(map(str, unknown))}")
-    replacements, reduced = sp.cse(flat, symbols=sp.numbered_symbols("_c"), order="none")
-    lines = [f"def {fname}({', '.join(a for a, _ in inputs)}):", f"    _n = {inputs[0][0]}.shape[0]", *head]
-    lines += [f"    {s} = {printer.doprint(e)}" for s, e in replacements]
-    k = 0
-    rets = []
-    for oi, (_, m) in enumerate(outputs):
-        rows, cols = m.shape
-        lines.append(f"    _o{oi} = numpy.zeros((_n, {rows * cols}))")
-        for j in range(rows * cols):
-            e = reduced[k]
-            k += 1
-            if e != 0:
-                lines.append(f"    _o{oi}[:, {j}] = {printer.doprint(e)}")
-        rets.append(f"_o{oi}.reshape(_n, {rows}, {cols})" if cols > 1 else f"_o{oi}")
-    lines.append(f"    return ({', '.join(rets)},)")
-    return "\n".join(lines) + "\n"
+#: Backends for generated code: "numba" (a compiled per-track loop; the default) and "numpy"
+#: (structure of arrays over NumPy; no compiler). ``EGOTRACK_BACKEND`` chooses the default.
+BACKENDS = ("numba", "numpy")
 
 
-def compile_source(source: str, fname: str):
-    """Compile generated source and return the function called *fname*."""
-    namespace: dict[str, object] = {"numpy": np}
-    exec(compile(source, f"<egotrack generated {fname}>", "exec"), namespace)
-    return namespace[fname]
-
-
-_LOADED: dict[tuple[str, str], dict[str, object]] = {}
-
-#: Backends for generated code: "numpy" (vectorised over the batch; the default, always there)
-#: and "numba" (the same statements in a loop over the batch, compiled by Numba when it is
-#: installed: optional, opt in with ``EGOTRACK_BACKEND=numba`` or ``backend="numba"``).
-BACKENDS = ("numpy", "numba")
+class KernelCacheWarning(UserWarning):
+    """A cached kernel could not be loaded and was rebuilt."""
 
 
 def default_backend() -> str:
-    return os.environ.get("EGOTRACK_BACKEND", "numpy") or "numpy"
+    """``$EGOTRACK_BACKEND`` if set, else "numba" (numba is a core dependency)."""
+    name = os.environ.get("EGOTRACK_BACKEND", "") or "numba"
+    if name not in BACKENDS:
+        raise unknown("backend (EGOTRACK_BACKEND)", name, BACKENDS)
+    return name
 
 
-def cached_functions(key: str, build: Callable[[], str], names: Sequence[str],
-                     backend: str | None = None) -> dict[str, object]:
-    """The functions *names* of the generated source cached under *key* (memory, then disk).
+def kernel(fname: str, inputs: Inputs, outputs: Outputs) -> Kernel:
+    """A kernel computing the matrix *outputs* from the *inputs* (CSE over all outputs).
 
-    *build* runs only on a cold miss; it returns source text that defines every name. With the
-    ``numba`` backend each function is rewritten into a per-element loop (:func:`loop_source`)
-    and compiled by Numba, with Numba's own on-disk cache next to the source."""
+    Parameters
+    ----------
+    fname : str
+        The function's name.
+    inputs : sequence of (name, symbols)
+        Each group is passed as an ``(N, len(symbols))`` array, or, for a lone symbol, an
+        ``(N,)`` array.
+    outputs : sequence of (name, Matrix)
+        Each ``(rows, cols)`` matrix becomes an ``(N, rows, cols)`` output (``(N, rows)`` for a
+        column).
+
+    Returns
+    -------
+    Kernel
+        Its statements are the CSE temporaries, bound to the inputs' symbols.
+    """
+    b = KernelBuilder(fname)
+    rename: dict[sp.Symbol, sp.Symbol] = {}
+    for name, syms in inputs:
+        if isinstance(syms, sp.Symbol):
+            inp = b.input(name, "vector")
+            rename[syms] = inp.symbols[0]
+        else:
+            inp = b.input(name, "rows", len(syms))
+            rename.update(zip(syms, inp.symbols, strict=True))
+    flat = [sp.sympify(e).xreplace(rename) for _, m in outputs for e in m]
+    extra = set().union(*(e.free_symbols for e in flat)) - set(rename.values()) if flat else set()
+    if extra:
+        raise ValueError(f"{fname}: outputs use symbols that are not inputs: {sorted(map(str, extra))}")
+    reduced = b.cse(flat, "c")
+    k = 0
+    for name, m in outputs:
+        rows, cols = m.shape
+        entries = reduced[k:k + rows * cols]
+        k += rows * cols
+        b.output(name, entries, (rows,) if cols == 1 else (rows, cols))
+    return b.build()
+
+
+# --- compilation ----------------------------------------------------------------------------
+
+def _spec(k: Kernel) -> dict:
+    return {"inputs": [[i.name, i.kind, i.width] for i in k.inputs],
+            "outputs": [[o.name, list(o.shape)] for o in k.outputs]}
+
+
+def _texts(kernels: Sequence[Kernel]) -> dict[str, str]:
+    """The numpy and numba module texts of *kernels*, each headed by their specs."""
+    head = "# egotrack generated kernels; do not edit\n# SPEC " + json.dumps({k.name: _spec(k) for k in kernels}) + "\n"
+    return {"numpy": numpy_module(kernels, head), "numba": numba_module(kernels, head)}
+
+
+def _read_spec(text: str) -> dict:
+    for line in text.splitlines()[:3]:
+        if line.startswith("# SPEC "):
+            return json.loads(line[len("# SPEC "):])
+    raise ValueError("no SPEC line")
+
+
+_LOADED: dict[tuple[str, str], KernelSet] = {}
+#: Seconds spent compiling (or loading from numba's cache) per (key, kernel name, backend).
+LOAD_SECONDS: dict[tuple[str, str, str], float] = {}
+
+
+class KernelSet(Mapping):
+    """The kernels of one cache entry, compiled on first access (``kernels["step"]``).
+
+    With numba, each kernel is compiled (or loaded from numba's cache) only when first used, so
+    a model costs only the functions a program calls. ``spec`` describes every kernel's inputs
+    and outputs."""
+
+    def __init__(self, key: str, backend: str, text: str):
+        self.key, self.backend, self.text = key, backend, text
+        self.spec = _read_spec(text)
+        self._fns: dict[str, Callable] = {}
+        self._module = None
+
+    def __getitem__(self, name: str) -> Callable:
+        fn = self._fns.get(name)
+        if fn is None:
+            if name not in self.spec:
+                raise KeyError(name)
+            t0 = time.perf_counter()
+            fn = self._compile(name)
+            LOAD_SECONDS[self.key, name, self.backend] = time.perf_counter() - t0
+            self._fns[name] = fn
+        return fn
+
+    def __iter__(self):
+        return iter(self.spec)
+
+    def __len__(self) -> int:
+        return len(self.spec)
+
+    def _compile(self, name: str) -> Callable:
+        if self.backend == "numpy":
+            if self._module is None:
+                namespace: dict[str, object] = {"numpy": np}
+                exec(compile(self.text, f"<egotrack kernels {self.key}>", "exec"), namespace)  # our own generated code
+                self._module = namespace
+            return _quiet(self._module[name])
+        return _numba_kernel(self, name)
+
+
+def _quiet(fn: Callable) -> Callable:
+    """The NumPy form without floating-point warnings: the kernels handle NaN and inf themselves
+    (the status flags), as the numba form does silently."""
+
+    def run(*args):
+        with np.errstate(all="ignore"):
+            fn(*args)
+
+    run.__name__ = fn.__name__
+    return run
+
+
+def cached_kernels(key: str, build: Callable[[], Sequence[Kernel]], backend: str | None = None) -> KernelSet:
+    """The kernels built by *build*, cached under *key* (memory, then disk), compiled on first use.
+
+    *build* runs only on a cold miss; both backends' texts are stored then. Each kernel has the
+    in-place signature ``fn(*inputs, *outputs)`` on float64 C-contiguous arrays."""
     backend = backend or default_backend()
     if backend not in BACKENDS:
         raise unknown("backend", backend, BACKENDS)
-    if (key, backend) not in _LOADED:
-        source = cached_text(key, ".py", build)
-        if backend == "numpy":
-            fns = {n: compile_source(source, n) for n in names}
-        else:
-            fns = {n: _numba_function(key, source, n) for n in names}
-        _LOADED[key, backend] = fns | {"__source__": source}
-    return _LOADED[key, backend]
+    if (key, backend) in _LOADED:
+        return _LOADED[key, backend]
+    store: dict[str, str] = {}
+
+    def build_all(which: str) -> str:
+        if not store:
+            store.update(_texts(build()))
+        return store[which]
+
+    text = cached_text(key, f".{backend}.py", lambda: build_all(backend))
+    if store:  # built now: store the other backend's text too, so switching never rebuilds
+        other = "numpy" if backend == "numba" else "numba"
+        cached_text(key, f".{other}.py", lambda: store[other])
+    kernels = KernelSet(key, backend, text)
+    _LOADED[key, backend] = kernels
+    return kernels
 
 
-_MATH = {"cos": "cos", "sin": "sin", "sqrt": "sqrt", "exp": "exp", "log": "log", "arctan2": "atan2", "tan": "tan",
-         "arctan": "atan", "pi": "pi", "e": "e"}
-_NUMPY_NAME = re.compile(r"\bnumpy\.(\w+)")
+_INPUT_NDIM = {"rows": 2, "vector": 1, "matrix": 3, "shared_rows": 1, "shared_matrix": 2}
 
 
-def _to_math(statement: str) -> str:
-    def repl(m: re.Match) -> str:
-        if m.group(1) not in _MATH:
-            raise ValueError(f"no scalar form for numpy.{m.group(1)} in {statement!r}")
-        return "math." + _MATH[m.group(1)]
+def _numba_type(ndim: int, readonly: bool):
+    """float64, C-contiguous; inputs read-only (mutable arrays convert to that type, and the
+    filter's own estimates are read-only), outputs writable."""
+    from numba import types
 
-    return _NUMPY_NAME.sub(repl, statement)
-
-
-def loop_source(source: str, fname: str) -> tuple[str, str]:
-    """Rewrite the vectorised function *fname* of :func:`generate`'s output into (kernel, wrapper):
-    ``<fname>_kernel(args..., outputs...)`` computes element by element, and ``<fname>`` allocates
-    the outputs, calls the kernel and returns what the vectorised function returns."""
-    lines = source.splitlines()
-    start = next(i for i, ln in enumerate(lines) if ln.startswith(f"def {fname}("))
-    body = []
-    for ln in lines[start + 1:]:
-        if not ln.startswith("    "):
-            break
-        body.append(ln.strip())
-    args = lines[start][len(f"def {fname}("):-2]
-    allocs = [b for b in body if b.startswith("_o") and "numpy.zeros" in b]
-    ret = next(b for b in body if b.startswith("return "))
-    outs = [b.split(" = ")[0] for b in allocs]
-    loop = []
-    for b in body:
-        if b.startswith("_n = ") or b in allocs or b is ret:
-            continue
-        loop.append(_to_math(b.replace("[:, ", "[_i, ")))
-    # a whole-batch input (a lone symbol passed as an (N,) array) is read element-wise
-    loop = [f"{b.split(' = ')[0]} = {b.split(' = ')[1]}[_i]" if b.startswith("_a") and "[" not in b else b
-            for b in loop]
-    first = args.split(",")[0].strip()
-    kernel = "\n".join([f"def {fname}_kernel({args}, {', '.join(outs)}):",
-                        f"    for _i in range({first}.shape[0]):", *("        " + b for b in loop)])
-    wrapper = "\n".join([f"def {fname}({args}):", f"    _n = {first}.shape[0]", *("    " + a for a in allocs),
-                         f"    _kernel({args}, {', '.join(outs)})", f"    {ret}"])
-    return "import math\n\n\n" + kernel + "\n", wrapper + "\n"
+    return types.Array(types.float64, ndim, "C", readonly=readonly)
 
 
-def _numba_function(key: str, source: str, fname: str):
-    try:
-        import numba
-    except ImportError:
-        raise ModelError("backend 'numba' needs numba: pip install 'egotrack[numba]'") from None
-    import importlib.util
-    import tempfile
+def _signature(spec: dict):
+    import numba
 
-    kernel_src, wrapper_src = loop_source(source, fname)
+    types = [_numba_type(_INPUT_NDIM[kind], True) for _, kind, _ in spec["inputs"]]
+    types += [_numba_type(len(shape) + 1, False) for _, shape in spec["outputs"]]
+    return numba.void(*types)
+
+
+def _numba_module(ks: KernelSet):
+    """The kernels' module, imported from its file in the cache folder (numba's on-disk cache
+    keys on the file), with ``_wrap`` compiled."""
+    import numba
+
+    if ks._module is not None:
+        return ks._module
     folder = cache_dir() or Path(tempfile.mkdtemp(prefix="egotrack-numba-"))
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"nb_{key.replace('-', '_')}_{fname}.py"
-    if not path.is_file() or path.read_text(encoding="utf-8") != kernel_src:
-        path.write_text(kernel_src, encoding="utf-8")
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[path.stem] = module  # Numba's on-disk cache finds the module by name
-    spec.loader.exec_module(module)
+    name = "egotrack_kernels_" + ks.key.replace("-", "_")
+    path = folder / f"{name}.py"
+    if not path.is_file() or path.read_text(encoding="utf-8") != ks.text:
+        tmp = folder / f".tmp-{os.getpid()}-{name}.py"
+        tmp.write_text(ks.text, encoding="utf-8")
+        os.replace(tmp, path)
+    mspec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(mspec)
+    sys.modules[name] = module  # numba's on-disk cache finds the module by name
+    mspec.loader.exec_module(module)
     # error_model="numpy": 0/0 gives nan and x/0 inf, as in the NumPy backend (not ZeroDivisionError)
-    kernel = numba.njit(cache=True, error_model="numpy")(getattr(module, f"{fname}_kernel"))
-    namespace: dict[str, object] = {"numpy": np, "_kernel": kernel}
-    exec(compile(wrapper_src, f"<egotrack numba wrapper {fname}>", "exec"), namespace)  # our own generated code
-    return namespace[fname]
+    module._wrap = numba.njit("float64(float64)", cache=True, error_model="numpy")(module._wrap)
+    module._egotrack_path = path
+    ks._module = module
+    return module
+
+
+def _numba_kernel(ks: KernelSet, name: str) -> Callable:
+    import numba
+
+    def jit():
+        module = _numba_module(ks)
+        return numba.njit(_signature(ks.spec[name]), cache=True, error_model="numpy")(getattr(module, name))
+
+    try:
+        return jit()
+    except numba.core.errors.NumbaError:
+        raise  # a compilation error is ours, not the cache's
+    except Exception as exc:  # a corrupt numba cache (index, object files): drop it and compile anew
+        path = ks._module._egotrack_path if ks._module is not None else None
+        removed = _purge_numba_cache(path) if path is not None else 0
+        ks._module = None
+        warnings.warn(KernelCacheWarning(f"numba cache of {ks.key} could not be loaded ({type(exc).__name__}: "
+                                         f"{exc}); removed {removed} cache file(s) and compiled again"), stacklevel=4)
+        return jit()
+
+
+def _purge_numba_cache(path: Path) -> int:
+    count = 0
+    for p in (path.parent / "__pycache__").glob(f"{path.stem}.*"):
+        try:
+            p.unlink()
+            count += 1
+        except OSError:
+            pass
+    return count
+
+
+def cached_functions(key: str, build: Callable[[], Sequence[Kernel]], names: Sequence[str],
+                     backend: str | None = None) -> dict[str, Callable]:
+    """The kernels *names* of :func:`cached_kernels`, each wrapped to allocate its outputs:
+    ``fn(*inputs) -> tuple of (N, ...) arrays`` (inputs converted to C-contiguous float64),
+    compiled on first call."""
+    kernels = cached_kernels(key, build, backend)
+    return {name: _allocating(kernels, name) for name in names}
+
+
+def _allocating(kernels: KernelSet, name: str) -> Callable:
+    spec = kernels.spec[name]
+    kinds = [kind for _, kind, _ in spec["inputs"]]
+    first = next(i for i, kind in enumerate(kinds) if kind in ("rows", "vector", "matrix"))
+    shapes = [tuple(shape) for _, shape in spec["outputs"]]
+    compiled: list[Callable] = []
+
+    def run(*args):
+        if not compiled:
+            compiled.append(kernels[name])
+        arrays = [np.ascontiguousarray(a, dtype=float) for a in args]
+        n = arrays[first].shape[0]
+        outs = [np.empty((n, *shape)) for shape in shapes]
+        compiled[0](*arrays, *outs)
+        return tuple(outs)
+
+    run.__name__ = name
+    return run
+
+
+__all__ = ["BACKENDS", "KernelCacheWarning", "KernelSet", "cached_functions", "cached_kernels", "default_backend",
+           "kernel"]

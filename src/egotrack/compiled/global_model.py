@@ -13,9 +13,10 @@ import numpy as np
 import sympy as sp
 
 from .. import validation as check
-from ..codegen.generate import cached_functions, default_backend, generate
+from ..codegen.generate import cached_functions, default_backend, kernel
 from ..symbolic.derive import DERIVATION_VERSION
 from ..symbolic.models import GlobalModel, get_model, is_angle_name
+from .linearization import Linearization
 
 
 class GlobalTransition:
@@ -32,22 +33,28 @@ class GlobalTransition:
         self.noise_names = self.model.noise_names
         self.n, self.n_noise = self.model.n_states, self.model.n_noises
         key = "global-" + hashlib.sha256((DERIVATION_VERSION + self.model.definition()).encode()).hexdigest()[:20]
+        self.key = key
+        self._linearization: Linearization | None = None
         fns = cached_functions(key, self._build, ("transition", "linearize"), backend=self.backend)
         self.kernels = SimpleNamespace(transition=fns["transition"], linearize=fns["linearize"])
         self.state_space = self.model.key()
         self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if is_angle_name(s))
 
-    def _build(self) -> str:
-        x, nu = self.model.symbols()
-        dt = sp.Symbol("dt", positive=True)
-        f = self.model.solution(x, dt, nu)
-        zero = dict.fromkeys(nu, 0)
-        return "\n\n".join([
-            generate("transition", [("x", list(x)), ("dt", dt), ("nu", list(nu))], [("F", f)]),
-            generate("linearize", [("x", list(x)), ("dt", dt)],
-                     [("F", f.xreplace(zero)), ("A", f.jacobian(x).xreplace(zero)),
-                      ("G", f.jacobian(nu).xreplace(zero))]),
-        ])
+    def linearization(self) -> Linearization:
+        """The symbolic solution and its derivatives (computed on first use)."""
+        if self._linearization is None:
+            x, nu = self.model.symbols()
+            dt = sp.Symbol("dt", positive=True)
+            self._linearization = Linearization.of(self.model.solution(x, dt, nu), x, (), nu, dt)
+        return self._linearization
+
+    def _build(self) -> list:
+        lin = self.linearization()
+        x, nu = list(lin.state), list(lin.noise)
+        return [
+            kernel("transition", [("x", x), ("dt", lin.dt), ("nu", nu)], [("F", lin.transition)]),
+            kernel("linearize", [("x", x), ("dt", lin.dt)], [("F", lin.mean), ("A", lin.A), ("G", lin.G)]),
+        ]
 
     def transition(self, x, dt, noise=None) -> np.ndarray:
         xs = check.batch("x", x, self.n)

@@ -12,7 +12,6 @@ noise vector (target noises, then ego noises), held constant over the step in gl
 
 from __future__ import annotations
 
-import json
 from functools import cache
 from types import SimpleNamespace
 
@@ -20,53 +19,46 @@ import numpy as np
 import sympy as sp
 
 from .. import validation as check
-from ..codegen.generate import cached_functions, default_backend, generate
+from ..codegen.generate import cached_functions, default_backend, kernel
 from ..errors import InputError
 from ..symbolic.derive import RelativeDynamics, Variant, derive, get_variant
 from ..symbolic.models import is_angle_name
+from .linearization import Linearization
 
 
-def _build(dyn: RelativeDynamics, variant: Variant) -> str:
-    f = dyn.transition(variant)
-    zero = dict.fromkeys(dyn.noise, 0)
+def _build(dyn: RelativeDynamics, lin: Linearization) -> list:
     inputs = [("xr", list(dyn.state)), ("xe", list(dyn.ego_state)), ("dt", dyn.dt)]
-    f0 = f.xreplace(zero)
-    a = f.jacobian(dyn.state).xreplace(zero)
-    b = f.jacobian(dyn.ego_state).xreplace(zero)
-    g = f.jacobian(dyn.noise).xreplace(zero)
-    q = len(dyn.noise)
-    hess = sp.Matrix(len(dyn.state), q * q, lambda k, ij: sp.diff(f[k], dyn.noise[ij // q], dyn.noise[ij % q]))
     parts = [
-        generate("transition", [*inputs, ("nu", list(dyn.noise))], [("F", f)]),
-        generate("mean", inputs, [("F", f0)]),
-        generate("linearize", inputs, [("F", f0), ("A", a), ("B", b), ("G", g)]),
-        generate("noise_hessian", inputs, [("H", hess.xreplace(zero))]),
+        kernel("transition", [*inputs, ("nu", list(dyn.noise))], [("F", lin.transition)]),
+        kernel("mean", inputs, [("F", lin.mean)]),
+        kernel("linearize", inputs, [("F", lin.mean), ("A", lin.A), ("B", lin.B), ("G", lin.G)]),
+        kernel("noise_hessian", inputs, [("H", lin.hessian)]),
     ]
     # The coordinate map itself (eq_general_relative_state), at the ego's actual pose.
     xt = dyn.target_state
     kin = dyn.ego.kinematics(dyn.ego_state)
     parts += [
-        generate("to_relative", [("xt", list(xt)), ("xe", list(dyn.ego_state))],
-                 [("m", dyn.coordinates.forward(dyn.target, xt, kin))]),
-        generate("to_global", [("xr", list(dyn.state)), ("xe", list(dyn.ego_state))],
-                 [("minv", dyn.coordinates.inverse(dyn.target, dyn.state, kin))]),
+        kernel("to_relative", [("xt", list(xt)), ("xe", list(dyn.ego_state))],
+               [("m", dyn.coordinates.forward(dyn.target, xt, kin))]),
+        kernel("to_global", [("xr", list(dyn.state)), ("xe", list(dyn.ego_state))],
+               [("minv", dyn.coordinates.inverse(dyn.target, dyn.state, kin))]),
     ]
-    meta = {"name": dyn.name, "variant": variant.name, "state_names": list(dyn.state_names),
-            "ego_state_names": list(dyn.ego_state_names), "noise_names": list(dyn.noise_names)}
     if dyn.target.motion_fn is not None:  # starting a track from position and velocity (two-point)
-        p, vr, x_rel, M, measured = dyn.state_from_motion()
-        parts.append(generate("from_motion", [("p", list(p)), ("vr", list(vr)), ("xe", list(dyn.ego_state))],
-                              [("x", x_rel), ("J", x_rel.jacobian(sp.Matrix.vstack(p, vr))), ("M", M)]))
-        meta["motion_components"] = list(measured)
-    return "# egotrack generated code; do not edit\n# META " + json.dumps(meta) + "\n" + "\n\n".join(parts)
+        p, vr, x_rel, M, _ = dyn.state_from_motion()
+        parts.append(kernel("from_motion", [("p", list(p)), ("vr", list(vr)), ("xe", list(dyn.ego_state))],
+                            [("x", x_rel), ("J", x_rel.jacobian(sp.Matrix.vstack(p, vr))), ("M", M)]))
+    return parts
+
+
+def _motion_components(dyn: RelativeDynamics) -> tuple[int, ...]:
+    """Indices of the target state that the target model's ``from_motion`` determines."""
+    if dyn.target.motion_fn is None:
+        return ()
+    p, v = sp.Matrix(sp.symbols("p_x p_y", real=True)), sp.Matrix(sp.symbols("v_x v_y", real=True))
+    return tuple(i for i, e in enumerate(dyn.target.from_motion(p, v)) if e.free_symbols)
 
 
 _KERNELS = ("transition", "mean", "linearize", "noise_hessian", "to_relative", "to_global")
-
-
-def _meta(source: str) -> dict:
-    line = next(ln for ln in source.splitlines() if ln.startswith("# META "))
-    return json.loads(line[len("# META "):])
 
 
 class RelativeModel:
@@ -86,12 +78,13 @@ class RelativeModel:
         self.variant = get_variant(variant)
         self.name = dynamics.name
         self.backend = backend or default_backend()
+        self._linearization: Linearization | None = None
         names = _KERNELS + (("from_motion",) if dynamics.target.motion_fn is not None else ())
-        fns = cached_functions(dynamics.key(self.variant), lambda: _build(dynamics, self.variant), names,
+        fns = cached_functions(dynamics.key(self.variant), lambda: _build(dynamics, self.linearization()), names,
                                backend=self.backend)
         self.kernels = SimpleNamespace(**{n: fns[n] for n in names})
         #: Indices of the target state that ``from_motion`` determines (empty if not defined).
-        self.motion_components = tuple(_meta(fns["__source__"]).get("motion_components", ()))
+        self.motion_components = _motion_components(dynamics)
         self.state_space = dynamics.state_space
         self.target_state_names = tuple(dynamics.target.state_names)
         self.state_names = tuple(dynamics.state_names)
@@ -100,6 +93,14 @@ class RelativeModel:
         self.n, self.n_ego, self.n_noise = len(self.state_names), len(self.ego_state_names), len(self.noise_names)
         #: Indices of angle components of the relative state (wrapped to (-pi, pi] by filters).
         self.angle_indices = tuple(i for i, s in enumerate(self.state_names) if is_angle_name(s))
+
+    def linearization(self) -> Linearization:
+        """The symbolic transition and its derivatives (computed on first use: seconds for the
+        larger models; only code generation needs it, a warm cache never does)."""
+        if self._linearization is None:
+            self._linearization = Linearization.of(self.dynamics.transition(self.variant), self.dynamics.state,
+                                                   self.dynamics.ego_state, self.dynamics.noise, self.dynamics.dt)
+        return self._linearization
 
     def __repr__(self) -> str:
         return f"RelativeModel({self.name!r}, variant={self.variant.name!r}, state={self.state_names})"

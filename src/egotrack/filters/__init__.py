@@ -1,14 +1,25 @@
-"""Filters: one batched EKF for every model, the ego estimator, track initialisation."""
+"""Filters: one batched EKF for every model (fused compiled kernels), the ego estimator, track
+initialisation, whole-sequence runs."""
 
-from .core import Gaussian, Update
+from .core import Gaussian, History, Update
 from .ego import EgoEstimator
-from .ekf import ExtendedKalmanFilter, GlobalProcess, MeasurementPrediction, RelativeProcess, global_ekf, relative_ekf
+from .ekf import (
+    ExtendedKalmanFilter,
+    FilterWarning,
+    GlobalProcess,
+    MeasurementPrediction,
+    RelativeProcess,
+    global_ekf,
+    reference_step,
+    relative_ekf,
+)
 from .init import initialize_paper, initialize_two_point
-from .run import History, run_filter
+from .run import run_filter
 
 __all__ = [
     "EgoEstimator",
     "ExtendedKalmanFilter",
+    "FilterWarning",
     "Gaussian",
     "GlobalProcess",
     "History",
@@ -18,6 +29,7 @@ __all__ = [
     "global_ekf",
     "initialize_paper",
     "initialize_two_point",
+    "reference_step",
     "relative_ekf",
     "run_filter",
 ]

@@ -1,4 +1,6 @@
-"""The extended Kalman filter's two equations, batched over N tracks, with no model inside.
+"""The estimate types, and the extended Kalman filter's two equations written as stacked NumPy
+matrix products: the readable reference of the fused kernels (``filters/kernels.py``), which the
+tests compare with them.
 
 ``predict``: P' = A P A^T + Q (Q = B P_ego B^T + G V G^T for relative models, section
 "Solution"). ``update``: Joseph form, which keeps P symmetric positive semi-definite even
@@ -49,6 +51,21 @@ class Gaussian:
         return _frozen(x, P) if all(s.checked for s in states) else Gaussian(x, P)
 
 
+@dataclass(frozen=True)
+class History:
+    """Estimates over K steps for N tracks: x (K, N, n), P (K, N, n, n) (None if not recorded),
+    nis and log_likelihood (K, N) (NaN at step 0 and where no measurement was used),
+    innovation (K, N, m), status (K, N) (0 where the step went through, else the reason code of
+    ``egotrack.filters.kernels.STATUS_REASONS``: the track kept its prior)."""
+
+    x: np.ndarray
+    P: np.ndarray | None
+    nis: np.ndarray
+    log_likelihood: np.ndarray
+    innovation: np.ndarray
+    status: np.ndarray | None = None
+
+
 def _frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
     x.flags.writeable = False
     P.flags.writeable = False
@@ -57,25 +74,31 @@ def _frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
 
 @dataclass(frozen=True)
 class Update:
-    """Result of a measurement update."""
+    """Result of a measurement update (or of a fused predict + update step).
+
+    ``state``: the updated estimate; ``innovation`` (N, m), angles wrapped, NaN where masked;
+    ``S`` (N, m, m) the innovation covariance; ``nis`` and ``log_likelihood`` (N,), NaN where
+    masked; ``mask`` (N,) True where a measurement was used; ``status`` (N,) 0 where the track
+    was updated, else the reason code of ``egotrack.filters.kernels.STATUS_REASONS`` (the track
+    was left at its prior)."""
 
     state: Gaussian
-    innovation: np.ndarray  # (N, m), angles wrapped; NaN where masked
-    S: np.ndarray  # (N, m, m) innovation covariance
-    nis: np.ndarray  # (N,) normalised innovation squared; NaN where masked
-    log_likelihood: np.ndarray  # (N,) log N(innovation; 0, S); NaN where masked
-    mask: np.ndarray  # (N,) bool, True where a measurement was used
+    innovation: np.ndarray
+    S: np.ndarray
+    nis: np.ndarray
+    log_likelihood: np.ndarray
+    mask: np.ndarray
+    status: np.ndarray | None = None
+
+    @property
+    def rejected(self) -> np.ndarray:
+        """Indices of the tracks left at their prior (their status is not 0)."""
+        return np.zeros(0, dtype=int) if self.status is None else np.flatnonzero(self.status)
 
 
 def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
-            angle_indices: Sequence[int] = (), backend: str = "numpy") -> Gaussian:
-    if backend == "numba":
-        from . import _numba_core
-
-        x, P_new = np.empty_like(mean, dtype=float), np.empty_like(P, dtype=float)
-        _numba_core.predict_kernel(np.ascontiguousarray(mean, dtype=float), np.ascontiguousarray(A), P,
-                                   np.ascontiguousarray(Q), np.asarray(angle_indices, dtype=np.int64), x, P_new)
-        return _frozen(x, P_new)
+            angle_indices: Sequence[int] = ()) -> Gaussian:
+    """The reference time update: x' = mean (angles wrapped), P' = A P Aᵀ + Q (symmetrised)."""
     x = np.array(mean, dtype=float)
     for i in angle_indices:
         x[:, i] = wrap_angle(x[:, i])
@@ -83,20 +106,9 @@ def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
 
 
 def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R: np.ndarray,
-           mask: np.ndarray, angle_z: Sequence[int] = (), angle_x: Sequence[int] = (),
-           backend: str = "numpy") -> Update:
+           mask: np.ndarray, angle_z: Sequence[int] = (), angle_x: Sequence[int] = ()) -> Update:
+    """The reference measurement update (Joseph form) with masks, NIS and log-likelihood."""
     x, P = prior.x, prior.P
-    if backend == "numba":
-        from . import _numba_core
-
-        n, m = x.shape[0], z.shape[1]
-        x_new, P_new = np.empty_like(x), np.empty_like(P)
-        innov, S = np.empty((n, m)), np.empty((n, m, m))
-        nis, loglik = np.empty(n), np.empty(n)
-        _numba_core.update_kernel(x, P, np.ascontiguousarray(z), np.ascontiguousarray(z_pred), np.ascontiguousarray(H),
-                                  np.ascontiguousarray(R), mask, np.asarray(angle_z, dtype=np.int64),
-                                  np.asarray(angle_x, dtype=np.int64), x_new, P_new, innov, S, nis, loglik)
-        return Update(_frozen(x_new, P_new), innov, S, nis, loglik, mask.copy())
     innov = np.where(mask[:, None], z, z_pred) - z_pred
     for i in angle_z:
         innov[:, i] = wrap_angle(innov[:, i])

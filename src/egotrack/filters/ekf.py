@@ -1,21 +1,28 @@
-"""One extended Kalman filter for every model, batched over N tracks.
+"""One extended Kalman filter for every model, batched over N tracks, run by fused compiled kernels.
 
-:class:`ExtendedKalmanFilter` is model-free: a *process* supplies the predicted mean, the state
-Jacobian and the predicted noise covariance; a :class:`~egotrack.sensors.Sensor` supplies the
-measurement prediction and its Jacobians. Two processes exist:
+:class:`ExtendedKalmanFilter` is model-free: a *process* supplies the time update, a
+:class:`~egotrack.sensors.Sensor` the measurement. Two processes exist:
 
 * :class:`RelativeProcess` — a compiled relative model (A, B, C, ...) with the ego estimate as
   input: Q = B_k P_ego B_k^T (input noise) + G_k V G_k^T (process noise);
-* :class:`GlobalProcess` — a compiled global model (the ego's CTRA): Q = G_k V G_k^T.
+* :class:`GlobalProcess` — a compiled global model (the ego's CTRA, the joint baseline):
+  Q = G_k V G_k^T.
 
-The filter never mutates its inputs and validates everything it is given; a rejected call
-leaves every track as it was.
+Each (process, sensor) pair runs as generated kernels (:mod:`egotrack.filters.kernels`): a
+predict, an update and a fused ``step`` (predict + update in one call). The filter checks what a
+caller hands in once per call (shapes, finiteness, and a Cholesky for the covariances a user
+gives) and never re-checks the estimates it produced itself (:attr:`Gaussian.checked`). A
+rejected call leaves every track as it was; a track whose result would not be finite (or whose S
+is not positive definite) is left at its prior, reported in :attr:`Update.status` and by a
+:class:`FilterWarning`. The same equations as stacked NumPy products, the readable reference, are
+``filters/core.py`` with :meth:`RelativeProcess.terms` (:func:`reference_step`).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,7 +31,13 @@ from ..compiled.global_model import GlobalTransition
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..sensors import Sensor
-from .core import Gaussian, Update, predict, update
+from . import kernels
+from .core import Gaussian, History, Update, _frozen, predict, update
+
+
+class FilterWarning(UserWarning):
+    """Some tracks could not be updated (non-finite result, S not positive definite) and were left
+    at their prior; the message lists them with the reason."""
 
 
 @dataclass(frozen=True)
@@ -39,19 +52,23 @@ class MeasurementPrediction:
 
 @dataclass(frozen=True)
 class RelativeProcess:
-    """Relative target dynamics with ego input noise (eq_discrete_time_solution)."""
+    """Relative target dynamics with ego input noise (eq_discrete_time_solution).
+
+    Attributes: ``model`` (a RelativeModel), ``V`` (n_noise, n_noise) the noise covariance
+    (target noises, then ego noises), ``input_noise`` (False drops B P_ego Bᵀ, to show what it
+    does), ``second_order`` (adds the second-order noise terms: mean + ½ Σ_ij ∂²F/∂ν_i∂ν_j V_ij and
+    covariance + ½ tr(H_k V H_l V); pure relative coordinates need them: the centrifugal term
+    −ω² p is quadratic in the ego's yaw-rate change ν_ψ̈ Δt over the step), ``extra_noise``
+    (further process noise added after each step: a function ``(x, x_ego, dt) -> (N, n, n)``
+    of the validated state, ego state and steps, e.g. a white perturbation of global state
+    components mapped into relative coordinates; None: nothing added)."""
 
     model: RelativeModel
-    V: np.ndarray  # (n_noise, n_noise): target noises, then ego noises
-    input_noise: bool = True  # False drops B P_ego B^T (to show what it does)
-    #: Add the second-order noise terms: mean + 1/2 sum_ij d2F/dnu_i dnu_j V_ij and covariance
-    #: + 1/2 tr(H_k V H_l V). Pure relative coordinates need them: the centrifugal term -omega^2 p
-    #: is quadratic in the ego's yaw-rate change nu_psi_ddot dt over the step.
+    V: np.ndarray
+    input_noise: bool = True
     second_order: bool = False
-    #: Further process noise added to Q after each step: a function ``(x, x_ego, dt) -> (N, n, n)``
-    #: of the (validated) state, ego state and steps, e.g. a white perturbation of global state
-    #: components mapped into relative coordinates. None: nothing added.
     extra_noise: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
+    _spec: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "V", check.covariance("V", self.V, self.model.n_noise, 1)[0].copy())
@@ -59,6 +76,10 @@ class RelativeProcess:
     @property
     def n(self) -> int:
         return self.model.n
+
+    @property
+    def n_ego(self) -> int:
+        return self.model.n_ego
 
     @property
     def angle_indices(self) -> tuple[int, ...]:
@@ -72,19 +93,36 @@ class RelativeProcess:
     def backend(self) -> str:
         return self.model.backend
 
-    def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
+    def spec(self) -> kernels.ProcessSpec:
+        """What the fused kernels need of this process (built once)."""
+        if not self._spec:
+            m = self.model
+            self._spec.append(kernels.ProcessSpec(
+                key=m.dynamics.key(m.variant), n=m.n, n_ego=m.n_ego, n_noise=m.n_noise, angles=m.angle_indices,
+                linearization=m.linearization, input_noise=self.input_noise, second_order=self.second_order,
+                extra_noise=self.extra_noise is not None))
+        return self._spec[0]
+
+    def check_ego(self, x_ego, P_ego, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """x_ego (N, n_ego) and P_ego (N, n_ego, n_ego) (or one (n_ego, n_ego) for all), checked."""
         if x_ego is None or P_ego is None:
             raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
-        n = x.shape[0]
         xe = check.batch("x_ego", x_ego, self.model.n_ego, n)
         pe = check.covariance("P_ego", P_ego, self.model.n_ego, n)
-        F, A, B, G = self.model.kernels.linearize(x, xe, dt)  # x and dt were validated by the filter
+        return xe, pe
+
+    def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
+        """The reference time update's (F, A, Q) on a validated state: the stacked-matrix form of
+        what the fused kernels compute (tests compare the two)."""
+        n = x.shape[0]
+        xe, pe = self.check_ego(x_ego, P_ego, n)
+        F, A, B, G = self.model.kernels.linearize(x, xe, dt)
         Q = G @ self.V @ np.swapaxes(G, 1, 2)
         if self.input_noise:
             Q = Q + B @ pe @ np.swapaxes(B, 1, 2)
         if self.second_order:
             hess = self.model.kernels.noise_hessian(x, xe, dt)[0].reshape(n, self.n, self.model.n_noise,
-                                                                         self.model.n_noise)  # validated above
+                                                                         self.model.n_noise)
             F = F + 0.5 * np.einsum("nkij,ij->nk", hess, self.V)
             hv = np.einsum("nkij,jl->nkil", hess, self.V)
             Q = Q + 0.5 * np.einsum("nkij,nlji->nkl", hv, hv)
@@ -95,10 +133,11 @@ class RelativeProcess:
 
 @dataclass(frozen=True)
 class GlobalProcess:
-    """A global model (the ego's CTRA) with process noise only."""
+    """A global model (the ego's CTRA, the joint baseline) with process noise only."""
 
     transition: GlobalTransition
     V: np.ndarray
+    _spec: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "V", check.covariance("V", self.V, self.transition.n_noise, 1)[0].copy())
@@ -106,6 +145,9 @@ class GlobalProcess:
     @property
     def n(self) -> int:
         return self.transition.n
+
+    n_ego = 0
+    extra_noise = None
 
     @property
     def angle_indices(self) -> tuple[int, ...]:
@@ -119,35 +161,69 @@ class GlobalProcess:
     def backend(self) -> str:
         return self.transition.backend
 
+    def spec(self) -> kernels.ProcessSpec:
+        if not self._spec:
+            t = self.transition
+            self._spec.append(kernels.ProcessSpec(key=t.key, n=t.n, n_ego=0, n_noise=t.n_noise, angles=t.angle_indices,
+                                            linearization=t.linearization))
+        return self._spec[0]
+
+    def check_ego(self, x_ego, P_ego, n: int) -> tuple[None, None]:
+        return None, None
+
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
-        F, A, G = self.transition.kernels.linearize(x, dt)  # x and dt were validated by the filter
+        """The reference time update's (F, A, Q) on a validated state."""
+        F, A, G = self.transition.kernels.linearize(x, dt)
         return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
 
 
+def _c(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=float)
+
+
 class ExtendedKalmanFilter:
-    """Batched EKF over any process and any sensor (see the module docstring)."""
+    """Batched EKF over any process and any sensor (see the module docstring).
+
+    Parameters
+    ----------
+    process : RelativeProcess or GlobalProcess
+        The time update (its model's backend, numba or numpy, runs the kernels).
+
+    Examples
+    --------
+    >>> import numpy as np, egotrack as et
+    >>> from egotrack.filters import relative_ekf, initialize_paper
+    >>> m = et.relative_model("C")
+    >>> ekf = relative_ekf(m, np.diag([1.0, 25.0, 1.0, 25.0]))
+    >>> sensor = et.sensors.relative_position(m, 0.5)
+    >>> start = initialize_paper(m, [[20.0, 1.5]], sensor.R)
+    >>> ego = np.array([[0.0, 0.0, 0.0, 0.05, 15.0, 0.0]])
+    >>> up = ekf.step(start, 0.04, [[20.3, 1.6]], sensor, ego, np.eye(6) * 1e-4)
+    >>> up.state.x.shape, bool(np.isfinite(up.nis[0]))
+    ((1, 6), True)
+    """
 
     def __init__(self, process: RelativeProcess | GlobalProcess):
         self.process = process
         self.n = process.n
         self.angle_indices = tuple(process.angle_indices)
-        #: The backend of the process's generated code; the numba backend also runs these
-        #: equations as Numba kernels (``filters/_numba_core.py``).
+        #: The backend of the process's generated code, which also runs the fused kernels.
         self.backend = process.backend
+        self._V = _c(process.V)
+        self._pairs: dict = {}
+
+    # -- checks at the boundary -------------------------------------------------------------
 
     def check_state(self, state: Gaussian) -> Gaussian:
+        """*state* itself if the filter produced it; else its x and P checked (shape, finite,
+        symmetric positive semi-definite P)."""
         if state.checked and state.x.shape[1:] == (self.n,):
             return state
+        if not isinstance(state, Gaussian):
+            raise InputError(f"state: expected a Gaussian, got {type(state).__name__}")
         x = check.batch("state.x", state.x, self.n)
         P = check.covariance("state.P", state.P, self.n, x.shape[0])
         return Gaussian(x, P)
-
-    def predict(self, state: Gaussian, dt, x_ego=None, P_ego=None) -> Gaussian:
-        """Time update over per-track steps ``dt`` (scalar or (N,), seconds, > 0)."""
-        state = self.check_state(state)
-        h = check.steps("dt", dt, state.n_tracks)
-        F, A, Q = self.process.terms(state.x, h, x_ego, P_ego)
-        return predict(F, A, state.P, Q, self.angle_indices, self.backend)
 
     def _check_sensor(self, sensor: Sensor) -> None:
         if not isinstance(sensor, Sensor) or sensor.n_state != self.n:
@@ -157,19 +233,205 @@ class ExtendedKalmanFilter:
             raise InputError(f"sensor: {sensor.name!r} was built for another model than this filter's "
                              f"(state space {sensor.state_space}, the filter's {self.process.state_space})")
 
-    def _measurement(self, state: Gaussian, sensor: Sensor, x_ego, P_ego):
-        """(z_pred, H, R_eff) on a validated state: R_eff adds H_ego P_ego H_egoᵀ for sensors
-        that depend on the ego state."""
-        n = state.n_tracks
+    def _check_measurements(self, z, mask, sensor: Sensor, n: int) -> tuple[np.ndarray, np.ndarray]:
+        m = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
+        if m.shape != (n,) or m.dtype != bool:
+            raise InputError(f"mask: expected a boolean array of shape ({n},), got {m.dtype} {m.shape}")
+        try:
+            z_arr = np.asarray(z, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"z: expected an array of numbers of shape ({n}, {sensor.dim})") from None
+        if z_arr.shape != (n, sensor.dim):
+            raise InputError(f"z: expected shape ({n}, {sensor.dim}), got {z_arr.shape}")
+        finite = np.isfinite(z_arr).all(axis=1)
+        if not np.all(finite[m]):
+            bad = int(np.flatnonzero(~finite & m)[0])
+            raise InputError(f"z: non-finite measurement for track {bad}; mark it missing with mask")
+        return (z_arr if finite.all() else np.where(m[:, None], z_arr, 0.0)), m
+
+    def _check_sensor_ego(self, sensor: Sensor, x_ego_z, P_ego_z, n: int):
+        if not sensor.n_aux:
+            return None, None
+        if x_ego_z is None:
+            raise InputError(f"sensor {sensor.name!r} needs the ego state at the measurement (x_ego)")
+        xu = check.batch("x_ego", x_ego_z, sensor.n_aux, n)
+        pu = None if P_ego_z is None else check.covariance("P_ego", P_ego_z, sensor.n_aux, n)
+        return xu, pu
+
+    def _extra(self, x, xe, h):
+        q = self.process.extra_noise(x, xe, h)
+        return check.covariance("extra_noise", q, self.n, x.shape[0])
+
+    # -- kernels ----------------------------------------------------------------------------
+
+    def _predict_kernel(self):
+        key = None
+        if key not in self._pairs:
+            self._pairs[key] = kernels.predict_kernels(self.process.spec(), self.backend)["predict"]
+        return self._pairs[key]
+
+    def _pair_kernels(self, sensor: Sensor, aux_cov: bool) -> dict:
+        key = (sensor.key, aux_cov)
+        if key not in self._pairs:
+            if sensor.symbolic is None:
+                raise InputError(f"sensor {sensor.name!r} carries no symbolic measurement function (build it with "
+                                 "egotrack.sensors.compile_sensor)")
+            spec = kernels.SensorSpec(sensor.key, sensor.dim, sensor.n_aux, tuple(sensor.angle_components), sensor,
+                                aux_cov)
+            self._pairs[key] = kernels.pair_kernels(self.process.spec(), spec, self.backend)
+        return self._pairs[key]
+
+    def _time_inputs(self, state: Gaussian, h, xe, pe) -> list:
+        args = [_c(state.x), _c(state.P), h]
+        if self.process.n_ego:
+            args.append(_c(xe))
+            if self.process.input_noise:
+                args.append(_c(pe))
+        args.append(self._V)
+        if self.process.extra_noise is not None:
+            args.append(_c(self._extra(state.x, xe, h)))
+        return args
+
+    def _measurement_inputs(self, sensor: Sensor, z, m, xu, pu) -> list:
+        args = [_c(z), m.astype(float)]
         if sensor.n_aux:
-            z_pred, H, H_aux = sensor.evaluate(state.x, x_ego)
-        else:  # the state was validated by the caller
-            z_pred, H, H_aux = sensor.kernel(state.x, np.zeros((n, 0)))
-        R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))
-        if sensor.n_aux and P_ego is not None:
-            pe = check.covariance("P_ego", P_ego, sensor.n_aux, n)
-            R = R + H_aux @ pe @ np.swapaxes(H_aux, 1, 2)
-        return z_pred, H, R
+            args.append(_c(xu))
+            if pu is not None:
+                args.append(_c(pu))
+        args.append(_c(sensor.R))
+        return args
+
+    def _finish(self, prior: Gaussian, x, P, status, innov=None, S=None, nis=None, ll=None, mask=None):
+        bad = status != 0
+        if np.any(bad):
+            x[bad], P[bad] = prior.x[bad], prior.P[bad]
+            if nis is not None:
+                innov[bad], nis[bad], ll[bad] = np.nan, np.nan, np.nan
+            idx = np.flatnonzero(bad)
+            reasons = "; ".join(f"track {int(i)}: {kernels.STATUS_REASONS[int(status[i])]}" for i in idx[:10])
+            warnings.warn(FilterWarning(f"{idx.size} track(s) left at their prior ({reasons}"
+                                        f"{'; ...' if idx.size > 10 else ''})"), stacklevel=3)
+        out = _frozen(x, P)
+        if nis is None:
+            return out
+        return Update(out, innov, S, nis, ll, mask.copy(), status.astype(np.int8))
+
+    def _run_predict(self, state: Gaussian, h, xe, pe) -> Gaussian:
+        n = state.n_tracks
+        x, P, status = np.empty((n, self.n)), np.empty((n, self.n, self.n)), np.empty(n)
+        self._predict_kernel()(*self._time_inputs(state, h, xe, pe), x, P, status)
+        return self._finish(state, x, P, status)
+
+    def _run_pair(self, which: str, state: Gaussian, sensor: Sensor, z, m, xu, pu, time_args=None) -> Update:
+        n, mdim = state.n_tracks, sensor.dim
+        fn = self._pair_kernels(sensor, pu is not None)[which]
+        outs = (np.empty((n, self.n)), np.empty((n, self.n, self.n)), np.empty((n, mdim)),
+                np.empty((n, mdim, mdim)), np.empty(n), np.empty(n), np.empty(n))
+        args = time_args if time_args is not None else [_c(state.x), _c(state.P)]
+        fn(*args, *self._measurement_inputs(sensor, z, m, xu, pu), *outs)
+        x, P, innov, S, nis, ll, status = outs
+        return self._finish(state, x, P, status, innov, S, nis, ll, m)
+
+    # -- the public steps -------------------------------------------------------------------
+
+    def predict(self, state: Gaussian, dt, x_ego=None, P_ego=None) -> Gaussian:
+        """Time update of every track (eq_discrete_time_solution; section "Solution").
+
+        Parameters
+        ----------
+        state : Gaussian
+            The estimate, N tracks.
+        dt : float or array_like of shape (N,)
+            The step of each track (s), in (0, 1000].
+        x_ego, P_ego : array_like, optional
+            The ego estimate at the start of the step, (N, n_ego) and (N, n_ego, n_ego) or one
+            (n_ego, n_ego) for all (relative models need them).
+
+        Returns
+        -------
+        Gaussian
+            The prediction (read-only arrays, marked checked).
+
+        Raises
+        ------
+        InputError
+            For a malformed or non-finite argument (the first bad track named); nothing changes.
+        """
+        state = self.check_state(state)
+        h = check.steps("dt", dt, state.n_tracks)
+        xe, pe = self.process.check_ego(x_ego, P_ego, state.n_tracks)
+        return self._run_predict(state, h, xe, pe)
+
+    def update(self, state: Gaussian, z, sensor: Sensor, x_ego=None, P_ego=None, mask=None) -> Update:
+        """Measurement update (Joseph form) of every track with a measurement.
+
+        Parameters
+        ----------
+        state : Gaussian
+            The prior, N tracks.
+        z : array_like, shape (N, m)
+            The measurements; non-finite entries are allowed only where *mask* is False.
+        sensor : Sensor
+            A sensor built for this filter's model.
+        x_ego, P_ego : array_like, optional
+            The ego estimate at the measurement, for sensors that depend on it (radar); with
+            ``P_ego`` its uncertainty is added to R.
+        mask : array_like of bool, shape (N,), optional
+            True where a track has a measurement (default: all).
+
+        Returns
+        -------
+        Update
+            The posterior, innovations, S, NIS, log-likelihoods and the status of each track.
+
+        Raises
+        ------
+        InputError
+            For a malformed argument, a non-finite unmasked measurement or a sensor of another
+            model; nothing changes.
+        """
+        self._check_sensor(sensor)
+        state = self.check_state(state)
+        n = state.n_tracks
+        z_arr, m = self._check_measurements(z, mask, sensor, n)
+        xu, pu = self._check_sensor_ego(sensor, x_ego, P_ego, n)
+        return self._run_pair("update", state, sensor, z_arr, m, xu, pu)
+
+    def step(self, state: Gaussian, dt, z, sensor: Sensor, x_ego=None, P_ego=None, *, x_ego_z=None, P_ego_z=None,
+             mask=None) -> Update:
+        """Predict over *dt* and update with *z* in one fused call (the same numbers as
+        :meth:`predict` then :meth:`update`).
+
+        Parameters
+        ----------
+        state, dt, x_ego, P_ego
+            As for :meth:`predict` (the ego at the start of the step).
+        z, sensor, mask
+            As for :meth:`update`.
+        x_ego_z, P_ego_z : array_like, optional
+            The ego estimate at the measurement, for sensors that depend on it (default: the
+            prediction's ``x_ego``/``P_ego``).
+
+        Returns
+        -------
+        Update
+            As :meth:`update`.
+
+        Raises
+        ------
+        InputError
+            As :meth:`predict` and :meth:`update`; nothing changes.
+        """
+        self._check_sensor(sensor)
+        state = self.check_state(state)
+        n = state.n_tracks
+        h = check.steps("dt", dt, n)
+        xe, pe = self.process.check_ego(x_ego, P_ego, n)
+        z_arr, m = self._check_measurements(z, mask, sensor, n)
+        if sensor.n_aux and x_ego_z is None:
+            x_ego_z, P_ego_z = x_ego, P_ego
+        xu, pu = self._check_sensor_ego(sensor, x_ego_z, P_ego_z, n)
+        return self._run_pair("step", state, sensor, z_arr, m, xu, pu, self._time_inputs(state, h, xe, pe))
 
     def predict_measurement(self, state: Gaussian, sensor: Sensor, x_ego=None, P_ego=None) -> MeasurementPrediction:
         """The predicted measurement of every track and its innovation covariance (for gating).
@@ -195,43 +457,163 @@ class ExtendedKalmanFilter:
         """
         self._check_sensor(sensor)
         state = self.check_state(state)
-        z_pred, H, R = self._measurement(state, sensor, x_ego, P_ego)
-        S = H @ state.P @ np.swapaxes(H, 1, 2) + R
+        n = state.n_tracks
+        xu, pu = self._check_sensor_ego(sensor, x_ego, P_ego, n)
+        z_pred, H, H_aux = sensor.kernel(state.x, xu if xu is not None else np.zeros((n, 0)))
+        S = H @ state.P @ np.swapaxes(H, 1, 2) + sensor.R
+        if pu is not None:
+            S = S + H_aux @ pu @ np.swapaxes(H_aux, 1, 2)
         return MeasurementPrediction(z_pred, 0.5 * (S + np.swapaxes(S, 1, 2)), H)
 
-    def update(self, state: Gaussian, z, sensor: Sensor, x_ego=None, P_ego=None, mask=None) -> Update:
-        """Measurement update; ``mask`` (N,) bool marks tracks that have a measurement (default
-        all). Non-finite measurements are allowed only where the mask is False. If the sensor
-        depends on the ego state, pass ``x_ego``; with ``P_ego`` its uncertainty is added to R."""
+
+    def run(self, initial: Gaussian, dt, z, sensor: Sensor, *, x_ego=None, P_ego=None, mask=None,
+            record_covariance: bool = True) -> History:
+        """A whole sequence (see :func:`egotrack.filters.run_filter`): inputs checked once, then
+        one fused step per time step, with no checks inside the loop."""
         self._check_sensor(sensor)
-        state = self.check_state(state)
-        n = state.n_tracks
-        m = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
-        if m.shape != (n,) or m.dtype != bool:
-            raise InputError(f"mask: expected a boolean array of shape ({n},), got {m.dtype} {m.shape}")
-        z_arr = np.asarray(z, dtype=float)
-        if z_arr.ndim != 2 or z_arr.shape != (n, sensor.dim):
-            raise InputError(f"z: expected shape ({n}, {sensor.dim}), got {z_arr.shape}")
-        if not np.all(np.isfinite(z_arr[m])):
-            bad = int(np.flatnonzero(~np.all(np.isfinite(z_arr), axis=1) & m)[0])
-            raise InputError(f"z: non-finite measurement for track {bad}; mark it missing with mask")
-        z_arr = np.where(m[:, None], z_arr, 0.0)
-        z_pred, H, R = self._measurement(state, sensor, x_ego, P_ego)
-        return update(state, z_arr, z_pred, H, R, m, sensor.angle_components, self.angle_indices, self.backend)
+        try:
+            z = np.asarray(z, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError("z: expected an array of numbers of shape (K, N, m)") from None
+        if z.ndim != 3 or z.shape[2] != sensor.dim:
+            raise InputError(f"z: expected shape (K, N, {sensor.dim}), got {z.shape}")
+        k_steps, n, mdim = z.shape
+        if k_steps < 1:
+            raise InputError("z: expected at least one step (K >= 1; step 0 is the initial estimate)")
+        state = self.check_state(initial)
+        if state.n_tracks != n:
+            raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")
+        dts = np.asarray(dt, dtype=float) if not isinstance(dt, str) else None
+        if dts is None or dts.shape not in ((k_steps,), (k_steps, n)):
+            raise InputError(f"dt: expected shape ({k_steps},) or ({k_steps}, {n}), got "
+                             f"{getattr(dts, 'shape', type(dt).__name__)}")
+        dts = np.ascontiguousarray(np.broadcast_to(dts.reshape(k_steps, -1), (k_steps, n)))
+        if k_steps > 1:
+            check.steps("dt", dts[1:].ravel(), (k_steps - 1) * n)
+        if mask is None:
+            masks = np.ones((k_steps, n), dtype=bool)
+        else:
+            masks = np.asarray(mask)
+            if masks.shape != (k_steps, n) or masks.dtype != bool:
+                raise InputError(f"mask: expected a boolean array of shape ({k_steps}, {n}), got {masks.dtype} "
+                                 f"{masks.shape}")
+        finite = np.isfinite(z).all(axis=2)
+        if not np.all(finite[1:][masks[1:]]):
+            k, i = (int(v[0]) for v in np.nonzero(~finite[1:] & masks[1:]))
+            raise InputError(f"z: non-finite measurement at step {k + 1}, track {i}; mark it missing with mask")
+        z = np.where(masks[..., None], z, 0.0)
+        ne = self.process.n_ego or sensor.n_aux
+        for name, arr, shape in (("x_ego", x_ego, (k_steps, n, ne)), ("P_ego", P_ego, (k_steps, n, ne, ne))):
+            if arr is not None and np.shape(arr) != shape:
+                raise InputError(f"{name}: expected one entry per step and track, shape {shape}, got {np.shape(arr)}")
+        xe = pe = None
+        if x_ego is not None:
+            xe = check.batch("x_ego", np.reshape(x_ego, (k_steps * n, ne)), ne).reshape(k_steps, n, ne)
+        if P_ego is not None:
+            pe = check.covariance("P_ego", np.reshape(P_ego, (k_steps * n, ne, ne)), ne, k_steps * n)
+            pe = np.ascontiguousarray(pe).reshape(k_steps, n, ne, ne)
+        if self.process.n_ego and (xe is None or pe is None):
+            raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
+        if sensor.n_aux and xe is None:
+            raise InputError(f"sensor {sensor.name!r} needs the ego state at the measurement (x_ego)")
+        xs = np.empty((k_steps, n, self.n))
+        Ps = np.empty((k_steps, n, self.n, self.n)) if record_covariance else None
+        nis = np.full((k_steps, n), np.nan)
+        ll = np.full((k_steps, n), np.nan)
+        innov = np.full((k_steps, n, mdim), np.nan)
+        status = np.zeros((k_steps, n), dtype=np.int8)
+        xs[0] = state.x
+        if Ps is not None:
+            Ps[0] = state.P
+        aux_cov = sensor.n_aux and pe is not None
+        for k in range(1, k_steps):
+            time_args = self._time_inputs(state, dts[k], None if xe is None else xe[k - 1],
+                                          None if pe is None else pe[k - 1])
+            up = self._run_pair("step", state, sensor, z[k], masks[k], None if not sensor.n_aux else xe[k],
+                                pe[k] if aux_cov else None, time_args)
+            state = up.state
+            xs[k], nis[k], ll[k], innov[k], status[k] = state.x, up.nis, up.log_likelihood, up.innovation, up.status
+            if Ps is not None:
+                Ps[k] = state.P
+        return History(xs, Ps, nis, ll, innov, status)
 
 
-def relative_ekf(model: RelativeModel, V, *, input_noise: bool = True, second_order: bool = False
-                 ) -> ExtendedKalmanFilter:
-    """EKF for a compiled relative model with noise covariance V (target noises, ego noises)."""
-    return ExtendedKalmanFilter(RelativeProcess(model, np.asarray(V, dtype=float), input_noise, second_order))
+def reference_step(ekf: ExtendedKalmanFilter, state: Gaussian, dt, z, sensor: Sensor, x_ego=None, P_ego=None,
+                   x_ego_z=None, P_ego_z=None, mask=None, *, update_only: bool = False) -> Update:
+    """The same step as :meth:`ExtendedKalmanFilter.step` (or, with ``update_only``, as
+    :meth:`~ExtendedKalmanFilter.update`) written with the stacked-matrix equations of
+    ``filters/core.py`` and :meth:`RelativeProcess.terms`: the slow, readable reference the tests
+    hold the fused kernels to. No finiteness guards."""
+    state = ekf.check_state(state)
+    n = state.n_tracks
+    if update_only:
+        prior = state
+        x_ego_z, P_ego_z = x_ego, P_ego
+    else:
+        h = check.steps("dt", dt, n)
+        F, A, Q = ekf.process.terms(state.x, h, x_ego, P_ego)
+        prior = predict(F, A, state.P, Q, ekf.angle_indices)
+        if sensor.n_aux and x_ego_z is None:
+            x_ego_z, P_ego_z = x_ego, P_ego
+    z_arr, m = ekf._check_measurements(z, mask, sensor, n)
+    xu, pu = ekf._check_sensor_ego(sensor, x_ego_z, P_ego_z, n)
+    z_pred, H, H_aux = sensor.kernel(prior.x, xu if xu is not None else np.zeros((n, 0)))
+    R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))
+    if pu is not None:
+        R = R + H_aux @ pu @ np.swapaxes(H_aux, 1, 2)
+    return update(prior, z_arr, z_pred, H, R, m, sensor.angle_components, ekf.angle_indices)
+
+
+def relative_ekf(model: RelativeModel, V, *, input_noise: bool = True, second_order: bool = False,
+                 extra_noise: Callable | None = None) -> ExtendedKalmanFilter:
+    """EKF for a compiled relative model.
+
+    Parameters
+    ----------
+    model : RelativeModel
+        The relative model (its backend runs the kernels).
+    V : array_like, shape (n_noise, n_noise)
+        The noise covariance: target noises, then ego noises (held constant over a step).
+    input_noise : bool
+        Include Q_input = B P_ego Bᵀ (default True; False shows what it does).
+    second_order : bool
+        Add the second-order noise terms (see :class:`RelativeProcess`).
+    extra_noise : callable, optional
+        Further process noise ``(x, x_ego, dt) -> (N, n, n)``.
+
+    Returns
+    -------
+    ExtendedKalmanFilter
+
+    Raises
+    ------
+    InputError
+        If V is not a symmetric positive semi-definite (n_noise, n_noise) matrix.
+    """
+    return ExtendedKalmanFilter(RelativeProcess(model, np.asarray(V, dtype=float), input_noise, second_order,
+                                                extra_noise))
 
 
 def global_ekf(model="ctra", V=None, backend: str | None = None) -> ExtendedKalmanFilter:
-    """EKF for a global model (the ego estimator's CTRA); V is the model's noise covariance."""
+    """EKF for a global model (the ego estimator's CTRA, the joint baseline).
+
+    Parameters
+    ----------
+    model : str or GlobalModel
+        The global model (default ``"ctra"``).
+    V : array_like, optional
+        Its noise covariance (default the identity).
+    backend : str, optional
+        ``"numba"`` or ``"numpy"`` (default ``$EGOTRACK_BACKEND`` or numba).
+
+    Returns
+    -------
+    ExtendedKalmanFilter
+    """
     transition = GlobalTransition(model, backend)
     v = np.eye(transition.n_noise) if V is None else np.asarray(V, dtype=float)
     return ExtendedKalmanFilter(GlobalProcess(transition, v))
 
 
-__all__ = ["ExtendedKalmanFilter", "GlobalProcess", "MeasurementPrediction", "RelativeProcess", "Update", "global_ekf",
-           "relative_ekf"]
+__all__ = ["ExtendedKalmanFilter", "FilterWarning", "GlobalProcess", "MeasurementPrediction", "RelativeProcess",
+           "Update", "global_ekf", "reference_step", "relative_ekf"]

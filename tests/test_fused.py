@@ -1,0 +1,243 @@
+"""The fused compiled filter kernels (filters/kernels.py) against the readable reference equations
+(filters/core.py with the processes' ``terms``): the same means, covariances, S, NIS and
+log-likelihoods to 1e-10, for every model and sensor, both backends, masks, per-track Δt, angles
+across ±π and N = 0, 1, 7, 1000; and the guards: bad input is refused by name and changes
+nothing, a track that cannot be updated is left at its prior with the reason."""
+
+import numpy as np
+import pytest
+
+import egotrack as et
+from egotrack import sensors
+from egotrack.defaults import PAPER_CTRA_NOISE
+from egotrack.filters import (
+    EgoEstimator,
+    FilterWarning,
+    Gaussian,
+    core,
+    global_ekf,
+    reference_step,
+    relative_ekf,
+)
+from egotrack.filters.global_baseline import PAIR, joint_sensor
+
+BACKENDS = ("numba", "numpy")
+P_EGO = np.diag([0.0, 0.0, 1e-4, 1e-4, 1e-2, 4e-2])
+V_CTRA = np.diag([*PAPER_CTRA_NOISE, *PAPER_CTRA_NOISE])
+
+
+def _model(name: str, backend: str):
+    if name == "user":  # constant-velocity target in ego-fixed coordinates, a combination of the user's
+        return et.relative_model(target="wna", coordinates="pure_relative", backend=backend)
+    if name == "ctrv":
+        return et.relative_model(target="ctrv", coordinates="mixed_ctra", backend=backend)
+    return et.relative_model(name, backend=backend)
+
+
+def _filter(name: str, backend: str):
+    m = _model(name, backend)
+    q = m.n_noise - 2
+    V = np.diag([*([30.0] * q if m.dynamics.target.layout.kind == "cartesian" else [1.0, 25.0][:q]),
+                 *PAPER_CTRA_NOISE])
+    return m, relative_ekf(m, V, second_order=(name == "A"))
+
+
+def _states(m, n: int, rng):
+    """Plausible relative states, a third of them with psi_rel close to ±pi (wrapping), targets
+    ahead, beside and behind (radar azimuths across ±pi)."""
+    names = m.state_names
+    x = np.zeros((n, m.n))
+    x[:, 0] = rng.uniform(-40, 60, n)
+    x[:, 1] = rng.uniform(-15, 15, n)
+    behind = np.arange(n) % 3 == 2
+    x[behind, 0] = rng.uniform(-40, -10, behind.sum())
+    x[behind, 1] = rng.choice([-1e-3, 1e-3], behind.sum())  # azimuth ~ ±pi
+    for i, s in enumerate(names[2:], start=2):
+        if s == "psi_rel":
+            x[:, i] = np.where(np.arange(n) % 3 == 1, np.pi - rng.uniform(0, 1e-3, n), rng.uniform(-1, 1, n))
+        elif s == "v":
+            x[:, i] = rng.uniform(2, 25, n)
+        else:
+            x[:, i] = rng.normal(0, 1, n)
+    A = rng.normal(size=(n, m.n, m.n))
+    P = 0.05 * A @ np.swapaxes(A, 1, 2) + np.eye(m.n) * 0.01
+    return Gaussian(x, P)
+
+
+def _ego(n: int, rng):
+    return np.column_stack([rng.normal(0, 50, n), rng.normal(0, 50, n), rng.uniform(-np.pi, np.pi, n),
+                            rng.normal(0, 0.1, n), rng.uniform(5, 25, n), rng.normal(0, 1, n)])
+
+
+def _close(a, b, what):
+    a, b = np.asarray(a), np.asarray(b)
+    scale = max(1.0, float(np.nanmax(np.abs(b)))) if b.size else 1.0
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * scale, err_msg=what)
+    assert np.array_equal(np.isnan(a), np.isnan(b)), what
+
+
+def _same_update(fused, ref):
+    _close(fused.state.x, ref.state.x, "x")
+    _close(fused.state.P, ref.state.P, "P")
+    _close(fused.S, ref.S, "S")
+    _close(fused.nis, ref.nis, "nis")
+    _close(fused.log_likelihood, ref.log_likelihood, "log_likelihood")
+    _close(fused.innovation, ref.innovation, "innovation")
+    assert np.array_equal(fused.mask, ref.mask)
+
+
+CASES = [(name, sensor) for name in ("A", "B", "C", "user", "ctrv") for sensor in ("position", "radar")]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name, sensor_kind", CASES)
+def test_fused_step_equals_the_reference_equations(name, sensor_kind, backend):
+    rng = np.random.default_rng(hash((name, sensor_kind)) % 2**32)
+    m, ekf = _filter(name, backend)
+    sensor = sensors.relative_position(m, [0.4, 0.6]) if sensor_kind == "position" else sensors.radar(m, 0.5, 0.01,
+                                                                                                       0.3)
+    for n in (0, 1, 7, 1000):
+        state = _states(m, n, rng)
+        x_ego, x_ego_z = _ego(n, rng), _ego(n, rng)
+        dt = rng.uniform(0.01, 0.2, n)
+        mask = rng.uniform(size=n) > 0.3
+        truth = m.transition(state.x, x_ego, dt) if n else state.x
+        z = sensor.h(truth, x_ego_z) + rng.normal(size=(n, sensor.dim)) * 0.05 if n else np.zeros((0, sensor.dim))
+        z[~mask] = np.nan  # allowed where masked
+        fused = ekf.step(state, dt, z, sensor, x_ego, P_EGO, x_ego_z=x_ego_z, P_ego_z=P_EGO, mask=mask)
+        ref = reference_step(ekf, state, dt, z, sensor, x_ego, P_EGO, x_ego_z, P_EGO, mask)
+        _same_update(fused, ref)
+        assert fused.state.checked and not np.any(fused.status)
+        # predict, then update: the same as the fused step
+        prior = ekf.predict(state, dt, x_ego, P_EGO)
+        F, A, Q = ekf.process.terms(state.x, dt, x_ego, P_EGO)
+        ref_prior = core.predict(F, A, state.P, Q, ekf.angle_indices)
+        _close(prior.x, ref_prior.x, "predicted x")
+        _close(prior.P, ref_prior.P, "predicted P")
+        apart = ekf.update(prior, z, sensor, x_ego_z, P_EGO, mask=mask)
+        _same_update(apart, ref)
+        ref_u = reference_step(ekf, prior, None, z, sensor, x_ego_z, P_EGO, mask=mask, update_only=True)
+        _same_update(apart, ref_u)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_global_baseline_and_ego_estimator_kernels_equal_the_reference(backend):
+    rng = np.random.default_rng(5)
+    est = EgoEstimator()
+    ego_ekf = global_ekf("ctra", np.diag(PAPER_CTRA_NOISE), backend=backend)
+    joint = global_ekf(PAIR, np.diag([*PAPER_CTRA_NOISE, *PAPER_CTRA_NOISE]), backend=backend)
+    cases = [(ego_ekf, est.sensor, 6), (joint, joint_sensor([0.5, 0.7], est.sensor), 12)]
+    for ekf, sensor, nx in cases:
+        assert ekf.backend == backend
+        for n in (0, 1, 7, 1000):
+            x = np.column_stack([rng.normal(0, 30, (n, 2)), np.pi - rng.uniform(0, 0.01, n), rng.normal(0, 0.1, n),
+                                 rng.uniform(5, 25, n), rng.normal(0, 1, n)])
+            if nx == 12:
+                x = np.concatenate([x, _ego(n, rng)], axis=1)
+            A = rng.normal(size=(n, nx, nx))
+            state = Gaussian(x, 0.02 * A @ np.swapaxes(A, 1, 2) + 0.01 * np.eye(nx))
+            dt = rng.uniform(0.01, 0.1, n)
+            mask = rng.uniform(size=n) > 0.2
+            z = sensor.h(x) + rng.normal(size=(n, sensor.dim)) * 0.1
+            _same_update(ekf.step(state, dt, z, sensor, mask=mask), reference_step(ekf, state, dt, z, sensor,
+                                                                                    mask=mask))
+
+
+def test_the_two_backends_agree_on_a_long_radar_run_with_dropouts():
+    """numba and numpy backends over 60 steps of radar with 30 % dropouts: the whole history to 1e-10."""
+    from egotrack.filters import initialize_paper, run_filter
+
+    rng = np.random.default_rng(8)
+    k, n = 60, 7
+    ego = np.tile([0.0, 0.0, 0.3, 0.05, 15.0, 0.2], (k, n, 1))
+    ref_model = et.relative_model("C", backend="numpy")
+    truth = [np.column_stack([rng.uniform(10, 40, n), rng.uniform(-5, 5, n), rng.uniform(-3, 3, n), np.zeros(n),
+                              rng.uniform(5, 20, n), np.zeros(n)])]
+    for _ in range(k - 1):
+        truth.append(ref_model.transition(truth[-1], ego[0], 0.04))
+    radar0 = sensors.radar(ref_model, 0.5, 0.01, 0.3)
+    z = np.stack([radar0.h(t, ego[0]) for t in truth]) + rng.normal(size=(k, n, 3)) * [0.5, 0.01, 0.3]
+    mask = rng.uniform(size=(k, n)) > 0.3
+    p_ego = np.tile(P_EGO, (k, n, 1, 1))
+    runs = []
+    for backend in BACKENDS:
+        m = et.relative_model("C", backend=backend)
+        radar = sensors.radar(m, 0.5, 0.01, 0.3)
+        ekf = relative_ekf(m, V_CTRA)
+        init = initialize_paper(m, truth[0][:, :2], np.eye(2) * 0.25)
+        runs.append(run_filter(ekf, init, np.full(k, 0.04), z, radar, x_ego=ego, P_ego=p_ego, mask=mask))
+    a, b = runs
+    for f in ("x", "P", "nis", "log_likelihood", "innovation"):
+        _close(getattr(a, f), getattr(b, f), f)
+
+
+class TestGuards:
+    def _setup(self, backend="numba"):
+        m = et.relative_model("C", backend=backend)
+        ekf = relative_ekf(m, V_CTRA)
+        rng = np.random.default_rng(1)
+        state = _states(m, 5, rng)
+        return m, ekf, state, _ego(5, rng)
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_non_finite_inputs_are_named_with_the_first_bad_track_and_nothing_changes(self, backend):
+        m, ekf, state, xe = self._setup(backend)
+        sensor = sensors.radar(m)
+        z = sensor.h(state.x, xe)
+        x_before, P_before = state.x.copy(), state.P.copy()
+        bad_z = z.copy()
+        bad_z[3, 1] = np.inf
+        with pytest.raises(et.InputError, match="z: non-finite measurement for track 3"):
+            ekf.step(state, 0.04, bad_z, sensor, xe, P_EGO)
+        bad_xe = xe.copy()
+        bad_xe[2, 4] = np.nan
+        with pytest.raises(et.InputError, match="x_ego: non-finite entry nan for track 2"):
+            ekf.step(state, 0.04, z, sensor, bad_xe, P_EGO)
+        bad_pe = np.tile(P_EGO, (5, 1, 1))
+        bad_pe[4, 3, 3] = np.nan
+        with pytest.raises(et.InputError, match="P_ego: covariance of track 4 has non-finite entries"):
+            ekf.predict(state, 0.04, xe, bad_pe)
+        with pytest.raises(et.InputError, match="dt: time steps must be finite.*track 1"):
+            ekf.step(state, np.array([0.04, -1, 0.04, 0.04, 0.04]), z, sensor, xe, P_EGO)
+        with pytest.raises(et.InputError, match="<= 1000"):
+            ekf.predict(state, 1e5, xe, P_EGO)
+        np.testing.assert_array_equal(state.x, x_before)
+        np.testing.assert_array_equal(state.P, P_before)
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_a_radar_update_at_range_zero_leaves_the_track_at_its_prior_in_both_backends(self, backend):
+        """The reproducer of issue 13 item 5: target at range 0, the azimuth and range rate are
+        0/0. The fused kernel reports it (S not positive definite or non-finite result), keeps the
+        prior, and the next predict accepts the state (nothing NaN was marked checked)."""
+        m = et.relative_model("C", backend=backend)
+        ekf = relative_ekf(m, np.diag([1.0, 25, 1, 25]))
+        xe = [[0, 0, 0, 0.05, 10, 0.2]]
+        prior = Gaussian(np.zeros((1, 6)), np.eye(6)[None])
+        with pytest.warns(FilterWarning, match="track 0"):
+            u = ekf.update(prior, [[1.0, 0, 0]], sensors.radar(m), x_ego=xe)
+        assert not np.isnan(u.state.x).any() and u.status[0] != 0 and list(u.rejected) == [0]
+        np.testing.assert_array_equal(u.state.x, prior.x)
+        np.testing.assert_array_equal(u.state.P, prior.P)
+        assert np.isnan(u.nis[0])
+        nxt = ekf.predict(u.state, 0.04, xe, P_EGO)
+        assert np.all(np.isfinite(nxt.x)) and np.all(np.isfinite(nxt.P))
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_an_S_that_is_not_positive_definite_is_handled_the_same_way_in_both_backends(self, backend):
+        """A prior covariance with a tiny negative eigenvalue (inside the PSD check's tolerance) and a
+        very precise sensor of that component: S < 0. Both backends report status 1 and keep the
+        prior (NumPy's solve used to raise LinAlgError, numba to give NaN)."""
+        from egotrack.symbolic.models import CTRA
+
+        ekf = global_ekf("ctra", np.diag(PAPER_CTRA_NOISE), backend=backend)
+        xs, _ = CTRA.symbols()
+        precise = sensors.compile_sensor("acceleration", ("a",), [xs[5]], list(xs), [], np.array([[1e-12]]),
+                                         state_space=CTRA.key())
+        P_bad = np.diag([1e6, 1.0, 1.0, 1.0, 1.0, -1e-4])  # -1e-4 / 1e6 = -1e-10: accepted as PSD
+        state = Gaussian(np.array([[0, 0, 0, 0, 10.0, 0.1], [0, 0, 0, 0, 12.0, 0.1]]), np.array([P_bad, np.eye(6)]))
+        with pytest.warns(FilterWarning, match="track 0: innovation covariance S is not positive definite"):
+            u = ekf.update(state, [[0.2], [0.2]], precise)
+        assert list(u.status) == [1, 0]
+        np.testing.assert_array_equal(u.state.x[0], state.x[0])
+        np.testing.assert_array_equal(u.state.P[0], P_bad)
+        assert np.isfinite(u.state.x[1]).all() and u.state.x[1, 5] != 0.1
