@@ -1,0 +1,297 @@
+"""State conversion between relative models with different state spaces (for the IMM's mixing).
+
+A relative state of model S is turned into the state of model T through egotrack's own maps
+(eq_general_relative_state), at the same ego state:
+
+    x_T = m_T( k_T^-1( kin_S( m_S^-1(x_S; ego) ) ); ego ),
+
+``m_S^-1`` the inverse map of S (its relative state to S's global target state), ``kin_S`` the
+target model's :class:`~egotrack.symbolic.models.Kinematics` (position, heading, yaw rate,
+velocity and acceleration over ground) and ``k_T^-1`` the state of T's target model with
+those kinematics (:func:`state_from_kinematics`):
+
+* a Cartesian chain (white-noise acceleration, white-noise jerk) takes position, velocity and
+  acceleration over ground (a chain of order 2 drops the acceleration);
+* a heading model (CTRA, CTRV) takes the heading of the velocity, the yaw rate
+  ``(v_x a_y - v_y a_x) / |v|^2``, the speed along the heading ``v . (cos psi, sin psi)`` and
+  the tangential acceleration ``a . (cos psi, sin psi)`` (CTRV drops it).
+
+Between model B (white-noise jerk, mixed coordinates) and model C (CTRA, mixed CTRA
+coordinates) both directions are exact bijections wherever the speed is not zero: velocity
+and acceleration over ground are (v, psi) and (a, v psi_dot) in polar form. What is
+approximate is the Gaussian: :meth:`StateConversion.gaussian` maps the mean through T and the
+covariance to first order, ``P_T = J P_S J^T + J_ego P_ego J_ego^T``, with the Jacobians
+``J = dx_T/dx_S`` and ``J_ego = dx_T/dx_ego`` derived symbolically from the models'
+``dynamics`` and compiled by :mod:`egotrack.codegen`. The error of that linearisation grows
+with the ratio of the velocity uncertainty to the speed (the heading of a velocity known to
++-1 m/s at 15 m/s is known to about 0.07 rad, and the linearisation is good; at 0.5 m/s it
+is not), and at zero speed the heading and yaw rate are undefined: a converted component
+whose variance is not finite or exceeds its unmeasured prior
+(:func:`egotrack.defaults.unmeasured_sigma`) is reset to that prior, uncorrelated, with a
+zero mean where the mean is not finite (as two-point initialisation does). The ego's
+uncertainty enters as if independent of the relative state's, as in the filters' input noise
+B P_ego B^T. ``docs/imm.md`` measures the approximation against a Monte Carlo of the map.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from functools import cache
+
+import numpy as np
+import sympy as sp
+
+from .. import validation as check
+from ..codegen import cached_functions, kernel
+from ..compiled.relative import RelativeModel
+from ..defaults import UNMEASURED_SIGMA, unmeasured_sigma
+from ..errors import InputError, ModelError
+from ..geometry import wrap_angle
+from ..symbolic.coordinates import rotation
+from ..symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
+from ..symbolic.models import GlobalModel, Kinematics
+from .core import Gaussian
+
+#: Heading-model states that :func:`state_from_kinematics` can fill, by name (after x, y, psi).
+HEADING_COMPONENTS = ("psi_dot", "v", "a")
+
+
+def state_from_kinematics(model: GlobalModel, kin: Kinematics) -> sp.Matrix:
+    """The state of the global *model* whose kinematics are *kin* (see the module docstring).
+
+    Parameters
+    ----------
+    model : GlobalModel
+        A Cartesian chain of order <= 3 or a heading model whose states after (x, y, psi) are
+        among ``psi_dot``, ``v``, ``a``.
+    kin : Kinematics
+        Position, heading, yaw rate, velocity and acceleration over ground (global axes).
+
+    Returns
+    -------
+    sympy.Matrix
+        The state, (n_states, 1).
+
+    Raises
+    ------
+    ModelError
+        For any other model (its state is not determined by the planar kinematics).
+    """
+    layout = model.layout
+    if layout.kind == "cartesian" and 1 <= layout.order <= 3:
+        blocks = (kin.position, kin.velocity, kin.acceleration)[:layout.order]
+        return sp.Matrix([c for block in blocks for c in block])
+    names = model.state_names
+    if layout.kind == "heading" and names[:2] == ("x", "y") and all(n in HEADING_COMPONENTS for n in names[3:]):
+        c, s = sp.cos(kin.heading), sp.sin(kin.heading)
+        value = {"psi_dot": kin.yaw_rate, "v": kin.velocity[0] * c + kin.velocity[1] * s,
+                 "a": kin.acceleration[0] * c + kin.acceleration[1] * s}
+        return sp.Matrix([*kin.position, kin.heading, *(value[n] for n in names[3:])])
+    raise ModelError(f"target model {model.name!r} (layout {layout.kind}, states {', '.join(names)}): its state "
+                     "is not determined by position, heading, yaw rate, velocity and acceleration, so no state "
+                     "conversion into it exists")
+
+
+def conversion_expression(source: RelativeDynamics, target: RelativeDynamics) -> sp.Matrix:
+    """x_T as an expression in the source's relative state and the ego state (module docstring).
+
+    The scene is moved so that the ego sits at the origin with heading 0 (its velocity and
+    acceleration rotated into its own axes): every map of egotrack expresses the target relative
+    to the ego, so the conversion does not change, and only the ego's yaw rate, speed and
+    acceleration remain in it (none, between B and C). The tests check it against the models'
+    own maps at the ego's actual pose."""
+    if source.ego_state_names != target.ego_state_names:
+        raise ModelError(f"state conversion {source.name} -> {target.name}: the models have different ego states "
+                         f"({', '.join(source.ego_state_names)} and {', '.join(target.ego_state_names)})")
+    kin = source.ego.kinematics(source.ego_state)
+    r = rotation(kin.heading)
+    vel = (r * sp.Matrix(kin.velocity)).applyfunc(tidy)
+    acc = (r * sp.Matrix(kin.acceleration)).applyfunc(tidy)
+    ego = Kinematics((sp.Integer(0), sp.Integer(0)), sp.Integer(0), kin.yaw_rate, tuple(vel), tuple(acc),
+                     tidy(kin.axes_heading - kin.heading), kin.axes_rate)
+    xt = source.coordinates.inverse(source.target, source.state, ego)
+    xt_new = state_from_kinematics(target.target, source.target.kinematics(xt))
+    return target.coordinates.forward(target.target, xt_new, ego)
+
+
+def _build(source: RelativeDynamics, target: RelativeDynamics) -> list:
+    x_new = conversion_expression(source, target)
+    inputs = [("xs", list(source.state)), ("xe", list(source.ego_state))]
+    return [kernel("convert", inputs, [("x", x_new), ("J", x_new.jacobian(source.state)),
+                                       ("Je", x_new.jacobian(source.ego_state))])]
+
+
+class StateConversion:
+    """x_T = T(x_S, x_ego) from one relative model's state space into another's, batched.
+
+    Build with :func:`state_conversion`. ``identity`` is True when both models share their
+    state space (then nothing is computed).
+
+    Attributes: ``source``, ``target`` (the RelativeModels), ``n_source``, ``n_target``,
+    ``identity``, ``needs_ego``.
+    """
+
+    def __init__(self, source: RelativeModel, target: RelativeModel):
+        self.source, self.target = source, target
+        self.n_source, self.n_target = source.n, target.n
+        self.identity = source.state_space == target.state_space
+        self._kernel = None
+        #: Whether the converted state depends on the ego state (not between B and C).
+        self.needs_ego = False
+        if not self.identity:
+            expr = conversion_expression(source.dynamics, target.dynamics)  # cheap: no derivatives
+            self.needs_ego = bool(expr.free_symbols & set(source.dynamics.ego_state))
+            text = "\n".join([DERIVATION_VERSION, "conversion", source.dynamics.definition(),
+                              target.dynamics.definition()])
+            key = "conversion-" + hashlib.sha256(text.encode()).hexdigest()[:20]
+            # NumPy semantics (inf/nan, no exception) where the map is undefined: zero speed into a
+            # heading model; such rows are reset to the prior (see the module docstring).
+            self._kernel = cached_functions(key, lambda: _build(source.dynamics, target.dynamics),
+                                            ("convert",), backend="numpy")["convert"]
+        #: A converted component is reset to its unmeasured prior (``_prior``) where it is not
+        #: finite or its variance exceeds ``_cap``: the prior of the components that
+        #: UNMEASURED_SIGMA names (velocities, heading, ...), never for positions.
+        names = target.state_names
+        self._cap = np.array([UNMEASURED_SIGMA.get(n, np.inf) ** 2 for n in names])
+        self._prior = np.array([unmeasured_sigma(n) ** 2 for n in names])
+
+    def __repr__(self) -> str:
+        return f"StateConversion({self.source.name!r} -> {self.target.name!r})"
+
+    def apply(self, x: np.ndarray, x_ego: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x_T, J, J_ego) on validated arrays, angles of x_T wrapped; NaN where undefined."""
+        if self.identity:
+            n = x.shape[0]
+            return x, np.broadcast_to(np.eye(self.n_source), (n, self.n_source, self.n_source)), \
+                np.zeros((n, self.n_source, x_ego.shape[1]))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out, J, Je = self._kernel(x, x_ego)
+        for i in self.target.angle_indices:
+            out[:, i] = wrap_angle(out[:, i])
+        return out, J, Je
+
+    def convert(self, x, x_ego) -> np.ndarray:
+        """The converted states (N, n_target) of relative states *x* (N, n_source) at the ego
+        states *x_ego* (N, n_ego); NaN where the conversion is undefined (zero speed into a
+        heading model)."""
+        xs = check.batch("x", x, self.n_source)
+        return self.apply(xs, check.batch("x_ego", x_ego, self.source.n_ego, xs.shape[0]))[0].copy()
+
+    def jacobians(self, x, x_ego) -> tuple[np.ndarray, np.ndarray]:
+        """J = dx_T/dx_S (N, n_target, n_source) and J_ego = dx_T/dx_ego (N, n_target, n_ego)."""
+        xs = check.batch("x", x, self.n_source)
+        _, J, Je = self.apply(xs, check.batch("x_ego", x_ego, self.source.n_ego, xs.shape[0]))
+        return np.array(J), np.array(Je)
+
+    def moments(self, x: np.ndarray, P: np.ndarray, x_ego: np.ndarray, P_ego: np.ndarray | None, *,
+                cross: bool = False):
+        """Mean and first-order covariance in the target space, on validated arrays (the IMM's
+        hot path), with the reset to the unmeasured prior (module docstring). With ``cross``
+        also the cross-covariance of the source state with the converted one, P J^T (N,
+        n_source, n_target), zero in the columns that were reset."""
+        if self.identity:
+            return (x, P, P) if cross else (x, P)
+        y, J, Je = self.apply(x, x_ego)
+        with np.errstate(invalid="ignore"):
+            Jt = np.swapaxes(J, 1, 2)
+            Py = J @ P @ Jt
+            if P_ego is not None:
+                Py = Py + Je @ P_ego @ np.swapaxes(Je, 1, 2)
+        y, Py, reset = _reset_to_prior(y, 0.5 * (Py + np.swapaxes(Py, 1, 2)), self._cap, self._prior)
+        if not cross:
+            return y, Py
+        with np.errstate(invalid="ignore"):
+            C = P @ Jt
+        return y, Py, np.where(reset[:, None, :], 0.0, C)
+
+    def gaussian(self, state: Gaussian, x_ego, P_ego=None) -> Gaussian:
+        """The Gaussian *state* (N tracks in the source space) in the target space.
+
+        Parameters
+        ----------
+        state : Gaussian
+            Mean (N, n_source) and covariance (N, n_source, n_source).
+        x_ego : array_like, shape (N, n_ego)
+            The ego state the relative states refer to.
+        P_ego : array_like, optional
+            Its covariance, (n_ego, n_ego) or (N, n_ego, n_ego); adds J_ego P_ego J_ego^T.
+
+        Returns
+        -------
+        Gaussian
+            ``T(x)`` and ``J P J^T (+ J_ego P_ego J_ego^T)``, components beyond their unmeasured
+            prior reset to it.
+
+        Raises
+        ------
+        InputError
+            On malformed arguments.
+        """
+        x = check.batch("state.x", state.x, self.n_source)
+        n = x.shape[0]
+        P = check.covariance("state.P", state.P, self.n_source, n)
+        xe = check.batch("x_ego", x_ego, self.source.n_ego, n)
+        pe = None if P_ego is None else check.covariance("P_ego", P_ego, self.source.n_ego, n)
+        y, Py = self.moments(x, P, xe, pe)
+        return Gaussian(np.array(y), np.array(Py))
+
+
+def _reset_to_prior(x: np.ndarray, P: np.ndarray, cap: np.ndarray, prior: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, P, reset): components not finite or less certain than their cap reset to the prior."""
+    diag = np.diagonal(P, axis1=1, axis2=2)
+    # a non-finite P[a, b] comes from a non-finite row a or b of J, so P[a, a] or P[b, b] is not
+    # finite either: resetting those rows and columns leaves a finite P
+    reset = ~np.isfinite(diag) | (diag > cap) | ~np.isfinite(x)
+    if not np.any(reset):
+        return x, P, reset
+    x, P = x.copy(), P.copy()
+    rows, cols = np.nonzero(reset)
+    P[rows, cols, :] = 0.0
+    P[rows, :, cols] = 0.0
+    P[rows, cols, cols] = prior[cols]
+    x[rows, cols] = np.where(np.isfinite(x[rows, cols]), x[rows, cols], 0.0)
+    return x, P, reset
+
+
+@cache
+def _conversion(source: RelativeModel, target: RelativeModel) -> StateConversion:
+    return StateConversion(source, target)
+
+
+def state_conversion(source: RelativeModel, target: RelativeModel) -> StateConversion:
+    """The conversion from *source*'s state space into *target*'s (built once per pair).
+
+    Parameters
+    ----------
+    source, target : RelativeModel
+        Compiled relative models with the same ego model.
+
+    Returns
+    -------
+    StateConversion
+        Identity when both share a state space (e.g. C with two noise levels, or C in its two
+        variants); otherwise the compiled map of the module docstring.
+
+    Raises
+    ------
+    InputError
+        If either is not a RelativeModel.
+    ModelError
+        If the ego models differ or the target's state is not determined by kinematics.
+
+    Examples
+    --------
+    >>> import egotrack as et
+    >>> to_c = state_conversion(et.relative_model("B"), et.relative_model("C"))
+    >>> to_c.convert([[20.0, 1.0, 3.0, 4.0, 0.0, 0.0]], [[0, 0, 0, 0, 10.0, 0]]).round(3).tolist()
+    [[20.0, 1.0, 0.927, 0.0, 5.0, 0.0]]
+    """
+    for name, m in (("source", source), ("target", target)):
+        if not isinstance(m, RelativeModel):
+            raise InputError(f"{name}: expected a RelativeModel, got {type(m).__name__}")
+    return _conversion(source, target)
+
+
+__all__ = ["HEADING_COMPONENTS", "StateConversion", "conversion_expression", "state_conversion",
+           "state_from_kinematics"]

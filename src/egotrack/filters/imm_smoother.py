@@ -1,0 +1,207 @@
+"""The fixed-interval IMM smoother, batched: Kim's backward recursion over the IMM's modes.
+
+After a forward pass (:meth:`InteractingMultipleModel.run
+<egotrack.filters.imm.InteractingMultipleModel.run>`: mode-matched filtered estimates x_k^i,
+P_k^i and mode probabilities mu_k^i), the smoother runs backwards (C.-J. Kim, "Dynamic linear
+models with Markov-switching", J. Econometrics 60, 1994; in the notation of K. Murphy,
+"Switching Kalman filters", 1998, sec. 5.2), for every pair of a mode i at step k and a mode j
+at step k+1:
+
+1. an RTS step through mode j's dynamics from mode i's filtered estimate,
+
+       x_{k+1|k}^{ij} = F_j(T_ij(x_k^i)),    P_{k+1|k}^{ij} = A_j J_ij P_k^i J_ij^T A_j^T + Q_j,
+       G^{ij} = P_k^i (A_j J_ij)^T (P_{k+1|k}^{ij})^-1,
+       x_{k|K}^{ij} = x_k^i + G^{ij} (x_{k+1|K}^j - x_{k+1|k}^{ij}),
+       P_{k|K}^{ij} = P_k^i + G^{ij} (P_{k+1|K}^j - P_{k+1|k}^{ij}) G^{ij T},
+
+   with T_ij the state conversion of :mod:`egotrack.filters.conversion` (identity within a
+   state space) and its Jacobian J_ij, so a B estimate is smoothed through C's dynamics by the
+   composite map F_C o T_BC; A_j and Q_j are mode j's own (``process.terms``, the EKF's
+   prediction: Q = B P_ego B^T + G V G^T, plus what the filter adds);
+2. the smoothed mode probabilities, with c_{k+1}^j = sum_i p_ij mu_k^i the forward prediction,
+
+       U_k^{ij} = mu_k^i p_ij mu_{k+1|K}^j / c_{k+1}^j,    mu_{k|K}^i = sum_j U_k^{ij};
+
+3. the mode-conditioned smoothed estimates, moment-matched over j with the weights
+   U_k^{ij} / mu_{k|K}^i (:func:`egotrack.filters.mixture.moment_match`), and the combined
+   estimate over i in the output state space with the weights mu_{k|K}^i.
+
+The approximations are Kim's: p(x_k | r_k = i, r_{k+1} = j, Z_K) is taken as the one-step RTS
+correction of p(x_k | r_k = i, Z_k) (given r_{k+1}, the future depends on x_k only through x_{k+1},
+and the mode-matched smoothed density at k+1 stands in for the mixture), and
+P(r_k = i | r_{k+1} = j, Z_K) as P(r_k = i | r_{k+1} = j, Z_k): the smoothed mode probabilities
+see the future only through mu_{k+1|K}. Where the modes differ only in their process noise the
+future's evidence about r_k lies in the states, which step 2 ignores, so the smoothed mode
+probabilities stay near the filtered ones; the smoothed means do not suffer from it
+(tests/test_imm.py and docs/imm.md measure both against an exact enumeration). With one mode
+(or identical modes) it is the EKF's RTS smoother exactly. Where mode i's prediction was
+converted into mode j's state space, x_{k+1|K}^j is first taken to its heading branch
+(:func:`egotrack.filters.mixture.align_branch`). The forward predictions of all steps
+are computed in one batched call per pair (they depend only on the filtered estimates); only the
+backward recursion loops over steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import validation as check
+from ..errors import InputError
+from ..geometry import wrap_angle
+from .core import Gaussian
+from .imm import IMMHistory, InteractingMultipleModel
+from .mixture import align_branch, difference, moment_match
+
+
+@dataclass(frozen=True)
+class IMMSmoothed:
+    """Smoothed IMM estimates over K steps for N tracks: the combined ``x`` (K, N, n) and ``P``
+    (K, N, n, n) in the output state space, ``mode_probabilities`` (K, N, M) and each mode's
+    smoothed estimates ``mode_x`` (M arrays (K, N, n_j)) and ``mode_cov`` (M arrays
+    (K, N, n_j, n_j))."""
+
+    x: np.ndarray
+    P: np.ndarray
+    mode_probabilities: np.ndarray
+    mode_x: tuple[np.ndarray, ...]
+    mode_cov: tuple[np.ndarray, ...]
+
+
+def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarray, P: np.ndarray, dt: np.ndarray,
+                      xe: np.ndarray, pe: np.ndarray):
+    """For the flattened steps 0..K-2: mode i's filtered (x, P) through T_ij and mode j's
+    dynamics: x_pred, P_pred and the cross-covariance of x_k^i with x_{k+1} (N', n_i, n_j)."""
+    conv = imm.conversion(i, j)
+    if conv.identity:
+        y, Py, cross = x, P, P
+    else:
+        y, Py, cross = conv.moments(x, P, xe, pe, cross=True)
+    F, A, Q = imm.filters[j].process.terms(y, dt, xe, pe)
+    x_pred = np.array(F, dtype=float)
+    for a in imm.models[j].angle_indices:
+        x_pred[:, a] = wrap_angle(x_pred[:, a])
+    At = np.swapaxes(A, 1, 2)
+    P_pred = A @ Py @ At + Q
+    return x_pred, 0.5 * (P_pred + np.swapaxes(P_pred, 1, 2)), cross @ At
+
+
+def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
+    """G = C P_pred^-1 from the solve P_pred G^T = C^T (P_pred symmetric); where P_pred is singular
+    (a converted prediction can be: at zero speed C's velocity converts to a B velocity of rank
+    one) its pseudo-inverse, which is exact there because C lies in the range of P_pred."""
+    Ct = np.swapaxes(C, 1, 2)
+    try:
+        return np.swapaxes(np.linalg.solve(P_pred, Ct), 1, 2)
+    except np.linalg.LinAlgError:
+        return C @ np.linalg.pinv(P_pred, hermitian=True)
+
+
+def _pair_probabilities(imm: InteractingMultipleModel, mu: np.ndarray, mu_next: np.ndarray) -> np.ndarray:
+    """Kim's U_k^{ij} = P(r_k = i, r_{k+1} = j | Z_K) ~ mu_k^i p_ij mu_{k+1|K}^j / c_{k+1}^j (N, M, M)."""
+    c = mu @ imm.markov  # the forward prediction of the mode probabilities at k + 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(c > 0, mu_next / c, 0.0)
+    return mu[:, :, None] * imm.markov[None] * ratio[:, None, :]
+
+
+def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=None, P_ego=None) -> IMMSmoothed:
+    """The fixed-interval IMM smoother (module docstring) over a forward run.
+
+    Parameters
+    ----------
+    imm : InteractingMultipleModel
+        The IMM that ran forward.
+    history : IMMHistory
+        Its :meth:`~egotrack.filters.imm.InteractingMultipleModel.run` (with covariances).
+    dt : array_like, shape (K,) or (K, N)
+        The steps of the forward run (``dt[k]``: from k - 1 to k).
+    x_ego, P_ego : array_like
+        The ego estimates of the forward run, (K, N, n_ego) and (K, N, n_ego, n_ego): index k is
+        the start of the step into k + 1.
+
+    Returns
+    -------
+    IMMSmoothed
+        Smoothed combined and mode-matched estimates and mode probabilities.
+
+    Raises
+    ------
+    InputError
+        If the history has no covariances, or an array does not match it.
+    """
+    if not isinstance(history, IMMHistory) or history.mode_cov is None:
+        raise InputError("history: expected an IMMHistory with covariances (run with record_covariance=True)")
+    mu = history.mode_probabilities
+    k_steps, n, m = mu.shape
+    if m != imm.n_modes or any(mx.shape[:2] != (k_steps, n) for mx in history.mode_x):
+        raise InputError(f"history: {m} modes over ({k_steps}, {n}) steps and tracks do not fit this IMM's "
+                         f"{imm.n_modes} modes")
+    dts = np.asarray(dt, dtype=float)
+    if dts.shape not in ((k_steps,), (k_steps, n)):
+        raise InputError(f"dt: expected shape ({k_steps},) or ({k_steps}, {n}), got {dts.shape}")
+    dts = np.broadcast_to(dts.reshape(k_steps, -1), (k_steps, n))
+    ne = imm.model.n_ego
+    if x_ego is None or P_ego is None:
+        raise InputError("x_ego, P_ego: the relative models' predictions need the ego estimates of the forward run")
+    if np.shape(x_ego) != (k_steps, n, ne) or np.shape(P_ego) != (k_steps, n, ne, ne):
+        raise InputError(f"x_ego, P_ego: expected shapes ({k_steps}, {n}, {ne}) and ({k_steps}, {n}, {ne}, {ne}), "
+                         f"got {np.shape(x_ego)} and {np.shape(P_ego)}")
+    xs = [np.array(a) for a in history.mode_x]
+    Ps = [np.array(a) for a in history.mode_cov]
+    if k_steps < 2:
+        return IMMSmoothed(history.x.copy(), history.P.copy(), mu.copy(), tuple(xs), tuple(Ps))
+    rows = (k_steps - 1) * n
+    h = check.steps("dt", dts[1:].reshape(rows), rows)
+    xe = check.batch("x_ego", np.reshape(x_ego, (k_steps * n, ne))[:rows], ne)
+    pe = check.covariance("P_ego", np.reshape(P_ego, (k_steps * n, ne, ne))[:rows], ne, rows)
+    dims = [mm.n for mm in imm.models]
+    pred = {}
+    for i in range(m):
+        xf, Pf = xs[i][:-1].reshape(rows, dims[i]), Ps[i][:-1].reshape(rows, dims[i], dims[i])
+        for j in range(m):
+            xp, Pp, C = _pair_predictions(imm, i, j, xf, Pf, h, xe, pe)
+            pred[i, j] = (xp.reshape(k_steps - 1, n, dims[j]), Pp.reshape(k_steps - 1, n, dims[j], dims[j]),
+                          C.reshape(k_steps - 1, n, dims[i], dims[j]))
+    mu_s = mu.copy()
+    out_x, out_P = np.empty_like(history.x), np.empty_like(history.P)
+    out_x[-1], out_P[-1] = history.x[-1], history.P[-1]
+    for k in range(k_steps - 2, -1, -1):
+        U = _pair_probabilities(imm, mu[k], mu_s[k + 1])
+        mu_s[k] = U.sum(axis=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            W = U / mu_s[k][:, :, None]
+        dead = ~(mu_s[k] > 0)
+        if np.any(dead):  # a mode with zero smoothed probability: its own pair (the weight is zero)
+            r, i_dead = np.nonzero(dead)
+            W[r, i_dead, :] = 0.0
+            W[r, i_dead, i_dead] = 1.0
+        new_x, new_P = [], []
+        for i in range(m):
+            cand_x, cand_P = [], []
+            for j in range(m):
+                xp, Pp, C = (a[k] for a in pred[i, j])
+                x_next, P_next = xs[j][k + 1], Ps[j][k + 1]
+                if not imm.conversion(i, j).identity:  # a converted prediction: take x_next to its branch
+                    x_next, P_next = align_branch(x_next, xp, imm.symmetries[j], P_next)
+                diff = difference(x_next, xp, imm.models[j].angle_indices)
+                G = _gain(C, Pp)
+                x_ij = xs[i][k] + np.einsum("nab,nb->na", G, diff)
+                for a in imm.models[i].angle_indices:
+                    x_ij[:, a] = wrap_angle(x_ij[:, a])
+                P_ij = Ps[i][k] + G @ (P_next - Pp) @ np.swapaxes(G, 1, 2)
+                cand_x.append(x_ij)
+                cand_P.append(0.5 * (P_ij + np.swapaxes(P_ij, 1, 2)))
+            xm, Pm = moment_match(W[:, i, :], np.stack(cand_x, axis=1), np.stack(cand_P, axis=1),
+                                  angle_indices=imm.models[i].angle_indices, symmetry=imm.symmetries[i])
+            new_x.append(xm)
+            new_P.append(Pm)
+        for i in range(m):
+            xs[i][k], Ps[i][k] = new_x[i], new_P[i]
+        out_x[k], out_P[k] = imm.combine([Gaussian(xs[i][k], Ps[i][k]) for i in range(m)], mu_s[k],
+                                         xe[k * n:(k + 1) * n], pe[k * n:(k + 1) * n])
+    return IMMSmoothed(out_x, out_P, mu_s, tuple(xs), tuple(Ps))
+
+
+__all__ = ["IMMSmoothed", "smooth_imm"]

@@ -1,0 +1,576 @@
+"""The IMM filter, the state conversion between relative models, moment matching, the IMM smoother.
+
+Independent truth:
+
+* one mode (or identical modes): the IMM is its EKF, and its smoother the EKF's RTS smoother;
+* a linear-Gaussian case (model B with the ego at rest, no ego noise: the white-noise-jerk
+  chain in the ego's axes), where a plain NumPy Kalman filter and RTS smoother per mode, and an
+  enumeration of every mode sequence, give the exact posterior;
+* the conversion against the hand-written maps of ``tests/oracle.py`` and finite differences;
+* moment matching and the conversion's first-order moments against Monte Carlo;
+* NEES of the IMM on a manoeuvring (mode-switching) target simulated from its own modes.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import egotrack as et
+import oracle
+from egotrack import sensors
+from egotrack.compiled.global_model import GlobalTransition
+from egotrack.defaults import PAPER_CTRA_NOISE, unmeasured_sigma
+from egotrack.errors import InputError, ModelError
+from egotrack.filters import Gaussian, initialize_paper, relative_ekf, run_filter
+from egotrack.filters.conversion import state_conversion, state_from_kinematics
+from egotrack.filters.imm import IMMState, InteractingMultipleModel, ModeSensors
+from egotrack.filters.imm_smoother import smooth_imm
+from egotrack.filters.mixture import moment_match
+from egotrack.filters.smoother import rts_smoother
+from egotrack.geometry import wrap_angle
+from egotrack.symbolic.models import GlobalModel, Layout
+
+DT = 0.04
+V_EGO = np.diag(PAPER_CTRA_NOISE)
+P_EGO = np.diag([0.0, 0.0, 1e-4, 0.01**2, 0.1**2, 0.2**2])
+
+
+def c_filter(scale: float = 1.0, V_t=(1.0, 25.0)):
+    C = et.relative_model("C")
+    return relative_ekf(C, np.diag([V_t[0] * scale, V_t[1] * scale, *np.diag(V_EGO)]))
+
+
+def ego_track(k: int, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """A CTRA ego (K, N, 6) and its estimate's covariance (K, N, 6, 6)."""
+    tr = GlobalTransition("ctra")
+    e = [np.column_stack([np.zeros(n), np.zeros(n), rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.2, 0.2, n),
+                          rng.uniform(12, 25, n), rng.uniform(-1, 1, n)])]
+    for _ in range(k - 1):
+        e.append(tr.transition(e[-1], DT, rng.multivariate_normal([0, 0], V_EGO, n)))
+    return np.stack(e), np.broadcast_to(P_EGO, (k, n, 6, 6)).copy()
+
+
+# -- one mode, identical modes ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def radar_run():
+    """Model C with radar (an angle component and an ego Jacobian), dropouts, 6 tracks."""
+    rng = np.random.default_rng(11)
+    k, n = 60, 6
+    C = et.relative_model("C")
+    xe, pe = ego_track(k, n, rng)
+    rad = sensors.radar(C, 0.5, 0.01, 0.3)
+    rel = np.column_stack([rng.uniform(15, 40, n), rng.uniform(-5, 5, n), rng.uniform(-0.2, 0.2, n),
+                           np.zeros(n), rng.uniform(10, 20, n), np.zeros(n)])
+    z = np.stack([rad.simulate(rel, xe[j], rng=rng) for j in range(k)])  # a slowly drifting scene
+    z[..., 0] += np.linspace(0, 8, k)[:, None]
+    mask = rng.uniform(size=(k, n)) > 0.2
+    z[~mask] = np.nan
+    start = Gaussian(rel + rng.normal(size=rel.shape) * [0.5, 0.5, 0.05, 0.05, 1, 0.5],
+                     np.broadcast_to(np.diag([0.5, 0.5, 0.05, 0.05, 1, 0.5]) ** 2, (n, 6, 6)).copy())
+    return {"z": z, "mask": mask, "xe": xe, "pe": pe, "sensor": rad, "start": start, "dt": np.full(k, DT)}
+
+
+def run_imm(imm, run, **kw):
+    return imm.run(imm.initial_state(run["start"]), run["dt"], run["z"], run["sensor"], x_ego=run["xe"],
+                   P_ego=run["pe"], mask=run["mask"], **kw)
+
+
+@pytest.mark.parametrize("modes", [1, 3])
+def test_imm_of_one_or_identical_modes_is_the_ekf(radar_run, modes):
+    ekf = c_filter()
+    ref = run_filter(ekf, radar_run["start"], radar_run["dt"], radar_run["z"], radar_run["sensor"],
+                     x_ego=radar_run["xe"], P_ego=radar_run["pe"], mask=radar_run["mask"])
+    markov = np.full((modes, modes), 0.1 / max(modes - 1, 1)) + np.eye(modes) * (0.9 - 0.1 / max(modes - 1, 1)) \
+        if modes > 1 else [[1.0]]
+    mu0 = np.arange(1, modes + 1) / np.sum(np.arange(1, modes + 1))
+    imm = InteractingMultipleModel([ekf] * modes, markov, mu0)
+    h = run_imm(imm, radar_run)
+    scale = np.abs(ref.x).max()
+    assert np.max(np.abs(wrap_angle(h.x - ref.x))) < 1e-12 * scale
+    assert np.max(np.abs(h.P - ref.P)) < 1e-12 * np.abs(ref.P).max()
+    ok = radar_run["mask"][1:]
+    for got, want in ((h.nis, ref.nis), (h.log_likelihood, ref.log_likelihood)):
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        assert np.nanmax(np.abs(got - want)) < 1e-9 * np.nanmax(np.abs(want))
+    assert np.isnan(h.nis[1:][~ok]).all()
+    # identical likelihoods: the mode probabilities only follow the Markov chain, mu_k = mu_0 Pi^k
+    expected = mu0 @ np.linalg.matrix_power(np.asarray(markov, dtype=float), radar_run["z"].shape[0] - 1)
+    assert np.allclose(h.mode_probabilities[-1], expected, atol=1e-12)
+
+
+def test_imm_smoother_of_one_or_identical_modes_is_the_rts_smoother(radar_run):
+    ekf = c_filter()
+    ref = run_filter(ekf, radar_run["start"], radar_run["dt"], radar_run["z"], radar_run["sensor"],
+                     x_ego=radar_run["xe"], P_ego=radar_run["pe"], mask=radar_run["mask"])
+    rts = rts_smoother(ekf, ref, radar_run["dt"], x_ego=radar_run["xe"], P_ego=radar_run["pe"])
+    for imm in (InteractingMultipleModel([ekf], [[1.0]]),
+                InteractingMultipleModel([ekf, ekf], [[0.8, 0.2], [0.3, 0.7]], [0.4, 0.6])):
+        h = run_imm(imm, radar_run)
+        s = smooth_imm(imm, h, radar_run["dt"], x_ego=radar_run["xe"], P_ego=radar_run["pe"])
+        assert np.max(np.abs(wrap_angle(s.x - rts.x))) < 1e-10 * np.abs(rts.x).max()
+        assert np.max(np.abs(s.P - rts.P)) < 1e-10 * np.abs(rts.P).max()
+
+
+# -- the linear-Gaussian case: exact posteriors --------------------------------------------------
+
+EGO_AT_REST = np.array([0.0, 0.0, 0.3, 0.0, 0.0, 0.0])
+DT_LIN = 0.1
+R_LIN = np.diag([0.2**2, 0.2**2])
+P0_LIN = np.diag([0.2, 0.2, 2.0, 2.0, 1.0, 1.0]) ** 2
+Q_LEVELS = (0.5, 200.0)  # jerk variances of the two modes, m^2/s^6
+
+
+def linear_mode(q: float):
+    """Model B with the ego at rest and no ego noise: the jerk chain in the ego's axes."""
+    return relative_ekf(et.relative_model("B"), np.diag([q, q, 0.0, 0.0]))
+
+
+def wnj_matrices(q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of the white-noise-jerk chain with the jerk held over the step, states (x, y,
+    x_dot, y_dot, x_ddot, y_ddot), written out independently of egotrack."""
+    f1 = np.array([[1, dt, dt**2 / 2], [0, 1, dt], [0, 0, 1]])
+    g = np.array([dt**3 / 6, dt**2 / 2, dt])
+    return np.kron(f1, np.eye(2)), q * np.kron(np.outer(g, g), np.eye(2))
+
+
+H_LIN = np.kron(np.array([[1.0, 0, 0]]), np.eye(2))
+
+
+def kalman(x0, P0, z, Fs, Qs):
+    """Plain NumPy Kalman filter over rows; Fs, Qs: (K, rows, 6, 6) per step (row-specific).
+    Returns filtered, predicted moments and each step's log-likelihood."""
+    k = z.shape[0]
+    x, P = x0.copy(), P0.copy()
+    xs, Ps, xp, Pp, ll = [x], [P], [], [], [np.zeros(len(x))]
+    for j in range(1, k):
+        x = np.einsum("rij,rj->ri", Fs[j], x)
+        P = Fs[j] @ P @ np.swapaxes(Fs[j], 1, 2) + Qs[j]
+        xp.append(x)
+        Pp.append(P)
+        S = H_LIN @ P @ H_LIN.T + R_LIN
+        nu = z[j] - x @ H_LIN.T
+        Sinv = np.linalg.inv(S)
+        K = P @ H_LIN.T @ Sinv
+        x = x + np.einsum("rij,rj->ri", K, nu)
+        P = (np.eye(6) - K @ H_LIN) @ P
+        ll.append(-0.5 * (np.einsum("ri,rij,rj->r", nu, Sinv, nu) + np.linalg.slogdet(S)[1] + 2 * np.log(2 * np.pi)))
+        xs.append(x)
+        Ps.append(P)
+    return np.stack(xs), np.stack(Ps), np.stack(xp), np.stack(Pp), np.stack(ll)
+
+
+def rts(xs, Ps, xp, Pp, Fs):
+    x_s, P_s = xs.copy(), Ps.copy()
+    for j in range(xs.shape[0] - 2, -1, -1):
+        G = Ps[j] @ np.swapaxes(Fs[j + 1], 1, 2) @ np.linalg.inv(Pp[j])
+        x_s[j] = xs[j] + np.einsum("rij,rj->ri", G, x_s[j + 1] - xp[j])
+        P_s[j] = Ps[j] + G @ (P_s[j + 1] - Pp[j]) @ np.swapaxes(G, 1, 2)
+    return x_s, P_s
+
+
+@pytest.fixture(scope="module")
+def linear_case():
+    """A jump-Markov white-noise-jerk target (modes of Q_LEVELS) seen by relative position."""
+    rng = np.random.default_rng(5)
+    k, n = 9, 4
+    markov = np.array([[0.85, 0.15], [0.2, 0.8]])
+    mats = [wnj_matrices(q, DT_LIN) for q in Q_LEVELS]
+    x0 = np.array([20.0, -2.0, 5.0, 1.0, 0.5, -0.5])
+    truth = [x0 + rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0_LIN).T]
+    mode = rng.integers(0, 2, n)
+    for _ in range(k - 1):
+        mode = np.array([rng.choice(2, p=markov[r]) for r in mode])
+        F = np.stack([mats[r][0] for r in mode])
+        Q = np.stack([mats[r][1] for r in mode])
+        w = np.einsum("rij,rj->ri", np.linalg.cholesky(Q + 1e-15 * np.eye(6)), rng.normal(size=(n, 6)))
+        truth.append(np.einsum("rij,rj->ri", F, truth[-1]) + w)
+    truth = np.stack(truth)
+    z = truth[..., :2] + rng.normal(size=(k, n, 2)) * 0.2
+    start = Gaussian(np.tile(x0, (n, 1)), np.broadcast_to(P0_LIN, (n, 6, 6)).copy())
+    xe = np.broadcast_to(EGO_AT_REST, (k, n, 6)).copy()
+    pe = np.zeros((k, n, 6, 6))
+    return {"z": z, "start": start, "xe": xe, "pe": pe, "markov": markov, "mats": mats, "k": k, "n": n}
+
+
+def test_linear_mode_is_the_numpy_kalman_filter(linear_case):
+    """The premise of the exact tests: with the ego at rest, B is the jerk chain."""
+    c = linear_case
+    B = et.relative_model("B")
+    sensor = sensors.relative_position(B, 0.2)
+    for q, (F, Q) in zip(Q_LEVELS, c["mats"], strict=True):
+        h = run_filter(linear_mode(q), c["start"], np.full(c["k"], DT_LIN), c["z"], sensor, x_ego=c["xe"],
+                       P_ego=c["pe"])
+        Fs, Qs = (np.broadcast_to(a, (c["k"], c["n"], 6, 6)) for a in (F, Q))
+        xs, Ps, _, _, ll = kalman(c["start"].x, c["start"].P, c["z"], Fs, Qs)
+        assert np.allclose(h.x, xs, rtol=0, atol=1e-9)
+        assert np.allclose(h.P, Ps, rtol=0, atol=1e-9)
+        assert np.allclose(h.log_likelihood[1:], ll[1:], rtol=0, atol=1e-9)
+
+
+def linear_imm(markov, mu0=(0.5, 0.5)):
+    return InteractingMultipleModel([linear_mode(q) for q in Q_LEVELS], markov, mu0)
+
+
+def test_static_modes_give_the_bayes_posterior_of_the_mode(linear_case):
+    """Markov matrix I: no mixing, each mode is its own Kalman filter, and the mode probabilities
+    are the exact posterior P(mode | Z_k) ∝ mu_0 prod_k N(nu_k; 0, S_k); the smoother keeps the
+    final probabilities at every step and smooths each mode by its own RTS."""
+    c = linear_case
+    mu0 = np.array([0.3, 0.7])
+    imm = linear_imm(np.eye(2), mu0)
+    B = et.relative_model("B")
+    h = imm.run(imm.initial_state(c["start"]), np.full(c["k"], DT_LIN), c["z"], sensors.relative_position(B, 0.2),
+                x_ego=c["xe"], P_ego=c["pe"])
+    logs, per_mode = [], []
+    for F, Q in c["mats"]:
+        Fs, Qs = (np.broadcast_to(a, (c["k"], c["n"], 6, 6)) for a in (F, Q))
+        xs, Ps, xp, Pp, ll = kalman(c["start"].x, c["start"].P, c["z"], Fs, Qs)
+        logs.append(np.cumsum(ll, axis=0))
+        per_mode.append(rts(xs, Ps, xp, Pp, Fs))
+    log_post = np.log(mu0) + np.stack(logs, axis=-1)  # (K, N, 2)
+    post = np.exp(log_post - log_post.max(axis=-1, keepdims=True))
+    post /= post.sum(axis=-1, keepdims=True)
+    assert np.allclose(h.mode_probabilities, post, rtol=0, atol=1e-10)
+    s = smooth_imm(imm, h, np.full(c["k"], DT_LIN), x_ego=c["xe"], P_ego=c["pe"])
+    assert np.allclose(s.mode_probabilities, post[-1][None], rtol=0, atol=1e-10)
+    for j in range(2):
+        assert np.allclose(s.mode_x[j], per_mode[j][0], rtol=0, atol=1e-8)
+        assert np.allclose(s.mode_cov[j], per_mode[j][1], rtol=0, atol=1e-8)
+    w = post[-1]
+    mean = w[None, :, 0, None] * per_mode[0][0] + w[None, :, 1, None] * per_mode[1][0]
+    assert np.allclose(s.x, mean, rtol=0, atol=1e-8)
+
+
+def exact_posterior(c):
+    """Every mode sequence r_1 .. r_{K-1} enumerated (r_0 only enters through Pi): the exact
+    filtered and smoothed mode probabilities and means of the jump-Markov linear system."""
+    k, n = c["k"], c["n"]
+    seqs = np.array(list(itertools.product((0, 1), repeat=k - 1)))  # (S, K-1)
+    s = len(seqs)
+    c1 = np.array([0.5, 0.5]) @ c["markov"]
+    log_prior = np.log(c1[seqs[:, 0]]) + np.sum(np.log(c["markov"][seqs[:, :-1], seqs[:, 1:]]), axis=1)
+    Fs = np.zeros((k, s * n, 6, 6))
+    Qs = np.zeros((k, s * n, 6, 6))
+    for j in range(1, k):
+        Fs[j] = np.repeat(np.stack([c["mats"][r][0] for r in seqs[:, j - 1]]), n, axis=0)
+        Qs[j] = np.repeat(np.stack([c["mats"][r][1] for r in seqs[:, j - 1]]), n, axis=0)
+    z = np.tile(c["z"], (1, s, 1))
+    x0, P0 = np.tile(c["start"].x, (s, 1)), np.tile(c["start"].P, (s, 1, 1))
+    xs, Ps, xp, Pp, ll = kalman(x0, P0, z, Fs, Qs)
+    x_s, _ = rts(xs, Ps, xp, Pp, Fs)
+    logw = log_prior[None, :, None] + np.cumsum(ll, axis=0).reshape(k, s, n)  # (K, S, N)
+    w = np.exp(logw - logw.max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    mode_at = np.concatenate([np.full((s, 1), -1), seqs], axis=1)  # mode of the step into k
+    filt_mu = np.stack([np.einsum("sn,s->n", w[j], mode_at[:, j] == 1) for j in range(1, k)])
+    filt_x = np.einsum("ksn,ksni->kni", w, xs.reshape(k, s, n, 6))
+    wK = w[-1]
+    smooth_mu = np.stack([np.einsum("sn,s->n", wK, mode_at[:, j] == 1) for j in range(1, k)])
+    smooth_x = np.einsum("sn,ksni->kni", wK, x_s.reshape(k, s, n, 6))
+    return filt_mu, filt_x, smooth_mu, smooth_x
+
+
+def test_imm_and_its_smoother_approximate_the_exact_switching_posterior(linear_case):
+    """Against the enumeration of all 2^8 mode sequences. The IMM is an approximation (it merges
+    the mixture every step), so the checks are bounds: filtered mode probabilities within 0.05 and
+    means within a quarter of the posterior standard deviation; smoothed means so in RMS over
+    steps, tracks and components, and much nearer the exact smoothed means than the filtered ones are. Kim's smoothed mode
+    probabilities do not see the states' evidence about the mode (imm_smoother's docstring): they
+    are only checked to be probabilities that end at the filtered ones."""
+    c = linear_case
+    imm = linear_imm(c["markov"])
+    B = et.relative_model("B")
+    dt = np.full(c["k"], DT_LIN)
+    h = imm.run(imm.initial_state(c["start"]), dt, c["z"], sensors.relative_position(B, 0.2), x_ego=c["xe"],
+                P_ego=c["pe"])
+    s = smooth_imm(imm, h, dt, x_ego=c["xe"], P_ego=c["pe"])
+    filt_mu, filt_x, _, smooth_x = exact_posterior(c)
+    sd = np.sqrt(np.diagonal(h.P, axis1=2, axis2=3))
+    assert np.max(np.abs(h.mode_probabilities[1:, :, 1] - filt_mu)) < 0.05
+    assert np.max(np.abs(h.x - filt_x) / sd) < 0.25
+    sd_s = np.sqrt(np.diagonal(s.P, axis1=2, axis2=3))
+    rms = np.sqrt(np.mean(((s.x - smooth_x) / sd_s) ** 2))
+    assert rms < 0.25
+    assert rms < 0.2 * np.sqrt(np.mean(((h.x - smooth_x) / sd_s) ** 2))
+    assert np.allclose(s.mode_probabilities.sum(axis=-1), 1.0) and np.all(s.mode_probabilities >= 0)
+    assert np.array_equal(s.mode_probabilities[-1], h.mode_probabilities[-1])
+
+
+# -- moment matching ------------------------------------------------------------------------------
+
+
+def test_moment_matching_equals_a_monte_carlo_of_the_mixture():
+    """Three Gaussians, one component an angle near +-pi: the matched mean and covariance are
+    the mixture's (sample moments of 400 000 draws, angles unwrapped about the reference)."""
+    rng = np.random.default_rng(2)
+    w = np.array([0.5, 0.3, 0.2])
+    means = np.array([[1.0, 3.1], [2.0, -3.05], [-1.0, 2.9]])
+    covs = np.array([np.diag([0.3, 0.01]), [[0.5, 0.02], [0.02, 0.02]], np.diag([0.1, 0.005])])
+    mean, cov = moment_match(w[None], means[None], covs[None], angle_indices=(1,))
+    n = 400_000
+    comp = rng.choice(3, size=n, p=w)
+    draws = means[comp] + np.einsum("nij,nj->ni", np.linalg.cholesky(covs)[comp], rng.normal(size=(n, 2)))
+    draws[:, 1] = 3.1 + wrap_angle(draws[:, 1] - 3.1)  # one branch of the angle, about the reference
+    mc_mean, mc_cov = draws.mean(axis=0), np.cov(draws.T)
+    se = np.sqrt(np.diag(mc_cov) / n)
+    assert np.all(np.abs(wrap_angle(mean[0] - mc_mean)) < 4 * se)
+    assert np.allclose(cov[0], mc_cov, rtol=0.02, atol=1e-4)
+
+
+def test_moment_matching_aligns_the_heading_branch():
+    """(psi, v, a) and (psi + pi, -v, -a) are the same motion: a C state on the other branch
+    averages like the same state."""
+    names = et.relative_model("C").state_names
+    from egotrack.filters.mixture import heading_symmetry
+
+    x = np.array([10.0, 2.0, 0.4, 0.1, 12.0, 1.0])
+    other = x * [1, 1, 1, 1, -1, -1]
+    other[2] = wrap_angle(x[2] + np.pi)
+    P = np.diag([1.0, 1.0, 0.01, 0.01, 0.5, 0.2])
+    mean, cov = moment_match(np.array([[0.6, 0.4]]), np.stack([x, other])[None], np.stack([P, P])[None],
+                             angle_indices=(2,), symmetry=heading_symmetry(names))
+    assert np.allclose(mean[0], x, atol=1e-12)
+    assert np.allclose(cov[0], P, atol=1e-12)
+
+
+# -- state conversion ------------------------------------------------------------------------------
+
+
+def random_states(rng, n):
+    xe = np.column_stack([rng.normal(0, 50, n), rng.normal(0, 50, n), rng.uniform(-np.pi, np.pi, n),
+                          rng.normal(0, 0.2, n), rng.uniform(5, 25, n), rng.normal(0, 1, n)])
+    xb = np.column_stack([rng.uniform(10, 50, n), rng.uniform(-10, 10, n), rng.normal(0, 10, n),
+                          rng.normal(0, 10, n), rng.normal(0, 2, n), rng.normal(0, 2, n)])
+    return xb, xe
+
+
+def ctra_from_cartesian(xt):
+    """Global WNJ state -> CTRA state, by hand (heading of the velocity, speed, yaw rate, tangential
+    acceleration)."""
+    px, py, vx, vy, ax, ay = xt
+    v = np.hypot(vx, vy)
+    return np.array([px, py, np.arctan2(vy, vx), (vx * ay - vy * ax) / v**2, v, (vx * ax + vy * ay) / v])
+
+
+def test_b_to_c_conversion_matches_the_hand_written_maps():
+    rng = np.random.default_rng(3)
+    xb, xe = random_states(rng, 20)
+    B, C, A = (et.relative_model(m) for m in "BCA")
+    got = state_conversion(B, C).convert(xb, xe)
+    want = np.stack([oracle.m_mixed_ctra(ctra_from_cartesian(oracle.m_mixed_inv(x, e)), e) for x, e in zip(xb, xe,
+                                                                                                            strict=True)])
+    want[:, 2] = wrap_angle(want[:, 2])
+    assert np.allclose(wrap_angle(got - want), 0, atol=1e-9)
+    back = state_conversion(C, B).convert(got, xe)
+    assert np.allclose(back, xb, atol=1e-9)
+    # A (pure relative) depends on the ego's motion: through the maps at the actual ego pose
+    got_a = state_conversion(A, C).convert(xb, xe)
+    want_a = np.stack([oracle.m_mixed_ctra(ctra_from_cartesian(oracle.m_pure_inv(x, e)), e) for x, e in zip(xb, xe,
+                                                                                                             strict=True)])
+    assert np.allclose(wrap_angle(got_a - want_a), 0, atol=1e-8)
+    assert state_conversion(A, C).needs_ego and not state_conversion(B, C).needs_ego
+    assert np.allclose(state_conversion(C, A).convert(got_a, xe), xb, atol=1e-8)
+
+
+@pytest.mark.parametrize("pair", ["BC", "CB", "AC", "AB"])
+def test_conversion_jacobians_match_finite_differences(pair):
+    rng = np.random.default_rng(4)
+    xb, xe = random_states(rng, 8)
+    src, dst = (et.relative_model(m) for m in pair)
+    conv = state_conversion(src, dst)
+    x = xb if pair[0] != "C" else state_conversion(et.relative_model("B"), src).convert(xb, xe)
+    J, Je = conv.jacobians(x, xe)
+    h = 1e-6
+    for arg, jac in ((0, J), (1, Je)):
+        for i in range(6):
+            step = np.zeros(6)
+            step[i] = h
+            args_p, args_m = [x, xe], [x, xe]
+            args_p[arg] = args_p[arg] + step
+            args_m[arg] = args_m[arg] - step
+            fd = wrap_angle(conv.convert(*args_p) - conv.convert(*args_m)) / (2 * h)
+            assert np.allclose(jac[:, :, i], fd, rtol=1e-6, atol=1e-6), (pair, arg, i)
+
+
+def test_first_order_conversion_against_a_monte_carlo_of_the_map():
+    """B -> C at 15 m/s with a velocity known to 0.3 m/s: the linearised moments agree with the
+    sample moments of 200 000 exactly converted draws (the first-order error, O(sigma^2 / v^2),
+    is far below the tolerances here); docs/imm.md shows where it stops agreeing."""
+    rng = np.random.default_rng(8)
+    B, C = et.relative_model("B"), et.relative_model("C")
+    conv = state_conversion(B, C)
+    x = np.array([[25.0, 3.0, 12.0, 9.0, 0.5, -0.3]])
+    xe = np.array([[0.0, 0.0, 0.4, 0.05, 14.0, 0.2]])
+    P = np.diag([0.5, 0.5, 0.3, 0.3, 0.2, 0.2]) ** 2
+    g = conv.gaussian(Gaussian(x, P[None]), xe)
+    n = 200_000
+    draws = conv.convert(x + rng.normal(size=(n, 6)) @ np.linalg.cholesky(P).T, np.repeat(xe, n, axis=0))
+    mc_mean, mc_cov = draws.mean(axis=0), np.cov(draws.T)
+    sd = np.sqrt(np.diag(mc_cov))
+    se_mean = sd / np.sqrt(n)
+    se_cov = np.sqrt((np.outer(sd, sd) ** 2 + mc_cov**2) / n)  # standard error of a sample covariance
+    # the first-order map misses O(sigma^2 / v^2) of the moments: 1 % of each standard deviation here
+    assert np.all(np.abs(g.x[0] - mc_mean) < 5 * se_mean + 0.01 * sd)
+    assert np.all(np.abs(g.P[0] - mc_cov) < 5 * se_cov + 0.01 * np.outer(sd, sd))
+
+
+def test_conversion_at_zero_speed_resets_the_undefined_heading_to_its_prior():
+    B, C = et.relative_model("B"), et.relative_model("C")
+    g = state_conversion(B, C).gaussian(Gaussian(np.array([[20.0, 1.0, 0, 0, 0, 0]]), np.eye(6)[None]),
+                                        np.array([[0, 0, 0, 0, 10.0, 0]]))
+    assert np.all(np.isfinite(g.x)) and np.all(np.isfinite(g.P))
+    assert g.P[0, 2, 2] == unmeasured_sigma("psi_rel") ** 2 and g.P[0, 3, 3] == unmeasured_sigma("psi_dot") ** 2
+    assert np.allclose(g.P[0, 2, [0, 1, 3, 4, 5]], 0) and np.allclose(g.P[0, :2, :2], np.eye(2))
+
+
+def test_conversion_refuses_what_it_cannot_convert():
+    custom = GlobalModel("blob", ("x", "y", "q"), ("n",), Layout("custom"), lambda x, nu: x * 0)
+    kin = et.get_model("ctra").kinematics(et.get_model("ctra").symbols()[0])
+    with pytest.raises(ModelError, match="blob"):
+        state_from_kinematics(custom, kin)
+    with pytest.raises(InputError, match="source"):
+        state_conversion("B", et.relative_model("C"))
+    with pytest.raises(InputError, match="x_ego"):
+        state_conversion(et.relative_model("B"), et.relative_model("C")).convert(np.zeros((2, 6)), np.zeros((3, 6)))
+
+
+# -- consistency on a manoeuvring target -------------------------------------------------------------
+
+QUIET, AGILE = (0.05, 1.0), (2.0, 40.0)  # target (psi_ddot, a_dot) variances of the two regimes
+
+
+def test_imm_is_consistent_on_a_switching_target():
+    """A CTRA target that switches between calm driving and manoeuvres (a Markov chain with the
+    IMM's own matrix), simulated with C's own discrete model and a CTRA ego whose estimate is
+    the truth plus N(0, P_EGO). NEES: at each step M times the Monte Carlo average is chi-square
+    with M n degrees of freedom for a consistent filter (tests/test_filters.py); the time
+    average must lie in that 95 % interval."""
+    rng = np.random.default_rng(21)
+    m_runs, k = 100, 150
+    markov = np.array([[0.97, 0.03], [0.05, 0.95]])
+    C = et.relative_model("C")
+    ego_tr = GlobalTransition("ctra")
+    rel = np.column_stack([rng.uniform(15, 50, m_runs), rng.uniform(-8, 8, m_runs), rng.uniform(-0.3, 0.3, m_runs),
+                           rng.uniform(-0.1, 0.1, m_runs), rng.uniform(12, 25, m_runs), rng.uniform(-1, 1, m_runs)])
+    ego = np.column_stack([np.zeros(m_runs), np.zeros(m_runs), rng.uniform(-np.pi, np.pi, m_runs),
+                           rng.uniform(-0.1, 0.1, m_runs), rng.uniform(12, 25, m_runs), rng.uniform(-1, 1, m_runs)])
+    mode = rng.integers(0, 2, m_runs)
+    rels, egos = [rel], [ego]
+    for _ in range(k - 1):
+        mode = np.array([rng.choice(2, p=markov[r]) for r in mode])
+        var = np.where(mode[:, None] == 0, QUIET, AGILE)
+        nu_t = rng.normal(size=(m_runs, 2)) * np.sqrt(var)
+        nu_e = rng.multivariate_normal([0, 0], V_EGO, m_runs)
+        rels.append(C.transition(rels[-1], egos[-1], DT, np.column_stack([nu_t, nu_e])))
+        egos.append(ego_tr.transition(egos[-1], DT, nu_e))
+    rels, egos = np.stack(rels), np.stack(egos)
+    ego_est = egos + rng.normal(size=egos.shape) @ np.linalg.cholesky(P_EGO + 1e-15 * np.eye(6)).T
+    sensor = sensors.relative_position(C, 0.3)
+    z = rels[..., :2] + rng.normal(size=(k, m_runs, 2)) * 0.3
+    imm = InteractingMultipleModel([c_filter(V_t=QUIET), c_filter(V_t=AGILE)], markov, [0.5, 0.5])
+    P0 = np.diag([0.3, 0.3, 0.05, 0.05, 0.5, 0.5]) ** 2
+    start = Gaussian(rels[0] + rng.normal(size=(m_runs, 6)) @ np.linalg.cholesky(P0).T,
+                     np.broadcast_to(P0, (m_runs, 6, 6)).copy())
+    h = imm.run(imm.initial_state(start), np.full(k, DT), z, sensor, x_ego=ego_est,
+                P_ego=np.broadcast_to(P_EGO, (k, m_runs, 6, 6)))
+    e = rels - h.x
+    e[..., 2] = wrap_angle(e[..., 2])
+    nees = np.einsum("kni,kni->kn", e, np.linalg.solve(h.P, e[..., None])[..., 0])
+    lo, hi = chi2.ppf(0.025, m_runs * 6) / m_runs, chi2.ppf(0.975, m_runs * 6) / m_runs
+    assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
+    # and the IMM beats both of its modes run alone on this target
+    rmse = {}
+    for label, f in (("quiet", c_filter(V_t=QUIET)), ("agile", c_filter(V_t=AGILE))):
+        hf = run_filter(f, start, np.full(k, DT), z, sensor, x_ego=ego_est,
+                        P_ego=np.broadcast_to(P_EGO, (k, m_runs, 6, 6)))
+        rmse[label] = np.sqrt(np.mean(np.sum((hf.x[..., :2] - rels[..., :2]) ** 2, axis=-1)))
+    rmse_imm = np.sqrt(np.mean(np.sum((h.x[..., :2] - rels[..., :2]) ** 2, axis=-1)))
+    assert rmse_imm < min(rmse.values()), (rmse_imm, rmse)
+
+
+# -- the interface ------------------------------------------------------------------------------------
+
+
+def mixed_imm():
+    B = et.relative_model("B")
+    return InteractingMultipleModel([relative_ekf(B, np.diag([30.0, 30.0, *np.diag(V_EGO)])), c_filter()],
+                                    [[0.95, 0.05], [0.05, 0.95]], output=1)
+
+
+def test_b_and_c_modes_run_with_one_sensor_per_mode_and_track_subsets():
+    rng = np.random.default_rng(6)
+    k, n = 30, 5
+    xe, pe = ego_track(k, n, rng)
+    imm = mixed_imm()
+    sens = imm.sensor(lambda m: sensors.relative_position(m, 0.3))
+    assert isinstance(sens, ModeSensors) and sens.dim == 2
+    z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
+    start = [initialize_paper(m, z[0], sens.R) for m in imm.models]
+    state = imm.initial_state(start, x_ego=xe[0], P_ego=pe[0])
+    for j in range(1, k):
+        state = imm.update(imm.predict(state, DT, xe[j - 1], pe[j - 1]), z[j], sens, xe[j], pe[j]).state
+    assert isinstance(state, IMMState) and state.x.shape == (n, 6) and state.mode_probabilities.shape == (n, 2)
+    assert np.allclose(state.mode_probabilities.sum(axis=1), 1.0)
+    sub = state.take(np.array([3, 1]))
+    assert np.array_equal(sub.x, state.x[[3, 1]]) and np.array_equal(sub.modes[0].P, state.modes[0].P[[3, 1]])
+    back = IMMState.concatenate([state.take(np.arange(2)), state.take(np.arange(2, n))])
+    for a, b in ((back.x, state.x), (back.mode_probabilities, state.mode_probabilities), (back.modes[1].x,
+                                                                                          state.modes[1].x)):
+        assert np.array_equal(a, b)
+    mp = imm.predict_measurement(state, sens)
+    assert mp.z.shape == (n, 2) and mp.S.shape == (n, 2, 2) and mp.H.shape == (n, 2, 6)
+    # the mixture's S: the modes' S plus the spread of their predicted measurements
+    zs = np.stack([g.x[:, :2] for g in state.modes], axis=1)
+    Ss = np.stack([g.P[:, :2, :2] + sens.R for g in state.modes], axis=1)
+    want_z, want_S = moment_match(state.mode_probabilities, zs, Ss)
+    assert np.allclose(mp.z, want_z) and np.allclose(mp.S, want_S)
+    # a plain Gaussian in the output space is taken as new tracks
+    lifted = imm.predict(initialize_paper(imm.model, z[0], sens.R), DT, xe[0], pe[0])
+    assert np.allclose(lifted.mode_probabilities, imm.initial_probabilities)
+
+
+def test_bad_arguments_are_refused_by_name_and_change_nothing():
+    ekf = c_filter()
+    for markov, what in (([[0.9, 0.2], [0.1, 0.9]], "sum to 1"), ([[1.1, -0.1], [0.0, 1.0]], r"\[0, 1\]"),
+                         ([[1.0]], r"\(2, 2\)"), ([[np.nan, 1], [0, 1]], "finite")):
+        with pytest.raises(InputError, match="markov"):
+            InteractingMultipleModel([ekf, ekf], markov)
+        del what
+    with pytest.raises(InputError, match="initial_probabilities"):
+        InteractingMultipleModel([ekf, ekf], np.eye(2), [0.7, 0.7])
+    with pytest.raises(InputError, match="output"):
+        InteractingMultipleModel([ekf, ekf], np.eye(2), output=2)
+    with pytest.raises(InputError, match="filters"):
+        InteractingMultipleModel([ekf, "C"], np.eye(2))
+    with pytest.raises(InputError, match="filters"):
+        InteractingMultipleModel([], np.eye(0))
+    imm = mixed_imm()
+    B = et.relative_model("B")
+    z0 = np.array([[20.0, 1.0]])
+    state = imm.initial_state([initialize_paper(m, z0, np.eye(2)) for m in imm.models])
+    xe = np.array([[0, 0, 0.1, 0, 15.0, 0]])
+    before = state.x.copy()
+    with pytest.raises(InputError, match="one sensor per mode"):
+        imm.update(state, z0, sensors.relative_position(B, 0.3), xe, P_EGO)
+    with pytest.raises(InputError, match="same noise"):
+        ModeSensors((sensors.relative_position(B, 0.3), sensors.relative_position(et.relative_model("C"), 0.4)))
+    with pytest.raises(InputError, match="IMMStates"):
+        IMMState.concatenate([])
+    bad = IMMState(state.x, state.P, modes=state.modes, mode_probabilities=np.array([[0.5, 0.6]]))
+    with pytest.raises(InputError, match="mode_probabilities"):
+        imm.predict(bad, DT, xe, P_EGO)
+    with pytest.raises(InputError, match="dt"):
+        imm.predict(state, -1.0, xe, P_EGO)
+    assert np.array_equal(state.x, before)
+    # A's conversion depends on the ego's motion: without x_ego there is nothing to convert with
+    A = et.relative_model("A")
+    imm_a = InteractingMultipleModel([relative_ekf(A, np.diag([30.0, 30.0, *np.diag(V_EGO)])), c_filter()],
+                                     np.eye(2), output=1)
+    with pytest.raises(InputError, match="x_ego"):
+        imm_a.initial_state([initialize_paper(m, z0, np.eye(2)) for m in imm_a.models])
