@@ -280,9 +280,10 @@ def test_imm_and_its_smoother_approximate_the_exact_switching_posterior(linear_c
     """Against the enumeration of all 2^8 mode sequences. The IMM is an approximation (it merges
     the mixture every step), so the checks are bounds: filtered mode probabilities within 0.05 and
     means within a quarter of the posterior standard deviation; smoothed means so in RMS over
-    steps, tracks and components, and much nearer the exact smoothed means than the filtered ones are. Kim's smoothed mode
-    probabilities do not see the states' evidence about the mode (imm_smoother's docstring): they
-    are only checked to be probabilities that end at the filtered ones."""
+    steps, tracks and components, and much nearer the exact smoothed means than the filtered ones
+    are. Kim's smoothed mode probabilities do not see the states' evidence about the mode
+    (imm_smoother's docstring): they are only checked to be probabilities that end at the
+    filtered ones."""
     c = linear_case
     imm = linear_imm(c["markov"])
     B = et.relative_model("B")
@@ -574,3 +575,48 @@ def test_bad_arguments_are_refused_by_name_and_change_nothing():
                                      np.eye(2), output=1)
     with pytest.raises(InputError, match="x_ego"):
         imm_a.initial_state([initialize_paper(m, z0, np.eye(2)) for m in imm_a.models])
+
+
+def test_merge_of_alternatives_is_the_mixture_per_mode():
+    """JPDA's combination: one alternative per track gives the state back; with one mode the
+    merge is the moment-matched mixture of the alternatives' Gaussians."""
+    imm = mixed_imm()
+    z0 = np.array([[20.0, 1.0], [30.0, -2.0]])
+    xe = np.array([[0, 0, 0.1, 0, 15.0, 0]] * 2)
+    sens = imm.sensor(lambda m: sensors.relative_position(m, 0.3))
+    state = imm.predict(imm.initial_state([initialize_paper(m, z0, sens.R) for m in imm.models]), DT, xe, P_EGO)
+    same = imm.merge(state, np.ones(2), np.ones(2, dtype=int))
+    assert np.allclose(same.x, state.x) and np.allclose(same.mode_probabilities, state.mode_probabilities)
+    one = InteractingMultipleModel([c_filter()], [[1.0]])
+    prior = one.predict(one.initial_state(initialize_paper(one.model, z0, sens.R)), DT, xe, P_EGO)
+    alternatives = [prior.take([0]), one.update(prior.take([0]), z0[:1] + 0.5, sens.sensors[1], xe[:1]).state,
+                    one.update(prior.take([0]), z0[:1] - 0.4, sens.sensors[1], xe[:1]).state, prior.take([1])]
+    w = np.array([0.2, 0.5, 0.3, 1.0])
+    merged = one.merge(IMMState.concatenate(alternatives), w, np.array([3, 1]))
+    xs = np.stack([a.x[0] for a in alternatives[:3]])[None]
+    Ps = np.stack([a.P[0] for a in alternatives[:3]])[None]
+    want_x, want_P = moment_match(w[None, :3], xs, Ps, angle_indices=(2,))
+    assert np.allclose(merged.x[0], want_x[0], atol=1e-12) and np.allclose(merged.P[0], want_P[0], atol=1e-12)
+    assert np.allclose(merged.x[1], prior.x[1])
+    with pytest.raises(InputError, match="counts"):
+        one.merge(IMMState.concatenate(alternatives), w, np.array([2, 1]))
+
+
+@pytest.mark.parametrize("association", ["gnn", "jpda"])
+def test_the_tracker_runs_an_imm_of_b_and_c(association):
+    """The multi-target tracker (egotrack.tracking) with the IMM of modes in different state spaces
+    (B and C), births through the IMM's initial_state, JPDA through its merge."""
+    from egotrack.tracking import Initiator, Tracker, TrackerConfig
+
+    imm = mixed_imm()
+    sens = imm.sensor(lambda m: sensors.relative_position(m, 0.3))
+    tracker = Tracker(imm, sens, Initiator(imm.model, sens.sensors[imm.output], to_state=imm.initial_state),
+                      TrackerConfig(association=association, clutter_density=1e-4, new_target_density=1e-4))
+    xe, pe = np.array([0.0, 0.0, 0.0, 0.0, 15.0, 0.0]), np.diag([0, 0, 0, 1e-4, 0.01, 0.01])
+    rng = np.random.default_rng(1)
+    for k in range(25):
+        truth = np.array([[30.0 - 0.3 * k, 1.0], [45.0, -3.0 + 0.1 * k]])
+        res = tracker.step(0.1 * k, truth + rng.normal(size=(2, 2)) * 0.3, xe, pe)
+    assert res.ids.size == 2 and isinstance(tracker.state, IMMState)
+    err = np.min(np.hypot(*(res.x[:, None, :2] - truth[None]).transpose(2, 0, 1)), axis=0)
+    assert np.all(err < 1.0), err

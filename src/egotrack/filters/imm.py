@@ -532,6 +532,62 @@ class InteractingMultipleModel:
         return IMMUpdate(_state(x, P, modes, mu, True), innov, S, nis, log_likelihood, used.copy(), status,
                          modes=ups)
 
+    def merge(self, components: IMMState, weights, counts, x_ego=None, P_ego=None) -> IMMState:
+        """N tracks' alternatives merged into one IMM state each (the JPDA combination of
+        :mod:`egotrack.tracking`; Bar-Shalom, Willett and Tian, *Tracking and Data Fusion*, 2011,
+        IMM-JPDA): ``components`` holds ``counts[t]`` alternatives of track t one after the other
+        with weights ``weights`` (summing to 1 per track). Mode j's probability is
+        sum_a w_a mu_j^a and its estimate the moment-matched mixture of the alternatives' mode-j
+        estimates with the weights w_a mu_j^a.
+
+        Parameters
+        ----------
+        components : IMMState
+            sum(counts) alternatives.
+        weights : array_like, shape (sum(counts),)
+        counts : array_like of int, shape (N,), each >= 1
+        x_ego, P_ego : array_like, optional
+            The ego state of the N tracks, (N, n_ego), where the output's conversion needs it.
+
+        Returns
+        -------
+        IMMState
+            N tracks.
+
+        Raises
+        ------
+        InputError
+            If the shapes do not fit.
+        """
+        comps = self.check_state(components)
+        cnt = np.asarray(counts)
+        w = np.asarray(weights, dtype=float)
+        if cnt.ndim != 1 or np.any(cnt < 1) or cnt.sum() != comps.n_tracks or w.shape != (comps.n_tracks,):
+            raise InputError(f"counts, weights: expected counts >= 1 summing to the {comps.n_tracks} components and "
+                             f"one weight each, got counts of shape {cnt.shape} (sum {cnt.sum()}) and weights "
+                             f"{w.shape}")
+        n, k = cnt.size, int(cnt.max())
+        starts = np.r_[0, np.cumsum(cnt)[:-1]]
+        owner = np.repeat(np.arange(n), cnt)
+        slot = np.arange(cnt.sum()) - np.repeat(starts, cnt)
+        index = np.repeat(starts[:, None], k, axis=1)  # padding: zero-weight copies of the first
+        index[owner, slot] = np.arange(cnt.sum())
+        beta = np.zeros((n, k))
+        beta[owner, slot] = w
+        joint = beta[:, :, None] * comps.mode_probabilities[index]  # (N, K, M)
+        mu = joint.sum(axis=1)
+        modes = []
+        for j, g in enumerate(comps.modes):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                wj = np.where(mu[:, j:j + 1] > 0, joint[:, :, j] / mu[:, j:j + 1], beta)
+            x, P = moment_match(wj, g.x[index], g.P[index], angle_indices=self.models[j].angle_indices,
+                                symmetry=self.symmetries[j], reference=np.zeros(n, dtype=int))
+            modes.append(_frozen(x, P))
+        mu = mu / mu.sum(axis=1, keepdims=True)
+        xe, pe = self._ego(x_ego, P_ego, n, self._needs_ego((i, self.output) for i in range(self.n_modes)))
+        x, P = self.combine(modes, mu, xe, pe)
+        return _state(x, P, modes, mu, True)
+
     def step(self, state: Gaussian, dt, z, sensor, x_ego=None, P_ego=None, *, x_ego_z=None, P_ego_z=None,
              mask=None) -> IMMUpdate:
         """:meth:`predict` over *dt* (ego at the start of the step) then :meth:`update` with *z* (the ego
