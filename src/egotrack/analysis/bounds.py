@@ -1,0 +1,139 @@
+"""The posterior Cramér–Rao bound (PCRB) of relative tracking from a moving, uncertain ego.
+
+For x_{k+1} = F(x_k) + w_k, z_k = h(x_k) + v_k the PCRB (Tichavský, Muravchik, Nehorai 1998)
+propagates the information J_k by
+
+    J_{k+1} = D22 - D21 (J_k + D11)^-1 D12,   D11 = E[A^T Q^-1 A], D12 = -E[A^T] Q^-1,
+    D22 = Q^-1 + E[H^T R^-1 H],
+
+which needs Q^-1. A relative model's noise Q = B P_ego B^T + G V G^T (section "Solution") is
+singular or nearly so: six states driven by four noises and the ego's three observable rates
+(docs/bounds.md measures its condition number). With the expectations replaced by their values
+along a true trajectory (Jacobians A_k, B_k, G_k, H_k evaluated at the true states), the
+recursion is, by the matrix inversion lemma, the Riccati equation of the Kalman filter in
+covariance form (Bergman 1999, sec. 4.2), which needs no inverse of Q:
+
+    P_{k+1|k} = A_k P_k A_k^T + Q_k
+    P_{k+1}   = P_{k+1|k} - P_{k+1|k} H^T (H P_{k+1|k} H^T + R)^-1 H P_{k+1|k}
+
+(computed here in Joseph form, by the filter's own equations, :mod:`egotrack.filters.core`, in
+:func:`egotrack.filters.smoother.linearized_pass` with zero innovations).
+It is the covariance an EKF would report if it were linearised at the truth: exact for a
+linear-Gaussian system, and for a nonlinear one the bound along the trajectory that the
+Monte Carlo average over trajectories turns into the study's bound. Q_k comes from the filter
+it is given, evaluated at the truth — B P_ego B^T with the ego estimate's covariance (the ego
+estimate's error enters as white input noise, as the paper's decoupled ego estimator assumes),
+G V G^T with the true noise, and any ``extra_noise`` (the study's heading perturbation,
+:mod:`egotrack.filters.perturbation`). The prior is the covariance at step 0.
+
+The non-causal (smoother) bound is the Rauch-Tung-Striebel covariance recursion along the same
+truth (:func:`egotrack.filters.smoother.rts_backward`): the bound of any estimator that uses
+all K measurements. It is never above the causal bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import validation as check
+from ..errors import InputError
+from ..filters.core import Gaussian
+from ..filters.ekf import ExtendedKalmanFilter
+from ..filters.smoother import linearized_pass, rts_backward
+from ..sensors import Sensor
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The PCRB along K steps of N true trajectories.
+
+    ``P`` (K, N, n, n): the causal (filtering) bound; ``P_pred`` (K - 1, N, n, n): the predicted
+    bound of each step (row k: step k + 1); ``P_smooth`` (K, N, n, n) or None: the smoother
+    bound; ``position`` (2,): the indices of the relative position in the state."""
+
+    P: np.ndarray
+    P_pred: np.ndarray
+    P_smooth: np.ndarray | None
+    position: tuple[int, int]
+
+    def position_mse(self, smoothed: bool = False) -> np.ndarray:
+        """(K, N) bound on the mean square position error, P_xx + P_yy (m^2)."""
+        P = self.P_smooth if smoothed else self.P
+        if P is None:
+            raise InputError("smoothed: this bound was computed without the smoother bound (smoother=False)")
+        i, j = self.position
+        return P[..., i, i] + P[..., j, j]
+
+    def position_rmse(self, smoothed: bool = False, mask=None) -> float:
+        """sqrt of the mean of :meth:`position_mse` over all steps (or those where *mask* (K, N) is
+        True): the bound on the study's RMSE = sqrt(av_jk Delta_jk^2)."""
+        mse = self.position_mse(smoothed)
+        return float(np.sqrt(np.mean(mse if mask is None else mse[np.asarray(mask, dtype=bool)])))
+
+
+def _position(names) -> tuple[int, int]:
+    for x, y in (("x", "y"), ("x_rel", "y_rel")):
+        if x in names and y in names:
+            return names.index(x), names.index(y)
+    raise InputError(f"ekf: its state {tuple(names)} has no relative position (x, y) or (x_rel, y_rel)")
+
+
+def pcrb(ekf: ExtendedKalmanFilter, truth, dt, sensor: Sensor, P0, *, x_ego=None, P_ego=None, mask=None,
+         smoother: bool = True, state_names=None) -> Bound:
+    """The posterior Cramér–Rao bound along true trajectories (covariance form, see the module
+    docstring), batched over trajectories.
+
+    Parameters
+    ----------
+    ekf : ExtendedKalmanFilter
+        A filter built with the *true* noise model (its process gives A_k and Q_k; for a
+        relative model Q = B P_ego B^T + G V G^T + extra_noise).
+    truth : array_like (K, N, n)
+        The true states in the filter's coordinates (angles in radians).
+    dt : float or array_like (K,) or (K, N)
+        Steps in s; ``dt[k]`` leads into step k (``dt[0]`` is unused), as in ``run_filter``.
+    sensor : Sensor
+        The measurement model (its R, and its Jacobian at the truth).
+    P0 : array_like (n, n) or (N, n, n)
+        The prior: the covariance at step 0 (no update at step 0, as ``run_filter``).
+    x_ego : array_like (K, N, n_ego), optional
+        The *true* ego states (relative models): the Jacobians are evaluated there.
+    P_ego : array_like (K, N, n_ego, n_ego), optional
+        The covariance of the ego estimate the filters receive (the input noise B P_ego B^T).
+    mask : array_like (K, N) of bool, optional
+        Steps that have a measurement (default all); the others are predicted only.
+    smoother : bool
+        Also compute the smoother (non-causal) bound.
+    state_names : sequence of str, optional
+        The state's names, to find the position (default: the filter's model's, if it has one).
+
+    Returns
+    -------
+    Bound
+
+    Raises
+    ------
+    InputError
+        On malformed arrays (shapes, non-finite entries, covariances that are not PSD).
+    """
+    if not isinstance(ekf, ExtendedKalmanFilter):
+        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
+    tr = np.asarray(truth, dtype=float)
+    if tr.ndim != 3 or tr.shape[2] != ekf.n or tr.shape[0] < 1:
+        raise InputError(f"truth: expected shape (K, N, {ekf.n}), got {tr.shape}")
+    check.batch("truth", tr.reshape(-1, ekf.n), ekf.n)
+    prior = Gaussian(tr[0], check.covariance("P0", P0, ekf.n, tr.shape[1]))
+    lp = linearized_pass(ekf, tr, dt, sensor, prior, x_ego=x_ego, P_ego=P_ego, mask=mask)
+    Ps, P_pred = lp.P, lp.P_pred
+    names = state_names if state_names is not None else getattr(getattr(ekf.process, "model", None),
+                                                                "state_names", None)
+    position = _position(tuple(names)) if names is not None else (0, 1)
+    P_smooth = None
+    if smoother:
+        P_smooth = rts_backward(Ps, P_pred, lp.A)[1] if Ps.shape[0] > 1 else Ps.copy()
+    return Bound(Ps, P_pred, P_smooth, position)
+
+
+__all__ = ["Bound", "pcrb"]

@@ -1,0 +1,309 @@
+"""The Rauch-Tung-Striebel fixed-interval smoother over any extended Kalman filter, batched.
+
+After a forward pass (:func:`~egotrack.filters.run_filter`: filtered x_k, P_k), the RTS smoother
+runs backwards (Rauch, Tung, Striebel 1965; Bar-Shalom, Li, Kirubarajan, sec. 8.6):
+
+    C_k     = P_k A_{k+1}^T (P_{k+1|k})^-1
+    x_{k|K} = x_k + C_k (x_{k+1|K} - x_{k+1|k})
+    P_{k|K} = P_k + C_k (P_{k+1|K} - P_{k+1|k}) C_k^T
+
+with the EKF's own prediction: ``x_{k+1|k}``, ``P_{k+1|k} = A P_k A^T + Q`` and the state
+Jacobian ``A_{k+1}`` at the filtered x_k, all from the filter's process (``process.terms``, the
+call its predict makes), so Q is exactly the filter's: B P_ego B^T + G V G^T for a relative model
+(section "Solution"), the second-order terms and any ``extra_noise`` where the filter has them.
+The predictions of all steps are computed in one batched call (they depend only on the
+filtered estimates); only the backward recursion is a loop over steps. Angle components of the
+difference are wrapped to (-pi, pi]. Steps without a measurement need no special case: there
+the filtered estimate is the prediction. :func:`rts_backward` is the recursion alone, on given
+moments (the smoother bound of :mod:`egotrack.analysis.bounds` runs it along the truth).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import validation as check
+from ..errors import InputError
+from ..geometry import wrap_angle
+from .core import Gaussian, predict, symmetric, update
+from .ekf import ExtendedKalmanFilter
+from .run import History, run_filter
+
+
+@dataclass(frozen=True)
+class Smoothed:
+    """Smoothed estimates over K steps for N tracks: x (K, N, n), P (K, N, n, n)."""
+
+    x: np.ndarray
+    P: np.ndarray
+
+
+def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray | None = None,
+                 x_pred: np.ndarray | None = None, angle_indices: Sequence[int] = ()
+                 ) -> tuple[np.ndarray | None, np.ndarray]:
+    """The RTS backward recursion on given moments.
+
+    Parameters
+    ----------
+    P : ndarray (K, N, n, n)
+        Filtered covariances P_k.
+    P_pred, A : ndarray (K - 1, N, n, n)
+        Row k: the predicted covariance P_{k+1|k} and the Jacobian A_{k+1} of the step k -> k+1.
+    x, x_pred : ndarray (K, N, n) and (K - 1, N, n), optional
+        Filtered means and predicted means (row k: x_{k+1|k}); None: covariances only.
+    angle_indices : sequence of int
+        Components wrapped to (-pi, pi].
+
+    Returns
+    -------
+    (x_s, P_s)
+        Smoothed means (None without *x*) and covariances, shaped like *x* and *P*.
+    """
+    K = P.shape[0]
+    # C_k = P_k A^T P_pred^-1 = (P_pred^-1 A P_k)^T, P_pred symmetric: one batched solve.
+    gain = np.swapaxes(np.linalg.solve(P_pred, A @ P[:-1]), -1, -2)
+    Ps = np.empty_like(P)
+    Ps[-1] = P[-1]
+    xs = None
+    if x is not None:
+        xs = np.empty_like(x)
+        xs[-1] = x[-1]
+    for k in range(K - 2, -1, -1):
+        C = gain[k]
+        Ps[k] = symmetric(P[k] + C @ (Ps[k + 1] - P_pred[k]) @ np.swapaxes(C, -1, -2))
+        if xs is not None:
+            d = xs[k + 1] - x_pred[k]
+            for i in angle_indices:
+                d[:, i] = wrap_angle(d[:, i])
+            xs[k] = x[k] + np.einsum("nij,nj->ni", C, d)
+            for i in angle_indices:
+                xs[k][:, i] = wrap_angle(xs[k][:, i])
+    return xs, Ps
+
+
+def step_grid(dt, K: int, N: int) -> np.ndarray:
+    """The steps *dt* (a scalar, (K,) or (K, N), seconds) as a (K, N) array; ``dt[k]`` leads into
+    step k, as in ``run_filter``. Values are checked where they are used (``dt[1:]``)."""
+    dts = np.asarray(dt, dtype=float)
+    if dts.shape not in ((), (K,), (K, N)):
+        raise InputError(f"dt: expected a scalar or shape ({K},) or ({K}, {N}), got {dts.shape}")
+    return np.broadcast_to(dts if dts.ndim == 2 else dts.reshape((K, 1) if dts.ndim else ()), (K, N))
+
+
+def _per_step(name: str, value, K: int, N: int, width: int | None = None) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim < 3 or arr.shape[:2] != (K, N) or (width is not None and arr.shape[2] != width):
+        raise InputError(f"{name}: expected one entry per step and track, shape ({K}, {N}, ...), got {arr.shape}")
+    return arr
+
+
+def rts_smoother(ekf: ExtendedKalmanFilter, history: History, dt, *, x_ego=None, P_ego=None) -> Smoothed:
+    """Smooth a forward pass of *ekf* (Rauch-Tung-Striebel, see the module docstring).
+
+    Parameters
+    ----------
+    ekf : ExtendedKalmanFilter
+        The filter that produced *history* (any model: relative or global).
+    history : History
+        Its forward pass over K steps: :func:`~egotrack.filters.run_filter` with
+        ``record_covariance=True``.
+    dt : float or array_like (K,) or (K, N)
+        The steps the forward pass used (``dt[k]`` predicts into step k; ``dt[0]`` is unused).
+    x_ego, P_ego : array_like (K, N, n_ego) and (K, N, n_ego, n_ego), optional
+        The ego estimate the forward pass used (relative models): index k predicts out of step k.
+
+    Returns
+    -------
+    Smoothed
+        x (K, N, n) and P (K, N, n, n), the estimates given all K measurements.
+
+    Raises
+    ------
+    InputError
+        If the history has no covariances or an argument's shape does not match it.
+
+    Examples
+    --------
+    >>> hist = run_filter(ekf, initial, dt, z, sensor, x_ego=xe, P_ego=pe)   # doctest: +SKIP
+    >>> smooth = rts_smoother(ekf, hist, dt, x_ego=xe, P_ego=pe)              # doctest: +SKIP
+    """
+    if not isinstance(ekf, ExtendedKalmanFilter):
+        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
+    if not isinstance(history, History) or history.P is None:
+        raise InputError("history: expected a run_filter History with covariances (record_covariance=True)")
+    x, P = history.x, history.P
+    if x.ndim != 3 or x.shape[2] != ekf.n or P.shape != (*x.shape, ekf.n):
+        raise InputError(f"history: expected x (K, N, {ekf.n}) and P (K, N, {ekf.n}, {ekf.n}), "
+                         f"got {x.shape} and {P.shape}")
+    K, N, n = x.shape
+    steps = step_grid(dt, K, N)
+    xe, pe = _per_step("x_ego", x_ego, K, N), _per_step("P_ego", P_ego, K, N)
+    if K < 2:
+        return Smoothed(x.copy(), P.copy())
+    m = (K - 1) * N
+    h = check.steps("dt", steps[1:].reshape(m), m)
+    flat = check.batch("history.x", x[:-1].reshape(m, n), n)
+    F, A, Q = ekf.process.terms(flat, h, None if xe is None else xe[:-1].reshape(m, -1),
+                                None if pe is None else pe[:-1].reshape(m, *pe.shape[2:]))
+    pred = predict(F, A, P[:-1].reshape(m, n, n), Q, ekf.angle_indices)
+    xs, Ps = rts_backward(P, pred.P.reshape(K - 1, N, n, n), A.reshape(K - 1, N, n, n), x,
+                          pred.x.reshape(K - 1, N, n), ekf.angle_indices)
+    return Smoothed(xs, Ps)
+
+
+def _wrapped(d: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
+    for i in angle_indices:
+        d[..., i] = wrap_angle(d[..., i])
+    return d
+
+
+@dataclass(frozen=True)
+class LinearizedPass:
+    """A Kalman filter linearised about a nominal trajectory, K steps, N tracks: filtered ``x``
+    (K, N, n) and ``P`` (K, N, n, n), predicted ``x_pred`` and ``P_pred`` (K - 1, N, ...; row k is
+    step k + 1) and the Jacobians ``A`` (K - 1, N, n, n) of each step at the nominal."""
+
+    x: np.ndarray
+    P: np.ndarray
+    x_pred: np.ndarray
+    P_pred: np.ndarray
+    A: np.ndarray
+
+
+def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gaussian, *, z=None, x_ego=None,
+                    P_ego=None, mask=None) -> LinearizedPass:
+    """The filter *ekf* with every Jacobian, Q_k and R_k evaluated along the *nominal* trajectory.
+
+    The time update is ``x_{k+1|k} = F(xbar_k) + A(xbar_k) (x_k - xbar_k)``, ``P_{k+1|k} = A P A^T +
+    Q(xbar_k)``, and the measurement ``h(xbar_k) + H(xbar_k) (x - xbar_k)``; the equations are the
+    filter's own (:mod:`egotrack.filters.core`, Joseph form). With ``z=None`` every innovation is
+    zero and the means stay at the nominal: the covariances are then the posterior Cramér-Rao
+    bound along the nominal (:func:`egotrack.analysis.bounds.pcrb`). With measurements it is one
+    Gauss-Newton step of the smoother (:func:`iterated_rts_smoother`).
+
+    Parameters
+    ----------
+    ekf : ExtendedKalmanFilter
+        Its process gives F, A and Q, its measurement prediction h, H and R (with the ego's part).
+    nominal : array_like (K, N, n)
+        The trajectory the model is linearised about.
+    dt : float or array_like (K,) or (K, N)
+        Steps in s; ``dt[k]`` leads into step k.
+    sensor : Sensor
+        The measurement model.
+    initial : Gaussian
+        The estimate at step 0 (no update at step 0, as ``run_filter``).
+    z : array_like (K, N, m), optional
+        Measurements (non-finite allowed where *mask* is False); None: zero innovations.
+    x_ego, P_ego : array_like (K, N, n_ego) and (K, N, n_ego, n_ego), optional
+        The ego states the Jacobians are evaluated at and the ego covariance (relative models).
+    mask : array_like (K, N) of bool, optional
+        Steps that have a measurement (default all).
+
+    Returns
+    -------
+    LinearizedPass
+
+    Raises
+    ------
+    InputError
+        On malformed arrays (shapes, non-finite entries, covariances that are not PSD).
+    """
+    if not isinstance(ekf, ExtendedKalmanFilter):
+        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
+    nom = np.asarray(nominal, dtype=float)
+    n = ekf.n
+    if nom.ndim != 3 or nom.shape[2] != n or nom.shape[0] < 1:
+        raise InputError(f"nominal: expected shape (K, N, {n}), got {nom.shape}")
+    K, N, _ = nom.shape
+    flat = check.batch("nominal", nom.reshape(K * N, n), n)
+    steps = step_grid(dt, K, N)
+    masks = np.ones((K, N), dtype=bool) if mask is None else np.asarray(mask)
+    if masks.shape != (K, N) or masks.dtype != bool:
+        raise InputError(f"mask: expected a boolean array of shape ({K}, {N}), got {masks.dtype} {masks.shape}")
+    xe, pe = _per_step("x_ego", x_ego, K, N), _per_step("P_ego", P_ego, K, N)
+    xe = None if xe is None else xe.reshape(K * N, -1)
+    pe = None if pe is None else pe.reshape(K * N, *pe.shape[2:])
+    start = ekf.check_state(initial)
+    if start.n_tracks != N:
+        raise InputError(f"initial: {start.n_tracks} tracks, but nominal has {N}")
+    meas = ekf.predict_measurement(Gaussian(flat, np.zeros((K * N, n, n))), sensor, xe, pe)
+    hz = meas.z.reshape(K, N, -1)
+    H = meas.H.reshape(K, N, -1, n)
+    R = meas.S.reshape(K, N, *meas.S.shape[1:])  # H 0 H^T + R (+ the ego's part): the effective R
+    if z is not None:
+        zz = np.asarray(z, dtype=float)
+        if zz.shape != hz.shape:
+            raise InputError(f"z: expected shape {hz.shape}, got {zz.shape}")
+        if not np.all(np.isfinite(zz[masks])):
+            raise InputError("z: non-finite measurement where mask is True")
+        zz = np.where(masks[..., None], zz, 0.0)
+    xs, Ps = np.empty((K, N, n)), np.empty((K, N, n, n))
+    xs[0], Ps[0] = start.x, start.P
+    x_pred, P_pred = np.empty((max(K - 1, 0), N, n)), np.empty((max(K - 1, 0), N, n, n))
+    A = np.empty((max(K - 1, 0), N, n, n))
+    if K > 1:
+        m = (K - 1) * N
+        h = check.steps("dt", steps[1:].reshape(m), m)
+        F_flat, A_flat, Q_flat = ekf.process.terms(flat[:m], h, None if xe is None else xe[:m],
+                                                   None if pe is None else pe[:m])
+        F, A, Q = F_flat.reshape(K - 1, N, n), A_flat.reshape(K - 1, N, n, n), Q_flat.reshape(K - 1, N, n, n)
+    angles = ekf.angle_indices
+    for k in range(1, K):
+        d = _wrapped(xs[k - 1] - nom[k - 1], angles)
+        prior = predict(F[k - 1] + np.einsum("nij,nj->ni", A[k - 1], d), A[k - 1], Ps[k - 1], Q[k - 1], angles)
+        x_pred[k - 1], P_pred[k - 1] = prior.x, prior.P
+        if z is None:
+            z_k = z_pred = hz[k]
+        else:
+            z_k = zz[k]
+            z_pred = hz[k] + np.einsum("nij,nj->ni", H[k], _wrapped(prior.x - nom[k], angles))
+        post = update(prior, z_k, z_pred, H[k], R[k], masks[k], sensor.angle_components, angles)
+        xs[k], Ps[k] = post.state.x, post.state.P
+    return LinearizedPass(xs, Ps, x_pred, P_pred, A)
+
+
+def iterated_rts_smoother(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, sensor, *, x_ego=None, P_ego=None,
+                          mask=None, iterations: int = 3, start: Smoothed | None = None) -> Smoothed:
+    """The iterated extended RTS smoother (Bell 1994: Gauss-Newton on the whole trajectory).
+
+    Starts from *start* (default: :func:`run_filter` and :func:`rts_smoother`), then *iterations*
+    times linearises the model about the current smoothed trajectory, runs the linearised filter
+    (:func:`linearized_pass`) and the RTS recursion. It removes the EKF-RTS smoother's error where
+    the filter linearised about poor early estimates (an unknown initial heading or speed); each
+    iteration costs about one filter pass. Arguments as :func:`~egotrack.filters.run_filter`.
+
+    Returns
+    -------
+    Smoothed
+        The last iteration's smoothed estimates.
+
+    Raises
+    ------
+    InputError
+        For ``iterations < 0`` or malformed arrays.
+    """
+    if not isinstance(iterations, int | np.integer) or iterations < 0:
+        raise InputError(f"iterations: expected an integer >= 0, got {iterations!r}")
+    if start is None:
+        if np.ndim(z) != 3:
+            raise InputError(f"z: expected shape (K, N, m), got {np.shape(z)}")
+        dt = np.array(step_grid(dt, *np.shape(z)[:2]))  # run_filter takes (K,) or (K, N)
+        hist = run_filter(ekf, initial, dt, z, sensor, x_ego=x_ego, P_ego=P_ego, mask=mask)
+        start = rts_smoother(ekf, hist, dt, x_ego=x_ego, P_ego=P_ego)
+    nominal = start
+    for _ in range(iterations):
+        lp = linearized_pass(ekf, nominal.x, dt, sensor, initial, z=z, x_ego=x_ego, P_ego=P_ego, mask=mask)
+        xs, Ps = rts_backward(lp.P, lp.P_pred, lp.A, lp.x, lp.x_pred, ekf.angle_indices) if lp.A.size else \
+            (lp.x, lp.P)
+        nominal = Smoothed(xs, Ps)
+    return nominal
+
+
+__all__ = ["LinearizedPass", "Smoothed", "iterated_rts_smoother", "linearized_pass", "rts_backward", "rts_smoother",
+           "step_grid"]

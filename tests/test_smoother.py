@@ -1,0 +1,183 @@
+"""The batched EKF Rauch-Tung-Striebel smoother.
+
+Independent truths: FilterPy's ``KalmanFilter.rts_smoother`` on a linear-Gaussian case (white-
+noise-jerk target, ego at rest, no ego noise: the relative model is then linear), with missing
+measurements; Monte Carlo NEES consistency on data simulated from a nonlinear model's own
+dynamics with ego input noise (model C; the per-step M n degrees of freedom of
+tests/test_filters.py); batched equals one track at a time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import egotrack as et
+from egotrack.errors import InputError
+from egotrack.filters import EgoEstimator, Gaussian, History, relative_ekf, run_filter
+from egotrack.filters.smoother import iterated_rts_smoother, linearized_pass, rts_smoother, step_grid
+from egotrack.geometry import wrap_angle
+
+filterpy = pytest.importorskip("filterpy.kalman")
+
+DT = 0.04
+
+
+def linear_case(name: str, K: int, N: int, seed: int):
+    """Model *name* with the ego at rest (no yaw rate, speed, acceleration; no ego noise): the
+    relative dynamics are linear and time invariant."""
+    rng = np.random.default_rng(seed)
+    model = et.relative_model(name)
+    V = np.diag([40.0, 40.0, 0.0, 0.0])
+    xe = np.zeros((K, N, 6))
+    xe[..., 2] = rng.uniform(-3, 3, N)  # any global heading
+    x = np.zeros((K, N, 6))
+    x[0] = rng.normal(size=(N, 6)) * [20, 5, 8, 2, 1, 1]
+    for k in range(1, K):
+        noise = np.column_stack([rng.normal(size=(N, 2)) * np.sqrt(40.0), np.zeros((N, 2))])
+        x[k] = model.transition(x[k - 1], xe[k - 1], DT, noise)
+    sensor = et.sensors.relative_position(model, [0.5, 0.7])
+    z = x[..., :2] + rng.normal(size=(K, N, 2)) * [0.5, 0.7]
+    mask = rng.uniform(size=(K, N)) > 0.2
+    P0 = np.diag([0.25, 0.49, 64.0, 4.0, 1.0, 1.0])
+    return model, V, xe, x, sensor, z, mask, P0
+
+
+def filterpy_reference(A, Q, R, P0, x0, z, mask):
+    kf = filterpy.KalmanFilter(dim_x=6, dim_z=2)
+    kf.F, kf.Q, kf.H, kf.R, kf.P, kf.x = A, Q, np.eye(2, 6), R, P0.copy(), x0.copy()
+    xs, Ps = [kf.x.copy()], [kf.P.copy()]
+    for k in range(1, len(z)):
+        kf.predict()
+        kf.update(z[k] if mask[k] else None)
+        xs.append(kf.x.copy())
+        Ps.append(kf.P.copy())
+    K = len(z)
+    return kf.rts_smoother(np.array(xs), np.array(Ps), [A] * K, [Q] * K)[:2]
+
+
+@pytest.mark.parametrize("name", ["A", "B"])
+def test_linear_case_equals_filterpy_rts_smoother(name):
+    K, N = 80, 4
+    model, V, xe, x, sensor, z, mask, P0 = linear_case(name, K, N, seed=3)
+    ekf = relative_ekf(model, V)
+    x0 = x[0] + np.random.default_rng(4).normal(size=(N, 6)) @ np.linalg.cholesky(P0).T
+    p_ego = np.zeros((K, N, 6, 6))
+    hist = run_filter(ekf, Gaussian(x0, np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                      x_ego=xe, P_ego=p_ego, mask=mask)
+    smooth = rts_smoother(ekf, hist, np.full(K, DT), x_ego=xe, P_ego=p_ego)
+    for j in range(N):
+        _, A, _, G = model.linearize(x[0, j:j + 1], xe[0, j:j + 1], DT)
+        ref_x, ref_P = filterpy_reference(A[0], G[0] @ V @ G[0].T, sensor.R, P0, x0[j], z[:, j], mask[:, j])
+        np.testing.assert_allclose(smooth.x[:, j], ref_x, rtol=0, atol=1e-9 * np.max(np.abs(ref_x)))
+        np.testing.assert_allclose(smooth.P[:, j], ref_P, rtol=0, atol=1e-9 * np.max(np.abs(ref_P)))
+
+
+def test_iterated_smoother_on_a_linear_case_is_the_rts_smoother():
+    """Gauss-Newton on a linear-Gaussian problem: the RTS smoother is already the exact solution,
+    so every iteration returns it again (and the linearised filter about any nominal is the
+    Kalman filter itself)."""
+    K, N = 60, 3
+    model, V, xe, x, sensor, z, mask, P0 = linear_case("B", K, N, seed=6)
+    ekf = relative_ekf(model, V)
+    p_ego = np.zeros((K, N, 6, 6))
+    start = Gaussian(x[0].copy(), np.broadcast_to(P0, (N, 6, 6)).copy())
+    hist = run_filter(ekf, start, np.full(K, DT), z, sensor, x_ego=xe, P_ego=p_ego, mask=mask)
+    plain = rts_smoother(ekf, hist, DT, x_ego=xe, P_ego=p_ego)
+    lp = linearized_pass(ekf, x + 3.0, DT, sensor, start, z=z, x_ego=xe, P_ego=p_ego, mask=mask)
+    np.testing.assert_allclose(lp.x, hist.x, atol=1e-9 * np.abs(hist.x).max())
+    it = iterated_rts_smoother(ekf, start, DT, z, sensor, x_ego=xe, P_ego=p_ego, mask=mask, iterations=2)
+    np.testing.assert_allclose(it.x, plain.x, atol=1e-9 * np.abs(plain.x).max())
+    np.testing.assert_allclose(it.P, plain.P, atol=1e-9 * np.abs(plain.P).max())
+    with pytest.raises(InputError, match="iterations"):
+        iterated_rts_smoother(ekf, start, DT, z, sensor, x_ego=xe, P_ego=p_ego, iterations=-1)
+
+
+def test_batched_equals_one_track_at_a_time_and_a_scalar_step_equals_the_array():
+    K, N = 40, 3
+    model, V, xe, x, sensor, z, mask, P0 = linear_case("B", K, N, seed=5)
+    ekf = relative_ekf(model, V)
+    x0 = x[0].copy()
+    P_ego = np.zeros((K, N, 6, 6))
+    hist = run_filter(ekf, Gaussian(x0, np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                      x_ego=xe, P_ego=P_ego, mask=mask)
+    whole = rts_smoother(ekf, hist, DT, x_ego=xe, P_ego=P_ego)
+    for j in range(N):
+        one = History(hist.x[:, j:j + 1], hist.P[:, j:j + 1], hist.nis[:, j:j + 1], hist.log_likelihood[:, j:j + 1],
+                      hist.innovation[:, j:j + 1])
+        s = rts_smoother(ekf, one, np.full(K, DT), x_ego=xe[:, j:j + 1], P_ego=P_ego[:, j:j + 1])
+        np.testing.assert_allclose(s.x[:, 0], whole.x[:, j], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(s.P[:, 0], whole.P[:, j], rtol=1e-12, atol=1e-14)
+
+
+def test_smoother_is_consistent_on_a_nonlinear_model_with_ego_input_noise():
+    """Model C simulated from its own dynamics (tests/test_filters.py): the smoothed NEES lies in
+    the per-step M n interval, the smoothed covariance is below the filtered one, and so is the
+    position error."""
+    from test_filters import run_target_filter, simulate_own_model
+
+    rng = np.random.default_rng(3)
+    n, k = 100, 150
+    model, rel, _, ego_est = simulate_own_model("C", n, k, rng)
+    from test_filters import P_EGO, V_EGO, V_TARGET
+
+    _, hist = run_target_filter("C", rel, ego_est, rng)
+    ekf = relative_ekf(model, np.diag([*np.diag(V_TARGET["C"]), *np.diag(V_EGO)]))
+    smooth = rts_smoother(ekf, hist, np.full(k, DT), x_ego=ego_est, P_ego=np.broadcast_to(P_EGO, (k, n, 6, 6)))
+    e = rel - smooth.x
+    e[..., 2] = wrap_angle(e[..., 2])
+    nees = np.einsum("...i,...i->...", e, np.linalg.solve(smooth.P, e[..., None])[..., 0])
+    lo, hi = chi2.ppf([0.025, 0.975], n * 6) / n
+    assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
+    assert np.all(np.linalg.eigvalsh(hist.P - smooth.P) > -1e-9)
+    err_f = np.hypot(*(rel - hist.x)[..., :2].transpose(2, 0, 1))
+    err_s = np.hypot(*e[..., :2].transpose(2, 0, 1))
+    assert np.sqrt(np.mean(err_s**2)) < 0.9 * np.sqrt(np.mean(err_f**2))
+
+
+def test_smoothing_the_ego_estimator_a_global_process():
+    from test_filters import simulate_ego
+
+    rng = np.random.default_rng(8)
+    est = EgoEstimator()
+    n, k = 60, 100
+    truth, z = simulate_ego(n, k, rng, est.sensor)
+    init = est.initial_state(z[0])
+    init = Gaussian(truth[0] + rng.normal(size=(n, 6)) @ np.linalg.cholesky(init.P[0]).T, init.P)
+    hist = run_filter(est.ekf, init, np.full(k, DT), z, est.sensor)
+    smooth = rts_smoother(est.ekf, hist, DT)
+    e = truth - smooth.x
+    e[..., 2] = wrap_angle(e[..., 2])
+    nees = np.einsum("...i,...i->...", e, np.linalg.solve(smooth.P, e[..., None])[..., 0])
+    lo, hi = chi2.ppf([0.025, 0.975], n * 6) / n
+    assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
+    # the speed, which is measured, is known better with the future measurements too
+    assert np.all(smooth.P[:-1, :, 4, 4] < hist.P[:-1, :, 4, 4])
+
+
+def test_bad_arguments_are_named_and_one_step_passes_through():
+    K, N = 10, 2
+    model, V, xe, x, sensor, z, _, P0 = linear_case("B", K, N, seed=1)
+    ekf = relative_ekf(model, V)
+    p_ego = np.zeros((K, N, 6, 6))
+    hist = run_filter(ekf, Gaussian(x[0], np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                      x_ego=xe, P_ego=p_ego)
+    with pytest.raises(InputError, match="record_covariance"):
+        rts_smoother(ekf, History(hist.x, None, hist.nis, hist.log_likelihood, hist.innovation), DT, x_ego=xe,
+                     P_ego=p_ego)
+    with pytest.raises(InputError, match="dt"):
+        rts_smoother(ekf, hist, np.full(K + 1, DT), x_ego=xe, P_ego=p_ego)
+    with pytest.raises(InputError, match="dt"):
+        rts_smoother(ekf, hist, np.r_[DT, -DT, np.full(K - 2, DT)], x_ego=xe, P_ego=p_ego)
+    with pytest.raises(InputError, match="x_ego"):
+        rts_smoother(ekf, hist, DT, x_ego=xe[1:], P_ego=p_ego)
+    with pytest.raises(InputError, match="ego estimate"):
+        rts_smoother(ekf, hist, DT)
+    with pytest.raises(InputError, match="ExtendedKalmanFilter"):
+        rts_smoother("ekf", hist, DT)
+    with pytest.raises(InputError, match="dt"):
+        step_grid(np.ones((K, N + 1)), K, N)
+    one = History(hist.x[:1], hist.P[:1], hist.nis[:1], hist.log_likelihood[:1], hist.innovation[:1])
+    s = rts_smoother(ekf, one, DT, x_ego=xe[:1], P_ego=p_ego[:1])
+    np.testing.assert_array_equal(s.x, hist.x[:1])
