@@ -215,8 +215,7 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
         old = _read_manifest(manifest)
         if old is not None and old.get("complete") is not True and isinstance(old.get("partial"), str):
             left = out / old["partial"]  # what an interrupted run of this family left behind
-            if old["partial"].startswith(".partial-") and safe_name(old["partial"], "") == old["partial"].lstrip(".") \
-                    and left.is_dir() and left != tmp:
+            if re.fullmatch(r"\.partial-[A-Za-z0-9_.-]+", old["partial"]) and left.is_dir() and left != tmp:
                 shutil.rmtree(left, ignore_errors=True)
         for name in names:
             if safe_name(name, "") != name or not (tmp / name).is_file() or name == manifest.name:
