@@ -2,6 +2,7 @@
 after it. Each reproducer now gives a clear error, a rebuild with a warning, or the right result —
 never a traceback, never a silent wrong number. docs/reliability.md describes the rules."""
 
+import importlib.util
 import json
 import math
 import os
@@ -212,6 +213,27 @@ def test_blocked_cache_entry_leaks_no_tmp_file(private_cache):
         with pytest.warns(CacheWarning, match="cannot be stored"):
             assert cached_text("k4", ".py", lambda: "x = 1\n") == "x = 1\n"
     assert [p.name for p in private_cache.iterdir()] == ["k4.py"]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
+@pytest.mark.xfail(strict=True, reason="codegen/generate.py _numba_module writes the kernel module itself (the "
+                                       "lead's file, issue 12): a blocked name raises IsADirectoryError and leaks "
+                                       "a .tmp file; fix: cache.write_verified, see the issue 13 report")
+def test_blocked_numba_kernel_module_leaks_no_tmp_file(tmp_path):
+    folder = tmp_path / "cache"
+    code = """
+        import numpy as np
+        from egotrack.compiled import GlobalTransition
+        g = GlobalTransition("ctra", backend="numba")
+        print(g.transition(np.array([[0, 0, 0, 0, 10.0, 0]]), 0.5, np.zeros((1, 2)))[0, 0])
+        """
+    assert _python(code, EGOTRACK_CACHE_DIR=str(folder)).returncode == 0
+    for p in folder.glob("egotrack_kernels_*.py"):
+        p.unlink()
+        p.mkdir()
+    again = _python(code, EGOTRACK_CACHE_DIR=str(folder))
+    assert again.returncode == 0 and float(again.stdout) == pytest.approx(5.0), again.stderr
+    assert not list(folder.glob(".tmp-*"))
 
 
 @pytest.mark.skipif(os.name == "nt", reason="POSIX permissions")
