@@ -85,6 +85,12 @@ class FilterConfig(Settings):
                                               "order", boolean())
     initialization: str = setting("paper", '"paper": measured entries from z_0, the rest zero; or "two_point"',
                                   choice(("paper", "two_point")))
+    matched_perturbation: bool = setting(
+        False, "add the scenario's heading perturbation (target and ego) to the filters' process noise, mapped "
+               "into each model's coordinates (docs/bounds.md); paper: not modelled", boolean())
+    smoother_iterations: int = setting(
+        0, "RTS smoother: Gauss-Newton iterations after the EKF-RTS pass (the iterated smoother, docs/bounds.md); "
+           "0: the plain EKF-RTS smoother", integer(0, 20))
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,10 @@ the same initial covariance whichever pipeline runs it:
 * :class:`NoiseModel` — the filters' noise: target noise by the target model's kind (a heading
   model such as CTRA: diag of its two variances; a Cartesian chain such as white-noise jerk:
   the same white-noise variance on both axes) and the ego's CTRA noise;
-* :func:`relative_filter` — a relative model's EKF and its position sensor;
+* :func:`relative_filter` — a relative model's EKF and its position sensor (with the matched
+  heading perturbation of :mod:`egotrack.filters.perturbation` when the noise model has one);
+* :func:`scenario_noise` — the noise the study's reference trajectories are generated with: the
+  true noise model of the bound (:mod:`egotrack.analysis.bounds`);
 * :func:`initial_estimate` — the paper's initialisation or the two-point one;
 * :func:`ego_sensor` / :func:`ego_estimator` — the proprioceptive sensor and the ego EKF;
 * :func:`global_baseline` and :func:`global_baseline_initial` — the joint global-frame EKF of
@@ -25,8 +28,10 @@ from ..compiled.relative import RelativeModel, relative_model
 from ..defaults import EGO_POSE_SIGMA, PAPER_CTRA_NOISE, PAPER_JERK_NOISE, unmeasured_sigma
 from ..filters import EgoEstimator, ExtendedKalmanFilter, Gaussian, initialize_paper, initialize_two_point, relative_ekf
 from ..filters.global_baseline import PAIR, joint_global_ekf, joint_sensor
+from ..filters.perturbation import heading_perturbation
 from ..sensors import Sensor, proprioceptive, radar, relative_position
 from ..simulation.detections import DetectionSettings
+from ..simulation.scenarios import Scenario
 from ..symbolic.models import GlobalModel
 
 
@@ -36,11 +41,14 @@ class NoiseModel:
 
     ``heading``: the two noise variances of a heading-type target model (CTRA: psi_ddot in
     rad^2/s^4 and a_dot in m^2/s^6); ``white``: the variance of each axis of a Cartesian chain's
-    driving noise (white-noise jerk: m^2/s^6); ``ego``: the ego CTRA's two variances."""
+    driving noise (white-noise jerk: m^2/s^6); ``ego``: the ego CTRA's two variances;
+    ``heading_perturbation``: the variance (rad^2) of a white perturbation of the target's and the
+    ego's heading after every step, which the filters then model (0: none, the paper's filters)."""
 
     heading: tuple[float, float] = PAPER_CTRA_NOISE
     white: float = PAPER_JERK_NOISE
     ego: tuple[float, float] = PAPER_CTRA_NOISE
+    heading_perturbation: float = 0.0
 
     def target(self, model: GlobalModel) -> np.ndarray:
         """The target model's noise covariance (n_t, n_t), chosen by the model's layout."""
@@ -73,8 +81,22 @@ def relative_filter(name: str, variant: str, noise: NoiseModel, position_std, *,
     """The compiled model *name* (A, B, C), its EKF with *noise*, and its relative position sensor
     with standard deviations *position_std* (m, x and y)."""
     m = relative_model(name, variant=variant)
-    ekf = relative_ekf(m, noise.relative(m), second_order=second_order)
+    extra = heading_perturbation(m, noise.heading_perturbation) if noise.heading_perturbation > 0 else None
+    ekf = relative_ekf(m, noise.relative(m), second_order=second_order, extra_noise=extra)
     return m, ekf, relative_position(m, [float(s) for s in position_std])
+
+
+#: The model the bounds are computed with (:mod:`egotrack.analysis.bounds`): the study's reference
+#: trajectories' own (CTRA target and ego, mixed CTRA coordinates, exact transition).
+BOUND_MODEL = "C"
+
+
+def scenario_noise(scenario: Scenario, white: float = PAPER_JERK_NOISE) -> NoiseModel:
+    """The noise the reference trajectories of *scenario* are generated with: its CTRA noise for
+    the target and the ego and its heading perturbation (for the bound's true noise model; *white*
+    only matters for Cartesian target models, which the generator does not use)."""
+    return NoiseModel(heading=tuple(scenario.ctra_noise), white=white, ego=tuple(scenario.ctra_noise),
+                      heading_perturbation=scenario.heading_perturbation_std_rad ** 2)
 
 
 def initial_estimate(model: RelativeModel, z, R, method: str = "paper", *, z_next=None, dt: float | None = None,
@@ -152,5 +174,5 @@ def imm_initial(imm: InteractingMultipleModel, z, R, method: str = "paper", *, z
     return imm.initial_state(starts, x_ego=x_ego, P_ego=P_ego)
 
 
-__all__ = ["NoiseModel", "ego_estimator", "ego_sensor", "global_baseline", "global_baseline_initial",
-           "initial_estimate", "relative_filter", "tracking_filter"]
+__all__ = ["BOUND_MODEL", "NoiseModel", "ego_estimator", "ego_sensor", "global_baseline", "global_baseline_initial",
+           "initial_estimate", "relative_filter", "scenario_noise", "tracking_filter"]

@@ -2,7 +2,9 @@
 
 reference trajectories (CTRA, ``egotrack.simulation``) -> proprioceptive and relative position
 measurements -> ego EKF -> target EKFs A, B, C for each transition variant -> Delta_jk, NEES,
-NIS -> Table I (tab_estimation_errors).
+NIS -> Table I (tab_estimation_errors). Beside them: the RTS smoother of every filter
+(:mod:`egotrack.filters.smoother`) and the posterior Cramér-Rao bound along the truth, causal and
+smoother (:mod:`egotrack.analysis.bounds`, docs/bounds.md), each computed in the workers' tasks.
 
 Trajectories are processed in fixed chunks of :data:`CHUNK` through any Executor; every
 trajectory draws from its own random stream, so results do not depend on the number of
@@ -17,16 +19,27 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..analysis.metrics import canonical_heading, nees, position_error, summarize
+from ..analysis.bounds import pcrb
+from ..analysis.metrics import canonical_heading, chi2_interval, nees, position_error, summarize
 from ..analysis.observability import analyze
 from ..compiled.relative import relative_model
 from ..filters import run_filter
+from ..filters.smoother import iterated_rts_smoother, rts_smoother
 from ..geometry import global_to_ego
 from ..sensors import relative_position
 from ..simulation.scenarios import cartesian, generate
 from .config import StudyConfig
 from .executors import Progress, map_tasks
-from .setup import NoiseModel, ego_estimator, ego_sensor, global_baseline_initial, initial_estimate, relative_filter
+from .setup import (
+    BOUND_MODEL,
+    NoiseModel,
+    ego_estimator,
+    ego_sensor,
+    global_baseline_initial,
+    initial_estimate,
+    relative_filter,
+    scenario_noise,
+)
 from .setup import global_baseline as setup_global_baseline
 
 #: Trajectories per task. Fixed, so that results are the same for any number of workers.
@@ -88,8 +101,20 @@ POOR_CONDITION = 1e6
 
 
 def noise_model(cfg: StudyConfig, jerk_noise: float) -> NoiseModel:
-    """The filters' noise of the study: the configured CTRA noises and the jerk variance."""
-    return NoiseModel(heading=cfg.filters.ctra_target_noise, white=jerk_noise, ego=cfg.filters.ego_noise)
+    """The filters' noise of the study: the configured CTRA noises and the jerk variance (and the
+    scenario's heading perturbation when ``filters.matched_perturbation`` is on)."""
+    perturbation = cfg.scenario.heading_perturbation_std_rad ** 2 if cfg.filters.matched_perturbation else 0.0
+    return NoiseModel(heading=cfg.filters.ctra_target_noise, white=jerk_noise, ego=cfg.filters.ego_noise,
+                      heading_perturbation=perturbation)
+
+
+def _bound(cfg: StudyConfig, traj, z: np.ndarray, R: np.ndarray, P_ego: np.ndarray) -> dict:
+    """The position MSE bounds (n, K) along the truth, causal PCRB and smoother bound, of the
+    :data:`~.setup.BOUND_MODEL` with the scenario's noise and heading perturbation."""
+    m, ekf, sensor = relative_filter(BOUND_MODEL, "exact", scenario_noise(cfg.scenario), cfg.sensors.position_std_m)
+    b = pcrb(ekf, _relative_truth(m, traj), cfg.dt_s, sensor, initial_estimate(m, z[0], R).P, x_ego=traj.ego,
+             P_ego=P_ego)
+    return {"pcrb": b.position_mse().T, "smoother": b.position_mse(smoothed=True).T}
 
 
 def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool,
@@ -110,7 +135,8 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
     ego_est = ego_estimator(sensor_e, noise_cfg)
     ego_hist = run_filter(ego_est.ekf, ego_est.initial_state(z_ego[0]), np.full(k, cfg.dt_s), z_ego, sensor_e)
     out: dict = {"delta": {}, "nees": {}, "nis": {}, "estimates": {}, "gramian_det": {}, "condition": {},
-                 "position_var": {}, "min_singular": {}, "gramian_det_true": {},
+                 "position_var": {}, "min_singular": {}, "gramian_det_true": {}, "smooth_delta": {},
+                 "smooth_nees": {},
                  "realism": {"ego": e[..., 3:6].astype(np.float32), "target": traj.target[..., 3:6].astype(np.float32)}}
     R = np.diag(np.asarray(s.position_std_m) ** 2)
     for variant in cfg.variants:
@@ -122,18 +148,31 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
                 start = initial_estimate(m, z[0], R, "two_point", z_next=z[1], dt=cfg.dt_s, x_ego=ego_hist.x[1])
                 hist = run_filter(ekf, start, np.full(k - 1, cfg.dt_s), z[1:], sensor, x_ego=ego_hist.x[1:],
                                   P_ego=ego_hist.P[1:])
+                smooth = rts_smoother(ekf, hist, cfg.dt_s, x_ego=ego_hist.x[1:], P_ego=ego_hist.P[1:])
+                if cfg.filters.smoother_iterations:
+                    smooth = iterated_rts_smoother(ekf, start, cfg.dt_s, z[1:], sensor, x_ego=ego_hist.x[1:],
+                                                   P_ego=ego_hist.P[1:], iterations=cfg.filters.smoother_iterations,
+                                                   start=smooth)
                 x = np.concatenate([first.x[None], hist.x])
                 P = np.concatenate([first.P[None], hist.P])
                 nis = np.concatenate([np.full((1, n), np.nan), hist.nis])
+                xs, Ps = np.concatenate([first.x[None], smooth.x]), np.concatenate([first.P[None], smooth.P])
             else:
                 hist = run_filter(ekf, first, np.full(k, cfg.dt_s), z, sensor, x_ego=ego_hist.x, P_ego=ego_hist.P)
                 x, P, nis = hist.x, hist.P, hist.nis
+                smooth = rts_smoother(ekf, hist, cfg.dt_s, x_ego=ego_hist.x, P_ego=ego_hist.P)
+                if cfg.filters.smoother_iterations:
+                    smooth = iterated_rts_smoother(ekf, first, cfg.dt_s, z, sensor, x_ego=ego_hist.x, P_ego=ego_hist.P,
+                                                   iterations=cfg.filters.smoother_iterations, start=smooth)
+                xs, Ps = smooth.x, smooth.P
             truth = _relative_truth(m, traj)
             key = f"{variant}/{name}"
             out["delta"][key] = position_error(x, p_true).T  # (n, K)
             truth_c, _ = canonical_heading(truth, None, m.state_names)
             x_c, P_c = canonical_heading(x, P, m.state_names)
             out["nees"][key] = nees(truth_c, x_c, P_c, m.angle_indices).T
+            out["smooth_delta"][key] = position_error(xs, p_true).T
+            out["smooth_nees"][key] = nees(truth_c, *canonical_heading(xs, Ps, m.state_names), m.angle_indices).T
             out["nis"][key] = nis.T
             # Local observability (sec_numerical_observability_analysis) at the filter's estimates,
             # W = I as in the paper's Table I.
@@ -152,6 +191,10 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
         start = global_baseline_initial(z[0], R, ego_hist.x[0], ego_hist.P[0])
         glob = run_filter(ekf_g, start, np.full(k, cfg.dt_s), np.concatenate([z, z_ego], axis=2), sensor_g)
         out["position_var"]["global"] = (glob.P[:, :, 0, 0] + glob.P[:, :, 1, 1]).T
+        g = glob.x
+        rel = np.stack(global_to_ego(g[..., 0], g[..., 1], g[..., 6], g[..., 7], g[..., 8]), axis=-1)
+        out["global_delta"] = position_error(rel, p_true).T
+    out["bound"] = _bound(cfg, traj, z, R, ego_hist.P)
     if keep_examples:
         out["examples"] = {"ego": e[..., :3], "target": traj.target[..., :3], "relative": p_true,
                            "kinds": list(traj.kinds)}
@@ -177,10 +220,50 @@ class StudyResult:
     position_var: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) P_xx + P_yy; "global" baseline
     min_singular: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) smallest singular value of O
     gramian_det_true: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) det at the true states
+    smooth_delta: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) RTS smoother position errors
+    smooth_nees: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) RTS smoother NEES
+    bound: dict[str, np.ndarray] = field(default_factory=dict)  # "pcrb", "smoother": (J, K) position MSE bounds
+    global_delta: np.ndarray | None = None  # (J, K) the joint global baseline's errors (global_baseline=True)
+
+    def bound_rmse(self, which: str) -> float | None:
+        """sqrt(av_jk) of the position MSE bound *which* ("pcrb" or "smoother"), m."""
+        return float(np.sqrt(np.mean(self.bound[which]))) if which in self.bound else None
+
+    def anees_interval(self, variant: str, model: str) -> tuple[float, float]:
+        """The two-sided 95 % interval of ANEES for a consistent filter: at every step the average
+        over J trajectories times J is chi-square with J n degrees of freedom (errors are
+        correlated in time, so the J K n interval would be too narrow; tests/test_filters.py)."""
+        J, n = self.delta[f"{variant}/{model}"].shape[0], relative_model(model, variant=variant).n
+        lo, hi = chi2_interval(J * n)
+        return lo / J, hi / J
+
+    def _bound_metrics(self, variant: str, model: str) -> dict:
+        """ANEES's 95 % interval, the PCRB and efficiency = RMSE / PCRB RMSE, and the smoother's
+        RMSE, ANEES and RMSE over the smoother bound (``smoother_*``)."""
+        key = f"{variant}/{model}"
+        lo, hi = self.anees_interval(variant, model)
+        out: dict = {"anees_95_interval": [lo, hi]}
+        pcrb_rmse = self.bound_rmse("pcrb")
+        if pcrb_rmse is not None:
+            rmse = float(np.sqrt(np.mean(self.delta[key] ** 2)))
+            out.update({"pcrb_rmse_m": pcrb_rmse, "efficiency": rmse / pcrb_rmse})
+        if key in self.smooth_delta:
+            out.update({f"smoother_{k}": v for k, v in self.smoother_metrics(variant, model).items()})
+        return out
+
+    def smoother_metrics(self, variant: str, model: str) -> dict:
+        """The RTS smoother's errors and NEES (the study's figures) and its RMSE over the smoother bound."""
+        key = f"{variant}/{model}"
+        out = summarize(self.smooth_delta[key], self.smooth_nees[key])
+        bound = self.bound_rmse("smoother")
+        if bound is not None:
+            out["efficiency"] = out["rmse_m"] / bound
+        return out
 
     def metrics(self, variant: str, model: str) -> dict:
         key = f"{variant}/{model}"
         out = summarize(self.delta[key], self.nees[key], self.nis[key])
+        out.update(self._bound_metrics(variant, model))
         if key in self.gramian_det:
             det, cond = self.gramian_det[key], self.condition[key]
             out.update({"gramian_det_min": float(det.min()), "gramian_det_max": float(det.max()),
@@ -194,8 +277,19 @@ class StudyResult:
         cfg = self.config
         variants = {v: {m: self.metrics(v, m) for m in cfg.models} for v in cfg.variants}
         top = variants.get("exact") or variants[cfg.variants[0]]
+        top_variant = "exact" if "exact" in cfg.variants else cfg.variants[0]
+        extra = {}
+        if self.smooth_delta:
+            extra["smoother"] = {m: self.smoother_metrics(top_variant, m) for m in cfg.models}
+        if self.global_delta is not None:
+            extra["global_baseline"] = summarize(self.global_delta)
+        if self.bound:
+            extra["pcrb_rmse_m"] = self.bound_rmse("pcrb")
+            extra["smoother_bound_rmse_m"] = self.bound_rmse("smoother")
+            extra["bound_model"] = (f"{BOUND_MODEL} (exact) with the scenario's CTRA noise and heading perturbation, "
+                                    "Jacobians at the true states (docs/bounds.md)")
         return {"seed": cfg.seed, "trajectories": cfg.trajectories, "config": cfg.to_dict(),
-                "jerk_noise_m2ps6": self.jerk_noise, "models": top, "variants": variants,
+                "jerk_noise_m2ps6": self.jerk_noise, "models": top, "variants": variants, **extra,
                 "paper": {m: {"av_max_error_m": PAPER_TABLE[m][0], "av_mean_error_m": PAPER_TABLE[m][1],
                               "gramian_det_min": PAPER_GRAMIAN[m][0], "gramian_det_max": PAPER_GRAMIAN[m][1]}
                           for m in cfg.models}}
@@ -220,11 +314,13 @@ def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: in
     tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg)]
     parts = map_tasks(_study_task, tasks, executor=executor, workers=workers, progress=progress)
     fields_ = ("delta", "nees", "nis", "gramian_det", "condition", "position_var", "min_singular",
-               "gramian_det_true")
+               "gramian_det_true", "smooth_delta", "smooth_nees", "bound")
     cat = {f: {key: np.concatenate([p[f][key] for p in parts]) for key in parts[0][f]} for f in fields_}
     realism = {who: np.concatenate([p["realism"][who] for p in parts], axis=1) for who in ("ego", "target")}
     examples = dict(parts[0].get("examples", {}), estimates=parts[0]["estimates"])
     return StudyResult(cfg, jerk, cat["delta"], cat["nees"], cat["nis"], _kinds(cfg), examples, realism,
                        time.perf_counter() - t0, gramian_det=cat["gramian_det"], condition=cat["condition"],
                        position_var=cat["position_var"], min_singular=cat["min_singular"],
-                       gramian_det_true=cat["gramian_det_true"])
+                       gramian_det_true=cat["gramian_det_true"], smooth_delta=cat["smooth_delta"],
+                       smooth_nees=cat["smooth_nees"], bound=cat["bound"],
+                       global_delta=np.concatenate([p["global_delta"] for p in parts]) if global_baseline else None)

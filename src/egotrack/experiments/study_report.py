@@ -15,16 +15,20 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .outputs import json_text, write_atomically
+from .setup import BOUND_MODEL
 from .study import PAPER_GRAMIAN, PAPER_TABLE, StudyResult
 
 
-def _fmt(x: float | None, spec: str = ".2f") -> str:
+def _fmt(x: float | list | None, spec: str = ".2f") -> str:
+    if isinstance(x, list):  # an interval
+        return "[" + ", ".join(format(v, spec) for v in x) + "]"
     return "—" if x is None else format(x, spec)
 
 
 def table(result: StudyResult) -> str:
     """Table I side by side: paper | egotrack-paper | egotrack-exact (as far as configured)."""
-    s = result.summary()["variants"]
+    summary = result.summary()
+    s = summary["variants"]
     cols = [v for v in ("paper", "exact") if v in s]
     head = f"{'model':<6}{'metric':<24}{'paper':>10}" + "".join(f"{'egotrack-' + v:>17}" for v in cols)
     lines = [head, "-" * len(head)]
@@ -37,12 +41,24 @@ def table(result: StudyResult) -> str:
             rows.append(("|G| min", "gramian_det_min", lo, ".2e"))
             rows.append(("|G| max", "gramian_det_max", hi, ".2e"))
             rows.append(("poorly observable", "poorly_observable_fraction", None, ".1%"))
+        rows += [("ANEES 95% interval", "anees_95_interval", None, ".2f"),
+                 ("PCRB RMSE [m]", "pcrb_rmse_m", None, ".2f"), ("RMSE / PCRB", "efficiency", None, ".2f"),
+                 ("RTS smoother RMSE [m]", "smoother_rmse_m", None, ".2f"),
+                 ("RTS RMSE / bound", "smoother_efficiency", None, ".2f"), ("RTS ANEES", "smoother_anees", None, ".1f")]
         for i, (label, key, paper, spec) in enumerate(rows):
             lines.append(f"{m if i == 0 else '':<6}{label:<24}{_fmt(paper, spec):>10}"
                          + "".join(f"{_fmt(s[v][m].get(key), spec):>17}" for v in cols))
     n = result.config
     lines.append(f"({n.trajectories} trajectories x {n.steps} steps, seed {n.seed}, scenario {n.scenario.kind}, "
                  f"jerk noise {result.jerk_noise:.0f} m^2/s^6; paper: ~325)")
+    if result.bound:
+        its = n.filters.smoother_iterations
+        lines.append(f"(bounds along the truth, model {BOUND_MODEL} exact with the scenario's noise and heading "
+                     f"perturbation: PCRB RMSE {summary['pcrb_rmse_m']:.3f} m, smoother bound "
+                     f"{summary['smoother_bound_rmse_m']:.3f} m; filters' heading perturbation "
+                     f"{'modelled' if n.filters.matched_perturbation else 'not modelled (paper)'}; RTS smoother "
+                     f"{f'iterated {its}x' if its else 'plain'}; ANEES interval: "
+                     f"per-step J n degrees of freedom, J = {n.trajectories}; docs/bounds.md)")
     return "\n".join(lines)
 
 

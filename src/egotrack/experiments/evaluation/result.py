@@ -6,9 +6,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ...analysis.metrics import error_metrics, nis_metrics
+from ...analysis.metrics import chi2_interval, error_metrics, nis_metrics
 from ...symbolic.derive import PAPER_MODELS
 from ..config import EvaluationConfig
+from ..setup import BOUND_MODEL
 
 #: Targets slower than this over ground (m/s) count as "slow" in the segment split (CommonRoad).
 SLOW_TARGET_MPS = 2.0
@@ -41,6 +42,9 @@ class EvaluationResult:
     seconds: float = 0.0
     meta: dict = field(default_factory=dict)
     target_speed: np.ndarray | None = None
+    smooth_delta: dict = field(default_factory=dict)  # RTS smoother position errors, like delta
+    smooth_nees: dict = field(default_factory=dict)   # RTS smoother position NEES
+    bound: dict = field(default_factory=dict)  # "pcrb", "smoother": (K, N) position MSE bounds, NaN unmeasured
 
     @property
     def keys(self) -> list[str]:
@@ -57,6 +61,43 @@ class EvaluationResult:
         if key in self.nis:
             dim = self.innovation[key].shape[-1]
             out.update(nis_metrics(self.nis[key], self.innovation[key], dim))
+        out.update(self._bound_metrics(key))
+        return out
+
+    def bound_rmse(self, which: str) -> float | None:
+        """sqrt of the mean position MSE bound *which* ("pcrb", "smoother") over the measured steps."""
+        b = self.bound.get(which)
+        return None if b is None or not np.any(np.isfinite(b)) else float(np.sqrt(np.nanmean(b)))
+
+    def _efficiency(self, delta: np.ndarray, which: str) -> float | None:
+        """RMSE over the bound's RMSE, both over the steps that have a bound."""
+        b = self.bound.get(which)
+        if b is None or not np.any(np.isfinite(b)):
+            return None
+        ok = np.isfinite(b) & np.isfinite(delta)
+        return float(np.sqrt(np.mean(delta[ok] ** 2)) / np.sqrt(np.mean(b[ok])))
+
+    def smoother_metrics(self, key: str) -> dict:
+        """The RTS smoother's errors, position NEES and RMSE over the smoother bound."""
+        out = error_metrics(self.smooth_delta[key])
+        v = self.smooth_nees[key][np.isfinite(self.smooth_nees[key])]
+        out["anees_position"] = float(v.mean()) if v.size else None
+        out["efficiency"] = self._efficiency(self.smooth_delta[key], "smoother")
+        return out
+
+    def _bound_metrics(self, key: str) -> dict:
+        """Position ANEES's 95 % interval (M tracks, 2 dof each: per-step M n), the bound, the
+        efficiency RMSE / bound and the smoother's figures (``smoother_*``)."""
+        out: dict = {}
+        if key in self.nees:
+            m = len(self.ids)
+            lo, hi = chi2_interval(2 * m)
+            out["anees_95_interval"] = [lo / m, hi / m]
+        if key in self.delta and self.bound:
+            out["pcrb_rmse_m"] = self.bound_rmse("pcrb")
+            out["efficiency"] = self._efficiency(self.delta[key], "pcrb")
+        if key in self.smooth_delta:
+            out.update({f"smoother_{k}": v for k, v in self.smoother_metrics(key).items()})
         return out
 
     def segment_metrics(self) -> dict:
@@ -99,6 +140,14 @@ class EvaluationResult:
                 out["baselines"]["global"] = self.model_metrics("global")
             out["segments"] = self.segment_metrics()
             out["ordering"] = self.ordering()
+        if self.smooth_delta:
+            top_variant = "exact" if "exact" in self.config.variants else self.config.variants[0]
+            out["smoother"] = {m: self.smoother_metrics(f"{top_variant}/{m}") for m in self.config.models}
+        if self.bound:
+            out["pcrb_rmse_m"] = self.bound_rmse("pcrb")
+            out["smoother_bound_rmse_m"] = self.bound_rmse("smoother")
+            out["bound_model"] = (f"{BOUND_MODEL} (exact) with the filters' own noise model along the labelled "
+                                  "trajectories (docs/bounds.md)")
         return out
 
     def ordering(self) -> dict:
@@ -123,7 +172,7 @@ class EvaluationResult:
         """The per-model table, printed by ``egotrack evaluate``."""
         s = self.summary()
         head = f"{'model':<12}{'av max Δ [m]':>14}{'av mean Δ [m]':>15}{'RMSE [m]':>10}{'ANEES(p)':>10}" \
-               f"{'mean NIS':>10}{'NIS in 95%':>12}"
+               f"{'mean NIS':>10}{'NIS in 95%':>12}{'RMSE/bound':>12}"
         lines = [f"{self.format} {self.name}: {len(self.ids)} target tracks, {int(self.mask.sum())} measured steps, "
                  f"σ_pos = {self.position_std_m[0]:.3g}/{self.position_std_m[1]:.3g} m "
                  f"({'synthetic, vs labels' if self.ground_truth else 'estimated from the radar data'})",
@@ -138,12 +187,23 @@ class EvaluationResult:
         for v in self.config.variants:
             for m in self.config.models:
                 rows.append((f"{v}/{m}", s["variants"][v][m]))
+        for v in self.config.variants:
+            for m in self.config.models:
+                if f"{v}/{m}" in self.smooth_delta:
+                    rows.append((f"{v}/{m} RTS", self.smoother_metrics(f"{v}/{m}")))
         if "global" in s["baselines"]:
             rows.append(("global", s["baselines"]["global"]))
         for label, r in rows:
             lines.append(f"{label:<12}{f(r.get('av_max_error_m')):>14}{f(r.get('av_mean_error_m')):>15}"
                          f"{f(r.get('rmse_m')):>10}{f(r.get('anees_position'), '.2f'):>10}"
-                         f"{f(r.get('nis_mean'), '.2f'):>10}{f(r.get('nis_in_95_fraction'), '.2f'):>12}")
+                         f"{f(r.get('nis_mean'), '.2f'):>10}{f(r.get('nis_in_95_fraction'), '.2f'):>12}"
+                         f"{f(r.get('efficiency'), '.2f'):>12}")
+        if self.bound:
+            iv = s["models"][self.config.models[0]].get("anees_95_interval")
+            lines.append(f"  bound of {BOUND_MODEL}'s noise model along the labels: PCRB RMSE "
+                         f"{f(s['pcrb_rmse_m'])} m, smoother bound {f(s['smoother_bound_rmse_m'])} m (rows 'RTS': "
+                         f"RMSE / smoother bound); ANEES(p) 95% interval "
+                         f"[{iv[0]:.2f}, {iv[1]:.2f}] ({len(self.ids)} tracks, 2 dof each)")
         if self.ground_truth:
             for seg, r in s["segments"].items():
                 short = len(self.config.variants) == 1

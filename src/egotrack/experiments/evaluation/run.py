@@ -8,13 +8,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ...analysis.bounds import pcrb
 from ...analysis.metrics import estimate_position_noise, nees, nis_metrics, position_error
 from ...errors import EgotrackError
 from ...filters import run_filter
+from ...filters.smoother import rts_smoother
 from ...geometry import global_to_ego
 from ...recordings import VEHICLE_CATEGORIES, EgoMotion, Recording
 from ..config import EvaluationConfig
 from ..setup import (
+    BOUND_MODEL,
     NoiseModel,
     ego_estimator,
     ego_sensor,
@@ -25,6 +28,7 @@ from ..setup import (
 )
 from .alignment import align_targets, hcat
 from .result import EvaluationResult
+from .truth import aligned_truth
 
 GROUND_TRUTH_FORMATS = ("av2", "commonroad")
 #: Synthetic position noise of ground-truth runs when none is configured (m).
@@ -57,6 +61,9 @@ class _Run:
     nis: dict = field(default_factory=dict)
     innovation: dict = field(default_factory=dict)
     estimate: dict = field(default_factory=dict)
+    smooth_delta: dict = field(default_factory=dict)  # RTS smoother errors, like delta
+    smooth_nees: dict = field(default_factory=dict)
+    bound: dict = field(default_factory=dict)  # "pcrb", "smoother": (K, N) position MSE bounds, NaN unmeasured
     ego_nis: np.ndarray | None = None          # (K_grid,) the ego EKF's NIS
     ego_innovation: np.ndarray | None = None   # (K_grid, m)
     ego_channels: tuple[str, ...] = ()
@@ -123,6 +130,12 @@ def _run_one(ego: EgoMotion, targets, grid: np.ndarray, cfg: EvaluationConfig, *
                 run.delta[key] = np.where(mask, position_error(hist.x, truth), np.nan)
                 tr0 = np.where(mask[..., None], truth, 0.0)
                 run.nees[key] = np.where(mask, nees(tr0, hist.x[..., :2].copy(), hist.P[..., :2, :2]), np.nan)
+                smooth = rts_smoother(ekf, hist, dt, x_ego=x_ego, P_ego=p_ego)
+                run.smooth_delta[key] = np.where(mask, position_error(smooth.x, truth), np.nan)
+                run.smooth_nees[key] = np.where(mask, nees(tr0, smooth.x[..., :2].copy(), smooth.P[..., :2, :2]),
+                                                np.nan)
+    if ground_truth:
+        run.bound = _bound(targets, aligned.ids, label, ego, grid, gi, noise, sig, z_in, dt, p_ego, mask)
     if ground_truth and cfg.global_baseline:
         ekf_g, sensor_g = global_baseline(sig, sensor_e, noise)
         start = global_baseline_initial(z_in[0], R, x_ego[0], p_ego[0])
@@ -134,6 +147,24 @@ def _run_one(ego: EgoMotion, targets, grid: np.ndarray, cfg: EvaluationConfig, *
         run.innovation["global"] = hist.innovation
         run.delta["global"] = np.where(mask, position_error(rel, run.truth), np.nan)
     return run
+
+
+def _bound(targets, ids, label, ego: EgoMotion, grid, gi, noise: NoiseModel, sig, z_in, dt, p_ego, mask) -> dict:
+    """The bound of C's noise model (the filters' own) along the labelled tracks: position MSE
+    bounds (K, N), NaN where nothing was measured or a track's truth cannot be derived."""
+    m, ekf, sensor = relative_filter(BOUND_MODEL, "exact", noise, sig)
+    target_g, ego_g = aligned_truth(targets, ids, label, ego, grid, gi)
+    K, N, _ = target_g.shape
+    ok = np.all(np.isfinite(target_g), axis=(0, 2)) & np.all(np.isfinite(ego_g), axis=(0, 2))
+    out = {"pcrb": np.full((K, N), np.nan), "smoother": np.full((K, N), np.nan)}
+    if np.any(ok):
+        n = int(ok.sum())
+        truth = m.to_relative(target_g[:, ok].reshape(K * n, -1), ego_g[:, ok].reshape(K * n, -1)).reshape(K, n, -1)
+        P0 = initial_estimate(m, z_in[0, ok], np.diag(np.asarray(sig) ** 2)).P
+        b = pcrb(ekf, truth, dt[:, ok], sensor, P0, x_ego=ego_g[:, ok], P_ego=p_ego[:, ok], mask=mask[:, ok])
+        for which, smoothed in (("pcrb", False), ("smoother", True)):
+            out[which][:, ok] = np.where(mask[:, ok], b.position_mse(smoothed), np.nan)
+    return out
 
 
 def _pick_egos(rec: Recording, count: int) -> list[str]:
@@ -229,7 +260,8 @@ def evaluate_recording(rec: Recording, config: EvaluationConfig | None = None) -
         z=hcat([r.z for r in runs]), truth=hcat([r.truth for r in runs]) if ground_truth else None,
         mask=hcat([r.mask for r in runs], False), turning=hcat([r.turning for r in runs], False),
         yaw_rate=hcat([r.yaw_rate for r in runs]), target_speed=hcat([r.target_speed for r in runs]),
-        delta=cat("delta"), nees=cat("nees"), nis=cat("nis"),
+        delta=cat("delta"), nees=cat("nees"), nis=cat("nis"), smooth_delta=cat("smooth_delta"),
+        smooth_nees=cat("smooth_nees"), bound=cat("bound"),
         innovation=cat("innovation"), estimate=cat("estimate"), egos=egos, noise_estimate=noise, meta=meta)
     res.seconds = time.perf_counter() - t0
     return res

@@ -1,0 +1,147 @@
+"""The posterior Cramér-Rao bound (covariance form) and the smoother bound.
+
+Independent truths: on a linear-Gaussian case (white-noise-jerk target, ego at rest, P_ego = 0,
+no ego noise) the bound equals FilterPy's Kalman filter covariance and the smoother bound its
+RTS covariance, to 1e-9, and a Monte Carlo Kalman filter attains it; on the study (small, seeded),
+the matched EKF's Monte Carlo RMSE is not below the bound beyond its Monte Carlo error, nor the
+RTS smoother's below the smoother bound, and the smoother bound is nowhere above the causal one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from egotrack.analysis.bounds import pcrb
+from egotrack.errors import InputError
+from egotrack.experiments.config import load_config
+from egotrack.experiments.setup import NoiseModel, initial_estimate, relative_filter
+from egotrack.experiments.study import _relative_truth, _trajectories, run_study
+from egotrack.filters import Gaussian, relative_ekf, run_filter
+from egotrack.filters.perturbation import heading_perturbation
+from test_smoother import DT, filterpy_reference, linear_case
+
+kalman = pytest.importorskip("filterpy.kalman")
+
+
+@pytest.mark.parametrize("name", ["A", "B"])
+def test_linear_case_equals_the_kalman_and_rts_covariances(name):
+    K, N = 80, 4
+    model, V, xe, x, sensor, z, mask, P0 = linear_case(name, K, N, seed=3)
+    ekf = relative_ekf(model, V)
+    b = pcrb(ekf, x, DT, sensor, P0, x_ego=xe, P_ego=np.zeros((K, N, 6, 6)), mask=mask)
+    for j in range(N):
+        _, A, _, G = model.linearize(x[0, j:j + 1], xe[0, j:j + 1], DT)
+        Q = G[0] @ V @ G[0].T
+        kf = kalman.KalmanFilter(dim_x=6, dim_z=2)
+        kf.F, kf.Q, kf.H, kf.R, kf.P = A[0], Q, np.eye(2, 6), sensor.R, P0.copy()
+        Ps = [kf.P.copy()]
+        for k in range(1, K):
+            kf.predict()
+            kf.update(z[k, j] if mask[k, j] else None)
+            Ps.append(kf.P.copy())
+        Ps = np.array(Ps)
+        np.testing.assert_allclose(b.P[:, j], Ps, rtol=0, atol=1e-9 * np.abs(Ps).max())
+        _, ref_P = filterpy_reference(A[0], Q, sensor.R, P0, x[0, j], z[:, j], mask[:, j])
+        np.testing.assert_allclose(b.P_smooth[:, j], ref_P, rtol=0, atol=1e-9 * np.abs(ref_P).max())
+
+
+def test_a_kalman_filter_attains_the_bound_in_the_linear_case():
+    """Monte Carlo: the Kalman filter's position MSE over 400 runs equals the bound (the bound is
+    tight there), within a 4 sigma Monte Carlo band."""
+    K, N = 60, 400
+    model, V, xe, x, sensor, z, mask, P0 = linear_case("B", K, N, seed=9)
+    ekf = relative_ekf(model, V)
+    x0 = x[0] + np.random.default_rng(10).normal(size=(N, 6)) @ np.linalg.cholesky(P0).T
+    p_ego = np.zeros((K, N, 6, 6))
+    hist = run_filter(ekf, Gaussian(x0, np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                      x_ego=xe, P_ego=p_ego, mask=mask)
+    b = pcrb(ekf, x, DT, sensor, P0, x_ego=xe, P_ego=p_ego, mask=mask)
+    per_run = np.mean(np.sum((hist.x - x)[..., :2] ** 2, axis=-1), axis=0)  # (N,)
+    bound = b.position_mse().mean(axis=0)
+    d = per_run - bound
+    assert abs(d.mean()) < 4 * d.std(ddof=1) / np.sqrt(N), (per_run.mean(), bound.mean())
+    assert b.position_rmse() == pytest.approx(np.sqrt(b.position_mse().mean()))
+
+
+def test_more_noise_never_lowers_the_bound():
+    """The Riccati map is monotone in Q: adding the heading perturbation or the ego's uncertainty
+    (B P_ego B^T) can only raise the bound, in the PSD order, at every step."""
+    cfg = load_config(trajectories=3, duration_s=2.0)
+    traj = _trajectories(cfg, 0, 3)
+    K = cfg.steps
+    base = NoiseModel(heading=(1.0, 25.0), ego=(1.0, 25.0))
+    bounds = {}
+    for label, noise, p in (("plain", base, 0.0), ("perturbed", replace(base, heading_perturbation=1e-5), 0.0),
+                            ("ego", base, 1e-2)):
+        m, ekf, sensor = relative_filter("C", "exact", noise, (1.0, 1.0))
+        truth = _relative_truth(m, traj)
+        P0 = initial_estimate(m, truth[0, :, :2], np.eye(2)).P
+        P_ego = np.broadcast_to(np.diag([0, 0, 0, p, p, p]), (K, 3, 6, 6))
+        bounds[label] = pcrb(ekf, truth, cfg.dt_s, sensor, P0, x_ego=traj.ego, P_ego=P_ego)
+    for label in ("perturbed", "ego"):
+        for which in ("P", "P_smooth"):
+            diff = getattr(bounds[label], which) - getattr(bounds["plain"], which)
+            assert np.all(np.linalg.eigvalsh(diff) > -1e-9), (label, which)
+        assert bounds[label].position_rmse() > bounds["plain"].position_rmse()
+
+
+@pytest.mark.slow
+def test_matched_filter_and_smoother_on_the_study_are_not_below_their_bounds():
+    """Small seeded study, model C matched to the heading perturbation: per trajectory j, the mean
+    square error e_j and the bound b_j (mean over steps); the paired mean of e_j - b_j is not
+    below zero by more than 3 of its standard errors (the Monte Carlo error), for the filter and
+    the causal bound and for the RTS smoother (plain and iterated) and the smoother bound; the
+    smoother bound is at no step of any trajectory above the causal bound; the iterated smoother
+    is better than the plain one over the first 2 s, where the filter's estimates it was
+    linearised about are poor."""
+    cfg = load_config(trajectories=10)
+    cfg = replace(cfg, duration_s=10.0, models=("C",), variants=("exact",),
+                  filters=replace(cfg.filters, matched_perturbation=True))
+    r = run_study(cfg, workers=1)
+    it = run_study(replace(cfg, filters=replace(cfg.filters, smoother_iterations=2)), workers=1)
+    for errors, which in ((r.delta["exact/C"], "pcrb"), (r.smooth_delta["exact/C"], "smoother"),
+                          (it.smooth_delta["exact/C"], "smoother")):
+        d = np.mean(errors**2, axis=1) - np.mean(r.bound[which], axis=1)
+        assert d.mean() > -3 * d.std(ddof=1) / np.sqrt(len(d)), (which, d)
+    assert np.all(r.bound["smoother"] <= r.bound["pcrb"] * (1 + 1e-9))
+    early = slice(0, 50)
+    assert np.mean(it.smooth_delta["exact/C"][:, early] ** 2) < np.mean(r.smooth_delta["exact/C"][:, early] ** 2)
+    s = r.summary()
+    assert s["smoother_bound_rmse_m"] < s["pcrb_rmse_m"]
+    assert s["models"]["C"]["efficiency"] == pytest.approx(s["models"]["C"]["rmse_m"] / s["pcrb_rmse_m"])
+    assert s["smoother"]["C"]["rmse_m"] == s["models"]["C"]["smoother_rmse_m"]
+
+
+def test_bad_arguments_are_named():
+    K, N = 10, 2
+    model, V, xe, x, sensor, _, _, P0 = linear_case("B", K, N, seed=1)
+    ekf = relative_ekf(model, V)
+    p_ego = np.zeros((K, N, 6, 6))
+    ok = {"x_ego": xe, "P_ego": p_ego}
+    with pytest.raises(InputError, match="truth"):
+        pcrb(ekf, x[..., :5], DT, sensor, P0, **ok)
+    bad = x.copy()
+    bad[3, 1, 2] = np.nan
+    with pytest.raises(InputError, match="truth: non-finite"):
+        pcrb(ekf, bad, DT, sensor, P0, **ok)
+    with pytest.raises(InputError, match="dt"):
+        pcrb(ekf, x, np.full(K - 1, DT), sensor, P0, **ok)
+    with pytest.raises(InputError, match="mask"):
+        pcrb(ekf, x, DT, sensor, P0, mask=np.ones((K, N)), **ok)
+    with pytest.raises(InputError, match="P0"):
+        pcrb(ekf, x, DT, sensor, -P0, **ok)
+    with pytest.raises(InputError, match="x_ego"):
+        pcrb(ekf, x, DT, sensor, P0, x_ego=xe[:, :1], P_ego=p_ego)
+    with pytest.raises(InputError, match="ego estimate"):
+        pcrb(ekf, x, DT, sensor, P0)
+    with pytest.raises(InputError, match="ExtendedKalmanFilter"):
+        pcrb(None, x, DT, sensor, P0, **ok)
+    b = pcrb(ekf, x, DT, sensor, P0, smoother=False, **ok)
+    with pytest.raises(InputError, match="smoother=False"):
+        b.position_mse(smoothed=True)
+    # the extra noise (here the heading perturbation) must give PSD matrices: it does
+    ekf_p = relative_ekf(model, V, extra_noise=heading_perturbation(model, 1e-6))
+    assert pcrb(ekf_p, x, DT, sensor, P0, **ok).position_rmse() >= b.position_rmse()
