@@ -50,6 +50,7 @@ nav:
       - Recording loaders: recordings.md
       - Stone Soup and FilterPy: interop.md
       - Sweeps and Dask: sweeps.md
+      - Multi-target tracking: tracking.md
   - API reference:
       - Overview: api/index.md
       - Relative models: api/models.md
@@ -59,4 +60,5 @@ nav:
       - Observability and metrics: api/analysis.md
       - Symbolic layer: api/symbolic.md
       - Geometry and settings: api/foundations.md
+      - Tracking: api/tracking.md
       - Experiments: api/experiments.md

@@ -144,3 +144,19 @@ def test_synthetic_scene_has_targets_appearing_and_leaving():
     np.testing.assert_allclose(scene.positions[k, 0], [c * dx + s * dy, -s * dx + c * dy], atol=1e-9)
     with pytest.raises(InputError, match="kinds"):
         synthetic_recording(0, kinds=("flying",))
+
+
+def test_clear_mot_and_hota_through_trackeval():
+    pytest.importorskip("trackeval")
+    from egotrack.analysis.multitarget import clear_mot_hota
+
+    truths = [["a", "b"]] * 6
+    pos = [np.array([[0.0, 0.0], [10.0, 0.0]])] * 6
+    perfect = clear_mot_hota(truths, pos, [[1, 2]] * 6, pos, 5.0)
+    assert perfect == {"MOTA": 1.0, "MOTP": 1.0, "IDSW": 0, "HOTA": 1.0, "DetA": 1.0, "AssA": 1.0}
+    swapped = clear_mot_hota(truths, pos, [[1, 2]] * 3 + [[2, 1]] * 3, pos, 5.0)
+    assert swapped["IDSW"] == 2 and swapped["MOTA"] == pytest.approx(1 - 2 / 12)
+    assert swapped["DetA"] == 1.0 and swapped["AssA"] < 1.0
+    shifted = [p + np.array([3.0, 0.0]) for p in pos]  # 3 m > c / 2: no match
+    off = clear_mot_hota(truths, pos, [[1, 2]] * 6, shifted, 5.0)
+    assert off["MOTA"] == pytest.approx(-1.0) and off["DetA"] < 0.5

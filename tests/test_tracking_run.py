@@ -45,6 +45,8 @@ def test_results_json_has_every_tracker_and_setting(tmp_path):
             assert r[k] is not None and np.isfinite(r[k]), (name, k)
         assert r["gospa_mean"] ** 2 == pytest.approx(np.mean(np.concatenate(  # mean of d, not of d²
             [sc.gospa for sc in res.scores[name]])) ** 2)
+    cm = s["trackers"]["egotrack-gnn"]["clear_mot"]
+    assert cm is None or (0 <= cm["HOTA"] <= 1 and cm["MOTA"] <= 1 and cm["IDSW"] >= 0)
     st = s["settings"]
     assert (st["pd"], st["clutter_per_scan"], st["position_std_m"]) == (0.9, 5.0, 0.5)
     written = write_tracking(res, tmp_path)
@@ -131,7 +133,8 @@ def test_the_command_writes_its_outputs_and_refuses_bad_input(tmp_path, capsys):
     assert "--scene" in capsys.readouterr().err
 
 
-def test_an_imm_plugs_into_the_tracker():
+@pytest.mark.parametrize("association", ["gnn", "jpda"])
+def test_an_imm_plugs_into_the_tracker(association):
     """The tracker runs the IMM of egotrack.filters.imm (two C modes, quiet and agile) through the
     same protocol: births via the initiator's to_state, GNN updates with its ModeSensors."""
     imm_mod = pytest.importorskip("egotrack.filters.imm")
@@ -145,10 +148,13 @@ def test_an_imm_plugs_into_the_tracker():
     imm = imm_mod.InteractingMultipleModel([quiet, agile], [[0.95, 0.05], [0.05, 0.95]])
     sensors = imm.sensor(lambda m: relative_position(m, 0.3))
     tracker = Tracker(imm, sensors, Initiator(C, sensors.sensors[0], to_state=imm.initial_state),
-                      TrackerConfig(clutter_density=1e-4, new_target_density=1e-4))
+                      TrackerConfig(association=association, clutter_density=1e-4, new_target_density=1e-4))
     xe, pe = np.array([0.0, 0.0, 0.0, 0.0, 15.0, 0.0]), np.diag([0, 0, 0, 1e-4, 0.01, 0.01])
     rng = np.random.default_rng(0)
-    for k in range(20):
-        res = tracker.step(0.1 * k, np.array([[30.0 - 0.2 * k, 1.0]]) + rng.normal(size=(1, 2)) * 0.3, xe, pe)
+    for k in range(20):  # one target, and near it a second detection now and then (JPDA merges both)
+        z = np.array([[30.0 - 0.2 * k, 1.0]]) + rng.normal(size=(1, 2)) * 0.3
+        if k % 4 == 3:
+            z = np.concatenate([z, z + np.array([1.0, 0.5])])
+        res = tracker.step(0.1 * k, z, xe, pe)
     assert res.ids.size == 1 and np.hypot(*(res.x[0, :2] - [30.0 - 0.2 * 19, 1.0])) < 1.0
     assert isinstance(tracker.state, imm_mod.IMMState)

@@ -12,7 +12,9 @@ Y = {y_1..y_m} at one time, with the distance d(x, y) = ||x - y|| cut off at c:
 * **OSPA** (Schuhmacher, Vo, Vo 2008): ``((min_π Σ min(d, c)^p + c^p (N - M)) / N)^(1/p)`` with
   N = max(n, m), M = min(n, m); 0 when both sets are empty.
 * **identity switches** (as CLEAR-MOT counts them): a truth that was last matched to one
-  track and is now matched to another.
+  track and is now matched to another;
+* **CLEAR-MOT and HOTA** through the maintained TrackEval package (optional,
+  :func:`clear_mot_hota`).
 
 The optimal assignment is SciPy's ``linear_sum_assignment`` on ``min(d, c)^p``.
 """
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..errors import InputError
+from ..errors import EgotrackError, InputError
 
 
 @dataclass(frozen=True)
@@ -158,4 +160,61 @@ def identity_switches(truth_ids: Sequence[Sequence], matched_ids: Sequence[Seque
     return switches
 
 
-__all__ = ["GOSPA", "gospa", "identity_switches", "ospa"]
+def clear_mot_hota(truth_ids: Sequence[Sequence], truth_positions: Sequence, track_ids: Sequence[Sequence],
+                   track_positions: Sequence, c: float) -> dict:
+    """CLEAR-MOT (MOTA, MOTP, identity switches) and HOTA (DetA, AssA) through TrackEval.
+
+    Points are matched by the similarity ``max(0, 1 - d / c)`` (d the distance, c the cut-off):
+    CLEAR-MOT matches pairs closer than c/2 (TrackEval's threshold 0.5), HOTA averages over the
+    thresholds 0.05 .. 0.95. Needs the optional ``trackeval`` package (``egotrack[mot]``).
+
+    Parameters
+    ----------
+    truth_ids, track_ids : sequence of sequences
+        Per scan, the ids of the truths and of the tracks (any hashable ids).
+    truth_positions, track_positions : sequence of array_like
+        Per scan, their positions (n, d), in the order of the ids.
+    c : float
+        The distance at which the similarity reaches 0 (m).
+
+    Returns
+    -------
+    dict
+        ``MOTA``, ``MOTP`` (mean similarity of the matches), ``IDSW``, ``HOTA``, ``DetA``, ``AssA``
+        (HOTA's averaged over the thresholds).
+
+    Raises
+    ------
+    EgotrackError
+        If TrackEval is not installed.
+    """
+    try:
+        from trackeval.metrics import CLEAR, HOTA
+    except ImportError:
+        raise EgotrackError("CLEAR-MOT / HOTA need TrackEval: pip install 'egotrack[mot]'") from None
+    _check(c, 2.0)
+    if not (len(truth_ids) == len(truth_positions) == len(track_ids) == len(track_positions)):
+        raise InputError("truth_ids, truth_positions, track_ids, track_positions: different numbers of scans")
+    gt_index: dict = {}
+    tr_index: dict = {}
+    data = {"gt_ids": [], "tracker_ids": [], "similarity_scores": []}
+    for gi, gp, ti, tp in zip(truth_ids, truth_positions, track_ids, track_positions, strict=True):
+        X, Y = _points("truth_positions", gp), _points("track_positions", tp)
+        data["gt_ids"].append(np.array([gt_index.setdefault(i, len(gt_index)) for i in gi], dtype=int))
+        data["tracker_ids"].append(np.array([tr_index.setdefault(i, len(tr_index)) for i in ti], dtype=int))
+        if X.shape[0] and Y.shape[0]:
+            d = np.sqrt(np.sum((X[:, None, :] - Y[None, :, :]) ** 2, axis=2))
+            data["similarity_scores"].append(np.maximum(0.0, 1.0 - d / c))
+        else:
+            data["similarity_scores"].append(np.zeros((X.shape[0], Y.shape[0])))
+    data.update(num_gt_ids=len(gt_index), num_tracker_ids=len(tr_index),
+                num_gt_dets=int(sum(a.size for a in data["gt_ids"])),
+                num_tracker_dets=int(sum(a.size for a in data["tracker_ids"])), num_timesteps=len(truth_ids))
+    clear = CLEAR({"PRINT_CONFIG": False}).eval_sequence(data)
+    hota = HOTA().eval_sequence(data)
+    return {"MOTA": float(clear["MOTA"]), "MOTP": float(clear["MOTP"]), "IDSW": int(clear["IDSW"]),
+            "HOTA": float(np.mean(hota["HOTA"])), "DetA": float(np.mean(hota["DetA"])),
+            "AssA": float(np.mean(hota["AssA"]))}
+
+
+__all__ = ["GOSPA", "clear_mot_hota", "gospa", "identity_switches", "ospa"]

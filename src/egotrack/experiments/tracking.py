@@ -20,7 +20,9 @@ A run (:func:`run_tracking`):
 4. scores every scan: GOSPA (p = 2, cut-off c, α = 2) with its parts and OSPA between the
    confirmed tracks' positions and the true targets inside the field of view, identity switches
    over the GOSPA assignment, confirmed-track counts, time per scan; and the same over the
-   ego's turning scans (|yaw rate| > ``turning_yaw_rate_radps``) and straight ones.
+   ego's turning scans (|yaw rate| > ``turning_yaw_rate_radps``) and straight ones; with TrackEval
+   installed (``egotrack[mot]``) also CLEAR-MOT and HOTA
+   (:func:`egotrack.analysis.multitarget.clear_mot_hota`).
 
 :class:`TrackingResult` holds it all; :mod:`.tracking_report` writes results.json, the tracks table,
 report.md and the figures.
@@ -28,6 +30,7 @@ report.md and the figures.
 
 from __future__ import annotations
 
+import importlib.util
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
@@ -36,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..analysis.metrics import chi2_interval, nis_metrics
-from ..analysis.multitarget import gospa, identity_switches, ospa
+from ..analysis.multitarget import clear_mot_hota, gospa, identity_switches, ospa
 from ..errors import EgotrackError
 from ..filters import run_filter
 from ..recordings import Recording
@@ -224,6 +227,10 @@ def score(prepared: PreparedScene, run: TrackerRun, c: float) -> Scores:
                   switches)
 
 
+def _has_trackeval() -> bool:
+    return importlib.util.find_spec("trackeval") is not None
+
+
 def _mean(v: np.ndarray) -> float | None:
     v = v[np.isfinite(v)]
     return float(v.mean()) if v.size else None
@@ -260,6 +267,7 @@ class TrackingResult:
             "id_switches": int(sum(s.id_switches for s in self.scores[name])),
             "scans": int(g.size),
         }
+        out["clear_mot"] = self._clear_mot(name) if self.ground_truth and _has_trackeval() else None
         lifetimes, nis = [], []
         for run in self.runs[name]:
             seen: dict[int, list[float]] = {}
@@ -280,6 +288,18 @@ class TrackingResult:
                           "nis_in_95_fraction": float(np.mean((v >= lo) & (v <= hi))) if v.size else None,
                           "samples": int(v.size)}
         return out
+
+    def _clear_mot(self, name: str) -> dict:
+        """CLEAR-MOT and HOTA over every scene (TrackEval; ids prefixed by the scene)."""
+        gi, gp, ti, tp = [], [], [], []
+        for prep, run in zip(self.prepared, self.runs[name], strict=True):
+            sc = prep.scene
+            for k, r in enumerate(run.results):
+                gi.append([f"{sc.name}/{sc.target_ids[i]}" for i in prep.visible[k]])
+                gp.append(sc.positions[k, prep.visible[k]])
+                ti.append([f"{sc.name}/{i}" for i in r.ids])
+                tp.append(run.positions(k))
+        return clear_mot_hota(gi, gp, ti, tp, self.config.gospa_cutoff_m)
 
     def summary(self) -> dict:
         d = self.config.detections

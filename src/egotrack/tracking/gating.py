@@ -84,7 +84,7 @@ def gate(z_pred: np.ndarray, S: np.ndarray, detections: np.ndarray, threshold: f
         nu = z[None, :, :] - z_pred[:, None, :]  # (T, B, m)
         for i in angle_components:
             nu[..., i] = wrap_angle(nu[..., i])
-        d2 = np.einsum("tbi,tij,tbj->tb", nu, S_inv, nu)
+        d2 = np.sum(np.matmul(nu, S_inv) * nu, axis=2)  # S⁻¹ symmetric; batched matmul beats a 3-operand einsum
         t, b = np.nonzero(d2 <= threshold)
         tracks.append(t)
         dets.append(b + start)
