@@ -13,7 +13,8 @@ The folder is ``$EGOTRACK_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/egotrack`` 
   the same way. The header is a Python comment, so a ``.py`` entry stays an importable module.
 * **The generator is part of every key.** :func:`generator_fingerprint` hashes egotrack's version
   and the source text of every module that derives or generates code (``symbolic/``,
-  ``codegen/``, ``compiled/``, ``sensors.py``, ``filters/global_baseline.py``), once per process;
+  ``codegen/``, ``compiled/``, ``sensors.py``, and in ``filters/`` the fused kernels, the global baseline, the
+  perturbation noise and the state conversions), once per process;
   ``egotrack.symbolic.derive.DERIVATION_VERSION`` *is* this fingerprint, so every cache key that
   includes it changes whenever that code changes (no hand-bumped number).
 * **Writes are atomic and leave nothing behind.** The body goes to a temporary file in the
@@ -51,7 +52,8 @@ from ..errors import EgotrackError
 #: Set to 1 to accept a cache folder that others can write (see the module docstring).
 SHARED_ENV = "EGOTRACK_CACHE_SHARED"
 #: The parts of the package whose source text the generator fingerprint covers.
-GENERATOR_SOURCES = ("symbolic", "codegen", "compiled", "sensors.py", "filters/global_baseline.py")
+GENERATOR_SOURCES = ("symbolic", "codegen", "compiled", "sensors.py", "filters/global_baseline.py",
+                     "filters/kernels.py", "filters/perturbation.py", "filters/conversion.py")
 _MAGIC = "# egotrack-cache 1"
 _PACKAGE = Path(__file__).resolve().parents[1]
 
