@@ -436,3 +436,15 @@ def test_the_score_logic_confirms_and_deletes(model_c):
         if k == 19:
             assert res.ids.size == 1 and tracker.scores[0] >= tracker.config.confirm_score
     assert tracker.n_tracks == 0
+
+
+def test_the_tracker_refuses_what_is_not_a_filter_sensor_or_initiator(model_c):
+    m, ekf, sensor = model_c
+    with pytest.raises(InputError, match="filter: expected a filter"):
+        Tracker(object(), sensor, Initiator(m, sensor))
+    with pytest.raises(InputError, match="sensor: expected"):
+        Tracker(ekf, "radar", Initiator(m, sensor))
+    with pytest.raises(InputError, match="initiator"):
+        Tracker(ekf, sensor, None)
+    with pytest.raises(InputError, match="method"):
+        Initiator(m, sensor, "three_point")

@@ -99,8 +99,8 @@ class TrackerRun:
         return self.results[k].x[:, list(self.position_indices)]
 
 
-def _noise(cfg: TrackingConfig) -> NoiseModel:
-    return NoiseModel()
+#: The filters' noise: the study's (the paper's CTRA and white-noise-jerk values, the ego's CTRA).
+NOISE = NoiseModel()
 
 
 def _ego(scene: Scene, cfg: TrackingConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -120,7 +120,7 @@ def _ego(scene: Scene, cfg: TrackingConfig, rng: np.random.Generator) -> tuple[n
     sensor = ego_sensor({c: (sig[c] if c in channels else None) for c in sig})
     if scene.ground_truth:
         prop = prop + rng.standard_normal(prop.shape) * np.sqrt(np.diag(sensor.R))
-    est = ego_estimator(sensor, _noise(cfg))
+    est = ego_estimator(sensor, NOISE)
     dt = np.r_[cfg.dt_s, np.diff(scene.t)]
     hist = run_filter(est.ekf, est.initial_state(prop[:1]), dt, prop[:, None], sensor)
     return hist.x[:, 0], hist.P[:, 0], nis_metrics(hist.nis[:, 0], hist.innovation[:, 0], len(channels))
@@ -166,7 +166,7 @@ def run_egotrack(prepared: PreparedScene, cfg: TrackingConfig, association: str,
     """egotrack's tracker (*association* gnn or jpda) on a prepared scene."""
     det = cfg.detections if prepared.position_std_m is None else \
         cfg.detections.replace(position_std_m=prepared.position_std_m)
-    m, ekf, sensor = tracking_filter(cfg.model, cfg.variant, _noise(cfg), det)
+    m, ekf, sensor = tracking_filter(cfg.model, cfg.variant, NOISE, det)
     tcfg = tracker_config(cfg, association, not prepared.scene.ground_truth)
     def make() -> Tracker:
         return Tracker(ekf, sensor, Initiator(m, sensor, tcfg.initiation), tcfg, coverage=cfg.detections.field_of_view)

@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from ..defaults import unmeasured_sigma
 from ..errors import EgotrackError
 from ..tracking import ScanResult, gate_threshold
 from .config import TrackingConfig
@@ -64,8 +65,6 @@ def _components(cfg: TrackingConfig, name: str):
     ego: dict = {}
     transition = EgoRelativeTransitionModel(model=m, noise_covar=ekf.process.V, ego=ego)
     measurement = as_linear_gaussian(sensor)
-    from ..defaults import unmeasured_sigma
-
     sd = [sig, sig, *(unmeasured_sigma(s) for s in m.state_names[2:])]
     prior = GaussianState(np.zeros(m.n), np.diag(np.square(sd)))
     return (ExtendedKalmanPredictor(transition), ExtendedKalmanUpdater(measurement, use_joseph_cov=True),

@@ -48,6 +48,7 @@ from .association import gnn, jpda, pair_log_ratio
 from .birth import Initiator, detection_positions, pair_detections
 from .config import TrackerConfig
 from .gating import gate, gate_threshold
+from .protocol import TrackFilter
 
 TENTATIVE, CONFIRMED = 0, 1
 _ALL_BITS = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -128,6 +129,11 @@ class Tracker:
     position_indices : tuple of int
         The state components that are the relative position (x, y).
 
+    Raises
+    ------
+    InputError
+        If the filter lacks the interface, or the sensor, initiator or config is of another kind.
+
     Examples
     --------
     >>> tracker = Tracker(ekf, sensor, Initiator(model, sensor))          # doctest: +SKIP
@@ -137,6 +143,16 @@ class Tracker:
 
     def __init__(self, filter, sensor, initiator: Initiator, config: TrackerConfig | None = None, *,
                  coverage: FieldOfView | None = None, position_indices: tuple[int, int] = (0, 1)):
+        if not isinstance(filter, TrackFilter):
+            raise InputError(f"filter: expected a filter with n, predict, predict_measurement and update (the "
+                             f"interface of egotrack.filters.ExtendedKalmanFilter), got {type(filter).__name__}")
+        if not all(hasattr(sensor, a) for a in ("dim", "component_names", "angle_components", "R")):
+            raise InputError(f"sensor: expected an egotrack Sensor (dim, component_names, angle_components, R), "
+                             f"got {type(sensor).__name__}")
+        if not isinstance(initiator, Initiator):
+            raise InputError(f"initiator: expected an egotrack.tracking.Initiator, got {type(initiator).__name__}")
+        if config is not None and not isinstance(config, TrackerConfig):
+            raise InputError(f"config: expected a TrackerConfig, got {type(config).__name__}")
         self.filter, self.sensor, self.initiator = filter, sensor, initiator
         self.config = config or TrackerConfig()
         self.coverage = coverage
