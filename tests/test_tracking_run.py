@@ -158,3 +158,31 @@ def test_an_imm_plugs_into_the_tracker(association):
         res = tracker.step(0.1 * k, z, xe, pe)
     assert res.ids.size == 1 and np.hypot(*(res.x[0, :2] - [30.0 - 0.2 * 19, 1.0])) < 1.0
     assert isinstance(tracker.state, imm_mod.IMMState)
+
+
+def test_radar_detections_end_to_end():
+    """The radar sensor (range, azimuth, range rate with the ego's motion) through the whole run:
+    simulated from the truth's relative velocities, tracked with egotrack's radar sensor."""
+    cfg = SHORT.replace(associations=("gnn",), duration_s=6.0)
+    res = run_tracking(cfg.replace(detections=cfg.detections.replace(sensor="radar")))
+    r = res.summary()["trackers"]["egotrack-gnn"]
+    assert res.prepared[0].z[10].shape[1] == 3
+    assert r["confirmed_tracks_mean"] > 0.5 and r["gospa_mean"] < 3.5
+    pos = run_tracking(cfg).summary()["trackers"]["egotrack-gnn"]
+    print(f"synthetic 6 s: GOSPA radar {r['gospa_mean']:.3f} m, position sensor {pos['gospa_mean']:.3f} m")
+
+
+@pytest.mark.parametrize("path", [pytest.param(AV2, marks=[*_needs(AV2, True), pytest.mark.slow], id="av2")])
+def test_av2_velocities_from_the_labels(path):
+    """AV2 labels carry no velocity: the scene derives it, and it matches the ego-frame motion of a
+    target held still over ground (a parked car: Δv = -v_ego rotated, so |Δv| ≈ ego speed)."""
+    from egotrack.simulation.scenes import recording_scenes
+
+    (scene,) = recording_scenes(load(path))
+    v = scene.velocities
+    assert np.isfinite(v).mean() > 0.5 * np.isfinite(scene.positions).mean()
+    speed = np.hypot(*np.moveaxis(v, -1, 0))
+    ego_speed = scene.ego.at(scene.t)["speed"]
+    # the slowest target over ground at each scan moves at about the ego's speed relative to it
+    rel = np.nanmin(np.abs(speed - ego_speed[:, None]), axis=1)
+    assert np.nanmedian(rel) < 0.5

@@ -4,7 +4,8 @@ A :class:`Scene` is a scan grid ``t`` (K,), the ego's motion over ground (an
 :class:`~egotrack.recordings.EgoMotion`: pose, speed, yaw rate, accelerations — what the ego
 estimator's proprioception is simulated from or read from), and the targets' truth on the grid in
 the ego frame: ``positions`` (K, M, 2) and target-minus-ego ``velocities`` over ground in ego axes
-(K, M, 2), NaN where a target is absent. A scene with real detections (comma2k19's radar object
+(K, M, 2), NaN where a target is absent (labels without a velocity, AV2's: from the positions'
+differences and the ego's yaw rate). A scene with real detections (comma2k19's radar object
 list) carries them in ``detections`` and has no truth (M = 0).
 
 Sources:
@@ -203,19 +204,31 @@ def synthetic_recording(seed: int = 0, *, duration_s: float = 20.0, dt_s: float 
 
 # -- scenes from recordings --------------------------------------------------------------------
 
-def _truth(targets, grid: np.ndarray, max_gap_s: float | None) -> tuple[list[str], np.ndarray, np.ndarray]:
+def _velocity(tr: Track, ego: EgoMotion) -> tuple[np.ndarray, np.ndarray]:
+    """Target-minus-ego velocity over ground in ego axes of an ego-frame track without one (AV2's
+    labels): Δv = ṗ + ω (-p_y, p_x), ṗ by central differences of the ego-frame positions, ω the
+    ego's yaw rate (the ego axes turn: p = r(ψ)(p_t - p_e) gives ṗ = Δv - ω (-p_y, p_x))."""
+    if len(tr) < 2 or np.all(np.isfinite(tr.vx)):
+        return tr.vx, tr.vy
+    w = ego.at(tr.t)["yaw_rate"]
+    return np.gradient(tr.x, tr.t) - w * tr.y, np.gradient(tr.y, tr.t) + w * tr.x
+
+
+def _truth(targets, grid: np.ndarray, max_gap_s: float | None,
+           ego: EgoMotion | None = None) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Vehicle targets (ego frame) on the grid: ids, positions (K, M, 2), velocities (K, M, 2)."""
     ids, pos, vel = [], [], []
     for tid, tr in targets.items():
         if tr.category not in VEHICLE_CATEGORIES:
             continue
+        vx, vy = _velocity(tr, ego) if ego is not None else (tr.vx, tr.vy)
         p = np.full((grid.size, 2), np.nan)
         v = np.full((grid.size, 2), np.nan)
         if max_gap_s is None:  # labels: exact stamps
             i = np.clip(np.searchsorted(grid, tr.t), 0, grid.size - 1)
             hit = np.abs(grid[i] - tr.t) <= STAMP_TOL
             p[i[hit]] = np.column_stack([tr.x[hit], tr.y[hit]])
-            v[i[hit]] = np.column_stack([tr.vx[hit], tr.vy[hit]])
+            v[i[hit]] = np.column_stack([vx[hit], vy[hit]])
         elif len(tr) >= 2:  # samples on their own clock: interpolate across short gaps
             j = np.searchsorted(tr.t, grid)
             ok = (j > 0) & (j < len(tr))
@@ -287,7 +300,7 @@ def recording_scenes(rec: Recording, *, egos: int = 1, dt_s: float = 0.1, max_ga
             continue
         stamps = r.t if rec.format == "av2" else r.ego.t  # AV2: the label stamps (its pose is 150 Hz)
         grid = stamps[(stamps >= r.ego.t[0] - STAMP_TOL) & (stamps <= r.ego.t[-1] + STAMP_TOL)]
-        ids, pos, vel = _truth(r.targets, grid, None)
+        ids, pos, vel = _truth(r.targets, grid, None, r.ego)
         scenes.append(Scene(name, grid, r.ego, tuple(ids), pos, vel, rec.format, None, {"ego": tid}))
     return scenes
 
