@@ -428,6 +428,14 @@ def test_conversion_at_zero_speed_resets_the_undefined_heading_to_its_prior():
     assert np.all(np.isfinite(g.x)) and np.all(np.isfinite(g.P))
     assert g.P[0, 2, 2] == unmeasured_sigma("psi_rel") ** 2 and g.P[0, 3, 3] == unmeasured_sigma("psi_dot") ** 2
     assert np.allclose(g.P[0, 2, [0, 1, 3, 4, 5]], 0) and np.allclose(g.P[0, :2, :2], np.eye(2))
+    # mixed with an estimate (the IMM's use), an undetermined component takes that estimate's value:
+    # it adds variance, not a jump; the heading of a velocity known worse than ANGLE_STD_LIMIT too
+    ref = np.array([[20.0, 1.0, 0.7, 0.1, 9.0, 0.3]])
+    slow = np.array([[20.0, 1.0, 0.3, 0.2, 0.0, 0.0]])  # 0.36 m/s, known to 1 m/s
+    y, Py = state_conversion(B, C).moments(slow, np.eye(6)[None], np.array([[0, 0, 0, 0, 10.0, 0]]), None,
+                                           reference=ref)
+    assert y[0, 2] == ref[0, 2] and Py[0, 2, 2] == unmeasured_sigma("psi_rel") ** 2
+    assert np.isclose(y[0, 4], np.hypot(0.3, 0.2))  # the speed is determined
 
 
 def test_conversion_refuses_what_it_cannot_convert():

@@ -54,6 +54,10 @@ from .core import Gaussian
 
 #: Heading-model states that :func:`state_from_kinematics` can fill, by name (after x, y, psi).
 HEADING_COMPONENTS = ("psi_dot", "v", "a")
+#: A converted angle whose first-order standard deviation exceeds this (rad) is taken as unknown:
+#: the linearisation of the heading of an uncertain velocity, atan2(v_y, v_x), means nothing
+#: once the velocity's uncertainty is comparable with the speed.
+ANGLE_STD_LIMIT = 1.0
 
 
 def state_from_kinematics(model: GlobalModel, kin: Kinematics) -> sp.Matrix:
@@ -150,9 +154,13 @@ class StateConversion:
                                             ("convert",), backend="numpy")["convert"]
         #: A converted component is reset to its unmeasured prior (``_prior``) where it is not
         #: finite or its variance exceeds ``_cap``: the prior of the components that
-        #: UNMEASURED_SIGMA names (velocities, heading, ...), never for positions.
+        #: UNMEASURED_SIGMA names (velocities, ...), never for positions; for angles
+        #: ANGLE_STD_LIMIT.
         names = target.state_names
-        self._cap = np.array([UNMEASURED_SIGMA.get(n, np.inf) ** 2 for n in names])
+        cap = [UNMEASURED_SIGMA.get(n, np.inf) ** 2 for n in names]
+        for i in target.angle_indices:
+            cap[i] = min(cap[i], ANGLE_STD_LIMIT**2)
+        self._cap = np.array(cap)
         self._prior = np.array([unmeasured_sigma(n) ** 2 for n in names])
 
     def __repr__(self) -> str:
@@ -184,11 +192,13 @@ class StateConversion:
         return np.array(J), np.array(Je)
 
     def moments(self, x: np.ndarray, P: np.ndarray, x_ego: np.ndarray, P_ego: np.ndarray | None, *,
-                cross: bool = False):
+                cross: bool = False, reference: np.ndarray | None = None):
         """Mean and first-order covariance in the target space, on validated arrays (the IMM's
-        hot path), with the reset to the unmeasured prior (module docstring). With ``cross``
-        also the cross-covariance of the source state with the converted one, P J^T (N,
-        n_source, n_target), zero in the columns that were reset."""
+        hot path), with the reset to the unmeasured prior (module docstring). A reset component
+        takes its mean from *reference* (N, n_target) where given (the estimate it is mixed
+        with: a component the conversion cannot determine then adds only variance), else keeps
+        a finite mean or 0. With ``cross`` also the cross-covariance of the source state with
+        the converted one, P J^T (N, n_source, n_target), zero in the columns that were reset."""
         if self.identity:
             return (x, P, P) if cross else (x, P)
         y, J, Je = self.apply(x, x_ego)
@@ -198,6 +208,8 @@ class StateConversion:
             if P_ego is not None:
                 Py = Py + Je @ P_ego @ np.swapaxes(Je, 1, 2)
         y, Py, reset = _reset_to_prior(y, 0.5 * (Py + np.swapaxes(Py, 1, 2)), self._cap, self._prior)
+        if reference is not None and np.any(reset):
+            y = np.where(reset, reference, y)
         if not cross:
             return y, Py
         with np.errstate(invalid="ignore"):
@@ -293,5 +305,5 @@ def state_conversion(source: RelativeModel, target: RelativeModel) -> StateConve
     return _conversion(source, target)
 
 
-__all__ = ["HEADING_COMPONENTS", "StateConversion", "conversion_expression", "state_conversion",
+__all__ = ["ANGLE_STD_LIMIT", "HEADING_COMPONENTS", "StateConversion", "conversion_expression", "state_conversion",
            "state_from_kinematics"]

@@ -317,8 +317,9 @@ class InteractingMultipleModel:
         """The conversion of mode *i*'s state space into mode *j*'s."""
         return self._conversions[i][j]
 
-    def _convert(self, i: int, j: int, mode: Gaussian, xe, pe) -> tuple[np.ndarray, np.ndarray]:
-        return self._conversions[i][j].moments(mode.x, mode.P, xe, pe)
+    def _convert(self, i: int, j: int, mode: Gaussian, xe, pe, reference: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        return self._conversions[i][j].moments(mode.x, mode.P, xe, pe, reference=reference)
 
     def combine(self, modes: Sequence[Gaussian], mu: np.ndarray, xe: np.ndarray, pe: np.ndarray | None
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -326,7 +327,7 @@ class InteractingMultipleModel:
         probabilities *mu* (N, M) (11.6.6-16, -17), on validated arrays (*xe* (N, n_ego) and *pe*
         or None: the ego for the conversions)."""
         o = self.output
-        parts = [self._convert(i, o, mode, xe, pe) for i, mode in enumerate(modes)]
+        parts = [self._convert(i, o, mode, xe, pe, modes[o].x) for i, mode in enumerate(modes)]
         return moment_match(mu, np.stack([p[0] for p in parts], axis=1), np.stack([p[1] for p in parts], axis=1),
                             angle_indices=self.angle_indices, symmetry=self.symmetries[o])
 
@@ -417,7 +418,7 @@ class InteractingMultipleModel:
         xe, pe = self._ego(x_ego, P_ego, n, self._needs_ego((i, j) for i in range(m) for j in range(m)))
         mixed = []
         for j in range(m):
-            parts = [self._convert(i, j, state.modes[i], xe, pe) for i in range(m)]
+            parts = [self._convert(i, j, state.modes[i], xe, pe, state.modes[j].x) for i in range(m)]
             x0, P0 = moment_match(w[:, :, j], np.stack([p[0] for p in parts], axis=1),
                                   np.stack([p[1] for p in parts], axis=1), angle_indices=self.models[j].angle_indices,
                                   symmetry=self.symmetries[j], reference=np.full(n, j))

@@ -70,14 +70,15 @@ class IMMSmoothed:
 
 
 def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarray, P: np.ndarray, dt: np.ndarray,
-                      xe: np.ndarray, pe: np.ndarray):
+                      xe: np.ndarray, pe: np.ndarray, x_j: np.ndarray):
     """For the flattened steps 0..K-2: mode i's filtered (x, P) through T_ij and mode j's
-    dynamics: x_pred, P_pred and the cross-covariance of x_k^i with x_{k+1} (N', n_i, n_j)."""
+    dynamics: x_pred, P_pred and the cross-covariance of x_k^i with x_{k+1} (N', n_i, n_j);
+    a component the conversion cannot determine takes mode j's filtered value *x_j*."""
     conv = imm.conversion(i, j)
     if conv.identity:
         y, Py, cross = x, P, P
     else:
-        y, Py, cross = conv.moments(x, P, xe, pe, cross=True)
+        y, Py, cross = conv.moments(x, P, xe, pe, cross=True, reference=x_j)
     F, A, Q = imm.filters[j].process.terms(y, dt, xe, pe)
     x_pred = np.array(F, dtype=float)
     for a in imm.models[j].angle_indices:
@@ -161,7 +162,7 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
     for i in range(m):
         xf, Pf = xs[i][:-1].reshape(rows, dims[i]), Ps[i][:-1].reshape(rows, dims[i], dims[i])
         for j in range(m):
-            xp, Pp, C = _pair_predictions(imm, i, j, xf, Pf, h, xe, pe)
+            xp, Pp, C = _pair_predictions(imm, i, j, xf, Pf, h, xe, pe, xs[j][:-1].reshape(rows, dims[j]))
             pred[i, j] = (xp.reshape(k_steps - 1, n, dims[j]), Pp.reshape(k_steps - 1, n, dims[j], dims[j]),
                           C.reshape(k_steps - 1, n, dims[i], dims[j]))
     mu_s = mu.copy()
