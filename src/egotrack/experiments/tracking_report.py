@@ -98,7 +98,7 @@ def _figures(res: TrackingResult, folder: Path) -> list[str]:
     reach = 1.1 * fov.range_m
     ax.set(xlim=(-reach, reach), ylim=(-0.3 * reach, reach))
     ax.invert_xaxis()
-    ax.set(title=f"{sc.name}: truth and confirmed tracks in the ego frame", xlabel="y (left) [m]",
+    ax.set(title=f"{sc.name[:24]}: truth and confirmed tracks, ego frame", xlabel="y (left) [m]",
            ylabel="x (forward) [m]")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
@@ -118,7 +118,7 @@ def _figures(res: TrackingResult, folder: Path) -> list[str]:
         ax.fill_between(t, 0, 1, where=prep.turning, transform=ax.get_xaxis_transform(), color="0.9",
                         label="ego turning" if ax is top else None)
         ax.grid(alpha=0.3)
-    top.set(title=f"{sc.name}: GOSPA (c = {res.config.gospa_cutoff_m:g} m, p = 2, α = 2)", ylabel="GOSPA [m]")
+    top.set(title=f"{sc.name[:24]}: GOSPA (c = {res.config.gospa_cutoff_m:g} m, p = 2, α = 2)", ylabel="GOSPA [m]")
     bottom.set(title=f"{names[0]}: GOSPA² parts", xlabel="t [s]", ylabel="[m²]")
     top.legend(fontsize=7)
     bottom.legend(fontsize=7)
