@@ -9,10 +9,13 @@ F is the exact polynomial transition, Q = G V Gᵀ with G = dF/dν, per axis (dt
 Methods, all timed in the same run on the same pre-generated data (N random tracks, K steps,
 measurements drawn once and shared), all with the Joseph-form covariance update:
 
-* ``egotrack batched``: ``global_ekf(WHITE_NOISE_JERK, V)`` and a ``compile_sensor`` position
-  sensor; per step one ``ekf.predict`` and one ``ekf.update`` call for all N tracks (each call
-  validates its inputs, covariances included, and the update also returns innovations, S, NIS and
-  the log-likelihood). Timed at N = 1, 100, 1000, 10⁴.
+* ``egotrack`` (numba backend, the default): ``global_ekf(WHITE_NOISE_JERK, V)`` and a
+  ``compile_sensor`` position sensor; per step one fused ``ekf.step`` call for all N tracks — one
+  compiled kernel that predicts, updates, and returns innovations, S, NIS, the log-likelihood and
+  a status per track. Each call checks what it is handed (shapes, finiteness of z in the kernel)
+  and trusts the estimate it produced itself. Timed at N = 1, 100, 1000, 10⁴.
+* ``egotrack numpy backend``: the same kernel printed as NumPy structure-of-arrays code (one (N,)
+  array per scalar; ``EGOTRACK_BACKEND=numpy``).
 * ``FilterPy KalmanFilter`` / ``ExtendedKalmanFilter``: one filter object per track (built before
   timing, state reset inside the timed call), per step ``predict()`` then ``update(z)``
   (``update(z, HJacobian, Hx)`` for the EKF). Both use the Joseph form.
@@ -23,16 +26,19 @@ measurements drawn once and shared), all with the Joseph-form covariance update:
   measurement model ``LinearGaussian``. Per step a ``Detection``, a prediction, a
   ``SingleHypothesis`` and an update are built, as a Stone Soup user does.
 * ``NumPy loop``: the textbook equations on (6,), (6, 6) arrays, one track at a time.
-* ``NumPy batched (reference)``: the same equations hand-vectorised over N with no validation,
-  NIS or likelihood: roughly the floor for batched NumPy on (N, 6, 6) stacks.
+* ``NumPy batched (reference)``: the same equations hand-vectorised over N as stacked (N, 6, 6)
+  matrix products, with no validation, NIS or likelihood.
 
 The one-track-at-a-time methods do not depend on N: they are timed once, on the first tracks
-only (a per-method cap), and reported per track-step. Then model C (``et.relative_model("C")``,
+only (a per-method cap), and reported per track-step. Model C (``et.relative_model("C")``,
 relative CTRA target with a CTRA ego input and its covariance P_ego, relative-position sensor)
-runs through egotrack alone at the same N values. A breakdown splits one egotrack step
-(predict + update) into state validation, the other input checks, the generated code, and the
-NumPy linear algebra, each part timed alone. A sanity check prints the largest difference of F
-and Q against egotrack's, and of the final means and covariances of every method against egotrack.
+runs through egotrack at the same N values, its ego estimate handed in per step as a checked
+``Gaussian`` (as the ego estimator's output is; validated before timing). A breakdown splits one
+call at N = 1 and N = 10⁴ into the input checks, the output allocation, the compiled kernel and
+the result objects; the memory line compares the kernel's bytes per track-step with a measured
+copy bandwidth. ``first_call_compile_s`` and ``cached_load_s`` are measured in fresh processes
+with an empty and then a warm cache folder. A sanity check prints the largest difference of F and
+Q against egotrack's, and of the final means and covariances of every method against egotrack.
 
 Timing: ``time.perf_counter``; each sample runs a method enough times to last a minimum time;
 the methods are interleaved within each repeat and the *best* sample of the repeats is reported
@@ -40,8 +46,8 @@ the methods are interleaved within each repeat and the *best* sample of the repe
 
 Run (from the repository root)::
 
-    python bench/filter_step.py            # full (about 1.5 minutes)
-    python bench/filter_step.py --quick    # fewer steps, tracks and repeats (about 15 s)
+    python bench/filter_step.py            # full (about 2 minutes)
+    python bench/filter_step.py --quick    # fewer steps, tracks and repeats (about 30 s)
     python bench/filter_step.py --json out.json
 """
 
@@ -55,7 +61,6 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import filterpy
@@ -75,10 +80,8 @@ from stonesoup.updater.kalman import ExtendedKalmanUpdater, KalmanUpdater
 import egotrack as et
 from _harness import Case, fmt_rate, fmt_time, run_cases
 from egotrack import sensors
-from egotrack import validation as check
 from egotrack.compiled.global_model import GlobalTransition
 from egotrack.filters import Gaussian, global_ekf, relative_ekf
-from egotrack.filters import core as ekf_core
 from egotrack.sensors import compile_sensor
 from egotrack.symbolic.models import WHITE_NOISE_JERK
 
@@ -105,8 +108,11 @@ class Settings:
 
 FULL = Settings(sizes=(1, 100, 1000, 10_000), steps=50, repeats=5, min_time=0.15, filterpy_tracks=200,
                 stonesoup_tracks=20)
-QUICK = Settings(sizes=(1, 100, 1000, 10_000), steps=10, repeats=3, min_time=0.02, filterpy_tracks=30,
+QUICK = Settings(sizes=(1, 100, 1000, 10_000), steps=10, repeats=3, min_time=0.03, filterpy_tracks=30,
                  stonesoup_tracks=4)
+#: Bytes one WNJ track-step moves through the kernel: x (6) and P (36) read and written, z (2)
+#: and the mask read, innovation (2), S (4), NIS, log-likelihood and status written; float64.
+BYTES_PER_TRACK_STEP = 8 * (2 * 6 + 2 * 36 + 2 + 1 + 2 + 4 + 3)
 
 
 # --- the model, written out for the peers -------------------------------------------------------
@@ -198,16 +204,21 @@ def run_egotrack(ekf, sensor, data: Data, n: int, k: int) -> tuple[np.ndarray, n
     state = Gaussian(data.x0[:n], data.P0[:n])
     z = data.z[:, :n]
     for j in range(1, k + 1):
-        state = ekf.update(ekf.predict(state, DT), z[j], sensor).state
+        state = ekf.step(state, DT, z[j], sensor).state
     return state.x, state.P
 
 
-def run_egotrack_c(ekf, sensor, data: DataC, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+def c_egos(data: DataC, n: int) -> list[Gaussian]:
+    """The ego estimate per step as the ego estimator hands it over: a checked Gaussian (here the
+    simulated ego with the fixed P_EGO, validated once before timing)."""
+    return [Gaussian(np.broadcast_to(e, (n, 6)), np.broadcast_to(P_EGO, (n, 6, 6))).validated() for e in data.ego]
+
+
+def run_egotrack_c(ekf, sensor, data: DataC, egos: list, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     state = Gaussian(data.x0[:n], data.P0[:n])
     z = data.z[:, :n]
-    egos = [np.broadcast_to(e, (n, 6)) for e in data.ego]
     for j in range(1, k + 1):
-        state = ekf.update(ekf.predict(state, DT, egos[j - 1], P_EGO), z[j], sensor).state
+        state = ekf.step(state, DT, z[j], sensor, egos[j - 1]).state
     return state.x, state.P
 
 
@@ -322,85 +333,91 @@ def run_stonesoup(ss: StoneSoup, data: Data, n: int, k: int) -> tuple[np.ndarray
             np.array([np.asarray(s.covar, dtype=float) for s in tracks]))
 
 
-# --- breakdown of one egotrack step -------------------------------------------------------------
+# --- where the time goes ---------------------------------------------------------------------
 
 
-def breakdown_parts(ekf, sensor, data: Data, n: int) -> tuple[dict[str, Callable[[], object]], set[str]]:
-    """Callables for the parts of one ``ekf.predict`` + ``ekf.update`` at N = n, each alone.
+def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
+    """One ``ekf.step`` at N = n split into parts, each timed alone: the input checks, the output
+    allocation, the compiled kernel, and building the result (read-only estimate, Update)."""
+    state = ekf.step(Gaussian(data.x0[:n].copy(), data.P0[:n].copy()), DT, data.z[1, :n], sensor).state
+    z = data.z[2, :n].copy()
+    fn = ekf._pair_kernels(sensor, False)["step"]
+    h = ekf._steps(DT, n)
+    mask = ekf._all_tracks(n)
+    time_args = ekf._time_inputs(state, h, None, None)
+    meas_args = ekf._measurement_inputs(sensor, z, mask, None, None)
 
-    Mirrors ``ExtendedKalmanFilter.predict``/``update`` and ``GlobalProcess.terms``; keys in the
-    returned set are sub-parts of another row (not added to the sum)."""
-    state = Gaussian(data.x0[:n].copy(), data.P0[:n].copy())
-    z = data.z[1, :n].copy()
-    h = np.full(n, DT)
-    lin = ekf.process.transition.kernels.linearize
-    V = ekf.process.V
-    F, A, G = lin(state.x, h)
-    Q = G @ V @ np.swapaxes(G, 1, 2)
-    prior = ekf_core.predict(F, A, state.P, Q)
-    aux0 = np.zeros((n, 0))
-    zp, H, _ = sensor.kernel(prior.x, aux0)
-    R = np.broadcast_to(sensor.R, (n, 2, 2))
-    mask = np.ones(n, dtype=bool)
-    S = ekf_core.symmetric(H @ prior.P @ np.swapaxes(H, 1, 2) + R)
-    HP = H @ prior.P
-    innov = z - zp
+    def outputs():
+        return (np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n),
+                np.empty(n), np.empty(n))
 
-    def validate_states():
+    outs = outputs()
+
+    def checks():
+        ekf._check_sensor(sensor)
         ekf.check_state(state)
-        ekf.check_state(prior)
+        ekf._steps(DT, n)
+        ekf.process.check_ego(None, None, n)
+        ekf._check_measurements(z, None, sensor, n)
+        ekf._time_inputs(state, h, None, None)
+        ekf._measurement_inputs(sensor, z, mask, None, None)
 
-    def other_checks():
-        hh = check.steps("dt", DT, n)  # predict
-        check.batch("x", state.x, 6)  # GlobalTransition.linearize, again
-        check.steps("dt", hh, n)
-        m = np.ones(n, dtype=bool)  # update: mask, z, sensor inputs
-        z_arr = np.asarray(z, dtype=float)
-        np.all(np.isfinite(z_arr[m]))
-        np.where(m[:, None], z_arr, 0.0)
-        sensor._inputs(prior.x, None)
-        np.broadcast_to(sensor.R, (n, 2, 2))
+    def result():
+        x, P = np.empty((n, 6)), np.empty((n, 6, 6))
+        st = np.zeros(n)
+        return ekf._finish(state, x, P, st, outs[2], outs[3], outs[4], outs[5], mask)
 
-    def generated():
-        lin(state.x, h)
-        sensor.kernel(prior.x, aux0)
-
-    def predict_linalg():
-        ekf_core.predict(F, A, state.P, G @ V @ np.swapaxes(G, 1, 2))
-
-    def update_linalg():
-        ekf_core.update(prior, z, zp, H, R, mask)
-
-    def choleskys():
-        np.linalg.cholesky(state.P)
-        np.linalg.cholesky(prior.P)
-
-    def solves():
-        np.linalg.solve(S, HP)
-        np.linalg.solve(S, innov[:, :, None])
-        np.linalg.slogdet(S)
-
-    parts = {
-        "validate_states": validate_states,
-        "choleskys": choleskys,
-        "other_checks": other_checks,
-        "generated": generated,
-        "predict_linalg": predict_linalg,
-        "update_linalg": update_linalg,
-        "solves": solves,
-    }
-    return parts, {"choleskys", "solves"}
+    return {"one_step": Case("one fused step (ekf.step)", lambda: ekf.step(state, DT, z, sensor), n),
+            "checks": Case("input checks", checks, n),
+            "allocation": Case("output allocation (7 arrays)", outputs, n),
+            "kernel": Case("compiled kernel", lambda: fn(*time_args, *meas_args, *outs), n),
+            "result": Case("result objects (x, P read-only; Update)", result, n)}
 
 
-BREAKDOWN_LABELS = {
-    "validate_states": "state validation (check_state ×2)",
-    "choleskys": "  of which 2 linalg.cholesky",
-    "other_checks": "other input checks (dt ×2, x ×2, z, mask)",
-    "generated": "generated code (linearize + sensor)",
-    "predict_linalg": "core.predict + G V Gᵀ",
-    "update_linalg": "core.update (gain, Joseph, NIS, loglik)",
-    "solves": "  of which 2 linalg.solve + slogdet",
-}
+def copy_bandwidth() -> float:
+    """Bytes per second of a large array copy (read + write), best of 5."""
+    a = np.ones(25_000_000)
+    b = np.empty_like(a)
+    best = np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        np.copyto(b, a)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * a.nbytes / best
+
+
+_COMPILE_PROBE = r"""
+import time, numpy as np
+t0 = time.perf_counter()
+from egotrack.filters import Gaussian, global_ekf
+from egotrack.sensors import compile_sensor
+from egotrack.symbolic.models import WHITE_NOISE_JERK
+ekf = global_ekf(WHITE_NOISE_JERK, V=50.0 * np.eye(2))
+x, _ = WHITE_NOISE_JERK.symbols()
+sensor = compile_sensor("position", ("x", "y"), [x[0], x[1]], list(x), [], 0.09 * np.eye(2))
+t1 = time.perf_counter()
+ekf.step(Gaussian(np.zeros((1, 6)), np.eye(6)[None]), 0.04, np.zeros((1, 2)), sensor)
+print(t1 - t0, time.perf_counter() - t1)
+"""
+
+
+def compile_times() -> dict:
+    """The first call of a fused WNJ step in a fresh process with an empty cache folder (IR, code
+    generation and numba compilation), then in another fresh process with that folder warm (numba's
+    cache loaded from disk)."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="egotrack-bench-cache-") as folder:
+        env = dict(os.environ, EGOTRACK_CACHE_DIR=folder)
+        env.pop("EGOTRACK_BACKEND", None)
+        runs = []
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", _COMPILE_PROBE], env=env, capture_output=True, text=True,
+                                 check=True).stdout.split()
+            runs.append((float(out[0]), float(out[1])))
+    return {"first_call_compile_s": runs[0][1], "cached_load_s": runs[1][1], "setup_cold_s": runs[0][0],
+            "setup_warm_s": runs[1][0]}
 
 
 # --- timing -------------------------------------------------------------------------------------
@@ -426,24 +443,19 @@ def bench(settings: Settings) -> dict:
     k, n_max = settings.steps, max(settings.sizes)
     n_fp, n_ss = min(n_max, settings.filterpy_tracks), min(n_max, settings.stonesoup_tracks)
 
-    # egotrack: WNJ global EKF, position sensor
-    ekf = global_ekf(WHITE_NOISE_JERK, V=Q_JERK * np.eye(2))
+    # egotrack: WNJ global EKF, position sensor, both backends
     x_syms, _ = WHITE_NOISE_JERK.symbols()
     sensor = compile_sensor("position", ("x", "y"), [x_syms[0], x_syms[1]], list(x_syms), [], R_POS)
-    # model C
-    m_c = et.relative_model("C")
+    ekf = global_ekf(WHITE_NOISE_JERK, V=Q_JERK * np.eye(2), backend="numba")
+    ekf_np = global_ekf(WHITE_NOISE_JERK, V=Q_JERK * np.eye(2), backend="numpy")
+    # model C (numba)
+    m_c = et.relative_model("C", backend="numba")
     sensor_c = sensors.relative_position(m_c, SIGMA_POS)
     ekf_c = relative_ekf(m_c, V_C)
 
-    # the optional numba backend: generated code and EKF equations compiled (same data, same sensors)
-    try:
-        ekf_nb = global_ekf(WHITE_NOISE_JERK, V=Q_JERK * np.eye(2), backend="numba")
-        ekf_c_nb = relative_ekf(et.relative_model("C", backend="numba"), V_C)
-    except et.ModelError:
-        ekf_nb = ekf_c_nb = None
-
     data = make_wnj_data(rng, n_max, k)
-    data_c = make_c_data(m_c, rng, n_max, k)
+    data_c = make_c_data(et.relative_model("C", backend="numpy"), rng, n_max, k)
+    egos = {n: c_egos(data_c, n) for n in settings.sizes}
 
     # same matrices?
     F, _, Q = wnj_matrices(DT)
@@ -463,46 +475,24 @@ def bench(settings: Settings) -> dict:
                               n_ss * k),
         "numpy_loop": Case("NumPy loop", lambda: run_numpy_loop(data, n_fp, k), n_fp * k),
     }
-    ego_cases, ref_cases, c_cases, parts_cases, sub_parts = {}, {}, {}, {}, set()
-    nb_cases, nb_c_cases = {}, {}
+    cases: dict = dict(peers)
     for n in settings.sizes:
-        ego_cases[n] = Case(f"egotrack batched, N = {n}", functools.partial(run_egotrack, ekf, sensor, data, n, k),
-                            n * k)
-        ref_cases[n] = Case(f"NumPy batched, N = {n}", functools.partial(run_numpy_batched, data, n, k), n * k)
-        c_cases[n] = Case(f"egotrack model C, N = {n}",
-                          functools.partial(run_egotrack_c, ekf_c, sensor_c, data_c, n, k), n * k)
-        if ekf_nb is not None:
-            nb_cases[n] = Case(f"egotrack numba backend, N = {n}",
-                               functools.partial(run_egotrack, ekf_nb, sensor, data, n, k), n * k)
-            nb_c_cases[n] = Case(f"egotrack numba backend, model C, N = {n}",
-                                 functools.partial(run_egotrack_c, ekf_c_nb, sensor_c, data_c, n, k), n * k)
-        try:  # private names: if they have moved, skip the breakdown rather than the benchmark
-            fns, subs = breakdown_parts(ekf, sensor, data, n)
-            for fn in fns.values():
-                fn()
-        except (AttributeError, TypeError, ValueError) as exc:
-            print(f"(breakdown skipped: egotrack internals changed: {type(exc).__name__}: {exc})")
-            fns, subs = {}, set()
-        for key, fn in fns.items():
-            parts_cases[n, key] = Case(BREAKDOWN_LABELS[key], fn, n)
-        sub_parts |= subs
-    # one step (predict + update) alone, for the breakdown's total
-    step_cases = {n: Case("one step (predict + update)", functools.partial(run_egotrack, ekf, sensor, data, n, 1), n)
-                  for n in settings.sizes}
-
-    cases = {**peers, **{("ego", n): c for n, c in ego_cases.items()}, **{("ref", n): c for n, c in ref_cases.items()},
-             **{("c", n): c for n, c in c_cases.items()}, **{("step", n): c for n, c in step_cases.items()},
-             **{("nb", n): c for n, c in nb_cases.items()}, **{("nbc", n): c for n, c in nb_c_cases.items()},
-             **parts_cases}
+        cases["ego", n] = Case(f"egotrack (numba), N = {n}", functools.partial(run_egotrack, ekf, sensor, data, n, k),
+                               n * k)
+        cases["np", n] = Case(f"egotrack numpy backend, N = {n}",
+                              functools.partial(run_egotrack, ekf_np, sensor, data, n, k), n * k)
+        cases["ref", n] = Case(f"NumPy batched, N = {n}", functools.partial(run_numpy_batched, data, n, k), n * k)
+        cases["c", n] = Case(f"egotrack model C, N = {n}",
+                             functools.partial(run_egotrack_c, ekf_c, sensor_c, data_c, egos[n], n, k), n * k)
+    parts_at = [n for n in (1, 10_000) if n in settings.sizes]
+    for n in parts_at:
+        for key, case in breakdown(ekf, sensor, data, n).items():
+            cases["part", n, key] = case
     run_cases(cases, settings.repeats, settings.min_time, collect=True)  # gc between repeats: Stone Soup's objects
 
     # sanity check: final estimates after K steps vs egotrack on the same tracks
     x_ego, P_ego = run_egotrack(ekf, sensor, data, n_max, k)
-    if ekf_nb is not None:
-        x_nb, P_nb = run_egotrack(ekf_nb, sensor, data, n_max, k)
-        numba_agreement = {"x": max_abs(x_nb, x_ego), "P": max_abs(P_nb, P_ego)}
-    else:
-        numba_agreement = None
+    x_np, P_np = run_egotrack(ekf_np, sensor, data, n_max, k)
     finals = {
         "filterpy_kf": (run_filterpy(fp["kf"], "kf", data, k), n_fp),
         "filterpy_ekf": (run_filterpy(fp["ekf"], "ekf", data, k), n_fp),
@@ -510,43 +500,44 @@ def bench(settings: Settings) -> dict:
         "stonesoup_ekf": (run_stonesoup(ss["ekf"], data, n_ss, k), n_ss),
         "numpy_loop": (run_numpy_loop(data, n_fp, k), n_fp),
         "numpy_batched": (run_numpy_batched(data, n_max, k), n_max),
+        "numpy_backend": ((x_np, P_np), n_max),
     }
     agreement = {key: {"tracks": n, "x": max_abs(x, x_ego[:n]), "P": max_abs(P, P_ego[:n])}
                  for key, ((x, P), n) in finals.items()}
     scale = {"x": float(np.max(np.abs(x_ego))), "P": float(np.max(np.abs(P_ego)))}
 
-    fp_rate = 1.0 / (peers["filterpy_kf"].best() / peers["filterpy_kf"].units)
+    fp_rate = figures(peers["filterpy_kf"])["track_steps_per_s"]
     per_n = {}
     for n in settings.sizes:
-        ego, ref, cc, step = ego_cases[n], ref_cases[n], c_cases[n], step_cases[n]
-        parts = {key: figures(parts_cases[n, key]) for key in BREAKDOWN_LABELS if (n, key) in parts_cases}
-        per_n[str(n)] = {
-            "n": n,
-            "egotrack": figures(ego),
-            "numpy_batched": figures(ref),
-            "model_c": figures(cc),
-            "one_step": figures(step),
-            "breakdown": parts,
-            "breakdown_sub_parts": sorted(sub_parts),
-            "speedup_vs_filterpy": figures(ego)["track_steps_per_s"] / fp_rate,
-            "model_c_speedup_vs_filterpy": figures(cc)["track_steps_per_s"] / fp_rate,
-            "numpy_batched_speedup_vs_filterpy": figures(ref)["track_steps_per_s"] / fp_rate,
-        }
-        if n in nb_cases:
-            per_n[str(n)]["numba"] = figures(nb_cases[n])
-            per_n[str(n)]["numba_model_c"] = figures(nb_c_cases[n])
-            per_n[str(n)]["numba_speedup_vs_filterpy"] = figures(nb_cases[n])["track_steps_per_s"] / fp_rate
-            per_n[str(n)]["numba_model_c_speedup_vs_filterpy"] = (figures(nb_c_cases[n])["track_steps_per_s"]
-                                                                   / fp_rate)
+        ego, npb, ref, cc = (figures(cases[key, n]) for key in ("ego", "np", "ref", "c"))
+        per_n[str(n)] = {"n": n, "egotrack": ego, "numpy_backend": npb, "numpy_batched": ref, "model_c": cc,
+                         "speedup_vs_filterpy": ego["track_steps_per_s"] / fp_rate,
+                         "numpy_backend_speedup_vs_filterpy": npb["track_steps_per_s"] / fp_rate,
+                         "model_c_speedup_vs_filterpy": cc["track_steps_per_s"] / fp_rate,
+                         "numpy_batched_speedup_vs_filterpy": ref["track_steps_per_s"] / fp_rate}
+    parts = {str(n): {key: figures(cases["part", n, key]) for key in ("one_step", "checks", "allocation", "kernel",
+                                                                       "result")} for n in parts_at}
+    bandwidth = copy_bandwidth()
+    ceiling = bandwidth / BYTES_PER_TRACK_STEP
+    big = str(max(settings.sizes))
     return {
         "peers": {key: figures(c, extrapolated=True) for key, c in peers.items()},
         "peer_tracks": {"filterpy": n_fp, "numpy_loop": n_fp, "stonesoup": n_ss},
         "sizes": per_n,
         "speedup_vs_filterpy": {str(n): per_n[str(n)]["speedup_vs_filterpy"] for n in settings.sizes},
+        "numpy_backend_speedup_vs_filterpy": {str(n): per_n[str(n)]["numpy_backend_speedup_vs_filterpy"]
+                                              for n in settings.sizes},
+        "model_c_track_steps_per_s": {str(n): per_n[str(n)]["model_c"]["track_steps_per_s"] for n in settings.sizes},
+        "model_c_speedup_vs_filterpy": {str(n): per_n[str(n)]["model_c_speedup_vs_filterpy"]
+                                        for n in settings.sizes},
+        "breakdown": parts,
+        "memory": {"copy_bandwidth_bytes_per_s": bandwidth, "bytes_per_track_step": BYTES_PER_TRACK_STEP,
+                   "ceiling_track_steps_per_s": ceiling,
+                   "fraction_of_ceiling_at_largest_n": per_n[big]["egotrack"]["track_steps_per_s"] / ceiling},
+        **compile_times(),
         "matrices_max_abs_diff_vs_egotrack": matrices,
         "final_estimates_max_abs_diff_vs_egotrack": agreement,
         "final_estimates_max_abs_value": scale,
-        "numba_final_estimates_max_abs_diff_vs_numpy": numba_agreement,
     }
 
 
@@ -578,73 +569,61 @@ def report(res: dict, settings: Settings) -> None:
     print(head)
     for f in res["peers"].values():
         print(_row(f["label"], f, fp_rate, "*"))
-
-    print("\negotrack batched (whole N per call) and the hand-written batched NumPy reference")
+    print("\negotrack (one fused ekf.step per time step for all N tracks), its NumPy backend, and the hand-written "
+          "batched NumPy reference")
     print(head)
     for r in res["sizes"].values():
         print(_row(r["egotrack"]["label"], r["egotrack"], fp_rate))
+        print(_row("  " + r["numpy_backend"]["label"], r["numpy_backend"], fp_rate))
         print(_row("  " + r["numpy_batched"]["label"] + " (no checks, ref.)", r["numpy_batched"], fp_rate))
-
-    print("\nmodel C (relative CTRA target, CTRA ego input + P_ego, relative position), egotrack alone;"
-          " ratio vs FilterPy KF on the WNJ model (a different, linear model) for scale")
-    print(head + f"{'vs WNJ same N':>15}")
+    print("\nmodel C (relative CTRA target, CTRA ego input + P_ego, relative position), egotrack (numba); ratio vs "
+          "FilterPy KF on the WNJ model (a different, linear model) for scale")
+    print(head)
     for r in res["sizes"].values():
-        print(_row(r["model_c"]["label"], r["model_c"], fp_rate)
-              + f"{r['model_c']['track_steps_per_s'] / r['egotrack']['track_steps_per_s']:>14.2f}x")
+        print(_row(r["model_c"]["label"], r["model_c"], fp_rate))
 
     print("\nagreement after K steps, max |difference| vs egotrack (same tracks):")
     sc = res["final_estimates_max_abs_value"]
-    labels = {**{k: v["label"] for k, v in res["peers"].items()}, "numpy_batched": "NumPy batched (ref.)"}
+    labels = {**{k: v["label"] for k, v in res["peers"].items()}, "numpy_batched": "NumPy batched (ref.)",
+              "numpy_backend": "egotrack numpy backend"}
     for key, a in res["final_estimates_max_abs_diff_vs_egotrack"].items():
         print(f"  {labels[key]:<32}{a['tracks']:>6} tracks   mean {a['x']:.1e}   covariance {a['P']:.1e}")
     print(f"  (largest |mean| {sc['x']:.1e}, largest |covariance entry| {sc['P']:.1e})")
 
-    print("\nbreakdown of one egotrack step (predict + update; parts timed alone, per call):")
-    print(f"  {'part':<44}" + "".join(f"{'N = ' + n:>13}" for n in res["sizes"]))
-    rows = [("one step (predict + update)", lambda r: r["one_step"]["best_s_per_call"])]
-    rows += [(BREAKDOWN_LABELS[key], lambda r, key=key: r["breakdown"][key]["best_s_per_call"])
-             for key in BREAKDOWN_LABELS]
+    if res["breakdown"]:
+        print("\nwhere the time of one fused step goes (parts timed alone, per call):")
+        print(f"  {'part':<44}" + "".join(f"{'N = ' + n:>13}" for n in res["breakdown"]))
+        for key in ("one_step", "checks", "allocation", "kernel", "result"):
+            label = next(iter(res["breakdown"].values()))[key]["label"]
+            print(f"  {label:<44}" + "".join(f"{fmt_time(p[key]['best_s_per_call']):>13}"
+                                              for p in res["breakdown"].values()))
+    mem = res["memory"]
+    print(f"\nmemory: {mem['bytes_per_track_step']} B per track-step through the kernel, measured copy bandwidth "
+          f"{mem['copy_bandwidth_bytes_per_s'] / 1e9:.1f} GB/s -> ceiling {fmt_rate(mem['ceiling_track_steps_per_s'])};"
+          f" egotrack at the largest N reaches {mem['fraction_of_ceiling_at_largest_n']:.0%} of it")
+    print(f"compilation: first call in a fresh process with an empty cache {res['first_call_compile_s']:.2f} s "
+          f"(IR, code, numba), with the cache warm {res['cached_load_s']:.3f} s")
 
-    def summed(r):
-        return sum(v["best_s_per_call"] for key, v in r["breakdown"].items() if key not in r["breakdown_sub_parts"])
-
-    rows += [("sum of the parts", summed),
-             ("rest (glue; < 0: parts timed alone)", lambda r: r["one_step"]["best_s_per_call"] - summed(r))]
-    if any(not r["breakdown"] for r in res["sizes"].values()):
-        rows = rows[:1]
-    for label, get in rows:
-        print(f"  {label:<44}" + "".join(f"{fmt_time(get(r)):>13}" for r in res["sizes"].values()))
-
-    print("\nspeed-up of egotrack batched per track-step over FilterPy KalmanFilter, same run (the headline):")
-    print(f"  {'N':>7}{'WNJ':>11}{'model C':>11}{'NumPy batched ref.':>21}")
+    print("\nspeed-up per track-step over FilterPy KalmanFilter, same run (the headline):")
+    print(f"  {'N':>7}{'WNJ':>11}{'WNJ numpy':>12}{'model C':>11}{'NumPy batched ref.':>21}")
     for n, r in res["sizes"].items():
-        print(f"  {n:>7}{r['speedup_vs_filterpy']:>10.2f}x{r['model_c_speedup_vs_filterpy']:>10.2f}x"
-              f"{r['numpy_batched_speedup_vs_filterpy']:>20.2f}x")
-    if any("numba" in r for r in res["sizes"].values()):
-        nb = res["numba_final_estimates_max_abs_diff_vs_numpy"]
-        print("optional numba backend (generated code and EKF equations compiled), same run; final estimates vs "
-              f"the NumPy backend: mean {nb['x']:.1e}, covariance {nb['P']:.1e}")
-        print(f"  {'N':>7}{'WNJ':>11}{'model C':>11}")
-        for n, r in res["sizes"].items():
-            print(f"  {n:>7}{r['numba_speedup_vs_filterpy']:>10.2f}x{r['numba_model_c_speedup_vs_filterpy']:>10.2f}x")
-    one = res["sizes"].get("1")
-    if one:
-        pe = res["peers"]
-        print(f"N = 1, µs per track-step: egotrack {one['egotrack']['best_s_per_track_step'] * 1e6:.0f}, "
-              f"FilterPy KF {pe['filterpy_kf']['best_s_per_track_step'] * 1e6:.0f}, "
-              f"NumPy loop {pe['numpy_loop']['best_s_per_track_step'] * 1e6:.0f}, "
-              f"NumPy batched ref. {one['numpy_batched']['best_s_per_track_step'] * 1e6:.0f}, "
-              f"Stone Soup {pe['stonesoup_kf']['best_s_per_track_step'] * 1e6:.0f}")
-    sp = res["speedup_vs_filterpy"]
-    for n, goal, text in (("1000", 100.0, "egotrack at N = 1000 >= 100x FilterPy"),
-                          ("1", 1.0, "egotrack at N = 1 no slower than FilterPy")):
-        if n in sp:
-            print(f"aim: {text}: {'reached' if sp[n] >= goal else 'NOT reached'} ({sp[n]:.2f}x)")
+        print(f"  {n:>7}{r['speedup_vs_filterpy']:>10.2f}x{r['numpy_backend_speedup_vs_filterpy']:>11.2f}x"
+              f"{r['model_c_speedup_vs_filterpy']:>10.2f}x{r['numpy_batched_speedup_vs_filterpy']:>20.2f}x")
+    sp, npb, mc = res["speedup_vs_filterpy"], res["numpy_backend_speedup_vs_filterpy"], res["model_c_track_steps_per_s"]
+    aims = [(sp, "1000", 200.0, "WNJ at N = 1000 >= 200x FilterPy"), (sp, "1", 3.0, "WNJ at N = 1 >= 3x FilterPy"),
+            (npb, "1000", 100.0, "NumPy backend at N = 1000 >= 100x FilterPy"),
+            (res["model_c_speedup_vs_filterpy"], "1", 1.0, "model C at N = 1 >= 1x FilterPy's linear KF")]
+    for table, n, goal, text in aims:
+        if n in table:
+            print(f"aim: {text}: {'reached' if table[n] >= goal else 'NOT reached'} ({table[n]:.2f}x)")
+    if "1000" in mc:
+        print(f"aim: model C at N = 1000 >= 2e6 track-steps/s: {'reached' if mc['1000'] >= 2e6 else 'NOT reached'} "
+              f"({mc['1000']:.3g}/s)")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps, tracks and repeats (about 15 s)")
+    parser.add_argument("--quick", action="store_true", help="fewer steps, tracks and repeats (about 30 s)")
     parser.add_argument("--json", metavar="FILE", help="write all figures to FILE")
     args = parser.parse_args(argv)
     settings = QUICK if args.quick else FULL

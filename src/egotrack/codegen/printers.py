@@ -110,14 +110,22 @@ def _first_tracked(kernel: Kernel) -> str:
     raise ValueError(f"kernel {kernel.name}: no per-track input to take N from")
 
 
-def _reads(kernel: Kernel, index: str) -> tuple[list[str], list[str]]:
-    """(shared reads, per-track reads) as assignment lines; *index* is the track subscript."""
+def _reads(kernel: Kernel, index: str, used: set[str]) -> tuple[list[str], list[str]]:
+    """(shared reads, per-track reads) as assignment lines; *index* is the track subscript, or
+    ":" for the array form, which first copies each per-track input into a transposed,
+    contiguous (k, N) block (so that every entry is a contiguous (N,) row)."""
     shared, tracked, seen = [], [], set()
     for inp in kernel.inputs:
-        for pos, sym in enumerate(inp.symbols):
-            if sym in seen:
-                continue
-            seen.add(sym)
+        entries = [(pos, sym) for pos, sym in enumerate(inp.symbols) if sym not in seen and str(sym) in used]
+        seen.update(sym for _, sym in entries)
+        if not entries:
+            continue
+        if index == ":" and inp.kind in ("rows", "matrix"):
+            flat = inp.name if inp.kind == "rows" else f"{inp.name}.reshape({inp.name}.shape[0], -1)"
+            tracked.append(f"_{inp.name}T = numpy.ascontiguousarray({flat}.T)")
+            tracked += [f"{sym} = _{inp.name}T[{pos}]" for pos, sym in entries]
+            continue
+        for pos, sym in entries:
             if inp.kind == "vector":
                 tracked.append(f"{sym} = {inp.name}[{index}]")
             elif inp.kind == "rows":
@@ -166,29 +174,35 @@ def _writes(kernel: Kernel, index: str, printer) -> list[str]:
     for out in kernel.outputs:
         if out.when is None:
             lines += _entry_writes(out, out.entries, index, printer.doprint)
-        elif index == ":":
-            pairs = list(zip(out.entries, out.otherwise, strict=True))
-            lines += _entry_writes(out, pairs, index, lambda pr, flag=out.when: printer.doprint(Select(flag, *pr)))
     flags = list(dict.fromkeys(o.when for o in kernel.outputs if o.when is not None))
-    if index != ":":
-        for flag in flags:
-            outs = [o for o in kernel.outputs if o.when == flag]
-            lines.append(f"if {printer.doprint(flag)} != 0.0:")
+    for flag in flags:
+        outs = [o for o in kernel.outputs if o.when == flag]
+        if index == ":":  # where the flag holds for every track (no dropouts), no where() at all
+            lines.append(f"if numpy.all({printer.doprint(flag)} != 0):")
             for o in outs:
                 lines += ["    " + ln for ln in _entry_writes(o, o.entries, index, printer.doprint)]
             lines.append("else:")
             for o in outs:
-                lines += ["    " + ln for ln in _entry_writes(o, o.otherwise, index, printer.doprint)]
+                pairs = list(zip(o.entries, o.otherwise, strict=True))
+                lines += ["    " + ln for ln in _entry_writes(o, pairs, index,
+                                                               lambda pr, f=flag: printer.doprint(Select(f, *pr)))]
+            continue
+        lines.append(f"if {printer.doprint(flag)} != 0.0:")
+        for o in outs:
+            lines += ["    " + ln for ln in _entry_writes(o, o.entries, index, printer.doprint)]
+        lines.append("else:")
+        for o in outs:
+            lines += ["    " + ln for ln in _entry_writes(o, o.otherwise, index, printer.doprint)]
     return lines
 
 
 def numpy_source(kernel: Kernel) -> str:
     """The kernel as NumPy code: every scalar is an (N,) array (shared inputs stay scalars)."""
     printer = NumPyArrayPrinter()
-    used = _used(kernel)
-    shared, tracked = _reads(kernel, ":")
+    used = {str(s) for s in _used(kernel)}
+    shared, tracked = _reads(kernel, ":", used)
     lines = [f"def {kernel.name}({', '.join(_arguments(kernel))}):"]
-    lines += ["    " + ln for ln in shared + tracked if ln.split(" = ")[0] in {str(s) for s in used}]
+    lines += ["    " + ln for ln in shared + tracked]
     lines += [f"    {s} = {printer.doprint(e)}" for s, e in kernel.statements]
     lines += ["    " + ln for ln in _writes(kernel, ":", printer)]
     return "\n".join(lines) + "\n"
@@ -207,11 +221,11 @@ def numba_source(kernel: Kernel) -> str:
     :func:`numba_module` provides)."""
     printer = ScalarPrinter()
     used = {str(s) for s in _used(kernel)}
-    shared, tracked = _reads(kernel, "_i")
+    shared, tracked = _reads(kernel, "_i", used)
     lines = [f"def {kernel.name}({', '.join(_arguments(kernel))}):"]
-    lines += ["    " + ln for ln in shared if ln.split(" = ")[0] in used]
+    lines += ["    " + ln for ln in shared]
     lines.append(f"    for _i in range({_first_tracked(kernel)}.shape[0]):")
-    body = [ln for ln in tracked if ln.split(" = ")[0] in used]
+    body = list(tracked)
     body += [f"{s} = {printer.doprint(e)}" for s, e in kernel.statements]
     body += _writes(kernel, "_i", printer)
     lines += ["        " + ln for ln in body]

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import validation as check
 from ..geometry import wrap_angle
 
 
@@ -36,6 +37,22 @@ class Gaussian:
     @property
     def n_tracks(self) -> int:
         return self.x.shape[0]
+
+    def validated(self) -> Gaussian:
+        """This estimate checked once (x finite (N, n), P (N, n, n) symmetric positive
+        semi-definite) and marked checked, so that filters take it without checking again: the
+        way to hand an ego estimate that does not change to many calls.
+
+        Raises
+        ------
+        InputError
+            If x or P is malformed, not finite or P not positive semi-definite.
+        """
+        if self.checked:
+            return self
+        x = check.batch("x", self.x, np.shape(self.x)[-1] if np.ndim(self.x) == 2 else -1)
+        P = check.covariance("P", self.P, x.shape[1], x.shape[0])
+        return _frozen(np.array(x), np.array(P))
 
     def take(self, index) -> Gaussian:
         """The tracks at *index* (integer indices or a boolean mask), as a new estimate; a subset
@@ -67,9 +84,20 @@ class History:
 
 
 def _frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
+    """A checked estimate of the filter's own arrays, made read-only (so they stay valid)."""
     x.flags.writeable = False
     P.flags.writeable = False
-    return Gaussian(x, P, checked=True)
+    g = object.__new__(Gaussian)  # the fields directly: this is the filter's per-call hot path
+    g.__dict__.update(x=x, P=P, checked=True)
+    return g
+
+
+def _update_result(state, innovation, S, nis, log_likelihood, mask, status) -> Update:
+    """An Update, built without the dataclass's per-field checks (the filter's hot path)."""
+    u = object.__new__(Update)
+    u.__dict__.update(state=state, innovation=innovation, S=S, nis=nis, log_likelihood=log_likelihood, mask=mask,
+                      status=status)
+    return u
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..sensors import Sensor
 from . import kernels
-from .core import Gaussian, History, Update, _frozen, predict, update
+from .core import Gaussian, History, Update, _frozen, _update_result, predict, update
 
 
 class FilterWarning(UserWarning):
@@ -104,12 +104,10 @@ class RelativeProcess:
         return self._spec[0]
 
     def check_ego(self, x_ego, P_ego, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """x_ego (N, n_ego) and P_ego (N, n_ego, n_ego) (or one (n_ego, n_ego) for all), checked."""
-        if x_ego is None or P_ego is None:
-            raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
-        xe = check.batch("x_ego", x_ego, self.model.n_ego, n)
-        pe = check.covariance("P_ego", P_ego, self.model.n_ego, n)
-        return xe, pe
+        """x_ego (N, n_ego) and P_ego (N, n_ego, n_ego) (or one (n_ego, n_ego) for all), checked;
+        or the ego estimate as a Gaussian in ``x_ego`` (``P_ego`` None), taken as it is when a
+        filter produced it (or ``Gaussian.validated()`` checked it)."""
+        return ego_arrays(x_ego, P_ego, self.model.n_ego, n)
 
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         """The reference time update's (F, A, Q) on a validated state: the stacked-matrix form of
@@ -181,6 +179,20 @@ def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
 
+def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True):
+    """(x_ego, P_ego) checked: arrays, or one Gaussian (the ego estimate) in *x_ego*."""
+    if isinstance(x_ego, Gaussian):
+        if P_ego is not None:
+            raise InputError("x_ego: give the ego estimate as a Gaussian or as x_ego and P_ego, not both")
+        if x_ego.checked and x_ego.x.shape == (n, n_ego) and x_ego.P.shape == (n, n_ego, n_ego):
+            return x_ego.x, x_ego.P
+        return check.batch("x_ego", x_ego.x, n_ego, n), check.covariance("P_ego", x_ego.P, n_ego, n)
+    if x_ego is None or (P_ego is None and need_covariance):
+        raise InputError("a relative model needs the ego estimate: x_ego and P_ego (or a Gaussian in x_ego)")
+    xe = check.batch("x_ego", x_ego, n_ego, n)
+    return xe, None if P_ego is None else check.covariance("P_ego", P_ego, n_ego, n)
+
+
 class ExtendedKalmanFilter:
     """Batched EKF over any process and any sensor (see the module docstring).
 
@@ -211,6 +223,10 @@ class ExtendedKalmanFilter:
         self.backend = process.backend
         self._V = _c(process.V)
         self._pairs: dict = {}
+        self._ones: dict[int, np.ndarray] = {}
+        self._floats: dict[int, np.ndarray] = {}
+        self._last_dt: tuple | None = None
+        self._codes: dict[int, np.ndarray] = {}
 
     # -- checks at the boundary -------------------------------------------------------------
 
@@ -234,29 +250,47 @@ class ExtendedKalmanFilter:
                              f"(state space {sensor.state_space}, the filter's {self.process.state_space})")
 
     def _check_measurements(self, z, mask, sensor: Sensor, n: int) -> tuple[np.ndarray, np.ndarray]:
-        m = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
-        if m.shape != (n,) or m.dtype != bool:
-            raise InputError(f"mask: expected a boolean array of shape ({n},), got {m.dtype} {m.shape}")
+        """(z, mask) checked; z is 0 where masked (the kernels compute the update anyway)."""
         try:
             z_arr = np.asarray(z, dtype=float)
         except (TypeError, ValueError):
             raise InputError(f"z: expected an array of numbers of shape ({n}, {sensor.dim})") from None
         if z_arr.shape != (n, sensor.dim):
             raise InputError(f"z: expected shape ({n}, {sensor.dim}), got {z_arr.shape}")
-        finite = np.isfinite(z_arr).all(axis=1)
-        if not np.all(finite[m]):
-            bad = int(np.flatnonzero(~finite & m)[0])
-            raise InputError(f"z: non-finite measurement for track {bad}; mark it missing with mask")
-        return (z_arr if finite.all() else np.where(m[:, None], z_arr, 0.0)), m
+        if mask is None:
+            return z_arr, self._all_tracks(n)
+        m = np.asarray(mask)
+        if m.shape != (n,) or m.dtype != bool:
+            raise InputError(f"mask: expected a boolean array of shape ({n},), got {m.dtype} {m.shape}")
+        return z_arr, m  # finiteness where the mask is on: checked by the kernels (status 4)
+
+    def _steps(self, dt, n: int) -> np.ndarray:
+        """check.steps, with the last scalar step's (N,) array reused (read-only)."""
+        last = self._last_dt
+        if last is not None and last[0] == n and type(dt) is float and last[1] == dt:
+            return last[2]
+        h = check.steps("dt", dt, n)
+        if type(dt) is float:
+            h.flags.writeable = False
+            self._last_dt = (n, dt, h)
+        return h
+
+    def _all_tracks(self, n: int) -> np.ndarray:
+        """A read-only all-True mask of n tracks (cached: the common case costs nothing)."""
+        m = self._ones.get(n)
+        if m is None:
+            m = np.ones(n, dtype=bool)
+            m.flags.writeable = False
+            if len(self._ones) < 64:
+                self._ones[n] = m
+        return m
 
     def _check_sensor_ego(self, sensor: Sensor, x_ego_z, P_ego_z, n: int):
         if not sensor.n_aux:
             return None, None
         if x_ego_z is None:
             raise InputError(f"sensor {sensor.name!r} needs the ego state at the measurement (x_ego)")
-        xu = check.batch("x_ego", x_ego_z, sensor.n_aux, n)
-        pu = None if P_ego_z is None else check.covariance("P_ego", P_ego_z, sensor.n_aux, n)
-        return xu, pu
+        return ego_arrays(x_ego_z, P_ego_z, sensor.n_aux, n, need_covariance=False)
 
     def _extra(self, x, xe, h):
         q = self.process.extra_noise(x, xe, h)
@@ -282,7 +316,7 @@ class ExtendedKalmanFilter:
         return self._pairs[key]
 
     def _time_inputs(self, state: Gaussian, h, xe, pe) -> list:
-        args = [_c(state.x), _c(state.P), h]
+        args = [state.x, state.P, h] if state.checked else [_c(state.x), _c(state.P), h]
         if self.process.n_ego:
             args.append(_c(xe))
             if self.process.input_noise:
@@ -293,17 +327,31 @@ class ExtendedKalmanFilter:
         return args
 
     def _measurement_inputs(self, sensor: Sensor, z, m, xu, pu) -> list:
-        args = [_c(z), m.astype(float)]
+        args = [_c(z), self._float_mask(m)]
         if sensor.n_aux:
             args.append(_c(xu))
             if pu is not None:
                 args.append(_c(pu))
-        args.append(_c(sensor.R))
+        args.append(sensor.R)  # float64, C-contiguous (the Sensor made it so)
         return args
 
+    def _float_mask(self, m: np.ndarray) -> np.ndarray:
+        if m is self._ones.get(m.shape[0]):
+            f = self._floats.get(m.shape[0])
+            if f is None:
+                f = np.ones(m.shape[0])
+                f.flags.writeable = False
+                self._floats[m.shape[0]] = f
+            return f
+        return m.astype(float)
+
     def _finish(self, prior: Gaussian, x, P, status, innov=None, S=None, nis=None, ll=None, mask=None):
-        bad = status != 0
-        if np.any(bad):
+        if np.count_nonzero(status):
+            refused = status == kernels.NON_FINITE_MEASUREMENT
+            if np.any(refused):
+                raise InputError(f"z: non-finite measurement for track {int(np.flatnonzero(refused)[0])}; mark it "
+                                 "missing with mask")
+            bad = status != 0
             x[bad], P[bad] = prior.x[bad], prior.P[bad]
             if nis is not None:
                 innov[bad], nis[bad], ll[bad] = np.nan, np.nan, np.nan
@@ -314,7 +362,20 @@ class ExtendedKalmanFilter:
         out = _frozen(x, P)
         if nis is None:
             return out
-        return Update(out, innov, S, nis, ll, mask.copy(), status.astype(np.int8))
+        n = x.shape[0]
+        if mask is self._ones.get(n):  # the cached all-True mask is read-only: share it
+            codes = self._zero_codes(n) if not np.count_nonzero(status) else status.astype(np.int8)
+            return _update_result(out, innov, S, nis, ll, mask, codes)
+        return _update_result(out, innov, S, nis, ll, np.array(mask), status.astype(np.int8))
+
+    def _zero_codes(self, n: int) -> np.ndarray:
+        codes = self._codes.get(n)
+        if codes is None:
+            codes = np.zeros(n, dtype=np.int8)
+            codes.flags.writeable = False
+            if len(self._codes) < 64:
+                self._codes[n] = codes
+        return codes
 
     def _run_predict(self, state: Gaussian, h, xe, pe) -> Gaussian:
         n = state.n_tracks
@@ -327,10 +388,25 @@ class ExtendedKalmanFilter:
         fn = self._pair_kernels(sensor, pu is not None)[which]
         outs = (np.empty((n, self.n)), np.empty((n, self.n, self.n)), np.empty((n, mdim)),
                 np.empty((n, mdim, mdim)), np.empty(n), np.empty(n), np.empty(n))
-        args = time_args if time_args is not None else [_c(state.x), _c(state.P)]
+        if time_args is not None:
+            args = time_args
+        else:
+            args = [state.x, state.P] if state.checked else [_c(state.x), _c(state.P)]
         fn(*args, *self._measurement_inputs(sensor, z, m, xu, pu), *outs)
         x, P, innov, S, nis, ll, status = outs
         return self._finish(state, x, P, status, innov, S, nis, ll, m)
+
+    def prepare(self, sensor: Sensor | None = None, *, ego_covariance: bool = False) -> None:
+        """Compile (or load from the cache) the kernels now: the predict kernel and, with a
+        *sensor*, its update and step kernels (``ego_covariance``: the variant that adds the
+        ego's uncertainty to R, for sensors that see the ego). Pipelines call this before they
+        start worker processes, so that the workers load the kernels instead of compiling them."""
+        self._predict_kernel()
+        if sensor is not None:
+            self._check_sensor(sensor)
+            pair = self._pair_kernels(sensor, bool(ego_covariance and sensor.n_aux))
+            for name in ("update", "step"):
+                pair[name]  # compiled (or loaded) on first access
 
     # -- the public steps -------------------------------------------------------------------
 
@@ -358,7 +434,7 @@ class ExtendedKalmanFilter:
             For a malformed or non-finite argument (the first bad track named); nothing changes.
         """
         state = self.check_state(state)
-        h = check.steps("dt", dt, state.n_tracks)
+        h = self._steps(dt, state.n_tracks)
         xe, pe = self.process.check_ego(x_ego, P_ego, state.n_tracks)
         return self._run_predict(state, h, xe, pe)
 
@@ -425,7 +501,7 @@ class ExtendedKalmanFilter:
         self._check_sensor(sensor)
         state = self.check_state(state)
         n = state.n_tracks
-        h = check.steps("dt", dt, n)
+        h = self._steps(dt, n)
         xe, pe = self.process.check_ego(x_ego, P_ego, n)
         z_arr, m = self._check_measurements(z, mask, sensor, n)
         if sensor.n_aux and x_ego_z is None:
@@ -556,6 +632,8 @@ def reference_step(ekf: ExtendedKalmanFilter, state: Gaussian, dt, z, sensor: Se
         if sensor.n_aux and x_ego_z is None:
             x_ego_z, P_ego_z = x_ego, P_ego
     z_arr, m = ekf._check_measurements(z, mask, sensor, n)
+    if not np.isfinite(z_arr[m]).all():
+        raise InputError("z: non-finite measurement where the mask says there is one")
     xu, pu = ekf._check_sensor_ego(sensor, x_ego_z, P_ego_z, n)
     z_pred, H, H_aux = sensor.kernel(prior.x, xu if xu is not None else np.zeros((n, 0)))
     R = np.broadcast_to(sensor.R, (n, sensor.dim, sensor.dim))

@@ -18,8 +18,9 @@ the white-noise-jerk A, the zero B columns of the ego's position):
   log-likelihood = −½ (NIS + log det S + m log 2π).
 
 Every kernel also reports a per-track status: 0 (ok), 1 (S not positive definite), 2 (a
-non-finite updated estimate), 3 (a non-finite prediction); the filter leaves a track whose status
-is not 0 at its prior and says why. Masked tracks (no measurement) get the prediction and NaN
+non-finite updated estimate), 3 (a non-finite prediction), 4 (a non-finite measurement where the
+mask says there is one); the filter refuses the call for 4 and leaves a track with 1–3 at its
+prior, saying why. Masked tracks (no measurement) get the prediction and NaN
 innovation, NIS and log-likelihood.
 """
 
@@ -38,10 +39,12 @@ from ..sensors import Sensor
 from ..symbolic.derive import DERIVATION_VERSION
 
 #: Status codes of the kernels.
-OK, NOT_POSITIVE_DEFINITE, NON_FINITE_UPDATE, NON_FINITE_PREDICTION = 0, 1, 2, 3
+OK, NOT_POSITIVE_DEFINITE, NON_FINITE_UPDATE, NON_FINITE_PREDICTION, NON_FINITE_MEASUREMENT = 0, 1, 2, 3, 4
 STATUS_REASONS = {NOT_POSITIVE_DEFINITE: "innovation covariance S is not positive definite",
                   NON_FINITE_UPDATE: "the updated estimate is not finite",
                   NON_FINITE_PREDICTION: "the predicted estimate is not finite"}
+#: NON_FINITE_MEASUREMENT is an input error (the call is refused), not a track's failure: the
+#: kernels check the measurements' finiteness themselves, so the caller does not pass over them.
 
 
 @dataclass(frozen=True)
@@ -213,7 +216,8 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
             Pp[i, j] = Pp[j, i] = b.let(joseph[i, j], "pp")
     spd = b.let(sp.Mul(*[Positive(d) for d in radicands]), "spd")
     finite = b.let(Finite(_fold(xp) + _fold(Pp[i, j] for i in range(n) for j in range(i, n)) + nis + loglik), "fu")
-    return xp, Pp, innov, S, nis, loglik, spd, finite
+    zfin = b.let(Finite(_fold(z.symbols)), "fz")
+    return xp, Pp, innov, S, nis, loglik, spd, finite, zfin
 
 
 def _declare_predict_inputs(b: KernelBuilder, proc: ProcessSpec):
@@ -238,7 +242,7 @@ def _declare_update_inputs(b: KernelBuilder, sen: SensorSpec):
     return z, mask, xu, Pu, R
 
 
-def _update_outputs(b, n, m, xm, Pm, xp, Pp, innov, S, nis, loglik, spd, finite, mask, prior_finite=None):
+def _update_outputs(b, n, m, xm, Pm, xp, Pp, innov, S, nis, loglik, spd, finite, zfin, mask, prior_finite=None):
     on = mask.symbols[0]
     b.output("x_out", xp, (n,), when=on, otherwise=xm)
     b.output_matrix("P_out", Pp, symmetric=True, when=on, otherwise=Pm)
@@ -246,9 +250,11 @@ def _update_outputs(b, n, m, xm, Pm, xp, Pp, innov, S, nis, loglik, spd, finite,
     b.output_matrix("S", S, symmetric=True)
     b.output("nis", [nis], (), when=on, otherwise=[sp.nan])
     b.output("log_likelihood", [loglik], (), when=on, otherwise=[sp.nan])
-    status = Select(on, Select(spd, Select(finite, OK, NON_FINITE_UPDATE), NOT_POSITIVE_DEFINITE), OK)
+    status = Select(spd, Select(finite, OK, NON_FINITE_UPDATE), NOT_POSITIVE_DEFINITE)
     if prior_finite is not None:
         status = Select(prior_finite, status, NON_FINITE_PREDICTION)
+    status = Select(on, Select(zfin, status, NON_FINITE_MEASUREMENT), Select(prior_finite, OK, NON_FINITE_PREDICTION)
+                    if prior_finite is not None else OK)
     b.output("status", [status], ())
 
 
