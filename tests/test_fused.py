@@ -241,3 +241,45 @@ class TestGuards:
         np.testing.assert_array_equal(u.state.x[0], state.x[0])
         np.testing.assert_array_equal(u.state.P[0], P_bad)
         assert np.isfinite(u.state.x[1]).all() and u.state.x[1, 5] != 0.1
+
+
+def test_ego_estimator_initial_state_checks_its_measurement():
+    """Issue 13 item 9: a 1-D or wrong-width z used to raise IndexError."""
+    est = EgoEstimator()
+    with pytest.raises(et.InputError, match=r"z: expected shape \(N, 4\)"):
+        est.initial_state([0.05, 15.0, 0.1, 0.7])
+    with pytest.raises(et.InputError, match=r"z: expected shape \(N, 4\)"):
+        est.initial_state([[0.05, 15.0]])
+    with pytest.raises(et.InputError, match="non-finite"):
+        est.initial_state([[0.05, np.nan, 0.1, 0.7]])
+    with pytest.raises(et.InputError, match="speed_sigma"):
+        est.initial_state([[0.05, 15.0, 0.1, 0.7]], speed_sigma=0)
+    start = est.initial_state([[0.05, 15.0, 0.1, 0.7]])
+    np.testing.assert_allclose(start.x, [[0, 0, 0, 0.05, 15.0, 0.1]])
+
+
+def test_run_filter_with_no_steps_is_an_input_error_and_one_step_is_the_start():
+    """Issue 13 item 9: K = 0 used to raise IndexError."""
+    from egotrack.filters import run_filter
+
+    m, ekf = _filter("C", "numba")
+    sensor = sensors.relative_position(m, 0.5)
+    start = _states(m, 3, np.random.default_rng(2))
+    ego = np.tile([0.0, 0, 0, 0.05, 15, 0], (1, 3, 1))
+    with pytest.raises(et.InputError, match="at least one step"):
+        run_filter(ekf, start, np.zeros(0), np.zeros((0, 3, 2)), sensor, x_ego=ego[:0], P_ego=np.zeros((0, 3, 6, 6)))
+    hist = run_filter(ekf, start, [0.04], np.zeros((1, 3, 2)), sensor, x_ego=ego, P_ego=np.tile(P_EGO, (1, 3, 1, 1)))
+    np.testing.assert_array_equal(hist.x[0], start.x)
+    assert np.all(np.isnan(hist.nis))
+
+
+def test_a_step_of_1e5_s_is_refused_before_it_can_break_the_covariance():
+    """Issue 13 item 5: dt of 1e5-1e10 s made the filter's own P fail its PSD check later."""
+    m, ekf = _filter("C", "numba")
+    start = _states(m, 2, np.random.default_rng(3))
+    ego = np.tile([0.0, 0, 0, 0.05, 15, 0], (2, 1))
+    for dt in (1e5, 1e10):
+        with pytest.raises(et.InputError, match=r"dt: time steps must be finite, > 0 and <= 1000 s"):
+            ekf.predict(start, dt, ego, P_EGO)
+    ok = ekf.predict(start, 1000.0, ego, P_EGO)  # the bound itself is still a (very long) prediction
+    assert np.all(np.isfinite(ok.P))

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import validation as check
 from ..defaults import EGO_INITIAL_SIGMA, EGO_POSE_SIGMA, PAPER_CTRA_NOISE
+from ..errors import InputError
 from ..sensors import Sensor, proprioceptive
 from .core import Gaussian, Update
 from .ekf import ExtendedKalmanFilter, global_ekf
@@ -29,8 +31,31 @@ class EgoEstimator:
                       yaw_rate_sigma: float = EGO_INITIAL_SIGMA["psi_dot"],
                       acc_sigma: float = EGO_INITIAL_SIGMA["a"]) -> Gaussian:
         """Start at the origin, heading 0 (the global pose is arbitrary and unobservable),
-        with yaw rate, speed and acceleration from the first measurement where measured."""
-        z = np.asarray(z, dtype=float)
+        with yaw rate, speed and acceleration from the first measurement where measured.
+
+        Parameters
+        ----------
+        z : array_like, shape (N, m)
+            The first proprioceptive measurement of each track (the sensor's m channels).
+        speed_sigma, yaw_rate_sigma, acc_sigma : float
+            Initial standard deviations around the measured values (m/s, rad/s, m/s^2).
+
+        Returns
+        -------
+        Gaussian
+            (N, 6) CTRA states and their covariance.
+
+        Raises
+        ------
+        InputError
+            If z is not (N, m) and finite or a standard deviation is not finite and > 0.
+        """
+        z = check.batch("z", z, self.sensor.dim)
+        for name, value in (("speed_sigma", speed_sigma), ("yaw_rate_sigma", yaw_rate_sigma),
+                            ("acc_sigma", acc_sigma)):
+            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) \
+                    or value <= 0:
+                raise InputError(f"{name}: expected a finite standard deviation > 0, got {value!r}")
         n = z.shape[0]
         x = np.zeros((n, 6))
         names = self.sensor.component_names
