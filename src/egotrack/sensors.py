@@ -173,7 +173,35 @@ def _model_dynamics(model) -> RelativeDynamics:
 
 
 def relative_position(model, sigma: float | Sequence[float] = 0.5) -> Sensor:
-    """Relative Cartesian position (x, y) in ego axes; ``sigma`` in m (one value or two)."""
+    """The relative Cartesian position (x, y) in ego axes: the paper's exteroceptive measurement.
+
+    Parameters
+    ----------
+    model : RelativeModel or RelativeDynamics
+        The model whose state the sensor reads (h is derived from its map, so one sensor
+        definition serves A, B, C and user models).
+    sigma : float or sequence of two floats
+        The noise standard deviation (m) of x and y, or one value for both.
+
+    Returns
+    -------
+    Sensor
+        m = 2, R = diag(sigma²); the filters refuse it for another model.
+
+    Raises
+    ------
+    InputError
+        If sigma is not one or two finite values > 0, or *model* is not a relative model.
+
+    Examples
+    --------
+    >>> import numpy as np, egotrack as et
+    >>> s = et.sensors.relative_position(et.relative_model("C"), 0.3)
+    >>> s.component_names, s.R.diagonal().tolist()
+    (('x', 'y'), [0.09, 0.09])
+    >>> s.h(np.array([[20.0, 1.5, 0.0, 0.0, 10.0, 0.0]])).tolist()
+    [[20.0, 1.5]]
+    """
     dyn = _model_dynamics(model)
     sig = [float(sigma)] * 2 if np.ndim(sigma) == 0 else list(np.asarray(sigma, dtype=float))
     if len(sig) != 2:
@@ -185,8 +213,44 @@ def relative_position(model, sigma: float | Sequence[float] = 0.5) -> Sensor:
 
 def radar(model, sigma_range: float = 0.5, sigma_azimuth: float = 0.01,
           sigma_range_rate: float | None = 0.2) -> Sensor:
-    """Radar: range (m), azimuth (rad, from the ego's x axis, left positive) and, unless
-    ``sigma_range_rate`` is None, range rate (m/s). Depends on the ego state (see module doc)."""
+    """A radar: range, azimuth and range rate, with the ego's own motion in the range rate.
+
+    The range rate is d|p|/dt, the projection of the target-minus-ego velocity over ground on the
+    line of sight (the frame's rotation term is perpendicular to p), so in mixed coordinates it
+    depends on the ego's speed: the sensor takes the ego state as a second input, and its ego
+    Jacobian adds H_ego P_ego H_egoᵀ to R when the filter is given P_ego.
+
+    Parameters
+    ----------
+    model : RelativeModel or RelativeDynamics
+        The model whose state the sensor reads.
+    sigma_range : float
+        Range noise (m).
+    sigma_azimuth : float
+        Azimuth noise (rad; the azimuth is measured from the ego's x axis, left positive, and
+        wrapped to (-pi, pi]).
+    sigma_range_rate : float or None
+        Range-rate noise (m/s); None leaves the channel out.
+
+    Returns
+    -------
+    Sensor
+        m = 3 (or 2), with ``n_aux = n_ego``.
+
+    Raises
+    ------
+    InputError
+        If a noise level is not finite and > 0, or *model* is not a relative model.
+
+    Examples
+    --------
+    >>> import numpy as np, egotrack as et
+    >>> s = et.sensors.radar(et.relative_model("C"))
+    >>> x = np.array([[30.0, 0.0, 0.0, 0.0, 10.0, 0.0]])      # 30 m ahead at 10 m/s
+    >>> ego = np.array([[0.0, 0.0, 0.0, 0.0, 15.0, 0.0]])     # the ego at 15 m/s
+    >>> s.h(x, ego).round(6).tolist()                          # closing at 5 m/s
+    [[30.0, 0.0, -5.0]]
+    """
     dyn = _model_dynamics(model)
     p, dv = relative_kinematics(dyn)
     rho = sp.sqrt(p[0] ** 2 + p[1] ** 2)
@@ -206,8 +270,28 @@ PROPRIOCEPTIVE = ("yaw_rate", "speed", "longitudinal_acceleration", "lateral_acc
 def proprioceptive(yaw_rate: float | None = 0.01, speed: float | None = 0.1,
                    longitudinal_acceleration: float | None = 0.1, lateral_acceleration: float | None = 0.1,
                    ego: GlobalModel = CTRA) -> Sensor:
-    """Vehicle-stability-control sensors on the CTRA ego: each argument is the noise standard
-    deviation of that channel (rad/s, m/s, m/s^2), or None to leave the channel out."""
+    """The ego's proprioceptive sensors (vehicle stability control) on its CTRA state.
+
+    Parameters
+    ----------
+    yaw_rate, speed, longitudinal_acceleration, lateral_acceleration : float or None
+        The noise standard deviation of each channel (rad/s, m/s, m/s², m/s²; lateral
+        acceleration = v ψ̇), or None to leave the channel out.
+    ego : GlobalModel
+        The ego model (CTRA).
+
+    Returns
+    -------
+    Sensor
+        The channels in the order above (those given), for the ego estimator.
+
+    Raises
+    ------
+    InputError
+        If no channel is on or a noise level is not finite and > 0.
+    ModelError
+        If *ego* is not CTRA.
+    """
     if ego.name != "ctra":
         raise ModelError("proprioceptive sensors are defined for the CTRA ego state")
     x, _ = ego.symbols("_ego")

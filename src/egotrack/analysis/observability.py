@@ -356,21 +356,54 @@ def _sensor_jacobian(sensor: Sensor, x_rel: np.ndarray, x_ego: np.ndarray) -> np
 
 def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, blocks: int | None = None,
             form: Form = "local", rtol: float | None = None) -> ObservabilityReport:
-    """Observability of *model* (a :class:`~egotrack.relative.RelativeModel`) at given states.
+    """Observability of *model* at given states (sec_numerical_observability_analysis).
 
-    ``form="local"`` (the paper's, sec_numerical_observability_analysis): ``x_rel`` (N, n),
-    ``x_ego`` (N, n_ego), ``dt`` scalar or (N,); A_k = ``model.jacobians(x_rel, x_ego, dt)[0]``;
-    the report has batch shape (N,).
+    Parameters
+    ----------
+    model : RelativeModel
+        The compiled relative model.
+    x_rel, x_ego : array_like
+        ``form="local"`` (the paper's): states (N, n) and ego states (N, n_ego); A_k is the
+        model's Jacobian there and the report has batch shape (N,). ``form="time_varying"``:
+        trajectories (K, N, n) and (K, N, n_ego), the states at steps 0 … K-1; the report has
+        batch shape (K - blocks + 1, N) (see :func:`time_varying_observability_matrix`).
+    dt : float or array_like
+        The step (s): scalar or (N,) (local); scalar, (K,) or (K, N) (time-varying: the step
+        from k to k + 1).
+    H : array_like or Sensor
+        A (m, n) measurement matrix, (N, m, n) per track (local form), or a
+        :class:`~egotrack.sensors.Sensor` whose Jacobian is evaluated at the states (with the ego
+        state if the sensor needs it).
+    W : array_like, optional
+        The measurement covariance of the Gramian Oᵀ diag(W, …, W)⁻¹ O; default the identity
+        (the paper's normalisation of tab_estimation_errors); ``sensor.R`` gives the stochastic
+        Gramian of that sensor.
+    blocks : int, optional
+        Blocks of the observability matrix (default: enough for rank n).
+    form : str
+        ``"local"`` or ``"time_varying"``.
+    rtol : float, optional
+        Relative tolerance of the rank decision.
 
-    ``form="time_varying"``: trajectories ``x_rel`` (K, N, n), ``x_ego`` (K, N, n_ego) (the states
-    at steps 0 … K-1), ``dt`` scalar, (K,) or (K, N) (the step from k to k + 1); A_k is evaluated at
-    step k and the report has batch shape (K - blocks + 1, N) (see
-    :func:`time_varying_observability_matrix`).
+    Returns
+    -------
+    ObservabilityReport
+        Determinant, rank, singular values, condition and the weakest directions per state.
 
-    ``H``: a (m, n) matrix, (N, m, n) per track (local form), or a :class:`~egotrack.sensors.Sensor`
-    whose Jacobian ∂h/∂x is evaluated at the states (with the ego state if the sensor needs it).
-    ``W`` defaults to the identity (the paper's normalisation of tab_estimation_errors); pass
-    ``sensor.R`` for the stochastic Gramian of that sensor.
+    Raises
+    ------
+    InputError
+        For inconsistent shapes, non-finite entries or a W that is not positive definite.
+
+    Examples
+    --------
+    >>> import numpy as np, egotrack as et
+    >>> from egotrack.analysis.observability import analyze
+    >>> m = et.relative_model("B")
+    >>> x = np.array([[20.0, 1.0, 10.0, 0.0, 0.0, 0.0]]); ego = np.array([[0, 0, 0, 0.1, 12.0, 0]])
+    >>> rep = analyze(m, x, ego, 0.04, et.sensors.relative_position(m, 1.0))
+    >>> round(float(rep.determinant[0] / 0.04**12))   # 960400 dt^12, the paper's value for A and B
+    960400
     """
     if not hasattr(model, "jacobians") or not hasattr(model, "state_names"):
         raise InputError(f"model: expected a RelativeModel, got {type(model).__name__}")

@@ -111,9 +111,38 @@ class RelativeModel:
         return xr, xe, check.steps("dt", dt, xr.shape[0])
 
     def transition(self, x_rel, x_ego, dt, noise=None) -> np.ndarray:
-        """F_rel(x_rel, x_ego, dt, noise) of eq_discrete_time_solution, shape (N, n).
+        """The discrete relative transition F_rel of eq_discrete_time_solution.
 
-        ``noise`` (N, n_noise) is held constant over the step; None means zero noise."""
+        Parameters
+        ----------
+        x_rel : array_like, shape (N, n)
+            Relative states (``state_names``).
+        x_ego : array_like, shape (N, n_ego)
+            The ego's global states at the start of the step (``ego_state_names``).
+        dt : float or array_like of shape (N,)
+            The step (s), in (0, 1000].
+        noise : array_like, shape (N, n_noise), optional
+            The noise, held constant over the step (target noises, then ego noises); None: zero.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N, n) relative states at the end of the step.
+
+        Raises
+        ------
+        InputError
+            For a wrong shape, a non-finite entry (the track named) or a bad step.
+
+        Examples
+        --------
+        >>> import numpy as np, egotrack as et
+        >>> m = et.relative_model("C")
+        >>> ego = np.array([[0.0, 0.0, 0.0, 0.0, 10.0, 0.0]])       # 10 m/s straight ahead
+        >>> target = np.array([[20.0, 0.0, 0.0, 0.0, 12.0, 0.0]])    # 12 m/s, same heading
+        >>> m.transition(target, ego, 1.0).round(6).tolist()          # 2 m further ahead after 1 s
+        [[22.0, 0.0, 0.0, 0.0, 12.0, 0.0]]
+        """
         xr, xe, h = self._args(x_rel, x_ego, dt)
         if noise is None:
             return self.kernels.mean(xr, xe, h)[0]
@@ -121,7 +150,24 @@ class RelativeModel:
         return self.kernels.transition(xr, xe, h, nu)[0]
 
     def linearize(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(F, A, B, G) at zero noise in one pass: the predicted mean and the three Jacobians."""
+        """The predicted mean and the Jacobians A_k, B_k, G_k (section "Solution") in one pass.
+
+        Parameters
+        ----------
+        x_rel, x_ego, dt
+            As for :meth:`transition`.
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            F (N, n) at zero noise, A = ∂F/∂x_rel (N, n, n), B = ∂F/∂x_ego (N, n, n_ego),
+            G = ∂F/∂ν (N, n, n_noise).
+
+        Raises
+        ------
+        InputError
+            As :meth:`transition`.
+        """
         return self.kernels.linearize(*self._args(x_rel, x_ego, dt))
 
     def jacobians(self, x_rel, x_ego, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -135,10 +181,27 @@ class RelativeModel:
         return self.kernels.noise_hessian(xr, xe, h)[0].reshape(xr.shape[0], self.n, self.n_noise, self.n_noise)
 
     def noise_covariances(self, x_rel, x_ego, dt, P_ego, V) -> tuple[np.ndarray, np.ndarray]:
-        """Q_input = B P_ego B^T and Q_process = G V G^T, each (N, n, n).
+        """The input and process noise covariances of section "Solution".
 
-        ``P_ego``: (n_ego, n_ego) or (N, n_ego, n_ego); ``V``: (n_noise, n_noise) or
-        (N, n_noise, n_noise); both symmetric positive semi-definite."""
+        Parameters
+        ----------
+        x_rel, x_ego, dt
+            As for :meth:`transition`.
+        P_ego : array_like
+            The ego estimate's covariance, (n_ego, n_ego) or (N, n_ego, n_ego).
+        V : array_like
+            The noise covariance, (n_noise, n_noise) or (N, n_noise, n_noise).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            Q_input = B P_ego Bᵀ and Q_process = G V Gᵀ, each (N, n, n).
+
+        Raises
+        ------
+        InputError
+            As :meth:`transition`, or if P_ego or V is not symmetric positive semi-definite.
+        """
         xr, xe, h = self._args(x_rel, x_ego, dt)
         n = xr.shape[0]
         p_ego = check.covariance("P_ego", P_ego, self.n_ego, n)
@@ -147,13 +210,48 @@ class RelativeModel:
         return b @ p_ego @ np.swapaxes(b, 1, 2), g @ v @ np.swapaxes(g, 1, 2)
 
     def to_relative(self, x_target, x_ego) -> np.ndarray:
-        """m(xi_t, xi_ego): global target states (the target model's own coordinates) to
-        relative states, with the ego at its actual global pose."""
+        """The coordinate map m(ξ_t, ξ_ego) of eq_general_relative_state.
+
+        Parameters
+        ----------
+        x_target : array_like, shape (N, n_target)
+            Global target states in the target model's own coordinates (``target_state_names``).
+        x_ego : array_like, shape (N, n_ego)
+            The ego's global states.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N, n) relative states.
+
+        Raises
+        ------
+        InputError
+            For a wrong shape or a non-finite entry.
+        """
         xt = check.batch("x_target", x_target, len(self.target_state_names))
         return self.kernels.to_relative(xt, check.batch("x_ego", x_ego, self.n_ego, xt.shape[0]))[0]
 
     def to_global(self, x_rel, x_ego) -> np.ndarray:
-        """m^-1(xi_rel, xi_ego): relative states to global target states."""
+        """The inverse map m⁻¹(ξ_rel, ξ_ego): relative states to global target states.
+
+        Parameters
+        ----------
+        x_rel : array_like, shape (N, n)
+            Relative states.
+        x_ego : array_like, shape (N, n_ego)
+            The ego's global states.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N, n_target) global target states.
+
+        Raises
+        ------
+        InputError
+            For a wrong shape or a non-finite entry.
+        """
         xr = check.batch("x_rel", x_rel, self.n)
         return self.kernels.to_global(xr, check.batch("x_ego", x_ego, self.n_ego, xr.shape[0]))[0]
 
@@ -167,11 +265,46 @@ class RelativeModel:
 
 def relative_model(model: str | None = None, *, target=None, ego=None, coordinates=None,
                    variant: str | Variant = "exact", backend: str | None = None) -> RelativeModel:
-    """Compiled relative model: ``"A"``, ``"B"``, ``"C"``, or ``target=``, ``ego=``, ``coordinates=``.
+    """A compiled relative model: derived (eq_cont_dynamics_general), discretised
+    (eq_discrete_time_solution), differentiated and compiled, cached on disk.
 
-    ``variant``: ``"exact"`` (default) or ``"paper"``, see ``egotrack.derive.Variant``.
-    ``backend``: ``"numpy"`` (default) or ``"numba"`` (optional, see ``egotrack.codegen``). Models
-    named by strings are built once per process (they are immutable)."""
+    Parameters
+    ----------
+    model : str, optional
+        One of the paper's models: ``"A"`` (white-noise jerk, pure relative), ``"B"`` (white-noise
+        jerk, mixed) or ``"C"`` (CTRA, mixed CTRA coordinates).
+    target, ego, coordinates : str or object, optional
+        Instead of *model*: a global target model (``"wnj"``, ``"wna"``, ``"ctra"``, ``"ctrv"``
+        or a :class:`~egotrack.GlobalModel`), an ego model (default ``"ctra"``) and a coordinate
+        map (``"pure_relative"``, ``"mixed"``, ``"mixed_ctra"`` or a
+        :class:`~egotrack.CoordinateMap`).
+    variant : str
+        ``"exact"`` (default: axes follow the ego's actual rotation) or ``"paper"`` (the paper's
+        closed forms), see :class:`egotrack.symbolic.derive.Variant`.
+    backend : str, optional
+        ``"numba"`` (the default, or ``$EGOTRACK_BACKEND``) or ``"numpy"``.
+
+    Returns
+    -------
+    RelativeModel
+        Models named by strings are built once per process (they are immutable).
+
+    Raises
+    ------
+    UnknownNameError
+        For an unknown model, map, variant or backend name (the valid ones listed).
+    ModelError
+        For a combination the map cannot act on (e.g. a CTRA target in Cartesian coordinates).
+
+    Examples
+    --------
+    >>> import egotrack as et
+    >>> m = et.relative_model("C")
+    >>> m.state_names
+    ('x_rel', 'y_rel', 'psi_rel', 'psi_dot', 'v', 'a')
+    >>> et.relative_model(target="ctrv", coordinates="mixed_ctra").n
+    5
+    """
     args = (model, target, ego, coordinates, variant, backend or default_backend())
     if all(a is None or isinstance(a, str) for a in args):
         return _named_model(*args)

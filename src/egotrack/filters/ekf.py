@@ -687,6 +687,13 @@ def global_ekf(model="ctra", V=None, backend: str | None = None) -> ExtendedKalm
     Returns
     -------
     ExtendedKalmanFilter
+
+    Raises
+    ------
+    UnknownNameError
+        For an unknown model or backend name.
+    InputError
+        If V is not a symmetric positive semi-definite (n_noise, n_noise) matrix.
     """
     transition = GlobalTransition(model, backend)
     v = np.eye(transition.n_noise) if V is None else np.asarray(V, dtype=float)

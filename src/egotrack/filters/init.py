@@ -54,7 +54,8 @@ def initialize_paper(model: RelativeModel, z, R) -> Gaussian:
 
     Examples
     --------
-    >>> import egotrack as et
+    >>> import numpy as np, egotrack as et
+    >>> from egotrack.filters import initialize_paper
     >>> start = initialize_paper(et.relative_model("C"), [[20.0, 1.5]], np.eye(2))
     >>> start.x.round(1).tolist()
     [[20.0, 1.5, 0.0, 0.0, 0.0, 0.0]]

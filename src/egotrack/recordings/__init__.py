@@ -66,11 +66,39 @@ def detect_format(path: str | Path) -> str:
 
 
 def load(path: str | Path, format: str | None = None, **options) -> Recording:
-    """Load the recording at *path* in *format* (a key of :data:`FORMATS`; detected when None).
+    """Load a real recording into one :class:`Recording`, whatever its format.
 
-    *options* go to the format's loader (e.g. ``radar_max_gap`` for comma2k19). Raises
-    :class:`RecordingError` naming the file when it cannot be read; never returns a partial
-    recording."""
+    Parameters
+    ----------
+    path : str or Path
+        An Argoverse 2 sensor-log folder, a comma2k19 segment folder or a CommonRoad XML file.
+    format : str, optional
+        A key of :data:`FORMATS` (``"av2"``, ``"comma2k19"``, ``"commonroad"``); detected from the
+        path's contents when None.
+    **options
+        Passed to the format's loader (e.g. ``radar_max_gap`` for comma2k19).
+
+    Returns
+    -------
+    Recording
+        Times in seconds from the recording's origin, the ego's motion (if the format has one)
+        and the target tracks, in the frame the format gives (``Recording.target_frame``).
+
+    Raises
+    ------
+    RecordingError
+        Naming the file (and field) when it cannot be read: missing, truncated, malformed or
+        inconsistent. A loader never returns a partial recording.
+    UnknownNameError
+        For an unknown *format*.
+
+    Examples
+    --------
+    >>> from egotrack.recordings import load
+    >>> rec = load("../shared/data/commonroad-ngsim/USA_US101-4_1_T-1.xml")   # doctest: +SKIP
+    >>> rec.format, rec.target_frame                                           # doctest: +SKIP
+    ('commonroad', 'global')
+    """
     if format is None:
         format = detect_format(path)
     elif format not in FORMATS:
