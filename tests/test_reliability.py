@@ -73,7 +73,9 @@ def test_edited_cache_entry_is_rebuilt_not_executed(tmp_path):
     (zero state, zero ego: zero)."""
     folder = tmp_path / "cache"
     folder.mkdir(mode=0o700)
-    key = et.relative_model("A").dynamics.key()  # built (or loaded) in the test's own cache: copy it
+    # built (or loaded) in the test's own cache by a fresh process (whose key is that of the code
+    # on disk now), then copied
+    key = _python("import egotrack as et; print(et.relative_model('A').dynamics.key())").stdout.strip()
     for p in cache.cache_dir().glob(f"{key}*.py"):
         shutil.copy(p, folder / p.name)
     entries = list(folder.glob(f"{key}*.py"))
@@ -216,9 +218,6 @@ def test_blocked_cache_entry_leaks_no_tmp_file(private_cache):
 
 
 @pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
-@pytest.mark.xfail(strict=True, reason="codegen/generate.py _numba_module writes the kernel module itself (the "
-                                       "lead's file, issue 12): a blocked name raises IsADirectoryError and leaks "
-                                       "a .tmp file; fix: cache.write_verified, see the issue 13 report")
 def test_blocked_numba_kernel_module_leaks_no_tmp_file(tmp_path):
     folder = tmp_path / "cache"
     code = """
@@ -298,10 +297,11 @@ def test_generator_fingerprint_covers_the_code_generators(tmp_path, monkeypatch)
             shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
         else:
             shutil.copy(src, dst)
-    monkeypatch.setattr(cache, "_PACKAGE", pkg)
     fingerprint = cache.generator_fingerprint.__wrapped__
+    installed = fingerprint()  # of the code on disk now (the process's cached value may be older)
+    monkeypatch.setattr(cache, "_PACKAGE", pkg)
     base = fingerprint()
-    assert base == generator_fingerprint()  # the copy is the installed code
+    assert base == installed  # the copy is the installed code
     (pkg / "filters" / "run.py").write_text("# not a generator\n")
     assert fingerprint() == base
     for part in ("compiled/relative.py", "codegen/generate.py", "sensors.py", "symbolic/models/ctra.py"):

@@ -35,7 +35,7 @@ import numpy as np
 import sympy as sp
 
 from ..errors import unknown
-from .cache import cache_dir, cached_text
+from .cache import cache_dir, cached_text, read_verified, write_verified
 from .ir import Kernel, KernelBuilder
 from .printers import numba_module, numpy_module
 
@@ -230,14 +230,13 @@ def _numba_module(ks: KernelSet):
 
     if ks._module is not None:
         return ks._module
-    folder = cache_dir() or Path(tempfile.mkdtemp(prefix="egotrack-numba-"))
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = cache_dir()
     name = "egotrack_kernels_" + ks.key.replace("-", "_")
-    path = folder / f"{name}.py"
-    if not path.is_file() or path.read_text(encoding="utf-8") != ks.text:
-        tmp = folder / f".tmp-{os.getpid()}-{name}.py"
-        tmp.write_text(ks.text, encoding="utf-8")
-        os.replace(tmp, path)
+    path = folder / f"{name}.py" if folder is not None else None
+    stored = path is not None and (read_verified(path) == ks.text or write_verified(path, ks.text))
+    if not stored:  # no cache folder, or its name blocked: a module for this process only
+        path = Path(tempfile.mkdtemp(prefix="egotrack-numba-")) / f"{name}.py"
+        path.write_text(ks.text, encoding="utf-8")
     mspec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(mspec)
     sys.modules[name] = module  # numba's on-disk cache finds the module by name
