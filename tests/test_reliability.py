@@ -87,12 +87,15 @@ def test_edited_cache_entry_is_rebuilt_not_executed(tmp_path):
         from egotrack.codegen.cache import CacheWarning
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
-            x = et.relative_model('A').transition(np.zeros((1, 6)), np.zeros((1, 6)), 0.1)
-        print(np.abs(x).max(), sum(issubclass(m.category, CacheWarning) for m in w))
+            m = et.relative_model('A')
+            x = m.transition(np.zeros((1, 6)), np.zeros((1, 6)), 0.1)
+        print(np.abs(x).max(), sum(issubclass(m.category, CacheWarning) for m in w), m.dynamics.key())
         """, EGOTRACK_CACHE_DIR=str(folder))
     assert r.returncode == 0, r.stderr
     assert "TAMPERED" not in r.stdout + r.stderr
-    value, warned = r.stdout.split()
+    value, warned, key_now = r.stdout.split()
+    if key_now != key:
+        pytest.skip("the generator sources changed while the test ran (another edit): no common key")
     assert float(value) == 0.0 and int(warned) >= 1
     assert read_verified(entries[0]) is not None or any(read_verified(p) for p in entries)  # stored verified
 
