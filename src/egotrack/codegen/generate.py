@@ -35,7 +35,7 @@ import numpy as np
 import sympy as sp
 
 from ..errors import unknown
-from .cache import cache_dir, cached_text, read_verified, write_verified
+from .cache import CacheWarning, cache_dir, cached_text, read_verified, write_verified
 from .ir import Kernel, KernelBuilder
 from .printers import numba_module, numpy_module
 
@@ -47,8 +47,8 @@ Outputs = Sequence[tuple[str, sp.Matrix]]
 BACKENDS = ("numba", "numpy")
 
 
-class KernelCacheWarning(UserWarning):
-    """A cached kernel could not be loaded and was rebuilt."""
+class KernelCacheWarning(CacheWarning):
+    """A cached kernel (numba's compiled code) could not be loaded and was rebuilt."""
 
 
 def default_backend() -> str:
@@ -112,6 +112,16 @@ def _texts(kernels: Sequence[Kernel]) -> dict[str, str]:
     """The numpy and numba module texts of *kernels*, each headed by their specs."""
     head = "# egotrack generated kernels; do not edit\n# SPEC " + json.dumps({k.name: _spec(k) for k in kernels}) + "\n"
     return {"numpy": numpy_module(kernels, head), "numba": numba_module(kernels, head)}
+
+
+def _loadable(text: str) -> None:
+    """Raise unless *text* is a kernel module: its spec reads and it compiles (a cache entry that
+    verifies but fails this is rebuilt)."""
+    spec = _read_spec(text)
+    code = compile(text, "<egotrack kernels check>", "exec")
+    missing = set(spec) - set(code.co_names)
+    if missing:
+        raise ValueError(f"kernels {sorted(missing)} are not defined")
 
 
 def _read_spec(text: str) -> dict:
@@ -195,7 +205,7 @@ def cached_kernels(key: str, build: Callable[[], Sequence[Kernel]], backend: str
             store.update(_texts(build()))
         return store[which]
 
-    text = cached_text(key, f".{backend}.py", lambda: build_all(backend))
+    text = cached_text(key, f".{backend}.py", lambda: build_all(backend), check=_loadable)
     if store:  # built now: store the other backend's text too, so switching never rebuilds
         other = "numpy" if backend == "numba" else "numba"
         cached_text(key, f".{other}.py", lambda: store[other])
