@@ -121,7 +121,7 @@ def _reads(kernel: Kernel, index: str, used: set[str]) -> tuple[list[str], list[
         if not entries:
             continue
         if index == ":" and inp.kind in ("rows", "matrix"):
-            flat = inp.name if inp.kind == "rows" else f"{inp.name}.reshape({inp.name}.shape[0], -1)"
+            flat = inp.name if inp.kind == "rows" else f"{inp.name}.reshape({inp.name}.shape[0], {inp.width * inp.width})"
             tracked.append(f"_{inp.name}T = numpy.ascontiguousarray({flat}.T)")
             tracked += [f"{sym} = _{inp.name}T[{pos}]" for pos, sym in entries]
             continue
