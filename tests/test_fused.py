@@ -71,7 +71,8 @@ def _ego(n: int, rng):
 
 def _close(a, b, what):
     a, b = np.asarray(a), np.asarray(b)
-    scale = max(1.0, float(np.nanmax(np.abs(b)))) if b.size else 1.0
+    finite = np.abs(b[np.isfinite(b)])
+    scale = max(1.0, float(finite.max())) if finite.size else 1.0
     np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * scale, err_msg=what)
     assert np.array_equal(np.isnan(a), np.isnan(b)), what
 
