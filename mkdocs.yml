@@ -50,6 +50,7 @@ nav:
       - Recording loaders: recordings.md
       - Stone Soup and FilterPy: interop.md
       - Sweeps and Dask: sweeps.md
+      - Interacting multiple models: imm.md
       - Multi-target tracking: tracking.md
   - API reference:
       - Overview: api/index.md

@@ -628,3 +628,59 @@ def test_the_tracker_runs_an_imm_of_b_and_c(association):
     assert res.ids.size == 2 and isinstance(tracker.state, IMMState)
     err = np.min(np.hypot(*(res.x[:, None, :2] - truth[None]).transpose(2, 0, 1)), axis=0)
     assert np.all(err < 1.0), err
+
+
+# -- the configuration, the study and egotrack evaluate ---------------------------------------------
+
+
+def test_imm_configuration_is_validated_by_field():
+    from egotrack.experiments.config import ConfigError, IMMConfig, StudyConfig, default_config_text, parse_config
+
+    assert "[imm]" in default_config_text() and StudyConfig().imm == IMMConfig()
+    for bad, field in (({"markov": [[0.9, 0.2], [0.1, 0.9]]}, "imm.markov"),
+                       ({"markov": [[0.9, 0.1]]}, "imm.markov"),
+                       ({"initial_probabilities": [0.6, 0.6]}, "imm.initial_probabilities"),
+                       ({"models": ["B", "D"]}, r"imm.models\[1\]"),
+                       ({"noise_scales": [0.1, -1.0]}, r"imm.noise_scales\[1\]"),
+                       ({"output": 2}, "imm.output"), ({"colour": 1}, "unknown")):
+        with pytest.raises(ConfigError, match=field):
+            parse_config({"imm": bad})
+    same_space = parse_config({"imm": {"models": ["C", "C", "C"], "noise_scales": [0.1, 1, 10], "output": 0,
+                                       "markov": [[0.9, 0.05, 0.05]] * 3, "initial_probabilities": [1, 0, 0]}})
+    assert same_space.imm.models == ("C", "C", "C")
+
+
+def test_the_study_adds_the_imm_and_changes_nothing_else():
+    from dataclasses import replace
+
+    from egotrack.experiments.config import load_config
+    from egotrack.experiments.study import run_study
+
+    cfg = replace(load_config(trajectories=3), duration_s=1.0, variants=("exact",))
+    with_imm = run_study(cfg).summary()
+    without = run_study(replace(cfg, imm=replace(cfg.imm, enabled=False))).summary()
+    assert "imm" not in without
+    imm = with_imm.pop("imm")
+    without["config"]["imm"]["enabled"] = True
+    assert with_imm == without
+    assert {"rmse_m", "anees", "anees_95_interval", "mode_probability_mean", "smoother", "by_kind"} <= set(imm)
+    assert np.isclose(sum(imm["mode_probability_mean"]), 1.0) and imm["modes"] == ["B x0.1", "C x1"]
+    assert set(imm["by_kind"]) == {"followed", "oncoming", "crossing"}
+    assert np.isfinite(imm["rmse_m"]) and imm["rmse_m"] < 3.0  # 1 m measurement noise, 1 s
+
+
+def test_evaluate_runs_the_imm_on_a_recording():
+    from egotrack.experiments.config import EvaluationConfig
+    from egotrack.experiments.evaluation import evaluate_recording
+    from egotrack.recordings import load
+    from shared_data import NGSIM_DIR
+
+    path = NGSIM_DIR / "USA_Peach-4_8_T-1.xml"
+    if not path.is_file():
+        pytest.skip(f"no recording at {path}")
+    res = evaluate_recording(load(path), EvaluationConfig(global_baseline=False))
+    s = res.summary()["imm"]
+    assert np.isclose(sum(s["mode_probability_mean"]), 1.0)
+    # against the labels: the smoother beats the filter, which beats the raw measurements
+    assert s["smoother"]["rmse_m"] < s["rmse_m"] < res.summary()["baselines"]["measurement"]["rmse_m"]
+    assert "imm smoother" in res.table()

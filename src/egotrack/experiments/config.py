@@ -19,6 +19,7 @@ from typing import Any
 
 from ..defaults import PAPER_CTRA_NOISE, PAPER_DT_S, PAPER_DURATION_S, PAPER_JERK_NOISE, PAPER_TRAJECTORIES
 from ..errors import ConfigError
+from ..filters.imm import markov_matrix, mode_probabilities
 from ..settings import (
     Settings,
     boolean,
@@ -93,6 +94,79 @@ class FilterConfig(Settings):
            "0: the plain EKF-RTS smoother", integer(0, 20))
 
 
+def _model_list(v: Any) -> tuple[str, ...]:
+    """A non-empty list of paper model names (repeats allowed: one model with two noise levels)."""
+    if isinstance(v, str) or not isinstance(v, list | tuple) or not v or len(v) > 8:
+        raise ValueError(f"expected a list of 1 to 8 entries from {', '.join(_MODEL_NAMES)}, got {v!r}")
+    for i, x in enumerate(v):
+        if x not in _MODEL_NAMES:
+            raise ValueError(f"[{i}]: expected one of {', '.join(_MODEL_NAMES)}, got {x!r}")
+    return tuple(v)
+
+
+def _numbers(v: Any, what: str = "numbers") -> tuple[float, ...]:
+    if isinstance(v, str) or not isinstance(v, list | tuple) or not v:
+        raise ValueError(f"expected a non-empty list of {what}, got {v!r}")
+    out = []
+    for i, x in enumerate(v):
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            raise ValueError(f"[{i}]: expected a number, got {x!r}")
+        out.append(float(x))
+    return tuple(out)
+
+
+def _scales(v: Any) -> tuple[float, ...]:
+    out = _numbers(v, "noise scales")
+    for i, x in enumerate(out):
+        if not 0 < x < 1e6:
+            raise ValueError(f"[{i}]: expected a finite number > 0 and < 1e6, got {x!r}")
+    return out
+
+
+def _matrix(v: Any) -> tuple[tuple[float, ...], ...]:
+    if isinstance(v, str) or not isinstance(v, list | tuple) or not v:
+        raise ValueError(f"expected a list of rows (lists of numbers), got {v!r}")
+    rows = []
+    for i, row in enumerate(v):
+        try:
+            rows.append(_numbers(row, "numbers"))
+        except ValueError as exc:
+            raise ValueError(f"[{i}]: {exc}") from None
+    return tuple(rows)
+
+
+@dataclass(frozen=True)
+class IMMConfig(Settings):
+    """The interacting multiple model filter the study and ``egotrack evaluate`` add (docs/imm.md)."""
+
+    title = "the IMM (docs/imm.md): modes, their Markov matrix and initial mode probabilities"
+    enabled: bool = setting(True, "run the IMM beside the single models", boolean())
+    models: tuple[str, ...] = setting(("B", "C"), "its modes: relative models (repeats allowed)", _model_list)
+    noise_scales: tuple[float, ...] = setting(
+        (0.1, 1.0), "CHOICE: each mode's target noise = scale x the single model's (B: 0.1 x jerk variance)", _scales)
+    markov: tuple[tuple[float, ...], ...] = setting(
+        ((0.99, 0.01), (0.01, 0.99)), "CHOICE: P(mode j next | mode i), per step (rows sum to 1; 0.99: 4 s "
+                                      "mean sojourn at 40 ms)", _matrix)
+    initial_probabilities: tuple[float, ...] = setting((0.5, 0.5), "mode probabilities of a new track", _numbers)
+    output: int = setting(1, "the mode whose state space the IMM's estimate is given in (0-based)", integer(0, 7))
+    variant: str = setting("exact", "the modes' transition variant", choice(_VARIANT_NAMES))
+
+    def validate(self) -> None:
+        m = len(self.models)
+        if len(self.noise_scales) != m:
+            raise ConfigError(f"noise_scales: expected one per mode ({m}), got {len(self.noise_scales)}")
+        if any(len(row) != m for row in self.markov) or len(self.markov) != m:
+            raise ConfigError(f"markov: expected {m} rows of {m} numbers (one per mode), got "
+                              f"{[len(r) for r in self.markov]}")
+        if self.output >= m:
+            raise ConfigError(f"output: expected a mode index 0 .. {m - 1}, got {self.output}")
+        try:
+            markov_matrix("markov", self.markov, m)
+            mode_probabilities("initial_probabilities", self.initial_probabilities, m)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+
+
 @dataclass(frozen=True)
 class StudyConfig(Settings):
     """The paper's numerical study (section "Numerical results")."""
@@ -107,6 +181,7 @@ class StudyConfig(Settings):
     scenario: Scenario = setting(Scenario, "")
     sensors: SensorConfig = setting(SensorConfig, "")
     filters: FilterConfig = setting(FilterConfig, "")
+    imm: IMMConfig = setting(IMMConfig, "")
 
     def validate(self) -> None:
         dt, duration = self.dt_s, self.duration_s
@@ -191,6 +266,7 @@ class EvaluationConfig(Settings):
                                             positive())
     global_baseline: bool = setting(True, "the joint global-frame EKF (ground-truth runs only)", boolean())
     seed: int = setting(0, "seed of the synthetic noise", integer(0, 2**63 - 1))
+    imm: IMMConfig = setting(IMMConfig, "")
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ the same initial covariance whichever pipeline runs it:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ from ..compiled.relative import RelativeModel, relative_model
 from ..defaults import EGO_POSE_SIGMA, PAPER_CTRA_NOISE, PAPER_JERK_NOISE, unmeasured_sigma
 from ..filters import EgoEstimator, ExtendedKalmanFilter, Gaussian, initialize_paper, initialize_two_point, relative_ekf
 from ..filters.global_baseline import PAIR, joint_global_ekf, joint_sensor
+from ..filters.imm import IMMState, InteractingMultipleModel, ModeSensors
 from ..filters.perturbation import heading_perturbation
 from ..sensors import Sensor, proprioceptive, radar, relative_position
 from ..simulation.detections import DetectionSettings
@@ -58,6 +60,12 @@ class NoiseModel:
                                  f"the heading noise {len(self.heading)}")
             return np.diag(self.heading)
         return self.white * np.eye(model.n_noises)
+
+    def scaled_target(self, scale: float) -> NoiseModel:
+        """The same noise with the target's variances (heading and white) times *scale*: an IMM
+        mode's."""
+        return dataclasses.replace(self, heading=tuple(float(h) * scale for h in self.heading),
+                                   white=self.white * scale)
 
     def relative(self, model: RelativeModel) -> np.ndarray:
         """V of a relative model: target noises, then ego noises (block diagonal)."""
@@ -175,4 +183,4 @@ def imm_initial(imm: InteractingMultipleModel, z, R, method: str = "paper", *, z
 
 
 __all__ = ["BOUND_MODEL", "NoiseModel", "ego_estimator", "ego_sensor", "global_baseline", "global_baseline_initial",
-           "initial_estimate", "relative_filter", "scenario_noise", "tracking_filter"]
+           "imm_filter", "imm_initial", "initial_estimate", "relative_filter", "scenario_noise", "tracking_filter"]

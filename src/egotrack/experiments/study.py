@@ -24,6 +24,7 @@ from ..analysis.metrics import canonical_heading, chi2_interval, nees, position_
 from ..analysis.observability import analyze
 from ..compiled.relative import relative_model
 from ..filters import run_filter
+from ..filters.imm_smoother import smooth_imm
 from ..filters.smoother import iterated_rts_smoother, rts_smoother
 from ..geometry import global_to_ego
 from ..sensors import relative_position
@@ -36,6 +37,8 @@ from .setup import (
     ego_estimator,
     ego_sensor,
     global_baseline_initial,
+    imm_filter,
+    imm_initial,
     initial_estimate,
     relative_filter,
     scenario_noise,
@@ -117,6 +120,39 @@ def _bound(cfg: StudyConfig, traj, z: np.ndarray, R: np.ndarray, P_ego: np.ndarr
     return {"pcrb": b.position_mse().T, "smoother": b.position_mse(smoothed=True).T}
 
 
+def _imm_task(cfg: StudyConfig, traj, z: np.ndarray, R: np.ndarray, ego_hist, noise_cfg: NoiseModel,
+              p_true: np.ndarray) -> dict:
+    """The IMM of ``cfg.imm`` (docs/imm.md) and its smoother on the chunk: position errors, NEES
+    and NIS (n, K), mode probabilities (n, K, M)."""
+    k, n = z.shape[:2]
+    imm, sensors = imm_filter(cfg.imm, noise_cfg, cfg.sensors.position_std_m,
+                              second_order=cfg.filters.second_order_noise)
+    dt = np.full(k, cfg.dt_s)
+    first = imm_initial(imm, z[0], R, x_ego=ego_hist.x[0], P_ego=ego_hist.P[0])
+    if cfg.filters.initialization == "two_point":
+        start = imm_initial(imm, z[0], R, "two_point", z_next=z[1], dt=cfg.dt_s, x_ego=ego_hist.x[1],
+                            P_ego=ego_hist.P[1])
+        hist = imm.run(start, dt[1:], z[1:], sensors, x_ego=ego_hist.x[1:], P_ego=ego_hist.P[1:])
+        smooth = smooth_imm(imm, hist, dt[1:], x_ego=ego_hist.x[1:], P_ego=ego_hist.P[1:])
+
+        def cat(a0, a):
+            return np.concatenate([a0[None], a])
+        x, P, mu = cat(first.x, hist.x), cat(first.P, hist.P), cat(first.mode_probabilities, hist.mode_probabilities)
+        nis = cat(np.full(n, np.nan), hist.nis)
+        xs, Ps = cat(first.x, smooth.x), cat(first.P, smooth.P)
+    else:
+        hist = imm.run(first, dt, z, sensors, x_ego=ego_hist.x, P_ego=ego_hist.P)
+        smooth = smooth_imm(imm, hist, dt, x_ego=ego_hist.x, P_ego=ego_hist.P)
+        x, P, mu, nis, xs, Ps = hist.x, hist.P, hist.mode_probabilities, hist.nis, smooth.x, smooth.P
+    m = imm.model
+    truth_c, _ = canonical_heading(_relative_truth(m, traj), None, m.state_names)
+    return {"delta": position_error(x, p_true).T, "nees": nees(truth_c, *canonical_heading(x, P, m.state_names),
+                                                               m.angle_indices).T,
+            "nis": nis.T, "mode_probabilities": np.swapaxes(mu, 0, 1),
+            "smooth_delta": position_error(xs, p_true).T,
+            "smooth_nees": nees(truth_c, *canonical_heading(xs, Ps, m.state_names), m.angle_indices).T}
+
+
 def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool,
                 global_baseline: bool = False) -> dict:
     traj = _trajectories(cfg, lo, hi)
@@ -195,6 +231,8 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
         rel = np.stack(global_to_ego(g[..., 0], g[..., 1], g[..., 6], g[..., 7], g[..., 8]), axis=-1)
         out["global_delta"] = position_error(rel, p_true).T
     out["bound"] = _bound(cfg, traj, z, R, ego_hist.P)
+    if cfg.imm.enabled:
+        out["imm"] = _imm_task(cfg, traj, z, R, ego_hist, noise_cfg, p_true)
     if keep_examples:
         out["examples"] = {"ego": e[..., :3], "target": traj.target[..., :3], "relative": p_true,
                            "kinds": list(traj.kinds)}
@@ -223,6 +261,8 @@ class StudyResult:
     smooth_delta: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) RTS smoother position errors
     smooth_nees: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) RTS smoother NEES
     bound: dict[str, np.ndarray] = field(default_factory=dict)  # "pcrb", "smoother": (J, K) position MSE bounds
+    imm: dict[str, np.ndarray] = field(default_factory=dict)  # the IMM's delta, nees, nis, smooth_*: (J, K);
+    #                                                             mode_probabilities (J, K, M)
     global_delta: np.ndarray | None = None  # (J, K) the joint global baseline's errors (global_baseline=True)
 
     def bound_rmse(self, which: str) -> float | None:
@@ -260,6 +300,32 @@ class StudyResult:
             out["efficiency"] = out["rmse_m"] / bound
         return out
 
+    def imm_metrics(self) -> dict:
+        """The IMM's figures (docs/imm.md): the study's metrics and ANEES interval, the mean mode
+        probabilities, the IMM smoother's, and per target kind its RMSE beside the best single
+        model's (the configured models, top variant)."""
+        cfg, d = self.config, self.imm
+        out = summarize(d["delta"], d["nees"], d["nis"])
+        out["modes"] = [f"{m} x{s:g}" for m, s in zip(cfg.imm.models, cfg.imm.noise_scales, strict=True)]
+        out["output_mode"] = cfg.imm.output
+        J, n = d["delta"].shape[0], relative_model(cfg.imm.models[cfg.imm.output], variant=cfg.imm.variant).n
+        lo, hi = chi2_interval(J * n)
+        out["anees_95_interval"] = [lo / J, hi / J]
+        out["mode_probability_mean"] = [float(v) for v in d["mode_probabilities"].mean(axis=(0, 1))]
+        out["smoother"] = summarize(d["smooth_delta"], d["smooth_nees"])
+        top = "exact" if "exact" in cfg.variants else cfg.variants[0]
+        kinds = np.asarray(self.kinds)
+        by_kind = {}
+        for kind in dict.fromkeys(self.kinds):
+            sel = kinds == kind
+            single = {mm: float(np.sqrt(np.mean(self.delta[f"{top}/{mm}"][sel] ** 2))) for mm in cfg.models}
+            best = min(single, key=single.get)
+            rmse = float(np.sqrt(np.mean(d["delta"][sel] ** 2)))
+            by_kind[kind] = {"trajectories": int(sel.sum()), "rmse_m": rmse, "best_single_model": f"{top}/{best}",
+                             "best_single_rmse_m": single[best], "single_rmse_m": single}
+        out["by_kind"] = by_kind
+        return out
+
     def metrics(self, variant: str, model: str) -> dict:
         key = f"{variant}/{model}"
         out = summarize(self.delta[key], self.nees[key], self.nis[key])
@@ -288,6 +354,8 @@ class StudyResult:
             extra["smoother_bound_rmse_m"] = self.bound_rmse("smoother")
             extra["bound_model"] = (f"{BOUND_MODEL} (exact) with the scenario's CTRA noise and heading perturbation, "
                                     "Jacobians at the true states (docs/bounds.md)")
+        if self.imm:
+            extra["imm"] = self.imm_metrics()
         return {"seed": cfg.seed, "trajectories": cfg.trajectories, "config": cfg.to_dict(),
                 "jerk_noise_m2ps6": self.jerk_noise, "models": top, "variants": variants, **extra,
                 "paper": {m: {"av_max_error_m": PAPER_TABLE[m][0], "av_mean_error_m": PAPER_TABLE[m][1],
@@ -301,6 +369,8 @@ def warm_up(cfg: StudyConfig) -> None:
         for m in cfg.models:
             model = relative_model(m, variant=v)
             relative_position(model, list(cfg.sensors.position_std_m))
+    if cfg.imm.enabled:  # its modes, sensors and state conversions
+        imm_filter(cfg.imm, NoiseModel(), cfg.sensors.position_std_m)
 
 
 def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
@@ -316,11 +386,13 @@ def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: in
     fields_ = ("delta", "nees", "nis", "gramian_det", "condition", "position_var", "min_singular",
                "gramian_det_true", "smooth_delta", "smooth_nees", "bound")
     cat = {f: {key: np.concatenate([p[f][key] for p in parts]) for key in parts[0][f]} for f in fields_}
+    imm = {key: np.concatenate([p["imm"][key] for p in parts]) for key in parts[0]["imm"]} if "imm" in parts[0] \
+        else {}
     realism = {who: np.concatenate([p["realism"][who] for p in parts], axis=1) for who in ("ego", "target")}
     examples = dict(parts[0].get("examples", {}), estimates=parts[0]["estimates"])
     return StudyResult(cfg, jerk, cat["delta"], cat["nees"], cat["nis"], _kinds(cfg), examples, realism,
                        time.perf_counter() - t0, gramian_det=cat["gramian_det"], condition=cat["condition"],
                        position_var=cat["position_var"], min_singular=cat["min_singular"],
                        gramian_det_true=cat["gramian_det_true"], smooth_delta=cat["smooth_delta"],
-                       smooth_nees=cat["smooth_nees"], bound=cat["bound"],
+                       smooth_nees=cat["smooth_nees"], bound=cat["bound"], imm=imm,
                        global_delta=np.concatenate([p["global_delta"] for p in parts]) if global_baseline else None)

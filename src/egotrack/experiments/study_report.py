@@ -59,7 +59,24 @@ def table(result: StudyResult) -> str:
                      f"{'modelled' if n.filters.matched_perturbation else 'not modelled (paper)'}; RTS smoother "
                      f"{f'iterated {its}x' if its else 'plain'}; ANEES interval: "
                      f"per-step J n degrees of freedom, J = {n.trajectories}; docs/bounds.md)")
+    if "imm" in summary:
+        lines += _imm_lines(summary["imm"], n)
     return "\n".join(lines)
+
+
+def _imm_lines(imm: dict, cfg) -> list[str]:
+    """The IMM's rows under Table I (docs/imm.md)."""
+    modes = imm["modes"]
+    mu = ", ".join(f"{label} {p:.2f}" for label, p in zip(modes, imm["mode_probability_mean"], strict=True))
+    sm = imm["smoother"]
+    kinds = ", ".join(f"{k} {r['rmse_m']:.3f} | {r['best_single_rmse_m']:.3f} ({r['best_single_model']})"
+                      for k, r in imm["by_kind"].items())
+    return [f"IMM of {' + '.join(modes)} ({cfg.imm.variant}; estimate in {modes[imm['output_mode']]}'s state): "
+            f"av max Δ {imm['av_max_error_m']:.2f} m, av mean Δ {imm['av_mean_error_m']:.2f} m, RMSE "
+            f"{imm['rmse_m']:.2f} m, ANEES {imm['anees']:.1f} {_fmt(imm['anees_95_interval'])}, ANIS "
+            f"{imm['anis']:.2f}",
+            f"    mean mode probabilities {mu}; IMM smoother RMSE {sm['rmse_m']:.2f} m, ANEES {sm['anees']:.1f}",
+            f"    RMSE [m] per target kind, IMM | best single model: {kinds}"]
 
 
 def _figures(result: StudyResult, folder: Path) -> list[str]:
@@ -127,6 +144,12 @@ def _csv(result: StudyResult, path: Path) -> None:
                 w.writerow([j, result.kinds[j], v, m, f"{d[j].max():.6f}", f"{d[j].mean():.6f}",
                             f"{np.sqrt(np.mean(d[j] ** 2)):.6f}", f"{result.nees[key][j].mean():.6f}",
                             f"{np.nanmean(result.nis[key][j]):.6f}"])
+        if result.imm:
+            d = result.imm["delta"]
+            for j in range(d.shape[0]):
+                w.writerow([j, result.kinds[j], result.config.imm.variant, "IMM", f"{d[j].max():.6f}",
+                            f"{d[j].mean():.6f}", f"{np.sqrt(np.mean(d[j] ** 2)):.6f}",
+                            f"{result.imm['nees'][j].mean():.6f}", f"{np.nanmean(result.imm['nis'][j]):.6f}"])
 
 
 def _report(result: StudyResult, figures: list[str]) -> str:

@@ -499,11 +499,16 @@ class InteractingMultipleModel:
         sensors = self._mode_sensors(sensor)
         state = self.check_state(state, x_ego, P_ego)
         n, m = state.n_tracks, self.n_modes
-        preds = [f.predict_measurement(g, s, x_ego, P_ego)
-                 for f, g, s in zip(self.filters, state.modes, sensors, strict=True)]
         ups = tuple(f.update(g, z, s, x_ego, P_ego, mask)
                     for f, g, s in zip(self.filters, state.modes, sensors, strict=True))
         used = ups[0].mask
+        z_arr = np.where(used[:, None], np.asarray(z, dtype=float), 0.0)  # validated by the modes' updates
+        if all(np.all(np.isfinite(u.innovation[used])) for u in ups):
+            # each mode's predicted measurement from its innovation (z - h(x), angles wrapped)
+            preds = [MeasurementPrediction(np.where(used[:, None], z_arr - u.innovation, 0.0), u.S, None) for u in ups]
+        else:  # a mode left a track at its prior: ask the modes (the rare path)
+            preds = [f.predict_measurement(g, s, x_ego, P_ego)
+                     for f, g, s in zip(self.filters, state.modes, sensors, strict=True)]
         c = state.mode_probabilities
         ll = np.stack([u.log_likelihood for u in ups], axis=1)  # (N, M); NaN where a mode left its prior
         used = used & np.any(np.isfinite(ll), axis=1)
@@ -518,8 +523,7 @@ class InteractingMultipleModel:
             log_likelihood = np.where(used, top[:, 0] + np.log(total[:, 0]), np.nan)
         angle_z = sensors[0].angle_components
         z_mix, S = self._measurement_mixture(preds, c, angle_z)
-        z_arr = np.where(used[:, None], np.asarray(z, dtype=float), z_mix)
-        innov = z_arr - z_mix
+        innov = np.where(used[:, None], z_arr - z_mix, 0.0)
         for i in angle_z:
             innov[:, i] = wrap_angle(innov[:, i])
         nis = np.einsum("ni,ni->n", innov, np.linalg.solve(S, innov[:, :, None])[:, :, 0])

@@ -45,6 +45,7 @@ class EvaluationResult:
     smooth_delta: dict = field(default_factory=dict)  # RTS smoother position errors, like delta
     smooth_nees: dict = field(default_factory=dict)   # RTS smoother position NEES
     bound: dict = field(default_factory=dict)  # "pcrb", "smoother": (K, N) position MSE bounds, NaN unmeasured
+    mode_probabilities: dict = field(default_factory=dict)  # "imm": (K, N, M) mode probabilities, NaN unmeasured
 
     @property
     def keys(self) -> list[str]:
@@ -100,6 +101,21 @@ class EvaluationResult:
             out.update({f"smoother_{k}": v for k, v in self.smoother_metrics(key).items()})
         return out
 
+    def imm_metrics(self) -> dict:
+        """The IMM's figures (key ``"imm"``, docs/imm.md): those of every model, its modes and mean
+        mode probabilities over the measured steps, and its smoother's where there are labels."""
+        imm = self.config.imm
+        out = self.model_metrics("imm")
+        out["modes"] = [f"{m} x{s:g}" for m, s in zip(imm.models, imm.noise_scales, strict=True)]
+        out["output_mode"] = imm.output
+        mu = self.mode_probabilities.get("imm")
+        if mu is not None:
+            ok = np.all(np.isfinite(mu), axis=-1)
+            out["mode_probability_mean"] = [float(v) for v in mu[ok].mean(axis=0)] if np.any(ok) else None
+        if "imm" in self.smooth_delta:
+            out["smoother"] = self.smoother_metrics("imm")
+        return out
+
     def segment_metrics(self) -> dict:
         """Mean error and RMSE per model over the straight and the turning steps."""
         if not self.ground_truth:
@@ -143,6 +159,8 @@ class EvaluationResult:
         if self.smooth_delta:
             top_variant = "exact" if "exact" in self.config.variants else self.config.variants[0]
             out["smoother"] = {m: self.smoother_metrics(f"{top_variant}/{m}") for m in self.config.models}
+        if "imm" in self.nis:
+            out["imm"] = self.imm_metrics()
         if self.bound:
             out["pcrb_rmse_m"] = self.bound_rmse("pcrb")
             out["smoother_bound_rmse_m"] = self.bound_rmse("smoother")
@@ -191,6 +209,10 @@ class EvaluationResult:
             for m in self.config.models:
                 if f"{v}/{m}" in self.smooth_delta:
                     rows.append((f"{v}/{m} RTS", self.smoother_metrics(f"{v}/{m}")))
+        if "imm" in s:
+            rows.append(("imm", s["imm"]))
+            if "smoother" in s["imm"]:
+                rows.append(("imm smoother", s["imm"]["smoother"]))
         if "global" in s["baselines"]:
             rows.append(("global", s["baselines"]["global"]))
         for label, r in rows:

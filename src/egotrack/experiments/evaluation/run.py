@@ -12,6 +12,7 @@ from ...analysis.bounds import pcrb
 from ...analysis.metrics import estimate_position_noise, nees, nis_metrics, position_error
 from ...errors import EgotrackError
 from ...filters import run_filter
+from ...filters.imm_smoother import smooth_imm
 from ...filters.smoother import rts_smoother
 from ...geometry import global_to_ego
 from ...recordings import VEHICLE_CATEGORIES, EgoMotion, Recording
@@ -23,6 +24,8 @@ from ..setup import (
     ego_sensor,
     global_baseline,
     global_baseline_initial,
+    imm_filter,
+    imm_initial,
     initial_estimate,
     relative_filter,
 )
@@ -64,6 +67,7 @@ class _Run:
     smooth_delta: dict = field(default_factory=dict)  # RTS smoother errors, like delta
     smooth_nees: dict = field(default_factory=dict)
     bound: dict = field(default_factory=dict)  # "pcrb", "smoother": (K, N) position MSE bounds, NaN unmeasured
+    mode_probabilities: dict = field(default_factory=dict)  # "imm": (K, N, M), NaN unmeasured
     ego_nis: np.ndarray | None = None          # (K_grid,) the ego EKF's NIS
     ego_innovation: np.ndarray | None = None   # (K_grid, m)
     ego_channels: tuple[str, ...] = ()
@@ -134,6 +138,8 @@ def _run_one(ego: EgoMotion, targets, grid: np.ndarray, cfg: EvaluationConfig, *
                 run.smooth_delta[key] = np.where(mask, position_error(smooth.x, truth), np.nan)
                 run.smooth_nees[key] = np.where(mask, nees(tr0, smooth.x[..., :2].copy(), smooth.P[..., :2, :2]),
                                                 np.nan)
+    if cfg.imm.enabled:
+        _run_imm(run, cfg, noise, sig, z_in, R, dt, x_ego, p_ego, mask, truth if ground_truth else None)
     if ground_truth:
         run.bound = _bound(targets, aligned.ids, label, ego, grid, gi, noise, sig, z_in, dt, p_ego, mask)
     if ground_truth and cfg.global_baseline:
@@ -165,6 +171,24 @@ def _bound(targets, ids, label, ego: EgoMotion, grid, gi, noise: NoiseModel, sig
         for which, smoothed in (("pcrb", False), ("smoother", True)):
             out[which][:, ok] = np.where(mask[:, ok], b.position_mse(smoothed), np.nan)
     return out
+
+
+def _run_imm(run: _Run, cfg: EvaluationConfig, noise: NoiseModel, sig: np.ndarray, z: np.ndarray, R: np.ndarray,
+             dt: np.ndarray, x_ego: np.ndarray, p_ego: np.ndarray, mask: np.ndarray, truth: np.ndarray | None) -> None:
+    """The IMM of ``cfg.imm`` (docs/imm.md) on the aligned targets, key ``"imm"``; its smoother where
+    there are labels."""
+    imm, sensors = imm_filter(cfg.imm, noise, sig)
+    start = imm_initial(imm, z[0], R, x_ego=x_ego[0], P_ego=p_ego[0])
+    hist = imm.run(start, dt, z, sensors, x_ego=x_ego, P_ego=p_ego, mask=mask)
+    run.estimate["imm"], run.nis["imm"], run.innovation["imm"] = hist.x[..., :2], hist.nis, hist.innovation
+    run.mode_probabilities["imm"] = np.where(mask[..., None], hist.mode_probabilities, np.nan)
+    if truth is None:
+        return
+    smooth = smooth_imm(imm, hist, dt, x_ego=x_ego, P_ego=p_ego)
+    tr0 = np.where(mask[..., None], truth, 0.0)
+    for out_delta, out_nees, est in ((run.delta, run.nees, hist), (run.smooth_delta, run.smooth_nees, smooth)):
+        out_delta["imm"] = np.where(mask, position_error(est.x, truth), np.nan)
+        out_nees["imm"] = np.where(mask, nees(tr0, est.x[..., :2].copy(), est.P[..., :2, :2]), np.nan)
 
 
 def _pick_egos(rec: Recording, count: int) -> list[str]:
@@ -261,7 +285,7 @@ def evaluate_recording(rec: Recording, config: EvaluationConfig | None = None) -
         mask=hcat([r.mask for r in runs], False), turning=hcat([r.turning for r in runs], False),
         yaw_rate=hcat([r.yaw_rate for r in runs]), target_speed=hcat([r.target_speed for r in runs]),
         delta=cat("delta"), nees=cat("nees"), nis=cat("nis"), smooth_delta=cat("smooth_delta"),
-        smooth_nees=cat("smooth_nees"), bound=cat("bound"),
+        smooth_nees=cat("smooth_nees"), bound=cat("bound"), mode_probabilities=cat("mode_probabilities"),
         innovation=cat("innovation"), estimate=cat("estimate"), egos=egos, noise_estimate=noise, meta=meta)
     res.seconds = time.perf_counter() - t0
     return res
