@@ -16,7 +16,13 @@ from scipy.stats import chi2
 import egotrack as et
 from egotrack.errors import InputError
 from egotrack.filters import EgoEstimator, Gaussian, History, relative_ekf, run_filter
-from egotrack.filters.smoother import iterated_rts_smoother, linearized_pass, rts_smoother, step_grid
+from egotrack.filters.smoother import (
+    iterated_rts_smoother,
+    linearized_pass,
+    rts_smoother,
+    rts_smoother_many,
+    step_grid,
+)
 from egotrack.geometry import wrap_angle
 
 filterpy = pytest.importorskip("filterpy.kalman")
@@ -109,6 +115,30 @@ def test_batched_equals_one_track_at_a_time_and_a_scalar_step_equals_the_array()
         s = rts_smoother(ekf, one, np.full(K, DT), x_ego=xe[:, j:j + 1], P_ego=P_ego[:, j:j + 1])
         np.testing.assert_allclose(s.x[:, 0], whole.x[:, j], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(s.P[:, 0], whole.P[:, j], rtol=1e-12, atol=1e-14)
+
+
+def test_several_models_smoothed_together_equal_each_alone():
+    """rts_smoother_many puts B's and C's tracks side by side in one backward loop, with C's
+    heading wrapped and B's components not: the same as smoothing each alone."""
+    from test_filters import P_EGO, V_EGO, V_TARGET, run_target_filter, simulate_own_model
+
+    K = 40
+    model_b, V, xe, x, sensor, z, mask, P0 = linear_case("B", K, 3, seed=2)
+    ekf_b = relative_ekf(model_b, V)
+    pe_b = np.zeros((K, 3, 6, 6))
+    hist_b = run_filter(ekf_b, Gaussian(x[0], np.broadcast_to(P0, (3, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                        x_ego=xe, P_ego=pe_b, mask=mask)
+    rng = np.random.default_rng(12)
+    model_c, rel, _, ego_est = simulate_own_model("C", 4, K, rng)
+    _, hist_c = run_target_filter("C", rel, ego_est, rng)
+    ekf_c = relative_ekf(model_c, np.diag([*np.diag(V_TARGET["C"]), *np.diag(V_EGO)]))
+    pe_c = np.broadcast_to(P_EGO, (K, 4, 6, 6))
+    together = rts_smoother_many([(ekf_b, hist_b, DT, xe, pe_b), (ekf_c, hist_c, DT, ego_est, pe_c)])
+    for s, alone in zip(together, (rts_smoother(ekf_b, hist_b, DT, x_ego=xe, P_ego=pe_b),
+                                   rts_smoother(ekf_c, hist_c, DT, x_ego=ego_est, P_ego=pe_c)), strict=True):
+        np.testing.assert_allclose(s.x, alone.x, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(s.P, alone.P, rtol=1e-12, atol=1e-14)
+    assert np.all(np.abs(together[1].x[..., 2]) <= np.pi)
 
 
 def test_smoother_is_consistent_on_a_nonlinear_model_with_ego_input_noise():

@@ -25,7 +25,7 @@ from ..analysis.observability import analyze
 from ..compiled.relative import relative_model
 from ..filters import run_filter
 from ..filters.imm_smoother import smooth_imm
-from ..filters.smoother import iterated_rts_smoother, rts_smoother
+from ..filters.smoother import iterated_rts_smoother, rts_smoother_many
 from ..geometry import global_to_ego
 from ..sensors import relative_position
 from ..simulation.scenarios import cartesian, generate
@@ -153,6 +153,22 @@ def _imm_task(cfg: StudyConfig, traj, z: np.ndarray, R: np.ndarray, ego_hist, no
             "smooth_nees": nees(truth_c, *canonical_heading(xs, Ps, m.state_names), m.angle_indices).T}
 
 
+def _smoothed(cfg: StudyConfig, runs: list[tuple], z: np.ndarray, ego_hist):
+    """The RTS smoother of every filter of a task, in one backward loop (``rts_smoother_many``),
+    iterated when ``filters.smoother_iterations`` asks; yields (key, model, x_s, P_s, truth)."""
+    two_point = cfg.filters.initialization == "two_point"
+    xe, pe, zz = (ego_hist.x[1:], ego_hist.P[1:], z[1:]) if two_point else (ego_hist.x, ego_hist.P, z)
+    smooth = rts_smoother_many([(ekf, hist, cfg.dt_s, xe, pe) for _, _, ekf, _, hist, _, _, _ in runs])
+    for (key, m, ekf, sensor, _, start, first, truth_c), sm in zip(runs, smooth, strict=True):
+        if cfg.filters.smoother_iterations:
+            sm = iterated_rts_smoother(ekf, start, cfg.dt_s, zz, sensor, x_ego=xe, P_ego=pe,
+                                       iterations=cfg.filters.smoother_iterations, start=sm)
+        xs, Ps = sm.x, sm.P
+        if two_point:  # step 0 is the paper's start, before the two-point track exists
+            xs, Ps = np.concatenate([first.x[None], xs]), np.concatenate([first.P[None], Ps])
+        yield key, m, xs, Ps, truth_c
+
+
 def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool,
                 global_baseline: bool = False) -> dict:
     traj = _trajectories(cfg, lo, hi)
@@ -175,6 +191,7 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
                  "smooth_nees": {},
                  "realism": {"ego": e[..., 3:6].astype(np.float32), "target": traj.target[..., 3:6].astype(np.float32)}}
     R = np.diag(np.asarray(s.position_std_m) ** 2)
+    runs: list[tuple] = []  # what the smoothers need, smoothed together after the loop
     for variant in cfg.variants:
         for name in cfg.models:
             m, ekf, sensor = relative_filter(name, variant, noise_cfg, s.position_std_m,
@@ -184,31 +201,20 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
                 start = initial_estimate(m, z[0], R, "two_point", z_next=z[1], dt=cfg.dt_s, x_ego=ego_hist.x[1])
                 hist = run_filter(ekf, start, np.full(k - 1, cfg.dt_s), z[1:], sensor, x_ego=ego_hist.x[1:],
                                   P_ego=ego_hist.P[1:])
-                smooth = rts_smoother(ekf, hist, cfg.dt_s, x_ego=ego_hist.x[1:], P_ego=ego_hist.P[1:])
-                if cfg.filters.smoother_iterations:
-                    smooth = iterated_rts_smoother(ekf, start, cfg.dt_s, z[1:], sensor, x_ego=ego_hist.x[1:],
-                                                   P_ego=ego_hist.P[1:], iterations=cfg.filters.smoother_iterations,
-                                                   start=smooth)
                 x = np.concatenate([first.x[None], hist.x])
                 P = np.concatenate([first.P[None], hist.P])
                 nis = np.concatenate([np.full((1, n), np.nan), hist.nis])
-                xs, Ps = np.concatenate([first.x[None], smooth.x]), np.concatenate([first.P[None], smooth.P])
             else:
+                start = first
                 hist = run_filter(ekf, first, np.full(k, cfg.dt_s), z, sensor, x_ego=ego_hist.x, P_ego=ego_hist.P)
                 x, P, nis = hist.x, hist.P, hist.nis
-                smooth = rts_smoother(ekf, hist, cfg.dt_s, x_ego=ego_hist.x, P_ego=ego_hist.P)
-                if cfg.filters.smoother_iterations:
-                    smooth = iterated_rts_smoother(ekf, first, cfg.dt_s, z, sensor, x_ego=ego_hist.x, P_ego=ego_hist.P,
-                                                   iterations=cfg.filters.smoother_iterations, start=smooth)
-                xs, Ps = smooth.x, smooth.P
             truth = _relative_truth(m, traj)
             key = f"{variant}/{name}"
             out["delta"][key] = position_error(x, p_true).T  # (n, K)
             truth_c, _ = canonical_heading(truth, None, m.state_names)
             x_c, P_c = canonical_heading(x, P, m.state_names)
             out["nees"][key] = nees(truth_c, x_c, P_c, m.angle_indices).T
-            out["smooth_delta"][key] = position_error(xs, p_true).T
-            out["smooth_nees"][key] = nees(truth_c, *canonical_heading(xs, Ps, m.state_names), m.angle_indices).T
+            runs.append((key, m, ekf, sensor, hist, start, first, truth_c))
             out["nis"][key] = nis.T
             # Local observability (sec_numerical_observability_analysis) at the filter's estimates,
             # W = I as in the paper's Table I.
@@ -222,6 +228,9 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
             out["position_var"][key] = (P[:, :, 0, 0] + P[:, :, 1, 1]).T
             if keep_examples:
                 out["estimates"][key] = x[..., :2]
+    for key, m, xs, Ps, truth_c in _smoothed(cfg, runs, z, ego_hist):
+        out["smooth_delta"][key] = position_error(xs, p_true).T
+        out["smooth_nees"][key] = nees(truth_c, *canonical_heading(xs, Ps, m.state_names), m.angle_indices).T
     if global_baseline:
         ekf_g, sensor_g = setup_global_baseline(s.position_std_m, sensor_e, noise_cfg)
         start = global_baseline_initial(z[0], R, ego_hist.x[0], ego_hist.P[0])

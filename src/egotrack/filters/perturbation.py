@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Mapping
+from functools import cache
 
 import numpy as np
 import sympy as sp
@@ -145,7 +146,7 @@ class PerturbationNoise:
             "\n".join([_VERSION, dyn.key("exact"), repr(spec)]).encode()).hexdigest()[:20]
         fns = cached_functions(key, lambda: self._build(spec), ("perturb", "gamma"), backend=model.backend)
         self._perturb, self._gamma = fns["perturb"], fns["gamma"]
-        self._ego = GlobalTransition(dyn.ego, model.backend)
+        self._ego = _ego_transition(dyn.ego, model.backend)
 
     def _build(self, spec: list[tuple[str, str]]) -> list:
         dyn = self.model.dynamics
@@ -194,6 +195,12 @@ class PerturbationNoise:
         xe1 = self._ego.kernels.transition(x_ego, dt, np.zeros((x_ego.shape[0], self._ego.n_noise)))[0]
         g = self._gamma(x1, xe1)[0].reshape(-1, self.model.n, self.n_perturbations)
         return g @ self.W @ np.swapaxes(g, 1, 2)
+
+
+@cache
+def _ego_transition(model: GlobalModel, backend: str) -> GlobalTransition:
+    """The ego's compiled model, built once per process (its construction hashes the model)."""
+    return GlobalTransition(model, backend)
 
 
 def heading_perturbation(model: RelativeModel, variance: float) -> PerturbationNoise:

@@ -42,7 +42,7 @@ class Smoothed:
 
 
 def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray | None = None,
-                 x_pred: np.ndarray | None = None, angle_indices: Sequence[int] = ()
+                 x_pred: np.ndarray | None = None, angle_indices: Sequence[int] | np.ndarray = ()
                  ) -> tuple[np.ndarray | None, np.ndarray]:
     """The RTS backward recursion on given moments.
 
@@ -54,34 +54,40 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
         Row k: the predicted covariance P_{k+1|k} and the Jacobian A_{k+1} of the step k -> k+1.
     x, x_pred : ndarray (K, N, n) and (K - 1, N, n), optional
         Filtered means and predicted means (row k: x_{k+1|k}); None: covariances only.
-    angle_indices : sequence of int
-        Components wrapped to (-pi, pi].
+    angle_indices : sequence of int, or bool ndarray (N, n)
+        Components wrapped to (-pi, pi]: the same for every track, or per track (tracks of
+        several models smoothed together).
 
     Returns
     -------
     (x_s, P_s)
         Smoothed means (None without *x*) and covariances, shaped like *x* and *P*.
     """
-    K = P.shape[0]
+    K, n = P.shape[0], P.shape[2]
+    angles = np.asarray(angle_indices)
+    if angles.dtype != bool:
+        mask = np.zeros(n, dtype=bool)
+        mask[angles.astype(int)] = True
+        angles = mask
+    wrap = bool(np.any(angles))
     # C_k = P_k A^T P_pred^-1 = (P_pred^-1 A P_k)^T, P_pred symmetric: one batched solve.
     gain = np.swapaxes(np.linalg.solve(P_pred, A @ P[:-1]), -1, -2)
+    gain_t = np.swapaxes(gain, -1, -2)
     Ps = np.empty_like(P)
     Ps[-1] = P[-1]
     xs = None
     if x is not None:
         xs = np.empty_like(x)
         xs[-1] = x[-1]
-    for k in range(K - 2, -1, -1):
-        C = gain[k]
-        Ps[k] = symmetric(P[k] + C @ (Ps[k + 1] - P_pred[k]) @ np.swapaxes(C, -1, -2))
+    for k in range(K - 2, -1, -1):  # symmetrised once at the end: each step adds C (sym) C^T
+        Ps[k] = P[k] + gain[k] @ (Ps[k + 1] - P_pred[k]) @ gain_t[k]
         if xs is not None:
             d = xs[k + 1] - x_pred[k]
-            for i in angle_indices:
-                d[:, i] = wrap_angle(d[:, i])
-            xs[k] = x[k] + np.einsum("nij,nj->ni", C, d)
-            for i in angle_indices:
-                xs[k][:, i] = wrap_angle(xs[k][:, i])
-    return xs, Ps
+            if wrap:
+                d = np.where(angles, wrap_angle(d), d)
+            xk = x[k] + np.einsum("nij,nj->ni", gain[k], d)
+            xs[k] = np.where(angles, wrap_angle(xk), xk) if wrap else xk
+    return xs, symmetric(Ps)
 
 
 def step_grid(dt, K: int, N: int) -> np.ndarray:
@@ -100,6 +106,30 @@ def _per_step(name: str, value, K: int, N: int, width: int | None = None) -> np.
     if arr.ndim < 3 or arr.shape[:2] != (K, N) or (width is not None and arr.shape[2] != width):
         raise InputError(f"{name}: expected one entry per step and track, shape ({K}, {N}, ...), got {arr.shape}")
     return arr
+
+
+def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
+    """(x, P, x_pred, P_pred, A) of one forward pass: the filter's own predictions, in one batched call."""
+    if not isinstance(ekf, ExtendedKalmanFilter):
+        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
+    if not isinstance(history, History) or history.P is None:
+        raise InputError("history: expected a run_filter History with covariances (record_covariance=True)")
+    x, P = history.x, history.P
+    if x.ndim != 3 or x.shape[2] != ekf.n or P.shape != (*x.shape, ekf.n):
+        raise InputError(f"history: expected x (K, N, {ekf.n}) and P (K, N, {ekf.n}, {ekf.n}), "
+                         f"got {x.shape} and {P.shape}")
+    K, N, n = x.shape
+    steps = step_grid(dt, K, N)
+    xe, pe = _per_step("x_ego", x_ego, K, N), _per_step("P_ego", P_ego, K, N)
+    if K < 2:
+        return x, P, x[:0], P[:0], P[:0]
+    m = (K - 1) * N
+    h = check.steps("dt", steps[1:].reshape(m), m)
+    flat = check.batch("history.x", x[:-1].reshape(m, n), n)
+    F, A, Q = ekf.process.terms(flat, h, None if xe is None else xe[:-1].reshape(m, -1),
+                                None if pe is None else pe[:-1].reshape(m, *pe.shape[2:]))
+    pred = predict(F, A, P[:-1].reshape(m, n, n), Q, ekf.angle_indices)
+    return x, P, pred.x.reshape(K - 1, N, n), pred.P.reshape(K - 1, N, n, n), A.reshape(K - 1, N, n, n)
 
 
 def rts_smoother(ekf: ExtendedKalmanFilter, history: History, dt, *, x_ego=None, P_ego=None) -> Smoothed:
@@ -132,28 +162,39 @@ def rts_smoother(ekf: ExtendedKalmanFilter, history: History, dt, *, x_ego=None,
     >>> hist = run_filter(ekf, initial, dt, z, sensor, x_ego=xe, P_ego=pe)   # doctest: +SKIP
     >>> smooth = rts_smoother(ekf, hist, dt, x_ego=xe, P_ego=pe)              # doctest: +SKIP
     """
-    if not isinstance(ekf, ExtendedKalmanFilter):
-        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
-    if not isinstance(history, History) or history.P is None:
-        raise InputError("history: expected a run_filter History with covariances (record_covariance=True)")
-    x, P = history.x, history.P
-    if x.ndim != 3 or x.shape[2] != ekf.n or P.shape != (*x.shape, ekf.n):
-        raise InputError(f"history: expected x (K, N, {ekf.n}) and P (K, N, {ekf.n}, {ekf.n}), "
-                         f"got {x.shape} and {P.shape}")
-    K, N, n = x.shape
-    steps = step_grid(dt, K, N)
-    xe, pe = _per_step("x_ego", x_ego, K, N), _per_step("P_ego", P_ego, K, N)
-    if K < 2:
-        return Smoothed(x.copy(), P.copy())
-    m = (K - 1) * N
-    h = check.steps("dt", steps[1:].reshape(m), m)
-    flat = check.batch("history.x", x[:-1].reshape(m, n), n)
-    F, A, Q = ekf.process.terms(flat, h, None if xe is None else xe[:-1].reshape(m, -1),
-                                None if pe is None else pe[:-1].reshape(m, *pe.shape[2:]))
-    pred = predict(F, A, P[:-1].reshape(m, n, n), Q, ekf.angle_indices)
-    xs, Ps = rts_backward(P, pred.P.reshape(K - 1, N, n, n), A.reshape(K - 1, N, n, n), x,
-                          pred.x.reshape(K - 1, N, n), ekf.angle_indices)
-    return Smoothed(xs, Ps)
+    return rts_smoother_many([(ekf, history, dt, x_ego, P_ego)])[0]
+
+
+def rts_smoother_many(passes: Sequence[tuple]) -> list[Smoothed]:
+    """:func:`rts_smoother` of several forward passes ``(ekf, history, dt, x_ego, P_ego)`` at once.
+
+    Passes of the same length and state dimension (models A, B, C over one batch of tracks) share
+    one backward loop, their tracks side by side with per-track angle components: the loop's
+    cost is per step, not per track, so this is several times faster than one call each.
+    """
+    moments = [_predictions(*p) for p in passes]
+    out: list[Smoothed | None] = [None] * len(passes)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, (x, *_rest) in enumerate(moments):
+        groups.setdefault((x.shape[0], x.shape[2]), []).append(i)
+    for (K, n), members in groups.items():
+        if K < 2:
+            for i in members:
+                out[i] = Smoothed(moments[i][0].copy(), moments[i][1].copy())
+            continue
+        sizes = [moments[i][0].shape[1] for i in members]
+        angles = np.zeros((sum(sizes), n), dtype=bool)
+        start = 0
+        for i, size in zip(members, sizes, strict=True):
+            angles[start:start + size, list(passes[i][0].angle_indices)] = True
+            start += size
+        x, P, x_pred, P_pred, A = (np.concatenate([moments[i][j] for i in members], axis=1) for j in range(5))
+        xs, Ps = rts_backward(P, P_pred, A, x, x_pred, angles)
+        start = 0
+        for i, size in zip(members, sizes, strict=True):
+            out[i] = Smoothed(xs[:, start:start + size], Ps[:, start:start + size])
+            start += size
+    return out
 
 
 def _wrapped(d: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
@@ -306,4 +347,4 @@ def iterated_rts_smoother(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, s
 
 
 __all__ = ["LinearizedPass", "Smoothed", "iterated_rts_smoother", "linearized_pass", "rts_backward", "rts_smoother",
-           "step_grid"]
+           "rts_smoother_many", "step_grid"]
