@@ -51,6 +51,7 @@ nav:
       - Stone Soup and FilterPy: interop.md
       - Sweeps and Dask: sweeps.md
       - Interacting multiple models: imm.md
+      - Bounds, smoothers, matched filters: bounds.md
       - Multi-target tracking: tracking.md
   - API reference:
       - Overview: api/index.md

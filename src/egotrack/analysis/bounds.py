@@ -41,7 +41,7 @@ from .. import validation as check
 from ..errors import InputError
 from ..filters.core import Gaussian
 from ..filters.ekf import ExtendedKalmanFilter
-from ..filters.smoother import linearized_pass, rts_backward
+from ..filters.smoother import check_trajectory, linearized_pass, rts_backward
 from ..sensors import Sensor
 
 
@@ -118,12 +118,7 @@ def pcrb(ekf: ExtendedKalmanFilter, truth, dt, sensor: Sensor, P0, *, x_ego=None
     InputError
         On malformed arrays (shapes, non-finite entries, covariances that are not PSD).
     """
-    if not isinstance(ekf, ExtendedKalmanFilter):
-        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
-    tr = np.asarray(truth, dtype=float)
-    if tr.ndim != 3 or tr.shape[2] != ekf.n or tr.shape[0] < 1:
-        raise InputError(f"truth: expected shape (K, N, {ekf.n}), got {tr.shape}")
-    check.batch("truth", tr.reshape(-1, ekf.n), ekf.n)
+    tr = check_trajectory("truth", truth, ekf)
     prior = Gaussian(tr[0], check.covariance("P0", P0, ekf.n, tr.shape[1]))
     lp = linearized_pass(ekf, tr, dt, sensor, prior, x_ego=x_ego, P_ego=P_ego, mask=mask)
     Ps, P_pred = lp.P, lp.P_pred

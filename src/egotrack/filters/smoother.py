@@ -197,6 +197,18 @@ def rts_smoother_many(passes: Sequence[tuple]) -> list[Smoothed]:
     return out
 
 
+def check_trajectory(name: str, value, ekf: ExtendedKalmanFilter) -> np.ndarray:
+    """*value* as a (K, N, n) array of finite states of *ekf*'s model (K >= 1), or an InputError
+    naming *name* (and *ekf* checked to be an ExtendedKalmanFilter)."""
+    if not isinstance(ekf, ExtendedKalmanFilter):
+        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != 3 or arr.shape[2] != ekf.n or arr.shape[0] < 1:
+        raise InputError(f"{name}: expected shape (K, N, {ekf.n}), got {arr.shape}")
+    check.batch(name, arr.reshape(-1, ekf.n), ekf.n)
+    return arr
+
+
 def _wrapped(d: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
     for i in angle_indices:
         d[..., i] = wrap_angle(d[..., i])
@@ -255,14 +267,9 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     InputError
         On malformed arrays (shapes, non-finite entries, covariances that are not PSD).
     """
-    if not isinstance(ekf, ExtendedKalmanFilter):
-        raise InputError(f"ekf: expected an ExtendedKalmanFilter, got {type(ekf).__name__}")
-    nom = np.asarray(nominal, dtype=float)
-    n = ekf.n
-    if nom.ndim != 3 or nom.shape[2] != n or nom.shape[0] < 1:
-        raise InputError(f"nominal: expected shape (K, N, {n}), got {nom.shape}")
-    K, N, _ = nom.shape
-    flat = check.batch("nominal", nom.reshape(K * N, n), n)
+    nom = check_trajectory("nominal", nominal, ekf)
+    K, N, n = nom.shape
+    flat = nom.reshape(K * N, n)
     steps = step_grid(dt, K, N)
     masks = np.ones((K, N), dtype=bool) if mask is None else np.asarray(mask)
     if masks.shape != (K, N) or masks.dtype != bool:
@@ -346,5 +353,5 @@ def iterated_rts_smoother(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, s
     return nominal
 
 
-__all__ = ["LinearizedPass", "Smoothed", "iterated_rts_smoother", "linearized_pass", "rts_backward", "rts_smoother",
-           "rts_smoother_many", "step_grid"]
+__all__ = ["LinearizedPass", "Smoothed", "check_trajectory", "iterated_rts_smoother", "linearized_pass", "rts_backward",
+           "rts_smoother", "rts_smoother_many", "step_grid"]
