@@ -21,6 +21,7 @@ from egotrack.experiments.setup import NoiseModel, initial_estimate, relative_fi
 from egotrack.experiments.study import _relative_truth, _trajectories, run_study
 from egotrack.filters import Gaussian, relative_ekf, run_filter
 from egotrack.filters.perturbation import heading_perturbation
+from shared_data import AV2_LOGS, HAS_PYARROW
 from test_smoother import DT, filterpy_reference, linear_case
 
 kalman = pytest.importorskip("filterpy.kalman")
@@ -145,3 +146,70 @@ def test_bad_arguments_are_named():
     # the extra noise (here the heading perturbation) must give PSD matrices: it does
     ekf_p = relative_ekf(model, V, extra_noise=heading_perturbation(model, 1e-6))
     assert pcrb(ekf_p, x, DT, sensor, P0, **ok).position_rmse() >= b.position_rmse()
+
+
+def test_reports_carry_the_bound_the_smoother_and_anees_interval():
+    """results.json keys and Table I rows of issue 15 on a tiny study; ANEES's interval is
+    chi2_interval(J n) / J (per-step J n degrees of freedom)."""
+    from scipy.stats import chi2
+
+    from egotrack.experiments.study_report import table
+
+    cfg = replace(load_config(trajectories=4), duration_s=2.0)
+    r = run_study(cfg, workers=1)
+    s = r.summary()
+    assert s["smoother_bound_rmse_m"] < s["pcrb_rmse_m"]
+    for m in "ABC":
+        d = s["models"][m]
+        assert d["pcrb_rmse_m"] == s["pcrb_rmse_m"]
+        assert d["efficiency"] == pytest.approx(d["rmse_m"] / s["pcrb_rmse_m"])
+        np.testing.assert_allclose(d["anees_95_interval"], chi2.ppf([0.025, 0.975], 4 * 6) / 4)
+        assert s["smoother"][m]["rmse_m"] == d["smoother_rmse_m"]
+        assert s["smoother"][m]["efficiency"] == pytest.approx(d["smoother_rmse_m"] / s["smoother_bound_rmse_m"])
+    text = table(r)
+    for row in ("ANEES 95% interval", "PCRB RMSE [m]", "RMSE / PCRB", "RTS smoother RMSE [m]", "RTS RMSE / bound"):
+        assert row in text
+    assert "not modelled (paper)" in text and "RTS smoother plain" in text
+
+
+def test_filter_options_are_validated_by_name():
+    from egotrack.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="matched_perturbation"):
+        load_config(filters={"matched_perturbation": "yes"})
+    with pytest.raises(ConfigError, match="smoother_iterations"):
+        load_config(filters={"smoother_iterations": -1})
+    assert load_config().filters.matched_perturbation is False  # the paper's filters by default
+
+
+AV2_7FAB = AV2_LOGS / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+
+
+@pytest.mark.skipif(not AV2_7FAB.exists() or not HAS_PYARROW,
+                    reason="AV2 recording or pyarrow not available")
+def test_evaluate_bounds_c_along_the_labels():
+    """The labels' derived CTRA states reproduce the labelled ego-frame positions through model C's
+    map; evaluate reports the bound and the smoother of every model, the smoother bound below the
+    causal one."""
+    import egotrack as et
+    from egotrack.experiments.config import EvaluationConfig
+    from egotrack.experiments.evaluation import evaluate_recording
+    from egotrack.experiments.evaluation.truth import ego_ctra_states, target_ctra_states
+    from egotrack.recordings import load
+
+    rec = load(AV2_7FAB).in_frame("ego")
+    model = et.relative_model("C")
+    track = max((t for t in rec.targets.values() if len(t) > 30), key=len)
+    t, states = target_ctra_states(track, rec.ego)
+    ok = np.all(np.isfinite(states), axis=1)
+    rel = model.to_relative(states[ok], ego_ctra_states(rec.ego, t[ok]))
+    np.testing.assert_allclose(rel[:, 0], track.x[ok], atol=1e-6)
+    np.testing.assert_allclose(rel[:, 1], track.y[ok], atol=1e-6)
+    cfg = EvaluationConfig(models=("B", "C"))
+    s = evaluate_recording(load(AV2_7FAB), replace(cfg, imm=replace(cfg.imm, enabled=False))).summary()
+    assert 0 < s["smoother_bound_rmse_m"] < s["pcrb_rmse_m"] < 0.45
+    for m in ("B", "C"):
+        assert s["smoother"][m]["rmse_m"] < s["models"][m]["rmse_m"]
+        assert s["models"][m]["efficiency"] > 0 and s["smoother"][m]["efficiency"] > 0
+        lo, hi = s["models"][m]["anees_95_interval"]
+        assert lo < 2 < hi
