@@ -9,7 +9,8 @@ Three parts, each printing one table:
    yaw-acceleration variance of the filters (the ego EKF's and the relative filters' V) is 1 (the
    paper's) or 0.1 rad^2/s^4.
 2. AV2: the ego's real yaw acceleration (derivative of its yaw rate) against the filters' CTRA
-   assumption, and the ego EKF's yaw-rate error against its own standard deviation.
+   assumption, and the ego EKF's yaw-rate error against its own standard deviation (and the
+   study's ego EKF's, for comparison).
 3. The study (default configuration, the study's ego estimate): C against the joint global EKF,
    with the study's proprioception and with the yaw-rate channels degraded.
 """
@@ -76,6 +77,25 @@ def part_ego(recs: dict) -> None:
               f"{np.sqrt(np.mean(err**2)):.4f} rad/s against its sigma {np.mean(sd):.4f}")
 
 
+def part_study_ego(trajectories: int) -> None:
+    """The study's ego EKF on its own proprioception: yaw-rate error against its sigma."""
+    from egotrack.experiments.study import _chunks, _trajectories
+
+    cfg = load_config(trajectories=trajectories)
+    sensor = ego_sensor(cfg.sensors.proprioceptive_sigmas())
+    est = ego_estimator(sensor, NoiseModel(ego=cfg.filters.ego_noise))
+    rng = np.random.default_rng(0)
+    err, sd = [], []
+    for lo, hi in _chunks(cfg):
+        ego = _trajectories(cfg, lo, hi).ego  # (K, n, 6)
+        z = np.stack([sensor.simulate(e, rng=rng) for e in ego])
+        hist = run_filter(est.ekf, est.initial_state(z[0]), np.full(cfg.steps, cfg.dt_s), z, sensor)
+        err.append(hist.x[10:, :, 3] - ego[10:, :, 3])
+        sd.append(np.sqrt(hist.P[10:, :, 3, 3]))
+    print(f"  study: ego EKF yaw-rate error RMS {np.sqrt(np.mean(np.concatenate(err, 1) ** 2)):.4f} rad/s against "
+          f"its sigma {np.mean(np.concatenate(sd, 1)):.4f}")
+
+
 def part_study(trajectories: int, workers: int) -> None:
     print("study (default configuration): av mean error / RMSE (m), C (exact) vs the joint global EKF")
     base = load_config(trajectories=trajectories)
@@ -101,6 +121,7 @@ def main() -> None:
     recs = {name: load(path) for name, path in LOGS.items()} if args.part in ("av2", "ego", "all") else {}
     if args.part in ("ego", "all"):
         part_ego(recs)
+        part_study_ego(args.trajectories)
     if args.part in ("av2", "all"):
         part_av2(recs)
     if args.part in ("study", "all"):
