@@ -116,12 +116,16 @@ def _reads(kernel: Kernel, index: str, used: set[str]) -> tuple[list[str], list[
     contiguous (k, N) block (so that every entry is a contiguous (N,) row)."""
     shared, tracked, seen = [], [], set()
     for inp in kernel.inputs:
-        entries = [(pos, sym) for pos, sym in enumerate(inp.symbols) if sym not in seen and str(sym) in used]
-        seen.update(sym for _, sym in entries)
+        entries = []
+        for pos, sym in enumerate(inp.symbols):  # a symmetric matrix names (i, j) and (j, i) alike: read once
+            if sym not in seen and str(sym) in used:
+                seen.add(sym)
+                entries.append((pos, sym))
         if not entries:
             continue
         if index == ":" and inp.kind in ("rows", "matrix"):
-            flat = inp.name if inp.kind == "rows" else f"{inp.name}.reshape({inp.name}.shape[0], {inp.width * inp.width})"
+            width = inp.width * inp.width
+            flat = inp.name if inp.kind == "rows" else f"{inp.name}.reshape({inp.name}.shape[0], {width})"
             tracked.append(f"_{inp.name}T = numpy.ascontiguousarray({flat}.T)")
             tracked += [f"{sym} = _{inp.name}T[{pos}]" for pos, sym in entries]
             continue

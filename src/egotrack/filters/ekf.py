@@ -227,6 +227,8 @@ class ExtendedKalmanFilter:
         self._floats: dict[int, np.ndarray] = {}
         self._last_dt: tuple | None = None
         self._codes: dict[int, np.ndarray] = {}
+        self._fns: dict = {}
+        self._accepted: Sensor | None = None
 
     # -- checks at the boundary -------------------------------------------------------------
 
@@ -242,19 +244,25 @@ class ExtendedKalmanFilter:
         return Gaussian(x, P)
 
     def _check_sensor(self, sensor: Sensor) -> None:
+        if sensor is self._accepted:
+            return
         if not isinstance(sensor, Sensor) or sensor.n_state != self.n:
             raise InputError(f"sensor: expected a Sensor on this filter's {self.n}-component state, got "
                              f"{getattr(sensor, 'name', type(sensor).__name__)!r} on {getattr(sensor, 'n_state', '?')}")
         if sensor.state_space is not None and sensor.state_space != self.process.state_space:
             raise InputError(f"sensor: {sensor.name!r} was built for another model than this filter's "
                              f"(state space {sensor.state_space}, the filter's {self.process.state_space})")
+        self._accepted = sensor
 
     def _check_measurements(self, z, mask, sensor: Sensor, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(z, mask) checked; z is 0 where masked (the kernels compute the update anyway)."""
-        try:
-            z_arr = np.asarray(z, dtype=float)
-        except (TypeError, ValueError):
-            raise InputError(f"z: expected an array of numbers of shape ({n}, {sensor.dim})") from None
+        if type(z) is np.ndarray and z.dtype == np.float64:
+            z_arr = z
+        else:
+            try:
+                z_arr = np.asarray(z, dtype=float)
+            except (TypeError, ValueError):
+                raise InputError(f"z: expected an array of numbers of shape ({n}, {sensor.dim})") from None
         if z_arr.shape != (n, sensor.dim):
             raise InputError(f"z: expected shape ({n}, {sensor.dim}), got {z_arr.shape}")
         if mask is None:
@@ -346,7 +354,8 @@ class ExtendedKalmanFilter:
         return m.astype(float)
 
     def _finish(self, prior: Gaussian, x, P, status, innov=None, S=None, nis=None, ll=None, mask=None):
-        if np.count_nonzero(status):
+        failed = np.count_nonzero(status)
+        if failed:
             refused = status == kernels.NON_FINITE_MEASUREMENT
             if np.any(refused):
                 raise InputError(f"z: non-finite measurement for track {int(np.flatnonzero(refused)[0])}; mark it "
@@ -363,10 +372,10 @@ class ExtendedKalmanFilter:
         if nis is None:
             return out
         n = x.shape[0]
+        codes = status.astype(np.int8) if failed else self._zero_codes(n)
         if mask is self._ones.get(n):  # the cached all-True mask is read-only: share it
-            codes = self._zero_codes(n) if not np.count_nonzero(status) else status.astype(np.int8)
             return _update_result(out, innov, S, nis, ll, mask, codes)
-        return _update_result(out, innov, S, nis, ll, np.array(mask), status.astype(np.int8))
+        return _update_result(out, innov, S, nis, ll, np.array(mask), codes)
 
     def _zero_codes(self, n: int) -> np.ndarray:
         codes = self._codes.get(n)
@@ -384,16 +393,20 @@ class ExtendedKalmanFilter:
         return self._finish(state, x, P, status)
 
     def _run_pair(self, which: str, state: Gaussian, sensor: Sensor, z, m, xu, pu, time_args=None) -> Update:
-        n, mdim = state.n_tracks, sensor.dim
-        fn = self._pair_kernels(sensor, pu is not None)[which]
-        outs = (np.empty((n, self.n)), np.empty((n, self.n, self.n)), np.empty((n, mdim)),
-                np.empty((n, mdim, mdim)), np.empty(n), np.empty(n), np.empty(n))
-        if time_args is not None:
-            args = time_args
+        key = (sensor, pu is not None, which)  # the per-call path: one dict lookup for the kernel
+        fn = self._fns.get(key)
+        if fn is None:
+            fn = self._fns[key] = self._pair_kernels(sensor, pu is not None)[which]
+        n, mdim, nx = state.x.shape[0], len(sensor.component_names), self.n
+        x, P, innov, S = np.empty((n, nx)), np.empty((n, nx, nx)), np.empty((n, mdim)), np.empty((n, mdim, mdim))
+        nis, ll, status = np.empty(n), np.empty(n), np.empty(n)
+        if time_args is None:
+            time_args = [state.x, state.P] if state.checked else [_c(state.x), _c(state.P)]
+        if sensor.n_aux:
+            fn(*time_args, *self._measurement_inputs(sensor, z, m, xu, pu), x, P, innov, S, nis, ll, status)
         else:
-            args = [state.x, state.P] if state.checked else [_c(state.x), _c(state.P)]
-        fn(*args, *self._measurement_inputs(sensor, z, m, xu, pu), *outs)
-        x, P, innov, S, nis, ll, status = outs
+            fn(*time_args, z if z.flags.c_contiguous else _c(z), self._float_mask(m), sensor.R,
+               x, P, innov, S, nis, ll, status)
         return self._finish(state, x, P, status, innov, S, nis, ll, m)
 
     def prepare(self, sensor: Sensor | None = None, *, ego_covariance: bool = False) -> None:

@@ -139,7 +139,9 @@ def _predict(b: KernelBuilder, proc: ProcessSpec, lin: Linearization, x: Input, 
             e = APA[i, j] + Q[i, j] + (Qx[i, j] if Qx is not None else 0)
             Pm[i, j] = Pm[j, i] = b.let(e, "pm")
     xm = [b.let(Wrap(e) if k in proc.angles else e, "xm") for k, e in enumerate(mean)]
-    finite = b.let(Finite(_fold(xm) + _fold(Pm[i, j] for i in range(n) for j in range(i, n))), "fp")
+    # the finiteness flags stay expressions (not statements): the numba form then evaluates only
+    # the one its status branch needs
+    finite = Finite(_fold(xm) + _fold(Pm[i, j] for i in range(n) for j in range(i, n)))
     return xm, Pm, finite
 
 
@@ -215,8 +217,8 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
         for j in range(i, n):
             Pp[i, j] = Pp[j, i] = b.let(joseph[i, j], "pp")
     spd = b.let(sp.Mul(*[Positive(d) for d in radicands]), "spd")
-    finite = b.let(Finite(_fold(xp) + _fold(Pp[i, j] for i in range(n) for j in range(i, n)) + nis + loglik), "fu")
-    zfin = b.let(Finite(_fold(z.symbols)), "fz")
+    finite = Finite(_fold(xp) + _fold(Pp[i, j] for i in range(n) for j in range(i, n)) + nis + loglik)
+    zfin = Finite(_fold(z.symbols))
     return xp, Pp, innov, S, nis, loglik, spd, finite, zfin
 
 
@@ -250,11 +252,11 @@ def _update_outputs(b, n, m, xm, Pm, xp, Pp, innov, S, nis, loglik, spd, finite,
     b.output_matrix("S", S, symmetric=True)
     b.output("nis", [nis], (), when=on, otherwise=[sp.nan])
     b.output("log_likelihood", [loglik], (), when=on, otherwise=[sp.nan])
-    status = Select(spd, Select(finite, OK, NON_FINITE_UPDATE), NOT_POSITIVE_DEFINITE)
-    if prior_finite is not None:
-        status = Select(prior_finite, status, NON_FINITE_PREDICTION)
-    status = Select(on, Select(zfin, status, NON_FINITE_MEASUREMENT), Select(prior_finite, OK, NON_FINITE_PREDICTION)
-                    if prior_finite is not None else OK)
+    # a measured track: its measurement, S, then the update (a non-finite prediction makes the update
+    # non-finite too); a track without one: its prediction
+    status = Select(zfin, Select(spd, Select(finite, OK, NON_FINITE_UPDATE), NOT_POSITIVE_DEFINITE),
+                    NON_FINITE_MEASUREMENT)
+    status = Select(on, status, Select(prior_finite, OK, NON_FINITE_PREDICTION) if prior_finite is not None else OK)
     b.output("status", [status], ())
 
 
