@@ -146,11 +146,14 @@ def _imm_task(cfg: StudyConfig, traj, z: np.ndarray, R: np.ndarray, ego_hist, no
         x, P, mu, nis, xs, Ps = hist.x, hist.P, hist.mode_probabilities, hist.nis, smooth.x, smooth.P
     m = imm.model
     truth_c, _ = canonical_heading(_relative_truth(m, traj), None, m.state_names)
-    return {"delta": position_error(x, p_true).T, "nees": nees(truth_c, *canonical_heading(x, P, m.state_names),
-                                                               m.angle_indices).T,
-            "nis": nis.T, "mode_probabilities": np.swapaxes(mu, 0, 1),
-            "smooth_delta": position_error(xs, p_true).T,
-            "smooth_nees": nees(truth_c, *canonical_heading(xs, Ps, m.state_names), m.angle_indices).T}
+    out = {"delta": position_error(x, p_true).T, "nees": nees(truth_c, *canonical_heading(x, P, m.state_names),
+                                                              m.angle_indices).T,
+           "nis": nis.T, "mode_probabilities": np.swapaxes(mu, 0, 1),
+           "smooth_delta": position_error(xs, p_true).T,
+           "smooth_nees": nees(truth_c, *canonical_heading(xs, Ps, m.state_names), m.angle_indices).T}
+    # C order whichever way the chunks travel (a pickled array arrives contiguous, an inline one as a
+    # view), so that the summary's reductions, and results.json, do not depend on the executor
+    return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
 
 def _smoothed(cfg: StudyConfig, runs: list[tuple], z: np.ndarray, ego_hist):
