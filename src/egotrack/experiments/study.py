@@ -27,7 +27,6 @@ from ..filters import run_filter
 from ..filters.imm_smoother import smooth_imm
 from ..filters.smoother import iterated_rts_smoother, rts_smoother_many
 from ..geometry import global_to_ego
-from ..sensors import relative_position
 from ..simulation.scenarios import cartesian, generate
 from .config import StudyConfig
 from .executors import Progress, map_tasks
@@ -273,9 +272,9 @@ class StudyResult:
     smooth_delta: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) RTS smoother position errors
     smooth_nees: dict[str, np.ndarray] = field(default_factory=dict)  # (J, K) RTS smoother NEES
     bound: dict[str, np.ndarray] = field(default_factory=dict)  # "pcrb", "smoother": (J, K) position MSE bounds
+    global_delta: np.ndarray | None = None  # (J, K) the joint global baseline's errors (global_baseline=True)
     imm: dict[str, np.ndarray] = field(default_factory=dict)  # the IMM's delta, nees, nis, smooth_*: (J, K);
     #                                                             mode_probabilities (J, K, M)
-    global_delta: np.ndarray | None = None  # (J, K) the joint global baseline's errors (global_baseline=True)
 
     def bound_rmse(self, which: str) -> float | None:
         """sqrt(av_jk) of the position MSE bound *which* ("pcrb" or "smoother"), m."""
@@ -376,11 +375,16 @@ class StudyResult:
 
 
 def warm_up(cfg: StudyConfig) -> None:
-    """Build (or load) every compiled model the study needs, before any worker starts."""
+    """Build (or load) every compiled model and filter kernel the study needs, before any worker
+    starts (the workers then load them from the cache instead of compiling them side by side)."""
+    noise = noise_model(cfg, 1.0)
     for v in cfg.variants:
         for m in cfg.models:
-            model = relative_model(m, variant=v)
-            relative_position(model, list(cfg.sensors.position_std_m))
+            _, ekf, sensor = relative_filter(m, v, noise, cfg.sensors.position_std_m,
+                                             second_order=cfg.filters.second_order_noise)
+            ekf.prepare(sensor)
+    sensor_e = ego_sensor(cfg.sensors.proprioceptive_sigmas())
+    ego_estimator(sensor_e, noise).ekf.prepare(sensor_e)
     if cfg.imm.enabled:  # its modes, sensors and state conversions
         imm_filter(cfg.imm, NoiseModel(), cfg.sensors.position_std_m)
 
