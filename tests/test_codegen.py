@@ -26,7 +26,8 @@ def _ir_probe():
     x, y = v.symbols
     tt = t.symbols[0]
     e1 = b.let(x * sp.cos(tt * y) + sp.sqrt(x**2 + 1) + sp.atan2(y, x) + sp.pi * tt)
-    e2 = b.let(Wrap(7 * x) + Select(Positive(y), y**3, -(x**-2)) + Finite(x * 1e308 * 1e308))  # Finite(inf) = 0
+    e2 = b.let(Wrap(7 * x) + Select(Positive(y), y**3, -(x**-2)) + Finite(x * 1e308 * 1e308)  # Finite(inf) = 0
+               + (x**2 + 1) ** sp.Rational(-3, 2) + (y**2 + 2) ** sp.Rational(5, 3))  # rational powers: x**(-3/2)
     S = b.let_matrix(M * c * M + sp.eye(2) * e1, "s", symmetric=True)
     b.output("F", [e1, e2], (2,))
     b.output_matrix("S", S, symmetric=True)
@@ -67,7 +68,8 @@ def test_the_two_printers_of_one_ir_compute_the_same_numbers_in_plain_python():
     np.testing.assert_array_equal(a[1], np.swapaxes(a[1], 1, 2))  # symmetric by construction
     assert np.all(np.isnan(a[2][flag == 0, 0])) and np.all(a[2][flag == 0, 1] == 0)
     assert np.all(a[3] == 3)
-    wrapped = a[0][:, 1] - np.where(v[:, 1] > 0, v[:, 1] ** 3, -(v[:, 0] ** -2.0))
+    wrapped = (a[0][:, 1] - np.where(v[:, 1] > 0, v[:, 1] ** 3, -(v[:, 0] ** -2.0))
+               - (v[:, 0] ** 2 + 1) ** -1.5 - (v[:, 1] ** 2 + 2) ** (5 / 3))
     np.testing.assert_allclose(wrapped, np.angle(np.exp(7j * v[:, 0])), atol=1e-12)
 
 
@@ -144,3 +146,21 @@ def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
         warnings.simplefilter("error")  # rebuilt and stored again: loads without a warning now
         assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[1.5]]))[0][0, 0] \
             == 3.375
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_a_negative_power_of_zero_is_inf_in_both_backends(backend, tmp_path, monkeypatch):
+    """x**(-3/2) at x = 0: numba's own ** raises ZeroDivisionError there even with the NumPy
+    error model, so negative powers print as 1/(x**p) (inf in both backends, as NumPy gives)."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    x = sp.Symbol("x", real=True)
+
+    def build():
+        y = sp.Matrix([x ** sp.Rational(-3, 2), x ** sp.Rational(-1, 3)])
+        return [gen.kernel("negpow", [("v", [x])], [("y", y)])]
+
+    fn = gen.cached_functions(f"probe-negpow-{backend}", build, ["negpow"], backend=backend)["negpow"]
+    with np.errstate(divide="ignore"):
+        out = fn(np.array([[0.0], [4.0]]))[0]
+    assert np.isinf(out[0]).all()
+    np.testing.assert_allclose(out[1], [4.0**-1.5, 4.0 ** (-1 / 3)], rtol=1e-14)

@@ -28,7 +28,9 @@ def _pow(printer, expr: sp.Pow) -> str:
         return f"{printer._sqrt}({printer._print(base)})"
     if exp == -sp.S.Half:
         return f"(1.0/{printer._sqrt}({printer._print(base)}))"
-    return f"({b}**({printer._print(exp)}))"  # the exponent parenthesised: x**(-3/2), not (x**-3)/2
+    if exp.is_negative:  # 1/(x**p): a zero base gives inf in both backends (numba's ** raises there)
+        return f"(1.0/({b}**({printer._print(-exp)})))"
+    return f"({b}**({printer._print(exp)}))"  # the exponent parenthesised: x**(3/2), not (x**3)/2
 
 
 def _float(value: float, module: str) -> str:
