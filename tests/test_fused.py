@@ -4,6 +4,8 @@ log-likelihoods to 1e-10, for every model and sensor, both backends, masks, per-
 across ±π and N = 0, 1, 7, 1000; and the guards: bad input is refused by name and changes
 nothing, a track that cannot be updated is left at its prior with the reason."""
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -93,7 +95,7 @@ CASES = [(name, sensor) for name in ("A", "B", "C", "user", "ctrv") for sensor i
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name, sensor_kind", CASES)
 def test_fused_step_equals_the_reference_equations(name, sensor_kind, backend):
-    rng = np.random.default_rng(hash((name, sensor_kind)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(f"{name}/{sensor_kind}".encode()))
     m, ekf = _filter(name, backend)
     sensor = sensors.relative_position(m, [0.4, 0.6]) if sensor_kind == "position" else sensors.radar(m, 0.5, 0.01,
                                                                                                        0.3)
@@ -222,6 +224,28 @@ class TestGuards:
         assert np.isnan(u.nis[0])
         nxt = ekf.predict(u.state, 0.04, xe, P_EGO)
         assert np.all(np.isfinite(nxt.x)) and np.all(np.isfinite(nxt.P))
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_a_fused_step_that_cannot_update_keeps_the_prediction(self, backend):
+        """A measured track whose update fails (radar at range 0) keeps its *prediction* in a
+        fused step, exactly as predict then update does; the other tracks are updated."""
+        m = et.relative_model("C", backend=backend)
+        ekf = relative_ekf(m, np.diag([1.0, 25, 1, 25]))
+        xe = np.array([[0, 0, 0, 0.0, 0.0, 0.0]] * 2)
+        start = Gaussian(np.array([np.zeros(6), [20.0, 1, 0, 0, 5, 0]]), np.array([np.eye(6), np.eye(6)]))
+        radar = sensors.radar(m)
+        z = np.array([[1.0, 0, 0], radar.h(start.x[1:], xe[1:])[0]])
+        with pytest.warns(FilterWarning, match="track 0"):
+            fused = ekf.step(start, 0.5, z, radar, xe, P_EGO)
+        with pytest.warns(FilterWarning, match="track 0"):
+            apart = ekf.update(ekf.predict(start, 0.5, xe, P_EGO), z, radar, xe, P_EGO)
+        pred = ekf.predict(start, 0.5, xe, P_EGO)
+        assert list(fused.rejected) == [0] and fused.status[1] == 0
+        np.testing.assert_array_equal(fused.state.x[0], pred.x[0])
+        np.testing.assert_array_equal(fused.state.P[0], pred.P[0])
+        assert np.all(np.diagonal(fused.state.P[0]) >= np.diagonal(start.P[0]))  # it grew over the step
+        _close(fused.state.x, apart.state.x, "x")
+        _close(fused.state.P, apart.state.P, "P")
 
     @pytest.mark.parametrize("backend", BACKENDS)
     def test_an_S_that_is_not_positive_definite_is_handled_the_same_way_in_both_backends(self, backend):

@@ -255,7 +255,8 @@ class ExtendedKalmanFilter:
         self._accepted = sensor
 
     def _check_measurements(self, z, mask, sensor: Sensor, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """(z, mask) checked; z is 0 where masked (the kernels compute the update anyway)."""
+        """(z, mask) with shapes and types checked; finiteness where the mask is on is checked by
+        the kernels (status 4), and masked entries may be anything (the kernels ignore them)."""
         if type(z) is np.ndarray and z.dtype == np.float64:
             z_arr = z
         else:
@@ -361,9 +362,10 @@ class ExtendedKalmanFilter:
                 raise InputError(f"z: non-finite measurement for track {int(np.flatnonzero(refused)[0])}; mark it "
                                  "missing with mask")
             bad = status != 0
-            x[bad], P[bad] = prior.x[bad], prior.P[bad]
-            if nis is not None:
-                innov[bad], nis[bad], ll[bad] = np.nan, np.nan, np.nan
+            # the kernels already give the update's prior (the prediction) for S or the update
+            # failing; a prediction that is not finite falls back to the estimate the call began with
+            lost = status == kernels.NON_FINITE_PREDICTION
+            x[lost], P[lost] = prior.x[lost], prior.P[lost]
             idx = np.flatnonzero(bad)
             reasons = "; ".join(f"track {int(i)}: {kernels.STATUS_REASONS[int(status[i])]}" for i in idx[:10])
             warnings.warn(FilterWarning(f"{idx.size} track(s) left at their prior ({reasons}"

@@ -19,9 +19,10 @@ the white-noise-jerk A, the zero B columns of the ego's position):
 
 Every kernel also reports a per-track status: 0 (ok), 1 (S not positive definite), 2 (a
 non-finite updated estimate), 3 (a non-finite prediction), 4 (a non-finite measurement where the
-mask says there is one); the filter refuses the call for 4 and leaves a track with 1–3 at its
-prior, saying why. Masked tracks (no measurement) get the prediction and NaN
-innovation, NIS and log-likelihood.
+mask says there is one). The filter refuses the call for 4; a track with 1 or 2 keeps the prior of
+its update (in a fused step: the prediction, as predict-then-update gives), a track with 3 the
+estimate it came in with, and a FilterWarning says which and why. Masked tracks (no measurement)
+get the prediction and NaN innovation, NIS and log-likelihood.
 """
 
 from __future__ import annotations
@@ -245,18 +246,23 @@ def _declare_update_inputs(b: KernelBuilder, sen: SensorSpec):
 
 
 def _update_outputs(b, n, m, xm, Pm, xp, Pp, innov, S, nis, loglik, spd, finite, zfin, mask, prior_finite=None):
+    """Outputs of an update: the posterior where a measured track's update went through, else the
+    prior of the update (the prediction, in a step), so a track that cannot be updated keeps its
+    prediction, as predict-then-update would; the status says why."""
     on = mask.symbols[0]
-    b.output("x_out", xp, (n,), when=on, otherwise=xm)
-    b.output_matrix("P_out", Pp, symmetric=True, when=on, otherwise=Pm)
-    b.output("innovation", innov, (m,), when=on, otherwise=[sp.nan] * m)
+    # a measured track: its measurement, then S, then the update; a track without one: nothing
+    status = Select(on, Select(zfin, Select(spd, Select(finite, OK, NON_FINITE_UPDATE), NOT_POSITIVE_DEFINITE),
+                               NON_FINITE_MEASUREMENT), OK)
+    if prior_finite is not None:  # a prediction that is not finite comes first
+        status = Select(prior_finite, status, NON_FINITE_PREDICTION)
+    status = b.let(status, "st")
+    updated = b.let(Select(on, Select(status, 0, 1), 0), "up")  # 1: the track's update is used
+    b.output("x_out", xp, (n,), when=updated, otherwise=xm)
+    b.output_matrix("P_out", Pp, symmetric=True, when=updated, otherwise=Pm)
+    b.output("innovation", innov, (m,), when=updated, otherwise=[sp.nan] * m)
     b.output_matrix("S", S, symmetric=True)
-    b.output("nis", [nis], (), when=on, otherwise=[sp.nan])
-    b.output("log_likelihood", [loglik], (), when=on, otherwise=[sp.nan])
-    # a measured track: its measurement, S, then the update (a non-finite prediction makes the update
-    # non-finite too); a track without one: its prediction
-    status = Select(zfin, Select(spd, Select(finite, OK, NON_FINITE_UPDATE), NOT_POSITIVE_DEFINITE),
-                    NON_FINITE_MEASUREMENT)
-    status = Select(on, status, Select(prior_finite, OK, NON_FINITE_PREDICTION) if prior_finite is not None else OK)
+    b.output("nis", [nis], (), when=updated, otherwise=[sp.nan])
+    b.output("log_likelihood", [loglik], (), when=updated, otherwise=[sp.nan])
     b.output("status", [status], ())
 
 
