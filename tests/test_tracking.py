@@ -448,3 +448,34 @@ def test_the_tracker_refuses_what_is_not_a_filter_sensor_or_initiator(model_c):
         Tracker(ekf, sensor, None)
     with pytest.raises(InputError, match="method"):
         Initiator(m, sensor, "three_point")
+
+
+def test_a_bad_ego_estimate_is_refused_and_the_tracker_goes_on(model_c):
+    """A scan whose ego estimate has the wrong width or a P_ego that is not PSD is refused by name
+    and changes nothing; a reused ego buffer does not change a later prediction; a gap longer
+    than the filter's step limit ends the tracks instead of wedging every later scan."""
+    from egotrack.validation import MAX_STEP_S
+
+    det = np.array([[20.0, 1.0]])
+    tr = _tracker(model_c)
+    with pytest.raises(InputError, match="x_ego"):
+        tr.step(0.0, det, X_EGO[:3], P_EGO)
+    with pytest.raises(InputError, match="P_ego"):
+        tr.step(0.0, det, X_EGO, -np.eye(6))
+    assert tr.n_tracks == 0
+    for k in range(4):
+        tr.step(DT * k, det + np.array([DT * k, 0.0]), X_EGO, P_EGO)  # goes on normally afterwards
+    assert tr.n_tracks >= 1
+    # the same scans with one ego buffer refilled in place: the same tracks
+    a, b = _tracker(model_c), _tracker(model_c)
+    buf = X_EGO.copy()
+    for k in range(4):
+        ego_k = X_EGO + np.array([0, 0, 0, 0.01 * k, 0, 0])
+        a.step(DT * k, det + np.array([DT * k, 0.0]), ego_k, P_EGO)
+        buf[:] = ego_k
+        b.step(DT * k, det + np.array([DT * k, 0.0]), buf, P_EGO)
+    np.testing.assert_array_equal(a.state.x, b.state.x)
+    # a gap past the step limit ends the tracks; the next scans are processed
+    res = a.step(3 * DT + MAX_STEP_S + 1.0, det, X_EGO, P_EGO)
+    assert res.deaths >= 1
+    a.step(4 * DT + MAX_STEP_S + 1.0, det, X_EGO, P_EGO)

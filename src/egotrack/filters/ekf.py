@@ -218,6 +218,8 @@ class ExtendedKalmanFilter:
     def __init__(self, process: RelativeProcess | GlobalProcess):
         self.process = process
         self.n = process.n
+        #: Width of the ego state the filter takes (0 for a global model).
+        self.n_ego = process.n_ego
         self.angle_indices = tuple(process.angle_indices)
         #: The backend of the process's generated code, which also runs the fused kernels.
         self.backend = process.backend

@@ -275,6 +275,8 @@ class InteractingMultipleModel:
         self.output = int(output)
         self.model = self.models[self.output]
         self.n = self.model.n
+        #: Width of the ego state the modes take.
+        self.n_ego = self.model.n_ego
         self.angle_indices = self.model.angle_indices
         self.state_space = self.model.state_space
         # conversions[i][j]: mode i's state space into mode j's (identity within a state space)

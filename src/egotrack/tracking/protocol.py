@@ -60,6 +60,7 @@ class TrackFilter(Protocol):
     """The filter interface the tracker runs (that of :class:`egotrack.filters.ExtendedKalmanFilter`)."""
 
     n: int
+    n_ego: int  # width of the ego state the filter takes (0: none)
 
     def predict(self, state: Any, dt, x_ego=None, P_ego=None) -> Any: ...
 

@@ -40,10 +40,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import validation as check
 from ..errors import InputError
 from ..filters import Gaussian
 from ..filters.mixture import moment_match
 from ..simulation.detections import FieldOfView
+from ..validation import MAX_STEP_S
 from .association import gnn, jpda, pair_log_ratio
 from .birth import Initiator, detection_positions, pair_detections
 from .config import TrackerConfig
@@ -207,14 +209,13 @@ class Tracker:
         if np.any(bad):
             raise InputError(f"detections: {int(bad.sum())} non-finite detection(s), the first at row "
                              f"{int(np.flatnonzero(bad)[0])}: {z[bad][0].tolist()}; the scan was rejected")
-        if x_ego is not None:
-            x_ego = np.asarray(x_ego, dtype=float).reshape(-1)
-            if not np.all(np.isfinite(x_ego)):
-                raise InputError("x_ego: non-finite entries; the scan was rejected")
+        n_ego = max(int(getattr(self.filter, "n_ego", 0)), int(getattr(self.sensor, "n_aux", 0)))
+        if x_ego is not None:  # checked as the filter will use it, and copied: the caller may reuse the buffer
+            x_ego = np.array(check.batch("x_ego", np.reshape(np.asarray(x_ego, dtype=float), (1, -1)), n_ego)[0])
+        elif n_ego:
+            raise InputError(f"x_ego: the filter needs the ego estimate ({n_ego} components) with every scan")
         if P_ego is not None:
-            P_ego = np.asarray(P_ego, dtype=float)
-            if P_ego.ndim != 2 or not np.all(np.isfinite(P_ego)):
-                raise InputError(f"P_ego: expected one finite (n_ego, n_ego) covariance, got shape {P_ego.shape}")
+            P_ego = np.array(check.covariance("P_ego", P_ego, n_ego, 1)[0])
         return t, z, x_ego, P_ego
 
     @staticmethod
@@ -243,8 +244,10 @@ class Tracker:
         Raises
         ------
         InputError
-            If the scan is out of time order or its detections are malformed or non-finite; the
-            tracker is then unchanged.
+            If the scan is out of time order, its detections are malformed or non-finite, or the
+            ego estimate is malformed (shape, non-finite, P_ego not positive semi-definite); the
+            tracker is then unchanged. A gap of more than ``MAX_STEP_S`` since the previous scan
+            ends every track (they cannot be predicted that far) and the scan starts afresh.
         """
         tic = time.perf_counter()
         t, z, x_ego, P_ego = self._check_scan(t, detections, x_ego, P_ego)
@@ -253,6 +256,9 @@ class Tracker:
         deaths = approximated = pairs = 0
         used = np.zeros(D, dtype=bool)
         detection_track = np.full(D, -1, dtype=np.int64)
+        if book.ids.size and t - self._t > MAX_STEP_S:  # too long a gap to predict over: every track ends
+            deaths += book.ids.size
+            state, book = None, _Book()
         if book.ids.size:
             dt = t - self._t
             prev_x, prev_P = self._ego
