@@ -24,8 +24,6 @@ from egotrack.filters.perturbation import heading_perturbation
 from shared_data import AV2_LOGS, HAS_PYARROW
 from test_smoother import DT, filterpy_reference, linear_case
 
-kalman = pytest.importorskip("filterpy.kalman")
-
 
 @pytest.mark.parametrize("name", ["A", "B"])
 def test_linear_case_equals_the_kalman_and_rts_covariances(name):
@@ -33,6 +31,7 @@ def test_linear_case_equals_the_kalman_and_rts_covariances(name):
     model, V, xe, x, sensor, z, mask, P0 = linear_case(name, K, N, seed=3)
     ekf = relative_ekf(model, V)
     b = pcrb(ekf, x, DT, sensor, P0, x_ego=xe, P_ego=np.zeros((K, N, 6, 6)), mask=mask)
+    kalman = pytest.importorskip("filterpy.kalman")  # the independent reference
     for j in range(N):
         _, A, _, G = model.linearize(x[0, j:j + 1], xe[0, j:j + 1], DT)
         Q = G[0] @ V @ G[0].T

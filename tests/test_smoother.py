@@ -25,8 +25,6 @@ from egotrack.filters.smoother import (
 )
 from egotrack.geometry import wrap_angle
 
-filterpy = pytest.importorskip("filterpy.kalman")
-
 DT = 0.04
 
 
@@ -51,6 +49,9 @@ def linear_case(name: str, K: int, N: int, seed: int):
 
 
 def filterpy_reference(A, Q, R, P0, x0, z, mask):
+    """FilterPy's Kalman filter and rts_smoother on the linear case: the independent reference
+    (the tests that call it skip, naming FilterPy, where it is not installed)."""
+    filterpy = pytest.importorskip("filterpy.kalman")
     kf = filterpy.KalmanFilter(dim_x=6, dim_z=2)
     kf.F, kf.Q, kf.H, kf.R, kf.P, kf.x = A, Q, np.eye(2, 6), R, P0.copy(), x0.copy()
     xs, Ps = [kf.x.copy()], [kf.P.copy()]

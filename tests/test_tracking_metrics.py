@@ -12,10 +12,9 @@ from egotrack.errors import ConfigError, InputError
 from egotrack.simulation.detections import DetectionSettings, FieldOfView, radar_measurement, simulate_scan
 from egotrack.simulation.scenes import recording_scenes, synthetic_recording
 
-stonesoup = pytest.importorskip("stonesoup")
-
 
 def _states(points, t):
+    pytest.importorskip("stonesoup")  # the independent GOSPA/OSPA
     from stonesoup.types.state import State
 
     return [State(np.asarray(p, dtype=float).reshape(-1, 1), timestamp=t) for p in points]
@@ -33,6 +32,7 @@ def _brute_ospa(X, Y, c, p=2):
 
 @pytest.mark.parametrize("seed", range(25))
 def test_gospa_and_ospa_equal_stone_soup_on_random_sets(seed):
+    pytest.importorskip("stonesoup")
     from stonesoup.metricgenerator.ospametric import GOSPAMetric, OSPAMetric
 
     rng = np.random.default_rng(seed)

@@ -137,8 +137,8 @@ def test_the_command_writes_its_outputs_and_refuses_bad_input(tmp_path, capsys):
 def test_an_imm_plugs_into_the_tracker(association):
     """The tracker runs the IMM of egotrack.filters.imm (two C modes, quiet and agile) through the
     same protocol: births via the initiator's to_state, GNN updates with its ModeSensors."""
-    imm_mod = pytest.importorskip("egotrack.filters.imm")
     import egotrack as et
+    from egotrack.filters import imm as imm_mod
     from egotrack.filters import relative_ekf
     from egotrack.sensors import relative_position
     from egotrack.tracking import Initiator, Tracker, TrackerConfig
