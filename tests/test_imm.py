@@ -547,12 +547,15 @@ def test_b_and_c_modes_run_with_one_sensor_per_mode_and_track_subsets():
 def test_bad_arguments_are_refused_by_name_and_change_nothing():
     ekf = c_filter()
     for markov, what in (([[0.9, 0.2], [0.1, 0.9]], "sum to 1"), ([[1.1, -0.1], [0.0, 1.0]], r"\[0, 1\]"),
-                         ([[1.0]], r"\(2, 2\)"), ([[np.nan, 1], [0, 1]], "finite")):
-        with pytest.raises(InputError, match="markov"):
+                         ([[1.0]], r"\(2, 2\)"), ([[np.nan, 1], [0, 1]], "finite"),
+                         ([["a", "b"], ["c", "d"]], "array of numbers"), ([[1.0], [0.0, 1.0]], "array of numbers"),
+                         ("0.9 0.1", "expected numbers")):
+        with pytest.raises(InputError, match=f"markov.*{what}"):
             InteractingMultipleModel([ekf, ekf], markov)
-        del what
     with pytest.raises(InputError, match="initial_probabilities"):
         InteractingMultipleModel([ekf, ekf], np.eye(2), [0.7, 0.7])
+    with pytest.raises(InputError, match="initial_probabilities: expected numbers"):
+        InteractingMultipleModel([ekf, ekf], np.eye(2), "ab")
     with pytest.raises(InputError, match="output"):
         InteractingMultipleModel([ekf, ekf], np.eye(2), output=2)
     with pytest.raises(InputError, match="filters"):

@@ -200,6 +200,8 @@ def test_rotate_motion_refuses_a_custom_layout_and_bad_arguments_are_named():
         PerturbationNoise(model, target={"psi_rel": 1.0})
     with pytest.raises(InputError, match="variance of 'heading'"):
         PerturbationNoise(model, ego={"heading": -1.0})
+    with pytest.raises(InputError, match=r"target\['heading'\]: expected a number, got 'abc'"):
+        PerturbationNoise(model, target={"heading": "abc"})
     with pytest.raises(InputError, match="nothing is perturbed"):
         PerturbationNoise(model)
     with pytest.raises(InputError, match="mapping"):

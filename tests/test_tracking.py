@@ -310,6 +310,12 @@ def test_rejected_scans_change_nothing(model_c):
                 tracker.step(scans[k - 2][0], z, X_EGO, P_EGO)
             with pytest.raises(InputError, match=r"expected shape \(D, 2\)"):
                 tracker.step(t, z[:, :1], X_EGO, P_EGO)
+            with pytest.raises(InputError, match="detections: expected an array of numbers"):
+                tracker.step(t, [[1.0, 2.0], [3.0]], X_EGO, P_EGO)
+            with pytest.raises(InputError, match="detections: expected numbers"):
+                tracker.step(t, "abc", X_EGO, P_EGO)
+            with pytest.raises(InputError, match="t: expected a finite time"):
+                tracker.step("abc", z, X_EGO, P_EGO)
             _same(before, _snapshot(tracker))
         res = tracker.step(t, z, X_EGO, P_EGO)
     np.testing.assert_array_equal(res.ids, ref.ids)

@@ -69,6 +69,14 @@ def test_gospa_by_hand_and_bad_input():
         gospa([[np.nan, 0]], [[0, 0]], c=1.0)
     with pytest.raises(InputError, match="different dimension"):
         gospa([[0, 0]], [[0, 0, 0]], c=1.0)
+    with pytest.raises(InputError, match="truth: expected an array of numbers"):
+        gospa([[0, 0], [1]], [[0, 0]], c=1.0)
+    with pytest.raises(InputError, match="estimates: expected an array of numbers"):
+        ospa([[0, 0]], [["a", "b"]], c=1.0)
+    with pytest.raises(InputError, match="c: expected a number, got '5'"):
+        gospa([[0, 0]], [[0, 0]], c="5")
+    with pytest.raises(InputError, match="p: expected a number"):
+        ospa([[0, 0]], [[0, 0]], c=1.0, p=None)
 
 
 def test_identity_switches_count_changes_of_the_matched_track():

@@ -11,6 +11,29 @@ import numpy as np
 from .errors import InputError
 
 
+def numbers(name: str, value) -> np.ndarray:
+    """*value* as a float array (a copy), or an :class:`InputError` naming *name* if it is not an
+    array of numbers (strings, ragged nesting, None)."""
+    if isinstance(value, str | bytes):
+        raise InputError(f"{name}: expected numbers, got {value!r}")
+    try:
+        return np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}") from None
+
+
+def number(name: str, value) -> float:
+    """*value* as one float (finite or not: the caller bounds it), or an :class:`InputError`."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise InputError(f"{name}: expected a number, got {_describe(value)}")
+    return float(value)
+
+
+def _describe(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else f"{type(value).__name__} {text[:60]}..."
+
+
 def batch(name: str, value, width: int, n: int | None = None) -> np.ndarray:
     """An ``(N, width)`` float array; a 1-D ``(width,)`` input is not accepted (be explicit)."""
     try:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from .. import validation as check
 from ..errors import EgotrackError, InputError
 
 
@@ -43,7 +44,7 @@ class GOSPA:
 
 
 def _points(name: str, value) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    arr = check.numbers(name, value)
     if arr.size == 0:  # an empty set, whatever its shape ([] or (0, d))
         return arr.reshape(0, arr.shape[-1] if arr.ndim == 2 else 0)
     if arr.ndim != 2:
@@ -54,6 +55,7 @@ def _points(name: str, value) -> np.ndarray:
 
 
 def _check(c: float, p: float) -> None:
+    c, p = check.number("c", c), check.number("p", p)
     if not (np.isfinite(c) and c > 0):
         raise InputError(f"c: expected a cut-off distance > 0, got {c!r}")
     if not (np.isfinite(p) and p >= 1):

@@ -84,7 +84,7 @@ def markov_matrix(name: str, value, modes: int) -> np.ndarray:
     InputError
         If the shape, an entry or a row sum is wrong.
     """
-    arr = np.array(value, dtype=float)
+    arr = check.numbers(name, value)
     if arr.shape != (modes, modes):
         raise InputError(f"{name}: expected a ({modes}, {modes}) Markov matrix (one row and column per mode), "
                          f"got shape {arr.shape}")
@@ -100,7 +100,7 @@ def mode_probabilities(name: str, value, modes: int, n: int | None = None) -> np
 
     Returns a float array of shape (modes,) or (n, modes) (renormalised); raises
     :class:`~egotrack.errors.InputError` naming *name* otherwise."""
-    arr = np.array(value, dtype=float)
+    arr = check.numbers(name, value)
     if arr.shape != (modes,) and (n is None or arr.shape != (n, modes)):
         want = f"({modes},)" + ("" if n is None else f" or ({n}, {modes})")
         raise InputError(f"{name}: expected mode probabilities of shape {want}, got {arr.shape}")

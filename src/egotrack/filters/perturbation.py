@@ -89,7 +89,7 @@ def _check_names(who: str, model: GlobalModel, spec: Mapping[str, float] | None)
     for name, var in spec.items():
         if name not in allowed:
             raise InputError(f"{who}: {model.name!r} has no component {name!r}; perturb one of {', '.join(allowed)}")
-        v = float(var)
+        v = check.number(f"{who}[{name!r}]", var)
         if not np.isfinite(v) or v < 0:
             raise InputError(f"{who}: the variance of {name!r} must be finite and >= 0, got {var!r}")
         out.append((name, v))

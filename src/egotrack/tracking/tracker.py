@@ -199,7 +199,7 @@ class Tracker:
         t = float(t)
         if self._t is not None and not t > self._t:
             raise InputError(f"t: scans must come in time order; got t = {t!r} after the scan at {self._t!r}")
-        z = np.asarray(detections, dtype=float)
+        z = check.numbers("detections", detections)
         if z.size == 0:
             z = z.reshape(0, self.sensor.dim)
         if z.ndim != 2 or z.shape[1] != self.sensor.dim:
