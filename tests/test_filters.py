@@ -442,3 +442,27 @@ def test_predicted_measurement_is_what_the_update_uses_and_tracks_can_be_taken_a
     np.testing.assert_array_equal(back.P, up.state.P)
     with pytest.raises(et.InputError, match="another model"):
         ekf.predict_measurement(pred, sensors.radar(et.relative_model("B")), ego, P_EGO)
+
+
+def test_anees_interval_covers_pooled_correlated_sequences_of_unequal_length():
+    """The ANEES interval (Welch-Satterthwaite over sequences of unequal length) against
+    simulation: fully time-correlated sequences (one chi-square value repeated L_i times, the
+    case it is built for) are covered about 95 % of the time, while the naive interval with M
+    equal sequences misses far more often; independent values (the other end) are covered at
+    least 95 % of the time (the interval is conservative)."""
+    from egotrack.analysis.metrics import anees_interval
+
+    rng = np.random.default_rng(3)
+    L, dim, trials = np.array([400, 250, 60, 30, 20, 10, 5, 5]), 2, 20000
+    lo, hi = anees_interval(L, dim)
+    w = L / L.sum()
+    correlated = chi2.rvs(dim, size=(trials, L.size), random_state=rng) @ w
+    cover = np.mean((correlated >= lo) & (correlated <= hi))
+    assert 0.93 <= cover <= 0.97, cover
+    naive_lo, naive_hi = chi2_interval(dim * L.size, L.size)
+    assert np.mean((correlated >= naive_lo) & (correlated <= naive_hi)) < cover - 0.03
+    independent = chi2.rvs(dim * L.sum(), size=trials, random_state=rng) / L.sum()
+    assert np.mean((independent >= lo) & (independent <= hi)) >= 0.95
+    # equal lengths: exactly the per-step interval chi2(M n) / M of the study
+    np.testing.assert_allclose(anees_interval([50] * 6, 4), chi2_interval(4 * 6, 6), rtol=1e-12)
+    assert all(np.isnan(anees_interval([0, 0], 2)))

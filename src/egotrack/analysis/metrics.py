@@ -73,6 +73,46 @@ def chi2_interval(dim: float, level: float = 0.95) -> tuple[float, float]:
     return float(chi2.ppf(a, dim)), float(chi2.ppf(1 - a, dim))
 
 
+def anees_interval(samples_per_sequence, dim: int, level: float = 0.95) -> tuple[float, float]:
+    """The two-sided *level* interval of ANEES for a consistent filter, pooled over independent
+    sequences (trajectories, tracks) whose NEES values are correlated in time.
+
+    Within a sequence the values are taken as fully correlated (the conservative end: the
+    interval is that of one sample per sequence, never narrower than the truth), so ANEES is a
+    weighted mean of independent chi-square(dim) variables with weights L_i (the number of
+    values sequence i contributed). Matching its variance (Welch-Satterthwaite) gives
+    M_eff = (Σ L_i)² / Σ L_i² sequences and the interval chi2(M_eff dim) / M_eff; for equal
+    lengths M_eff = M, the per-step interval of the paper's study (tests/test_filters.py).
+
+    Parameters
+    ----------
+    samples_per_sequence : array_like of int
+        How many NEES values each sequence contributed (zeros are ignored).
+    dim : int
+        The NEES's dimension (degrees of freedom of one value).
+    level : float
+        Coverage of the interval (default 0.95).
+
+    Returns
+    -------
+    (float, float)
+        Lower and upper ends; (nan, nan) if no sequence contributed.
+
+    Examples
+    --------
+    >>> lo, hi = anees_interval([100] * 4, 2)   # 4 tracks of 100 steps: chi2(8) / 4
+    >>> round(lo, 3), round(hi, 3)
+    (0.545, 4.384)
+    """
+    L = np.asarray(samples_per_sequence, dtype=float).ravel()
+    L = L[L > 0]
+    if L.size == 0:
+        return float("nan"), float("nan")
+    m_eff = L.sum() ** 2 / np.sum(L**2)
+    lo, hi = chi2_interval(m_eff * dim, level)
+    return lo / m_eff, hi / m_eff
+
+
 def error_metrics(delta: np.ndarray) -> dict:
     """The study's figures from Δ (K steps, N tracks), NaN where a track was not evaluated:
     av_n(max_k Δ), av_n(av_k Δ) over tracks, RMSE over all evaluated steps."""

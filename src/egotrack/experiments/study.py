@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..analysis.bounds import pcrb
-from ..analysis.metrics import canonical_heading, chi2_interval, nees, position_error, summarize
+from ..analysis.metrics import anees_interval, canonical_heading, nees, position_error, summarize
 from ..analysis.observability import analyze
 from ..compiled.relative import relative_model
 from ..filters import run_filter
@@ -281,12 +281,11 @@ class StudyResult:
         return float(np.sqrt(np.mean(self.bound[which]))) if which in self.bound else None
 
     def anees_interval(self, variant: str, model: str) -> tuple[float, float]:
-        """The two-sided 95 % interval of ANEES for a consistent filter: at every step the average
-        over J trajectories times J is chi-square with J n degrees of freedom (errors are
-        correlated in time, so the J K n interval would be too narrow; tests/test_filters.py)."""
-        J, n = self.delta[f"{variant}/{model}"].shape[0], relative_model(model, variant=variant).n
-        lo, hi = chi2_interval(J * n)
-        return lo / J, hi / J
+        """The two-sided 95 % interval of ANEES for a consistent filter (:func:`anees_interval`:
+        J trajectories of K steps give chi2(J n) / J; errors are correlated in time, so the
+        J K n interval would be too narrow; tests/test_filters.py)."""
+        J, K = self.delta[f"{variant}/{model}"].shape
+        return anees_interval([K] * J, relative_model(model, variant=variant).n)
 
     def _bound_metrics(self, variant: str, model: str) -> dict:
         """ANEES's 95 % interval, the PCRB and efficiency = RMSE / PCRB RMSE, and the smoother's
@@ -319,9 +318,9 @@ class StudyResult:
         out = summarize(d["delta"], d["nees"], d["nis"])
         out["modes"] = [f"{m} x{s:g}" for m, s in zip(cfg.imm.models, cfg.imm.noise_scales, strict=True)]
         out["output_mode"] = cfg.imm.output
-        J, n = d["delta"].shape[0], relative_model(cfg.imm.models[cfg.imm.output], variant=cfg.imm.variant).n
-        lo, hi = chi2_interval(J * n)
-        out["anees_95_interval"] = [lo / J, hi / J]
+        J, K = d["delta"].shape
+        out["anees_95_interval"] = list(anees_interval(
+            [K] * J, relative_model(cfg.imm.models[cfg.imm.output], variant=cfg.imm.variant).n))
         out["mode_probability_mean"] = [float(v) for v in d["mode_probabilities"].mean(axis=(0, 1))]
         out["smoother"] = summarize(d["smooth_delta"], d["smooth_nees"])
         top = "exact" if "exact" in cfg.variants else cfg.variants[0]

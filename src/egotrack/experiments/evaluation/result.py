@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ...analysis.metrics import chi2_interval, error_metrics, nis_metrics
+from ...analysis.metrics import anees_interval, error_metrics, nis_metrics
 from ...symbolic.derive import PAPER_MODELS
 from ..config import EvaluationConfig
 from ..setup import BOUND_MODEL
@@ -87,13 +87,13 @@ class EvaluationResult:
         return out
 
     def _bound_metrics(self, key: str) -> dict:
-        """Position ANEES's 95 % interval (M tracks, 2 dof each: per-step M n), the bound, the
-        efficiency RMSE / bound and the smoother's figures (``smoother_*``)."""
+        """Position ANEES's 95 % interval (:func:`anees_interval` over the tracks, each weighted by
+        the steps it was evaluated at), the bound, the efficiency RMSE / bound and the smoother's
+        figures (``smoother_*``)."""
         out: dict = {}
         if key in self.nees:
-            m = len(self.ids)
-            lo, hi = chi2_interval(2 * m)
-            out["anees_95_interval"] = [lo / m, hi / m]
+            lo, hi = anees_interval(np.isfinite(self.nees[key]).sum(axis=0), 2)
+            out["anees_95_interval"] = [lo, hi] if np.isfinite(lo) else None
         if key in self.delta and self.bound:
             out["pcrb_rmse_m"] = self.bound_rmse("pcrb")
             out["efficiency"] = self._efficiency(self.delta[key], "pcrb")
@@ -221,11 +221,11 @@ class EvaluationResult:
                          f"{f(r.get('nis_mean'), '.2f'):>10}{f(r.get('nis_in_95_fraction'), '.2f'):>12}"
                          f"{f(r.get('efficiency'), '.2f'):>12}")
         if self.bound:
-            iv = s["models"][self.config.models[0]].get("anees_95_interval")
+            iv = s["models"][self.config.models[0]].get("anees_95_interval") or [float("nan")] * 2
             lines.append(f"  bound of {BOUND_MODEL}'s noise model along the labels: PCRB RMSE "
                          f"{f(s['pcrb_rmse_m'])} m, smoother bound {f(s['smoother_bound_rmse_m'])} m (rows 'RTS': "
                          f"RMSE / smoother bound); ANEES(p) 95% interval "
-                         f"[{iv[0]:.2f}, {iv[1]:.2f}] ({len(self.ids)} tracks, 2 dof each)")
+                         f"[{iv[0]:.2f}, {iv[1]:.2f}] ({len(self.ids)} tracks of unequal length, 2 dof each)")
         if self.ground_truth:
             for seg, r in s["segments"].items():
                 short = len(self.config.variants) == 1
