@@ -50,7 +50,7 @@ from ..geometry import wrap_angle
 from ..symbolic.coordinates import rotation
 from ..symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
 from ..symbolic.models import GlobalModel, Kinematics
-from .core import Gaussian
+from .core import Gaussian, reset_to_prior
 
 #: Heading-model states that :func:`state_from_kinematics` can fill, by name (after x, y, psi).
 HEADING_COMPONENTS = ("psi_dot", "v", "a")
@@ -207,7 +207,7 @@ class StateConversion:
             Py = J @ P @ Jt
             if P_ego is not None:
                 Py = Py + Je @ P_ego @ np.swapaxes(Je, 1, 2)
-        y, Py, reset = _reset_to_prior(y, 0.5 * (Py + np.swapaxes(Py, 1, 2)), self._cap, self._prior)
+        y, Py, reset = reset_to_prior(y, 0.5 * (Py + np.swapaxes(Py, 1, 2)), self._cap, self._prior)
         if reference is not None and np.any(reset):
             y = np.where(reset, reference, y)
         if not cross:
@@ -246,24 +246,6 @@ class StateConversion:
         pe = None if P_ego is None else check.covariance("P_ego", P_ego, self.source.n_ego, n)
         y, Py = self.moments(x, P, xe, pe)
         return Gaussian(np.array(y), np.array(Py))
-
-
-def _reset_to_prior(x: np.ndarray, P: np.ndarray, cap: np.ndarray, prior: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(x, P, reset): components not finite or less certain than their cap reset to the prior."""
-    diag = np.diagonal(P, axis1=1, axis2=2)
-    # a non-finite P[a, b] comes from a non-finite row a or b of J, so P[a, a] or P[b, b] is not
-    # finite either: resetting those rows and columns leaves a finite P
-    reset = ~np.isfinite(diag) | (diag > cap) | ~np.isfinite(x)
-    if not np.any(reset):
-        return x, P, reset
-    x, P = x.copy(), P.copy()
-    rows, cols = np.nonzero(reset)
-    P[rows, cols, :] = 0.0
-    P[rows, :, cols] = 0.0
-    P[rows, cols, cols] = prior[cols]
-    x[rows, cols] = np.where(np.isfinite(x[rows, cols]), x[rows, cols], 0.0)
-    return x, P, reset
 
 
 @cache

@@ -24,6 +24,42 @@ def symmetric(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
+def reset_to_prior(x: np.ndarray, P: np.ndarray, cap: np.ndarray, prior: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Components not finite or less certain than their cap reset to their prior, uncorrelated.
+
+    Parameters
+    ----------
+    x : numpy.ndarray, shape (N, n)
+        Means.
+    P : numpy.ndarray, shape (N, n, n)
+        Symmetric covariances.
+    cap : numpy.ndarray, shape (n,)
+        The largest variance a component may keep (``inf``: never reset for its variance).
+    prior : numpy.ndarray, shape (n,)
+        The variance a reset component gets.
+
+    Returns
+    -------
+    (x, P, reset)
+        The means (a reset non-finite mean becomes 0), covariances (copies where anything was
+        reset, the inputs otherwise) and the (N, n) mask of reset components.
+    """
+    diag = np.diagonal(P, axis1=1, axis2=2)
+    # a non-finite P[a, b] comes from a non-finite row a or b of J, so P[a, a] or P[b, b] is not
+    # finite either: resetting those rows and columns leaves a finite P
+    reset = ~np.isfinite(diag) | (diag > cap) | ~np.isfinite(x)
+    if not np.any(reset):
+        return x, P, reset
+    x, P = x.copy(), P.copy()
+    rows, cols = np.nonzero(reset)
+    P[rows, cols, :] = 0.0
+    P[rows, :, cols] = 0.0
+    P[rows, cols, cols] = prior[cols]
+    x[rows, cols] = np.where(np.isfinite(x[rows, cols]), x[rows, cols], 0.0)
+    return x, P, reset
+
+
 @dataclass(frozen=True)
 class Gaussian:
     """Batched Gaussian estimate: mean (N, n), covariance (N, n, n)."""

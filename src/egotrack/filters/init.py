@@ -19,7 +19,7 @@ from .. import validation as check
 from ..compiled.relative import RelativeModel
 from ..defaults import unmeasured_sigma
 from ..errors import InputError, ModelError
-from .core import Gaussian
+from .core import Gaussian, reset_to_prior
 
 
 def _position_only(z, R, name: str = "z") -> tuple[np.ndarray, np.ndarray]:
@@ -128,15 +128,8 @@ def initialize_two_point(model: RelativeModel, z0, z1, dt: float, x_ego, R) -> G
         Mu = M[:, :, unmeasured]
         P = P + Mu @ prior @ np.swapaxes(Mu, 1, 2)
     # a component known worse than its unmeasured prior (or not at all: 0/0 at zero speed) gets that prior
-    cap = np.array([unmeasured_sigma(s) ** 2 for s in model.state_names])
-    diag = np.diagonal(P, axis1=1, axis2=2)
-    reset = ~np.isfinite(diag) | (diag > cap) | ~np.all(np.isfinite(P), axis=2)
-    reset[:, :2] = False  # the position is measured
-    if np.any(reset):
-        rows, cols = np.nonzero(reset)
-        P[rows, cols, :] = 0.0
-        P[rows, :, cols] = 0.0
-        P[rows, cols, cols] = cap[cols]
-        x = np.where(np.isfinite(x), x, 0.0)
-    P = 0.5 * (P + np.swapaxes(P, 1, 2))
+    prior = np.array([unmeasured_sigma(s) ** 2 for s in model.state_names])
+    cap = prior.copy()
+    cap[:2] = np.inf  # the position is measured
+    x, P, _ = reset_to_prior(x, 0.5 * (P + np.swapaxes(P, 1, 2)), cap, prior)
     return Gaussian(x, P)
