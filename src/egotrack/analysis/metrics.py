@@ -129,20 +129,25 @@ def error_metrics(delta: np.ndarray) -> dict:
             "rmse_m": float(np.sqrt(mean_square)), "tracks": int(keep.sum()), "steps": int(ok.sum())}
 
 
-def nis_metrics(nis: np.ndarray, innovation: np.ndarray, dim: int) -> dict:
-    """Mean NIS against its dimension, the fraction inside the two-sided 95 % chi-square interval,
-    and the innovations' mean and standard deviation per component."""
-    v = nis[np.isfinite(nis)]
+def nis_metrics(nis: np.ndarray, innovation: np.ndarray | None, dim: int) -> dict:
+    """Mean and median NIS against its dimension, the fraction inside the two-sided 95 %
+    chi-square interval, and (given the innovations) their mean and standard deviation per
+    component; NaN NIS values (nothing measured) are left out."""
+    ok = np.isfinite(nis)
+    v = nis[ok]
     if v.size == 0:
         return {"nis_mean": None, "nis_dim": dim, "nis_in_95_fraction": None, "samples": 0}
     lo, hi = chi2_interval(dim)
-    inn = innovation[np.isfinite(nis)]  # the filter reports 0, not NaN, where nothing was measured
-    inn = inn[np.all(np.isfinite(inn), axis=1)]
-    return {"nis_mean": float(v.mean()), "nis_median": float(np.median(v)), "nis_dim": dim,
-            "nis_in_95_fraction": float(np.mean((v >= lo) & (v <= hi))), "chi2_95_interval": [lo, hi],
-            "innovation_mean": inn.mean(axis=0).tolist(), "innovation_std": inn.std(axis=0).tolist(),
-            "innovation_robust_std": (1.4826 * np.median(np.abs(inn - np.median(inn, axis=0)), axis=0)).tolist(),
-            "samples": int(v.size)}
+    out = {"nis_mean": float(v.mean()), "nis_median": float(np.median(v)), "nis_dim": dim,
+           "nis_in_95_fraction": float(np.mean((v >= lo) & (v <= hi))), "chi2_95_interval": [lo, hi]}
+    if innovation is not None:
+        inn = innovation[ok]  # the filter reports 0, not NaN, where nothing was measured
+        inn = inn[np.all(np.isfinite(inn), axis=1)]
+        out.update({"innovation_mean": inn.mean(axis=0).tolist(), "innovation_std": inn.std(axis=0).tolist(),
+                    "innovation_robust_std": (1.4826 * np.median(np.abs(inn - np.median(inn, axis=0)),
+                                                                 axis=0)).tolist()})
+    out["samples"] = int(v.size)
+    return out
 
 
 def estimate_position_noise(tracks, max_gap_s: float = 0.15) -> dict:

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..analysis.metrics import chi2_interval, nis_metrics
+from ..analysis.metrics import nis_metrics
 from ..analysis.multitarget import clear_mot_hota, gospa, identity_switches, ospa
 from ..errors import EgotrackError
 from ..filters import run_filter
@@ -280,13 +280,7 @@ class TrackingResult:
         out["tracks_confirmed"] = len(lifetimes)
         out["track_lifetime_mean_s"] = float(np.mean(lifetimes)) if lifetimes else None
         if nis:
-            v = np.concatenate(nis)
-            v = v[np.isfinite(v)]
-            dim = self.prepared[0].z[0].shape[1]
-            lo, hi = chi2_interval(dim)
-            out["nis"] = {"nis_mean": float(v.mean()) if v.size else None, "nis_dim": dim,
-                          "nis_in_95_fraction": float(np.mean((v >= lo) & (v <= hi))) if v.size else None,
-                          "samples": int(v.size)}
+            out["nis"] = nis_metrics(np.concatenate(nis), None, self.prepared[0].z[0].shape[1])
         return out
 
     def _clear_mot(self, name: str) -> dict:

@@ -88,20 +88,20 @@ class Gaussian:
             return self
         x = check.batch("x", self.x, np.shape(self.x)[-1] if np.ndim(self.x) == 2 else -1)
         P = check.covariance("P", self.P, x.shape[1], x.shape[0])
-        return _frozen(np.array(x), np.array(P))
+        return frozen(np.array(x), np.array(P))
 
     def take(self, index) -> Gaussian:
         """The tracks at *index* (integer indices or a boolean mask), as a new estimate; a subset
         of a checked estimate stays checked."""
         x, P = self.x[index], self.P[index]
-        return _frozen(np.array(x), np.array(P)) if self.checked else Gaussian(x, P)
+        return frozen(np.array(x), np.array(P)) if self.checked else Gaussian(x, P)
 
     @classmethod
     def concatenate(cls, states: Sequence[Gaussian]) -> Gaussian:
         """The tracks of *states*, one after the other (all of the same state dimension)."""
         x = np.concatenate([s.x for s in states])
         P = np.concatenate([s.P for s in states])
-        return _frozen(x, P) if all(s.checked for s in states) else Gaussian(x, P)
+        return frozen(x, P) if all(s.checked for s in states) else Gaussian(x, P)
 
 
 @dataclass(frozen=True)
@@ -119,7 +119,7 @@ class History:
     status: np.ndarray | None = None
 
 
-def _frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
+def frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
     """A checked estimate of the filter's own arrays, made read-only (so they stay valid)."""
     x.flags.writeable = False
     P.flags.writeable = False
@@ -166,7 +166,7 @@ def predict(mean: np.ndarray, A: np.ndarray, P: np.ndarray, Q: np.ndarray,
     x = np.array(mean, dtype=float)
     for i in angle_indices:
         x[:, i] = wrap_angle(x[:, i])
-    return _frozen(x, symmetric(A @ P @ np.swapaxes(A, 1, 2) + Q))
+    return frozen(x, symmetric(A @ P @ np.swapaxes(A, 1, 2) + Q))
 
 
 def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R: np.ndarray,
@@ -196,4 +196,4 @@ def update(prior: Gaussian, z: np.ndarray, z_pred: np.ndarray, H: np.ndarray, R:
     nis = np.where(mask, nis, np.nan)
     loglik = np.where(mask, loglik, np.nan)
     innov[~mask] = np.nan  # no measurement, no innovation
-    return Update(_frozen(x_new, P_new), innov, S, nis, loglik, mask.copy())
+    return Update(frozen(x_new, P_new), innov, S, nis, loglik, mask.copy())

@@ -32,7 +32,7 @@ from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..sensors import Sensor
 from . import kernels
-from .core import Gaussian, History, Update, _frozen, _update_result, predict, update
+from .core import Gaussian, History, Update, _update_result, frozen, predict, update
 
 
 class FilterWarning(UserWarning):
@@ -372,7 +372,7 @@ class ExtendedKalmanFilter:
             reasons = "; ".join(f"track {int(i)}: {kernels.STATUS_REASONS[int(status[i])]}" for i in idx[:10])
             warnings.warn(FilterWarning(f"{idx.size} track(s) left at their prior ({reasons}"
                                         f"{'; ...' if idx.size > 10 else ''})"), stacklevel=3)
-        out = _frozen(x, P)
+        out = frozen(x, P)
         if nis is None:
             return out
         n = x.shape[0]

@@ -54,7 +54,7 @@ from ..errors import InputError
 from ..geometry import wrap_angle
 from ..sensors import Sensor
 from .conversion import StateConversion, state_conversion
-from .core import Gaussian, History, Update
+from .core import Gaussian, History, Update, frozen
 from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess
 from .mixture import heading_symmetry, moment_match
 
@@ -149,12 +149,6 @@ def _state(x, P, modes, mu, checked: bool) -> IMMState:
         for a in (x, P, mu):
             a.flags.writeable = False
     return IMMState(x, P, checked=checked, modes=tuple(modes), mode_probabilities=mu)
-
-
-def _frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
-    x.flags.writeable = False
-    P.flags.writeable = False
-    return Gaussian(x, P, checked=True)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -365,12 +359,12 @@ class InteractingMultipleModel:
             modes = []
             for j in range(m):
                 x, P = self._convert(self.output, j, base, xe, pe)
-                modes.append(_frozen(np.array(x), np.array(P)))
+                modes.append(frozen(np.array(x), np.array(P)))
         else:
             ests = list(estimate)
             if len(ests) != m:
                 raise InputError(f"estimate: expected one Gaussian per mode ({m}), got {len(ests)}")
-            modes = [_frozen(np.array(g.x), np.array(g.P)) for g in
+            modes = [frozen(np.array(g.x), np.array(g.P)) for g in
                      (f.check_state(e) for f, e in zip(self.filters, ests, strict=True))]
             n = modes[0].n_tracks
             if any(g.n_tracks != n for g in modes):
@@ -424,7 +418,7 @@ class InteractingMultipleModel:
             x0, P0 = moment_match(w[:, :, j], np.stack([p[0] for p in parts], axis=1),
                                   np.stack([p[1] for p in parts], axis=1), angle_indices=self.models[j].angle_indices,
                                   symmetry=self.symmetries[j], reference=np.full(n, j))
-            mixed.append(_frozen(x0, P0))
+            mixed.append(frozen(x0, P0))
         return c, tuple(mixed)
 
     def predict(self, state: Gaussian, dt, x_ego=None, P_ego=None) -> IMMState:
@@ -589,7 +583,7 @@ class InteractingMultipleModel:
                 wj = np.where(mu[:, j:j + 1] > 0, joint[:, :, j] / mu[:, j:j + 1], beta)
             x, P = moment_match(wj, g.x[index], g.P[index], angle_indices=self.models[j].angle_indices,
                                 symmetry=self.symmetries[j], reference=np.zeros(n, dtype=int))
-            modes.append(_frozen(x, P))
+            modes.append(frozen(x, P))
         mu = mu / mu.sum(axis=1, keepdims=True)
         xe, pe = self._ego(x_ego, P_ego, n, self._needs_ego((i, self.output) for i in range(self.n_modes)))
         x, P = self.combine(modes, mu, xe, pe)
