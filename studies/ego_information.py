@@ -24,7 +24,7 @@ from egotrack.experiments.config import EvaluationConfig, load_config
 from egotrack.experiments.evaluation import evaluate_recording
 from egotrack.experiments.evaluation.run import EGO_FIELDS
 from egotrack.experiments.setup import NoiseModel, ego_estimator, ego_sensor
-from egotrack.experiments.study import run_study
+from egotrack.experiments.study import reference_trajectories, run_study
 from egotrack.filters import run_filter
 from egotrack.recordings import load, local_poly_derivatives
 
@@ -79,21 +79,16 @@ def part_ego(recs: dict) -> None:
 
 def part_study_ego(trajectories: int) -> None:
     """The study's ego EKF on its own proprioception: yaw-rate error against its sigma."""
-    from egotrack.experiments.study import _chunks, _trajectories
-
     cfg = load_config(trajectories=trajectories)
     sensor = ego_sensor(cfg.sensors.proprioceptive_sigmas())
     est = ego_estimator(sensor, NoiseModel(ego=cfg.filters.ego_noise))
     rng = np.random.default_rng(0)
-    err, sd = [], []
-    for lo, hi in _chunks(cfg):
-        ego = _trajectories(cfg, lo, hi).ego  # (K, n, 6)
-        z = np.stack([sensor.simulate(e, rng=rng) for e in ego])
-        hist = run_filter(est.ekf, est.initial_state(z[0]), np.full(cfg.steps, cfg.dt_s), z, sensor)
-        err.append(hist.x[10:, :, 3] - ego[10:, :, 3])
-        sd.append(np.sqrt(hist.P[10:, :, 3, 3]))
-    print(f"  study: ego EKF yaw-rate error RMS {np.sqrt(np.mean(np.concatenate(err, 1) ** 2)):.4f} rad/s against "
-          f"its sigma {np.mean(np.concatenate(sd, 1)):.4f}")
+    ego = reference_trajectories(cfg).ego  # (K, J, 6)
+    z = np.stack([sensor.simulate(e, rng=rng) for e in ego])
+    hist = run_filter(est.ekf, est.initial_state(z[0]), np.full(cfg.steps, cfg.dt_s), z, sensor)
+    err, sd = hist.x[10:, :, 3] - ego[10:, :, 3], np.sqrt(hist.P[10:, :, 3, 3])
+    print(f"  study: ego EKF yaw-rate error RMS {np.sqrt(np.mean(err**2)):.4f} rad/s against its sigma "
+          f"{np.mean(sd):.4f}")
 
 
 def part_study(trajectories: int, workers: int) -> None:

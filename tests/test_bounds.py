@@ -18,7 +18,7 @@ from egotrack.analysis.bounds import pcrb
 from egotrack.errors import InputError
 from egotrack.experiments.config import load_config
 from egotrack.experiments.setup import NoiseModel, initial_estimate, relative_filter
-from egotrack.experiments.study import _relative_truth, _trajectories, run_study
+from egotrack.experiments.study import _relative_truth, reference_trajectories, run_study
 from egotrack.filters import Gaussian, relative_ekf, run_filter
 from egotrack.filters.perturbation import heading_perturbation
 from shared_data import AV2_LOGS, HAS_PYARROW
@@ -70,7 +70,7 @@ def test_more_noise_never_lowers_the_bound():
     """The Riccati map is monotone in Q: adding the heading perturbation or the ego's uncertainty
     (B P_ego B^T) can only raise the bound, in the PSD order, at every step."""
     cfg = load_config(trajectories=3, duration_s=2.0)
-    traj = _trajectories(cfg, 0, 3)
+    traj = reference_trajectories(cfg, 0, 3)
     K = cfg.steps
     base = NoiseModel(heading=(1.0, 25.0), ego=(1.0, 25.0))
     bounds = {}

@@ -57,10 +57,10 @@ def test_jerk_noise_estimate_is_of_the_papers_order():
     cfg = load_config(trajectories=20)
     q = estimate_jerk_noise(cfg)
     assert 100 < q < 3000
-    from egotrack.experiments.study import _trajectories
+    from egotrack.experiments.study import reference_trajectories
     from egotrack.simulation.scenarios import cartesian
 
-    traj = _trajectories(cfg, 0, 20).target
+    traj = reference_trajectories(cfg, 0, 20).target
     # independent route: third difference of the velocity-implied positions is noisier; use the
     # second difference of the velocity over ground instead
     vel = cartesian(traj)[..., 2:4]

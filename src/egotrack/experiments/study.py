@@ -71,7 +71,23 @@ def _chunks(cfg: StudyConfig) -> list[tuple[int, int]]:
     return [(a, min(a + CHUNK, cfg.trajectories)) for a in range(0, cfg.trajectories, CHUNK)]
 
 
-def _trajectories(cfg: StudyConfig, lo: int, hi: int):
+def reference_trajectories(cfg: StudyConfig, lo: int = 0, hi: int | None = None):
+    """The study's reference trajectories *lo*:*hi* (all by default), the same in every run and
+    whichever chunks the workers take.
+
+    Parameters
+    ----------
+    cfg : StudyConfig
+        The study configuration (scenario, seed, steps, target kinds).
+    lo, hi : int
+        The trajectories' range.
+
+    Returns
+    -------
+    Trajectories
+        ``target`` (K, hi - lo, 6) and ``ego`` (K, hi - lo, 6) global states and the kinds.
+    """
+    hi = cfg.trajectories if hi is None else hi
     seeds = _seeds(cfg)[lo:hi]
     return generate(cfg.scenario, cfg.steps, cfg.dt_s, [_child(s, 0) for s in seeds], _kinds(cfg)[lo:hi])
 
@@ -79,7 +95,7 @@ def _trajectories(cfg: StudyConfig, lo: int, hi: int):
 def _jerk_task(cfg: StudyConfig, lo: int, hi: int) -> tuple[float, int]:
     """Sum of squared target jerk components over ground and their count (finite differences
     of the CTRA acceleration along the reference trajectories)."""
-    acc = cartesian(_trajectories(cfg, lo, hi).target)[..., 4:6]
+    acc = cartesian(reference_trajectories(cfg, lo, hi).target)[..., 4:6]
     jerk = np.diff(acc, axis=0) / cfg.dt_s
     return float(np.sum(jerk**2)), int(jerk.size)
 
@@ -173,7 +189,7 @@ def _smoothed(cfg: StudyConfig, runs: list[tuple], z: np.ndarray, ego_hist):
 
 def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_examples: bool,
                 global_baseline: bool = False) -> dict:
-    traj = _trajectories(cfg, lo, hi)
+    traj = reference_trajectories(cfg, lo, hi)
     k, n = cfg.steps, hi - lo
     rngs = [np.random.default_rng(_child(s, 1)) for s in _seeds(cfg)[lo:hi]]
     s = cfg.sensors
