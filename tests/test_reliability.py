@@ -487,7 +487,8 @@ def test_published_set_with_an_altered_file_is_not_trusted(tmp_path):
 
 @pytest.mark.parametrize("command", [
     ["reproduce", "--trajectories", "2"], ["observability", "--trajectories", "2"],
-    ["sweep", "--param", "trajectories=1"], ["evaluate", "recording.xml"],
+    ["sweep", "--param", "trajectories=1"], ["evaluate", "recording.xml"], ["track", "recording.xml"],
+    ["track", "--scene", "synthetic"],
 ])
 def test_out_empty_is_an_error(command, tmp_path, monkeypatch, capsys):
     """--out '' used to write into the current folder and print "to /"."""

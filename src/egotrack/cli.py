@@ -192,8 +192,11 @@ def _track(args: argparse.Namespace) -> int:
                                             ("associations", (args.association,) if args.association else None))
                           if v is not None})
     check_executor(args.executor, args.workers, args.scheduler)
+    if args.out is not None:  # an explicit folder (even '') is checked before the recording is read
+        check_output_dir(args.out, "track", FILES)
     rec = load(args.path) if args.path is not None else None
-    out = args.out or str(Path("egotrack-results") / "track" / safe_name(rec.name if rec else args.scene))
+    out = args.out if args.out is not None else \
+        str(Path("egotrack-results") / "track" / safe_name(rec.name if rec else args.scene))
     check_output_dir(out, "track", FILES)
     with make_executor(args.executor, args.workers, args.scheduler) as executor:
         res = run_tracking(cfg, rec, args.scene, executor=executor, workers=args.workers,
