@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from egotrack.cli import main
+from egotrack.errors import InputError
 from egotrack.experiments.config import ConfigError, default_config_text, load_config
 from egotrack.experiments.study import estimate_jerk_noise, run_study
 
@@ -24,16 +25,23 @@ def small(duration_s: float = 4.0, **kw):
     return replace(cfg, duration_s=duration_s, **kw)
 
 
-def test_results_do_not_depend_on_workers_or_executor():
+def test_results_do_not_depend_on_workers_executor_or_chunks():
+    """Bit for bit: 6 trajectories in tasks of 2 on 1 worker, 2 processes and 3 threads, and in
+    one task of 6 (every step is row-wise, so the task size changes nothing either)."""
     cfg = small(duration_s=2.0)
-    one = run_study(cfg, workers=1)
-    two = run_study(cfg, workers=2)
+    one = run_study(cfg, workers=1, chunk=2)
+    two = run_study(cfg, workers=2, chunk=2)
     with ThreadPoolExecutor(3) as pool:
-        threads = run_study(cfg, executor=pool)
-    for other in (two, threads):
+        threads = run_study(cfg, executor=pool, chunk=2)
+    whole = run_study(cfg, workers=1)
+    for other in (two, threads, whole):
         assert other.summary() == one.summary()
         for key in one.delta:
             np.testing.assert_array_equal(other.delta[key], one.delta[key])
+            np.testing.assert_array_equal(other.nees[key], one.nees[key])
+        np.testing.assert_array_equal(other.imm["delta"], one.imm["delta"])
+    with pytest.raises(InputError, match="chunk"):
+        run_study(cfg, chunk=0)
 
 
 def test_seed_changes_results_and_summary_has_the_documented_fields():

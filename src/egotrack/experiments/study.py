@@ -23,6 +23,7 @@ from ..analysis.bounds import pcrb
 from ..analysis.metrics import anees_interval, canonical_heading, nees, position_error, summarize
 from ..analysis.observability import analyze
 from ..compiled.relative import relative_model
+from ..errors import InputError
 from ..filters import run_filter
 from ..filters.imm_smoother import smooth_imm
 from ..filters.smoother import iterated_rts_smoother, rts_smoother_many
@@ -44,8 +45,11 @@ from .setup import (
 )
 from .setup import global_baseline as setup_global_baseline
 
-#: Trajectories per task. Fixed, so that results are the same for any number of workers.
-CHUNK = 5
+#: Trajectories per task. Fixed, so that the tasks are the same for any number of workers (the
+#: results do not depend on it either: every step is row-wise, tests/test_study.py). Large
+#: enough that the per-call overhead of the IMM's NumPy steps is shared by 25 tracks (the
+#: default study: 6.9 s warm with 2 workers against 9.5 s with chunks of 5, docs/study.md).
+CHUNK = 25
 
 #: Table I of the paper: av_j(max_k Delta_jk), av_j(av_k Delta_jk) in m.
 PAPER_TABLE = {"A": (7.60, 1.52), "B": (4.35, 1.02), "C": (4.17, 0.95)}
@@ -67,8 +71,8 @@ def _kinds(cfg: StudyConfig) -> list[str]:
     return [t[j % len(t)] for j in range(cfg.trajectories)]
 
 
-def _chunks(cfg: StudyConfig) -> list[tuple[int, int]]:
-    return [(a, min(a + CHUNK, cfg.trajectories)) for a in range(0, cfg.trajectories, CHUNK)]
+def _chunks(cfg: StudyConfig, size: int = CHUNK) -> list[tuple[int, int]]:
+    return [(a, min(a + size, cfg.trajectories)) for a in range(0, cfg.trajectories, size)]
 
 
 def reference_trajectories(cfg: StudyConfig, lo: int = 0, hi: int | None = None):
@@ -405,14 +409,16 @@ def warm_up(cfg: StudyConfig) -> None:
 
 
 def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
-              progress: Progress | None = None, global_baseline: bool = False) -> StudyResult:
+              progress: Progress | None = None, global_baseline: bool = False, chunk: int = CHUNK) -> StudyResult:
     """Run the study of *cfg*; trajectories go through *executor* (or a process pool of
-    *workers*) in chunks of :data:`CHUNK`."""
+    *workers*) in tasks of *chunk* trajectories (default :data:`CHUNK`)."""
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise InputError(f"chunk: expected a number of trajectories per task >= 1, got {chunk!r}")
     t0 = time.perf_counter()
     warm_up(cfg)
     jerk = (estimate_jerk_noise(cfg, executor, workers) if cfg.filters.jerk_noise == "estimate"
             else float(cfg.filters.jerk_noise))
-    tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg)]
+    tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg, chunk)]
     parts = map_tasks(_study_task, tasks, executor=executor, workers=workers, progress=progress)
     fields_ = ("delta", "nees", "nis", "gramian_det", "condition", "position_var", "min_singular",
                "gramian_det_true", "smooth_delta", "smooth_nees", "bound")

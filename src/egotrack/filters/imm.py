@@ -55,7 +55,7 @@ from ..geometry import wrap_angle
 from ..sensors import Sensor
 from .conversion import StateConversion, state_conversion
 from .core import Gaussian, History, Update, frozen
-from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess
+from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays
 from .mixture import heading_symmetry, moment_match
 
 #: Rows of a Markov matrix and probability vectors must sum to one within this.
@@ -306,8 +306,17 @@ class InteractingMultipleModel:
                 raise InputError("x_ego: this IMM's modes live in state spaces whose conversion depends on the ego "
                                  "state; pass x_ego (and P_ego)")
             return np.zeros((n, n_ego)), None
-        xe = check.batch("x_ego", x_ego, n_ego, n)
-        return xe, None if P_ego is None else check.covariance("P_ego", P_ego, n_ego, n)
+        if isinstance(x_ego, Gaussian) or P_ego is not None:  # a checked Gaussian is taken as it is
+            return ego_arrays(x_ego, P_ego, n_ego, n)
+        return check.batch("x_ego", x_ego, n_ego, n), None
+
+    def _checked_ego(self, x_ego, P_ego, n: int):
+        """The ego arguments to hand on to the modes, conversions and sensors of one call: checked
+        here once and passed as a checked Gaussian (so nothing below checks them again)."""
+        if x_ego is None:
+            return None, P_ego
+        xe, pe = self._ego(x_ego, P_ego, n, False)
+        return (xe, None) if pe is None else (Gaussian(xe, pe, checked=True), None)
 
     def conversion(self, i: int, j: int) -> StateConversion:
         """The conversion of mode *i*'s state space into mode *j*'s."""
@@ -425,6 +434,7 @@ class InteractingMultipleModel:
         """Time update over per-track steps ``dt`` (scalar or (N,), s > 0): mixing, then each
         mode's EKF prediction (module docstring). A plain Gaussian is taken as new tracks."""
         state = self.check_state(state, x_ego, P_ego)
+        x_ego, P_ego = self._checked_ego(x_ego, P_ego, state.n_tracks)
         c, mixed = self.mix(state, x_ego, P_ego)
         modes = tuple(f.predict(g, dt, x_ego, P_ego) for f, g in zip(self.filters, mixed, strict=True))
         xe, pe = self._ego(x_ego, P_ego, state.n_tracks, self._needs_ego((i, self.output) for i in range(self.n_modes)))
@@ -495,6 +505,7 @@ class InteractingMultipleModel:
         sensors = self._mode_sensors(sensor)
         state = self.check_state(state, x_ego, P_ego)
         n, m = state.n_tracks, self.n_modes
+        x_ego, P_ego = self._checked_ego(x_ego, P_ego, n)
         ups = tuple(f.update(g, z, s, x_ego, P_ego, mask)
                     for f, g, s in zip(self.filters, state.modes, sensors, strict=True))
         used = ups[0].mask
@@ -635,6 +646,18 @@ class InteractingMultipleModel:
             if arr is not None and (np.ndim(arr) < 3 or np.shape(arr)[:2] != (k_steps, n)):
                 raise InputError(f"{name}: expected one entry per step and track, shape ({k_steps}, {n}, ...), "
                                  f"got {np.shape(arr)}")
+        if x_ego is not None:  # the whole ego sequence checked once; each step then gets a checked Gaussian
+            ne = np.shape(x_ego)[2]
+            x_ego = check.batch("x_ego", np.reshape(x_ego, (k_steps * n, ne)), ne).reshape(k_steps, n, ne)
+            if P_ego is not None:
+                if np.shape(P_ego) != (k_steps, n, ne, ne):
+                    raise InputError(f"P_ego: expected shape ({k_steps}, {n}, {ne}, {ne}), got {np.shape(P_ego)}")
+                P_ego = np.ascontiguousarray(check.covariance(
+                    "P_ego", np.reshape(P_ego, (k_steps * n, ne, ne)), ne, k_steps * n)).reshape(k_steps, n, ne, ne)
+                egos = [Gaussian(x_ego[k], P_ego[k], checked=True) for k in range(k_steps)]
+                x_ego, P_ego = egos, None
+        if dts.ndim == 1:
+            dts = [float(v) for v in dts]
         state = self.check_state(initial, None if x_ego is None else x_ego[0], None if P_ego is None else P_ego[0])
         if state.n_tracks != n:
             raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")
