@@ -15,6 +15,9 @@ Methods, all timed in the same run on the same random targets:
 * ``m.noise_covariances``: the public call alone, timed separately for reference; it validates
   everything and runs its own ``linearize`` pass, but does not return F, A, B, G.
 * ``per-target loop``: the headline path called once per target with N = 1 slices.
+* ``NumPy backend``: the headline path on ``relative_model(..., backend="numpy")`` (the same
+  generated statements as whole-array NumPy operations; the headline uses the default numba
+  backend).
 * ``numerical diff.``: A, B, G by central differences of the public ``m.transition``, batched
   over N (each column perturbed for the whole batch at once: 2 (6 + 6 + 4) + 1 = 33 transition
   calls), then the same matmul covariances.
@@ -163,7 +166,7 @@ def numdiff_step(m, x_rel, x_ego, dt, P, V):
 # --- timing -------------------------------------------------------------------------------------
 
 
-def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V, m_numba=None) -> dict:
+def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V, m_numpy) -> dict:
     x_rel, x_ego = make_inputs(rng, n)
     dt_arr = np.full(n, DT)
     n_loop = min(n, settings.loop_cap)
@@ -178,9 +181,9 @@ def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V, m_
         "loop": Case("per-target loop", lambda: loop_step(m, x_rel, x_ego, DT, P, V, n_loop), n_loop),
         "numdiff": Case("numerical diff. (batched)", lambda: numdiff_step(m, xr_nd, xe_nd, DT, P, V), n_nd),
     }
-    if m_numba is not None:  # the optional compiled backend: the same generated statements, in a loop
-        methods["numba"] = Case("egotrack batched, numba backend", lambda: egotrack_step(m_numba, x_rel, x_ego, DT,
-                                                                                         P, V), n)
+    # the pure-NumPy backend: the same generated statements as whole-array operations
+    methods["numpy"] = Case("egotrack batched, NumPy backend", lambda: egotrack_step(m_numpy, x_rel, x_ego, DT, P, V),
+                            n)
     raw_linearize = generated_linearize(m)
     parts = {
         "validate_inputs": Case("input validation (x_rel, x_ego, dt)", lambda: m._args(x_rel, x_ego, DT), n),
@@ -212,7 +215,7 @@ def bench_size(m, n: int, settings: Settings, rng: np.random.Generator, P, V, m_
         "breakdown": {k: figures(c) for k, c in parts.items()},
         "speedup_vs_loop": methods["loop"].best() / n_loop / ego,
         "speedup_vs_numdiff": methods["numdiff"].best() / n_nd / ego,
-        "numba_speedup_vs_numpy": (ego / (methods["numba"].best() / n)) if "numba" in methods else None,
+        "numba_speedup_vs_numpy": (methods["numpy"].best() / n) / ego,
         "max_abs_diff_vs_numdiff": diff,
         "max_abs_value": scale,
     }
@@ -277,12 +280,11 @@ def report(results: list[dict], settings: Settings, stats: dict | None, m) -> No
     print(f"  {'N':>7}{'vs per-target loop':>20}{'vs numerical diff.':>20}")
     for r in results:
         print(f"  {r['n']:>7}{r['speedup_vs_loop']:>19.1f}x{r['speedup_vs_numdiff']:>19.1f}x")
-    if results and results[0].get("numba_speedup_vs_numpy"):
-        print("\noptional numba backend (EGOTRACK_BACKEND=numba), same run:")
-        print(f"  {'N':>7}{'numba vs numpy backend':>24}{'numba target-steps/s':>22}")
-        for r in results:
-            rate = r["methods"]["numba"]["target_steps_per_s"]
-            print(f"  {r['n']:>7}{r['numba_speedup_vs_numpy']:>23.1f}x{fmt_rate(rate):>22}")
+    print("\nbackends, same run: numba (the default, the rows above) against EGOTRACK_BACKEND=numpy:")
+    print(f"  {'N':>7}{'numba vs numpy backend':>24}{'numpy target-steps/s':>22}")
+    for r in results:
+        rate = r["methods"]["numpy"]["target_steps_per_s"]
+        print(f"  {r['n']:>7}{r['numba_speedup_vs_numpy']:>23.1f}x{fmt_rate(rate):>22}")
     one = next((r for r in results if r["n"] == 1), None)
     if one:
         mm = one["methods"]
@@ -299,20 +301,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     settings = QUICK if args.quick else FULL
 
-    m = et.relative_model(MODEL)
+    m = et.relative_model(MODEL, backend="numba")
     rng = np.random.default_rng(SEED)
     P, V = make_covariances(rng)
     x_rel, x_ego = make_inputs(rng, 4)  # warm-up: builds or loads the generated code
     egotrack_step_checked(m, x_rel, x_ego, DT, P, V)
     numdiff_step(m, x_rel, x_ego, DT, P, V)
 
-    try:
-        m_numba = et.relative_model(MODEL, backend="numba")
-        egotrack_step(m_numba, x_rel, x_ego, DT, P, V)  # compiles (or loads Numba's cache)
-    except et.ModelError:
-        m_numba = None  # numba is optional
+    m_numpy = et.relative_model(MODEL, backend="numpy")
+    egotrack_step(m_numpy, x_rel, x_ego, DT, P, V)
     t0 = time.perf_counter()
-    results = [bench_size(m, n, settings, rng, P, V, m_numba) for n in settings.sizes]
+    results = [bench_size(m, n, settings, rng, P, V, m_numpy) for n in settings.sizes]
     stats = generated_code_stats(m)
     report(results, settings, stats, m)
     print(f"\n(benchmark wall time {time.perf_counter() - t0:.0f} s)")
