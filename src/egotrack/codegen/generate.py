@@ -258,12 +258,21 @@ def _numba_module(ks: KernelSet):
     return module
 
 
+#: LLVM fast-math flags of the kernels: only "contract" (fused multiply-add, one rounding
+#: instead of two; about 11 % off the WNJ step at N = 1000, bench/filter_step.py). Never "nnan" or
+#: "ninf": the kernels test their results for finiteness. "reassoc" with "nsz" was measured to
+#: fold those tests away (a NaN measurement was no longer refused), and "reassoc" alone gave a
+#: few per cent more at the price of sums that depend on the compiler's order.
+FASTMATH = ("contract",)
+
+
 def _numba_kernel(ks: KernelSet, name: str) -> Callable:
     import numba
 
     def jit():
         module = _numba_module(ks)
-        return numba.njit(_signature(ks.spec[name]), cache=True, error_model="numpy")(getattr(module, name))
+        return numba.njit(_signature(ks.spec[name]), cache=True, error_model="numpy",
+                          fastmath=set(FASTMATH))(getattr(module, name))
 
     try:
         return jit()
