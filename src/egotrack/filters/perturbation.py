@@ -45,8 +45,6 @@ from ..symbolic.models import GlobalModel
 
 #: The name of the rotation of a vehicle's motion (see the module docstring).
 HEADING = "heading"
-#: Bump when the generated code below changes.
-_VERSION = "1"
 
 
 def rotate_motion(model: GlobalModel, x: sp.Matrix, angle: sp.Expr) -> sp.Matrix:
@@ -142,8 +140,9 @@ class PerturbationNoise:
         #: W, the (diagonal) covariance of the perturbations.
         self.W = np.diag([v for _, _, v in parts])
         spec = [(who, name) for who, name, _ in parts]
+        # dyn.key carries the generator fingerprint, and this file is one of the generator sources
         key = "perturbation-" + hashlib.sha256(
-            "\n".join([_VERSION, dyn.key("exact"), repr(spec)]).encode()).hexdigest()[:20]
+            "\n".join([dyn.key("exact"), repr(spec)]).encode()).hexdigest()[:20]
         fns = cached_functions(key, lambda: self._build(spec), ("perturb", "gamma"), backend=model.backend)
         self._perturb, self._gamma = fns["perturb"], fns["gamma"]
         self._ego = _ego_transition(dyn.ego, model.backend)
