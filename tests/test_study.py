@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import pytest
 
 from egotrack.cli import main
 from egotrack.errors import InputError
+from egotrack.experiments import study
 from egotrack.experiments.config import ConfigError, default_config_text, load_config
 from egotrack.experiments.study import estimate_jerk_noise, run_study
 
@@ -42,6 +44,66 @@ def test_results_do_not_depend_on_workers_executor_or_chunks():
         np.testing.assert_array_equal(other.imm["delta"], one.imm["delta"])
     with pytest.raises(InputError, match="chunk"):
         run_study(cfg, chunk=0)
+
+
+def test_warm_up_builds_every_kernel_a_study_task_uses():
+    """After the warm-up's miniature task, a real task (IMM, smoothers, bound, global baseline
+    included) compiles and loads nothing more."""
+    from egotrack.codegen.generate import LOAD_SECONDS
+
+    cfg = small(duration_s=1.0)
+    study.warm_up(cfg, global_baseline=True)
+    before = set(LOAD_SECONDS)
+    out = study._study_task(cfg, 0, 2, 1.0, True, True)
+    assert set(out["delta"]) == {f"{v}/{m}" for v in cfg.variants for m in cfg.models} and "imm" in out
+    assert set(LOAD_SECONDS) == before
+
+
+_WARM_UP_LOG: dict = {}
+
+
+def _recording_warm_up_task(cfg, global_baseline):
+    """Stands in for the warm-up's miniature task: appends "pid variants imm trajectories" to the
+    log (a forked helper inherits this module and the patch), or dies in a helper when asked."""
+    if _WARM_UP_LOG["die_in_helper"] and os.getpid() != _WARM_UP_LOG["main_pid"]:
+        os._exit(1)
+    with open(_WARM_UP_LOG["path"], "a") as f:
+        f.write(f"{os.getpid()} {','.join(cfg.variants)} {cfg.imm.enabled} {cfg.trajectories}\n")
+
+
+def _record_warm_up(monkeypatch, log, die_in_helper=False):
+    monkeypatch.setitem(_WARM_UP_LOG, "path", str(log))
+    monkeypatch.setitem(_WARM_UP_LOG, "main_pid", os.getpid())
+    monkeypatch.setitem(_WARM_UP_LOG, "die_in_helper", die_in_helper)
+    monkeypatch.setattr(study, "_warm_up_task", _recording_warm_up_task)
+    return os.getpid()
+
+
+def _warm_up_log(log, main_pid):
+    rows = [line.split() for line in log.read_text().splitlines()]
+    return sorted(("main" if int(pid) == main_pid else "helper", *rest) for pid, *rest in rows)
+
+
+@pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked helper only")
+def test_parallel_warm_up_gives_every_other_variant_to_a_helper(monkeypatch, tmp_path):
+    cfg = small()
+    assert cfg.variants == ("paper", "exact") and cfg.imm.enabled
+    log = tmp_path / "log"
+    main_pid = _record_warm_up(monkeypatch, log)
+    study.warm_up(cfg, workers=2)
+    assert _warm_up_log(log, main_pid) == [("helper", "exact", "False", "6"), ("main", "paper", "True", "6")]
+    log.unlink()
+    study.warm_up(cfg, workers=1)  # one worker, or one variant: no helper
+    study.warm_up(replace(cfg, variants=("exact",)), workers=2)
+    assert _warm_up_log(log, main_pid) == [("main", "exact", "True", "6"), ("main", "paper,exact", "True", "6")]
+
+
+@pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked helper only")
+def test_warm_up_survives_a_dead_helper(monkeypatch, tmp_path):
+    log = tmp_path / "log"
+    main_pid = _record_warm_up(monkeypatch, log, die_in_helper=True)
+    study.warm_up(small(), workers=2)
+    assert _warm_up_log(log, main_pid) == [("main", "paper", "True", "6")]
 
 
 def test_seed_changes_results_and_summary_has_the_documented_fields():

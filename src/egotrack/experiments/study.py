@@ -13,9 +13,11 @@ workers.
 
 from __future__ import annotations
 
+import contextlib
 import time
-from concurrent.futures import Executor
-from dataclasses import dataclass, field
+from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -393,19 +395,35 @@ class StudyResult:
                           for m in cfg.models}}
 
 
-def warm_up(cfg: StudyConfig) -> None:
-    """Build (or load) every compiled model and filter kernel the study needs, before any worker
-    starts (the workers then load them from the cache instead of compiling them side by side)."""
-    noise = noise_model(cfg, 1.0)
-    for v in cfg.variants:
-        for m in cfg.models:
-            _, ekf, sensor = relative_filter(m, v, noise, cfg.sensors.position_std_m,
-                                             second_order=cfg.filters.second_order_noise)
-            ekf.prepare(sensor)
-    sensor_e = ego_sensor(cfg.sensors.proprioceptive_sigmas())
-    ego_estimator(sensor_e, noise).ekf.prepare(sensor_e)
-    if cfg.imm.enabled:  # its modes, sensors and state conversions
-        imm_filter(cfg.imm, NoiseModel(), cfg.sensors.position_std_m)
+#: Steps of the miniature study task that :func:`warm_up` runs.
+WARM_UP_STEPS = 4
+
+
+def _warm_up_task(cfg: StudyConfig, global_baseline: bool) -> None:
+    """One study task on a miniature of *cfg* (one trajectory of a few steps): it builds, or loads,
+    every compiled model and kernel the real tasks use, and nothing else."""
+    mini = replace(cfg, trajectories=1, duration_s=WARM_UP_STEPS * cfg.dt_s)
+    _study_task(mini, 0, 1, 1.0, False, global_baseline)
+
+
+def warm_up(cfg: StudyConfig, *, workers: int = 1, global_baseline: bool = False) -> None:
+    """Build (or load) every compiled model and filter kernel the study's tasks use, before any
+    worker starts (the workers then load them from the cache instead of compiling them side by
+    side), by running one task on a miniature of *cfg*.
+
+    With ``workers >= 2`` and two or more variants, a helper process runs the miniature of every
+    other variant (without the IMM) at the same time, so that a cold cache derives and compiles
+    in about half the wall time; the workers load the helper's kernels from the cache (and if the
+    helper dies, compile them themselves)."""
+    if workers < 2 or len(cfg.variants) < 2:
+        _warm_up_task(cfg, global_baseline)
+        return
+    helper_cfg = replace(cfg, variants=cfg.variants[1::2], imm=replace(cfg.imm, enabled=False))
+    with ProcessPoolExecutor(max_workers=1) as pool:
+        helper = pool.submit(_warm_up_task, helper_cfg, global_baseline)
+        _warm_up_task(replace(cfg, variants=cfg.variants[0::2]), global_baseline)
+        with contextlib.suppress(BrokenProcessPool):  # a dead helper: the workers compile its part
+            helper.result()
 
 
 def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
@@ -415,7 +433,7 @@ def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: in
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise InputError(f"chunk: expected a number of trajectories per task >= 1, got {chunk!r}")
     t0 = time.perf_counter()
-    warm_up(cfg)
+    warm_up(cfg, workers=workers if executor is None else 1, global_baseline=global_baseline)
     jerk = (estimate_jerk_noise(cfg, executor, workers) if cfg.filters.jerk_noise == "estimate"
             else float(cfg.filters.jerk_noise))
     tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg, chunk)]

@@ -363,7 +363,7 @@ def run_sweep(base_cfg: StudyConfig, grid: dict[str, list], seeds: int, executor
     from .study import warm_up
 
     for cfg in {(c.variants, c.models, c.sensors.position_std_m): c for c in cfgs}.values():
-        warm_up(cfg)  # compile every model once here, before any worker starts
+        warm_up(cfg, workers=workers if executor is None else 1)  # compile every model once, before the workers
     tasks = [(i, s, replace(cfg, seed=s)) for i, cfg in enumerate(cfgs) for s in range(seeds)]
     results = map_tasks(_sweep_task, tasks, executor=executor, workers=workers, progress=progress)
     runs: dict[tuple[int, int], dict] = {}
