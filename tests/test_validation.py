@@ -1,0 +1,119 @@
+"""egotrack.validation.covariance: the compiled screen accepts exactly what the NumPy checks
+accept (away from the tolerance's edge), and a fault is still named by the NumPy checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from egotrack import _covariance_screen, validation
+from egotrack.errors import InputError
+
+FAULTS = ("none", "indefinite", "asymmetric", "nan", "inf", "semidefinite")
+
+
+def _stack(seed: int, n: int, dim: int, fault: str, where: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    scale = 10.0 ** rng.uniform(-6, 6)
+    A = rng.normal(size=(n, dim, dim))
+    P = (A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(dim)) * scale
+    k = where % n
+    if fault == "indefinite":
+        P[k] -= (np.linalg.eigvalsh(P[k]).min() + 0.3 * np.abs(P[k]).max()) * np.eye(dim)
+    elif fault == "asymmetric" and dim > 1:
+        P[k, 0, dim - 1] += 1e-3 * np.abs(P[k]).max()
+    elif fault in ("nan", "inf"):
+        P[k, dim - 1, 0] = np.nan if fault == "nan" else np.inf
+    elif fault == "semidefinite":  # rank 1: PSD but singular (accepted unless definite)
+        v = rng.normal(size=dim) * np.sqrt(scale)
+        P[k] = np.outer(v, v)
+    return P
+
+
+def _numpy_accepts(P, dim, definite, monkeypatch) -> bool:
+    with monkeypatch.context() as m:
+        m.setenv("EGOTRACK_BACKEND", "numpy")
+        try:
+            validation.covariance("P", P, dim, P.shape[0], definite=definite)
+            return True
+        except InputError:
+            return False
+
+
+def _accepts(P, dim, definite) -> bool:
+    try:
+        validation.covariance("P", P, dim, P.shape[0], definite=definite)
+        return True
+    except InputError:
+        return False
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 12), dim=st.integers(1, 6), fault=st.sampled_from(FAULTS),
+       where=st.integers(0, 100), definite=st.booleans())
+def test_screen_agrees_with_the_numpy_checks(seed, n, dim, fault, where, definite):
+    """The decision with the screen is the NumPy checks' decision; away from the edge the screen
+    makes it alone, and an exactly singular matrix checked for definiteness is left to NumPy."""
+    P = _stack(seed, n, dim, fault, where)
+    with pytest.MonkeyPatch.context() as mp:
+        numpy_decision = _numpy_accepts(P, dim, definite, mp)
+    assert _accepts(P, dim, definite) == numpy_decision
+    shift = -validation.DEFINITE_MARGIN if definite else 1e-9
+    screen = _covariance_screen.covariances_pass(P, 1e-9, shift)
+    if definite and fault == "semidefinite" and dim > 1:
+        assert not screen  # on the edge: the NumPy checks decide
+        return
+    expected = fault in ("none", "semidefinite") or (fault == "asymmetric" and dim == 1)
+    assert screen == expected == numpy_decision
+    if not expected:
+        with pytest.raises(InputError, match=r"P: covariance (of track )?\d+"):
+            validation.covariance("P", P, dim, n, definite=definite)
+
+
+def test_a_singular_matrix_is_not_positive_definite():
+    """Rounding lets a Cholesky factorisation of [[a, a], [a, a]] end on a tiny positive pivot
+    (LAPACK's gives 1.7e-7 for a = 238): `definite` asks for a margin, so both paths refuse it.
+    (tests/test_fuzz.py found it.)"""
+    R = np.full((1, 2, 2), 238.0)
+    assert np.linalg.cholesky(R[0])[1, 1] > 0  # what the margin is for
+    assert not _covariance_screen.covariances_pass(R, 1e-9, -validation.DEFINITE_MARGIN)
+    for backend in ("numba", "numpy"):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("EGOTRACK_BACKEND", backend)
+            with pytest.raises(InputError, match="not positive definite"):
+                validation.covariance("R", R, 2, 1, definite=True)
+    assert validation.covariance("R", R + 1e-6 * np.eye(2), 2, 1, definite=True) is not None
+
+
+@pytest.mark.parametrize("fault, message", [("indefinite", "covariance 3 is not positive semi-definite"),
+                                            ("asymmetric", "covariance 3 is not symmetric"),
+                                            ("nan", "covariance of track 3 has non-finite entries")])
+def test_a_fault_the_screen_finds_is_named_by_the_numpy_checks(fault, message):
+    P = _stack(7, 6, 4, fault, 3)
+    before = P.copy()
+    with pytest.raises(InputError, match=message):
+        validation.covariance("P", P, 4, 6)
+    np.testing.assert_array_equal(P, before)  # nothing changed
+
+
+def test_the_numpy_backend_does_not_use_the_screen(monkeypatch):
+    def refuse(*args):
+        raise AssertionError("the compiled screen ran")
+
+    monkeypatch.setattr(_covariance_screen, "covariances_pass", refuse)
+    monkeypatch.setenv("EGOTRACK_BACKEND", "numpy")
+    P = _stack(1, 5, 3, "none", 0)
+    assert validation.covariance("P", P, 3, 5) is not None
+    monkeypatch.delenv("EGOTRACK_BACKEND")
+    with pytest.raises(AssertionError, match="screen ran"):
+        validation.covariance("P", P, 3, 5)
+
+
+def test_read_only_and_strided_stacks_are_screened():
+    P = _stack(2, 8, 6, "none", 0)
+    P.flags.writeable = False
+    assert _covariance_screen.covariances_pass(P, 1e-9, 1e-9)
+    assert validation.covariance("P", np.broadcast_to(P[0], (5, 6, 6)), 6, 5).shape == (5, 6, 6)
+    assert validation.covariance("P", P[::2], 6, 4).shape == (4, 6, 6)
