@@ -121,8 +121,8 @@ class History:
 
 def frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
     """A checked estimate of the filter's own arrays, made read-only (so they stay valid)."""
-    x.flags.writeable = False
-    P.flags.writeable = False
+    x.setflags(write=False)  # (half the cost of flags.writeable = False: this runs every step)
+    P.setflags(write=False)
     g = object.__new__(Gaussian)  # the fields directly: this is the filter's per-call hot path
     g.__dict__.update(x=x, P=P, checked=True)
     return g
