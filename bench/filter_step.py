@@ -602,7 +602,9 @@ def report(res: dict, settings: Settings) -> None:
           f"{mem['copy_bandwidth_bytes_per_s'] / 1e9:.1f} GB/s -> ceiling {fmt_rate(mem['ceiling_track_steps_per_s'])};"
           f" egotrack at the largest N reaches {mem['fraction_of_ceiling_at_largest_n']:.0%} of it")
     print(f"compilation: first call in a fresh process with an empty cache {res['first_call_compile_s']:.2f} s "
-          f"(IR, code, numba), with the cache warm {res['cached_load_s']:.3f} s")
+          f"(IR, code, numba), with the cache warm {res['cached_load_s']:.3f} s; the setup before it (imports, "
+          f"model, sensor, filter: numba is imported there when the filter checks V) {res['setup_cold_s']:.2f} s "
+          f"cold, {res['setup_warm_s']:.2f} s warm")
 
     print("\nspeed-up per track-step over FilterPy KalmanFilter, same run (the headline):")
     print(f"  {'N':>7}{'WNJ':>11}{'WNJ numpy':>12}{'model C':>11}{'NumPy batched ref.':>21}")
