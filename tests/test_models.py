@@ -80,3 +80,20 @@ def test_registry_and_errors():
     with pytest.raises(et.ModelError, match="neither states nor noises"):
         x, q = sp.symbols("x q")
         et.GlobalModel.from_expressions("bad", [x], [], [q * x])
+
+
+def test_definitions_are_made_once_and_do_not_change_equality():
+    """The cache-key texts are memoised per model and per (map, target): the same text, the same
+    object on a second call, equal to a fresh computation; equality of models ignores the memo."""
+    from dataclasses import replace
+
+    from egotrack.symbolic.coordinates import get_coordinate_map
+
+    first = CTRA.definition()
+    assert CTRA.definition() is first and first == CTRA._definition()
+    copy = replace(CTRA)
+    assert copy == CTRA and "_definition" not in copy.__dict__ and copy.definition() == first
+    mixed = get_coordinate_map("mixed_ctra")
+    text = mixed.definition(CTRA)
+    assert mixed.definition(CTRA) is text and text == mixed._definition(CTRA)
+    assert mixed.definition(copy) is text  # keyed by the target's definition, not its identity

@@ -51,7 +51,14 @@ class CoordinateMap(ABC):
                 f"(layout {target.layout.kind}); {self.description}")
 
     def definition(self, target: GlobalModel) -> str:
-        """Canonical text of the map for *target* (a cache key)."""
+        """Canonical text of the map for *target* (a cache key); made once per map and target."""
+        memo = self.__dict__.setdefault("_definitions", {})
+        text = memo.get(target.definition())
+        if text is None:
+            text = memo[target.definition()] = self._definition(target)
+        return text
+
+    def _definition(self, target: GlobalModel) -> str:
         xt, _ = target.symbols("__m")
         xr = sp.Matrix([sp.Symbol(n + "__r", real=True) for n in self.state_names(target)])
         kin = Kinematics.from_vector([sp.Symbol(f"k{i}__m", real=True) for i in range(10)])

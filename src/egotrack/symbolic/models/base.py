@@ -172,7 +172,15 @@ class GlobalModel:
         return out
 
     def definition(self) -> str:
-        """A canonical text of the model (field, solution, kinematics) used as a cache key."""
+        """A canonical text of the model (field, solution, kinematics) used as a cache key; made
+        once per model (printing the expressions is a third of a warm start otherwise)."""
+        text = self.__dict__.get("_definition")
+        if text is None:
+            text = self._definition()
+            object.__setattr__(self, "_definition", text)  # a frozen dataclass: not a field, not compared
+        return text
+
+    def _definition(self) -> str:
         x, nu = self.symbols("__k")
         t = sp.Symbol("t__k", real=True)
         parts = [self.name, repr(self.state_names), repr(self.noise_names), repr(self.layout),
