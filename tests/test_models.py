@@ -92,7 +92,7 @@ def test_definitions_are_made_once_and_do_not_change_equality():
     first = CTRA.definition()
     assert CTRA.definition() is first and first == CTRA._definition()
     copy = replace(CTRA)
-    assert copy == CTRA and "_definition" not in copy.__dict__ and copy.definition() == first
+    assert copy == CTRA and "_definition_text" not in copy.__dict__ and copy.definition() == first
     mixed = get_coordinate_map("mixed_ctra")
     text = mixed.definition(CTRA)
     assert mixed.definition(CTRA) is text and text == mixed._definition(CTRA)

@@ -174,10 +174,10 @@ class GlobalModel:
     def definition(self) -> str:
         """A canonical text of the model (field, solution, kinematics) used as a cache key; made
         once per model (printing the expressions is a third of a warm start otherwise)."""
-        text = self.__dict__.get("_definition")
+        text = self.__dict__.get("_definition_text")
         if text is None:
             text = self._definition()
-            object.__setattr__(self, "_definition", text)  # a frozen dataclass: not a field, not compared
+            object.__setattr__(self, "_definition_text", text)  # a frozen dataclass: not a field, not compared
         return text
 
     def _definition(self) -> str:
