@@ -414,7 +414,17 @@ def warm_up(cfg: StudyConfig, *, workers: int = 1, global_baseline: bool = False
     With ``workers >= 2`` and two or more variants, a helper process runs the miniature of every
     other variant (without the IMM) at the same time, so that a cold cache derives and compiles
     in about half the wall time; the workers load the helper's kernels from the cache (and if the
-    helper dies, compile them themselves)."""
+    helper dies, compile them themselves).
+
+    Parameters
+    ----------
+    cfg : StudyConfig
+        The study whose kernels to build.
+    workers : int
+        The study's process-pool size (a helper process only with 2 or more).
+    global_baseline : bool
+        Also build the global joint baseline's kernels (the observability study runs it).
+    """
     if workers < 2 or len(cfg.variants) < 2:
         _warm_up_task(cfg, global_baseline)
         return
