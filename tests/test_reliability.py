@@ -812,3 +812,67 @@ def test_error_messages_name_what_failed_without_tracebacks(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "--out" in r.stderr
     assert list(tmp_path.iterdir()) == []
     assert issubclass(OutputError, EgotrackError) and issubclass(CacheError, EgotrackError)
+
+
+# --- stale cache entries: survey and prune ----------------------------------------------------------
+
+def _stale_header(name: str) -> str:
+    return f"# egotrack-cache 1 name={name} generator=00000000000000000000 sha256=0\n"
+
+
+def _cache_folder(tmp_path: Path) -> Path:
+    folder = tmp_path / "cache"
+    folder.mkdir(mode=0o700)
+    pyc = folder / "__pycache__"
+    pyc.mkdir()
+    assert cache.write_verified(folder / "current.json", "{}")  # this generator's entries
+    assert cache.write_verified(folder / "egotrack_kernels_current.py", "x = 1\n")
+    (folder / "stale.json").write_text(_stale_header("stale.json") + "{}")  # an earlier generator's
+    (folder / "egotrack_kernels_stale.py").write_text(_stale_header("egotrack_kernels_stale.py") + "x = 1\n")
+    for module in ("current", "stale", "gone"):  # numba's files; "gone" has no module any more
+        for ext in ("nbi", "1.nbc"):
+            (pyc / f"egotrack_kernels_{module}.step-3.py311.{ext}").write_bytes(b"numba")
+    (folder / "notes.txt").write_text("not ours")
+    (folder / "egotrack_kernels_nohead.py").write_text("x = 1\n")  # our name, no header: not ours either
+    (pyc / "other.cpython-311.pyc").write_bytes(b"pyc")
+    old, new = folder / ".tmp-old.py", folder / ".tmp-new.py"  # a killed write, and one in progress
+    old.write_text("half"), new.write_text("half")
+    os.utime(old, (time.time() - 7200, time.time() - 7200))
+    return folder
+
+
+def test_prune_removes_only_entries_of_other_generators_and_their_numba_files(tmp_path):
+    folder = _cache_folder(tmp_path)
+    before = cache.survey(folder)
+    assert (before.entries, before.stale, before.removed) == (4, 2, 0)
+    assert before.stale_bytes < before.bytes
+    assert (folder / "stale.json").exists()  # survey alone removes nothing
+    report = cache.prune(folder)
+    assert report.stale == 2 and report.removed == 2 + 2 + 2 + 1  # 2 entries, their 2 numba files, 2 of "gone", 1 temp
+    left = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+    assert left == [".tmp-new.py", "__pycache__/egotrack_kernels_current.step-3.py311.1.nbc",
+                    "__pycache__/egotrack_kernels_current.step-3.py311.nbi", "__pycache__/other.cpython-311.pyc",
+                    "current.json", "egotrack_kernels_current.py", "egotrack_kernels_nohead.py", "notes.txt"]
+    assert cache.read_verified(folder / "current.json") == "{}"
+    after = cache.survey(folder)
+    assert (after.entries, after.stale, after.stale_bytes) == (2, 0, 0)
+
+
+def test_prune_refuses_an_untrusted_folder_and_the_cli_reports(tmp_path, monkeypatch, capsys):
+    folder = _cache_folder(tmp_path)
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(folder))
+    monkeypatch.delenv("EGOTRACK_CACHE_SHARED", raising=False)
+    assert main(["cache"]) == 0
+    assert "4 entries" in capsys.readouterr().out and (folder / "stale.json").exists()
+    assert main(["cache", "--prune"]) == 0
+    assert "removed 7 file(s)" in capsys.readouterr().out and not (folder / "stale.json").exists()
+    folder.chmod(0o777)
+    try:
+        with pytest.raises(cache.CacheError, match="writable by others"):
+            cache.prune(folder)
+        assert main(["cache", "--prune"]) == 2
+        assert "writable by others" in capsys.readouterr().err
+    finally:
+        folder.chmod(0o700)
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", "")
+    assert main(["cache"]) == 0 and "disabled" in capsys.readouterr().out

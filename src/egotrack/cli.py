@@ -216,6 +216,24 @@ def _add_executor_arguments(parser: argparse.ArgumentParser) -> None:
                         help="address of a running Dask scheduler, e.g. tcp://host:8786 (implies --executor dask)")
 
 
+def _cache(args: argparse.Namespace) -> int:
+    from .codegen.cache import generator_fingerprint, survey
+
+    report = survey(remove=args.prune)
+    if report.folder is None:
+        print("the disk cache is disabled (EGOTRACK_CACHE_DIR is empty)")
+        return 0
+    mib = 1024 * 1024
+    print(f"cache folder {report.folder} (generator {generator_fingerprint()}): {report.entries} entries, "
+          f"{report.bytes / mib:.1f} MiB; {report.stale} written by other generators and never read again, "
+          f"{report.stale_bytes / mib:.1f} MiB with their numba files and leftovers")
+    if args.prune:
+        print(f"removed {report.removed} file(s)")
+    elif report.stale_bytes:
+        print("egotrack cache --prune removes them")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="egotrack", description="Target tracking in ego-relative coordinates.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -318,6 +336,13 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--no-figures", action="store_true", help="skip the figures")
     k.add_argument("--quiet", action="store_true", help="no progress bar")
     k.set_defaults(func=_track)
+    c = sub.add_parser("cache", help="what the cache of generated code holds; --prune removes stale entries",
+                       description="Count the entries of the cache folder (EGOTRACK_CACHE_DIR, or ~/.cache/egotrack) "
+                                   "and those written by other versions of the code generators, which are never read "
+                                   "again. --prune removes those (and their numba files); nothing else in the folder "
+                                   "is touched. See docs/reliability.md.")
+    c.add_argument("--prune", action="store_true", help="remove the stale entries")
+    c.set_defaults(func=_cache)
     return p
 
 

@@ -33,6 +33,11 @@ For other writers of cached files (the numba kernels of :mod:`egotrack.codegen.g
 :func:`cache_dir` applies the folder rule, :func:`write_verified` stores ``text`` under the same
 header rules and :func:`read_verified` returns the body of a verified file or ``None`` (with a
 :class:`CacheWarning` when the file exists but does not verify).
+
+Every change of the generators (an upgrade, an edit) changes every key, so entries of earlier
+generators are never read again; :func:`survey` counts them and :func:`prune` removes them
+(``egotrack cache --prune``), with the numba files of the kernel modules it removes. Only files
+with an egotrack-cache header of another generator are removed: nothing else in the folder.
 """
 
 from __future__ import annotations
@@ -42,8 +47,10 @@ import hashlib
 import os
 import stat
 import tempfile
+import time
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
@@ -256,3 +263,121 @@ def cached_text(key: str, suffix: str, build: Callable[[], str],
     if path is not None:
         write_verified(path, text)
     return text
+
+
+# -- stale entries ----------------------------------------------------------------------------------
+
+#: numba's cache files of a kernel module ``egotrack_kernels_<key>.py`` are
+#: ``__pycache__/egotrack_kernels_<key>.<function>-<line>.py<version>.nbi|nbc``.
+_KERNEL_MODULE_PREFIX = "egotrack_kernels_"
+#: A leftover temporary file (``.tmp-*``, from a write that was killed) older than this is removed.
+_TEMP_AGE_S = 3600.0
+
+
+@dataclass(frozen=True)
+class CacheSurvey:
+    """What a cache folder holds: ``entries`` egotrack entries (``bytes`` in all, numba's files
+    of the kernel modules included), of which ``stale`` were written by other generators and are
+    never read again; ``stale_bytes`` counts them, numba files of kernel modules that are gone
+    and old temporary files; ``removed`` files when :func:`prune` made it."""
+
+    folder: Path | None
+    entries: int = 0
+    bytes: int = 0
+    stale: int = 0
+    stale_bytes: int = 0
+    removed: int = 0
+
+
+def _entry_generator(path: Path) -> str | None:
+    """The generator fingerprint in the header of *path*, or None if it is no egotrack entry."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.readline(1024).decode("utf-8", "replace")
+    except OSError:
+        return None
+    if not head.startswith(_MAGIC + " "):
+        return None
+    fields = dict(f.partition("=")[::2] for f in head[len(_MAGIC) + 1:].split())
+    return fields.get("generator") if fields.get("name") == path.name else None
+
+
+def _numba_files(folder: Path, module: Path) -> list[Path]:
+    pycache = folder / "__pycache__"
+    return sorted(pycache.glob(f"{module.stem}.*")) if pycache.is_dir() else []
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+def survey(folder: str | Path | None = None, *, remove: bool = False) -> CacheSurvey:
+    """Count the egotrack entries of the cache folder (default :func:`cache_dir`) and those of
+    other generators; with ``remove``, delete the stale ones (see :func:`prune`).
+
+    Raises
+    ------
+    CacheError
+        If the folder cannot be trusted (see :func:`cache_dir`)."""
+    if folder is None:
+        folder = cache_dir()
+        if folder is None:
+            return CacheSurvey(None)
+    else:
+        folder = Path(folder)
+        _check_folder(folder)
+    if not folder.is_dir():
+        return CacheSurvey(folder)
+    current = generator_fingerprint()
+    entries = size = stale = stale_size = removed = 0
+    stale_paths: list[Path] = []
+    for path in sorted(folder.iterdir()):
+        if path.name.startswith(".tmp-") and path.is_file():
+            if time.time() - path.stat().st_mtime > _TEMP_AGE_S:
+                stale_paths.append(path)
+                stale_size += _size(path)
+            continue
+        gen = _entry_generator(path) if path.is_file() else None
+        if gen is None:
+            continue  # not ours: never touched
+        files = [path, *(_numba_files(folder, path) if path.name.startswith(_KERNEL_MODULE_PREFIX) else [])]
+        nbytes = sum(_size(f) for f in files)
+        entries += 1
+        size += nbytes
+        if gen != current:
+            stale += 1
+            stale_size += nbytes
+            stale_paths += files
+    pycache = folder / "__pycache__"
+    if pycache.is_dir():  # numba files of kernel modules that are gone (removed by hand, say)
+        for path in sorted(pycache.glob(f"{_KERNEL_MODULE_PREFIX}*")):
+            if not (folder / (path.name.split(".", 1)[0] + ".py")).exists():
+                stale_paths.append(path)
+                stale_size += _size(path)
+    if remove:
+        for path in stale_paths:
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+                removed += 1
+    return CacheSurvey(folder, entries, size, stale, stale_size, removed)
+
+
+def prune(folder: str | Path | None = None) -> CacheSurvey:
+    """Remove the entries of the cache folder (default :func:`cache_dir`) that other generators
+    wrote (an earlier egotrack, an edited one), the numba files of the kernel modules among them
+    (and of kernel modules that are gone) and temporary files of killed writes older than an hour;
+    no other file is touched.
+
+    Returns
+    -------
+    CacheSurvey
+        The folder as it was, and how many files were removed.
+
+    Raises
+    ------
+    CacheError
+        If the folder cannot be trusted (see :func:`cache_dir`)."""
+    return survey(folder, remove=True)
