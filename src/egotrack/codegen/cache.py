@@ -171,6 +171,13 @@ def _warn(message: str) -> None:
     warnings.warn(message, CacheWarning, stacklevel=3)
 
 
+def _header_fields(head: str) -> dict[str, str] | None:
+    """The ``key=value`` fields of an entry's header line, or None if it is no egotrack header."""
+    if not head.startswith(_MAGIC + " "):
+        return None
+    return dict(f.partition("=")[::2] for f in head[len(_MAGIC) + 1:].split())
+
+
 def _verify(path: Path, raw: bytes) -> tuple[str | None, str]:
     """(body, "") for a verified entry, else (None, what is wrong)."""
     if not raw:
@@ -180,9 +187,9 @@ def _verify(path: Path, raw: bytes) -> tuple[str | None, str]:
     except UnicodeDecodeError:
         return None, "the entry is not UTF-8 text"
     head, newline, body = text.partition("\n")
-    if not newline or not head.startswith(_MAGIC + " "):
+    fields = _header_fields(head) if newline else None
+    if fields is None:
         return None, "the entry has no egotrack-cache header (written by another version, or edited)"
-    fields = dict(f.partition("=")[::2] for f in head[len(_MAGIC) + 1:].split())
     if fields.get("name") != path.name:
         return None, f"the entry is for {fields.get('name')!r}, not {path.name!r}"
     if fields.get("generator") != generator_fingerprint():
@@ -267,9 +274,9 @@ def cached_text(key: str, suffix: str, build: Callable[[], str],
 
 # -- stale entries ----------------------------------------------------------------------------------
 
-#: numba's cache files of a kernel module ``egotrack_kernels_<key>.py`` are
-#: ``__pycache__/egotrack_kernels_<key>.<function>-<line>.py<version>.nbi|nbc``.
-_KERNEL_MODULE_PREFIX = "egotrack_kernels_"
+#: The file names of the numba backend's kernel modules begin with this
+#: (``egotrack_kernels_<key>.py``, :mod:`egotrack.codegen.generate`).
+KERNEL_MODULE_PREFIX = "egotrack_kernels_"
 #: A leftover temporary file (``.tmp-*``, from a write that was killed) older than this is removed.
 _TEMP_AGE_S = 3600.0
 
@@ -296,14 +303,14 @@ def _entry_generator(path: Path) -> str | None:
             head = fh.readline(1024).decode("utf-8", "replace")
     except OSError:
         return None
-    if not head.startswith(_MAGIC + " "):
-        return None
-    fields = dict(f.partition("=")[::2] for f in head[len(_MAGIC) + 1:].split())
-    return fields.get("generator") if fields.get("name") == path.name else None
+    fields = _header_fields(head.rstrip("\n"))
+    return fields.get("generator") if fields is not None and fields.get("name") == path.name else None
 
 
-def _numba_files(folder: Path, module: Path) -> list[Path]:
-    pycache = folder / "__pycache__"
+def numba_files(module: Path) -> list[Path]:
+    """numba's cache files of the module file *module*:
+    ``__pycache__/<stem>.<function>-<line>.py<version>.nbi|nbc`` beside it."""
+    pycache = module.parent / "__pycache__"
     return sorted(pycache.glob(f"{module.stem}.*")) if pycache.is_dir() else []
 
 
@@ -343,7 +350,7 @@ def survey(folder: str | Path | None = None, *, remove: bool = False) -> CacheSu
         gen = _entry_generator(path) if path.is_file() else None
         if gen is None:
             continue  # not ours: never touched
-        files = [path, *(_numba_files(folder, path) if path.name.startswith(_KERNEL_MODULE_PREFIX) else [])]
+        files = [path, *(numba_files(path) if path.name.startswith(KERNEL_MODULE_PREFIX) else [])]
         nbytes = sum(_size(f) for f in files)
         entries += 1
         size += nbytes
@@ -353,7 +360,7 @@ def survey(folder: str | Path | None = None, *, remove: bool = False) -> CacheSu
             stale_paths += files
     pycache = folder / "__pycache__"
     if pycache.is_dir():  # numba files of kernel modules that are gone (removed by hand, say)
-        for path in sorted(pycache.glob(f"{_KERNEL_MODULE_PREFIX}*")):
+        for path in sorted(pycache.glob(f"{KERNEL_MODULE_PREFIX}*")):
             if not (folder / (path.name.split(".", 1)[0] + ".py")).exists():
                 stale_paths.append(path)
                 stale_size += _size(path)

@@ -35,7 +35,15 @@ import numpy as np
 import sympy as sp
 
 from ..errors import unknown
-from .cache import CacheWarning, cache_dir, cached_text, read_verified, write_verified
+from .cache import (
+    KERNEL_MODULE_PREFIX,
+    CacheWarning,
+    cache_dir,
+    cached_text,
+    numba_files,
+    read_verified,
+    write_verified,
+)
 from .ir import Kernel, KernelBuilder
 from .printers import numba_module, numpy_module
 
@@ -241,7 +249,7 @@ def _numba_module(ks: KernelSet):
     if ks._module is not None:
         return ks._module
     folder = cache_dir()
-    name = "egotrack_kernels_" + ks.key.replace("-", "_")
+    name = KERNEL_MODULE_PREFIX + ks.key.replace("-", "_")
     path = folder / f"{name}.py" if folder is not None else None
     stored = path is not None and (read_verified(path) == ks.text or write_verified(path, ks.text))
     if not stored:  # no cache folder, or its name blocked: a module for this process only
@@ -289,7 +297,7 @@ def _numba_kernel(ks: KernelSet, name: str) -> Callable:
 
 def _purge_numba_cache(path: Path) -> int:
     count = 0
-    for p in (path.parent / "__pycache__").glob(f"{path.stem}.*"):
+    for p in numba_files(path):
         try:
             p.unlink()
             count += 1
