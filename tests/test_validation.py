@@ -32,22 +32,19 @@ def _stack(seed: int, n: int, dim: int, fault: str, where: int) -> np.ndarray:
     return P
 
 
-def _numpy_accepts(P, dim, definite, monkeypatch) -> bool:
-    with monkeypatch.context() as m:
-        m.setenv("EGOTRACK_BACKEND", "numpy")
-        try:
-            validation.covariance("P", P, dim, P.shape[0], definite=definite)
-            return True
-        except InputError:
-            return False
-
-
 def _accepts(P, dim, definite) -> bool:
     try:
         validation.covariance("P", P, dim, P.shape[0], definite=definite)
         return True
     except InputError:
         return False
+
+
+def _numpy_accepts(P, dim, definite, monkeypatch) -> bool:
+    """The decision of the NumPy checks alone (the screen is off with the NumPy backend)."""
+    with monkeypatch.context() as m:
+        m.setenv("EGOTRACK_BACKEND", "numpy")
+        return _accepts(P, dim, definite)
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)

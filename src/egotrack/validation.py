@@ -86,8 +86,9 @@ DEFINITE_MARGIN = 1e-12
 
 
 def _screen_passes(arr: np.ndarray, tol: float, shift: float) -> bool:
-    """Whether the compiled screen (``_covariance_screen``) accepts every matrix of *arr*."""
-    if os.environ.get("EGOTRACK_BACKEND") == "numpy" or arr.dtype != np.float64 or arr.ndim != 3:
+    """Whether the compiled screen (``_covariance_screen``) accepts every matrix of the float64
+    stack *arr* (N, n, n)."""
+    if os.environ.get("EGOTRACK_BACKEND") == "numpy":
         return False
     from ._covariance_screen import covariances_pass
 

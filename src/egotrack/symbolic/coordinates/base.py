@@ -52,11 +52,10 @@ class CoordinateMap(ABC):
 
     def definition(self, target: GlobalModel) -> str:
         """Canonical text of the map for *target* (a cache key); made once per map and target."""
-        memo = self.__dict__.setdefault("_definitions", {})
-        text = memo.get(target.definition())
-        if text is None:
-            text = memo[target.definition()] = self._definition(target)
-        return text
+        memo, key = self.__dict__.setdefault("_definitions", {}), target.definition()
+        if key not in memo:
+            memo[key] = self._definition(target)
+        return memo[key]
 
     def _definition(self, target: GlobalModel) -> str:
         xt, _ = target.symbols("__m")
