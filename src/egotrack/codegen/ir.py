@@ -200,13 +200,4 @@ class KernelBuilder:
         return self.kernel
 
 
-def symmetric(m: sp.Matrix) -> sp.Matrix:
-    """The upper triangle of *m* mirrored (the algebra of P computes each pair once)."""
-    out = sp.Matrix(m)
-    for i in range(m.shape[0]):
-        for j in range(i):
-            out[i, j] = out[j, i]
-    return out
-
-
-__all__ = ["Finite", "Input", "Kernel", "KernelBuilder", "Output", "Positive", "Select", "Wrap", "symmetric"]
+__all__ = ["Finite", "Input", "Kernel", "KernelBuilder", "Output", "Positive", "Select", "Wrap"]

@@ -50,7 +50,7 @@ from ..geometry import wrap_angle
 from ..symbolic.coordinates import rotation
 from ..symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
 from ..symbolic.models import GlobalModel, Kinematics
-from .core import Gaussian, reset_to_prior
+from .core import Gaussian, reset_to_prior, symmetric
 
 #: Heading-model states that :func:`state_from_kinematics` can fill, by name (after x, y, psi).
 HEADING_COMPONENTS = ("psi_dot", "v", "a")
@@ -207,7 +207,7 @@ class StateConversion:
             Py = J @ P @ Jt
             if P_ego is not None:
                 Py = Py + Je @ P_ego @ np.swapaxes(Je, 1, 2)
-        y, Py, reset = reset_to_prior(y, 0.5 * (Py + np.swapaxes(Py, 1, 2)), self._cap, self._prior)
+        y, Py, reset = reset_to_prior(y, symmetric(Py), self._cap, self._prior)
         if reference is not None and np.any(reset):
             y = np.where(reset, reference, y)
         if not cross:

@@ -32,7 +32,7 @@ from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..sensors import Sensor
 from . import kernels
-from .core import Gaussian, History, Update, _update_result, frozen, predict, update
+from .core import Gaussian, History, Update, _update_result, frozen, predict, symmetric, update
 
 
 class FilterWarning(UserWarning):
@@ -413,18 +413,6 @@ class ExtendedKalmanFilter:
                x, P, innov, S, nis, ll, status)
         return self._finish(state, x, P, status, innov, S, nis, ll, m)
 
-    def prepare(self, sensor: Sensor | None = None, *, ego_covariance: bool = False) -> None:
-        """Compile (or load from the cache) the kernels now: the predict kernel and, with a
-        *sensor*, its update and step kernels (``ego_covariance``: the variant that adds the
-        ego's uncertainty to R, for sensors that see the ego). Pipelines call this before they
-        start worker processes, so that the workers load the kernels instead of compiling them."""
-        self._predict_kernel()
-        if sensor is not None:
-            self._check_sensor(sensor)
-            pair = self._pair_kernels(sensor, bool(ego_covariance and sensor.n_aux))
-            for name in ("update", "step"):
-                pair[name]  # compiled (or loaded) on first access
-
     # -- the public steps -------------------------------------------------------------------
 
     def predict(self, state: Gaussian, dt, x_ego=None, P_ego=None) -> Gaussian:
@@ -556,7 +544,7 @@ class ExtendedKalmanFilter:
         S = H @ state.P @ np.swapaxes(H, 1, 2) + sensor.R
         if pu is not None:
             S = S + H_aux @ pu @ np.swapaxes(H_aux, 1, 2)
-        return MeasurementPrediction(z_pred, 0.5 * (S + np.swapaxes(S, 1, 2)), H)
+        return MeasurementPrediction(z_pred, symmetric(S), H)
 
 
     def run(self, initial: Gaussian, dt, z, sensor: Sensor, *, x_ego=None, P_ego=None, mask=None,

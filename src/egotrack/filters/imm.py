@@ -306,9 +306,7 @@ class InteractingMultipleModel:
                 raise InputError("x_ego: this IMM's modes live in state spaces whose conversion depends on the ego "
                                  "state; pass x_ego (and P_ego)")
             return np.zeros((n, n_ego)), None
-        if isinstance(x_ego, Gaussian) or P_ego is not None:  # a checked Gaussian is taken as it is
-            return ego_arrays(x_ego, P_ego, n_ego, n)
-        return check.batch("x_ego", x_ego, n_ego, n), None
+        return ego_arrays(x_ego, P_ego, n_ego, n, need_covariance=False)  # a checked Gaussian as it is
 
     def _checked_ego(self, x_ego, P_ego, n: int):
         """The ego arguments to hand on to the modes, conversions and sensors of one call: checked

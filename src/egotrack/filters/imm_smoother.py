@@ -50,7 +50,7 @@ import numpy as np
 from .. import validation as check
 from ..errors import InputError
 from ..geometry import wrap_angle
-from .core import Gaussian
+from .core import Gaussian, predict, symmetric
 from .imm import IMMHistory, InteractingMultipleModel
 from .mixture import align_branch, difference, moment_match
 
@@ -80,12 +80,8 @@ def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarr
     else:
         y, Py, cross = conv.moments(x, P, xe, pe, cross=True, reference=x_j)
     F, A, Q = imm.filters[j].process.terms(y, dt, xe, pe)
-    x_pred = np.array(F, dtype=float)
-    for a in imm.models[j].angle_indices:
-        x_pred[:, a] = wrap_angle(x_pred[:, a])
-    At = np.swapaxes(A, 1, 2)
-    P_pred = A @ Py @ At + Q
-    return x_pred, 0.5 * (P_pred + np.swapaxes(P_pred, 1, 2)), cross @ At
+    prediction = predict(F, A, Py, Q, imm.models[j].angle_indices)
+    return prediction.x, prediction.P, cross @ np.swapaxes(A, 1, 2)
 
 
 def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
@@ -193,7 +189,7 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
                     x_ij[:, a] = wrap_angle(x_ij[:, a])
                 P_ij = Ps[i][k] + G @ (P_next - Pp) @ np.swapaxes(G, 1, 2)
                 cand_x.append(x_ij)
-                cand_P.append(0.5 * (P_ij + np.swapaxes(P_ij, 1, 2)))
+                cand_P.append(symmetric(P_ij))
             xm, Pm = moment_match(W[:, i, :], np.stack(cand_x, axis=1), np.stack(cand_P, axis=1),
                                   angle_indices=imm.models[i].angle_indices, symmetry=imm.symmetries[i])
             new_x.append(xm)

@@ -19,7 +19,7 @@ from .. import validation as check
 from ..compiled.relative import RelativeModel
 from ..defaults import unmeasured_sigma
 from ..errors import InputError, ModelError
-from .core import Gaussian, reset_to_prior
+from .core import Gaussian, reset_to_prior, symmetric
 
 
 def _position_only(z, R, name: str = "z") -> tuple[np.ndarray, np.ndarray]:
@@ -131,5 +131,5 @@ def initialize_two_point(model: RelativeModel, z0, z1, dt: float, x_ego, R) -> G
     prior = np.array([unmeasured_sigma(s) ** 2 for s in model.state_names])
     cap = prior.copy()
     cap[:2] = np.inf  # the position is measured
-    x, P, _ = reset_to_prior(x, 0.5 * (P + np.swapaxes(P, 1, 2)), cap, prior)
+    x, P, _ = reset_to_prior(x, symmetric(P), cap, prior)
     return Gaussian(x, P)

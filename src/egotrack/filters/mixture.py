@@ -29,6 +29,7 @@ import numpy as np
 
 from ..geometry import wrap_angle
 from ..symbolic.models import is_angle_name
+from .core import symmetric
 
 
 def heading_symmetry(state_names: Sequence[str]) -> tuple[int, np.ndarray] | None:
@@ -109,7 +110,7 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None
     e = d - shift[:, None, :]
     spread = np.einsum("nk,nki,nkj->nij", w, e, e)
     cov = spread if covs is None else np.einsum("nk,nkij->nij", w, covs) + spread
-    return mean, 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    return mean, symmetric(cov)
 
 
 __all__ = ["align_branch", "difference", "heading_symmetry", "moment_match"]

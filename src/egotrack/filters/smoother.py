@@ -30,6 +30,7 @@ from ..errors import InputError
 from ..geometry import wrap_angle
 from .core import Gaussian, predict, symmetric, update
 from .ekf import ExtendedKalmanFilter
+from .mixture import difference
 from .run import History, run_filter
 
 
@@ -209,12 +210,6 @@ def check_trajectory(name: str, value, ekf: ExtendedKalmanFilter) -> np.ndarray:
     return arr
 
 
-def _wrapped(d: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
-    for i in angle_indices:
-        d[..., i] = wrap_angle(d[..., i])
-    return d
-
-
 @dataclass(frozen=True)
 class LinearizedPass:
     """A Kalman filter linearised about a nominal trajectory, K steps, N tracks: filtered ``x``
@@ -303,14 +298,14 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
         F, A, Q = F_flat.reshape(K - 1, N, n), A_flat.reshape(K - 1, N, n, n), Q_flat.reshape(K - 1, N, n, n)
     angles = ekf.angle_indices
     for k in range(1, K):
-        d = _wrapped(xs[k - 1] - nom[k - 1], angles)
+        d = difference(xs[k - 1], nom[k - 1], angles)
         prior = predict(F[k - 1] + np.einsum("nij,nj->ni", A[k - 1], d), A[k - 1], Ps[k - 1], Q[k - 1], angles)
         x_pred[k - 1], P_pred[k - 1] = prior.x, prior.P
         if z is None:
             z_k = z_pred = hz[k]
         else:
             z_k = zz[k]
-            z_pred = hz[k] + np.einsum("nij,nj->ni", H[k], _wrapped(prior.x - nom[k], angles))
+            z_pred = hz[k] + np.einsum("nij,nj->ni", H[k], difference(prior.x, nom[k], angles))
         post = update(prior, z_k, z_pred, H[k], R[k], masks[k], sensor.angle_components, angles)
         xs[k], Ps[k] = post.state.x, post.state.P
     return LinearizedPass(xs, Ps, x_pred, P_pred, A)
