@@ -22,8 +22,7 @@ import numpy as np
 
 from egotrack.experiments.config import EvaluationConfig, load_config
 from egotrack.experiments.evaluation import evaluate_recording
-from egotrack.experiments.evaluation.run import EGO_FIELDS
-from egotrack.experiments.setup import NoiseModel, ego_estimator, ego_sensor
+from egotrack.experiments.setup import EGO_FIELDS, NoiseModel, ego_estimator, ego_sensor
 from egotrack.experiments.study import reference_trajectories, run_study
 from egotrack.filters import run_filter
 from egotrack.recordings import load, local_poly_derivatives

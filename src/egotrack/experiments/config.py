@@ -13,6 +13,7 @@ allowed, and unknown fields are errors too (a typo must not silently fall back t
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,6 +93,11 @@ class FilterConfig(Settings):
     smoother_iterations: int = setting(
         0, "RTS smoother: Gauss-Newton iterations after the EKF-RTS pass (the iterated smoother, docs/bounds.md); "
            "0: the plain EKF-RTS smoother", integer(0, 20))
+
+
+def top_variant(variants: Sequence[str]) -> str:
+    """The variant the headline figures come from: "exact" when it is run, else the first."""
+    return "exact" if "exact" in variants else variants[0]
 
 
 def _model_list(v: Any) -> tuple[str, ...]:

@@ -20,7 +20,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ..simulation.scenarios import STOP_BRAKE_S, STOP_PULL_AWAY_S, STOP_STANDSTILL_S
-from .config import StudyConfig
+from .config import StudyConfig, top_variant
 from .outputs import json_text, write_atomically
 from .study import POOR_CONDITION, StudyResult, run_study
 
@@ -89,7 +89,7 @@ def run_observability(cfg: StudyConfig, *, executor: Executor | None = None, wor
     configured model without C (``global_vs_relative["relative_model"]`` says which)."""
     main = run_study(cfg, executor=executor, workers=workers, progress=progress, global_baseline=True)
     stop = run_study(stopping_config(cfg), executor=executor, workers=workers, global_baseline=True)
-    variant = "exact" if "exact" in cfg.variants else cfg.variants[0]
+    variant = top_variant(cfg.variants)
     model = _relative_model(cfg.models)
     g, r = main.position_var["global"], main.position_var[f"{variant}/{model}"]
     return {"variant": variant, "study": _table_rows(main, variant), "stopping": _stop_window(stop, cfg.dt_s),

@@ -79,6 +79,23 @@ def ego_sensor(sigmas: dict[str, float | None]) -> Sensor:
     return proprioceptive(**sigmas)
 
 
+#: Recording fields of the proprioceptive channels.
+EGO_FIELDS = {"yaw_rate": "yaw_rate", "speed": "speed", "longitudinal_acceleration": "accel_lon",
+              "lateral_acceleration": "accel_lat"}
+#: Floor for a noise level estimated from the data (m).
+MIN_SIGMA_M = 0.05
+
+
+def recording_ego_sensor(cfg, ground_truth: bool) -> tuple[tuple[str, ...], Sensor]:
+    """The proprioceptive channels used on a recording (all of :data:`EGO_FIELDS` where a
+    ground truth is simulated from, else the car's own yaw rate, speed and longitudinal
+    acceleration) and their sensor, with the noise of *cfg*'s ``*_std_*`` fields."""
+    channels = tuple(EGO_FIELDS) if ground_truth else ("yaw_rate", "speed", "longitudinal_acceleration")
+    sigmas = {"yaw_rate": cfg.yaw_rate_std_radps, "speed": cfg.speed_std_mps,
+              "longitudinal_acceleration": cfg.accel_lon_std_mps2, "lateral_acceleration": cfg.accel_lat_std_mps2}
+    return channels, ego_sensor({c: (sigmas[c] if c in channels else None) for c in sigmas})
+
+
 def ego_estimator(sensor: Sensor, noise: NoiseModel) -> EgoEstimator:
     """The CTRA ego EKF on *sensor*."""
     return EgoEstimator(sensor, np.diag(noise.ego))

@@ -31,7 +31,7 @@ from ..filters.imm_smoother import smooth_imm
 from ..filters.smoother import iterated_rts_smoother, rts_smoother_many
 from ..geometry import global_to_ego
 from ..simulation.scenarios import cartesian, generate
-from .config import StudyConfig
+from .config import StudyConfig, top_variant
 from .executors import Progress, map_tasks
 from .setup import (
     BOUND_MODEL,
@@ -345,7 +345,7 @@ class StudyResult:
             [K] * J, relative_model(cfg.imm.models[cfg.imm.output], variant=cfg.imm.variant).n))
         out["mode_probability_mean"] = [float(v) for v in d["mode_probabilities"].mean(axis=(0, 1))]
         out["smoother"] = summarize(d["smooth_delta"], d["smooth_nees"])
-        top = "exact" if "exact" in cfg.variants else cfg.variants[0]
+        top = top_variant(cfg.variants)
         kinds = np.asarray(self.kinds)
         by_kind = {}
         for kind in dict.fromkeys(self.kinds):
@@ -374,11 +374,11 @@ class StudyResult:
     def summary(self) -> dict:
         cfg = self.config
         variants = {v: {m: self.metrics(v, m) for m in cfg.models} for v in cfg.variants}
-        top = variants.get("exact") or variants[cfg.variants[0]]
-        top_variant = "exact" if "exact" in cfg.variants else cfg.variants[0]
+        top_name = top_variant(cfg.variants)
+        top = variants[top_name]
         extra = {}
         if self.smooth_delta:
-            extra["smoother"] = {m: self.smoother_metrics(top_variant, m) for m in cfg.models}
+            extra["smoother"] = {m: self.smoother_metrics(top_name, m) for m in cfg.models}
         if self.global_delta is not None:
             extra["global_baseline"] = summarize(self.global_delta)
         if self.bound:

@@ -48,16 +48,11 @@ from ..simulation.scenes import Scene, recording_scenes, synthetic_recording
 from ..tracking import Initiator, ScanResult, Tracker
 from .config import TrackingConfig
 from .executors import map_tasks
-from .setup import NoiseModel, ego_estimator, ego_sensor, tracking_filter
+from .setup import EGO_FIELDS, MIN_SIGMA_M, NoiseModel, ego_estimator, recording_ego_sensor, tracking_filter
 
 #: Tracker names (the keys of results.json's ``trackers``).
 EGOTRACK_TRACKERS = {"gnn": "egotrack-gnn", "jpda": "egotrack-jpda"}
 STONESOUP_TRACKERS = ("stonesoup-naive-cv", "stonesoup-egotrack-model")
-#: Ego channels and the recording fields they come from.
-EGO_FIELDS = {"yaw_rate": "yaw_rate", "speed": "speed", "longitudinal_acceleration": "accel_lon",
-              "lateral_acceleration": "accel_lat"}
-#: Real detections: the floor of the noise level estimated from the data (m, as ``egotrack evaluate``).
-MIN_SIGMA_M = 0.05
 #: Scene names ``--scene`` accepts.
 SCENES = ("synthetic",)
 
@@ -106,9 +101,7 @@ NOISE = NoiseModel()
 def _ego(scene: Scene, cfg: TrackingConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict]:
     """The ego EKF on the scene's proprioception: synthetic noise on ground-truth scenes, the car's
     own yaw rate, speed and longitudinal acceleration on real ones (comma2k19)."""
-    channels = tuple(EGO_FIELDS) if scene.ground_truth else ("yaw_rate", "speed", "longitudinal_acceleration")
-    sig = {"yaw_rate": cfg.yaw_rate_std_radps, "speed": cfg.speed_std_mps,
-           "longitudinal_acceleration": cfg.accel_lon_std_mps2, "lateral_acceleration": cfg.accel_lat_std_mps2}
+    channels, sensor = recording_ego_sensor(cfg, scene.ground_truth)
     e = scene.ego.at(scene.t)
     prop = np.column_stack([e[EGO_FIELDS[c]] for c in channels])
     for c in range(prop.shape[1]):  # holes (outside a stream's span): nearest values
@@ -117,7 +110,6 @@ def _ego(scene: Scene, cfg: TrackingConfig, rng: np.random.Generator) -> tuple[n
             raise TrackingError(f"{scene.name}: no {channels[c]} for the ego estimator")
         if np.any(bad):
             prop[bad, c] = np.interp(scene.t[bad], scene.t[~bad], prop[~bad, c])
-    sensor = ego_sensor({c: (sig[c] if c in channels else None) for c in sig})
     if scene.ground_truth:
         prop = prop + rng.standard_normal(prop.shape) * np.sqrt(np.diag(sensor.R))
     est = ego_estimator(sensor, NOISE)

@@ -7,13 +7,14 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from ..config import top_variant
 from ..outputs import json_text, write_atomically
 from .result import EvaluationResult
 
 
 def _figures(res: EvaluationResult, folder: Path) -> list[str]:
     names = []
-    top = "exact" if "exact" in res.config.variants else res.config.variants[0]
+    top = top_variant(res.config.variants)
     # tracks in the ego frame: the longest few
     lengths = res.mask.sum(axis=0)
     show = np.argsort(-lengths, kind="stable")[:4]

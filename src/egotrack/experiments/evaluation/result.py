@@ -8,7 +8,7 @@ import numpy as np
 
 from ...analysis.metrics import anees_interval, error_metrics, nis_metrics
 from ...symbolic.derive import PAPER_MODELS
-from ..config import EvaluationConfig
+from ..config import EvaluationConfig, top_variant
 from ..setup import BOUND_MODEL
 
 #: Targets slower than this over ground (m/s) count as "slow" in the segment split (CommonRoad).
@@ -137,7 +137,7 @@ class EvaluationResult:
 
     def summary(self) -> dict:
         variants = {v: {m: self.model_metrics(f"{v}/{m}") for m in self.config.models} for v in self.config.variants}
-        top = variants.get("exact") or variants[self.config.variants[0]]
+        top = variants[top_variant(self.config.variants)]
         out = {
             "recording": {"format": self.format, "name": self.name, "path": self.path},
             "ground_truth": self.ground_truth,
@@ -157,8 +157,8 @@ class EvaluationResult:
             out["segments"] = self.segment_metrics()
             out["ordering"] = self.ordering()
         if self.smooth_delta:
-            top_variant = "exact" if "exact" in self.config.variants else self.config.variants[0]
-            out["smoother"] = {m: self.smoother_metrics(f"{top_variant}/{m}") for m in self.config.models}
+            top_name = top_variant(self.config.variants)
+            out["smoother"] = {m: self.smoother_metrics(f"{top_name}/{m}") for m in self.config.models}
         if "imm" in self.nis:
             out["imm"] = self.imm_metrics()
         if self.bound:

@@ -19,14 +19,16 @@ from ...recordings import VEHICLE_CATEGORIES, EgoMotion, Recording
 from ..config import EvaluationConfig
 from ..setup import (
     BOUND_MODEL,
+    EGO_FIELDS,
+    MIN_SIGMA_M,
     NoiseModel,
     ego_estimator,
-    ego_sensor,
     global_baseline,
     global_baseline_initial,
     imm_filter,
     imm_initial,
     initial_estimate,
+    recording_ego_sensor,
     relative_filter,
 )
 from .alignment import align_targets, hcat
@@ -36,11 +38,6 @@ from .truth import aligned_truth
 GROUND_TRUTH_FORMATS = ("av2", "commonroad")
 #: Synthetic position noise of ground-truth runs when none is configured (m).
 DEFAULT_POSITION_STD_M = 0.3
-#: Floor for a noise level estimated from the data (m).
-MIN_SIGMA_M = 0.05
-#: Recording fields of the proprioceptive channels.
-EGO_FIELDS = {"yaw_rate": "yaw_rate", "speed": "speed", "longitudinal_acceleration": "accel_lon",
-              "lateral_acceleration": "accel_lat"}
 
 
 class EvaluationError(EgotrackError, ValueError):
@@ -81,7 +78,7 @@ def _run_one(ego: EgoMotion, targets, grid: np.ndarray, cfg: EvaluationConfig, *
              position_std: tuple[float, float], rng: np.random.Generator, label: str = "") -> _Run | None:
     """Ego EKF on *grid*, then A/B/C (and the global baseline) on every suitable target."""
     noise = _noise(cfg)
-    channels = (tuple(EGO_FIELDS) if ground_truth else ("yaw_rate", "speed", "longitudinal_acceleration"))
+    channels, sensor_e = recording_ego_sensor(cfg, ground_truth)
     e = ego.at(grid)
     prop = np.column_stack([e[EGO_FIELDS[c]] for c in channels])
     good = np.all(np.isfinite(prop), axis=1)
@@ -93,9 +90,6 @@ def _run_one(ego: EgoMotion, targets, grid: np.ndarray, cfg: EvaluationConfig, *
         for c in range(prop.shape[1]):
             bad = ~np.isfinite(prop[:, c])
             prop[bad, c] = np.interp(grid[bad], grid[~bad], prop[~bad, c])
-    sigmas = {"yaw_rate": cfg.yaw_rate_std_radps, "speed": cfg.speed_std_mps,
-              "longitudinal_acceleration": cfg.accel_lon_std_mps2, "lateral_acceleration": cfg.accel_lat_std_mps2}
-    sensor_e = ego_sensor({c: (sigmas[c] if c in channels else None) for c in sigmas})
     z_ego = prop + (rng.standard_normal(prop.shape) * np.sqrt(np.diag(sensor_e.R)) if ground_truth else 0.0)
     est = ego_estimator(sensor_e, noise)
     dt_grid = np.r_[cfg.dt_s, np.diff(grid)]
