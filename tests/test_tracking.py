@@ -66,7 +66,8 @@ def _near(result, p, tol):
 
 # -- gating and association against brute force -----------------------------------------------
 
-def test_gating_equals_a_loop_over_pairs_with_wrapped_angles():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_gating_equals_a_loop_over_pairs_with_wrapped_angles(compiled):
     rng = np.random.default_rng(0)
     T, D, m = 5, 40, 3
     z_pred = rng.normal(size=(T, m)) * 5
@@ -75,7 +76,7 @@ def test_gating_equals_a_loop_over_pairs_with_wrapped_angles():
     S = A @ np.swapaxes(A, 1, 2) + np.eye(m)
     dets = z_pred[rng.integers(0, T, D)] + rng.normal(size=(D, m)) * 1.5
     dets[:, 1] = wrap_angle(dets[:, 1])
-    g = gate(z_pred, S, dets, 9.0, angle_components=(1,))
+    g = gate(z_pred, S, dets, 9.0, angle_components=(1,), compiled=compiled)
     expect = []
     for t in range(T):
         for d in range(D):
@@ -109,12 +110,14 @@ def _events(g, r):
             yield choice, sum(r[k] for k in choice if k is not None)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("seed", range(8))
-def test_gnn_is_the_most_likely_joint_event(seed):
+def test_gnn_is_the_most_likely_joint_event(seed, compiled):
     rng = np.random.default_rng(seed)
-    g, r = _random_gating(rng, 4, 5)
+    # dense gates share detections (clusters, the assignment); sparse ones mostly do not
+    g, r = _random_gating(rng, 4, 5 if seed % 2 else 12, density=0.5 if seed % 2 else 0.15)
     best = max(_events(g, r), key=lambda e: e[1])
-    assigned = gnn(g, r)
+    assigned = gnn(g, r, compiled=compiled)
     got = sum(r[np.flatnonzero((g.track == t) & (g.detection == assigned[t]))[0]] for t in range(4)
               if assigned[t] >= 0)
     assert got == pytest.approx(best[1], abs=1e-12)
@@ -161,13 +164,14 @@ def test_clusters_are_connected_components():
     assert len({lab[0], lab[2], lab[3], lab[4]}) == 4
 
 
-def test_pairing_is_nearest_first_and_one_to_one():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_pairing_is_nearest_first_and_one_to_one(compiled):
     prev = np.array([[0.0, 0.0], [10.0, 0.0]])
     cur = np.array([[0.5, 0.0], [0.2, 0.0], [30.0, 0.0]])
-    ip, ic = pair_detections(prev, cur, 2.0)
+    ip, ic = pair_detections(prev, cur, 2.0, compiled=compiled)
     assert list(zip(ip, ic, strict=True)) == [(0, 1)]
     big = np.random.default_rng(0).uniform(0, 100, size=(200, 2))  # the k-d tree path
-    ip, ic = pair_detections(big, big + 0.01, 0.5)
+    ip, ic = pair_detections(big, big + 0.01, 0.5, compiled=compiled)
     assert len(ip) == 200 and np.all(ip == ic)
 
 

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from .. import validation as check
@@ -115,21 +117,45 @@ def initialize_two_point(model: RelativeModel, z0, z1, dt: float, x_ego, R) -> G
     if not hasattr(model.kernels, "from_motion"):
         raise ModelError(f"two-point initialisation needs the target model {model.dynamics.target.name!r} to "
                          "define from_motion (the state for a position and velocity over ground)")
-    n = z1.shape[0]
-    xe = check.batch("x_ego", x_ego, model.n_ego, n)
-    dt = float(dt)
-    x, J, M = model.kernels.from_motion(z1, (z1 - z0) / dt, xe)
+    xe = check.batch("x_ego", x_ego, model.n_ego, z1.shape[0])
+    return two_point_estimate(model, z0, z1, float(dt), xe, R)
+
+
+def two_point_estimate(model: RelativeModel, z0: np.ndarray, z1: np.ndarray, dt: float, x_ego: np.ndarray,
+                       R: np.ndarray) -> Gaussian:
+    """:func:`initialize_two_point` on inputs already checked (float arrays of the right shapes,
+    dt > 0, R positive definite, a model with ``from_motion``): the tracker's births, which
+    check a scan's detections and the sensor's R once."""
+    x, J, M = model.kernels.from_motion(z1, (z1 - z0) / dt, x_ego)
     # cov of (z1, v = (z1 - z0)/dt) with z0, z1 independent, each with covariance R
-    C = np.block([[R, R / dt], [R / dt, 2 * R / dt**2]])
+    C = np.empty((4, 4))
+    C[:2, :2] = R
+    C[:2, 2:] = C[2:, :2] = R / dt
+    C[2:, 2:] = 2 * R / dt**2
     P = J @ C @ np.swapaxes(J, 1, 2)
-    unmeasured = [i for i in range(len(model.target_state_names)) if i not in model.motion_components]
+    unmeasured, unmeasured_prior, prior, cap = _two_point_priors(model)
     if unmeasured:
-        prior = np.diag([unmeasured_sigma(model.target_state_names[i]) ** 2 for i in unmeasured])
         Mu = M[:, :, unmeasured]
-        P = P + Mu @ prior @ np.swapaxes(Mu, 1, 2)
-    # a component known worse than its unmeasured prior (or not at all: 0/0 at zero speed) gets that prior
-    prior = np.array([unmeasured_sigma(s) ** 2 for s in model.state_names])
-    cap = prior.copy()
-    cap[:2] = np.inf  # the position is measured
+        P = P + Mu @ unmeasured_prior @ np.swapaxes(Mu, 1, 2)
     x, P, _ = reset_to_prior(x, symmetric(P), cap, prior)
     return Gaussian(x, P)
+
+
+_PRIORS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _two_point_priors(model: RelativeModel) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
+    """Once per model: the target components the motion does not determine and their prior
+    covariance; the relative state's prior variances, and the caps above which a component is
+    reset to them (a component known worse than its prior, or not at all: 0/0 at zero speed;
+    never the measured position)."""
+    if model not in _PRIORS:
+        unmeasured = [i for i in range(len(model.target_state_names)) if i not in model.motion_components]
+        unmeasured_prior = np.diag([unmeasured_sigma(model.target_state_names[i]) ** 2 for i in unmeasured])
+        prior = np.array([unmeasured_sigma(s) ** 2 for s in model.state_names])
+        cap = prior.copy()
+        cap[:2] = np.inf
+        for a in (unmeasured_prior, prior, cap):
+            a.setflags(write=False)
+        _PRIORS[model] = (unmeasured, unmeasured_prior, prior, cap)
+    return _PRIORS[model]

@@ -60,16 +60,17 @@ def clusters(gating: Gating) -> Clusters:
     T = gating.n_tracks
     label = np.arange(T)
     t, d = gating.track, gating.detection
-    if t.size:
-        det_label = np.full(gating.n_detections, T)
-        while True:
-            det_label[d] = T
-            np.minimum.at(det_label, d, label[t])
-            new = label.copy()
-            np.minimum.at(new, t, det_label[d])
-            if np.array_equal(new, label):
-                break
-            label = new
+    if t.size == 0 or np.bincount(d).max() == 1:  # no detection in two gates: every track alone
+        return Clusters(label, np.ones(T, dtype=np.intp))
+    det_label = np.full(gating.n_detections, T)
+    while True:
+        det_label[d] = T
+        np.minimum.at(det_label, d, label[t])
+        new = label.copy()
+        np.minimum.at(new, t, det_label[d])
+        if np.array_equal(new, label):
+            break
+        label = new
     _, track_label = np.unique(label, return_inverse=True)
     return Clusters(track_label, np.bincount(track_label))
 
@@ -94,7 +95,7 @@ def _single(gating: Gating, cl: Clusters) -> np.ndarray:
     return np.flatnonzero(cl.size[cl.track_label[gating.track]] == 1)
 
 
-def gnn(gating: Gating, r: np.ndarray) -> np.ndarray:
+def gnn(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
     """Global nearest neighbour (module docstring).
 
     Parameters
@@ -103,22 +104,41 @@ def gnn(gating: Gating, r: np.ndarray) -> np.ndarray:
         The gated pairs.
     r : numpy.ndarray, shape (G,)
         Their log-likelihood ratios (:func:`pair_log_ratio`).
+    compiled : bool
+        When no detection lies in two gates (every track alone), decide in one compiled call
+        (:func:`.compiled.alone_assignment`, the same assignment).
 
     Returns
     -------
     numpy.ndarray, shape (T,)
         The detection assigned to each track, -1 for none.
     """
+    pair = gnn_pairs(gating, r, compiled=compiled)
     assigned = np.full(gating.n_tracks, -1, dtype=np.intp)
+    hit = pair >= 0
+    assigned[hit] = gating.detection[pair[hit]]
+    return assigned
+
+
+def gnn_pairs(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
+    """:func:`gnn` as the index (T,) of the pair each track is assigned, -1 for none."""
+    pair = np.full(gating.n_tracks, -1, dtype=np.intp)
     if gating.track.size == 0:
-        return assigned
+        return pair
+    if compiled:
+        from .compiled import alone_assignment
+
+        chosen, alone = alone_assignment(gating.track, gating.detection, r, gating.n_tracks, gating.n_detections)
+        if alone:
+            return chosen
     cl = clusters(gating)
     single = _single(gating, cl)
     if single.size:  # one track: its best pair, if it beats a miss (pairs are sorted by track)
         order = single[np.lexsort((-r[single], gating.track[single]))]
-        first = order[np.r_[True, np.diff(gating.track[order]) != 0]]
+        track = gating.track[order]
+        first = order[np.concatenate(([True], track[1:] != track[:-1]))]
         good = first[r[first] > 0]
-        assigned[gating.track[good]] = gating.detection[good]
+        pair[gating.track[good]] = good
     for tracks, pairs in _groups(gating, cl):
         dets = np.unique(gating.detection[pairs])
         k, d = tracks.size, dets.size
@@ -127,10 +147,12 @@ def gnn(gating: Gating, r: np.ndarray) -> np.ndarray:
         di = np.searchsorted(dets, gating.detection[pairs])
         cost[ti, di] = np.where(r[pairs] > 0, -r[pairs], _FORBIDDEN)
         cost[np.arange(k), d + np.arange(k)] = 0.0
+        index = np.full((k, d), -1, dtype=np.intp)
+        index[ti, di] = pairs
         rows, cols = linear_sum_assignment(cost)
         real = cols < d
-        assigned[tracks[rows[real]]] = dets[cols[real]]
-    return assigned
+        pair[tracks[rows[real]]] = index[rows[real], cols[real]]
+    return pair
 
 
 @dataclass(frozen=True)
@@ -219,4 +241,4 @@ def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000) -> JPDAResult:
     return JPDAResult(beta, np.clip(missed, 0.0, 1.0), approximated, largest)
 
 
-__all__ = ["Clusters", "JPDAResult", "clusters", "gnn", "jpda", "pair_log_ratio"]
+__all__ = ["Clusters", "JPDAResult", "clusters", "gnn", "gnn_pairs", "jpda", "pair_log_ratio"]

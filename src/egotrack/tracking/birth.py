@@ -19,9 +19,12 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .. import validation as check
 from ..compiled.relative import RelativeModel
 from ..errors import InputError, ModelError
-from ..filters import Gaussian, initialize_paper, initialize_two_point
+from ..filters import Gaussian, initialize_paper
+from ..filters.core import frozen
+from ..filters.init import two_point_estimate
 from ..sensors import Sensor
 from .config import INITIATIONS
 
@@ -40,7 +43,7 @@ def detection_positions(sensor: Sensor, z: np.ndarray) -> tuple[np.ndarray, np.n
     names = tuple(sensor.component_names[:2])
     z = np.asarray(z, dtype=float)
     if names == ("x", "y"):
-        return z[:, :2].copy(), np.broadcast_to(sensor.R[:2, :2], (z.shape[0], 2, 2)).copy()
+        return z[:, :2].copy(), np.repeat(sensor.R[None, :2, :2], z.shape[0], axis=0)
     if names == ("range", "azimuth"):
         rho, phi = z[:, 0], z[:, 1]
         c, s = np.cos(phi), np.sin(phi)
@@ -50,11 +53,17 @@ def detection_positions(sensor: Sensor, z: np.ndarray) -> tuple[np.ndarray, np.n
                      f"(range, azimuth, ...), got {sensor.component_names}")
 
 
-def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float, *,
+                    compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Indices (i_previous, i_current) of position pairs at most *radius* apart, nearest first,
-    each position used at most once."""
+    each position used at most once (*compiled*: by :func:`.compiled.nearest_pairs` up to
+    ``BRUTE_FORCE_PAIRS`` pairs, the same pairs)."""
     if previous.shape[0] == 0 or current.shape[0] == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    if compiled and previous.shape[0] * current.shape[0] <= BRUTE_FORCE_PAIRS:
+        from .compiled import nearest_pairs
+
+        return nearest_pairs(np.ascontiguousarray(previous), np.ascontiguousarray(current), float(radius))
     if previous.shape[0] * current.shape[0] <= BRUTE_FORCE_PAIRS:
         d = np.hypot(current[:, None, 0] - previous[None, :, 0], current[:, None, 1] - previous[None, :, 1])
         cur, idx = np.nonzero(d <= radius)
@@ -101,6 +110,9 @@ class Initiator:
         if method not in INITIATIONS:
             raise InputError(f"method: expected one of {', '.join(INITIATIONS)}, got {method!r}")
         detection_positions(sensor, np.zeros((0, sensor.dim)))  # refuses a sensor without a position
+        if method == "two_point" and not hasattr(model.kernels, "from_motion"):
+            raise ModelError(f"two-point initialisation needs the target model {model.dynamics.target.name!r} to "
+                             "define from_motion (the state for a position and velocity over ground)")
         self.model, self.sensor, self.method = model, sensor, method
         self.to_state = to_state or (lambda g: g)
 
@@ -118,20 +130,37 @@ class Initiator:
         """New tracks at the time of detections *z* (B, m): from them alone (``"paper"``) or with
         their partners *z_previous* (B, m) of the scan *dt* seconds earlier (``"two_point"``);
         *x_ego* (B, n_ego) is the ego estimate now (None for a model without ego)."""
-        p1, R1 = detection_positions(self.sensor, z)
-        b = p1.shape[0]
+        z = check.batch("z", z, self.sensor.dim)
+        b = z.shape[0]
+        if x_ego is not None:
+            x_ego = check.batch("x_ego", x_ego, self.model.n_ego, b)
+        previous = None
+        if self.two_point:
+            previous = detection_positions(self.sensor, check.batch("z_previous", z_previous, self.sensor.dim, b))[0]
+            dt = float(check.steps("dt", dt, 1)[0])
+        return self.start_at(*detection_positions(self.sensor, z), x_ego, previous=previous, dt=dt)
+
+    def start_at(self, positions: np.ndarray, covariances: np.ndarray, x_ego: np.ndarray | None, *,
+                 previous: np.ndarray | None = None, dt: float | None = None):
+        """:meth:`start` from the detections' positions (B, 2) and their covariances (B, 2, 2)
+        (:func:`detection_positions`), and for ``"two_point"`` the partners' positions *previous*
+        (B, 2) and *dt* > 0: the tracker's births, on a scan it has checked."""
+        b = positions.shape[0]
         xe = np.zeros((b, self.model.n_ego)) if x_ego is None else x_ego
         if not self.two_point:
-            if self.sensor.component_names[:2] == ("x", "y"):
-                return self.to_state(initialize_paper(self.model, p1, R1[0]))
-            return self.to_state(Gaussian.concatenate([initialize_paper(self.model, p1[i:i + 1], R1[i])
-                                                       for i in range(b)]))
-        p0, _ = detection_positions(self.sensor, z_previous)
-        if self.sensor.component_names[:2] == ("x", "y"):
-            return self.to_state(initialize_two_point(self.model, p0, p1, dt, xe, R1[0]))
-        # radar: one covariance per detection (the later one's; the pair is close)
-        return self.to_state(Gaussian.concatenate([
-            initialize_two_point(self.model, p0[i:i + 1], p1[i:i + 1], dt, xe[i:i + 1], R1[i]) for i in range(b)]))
+            if self.cartesian:
+                born = initialize_paper(self.model, positions, covariances[0])
+            else:
+                born = Gaussian.concatenate([initialize_paper(self.model, positions[i:i + 1], covariances[i])
+                                             for i in range(b)])
+        elif self.cartesian:
+            born = two_point_estimate(self.model, previous, positions, dt, xe, covariances[0])
+        else:  # radar: one covariance per detection (the later one's; the pair is close)
+            born = Gaussian.concatenate([two_point_estimate(self.model, previous[i:i + 1], positions[i:i + 1], dt,
+                                                            xe[i:i + 1], covariances[i]) for i in range(b)])
+        # finite and positive semi-definite by construction (reset_to_prior): marked checked, so
+        # the filter takes the tracks without checking every one of them again next scan
+        return self.to_state(frozen(born.x, born.P))
 
 
 __all__ = ["Initiator", "detection_positions", "pair_detections"]

@@ -53,7 +53,7 @@ class Gating:
 
 
 def gate(z_pred: np.ndarray, S: np.ndarray, detections: np.ndarray, threshold: float,
-         angle_components: Sequence[int] = ()) -> Gating:
+         angle_components: Sequence[int] = (), *, compiled: bool = False) -> Gating:
     """Pairs of tracks and detections inside the χ² gate (module docstring).
 
     Parameters
@@ -68,6 +68,9 @@ def gate(z_pred: np.ndarray, S: np.ndarray, detections: np.ndarray, threshold: f
         γ: pairs with d² <= γ are kept.
     angle_components : sequence of int
         Measurement components that are angles (wrapped in the innovation).
+    compiled : bool
+        Use the compiled gate (:func:`.compiled.gate_pairs`: d² from a Cholesky factor of S, the
+        same pairs up to rounding), unless some S has no Cholesky factor.
 
     Returns
     -------
@@ -75,22 +78,24 @@ def gate(z_pred: np.ndarray, S: np.ndarray, detections: np.ndarray, threshold: f
     """
     T, m = z_pred.shape
     D = detections.shape[0]
+    if compiled:
+        from .compiled import gate_pairs
+
+        angles = np.zeros(m, dtype=bool)
+        angles[list(angle_components)] = True
+        track, det, d2, log_g, ok = gate_pairs(np.ascontiguousarray(z_pred), np.ascontiguousarray(S),
+                                               np.ascontiguousarray(detections), float(threshold), angles)
+        if ok:
+            return Gating(track, det, d2, log_g, T, D)
     S_inv = np.linalg.inv(S)
     log_norm = -0.5 * (np.linalg.slogdet(S)[1] + m * np.log(2 * np.pi))
-    tracks, dets, d2s = [], [], []
     block = max(1, BLOCK_PAIRS // max(T, 1))
-    for start in range(0, D, block):
-        z = detections[start:start + block]
-        nu = z[None, :, :] - z_pred[:, None, :]  # (T, B, m)
-        for i in angle_components:
-            nu[..., i] = wrap_angle(nu[..., i])
-        d2 = np.sum(np.matmul(nu, S_inv) * nu, axis=2)  # S⁻¹ symmetric; batched matmul beats a 3-operand einsum
-        t, b = np.nonzero(d2 <= threshold)
-        tracks.append(t)
-        dets.append(b + start)
-        d2s.append(d2[t, b])
-    if tracks:
-        track, det, d2 = np.concatenate(tracks), np.concatenate(dets), np.concatenate(d2s)
+    parts = [_block(z_pred, S_inv, detections[start:start + block], start, threshold, angle_components)
+             for start in range(0, D, block)]
+    if len(parts) == 1:  # np.nonzero's order: by track, then detection
+        track, det, d2 = parts[0]
+    elif parts:
+        track, det, d2 = (np.concatenate(p) for p in zip(*parts, strict=True))
         order = np.lexsort((det, track))
         track, det, d2 = track[order], det[order], d2[order]
     else:
@@ -98,5 +103,14 @@ def gate(z_pred: np.ndarray, S: np.ndarray, detections: np.ndarray, threshold: f
         d2 = np.zeros(0)
     return Gating(track, det, d2, log_norm[track] - 0.5 * d2, T, D)
 
+
+def _block(z_pred, S_inv, z, start: int, threshold: float, angle_components):
+    """The gated pairs of the detections *z* (B, m), the block at *start* of the scan's."""
+    nu = z[None, :, :] - z_pred[:, None, :]  # (T, B, m)
+    for i in angle_components:
+        nu[..., i] = wrap_angle(nu[..., i])
+    d2 = np.sum(np.matmul(nu, S_inv) * nu, axis=2)  # S⁻¹ symmetric; batched matmul beats a 3-operand einsum
+    t, b = np.nonzero(d2 <= threshold)
+    return t, b + start if start else b, d2[t, b]
 
 __all__ = ["BLOCK_PAIRS", "Gating", "gate", "gate_threshold"]

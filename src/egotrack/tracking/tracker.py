@@ -34,20 +34,24 @@ it was; an empty scan is a scan in which every track is missed.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from .. import validation as check
+from ..codegen.generate import default_backend
 from ..errors import InputError
 from ..filters import Gaussian
+from ..filters.core import frozen
 from ..filters.mixture import moment_match
 from ..simulation.detections import FieldOfView
 from ..validation import MAX_STEP_S
-from .association import gnn, jpda, pair_log_ratio
+from .association import gnn_pairs, jpda, pair_log_ratio
 from .birth import Initiator, detection_positions, pair_detections
+from .compiled import manage
 from .config import TrackerConfig
 from .gating import gate, gate_threshold
 from .protocol import TrackFilter
@@ -91,25 +95,71 @@ class ScanResult:
     nis: np.ndarray | None = None
 
 
-@dataclass
+#: No detections waiting for a partner (two-point births).
+_NO_PENDING = np.zeros((0, 2))
+
+
+#: One track's bookkeeping: its id, TENTATIVE/CONFIRMED, log-likelihood-ratio score and its
+#: peak, hit bits (the last scan in the lowest bit), age (scans), this scan's NIS (NaN without a
+#: detection).
+_RECORD = np.dtype([("ids", np.int64), ("status", np.int8), ("score", float), ("peak", float), ("hits", np.uint64),
+                    ("age", np.int64), ("nis", float)])
+
+
 class _Book:
-    """The tracks' bookkeeping, aligned with the filter state's batch."""
+    """The tracks' bookkeeping, aligned with the filter state's batch: one record per track
+    (so that deaths and births are one ``take`` or ``concatenate``, whatever the fields)."""
 
-    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    status: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
-    score: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    peak: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint64))
-    age: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    nis: np.ndarray = field(default_factory=lambda: np.zeros(0))  # this scan's, NaN without a detection
+    __slots__ = ("rows",)
 
-    _FIELDS = ("ids", "status", "score", "peak", "hits", "age", "nis")
+    def __init__(self, rows: np.ndarray | None = None):
+        self.rows = np.zeros(0, dtype=_RECORD) if rows is None else rows
+
+    @classmethod
+    def of(cls, **fields) -> _Book:
+        """A book from its fields' arrays (all of one length)."""
+        rows = np.empty(len(fields["ids"]), dtype=_RECORD)
+        for name, value in fields.items():
+            rows[name] = value
+        return cls(rows)
+
+    def __getattr__(self, name: str) -> np.ndarray:  # the fields, as views
+        if name in _RECORD.names:
+            return self.rows[name]
+        raise AttributeError(name)
 
     def take(self, keep) -> _Book:
-        return _Book(*(getattr(self, f)[keep] for f in self._FIELDS))
+        return _Book(self.rows[keep])
 
     def append(self, other: _Book) -> _Book:
-        return _Book(*(np.concatenate([getattr(self, f), getattr(other, f)]) for f in self._FIELDS))
+        return _Book(np.concatenate([self.rows, other.rows]))
+
+
+class _Ego:
+    """One scan's ego estimate, checked once by the tracker, in the form the filter takes for
+    *n* tracks: a checked :class:`~egotrack.filters.Gaussian` of one row per track (which the
+    filter does not check again), built once per track count; without P_ego the mean alone."""
+
+    def __init__(self, x: np.ndarray | None, P: np.ndarray | None):
+        self.x, self.P = x, P
+        self._tiles: dict[int, tuple] = {}
+
+    def arguments(self, n: int) -> tuple:
+        """(x_ego, P_ego) for the filter's calls on *n* tracks."""
+        tiles = self._tiles.get(n)
+        if tiles is None:
+            if self.x is None:
+                tiles = (None, self.P)
+            elif self.P is None:
+                tiles = (np.broadcast_to(self.x, (n, self.x.size)), None)
+            else:
+                tiles = (frozen(np.repeat(self.x[None], n, axis=0), np.repeat(self.P[None], n, axis=0)), None)
+            self._tiles[n] = tiles
+        return tiles
+
+    def rows(self, n: int) -> np.ndarray | None:
+        """The mean, one row per track (for the initiator)."""
+        return None if self.x is None else np.repeat(self.x[None], n, axis=0)
 
 
 class Tracker:
@@ -160,11 +210,16 @@ class Tracker:
         self.coverage = coverage
         self.position_indices = tuple(position_indices)
         self.gate = gate_threshold(self.config.gate_probability, sensor.dim)
+        #: The per-scan bookkeeping runs compiled (:mod:`.compiled`) with a numba-backend filter.
+        self._compiled = (getattr(filter, "backend", None) or default_backend()) == "numba"
         self._state = None
         self._book = _Book()
         self._t: float | None = None
-        self._ego: tuple | None = None
-        self._pending = np.zeros((0, sensor.dim))
+        self._ego: _Ego | None = None
+        self._n_ego = max(int(getattr(filter, "n_ego", 0)), int(getattr(sensor, "n_aux", 0)))
+        #: The positions of the previous scan's detections that no track used and no birth took
+        #: (two-point births pair them with this scan's).
+        self._pending = _NO_PENDING
         self._next_id = 0
 
     # -- what it holds ---------------------------------------------------------------------------
@@ -194,7 +249,8 @@ class Tracker:
     # -- one scan --------------------------------------------------------------------------------
 
     def _check_scan(self, t, detections, x_ego, P_ego):
-        if isinstance(t, bool) or not isinstance(t, int | float | np.integer | np.floating) or not np.isfinite(t):
+        """(t, detections, ego) checked; the arrays are copies (the caller may reuse its buffers)."""
+        if isinstance(t, bool) or not isinstance(t, int | float | np.integer | np.floating) or not math.isfinite(t):
             raise InputError(f"t: expected a finite time in seconds, got {t!r}")
         t = float(t)
         if self._t is not None and not t > self._t:
@@ -205,23 +261,19 @@ class Tracker:
         if z.ndim != 2 or z.shape[1] != self.sensor.dim:
             raise InputError(f"detections: expected shape (D, {self.sensor.dim}) "
                              f"({', '.join(self.sensor.component_names)}), got {z.shape}")
-        bad = ~np.all(np.isfinite(z), axis=1)
-        if np.any(bad):
+        if not np.isfinite(z).all():
+            bad = ~np.isfinite(z).all(axis=1)
             raise InputError(f"detections: {int(bad.sum())} non-finite detection(s), the first at row "
                              f"{int(np.flatnonzero(bad)[0])}: {z[bad][0].tolist()}; the scan was rejected")
-        n_ego = max(int(getattr(self.filter, "n_ego", 0)), int(getattr(self.sensor, "n_aux", 0)))
-        if x_ego is not None:  # checked as the filter will use it, and copied: the caller may reuse the buffer
-            x_ego = np.array(check.batch("x_ego", np.reshape(np.asarray(x_ego, dtype=float), (1, -1)), n_ego)[0])
+        n_ego = self._n_ego
+        if x_ego is not None:  # checked as the filter will use it
+            x_ego = check.batch("x_ego", check.numbers("x_ego", x_ego).reshape(1, -1), n_ego)[0]
         elif n_ego:
             raise InputError(f"x_ego: the filter needs the ego estimate ({n_ego} components) with every scan")
         if P_ego is not None:
-            P_ego = np.array(check.covariance("P_ego", P_ego, n_ego, 1)[0])
-        return t, z, x_ego, P_ego
-
-    @staticmethod
-    def _tile(x_ego, P_ego, n):
-        xe = None if x_ego is None else np.broadcast_to(x_ego, (n, x_ego.size))
-        return xe, P_ego
+            P_ego = check.numbers("P_ego", P_ego)
+            P_ego = check.covariance("P_ego", P_ego[None] if P_ego.ndim == 2 else P_ego, n_ego, 1)[0]
+        return t, z, _Ego(x_ego, P_ego)
 
     def step(self, t: float, detections, x_ego=None, P_ego=None) -> ScanResult:
         """Process one scan (module docstring).
@@ -250,7 +302,7 @@ class Tracker:
             ends every track (they cannot be predicted that far) and the scan starts afresh.
         """
         tic = time.perf_counter()
-        t, z, x_ego, P_ego = self._check_scan(t, detections, x_ego, P_ego)
+        t, z, ego = self._check_scan(t, detections, x_ego, P_ego)
         D = z.shape[0]
         state, book = self._state, self._book
         deaths = approximated = pairs = 0
@@ -261,22 +313,21 @@ class Tracker:
             state, book = None, _Book()
         if book.ids.size:
             dt = t - self._t
-            prev_x, prev_P = self._ego
-            state = self.filter.predict(state, dt, *self._tile(prev_x, prev_P, book.ids.size))
+            state = self.filter.predict(state, dt, *self._ego.arguments(book.ids.size))
             state, book, gone = self._drop(state, book, self._outside(state))
             deaths += gone
         if book.ids.size:
-            state, book, used, detection_track, approximated, pairs = self._associate(state, book, z, x_ego, P_ego)
-            state, book, gone = self._drop(state, book, self._dead(state, book) | self._dying(book))
+            state, hit, gain, nis, used, detection_track, approximated, pairs = self._associate(state, book, z, ego)
+            book, dead = self._manage(state, book, hit, gain, nis)
+            state, book, gone = self._drop(state, book, dead)
             deaths += gone
-        births, dropped, state, book, pending = self._births(state, book, z, used, t, x_ego)
+        births, dropped, state, book, pending = self._births(state, book, z, used, t, ego)
         # commit: nothing above changed the tracker
-        self._state, self._book, self._t, self._ego, self._pending = state, book, t, (x_ego, P_ego), pending
+        self._state, self._book, self._t, self._ego, self._pending = state, book, t, ego, pending
         self._next_id += births
         conf = np.flatnonzero(book.status == CONFIRMED)
-        if conf.size:
-            sub = state.take(conf)
-            x, P = np.array(sub.x), np.array(sub.P)
+        if conf.size:  # (fancy indexing copies: the result's arrays are the caller's)
+            x, P = np.asarray(state.x)[conf], np.asarray(state.P)[conf]
         else:
             n = self.filter.n
             x, P = np.zeros((0, n)), np.zeros((0, n, n))
@@ -317,37 +368,36 @@ class Tracker:
         largest = 0.5 * (a + b) + np.sqrt(0.25 * (a - b) ** 2 + c**2)
         return largest > self.config.max_position_std_m**2
 
-    def _associate(self, prior, book: _Book, z, x_ego, P_ego):
+    def _associate(self, prior, book: _Book, z, ego: _Ego):
         cfg = self.config
         n = book.ids.size
-        xe, pe = self._tile(x_ego, P_ego, n)
+        xe, pe = ego.arguments(n)
         pred = self.filter.predict_measurement(prior, self.sensor, xe, pe)
-        g = gate(np.asarray(pred.z), np.asarray(pred.S), z, self.gate, self.sensor.angle_components)
+        g = gate(np.asarray(pred.z), np.asarray(pred.S), z, self.gate, self.sensor.angle_components,
+                 compiled=self._compiled)
         r = pair_log_ratio(g, cfg.detection_probability, cfg.gate_probability, cfg.clutter_density)
         log_miss = np.log1p(-cfg.detection_probability * cfg.gate_probability)
         detection_track = np.full(z.shape[0], -1, dtype=np.int64)
         approximated = 0
         if cfg.association == "gnn":
-            assigned = gnn(g, r)
-            hit = assigned >= 0
+            pair = gnn_pairs(g, r, compiled=self._compiled)
+            hit = pair >= 0
+            k = pair[hit]  # the assigned pairs, by track
+            assigned = g.detection[k]
             z_in = np.zeros((n, z.shape[1]))
-            z_in[hit] = z[assigned[hit]]
+            z_in[hit] = z[assigned]
             post = self.filter.update(prior, z_in, self.sensor, xe, pe, hit).state
             gain = np.full(n, log_miss)
-            if np.any(hit):  # the pairs are sorted by (track, detection)
-                key = g.track * z.shape[0] + g.detection
-                k = np.searchsorted(key, np.flatnonzero(hit) * z.shape[0] + assigned[hit])
-                gain[hit] = r[k] + log_miss
+            gain[hit] = r[k] + log_miss
             nis = np.full(n, np.nan)
-            if np.any(hit):
-                nis[hit] = g.d2[k]
+            nis[hit] = g.d2[k]
             used = np.zeros(z.shape[0], dtype=bool)
-            used[assigned[hit]] = True
-            detection_track[assigned[hit]] = book.ids[hit]
+            used[assigned] = True
+            detection_track[assigned] = book.ids[hit]
         else:
             res = jpda(g, r, cfg.jpda_max_events)
             approximated = res.approximated
-            post = self._jpda_update(prior, g, res, z, xe, pe)
+            post = self._jpda_update(prior, g, res, z, ego)
             lse = np.zeros(n)
             if g.track.size:
                 peak = np.zeros(n)
@@ -361,17 +411,16 @@ class Tracker:
             detection_track[g.detection[likely]] = book.ids[g.track[likely]]
             nis = np.full(n, np.nan)
             nis[g.track[likely]] = g.d2[likely]
-        return post, self._manage(book, hit, gain, nis), used, detection_track, approximated, int(g.track.size)
+        return post, hit, gain, nis, used, detection_track, approximated, int(g.track.size)
 
-    def _jpda_update(self, prior, g, res, z, xe, pe):
+    def _jpda_update(self, prior, g, res, z, ego: _Ego):
         n = prior.n_tracks
         keep = np.flatnonzero(res.beta > 1e-12)
         if keep.size == 0:
             return prior
         tr = g.track[keep]
         rep = prior.take(tr)
-        xr = None if xe is None else np.broadcast_to(xe[0], (tr.size, xe.shape[1]))
-        posts = self.filter.update(rep, z[g.detection[keep]], self.sensor, xr, pe).state
+        posts = self.filter.update(rep, z[g.detection[keep]], self.sensor, *ego.arguments(tr.size)).state
         counts = 1 + np.bincount(tr, minlength=n)
         # alternatives track after track: the prediction first, then its updates
         owner = np.concatenate([np.arange(n), tr])
@@ -398,7 +447,22 @@ class Tracker:
                                  angle_indices=getattr(self.filter, "angle_indices", ()), reference=np.zeros(n, int))
         return Gaussian(mean, cov)
 
-    def _manage(self, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray) -> _Book:
+    def _manage(self, state, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray
+                ) -> tuple[_Book, np.ndarray]:
+        """The book after this scan's hits and score gains, and which tracks die (module docstring, 5)."""
+        cfg = self.config
+        if self._compiled:
+            i, j = self.position_indices
+            status, score, peak, hits, age, dead = manage(
+                book.status, book.score, book.peak, book.hits, book.age, hit, gain, np.asarray(state.P), i, j,
+                cfg.max_position_std_m**2, cfg.confirmation == "score", cfg.confirm_score, cfg.delete_score,
+                cfg.confirm_hits, cfg.confirm_window, cfg.deletion == "score", cfg.score_drop, cfg.delete_misses,
+                cfg.delete_window)
+            return _Book.of(ids=book.ids, status=status, score=score, peak=peak, hits=hits, age=age, nis=nis), dead
+        book = self._scored(book, hit, gain, nis)
+        return book, self._dead(state, book) | self._dying(book)
+
+    def _scored(self, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray) -> _Book:
         cfg = self.config
         hits = ((book.hits << np.uint64(1)) | hit.astype(np.uint64)) & _ALL_BITS
         age = book.age + 1
@@ -412,7 +476,7 @@ class Tracker:
             confirm = tentative & (_popcount(hits & _window(cfg.confirm_window)) >= cfg.confirm_hits)
         status[confirm] = CONFIRMED
         peak[confirm] = score[confirm]
-        return _Book(book.ids, status, score, peak, hits, age, nis)
+        return _Book.of(ids=book.ids, status=status, score=score, peak=peak, hits=hits, age=age, nis=nis)
 
     def _dying(self, book: _Book) -> np.ndarray:
         cfg = self.config
@@ -429,40 +493,44 @@ class Tracker:
             dead_c = misses_c >= cfg.delete_misses
         return np.where(tentative, dead_t, dead_c)
 
-    def _births(self, state, book: _Book, z, used, t, x_ego):
+    def _births(self, state, book: _Book, z, used, t, ego: _Ego):
         cfg = self.config
         free = np.flatnonzero(~used)
         room = max(0, min(cfg.max_births_per_scan, cfg.max_tracks - int(book.ids.size)))
         init = self.initiator
         if init.two_point:
-            if self._t is None or self._pending.shape[0] == 0 or free.size == 0:
-                return 0, 0, state, book, z[free]
-            p_prev, _ = detection_positions(self.sensor, self._pending)
-            p_now, _ = detection_positions(self.sensor, z[free])
-            i_prev, i_now = pair_detections(p_prev, p_now, cfg.max_birth_speed_mps * (t - self._t))
+            previous = self._pending
+            if free.size == 0:
+                return 0, 0, state, book, _NO_PENDING
+            now = detection_positions(self.sensor, z[free])
+            if self._t is None or previous.shape[0] == 0:
+                return 0, 0, state, book, now[0]
+            i_prev, i_now = pair_detections(previous, now[0], cfg.max_birth_speed_mps * (t - self._t),
+                                            compiled=self._compiled)
             dropped = max(0, i_now.size - room)
             i_prev, i_now = i_prev[:room], i_now[:room]
-            pending = z[np.setdiff1d(free, free[i_now])]
+            unpaired = np.ones(free.size, dtype=bool)
+            unpaired[i_now] = False
+            pending = now[0][unpaired]
             if i_now.size == 0:
                 return 0, dropped, state, book, pending
-            xe = None if x_ego is None else np.broadcast_to(x_ego, (i_now.size, x_ego.size))
-            born = init.start(z[free[i_now]], xe, z_previous=self._pending[i_prev], dt=t - self._t)
+            born = init.start_at(now[0][i_now], now[1][i_now], ego.rows(i_now.size),
+                                 previous=previous[i_prev], dt=t - self._t)
         else:
-            pending = z[:0]
+            pending = _NO_PENDING
             dropped = max(0, free.size - room)
             take = free[:room]
             if take.size == 0:
                 return 0, dropped, state, book, pending
-            xe = None if x_ego is None else np.broadcast_to(x_ego, (take.size, x_ego.size))
-            born = init.start(z[take], xe)
+            born = init.start_at(*detection_positions(self.sensor, z[take]), ego.rows(take.size))
         b = born.n_tracks
         start = np.log(cfg.new_target_density / cfg.clutter_density)
         if init.two_point and init.cartesian:
             # the pair's second detection: uniform over the pairing disc for a target, clutter otherwise
             disc = np.pi * (cfg.max_birth_speed_mps * (t - self._t)) ** 2
             start += np.log(cfg.detection_probability / (cfg.clutter_density * disc))
-        new = _Book(self._next_id + np.arange(b, dtype=np.int64), np.zeros(b, dtype=np.int8), np.full(b, start),
-                    np.full(b, start), np.ones(b, dtype=np.uint64), np.ones(b, dtype=np.int64), np.full(b, np.nan))
+        new = _Book.of(ids=self._next_id + np.arange(b, dtype=np.int64), status=TENTATIVE, score=start, peak=start,
+                       hits=1, age=1, nis=np.nan)
         state = born if state is None or state.n_tracks == 0 else type(state).concatenate([state, born])
         return b, dropped, state, book.append(new), pending
 

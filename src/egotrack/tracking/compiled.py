@@ -1,0 +1,210 @@
+"""The tracker's per-scan bookkeeping, compiled (numba): one call each for the gate, the tracks
+alone in their cluster, the score and hit-count management, and the pairs of two-point births.
+
+With a handful of tracks per scan, the tracker's time goes to the fixed cost of the many small
+NumPy calls its vectorised steps make, not to arithmetic. These functions do the same work in one
+compiled call each. The vectorised NumPy functions of :mod:`.gating`, :mod:`.association`,
+:mod:`.birth` and :mod:`.tracker` stay the reference: they run when the filter's backend is NumPy
+(``EGOTRACK_BACKEND=numpy``) and in the cases these do not cover (a detection in two gates, an
+innovation covariance that is not positive definite, many birth candidates);
+``tests/test_tracking_compiled.py`` holds the two equal. numba caches the machine code beside this
+file (or in its user-wide cache folder) on first use.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_jit = numba.njit(cache=True, error_model="numpy")
+
+
+@_jit
+def gate_pairs(z_pred, S, z, threshold, angles):  # pragma: no cover - compiled
+    """The χ² gate of :func:`.gating.gate`: every (track, detection) pair with d² <= *threshold*,
+    in the order track, then detection.
+
+    Parameters
+    ----------
+    z_pred : (T, m) float; S : (T, m, m) float, symmetric; z : (D, m) float; threshold : float;
+    angles : (m,) bool, the components wrapped to (-π, π] in the innovation.
+
+    Returns
+    -------
+    (track, detection, d2, log_g, ok)
+        The pairs (G,) and log N(ν; 0, S); ``ok`` False if some S has no Cholesky factor (the
+        caller then uses the NumPy gate, which decides with S⁻¹).
+    """
+    T, m = z_pred.shape
+    D = z.shape[0]
+    size = max(16, min(T * D, 4096))
+    track = np.empty(size, np.intp)
+    det = np.empty(size, np.intp)
+    d2s = np.empty(size)
+    log_g = np.empty(size)
+    L = np.empty((m, m))
+    nu = np.empty(m)
+    g = 0
+    for i in range(T):
+        log_det = 0.0
+        for c in range(m):  # S_i = L Lᵀ
+            s = S[i, c, c]
+            for k in range(c):
+                s -= L[c, k] * L[c, k]
+            if not s > 0.0:
+                return track[:0], det[:0], d2s[:0], log_g[:0], False
+            L[c, c] = math.sqrt(s)
+            log_det += math.log(s)
+            for r in range(c + 1, m):
+                t = S[i, r, c]
+                for k in range(c):
+                    t -= L[r, k] * L[c, k]
+                L[r, c] = t / L[c, c]
+        log_norm = -0.5 * (log_det + m * math.log(2.0 * math.pi))
+        for j in range(D):
+            d2 = 0.0
+            for c in range(m):  # d² = |L⁻¹ ν|²
+                v = z[j, c] - z_pred[i, c]
+                if angles[c]:
+                    v = math.pi - (math.pi - v) % (2.0 * math.pi)  # geometry.wrap_angle
+                for k in range(c):
+                    v -= L[c, k] * nu[k]
+                nu[c] = v / L[c, c]
+                d2 += nu[c] * nu[c]
+            if d2 <= threshold:
+                if g == size:
+                    size *= 2
+                    track = _grow(track, size)
+                    det = _grow(det, size)
+                    d2s = _grow(d2s, size)
+                    log_g = _grow(log_g, size)
+                track[g], det[g], d2s[g], log_g[g] = i, j, d2, log_norm - 0.5 * d2
+                g += 1
+    return track[:g], det[:g], d2s[:g], log_g[:g], True
+
+
+@_jit
+def _grow(a, size):  # pragma: no cover - compiled
+    out = np.empty(size, a.dtype)
+    out[:a.size] = a
+    return out
+
+
+@_jit
+def alone_assignment(track, det, r, n_tracks, n_detections):  # pragma: no cover - compiled
+    """GNN for tracks alone in their cluster (:func:`.association.gnn`): each track's best pair,
+    if it beats a miss (r > 0; the first of equals).
+
+    Returns
+    -------
+    (pair, alone)
+        ``pair`` (T,): the index of each track's chosen pair, -1 for none; ``alone`` False when a
+        detection lies in two tracks' gates (the caller then solves the clusters).
+    """
+    seen = np.zeros(n_detections, np.bool_)
+    for p in range(det.size):
+        if seen[det[p]]:
+            return np.full(n_tracks, -1, np.intp), False
+        seen[det[p]] = True
+    pair = np.full(n_tracks, -1, np.intp)
+    for p in range(track.size):
+        i = track[p]
+        if r[p] > 0.0 and (pair[i] < 0 or r[p] > r[pair[i]]):
+            pair[i] = p
+    return pair, True
+
+
+@_jit
+def _window(scans):  # pragma: no cover - compiled
+    """The hit bits of the last *scans* scans (1..64)."""
+    if scans >= 64:
+        return np.uint64(0xFFFFFFFFFFFFFFFF)
+    return (np.uint64(1) << np.uint64(scans)) - np.uint64(1)
+
+
+@_jit
+def _popcount(bits):  # pragma: no cover - compiled
+    n = 0
+    while bits:
+        bits &= bits - np.uint64(1)
+        n += 1
+    return n
+
+
+@_jit
+def manage(status, score, peak, hits, age, hit, gain, P, i, j, max_variance, by_score, confirm_score,
+           delete_score, confirm_hits, confirm_window, delete_by_score, score_drop, delete_misses,
+           delete_window):  # pragma: no cover - compiled
+    """One scan of :meth:`.tracker.Tracker._manage`, ``_dying`` and ``_dead`` on every track:
+    the new status, score, peak, hit bits and age, and which tracks die (their position's largest
+    variance above *max_variance*, a tentative track that cannot be confirmed, a confirmed one
+    after its misses or its score's drop)."""
+    n = status.size
+    status, score, peak, hits, age = status.copy(), score.copy(), peak.copy(), hits.copy(), age.copy()
+    dead = np.zeros(n, np.bool_)
+    confirm_mask = _window(confirm_window)
+    delete_mask = _window(delete_window)
+    for k in range(n):
+        hits[k] = (hits[k] << np.uint64(1)) | np.uint64(1 if hit[k] else 0)
+        age[k] += 1
+        score[k] += gain[k]
+        peak[k] = max(peak[k], score[k])
+        confirm = score[k] >= confirm_score if by_score else _popcount(hits[k] & confirm_mask) >= confirm_hits
+        if status[k] == 0 and confirm:
+            status[k] = 1
+            peak[k] = score[k]
+        if status[k] == 0:
+            if by_score:
+                dead[k] = score[k] <= delete_score
+            else:
+                misses = min(age[k], confirm_window) - _popcount(hits[k] & confirm_mask)
+                dead[k] = misses > confirm_window - confirm_hits
+        elif delete_by_score:
+            dead[k] = peak[k] - score[k] >= score_drop
+        else:
+            dead[k] = min(age[k], delete_window) - _popcount(hits[k] & delete_mask) >= delete_misses
+        a, b, c = P[k, i, i], P[k, j, j], P[k, i, j]
+        largest = 0.5 * (a + b) + math.sqrt(0.25 * (a - b) ** 2 + c * c)
+        dead[k] |= largest > max_variance
+    return status, score, peak, hits, age, dead
+
+
+@_jit
+def nearest_pairs(previous, current, radius):  # pragma: no cover - compiled
+    """:func:`.birth.pair_detections` by direct distances: pairs of positions at most *radius*
+    apart, nearest first (ties in the order current, then previous), each position used once.
+
+    Returns
+    -------
+    (i_previous, i_current)
+    """
+    n_prev, n_cur = previous.shape[0], current.shape[0]
+    cur = np.empty(n_prev * n_cur, np.intp)
+    prev = np.empty(n_prev * n_cur, np.intp)
+    dist = np.empty(n_prev * n_cur)
+    g = 0
+    for c in range(n_cur):
+        for p in range(n_prev):
+            d = math.hypot(current[c, 0] - previous[p, 0], current[c, 1] - previous[p, 1])
+            if d <= radius:
+                cur[g], prev[g], dist[g] = c, p, d
+                g += 1
+    order = np.argsort(dist[:g], kind="mergesort")
+    used_prev = np.zeros(n_prev, np.bool_)
+    used_cur = np.zeros(n_cur, np.bool_)
+    out_p = np.empty(min(n_prev, n_cur), np.intp)
+    out_c = np.empty(min(n_prev, n_cur), np.intp)
+    k = 0
+    for q in order:
+        p, c = prev[q], cur[q]
+        if used_prev[p] or used_cur[c]:
+            continue
+        used_prev[p] = used_cur[c] = True
+        out_p[k], out_c[k] = p, c
+        k += 1
+    return out_p[:k], out_c[:k]
+
+
+__all__ = ["alone_assignment", "gate_pairs", "manage", "nearest_pairs"]

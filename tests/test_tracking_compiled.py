@@ -1,0 +1,152 @@
+"""The tracker's compiled bookkeeping (egotrack.tracking.compiled) against its NumPy reference:
+the same gated pairs, assignments, track management and birth pairs, and the same tracks from a
+whole run (the reference is itself held to brute force in test_tracking.py)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from egotrack.tracking import Initiator, Tracker, TrackerConfig, gate
+from egotrack.tracking.association import gnn_pairs
+from egotrack.tracking.birth import pair_detections
+from egotrack.tracking.compiled import alone_assignment, nearest_pairs
+from egotrack.tracking.gating import Gating
+from egotrack.tracking.tracker import _RECORD, _Book
+
+seeds = st.integers(0, 2**32 - 1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seeds, st.integers(0, 6), st.integers(0, 30), st.sampled_from([2, 3]))
+def test_the_compiled_gate_keeps_the_same_pairs(seed, T, D, m):
+    rng = np.random.default_rng(seed)
+    z_pred = rng.normal(size=(T, m)) * 5
+    z_pred[:, 1] = rng.uniform(-np.pi, np.pi, T)
+    A = rng.normal(size=(T, m, m))
+    S = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(m)
+    dets = (z_pred[rng.integers(0, T, D)] if T else np.zeros((D, m))) + rng.normal(size=(D, m)) * 2
+    ref = gate(z_pred, S, dets, 9.21, (1,))
+    got = gate(z_pred, S, dets, 9.21, (1,), compiled=True)
+    # a pair within rounding of the gate's edge may fall either side
+    edge = np.abs(ref.d2 - 9.21) < 1e-9
+    assert not np.any(edge)
+    np.testing.assert_array_equal(got.track, ref.track)
+    np.testing.assert_array_equal(got.detection, ref.detection)
+    np.testing.assert_allclose(got.d2, ref.d2, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got.log_g, ref.log_g, rtol=1e-9, atol=1e-12)
+
+
+def test_the_compiled_gate_leaves_a_covariance_without_cholesky_to_numpy():
+    S = np.array([[[1.0, 0.0], [0.0, -1.0]], [[1.0, 0.0], [0.0, 1.0]]])  # indefinite, then fine
+    z_pred = np.zeros((2, 2))
+    dets = np.array([[0.5, 0.0], [0.0, 0.5]])
+    ref = gate(z_pred, S, dets, 9.0)
+    got = gate(z_pred, S, dets, 9.0, compiled=True)
+    np.testing.assert_array_equal(got.track, ref.track)
+    np.testing.assert_array_equal(got.d2, ref.d2)  # the NumPy gate decided: identical
+
+
+@settings(max_examples=80, deadline=None)
+@given(seeds, st.integers(1, 6), st.integers(1, 12), st.floats(0.05, 0.6))
+def test_the_compiled_assignment_equals_the_reference(seed, T, D, density):
+    rng = np.random.default_rng(seed)
+    pairs = [(t, d) for t in range(T) for d in range(D) if rng.uniform() < density]
+    track = np.array([p[0] for p in pairs], dtype=np.intp)
+    det = np.array([p[1] for p in pairs], dtype=np.intp)
+    r = np.round(rng.normal(size=len(pairs)) * 2, 1)  # rounded: ties between a track's pairs happen
+    g = Gating(track, det, np.ones(len(pairs)), np.zeros(len(pairs)), T, D)
+    np.testing.assert_array_equal(gnn_pairs(g, r, compiled=True), gnn_pairs(g, r))
+    _, alone = alone_assignment(track, det, r, T, D)
+    assert alone == (np.unique(det).size == det.size)
+
+
+@settings(max_examples=80, deadline=None)
+@given(seeds, st.integers(0, 12), st.sampled_from(["score", "m_of_n"]), st.sampled_from(["misses", "score"]),
+       st.integers(1, 64), st.integers(1, 64))
+def test_the_compiled_management_equals_the_reference(seed, n, confirmation, deletion, window, delete_window):
+    rng = np.random.default_rng(seed)
+    cfg = TrackerConfig(confirmation=confirmation, deletion=deletion, confirm_window=window,
+                        confirm_hits=int(rng.integers(1, window + 1)), delete_window=delete_window,
+                        delete_misses=int(rng.integers(1, delete_window + 1)), max_position_std_m=2.0)
+    rows = np.zeros(n, dtype=_RECORD)
+    rows["ids"] = np.arange(n)
+    rows["status"] = rng.integers(0, 2, n)
+    rows["score"] = rng.normal(size=n) * 10
+    rows["peak"] = rows["score"] + rng.uniform(0, 10, n)
+    rows["hits"] = rng.integers(0, 2**63, n, dtype=np.uint64) * np.uint64(2) + rng.integers(0, 2, n, dtype=np.uint64)
+    rows["age"] = rng.integers(1, 100, n)
+    book = _Book(rows)
+    hit = rng.uniform(size=n) < 0.5
+    gain = rng.normal(size=n) * 5
+    nis = np.where(hit, rng.uniform(0, 9, n), np.nan)
+    A = rng.normal(size=(n, 6, 6)) * rng.uniform(0.1, 1.5, (n, 1, 1))
+    P = A @ np.swapaxes(A, 1, 2)
+
+    class Half:  # the tracker's _manage on a stand-in, once compiled and once by the reference
+        config, position_indices = cfg, (0, 1)
+        _scored, _dead, _dying = Tracker._scored, Tracker._dead, Tracker._dying
+
+    class State:
+        pass
+
+    state = State()
+    state.P = P
+    out = {}
+    for compiled in (False, True):
+        half = Half()
+        half._compiled = compiled
+        out[compiled] = Tracker._manage(half, state, book, hit, gain, nis)
+    (ref, dead_ref), (got, dead) = out[False], out[True]
+    np.testing.assert_array_equal(dead, dead_ref)
+    for name in _RECORD.names:
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seeds, st.integers(0, 15), st.integers(0, 15), st.floats(0.5, 4.0))
+def test_the_compiled_birth_pairs_equal_the_reference(seed, n_prev, n_cur, radius):
+    rng = np.random.default_rng(seed)
+    # integer positions: many exactly equal distances, so the order of ties is tested too
+    prev = rng.integers(0, 6, (n_prev, 2)).astype(float)
+    cur = rng.integers(0, 6, (n_cur, 2)).astype(float)
+    ip, ic = pair_detections(prev, cur, radius)
+    if n_prev and n_cur:
+        jp, jc = nearest_pairs(prev, cur, radius)
+        np.testing.assert_array_equal(jp, ip)
+        np.testing.assert_array_equal(jc, ic)
+
+
+@pytest.mark.parametrize("association", ["gnn", "jpda"])
+def test_a_run_gives_the_same_tracks_compiled_or_not(association):
+    from egotrack.experiments.setup import NoiseModel, tracking_filter
+    from egotrack.simulation.detections import DetectionSettings, FieldOfView
+
+    m, ekf, sensor = tracking_filter("C", "exact", NoiseModel(), DetectionSettings(position_std_m=0.3))
+    fov = FieldOfView(80.0, 120.0, 1.0)
+    lam = 3.0 / fov.area
+    cfg = TrackerConfig(association=association, clutter_density=lam, new_target_density=lam)
+    rng = np.random.default_rng(5)
+    x_ego = np.array([0.0, 0.0, 0.0, 0.1, 15.0, 0.0])
+    P_ego = np.diag([0.0, 0.0, 0.0, 1e-4, 0.01, 0.01])
+    targets = np.array([[20.0, 2.0], [25.0, 2.5], [40.0, -3.0], [60.0, 5.0]])  # two close: shared gates
+    scans = []
+    for k in range(60):
+        truth = targets + k * 0.1 * np.array([[-1.0, 0.05], [-1.2, 0.0], [0.5, 0.1], [-0.3, -0.1]])
+        seen = rng.uniform(size=len(truth)) < 0.9
+        z = np.concatenate([truth[seen] + rng.normal(size=(int(seen.sum()), 2)) * 0.3,
+                            fov.sample(rng.poisson(3.0), rng)])
+        scans.append((k * 0.1, z[rng.permutation(len(z))]))
+    runs = {}
+    for compiled in (False, True):
+        tracker = Tracker(ekf, sensor, Initiator(m, sensor), cfg, coverage=fov)
+        tracker._compiled = compiled
+        runs[compiled] = [tracker.step(t, z, x_ego, P_ego) for t, z in scans]
+    assert sum(r.ids.size for r in runs[True]) > 60  # tracks were confirmed
+    assert max(r.gated_pairs for r in runs[True]) > 0
+    for a, b in zip(runs[False], runs[True], strict=True):
+        np.testing.assert_array_equal(b.ids, a.ids)
+        np.testing.assert_array_equal(b.detection_track, a.detection_track)
+        assert (b.births, b.deaths, b.n_tracks) == (a.births, a.deaths, a.n_tracks)
+        np.testing.assert_allclose(b.x, a.x, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(b.P, a.P, rtol=1e-9, atol=1e-12)
