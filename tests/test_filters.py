@@ -434,6 +434,12 @@ def test_predicted_measurement_is_what_the_update_uses_and_tracks_can_be_taken_a
     np.testing.assert_allclose(mp.S, up.S, rtol=1e-12)
     np.testing.assert_allclose(up.innovation, z - mp.z, atol=1e-12)
     assert mp.H.shape == (3, 3, 6) and np.all(np.linalg.eigvalsh(mp.S) > 0)
+    # and the stacked-matrix form, from the sensor's own h and Jacobians
+    h, H, H_ego = radar.kernel(pred.x, ego)
+    S = H @ pred.P @ np.swapaxes(H, 1, 2) + radar.R + H_ego @ P_EGO @ np.swapaxes(H_ego, 1, 2)
+    np.testing.assert_allclose(mp.z, h, rtol=1e-13)
+    np.testing.assert_allclose(mp.H, H, rtol=1e-13)
+    np.testing.assert_allclose(mp.S, S, rtol=1e-11)
     sub = up.state.take([2, 0])
     assert sub.checked and sub.n_tracks == 2
     np.testing.assert_array_equal(sub.x, up.state.x[[2, 0]])

@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from egotrack.tracking import Initiator, Tracker, TrackerConfig, gate
-from egotrack.tracking.association import gnn_pairs
+from egotrack.tracking.association import clusters, gnn_pairs
 from egotrack.tracking.birth import pair_detections
-from egotrack.tracking.compiled import alone_assignment, nearest_pairs
+from egotrack.tracking.compiled import lone_assignment, nearest_pairs
 from egotrack.tracking.gating import Gating
 from egotrack.tracking.tracker import _RECORD, _Book
 
@@ -57,8 +57,12 @@ def test_the_compiled_assignment_equals_the_reference(seed, T, D, density):
     r = np.round(rng.normal(size=len(pairs)) * 2, 1)  # rounded: ties between a track's pairs happen
     g = Gating(track, det, np.ones(len(pairs)), np.zeros(len(pairs)), T, D)
     np.testing.assert_array_equal(gnn_pairs(g, r, compiled=True), gnn_pairs(g, r))
-    _, alone = alone_assignment(track, det, r, T, D)
-    assert alone == (np.unique(det).size == det.size)
+    _, cluster, n_clusters = lone_assignment(track, det, r, T, D)
+    ref = clusters(g)
+    np.testing.assert_array_equal(cluster >= 0, ref.size[ref.track_label] >= 2)
+    assert n_clusters == np.sum(ref.size >= 2)
+    for c in range(n_clusters):  # the same partition, whatever the labels
+        assert np.unique(ref.track_label[cluster == c]).size == 1
 
 
 @settings(max_examples=80, deadline=None)
@@ -150,3 +154,32 @@ def test_a_run_gives_the_same_tracks_compiled_or_not(association):
         assert (b.births, b.deaths, b.n_tracks) == (a.births, a.deaths, a.n_tracks)
         np.testing.assert_allclose(b.x, a.x, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(b.P, a.P, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["C", "A"])
+def test_the_compiled_two_point_start_equals_the_reference(name):
+    """Random pairs, some at zero speed over ground (the heading from 0/0: reset to its prior)."""
+    from egotrack.compiled.relative import relative_model
+    from egotrack.filters.init import two_point_estimate
+
+    rng = np.random.default_rng(11)
+    fast = relative_model(name)
+    slow = relative_model(name, backend="numpy")
+    B = 40
+    z1 = rng.uniform(-50, 50, (B, 2))
+    x_ego = np.column_stack([np.zeros((B, 3)), rng.normal(size=B) * 0.2, rng.uniform(5, 25, B), rng.normal(size=B)])
+    v = rng.normal(size=(B, 2)) * 10
+    v[:5] = 0.0  # relative velocity zero, and the ego standing: zero speed over ground
+    x_ego[:5, 3:] = 0.0
+    z0 = z1 - v * 0.1
+    R = np.array([[0.3, 0.05], [0.05, 0.2]])
+    got = two_point_estimate(fast, z0, z1, 0.1, x_ego, R)
+    ref = two_point_estimate(slow, z0, z1, 0.1, x_ego, R)
+    np.testing.assert_allclose(got.x, ref.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got.P, ref.P, rtol=1e-10, atol=1e-12)
+    assert np.all(np.isfinite(got.P)) and np.array_equal(got.P, np.swapaxes(got.P, 1, 2))
+    if name == "C":  # the heading of a standing target: reset to its prior, uncorrelated
+        from egotrack.filters.init import _two_point_priors
+
+        np.testing.assert_array_equal(got.P[:5, 2, 2], _two_point_priors(fast).prior[2])
+        np.testing.assert_array_equal(got.P[:5, 2, :2], 0.0)

@@ -32,7 +32,7 @@ from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..sensors import Sensor
 from . import kernels
-from .core import Gaussian, History, Update, _update_result, frozen, predict, symmetric, update
+from .core import Gaussian, History, Update, _update_result, frozen, predict, update
 
 
 class FilterWarning(UserWarning):
@@ -315,15 +315,19 @@ class ExtendedKalmanFilter:
             self._pairs[key] = kernels.predict_kernels(self.process.spec(), self.backend)["predict"]
         return self._pairs[key]
 
+    @staticmethod
+    def _sensor_spec(sensor: Sensor, aux_cov: bool) -> kernels.SensorSpec:
+        if sensor.symbolic is None:
+            raise InputError(f"sensor {sensor.name!r} carries no symbolic measurement function (build it with "
+                             "egotrack.sensors.compile_sensor)")
+        return kernels.SensorSpec(sensor.key, sensor.dim, sensor.n_aux, tuple(sensor.angle_components), sensor,
+                                  aux_cov)
+
     def _pair_kernels(self, sensor: Sensor, aux_cov: bool) -> dict:
         key = (sensor.key, aux_cov)
         if key not in self._pairs:
-            if sensor.symbolic is None:
-                raise InputError(f"sensor {sensor.name!r} carries no symbolic measurement function (build it with "
-                                 "egotrack.sensors.compile_sensor)")
-            spec = kernels.SensorSpec(sensor.key, sensor.dim, sensor.n_aux, tuple(sensor.angle_components), sensor,
-                                aux_cov)
-            self._pairs[key] = kernels.pair_kernels(self.process.spec(), spec, self.backend)
+            self._pairs[key] = kernels.pair_kernels(self.process.spec(), self._sensor_spec(sensor, aux_cov),
+                                                    self.backend)
         return self._pairs[key]
 
     def _time_inputs(self, state: Gaussian, h, xe, pe) -> list:
@@ -540,11 +544,20 @@ class ExtendedKalmanFilter:
         state = self.check_state(state)
         n = state.n_tracks
         xu, pu = self._check_sensor_ego(sensor, x_ego, P_ego, n)
-        z_pred, H, H_aux = sensor.kernel(state.x, xu if xu is not None else np.zeros((n, 0)))
-        S = H @ state.P @ np.swapaxes(H, 1, 2) + sensor.R
-        if pu is not None:
-            S = S + H_aux @ pu @ np.swapaxes(H_aux, 1, 2)
-        return MeasurementPrediction(z_pred, symmetric(S), H)
+        key = (sensor, pu is not None, "measurement")
+        fn = self._fns.get(key)
+        if fn is None:
+            fn = self._fns[key] = kernels.measurement_kernels(
+                self.n, self._sensor_spec(sensor, pu is not None), self.backend)["measurement"]
+        m = sensor.dim
+        z_pred, S, H = np.empty((n, m)), np.empty((n, m, m)), np.empty((n, m, self.n))
+        args = [state.x, state.P] if state.checked else [_c(state.x), _c(state.P)]
+        if sensor.n_aux:
+            args.append(_c(xu))
+            if pu is not None:
+                args.append(_c(pu))
+        fn(*args, sensor.R, z_pred, S, H)
+        return MeasurementPrediction(z_pred, S, H)
 
 
     def run(self, initial: Gaussian, dt, z, sensor: Sensor, *, x_ego=None, P_ego=None, mask=None,

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import weakref
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from .. import validation as check
 from ..compiled.relative import RelativeModel
 from ..defaults import unmeasured_sigma
 from ..errors import InputError, ModelError
+from ._two_point import two_point_covariance
 from .core import Gaussian, reset_to_prior, symmetric
 
 
@@ -127,35 +129,50 @@ def two_point_estimate(model: RelativeModel, z0: np.ndarray, z1: np.ndarray, dt:
     dt > 0, R positive definite, a model with ``from_motion``): the tracker's births, which
     check a scan's detections and the sensor's R once."""
     x, J, M = model.kernels.from_motion(z1, (z1 - z0) / dt, x_ego)
+    priors = _two_point_priors(model)
+    if model.backend == "numba":  # the algebra below in one compiled call
+        x, P = two_point_covariance(x, J, M, np.ascontiguousarray(R, dtype=float), dt, priors.unmeasured,
+                                    priors.unmeasured_variance, priors.cap, priors.prior)
+        return Gaussian(x, P)
     # cov of (z1, v = (z1 - z0)/dt) with z0, z1 independent, each with covariance R
     C = np.empty((4, 4))
     C[:2, :2] = R
     C[:2, 2:] = C[2:, :2] = R / dt
     C[2:, 2:] = 2 * R / dt**2
     P = J @ C @ np.swapaxes(J, 1, 2)
-    unmeasured, unmeasured_prior, prior, cap = _two_point_priors(model)
-    if unmeasured:
-        Mu = M[:, :, unmeasured]
-        P = P + Mu @ unmeasured_prior @ np.swapaxes(Mu, 1, 2)
-    x, P, _ = reset_to_prior(x, symmetric(P), cap, prior)
+    if priors.unmeasured.size:
+        Mu = M[:, :, priors.unmeasured]
+        P = P + Mu @ np.diag(priors.unmeasured_variance) @ np.swapaxes(Mu, 1, 2)
+    x, P, _ = reset_to_prior(x, symmetric(P), priors.cap, priors.prior)
     return Gaussian(x, P)
+
+
+class _Priors(NamedTuple):
+    """What two-point starts take of a model's unmeasured priors (:func:`_two_point_priors`)."""
+
+    unmeasured: np.ndarray  # (k,) the target components the motion does not determine
+    unmeasured_variance: np.ndarray  # (k,) their prior variances
+    prior: np.ndarray  # (n,) the relative state's prior variances
+    cap: np.ndarray  # (n,) the variance above which a component is reset to its prior
 
 
 _PRIORS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _two_point_priors(model: RelativeModel) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
+def _two_point_priors(model: RelativeModel) -> _Priors:
     """Once per model: the target components the motion does not determine and their prior
-    covariance; the relative state's prior variances, and the caps above which a component is
+    variances; the relative state's prior variances, and the caps above which a component is
     reset to them (a component known worse than its prior, or not at all: 0/0 at zero speed;
     never the measured position)."""
     if model not in _PRIORS:
-        unmeasured = [i for i in range(len(model.target_state_names)) if i not in model.motion_components]
-        unmeasured_prior = np.diag([unmeasured_sigma(model.target_state_names[i]) ** 2 for i in unmeasured])
+        unmeasured = np.array([i for i in range(len(model.target_state_names)) if i not in model.motion_components],
+                              dtype=np.intp)
+        variance = np.array([unmeasured_sigma(model.target_state_names[i]) ** 2 for i in unmeasured])
         prior = np.array([unmeasured_sigma(s) ** 2 for s in model.state_names])
         cap = prior.copy()
         cap[:2] = np.inf
-        for a in (unmeasured_prior, prior, cap):
+        priors = _Priors(unmeasured, variance, prior, cap)
+        for a in priors:
             a.setflags(write=False)
-        _PRIORS[model] = (unmeasured, unmeasured_prior, prior, cap)
+        _PRIORS[model] = priors
     return _PRIORS[model]

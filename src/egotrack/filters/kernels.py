@@ -146,10 +146,10 @@ def _predict(b: KernelBuilder, proc: ProcessSpec, lin: Linearization, x: Input, 
     return xm, Pm, finite
 
 
-def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...], xm, Pm: sp.Matrix,
-            z: Input, xu: Input | None, Pu: sp.Matrix | None, R: sp.Matrix):
-    """Statements of the measurement update on the prior (xm, Pm); returns the updated mean and
-    covariance, innovation, S, NIS, log-likelihood and the status flags (spd, finite)."""
+def _measurement(b: KernelBuilder, sen: SensorSpec, n: int, xm, Pm: sp.Matrix, xu: Input | None,
+                 Pu: sp.Matrix | None, R: sp.Matrix):
+    """Statements of the predicted measurement on (xm, Pm); returns h(x), H, R_eff, H P and
+    S = H P Hᵀ + R_eff (upper triangle computed, mirrored)."""
     sym = sen.sensor.symbolic
     subs = dict(zip(sym.state, xm, strict=True))
     if xu is not None:
@@ -167,12 +167,21 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
         Ha = b.let_matrix(sp.Matrix(m, sen.n_aux, reduced[m + m * n:]), "ha")
         Reff = Reff + _sym_product(b, Ha, Pu, "hp")
     Reff = b.let_matrix(Reff, "re", symmetric=True)
-    innov = [b.let(Wrap(z.symbols[i] - zp[i]) if i in sen.angles else z.symbols[i] - zp[i], "nu") for i in range(m)]
     HP = b.let_matrix(H * Pm, "hpm")
     S = sp.zeros(m, m)
     for i in range(m):
         for j in range(i, m):
             S[i, j] = S[j, i] = b.let(_fold(HP[i, k] * H[j, k] for k in range(n)) + Reff[i, j], "S")
+    return zp, H, Reff, HP, S
+
+
+def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...], xm, Pm: sp.Matrix,
+            z: Input, xu: Input | None, Pu: sp.Matrix | None, R: sp.Matrix):
+    """Statements of the measurement update on the prior (xm, Pm); returns the updated mean and
+    covariance, innovation, S, NIS, log-likelihood and the status flags (spd, finite)."""
+    m = sen.m
+    zp, H, Reff, HP, S = _measurement(b, sen, n, xm, Pm, xu, Pu, R)
+    innov = [b.let(Wrap(z.symbols[i] - zp[i]) if i in sen.angles else z.symbols[i] - zp[i], "nu") for i in range(m)]
     # Cholesky S = L Lᵀ, unrolled
     L = sp.zeros(m, m)
     radicands = []
@@ -286,6 +295,22 @@ def update_kernel(n: int, angles_x: tuple[int, ...], sen: SensorSpec) -> Kernel:
     return b.build()
 
 
+def measurement_kernel(n: int, sen: SensorSpec) -> Kernel:
+    """h(x), S = H P Hᵀ + R_eff and H of every track: what gating needs, the S the update uses."""
+    b = KernelBuilder("measurement")
+    x = b.input("x", "rows", n)
+    P = b.input_matrix(b.input("P", "matrix", n, symmetric=True))
+    xu = b.input("x_ego_z", "rows", sen.n_aux) if sen.n_aux else None
+    Pu = b.input_matrix(b.input("P_ego_z", "matrix", sen.n_aux, symmetric=True)) if sen.n_aux and sen.aux_covariance \
+        else None
+    R = b.input_matrix(b.input("R", "shared_matrix", sen.m, symmetric=True))
+    zp, H, _, _, S = _measurement(b, sen, n, list(x.symbols), P, xu, Pu, R)
+    b.output("z", zp, (sen.m,))
+    b.output_matrix("S", S, symmetric=True)
+    b.output_matrix("H", H)
+    return b.build()
+
+
 def step_kernel(proc: ProcessSpec, sen: SensorSpec) -> Kernel:
     b = KernelBuilder("step")
     x, P, dt, xe, Pe, V, Qx = _declare_predict_inputs(b, proc)
@@ -312,6 +337,12 @@ def pair_kernels(proc: ProcessSpec, sen: SensorSpec, backend: str) -> dict:
                           lambda: [update_kernel(proc.n, proc.angles, sen), step_kernel(proc, sen)], backend)
 
 
+def measurement_kernels(n: int, sen: SensorSpec, backend: str) -> dict:
+    """The compiled measurement-prediction kernel of a sensor on an n-component state (the
+    tracker's gating; a kernel set of its own, so that filters that never gate never compile it)."""
+    return cached_kernels(_key("measurement", str(n), sen.definition()), lambda: [measurement_kernel(n, sen)], backend)
+
+
 __all__ = ["NON_FINITE_PREDICTION", "NON_FINITE_UPDATE", "NOT_POSITIVE_DEFINITE", "OK", "STATUS_REASONS",
-           "ProcessSpec", "SensorSpec", "pair_kernels", "predict_kernel", "predict_kernels", "step_kernel",
-           "update_kernel"]
+           "ProcessSpec", "SensorSpec", "measurement_kernel", "measurement_kernels", "pair_kernels", "predict_kernel",
+           "predict_kernels", "step_kernel", "update_kernel"]

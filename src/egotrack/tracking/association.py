@@ -28,11 +28,13 @@ gate graph); each cluster is solved on its own, and a cluster of one track in cl
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from .compiled import lone_assignment
 from .gating import Gating
 
 #: A cost no real pair reaches (keeps an impossible pair out of the assignment).
@@ -43,7 +45,7 @@ def pair_log_ratio(gating: Gating, detection_probability: float, gate_probabilit
                    clutter_density: float) -> np.ndarray:
     """r_ij (G,) of every gated pair (module docstring)."""
     pd = detection_probability
-    return np.log(pd) + gating.log_g - np.log(clutter_density) - np.log1p(-pd * gate_probability)
+    return math.log(pd) + gating.log_g - math.log(clutter_density) - math.log1p(-pd * gate_probability)
 
 
 @dataclass(frozen=True)
@@ -105,8 +107,8 @@ def gnn(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
     r : numpy.ndarray, shape (G,)
         Their log-likelihood ratios (:func:`pair_log_ratio`).
     compiled : bool
-        When no detection lies in two gates (every track alone), decide in one compiled call
-        (:func:`.compiled.alone_assignment`, the same assignment).
+        Decide the tracks alone in their cluster, and find the larger clusters, in one compiled
+        call (:func:`.compiled.lone_assignment`; the same assignment).
 
     Returns
     -------
@@ -122,15 +124,17 @@ def gnn(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
 
 def gnn_pairs(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
     """:func:`gnn` as the index (T,) of the pair each track is assigned, -1 for none."""
+    if compiled:
+        pair, cluster, n_clusters = lone_assignment(gating.track, gating.detection, r, gating.n_tracks,
+                                                    gating.n_detections)
+        if n_clusters:
+            of_pair = cluster[gating.track]
+            for c in range(n_clusters):
+                _assign_cluster(gating, r, np.flatnonzero(cluster == c), np.flatnonzero(of_pair == c), pair)
+        return pair
     pair = np.full(gating.n_tracks, -1, dtype=np.intp)
     if gating.track.size == 0:
         return pair
-    if compiled:
-        from .compiled import alone_assignment
-
-        chosen, alone = alone_assignment(gating.track, gating.detection, r, gating.n_tracks, gating.n_detections)
-        if alone:
-            return chosen
     cl = clusters(gating)
     single = _single(gating, cl)
     if single.size:  # one track: its best pair, if it beats a miss (pairs are sorted by track)
@@ -140,19 +144,24 @@ def gnn_pairs(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.nd
         good = first[r[first] > 0]
         pair[gating.track[good]] = good
     for tracks, pairs in _groups(gating, cl):
-        dets = np.unique(gating.detection[pairs])
-        k, d = tracks.size, dets.size
-        cost = np.full((k, d + k), _FORBIDDEN)
-        ti = np.searchsorted(tracks, gating.track[pairs])
-        di = np.searchsorted(dets, gating.detection[pairs])
-        cost[ti, di] = np.where(r[pairs] > 0, -r[pairs], _FORBIDDEN)
-        cost[np.arange(k), d + np.arange(k)] = 0.0
-        index = np.full((k, d), -1, dtype=np.intp)
-        index[ti, di] = pairs
-        rows, cols = linear_sum_assignment(cost)
-        real = cols < d
-        pair[tracks[rows[real]]] = index[rows[real], cols[real]]
+        _assign_cluster(gating, r, tracks, pairs, pair)
     return pair
+
+
+def _assign_cluster(gating: Gating, r: np.ndarray, tracks: np.ndarray, pairs: np.ndarray, pair: np.ndarray) -> None:
+    """The optimal 2-D assignment of one cluster (its sorted *tracks* and their *pairs*) into *pair*."""
+    dets = np.unique(gating.detection[pairs])
+    k, d = tracks.size, dets.size
+    cost = np.full((k, d + k), _FORBIDDEN)
+    ti = np.searchsorted(tracks, gating.track[pairs])
+    di = np.searchsorted(dets, gating.detection[pairs])
+    cost[ti, di] = np.where(r[pairs] > 0, -r[pairs], _FORBIDDEN)
+    cost[np.arange(k), d + np.arange(k)] = 0.0
+    index = np.full((k, d), -1, dtype=np.intp)
+    index[ti, di] = pairs
+    rows, cols = linear_sum_assignment(cost)
+    real = cols < d
+    pair[tracks[rows[real]]] = index[rows[real], cols[real]]
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from ..filters import Gaussian, initialize_paper
 from ..filters.core import frozen
 from ..filters.init import two_point_estimate
 from ..sensors import Sensor
+from .compiled import nearest_pairs
 from .config import INITIATIONS
 
 #: Up to this many (previous, current) pairs the distances are computed directly; beyond, a k-d tree.
@@ -61,8 +62,6 @@ def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float, *,
     if previous.shape[0] == 0 or current.shape[0] == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     if compiled and previous.shape[0] * current.shape[0] <= BRUTE_FORCE_PAIRS:
-        from .compiled import nearest_pairs
-
         return nearest_pairs(np.ascontiguousarray(previous), np.ascontiguousarray(current), float(radius))
     if previous.shape[0] * current.shape[0] <= BRUTE_FORCE_PAIRS:
         d = np.hypot(current[:, None, 0] - previous[None, :, 0], current[:, None, 1] - previous[None, :, 1])

@@ -93,27 +93,104 @@ def _grow(a, size):  # pragma: no cover - compiled
 
 
 @_jit
-def alone_assignment(track, det, r, n_tracks, n_detections):  # pragma: no cover - compiled
-    """GNN for tracks alone in their cluster (:func:`.association.gnn`): each track's best pair,
-    if it beats a miss (r > 0; the first of equals).
+def _root(parent, i):  # pragma: no cover - compiled
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@_jit
+def lone_assignment(track, det, r, n_tracks, n_detections):  # pragma: no cover - compiled
+    """GNN for the tracks alone in their cluster (:func:`.association.gnn`): each one's best
+    pair, if it beats a miss (r > 0; the first of equals); and the clusters of two or more tracks
+    (tracks linked by a detection in both gates, :func:`.association.clusters`), for the caller
+    to solve by 2-D assignment.
 
     Returns
     -------
-    (pair, alone)
-        ``pair`` (T,): the index of each track's chosen pair, -1 for none; ``alone`` False when a
-        detection lies in two tracks' gates (the caller then solves the clusters).
+    (pair, cluster, n_clusters)
+        ``pair`` (T,): the chosen pair of each lone track, -1 for none (and for every track of a
+        larger cluster); ``cluster`` (T,): 0..n_clusters-1 for the tracks of a larger cluster, -1
+        for a lone track.
     """
-    seen = np.zeros(n_detections, np.bool_)
-    for p in range(det.size):
-        if seen[det[p]]:
-            return np.full(n_tracks, -1, np.intp), False
-        seen[det[p]] = True
+    parent = np.arange(n_tracks)
+    first = np.full(n_detections, -1, np.intp)
+    for p in range(det.size):  # union-find over the tracks that share a detection
+        j = det[p]
+        if first[j] < 0:
+            first[j] = track[p]
+        else:
+            a, b = _root(parent, track[p]), _root(parent, first[j])
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+    size = np.zeros(n_tracks, np.intp)
+    for i in range(n_tracks):
+        size[_root(parent, i)] += 1
+    cluster = np.full(n_tracks, -1, np.intp)
+    label = np.full(n_tracks, -1, np.intp)
+    n_clusters = 0
+    for i in range(n_tracks):
+        root = _root(parent, i)
+        if size[root] >= 2:
+            if label[root] < 0:
+                label[root] = n_clusters
+                n_clusters += 1
+            cluster[i] = label[root]
     pair = np.full(n_tracks, -1, np.intp)
     for p in range(track.size):
         i = track[p]
-        if r[p] > 0.0 and (pair[i] < 0 or r[p] > r[pair[i]]):
+        if cluster[i] < 0 and r[p] > 0.0 and (pair[i] < 0 or r[p] > r[pair[i]]):
             pair[i] = p
-    return pair, True
+    return pair, cluster, n_clusters
+
+
+@_jit
+def assignment_outcome(pair, det, r, d2, z, ids, log_miss):  # pragma: no cover - compiled
+    """What the GNN assignment *pair* (T,) gives the tracker, as the
+    NumPy lines of ``Tracker._associate`` compute it.
+
+    Returns
+    -------
+    (z_in, hit, gain, nis, used, detection_track)
+        Per track: its detection (T, m) (zeros for none), whether it has one, its score gain
+        (``r + log_miss``, or ``log_miss`` for a miss) and NIS (d², NaN for a miss); per detection:
+        whether a track took it, and that track's id (-1 for none).
+    """
+    T = pair.size
+    D, m = z.shape
+    z_in = np.zeros((T, m))
+    hit = np.zeros(T, np.bool_)
+    gain = np.full(T, log_miss)
+    nis = np.full(T, np.nan)
+    used = np.zeros(D, np.bool_)
+    detection_track = np.full(D, -1, np.int64)
+    for i in range(T):
+        p = pair[i]
+        if p >= 0:
+            j = det[p]
+            hit[i] = used[j] = True
+            z_in[i] = z[j]
+            gain[i] = r[p] + log_miss
+            nis[i] = d2[p]
+            detection_track[j] = ids[i]
+    return z_in, hit, gain, nis, used, detection_track
+
+
+@_jit
+def outside(x, i, j, min_range, max_range, half_angle, sector):  # pragma: no cover - compiled
+    """(N,) bool: the positions (x[:, i], x[:, j]) outside the sensor's coverage, as
+    ``not FieldOfView.contains``: a range in [min_range, max_range] and, for a *sector*, a
+    bearing within ±*half_angle*; a non-finite position is outside."""
+    n = x.shape[0]
+    out = np.empty(n, np.bool_)
+    for k in range(n):
+        r = math.hypot(x[k, i], x[k, j])
+        inside = min_range <= r <= max_range
+        if sector:
+            inside = inside and abs(math.atan2(x[k, j], x[k, i])) <= half_angle
+        out[k] = not inside
+    return out
 
 
 @_jit
@@ -207,4 +284,4 @@ def nearest_pairs(previous, current, radius):  # pragma: no cover - compiled
     return out_p[:k], out_c[:k]
 
 
-__all__ = ["alone_assignment", "gate_pairs", "manage", "nearest_pairs"]
+__all__ = ["assignment_outcome", "gate_pairs", "lone_assignment", "manage", "nearest_pairs", "outside"]

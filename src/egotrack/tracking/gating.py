@@ -21,6 +21,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..geometry import wrap_angle
+from .compiled import gate_pairs
 
 #: Pairs (tracks × detections) evaluated per block.
 BLOCK_PAIRS = 1 << 18
@@ -79,8 +80,6 @@ def gate(z_pred: np.ndarray, S: np.ndarray, detections: np.ndarray, threshold: f
     T, m = z_pred.shape
     D = detections.shape[0]
     if compiled:
-        from .compiled import gate_pairs
-
         angles = np.zeros(m, dtype=bool)
         angles[list(angle_components)] = True
         track, det, d2, log_g, ok = gate_pairs(np.ascontiguousarray(z_pred), np.ascontiguousarray(S),

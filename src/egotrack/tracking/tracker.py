@@ -51,7 +51,7 @@ from ..simulation.detections import FieldOfView
 from ..validation import MAX_STEP_S
 from .association import gnn_pairs, jpda, pair_log_ratio
 from .birth import Initiator, detection_positions, pair_detections
-from .compiled import manage
+from .compiled import assignment_outcome, manage, outside
 from .config import TrackerConfig
 from .gating import gate, gate_threshold
 from .protocol import TrackFilter
@@ -306,8 +306,7 @@ class Tracker:
         D = z.shape[0]
         state, book = self._state, self._book
         deaths = approximated = pairs = 0
-        used = np.zeros(D, dtype=bool)
-        detection_track = np.full(D, -1, dtype=np.int64)
+        used = detection_track = None  # (no tracks: every detection unused)
         if book.ids.size and t - self._t > MAX_STEP_S:  # too long a gap to predict over: every track ends
             deaths += book.ids.size
             state, book = None, _Book()
@@ -321,6 +320,8 @@ class Tracker:
             book, dead = self._manage(state, book, hit, gain, nis)
             state, book, gone = self._drop(state, book, dead)
             deaths += gone
+        if used is None:
+            used, detection_track = np.zeros(D, dtype=bool), np.full(D, -1, dtype=np.int64)
         births, dropped, state, book, pending = self._births(state, book, z, used, t, ego)
         # commit: nothing above changed the tracker
         self._state, self._book, self._t, self._ego, self._pending = state, book, t, ego, pending
@@ -359,6 +360,10 @@ class Tracker:
     def _outside(self, state) -> np.ndarray:
         if self.coverage is None or not self.config.delete_outside_coverage:
             return np.zeros(state.n_tracks, dtype=bool)
+        c = self.coverage
+        if self._compiled and type(c) is FieldOfView:
+            return outside(np.asarray(state.x), *self.position_indices, c.min_range_m, c.range_m, 0.5 * c.angle_rad,
+                           c.fov_deg < 360.0)
         return ~self.coverage.contains(np.asarray(state.x)[:, list(self.position_indices)])
 
     def _dead(self, state, book: _Book) -> np.ndarray:
@@ -376,24 +381,28 @@ class Tracker:
         g = gate(np.asarray(pred.z), np.asarray(pred.S), z, self.gate, self.sensor.angle_components,
                  compiled=self._compiled)
         r = pair_log_ratio(g, cfg.detection_probability, cfg.gate_probability, cfg.clutter_density)
-        log_miss = np.log1p(-cfg.detection_probability * cfg.gate_probability)
+        log_miss = math.log1p(-cfg.detection_probability * cfg.gate_probability)
         detection_track = np.full(z.shape[0], -1, dtype=np.int64)
         approximated = 0
         if cfg.association == "gnn":
             pair = gnn_pairs(g, r, compiled=self._compiled)
-            hit = pair >= 0
-            k = pair[hit]  # the assigned pairs, by track
-            assigned = g.detection[k]
-            z_in = np.zeros((n, z.shape[1]))
-            z_in[hit] = z[assigned]
+            if self._compiled:
+                z_in, hit, gain, nis, used, detection_track = assignment_outcome(pair, g.detection, r, g.d2, z,
+                                                                                 book.ids, log_miss)
+            else:
+                hit = pair >= 0
+                k = pair[hit]  # the assigned pairs, by track
+                assigned = g.detection[k]
+                z_in = np.zeros((n, z.shape[1]))
+                z_in[hit] = z[assigned]
+                gain = np.full(n, log_miss)
+                gain[hit] = r[k] + log_miss
+                nis = np.full(n, np.nan)
+                nis[hit] = g.d2[k]
+                used = np.zeros(z.shape[0], dtype=bool)
+                used[assigned] = True
+                detection_track[assigned] = book.ids[hit]
             post = self.filter.update(prior, z_in, self.sensor, xe, pe, hit).state
-            gain = np.full(n, log_miss)
-            gain[hit] = r[k] + log_miss
-            nis = np.full(n, np.nan)
-            nis[hit] = g.d2[k]
-            used = np.zeros(z.shape[0], dtype=bool)
-            used[assigned] = True
-            detection_track[assigned] = book.ids[hit]
         else:
             res = jpda(g, r, cfg.jpda_max_events)
             approximated = res.approximated
