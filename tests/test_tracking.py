@@ -124,10 +124,11 @@ def test_gnn_is_the_most_likely_joint_event(seed, compiled):
     assert len(set(assigned[assigned >= 0])) == np.sum(assigned >= 0)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("seed", range(8))
-def test_exact_jpda_marginals_equal_enumeration(seed):
+def test_exact_jpda_marginals_equal_enumeration(seed, compiled):
     rng = np.random.default_rng(seed)
-    g, r = _random_gating(rng, 3, 4)
+    g, r = _random_gating(rng, 3, 4 if seed % 2 else 9, density=0.5 if seed % 2 else 0.2)
     events = list(_events(g, r))
     w = np.exp([lw for _, lw in events])
     w /= w.sum()
@@ -136,23 +137,28 @@ def test_exact_jpda_marginals_equal_enumeration(seed):
         for k in choice:
             if k is not None:
                 beta[k] += p
-    res = jpda(g, r, max_events=10**6)
+    res = jpda(g, r, max_events=10**6, compiled=compiled)
     np.testing.assert_allclose(res.beta, beta, atol=1e-12)
+    # the scan's likelihood ratio against a miss, per track: 1 + Σ_j e^r_ij
+    ratio = [1 + np.exp(r[g.track == t]).sum() for t in range(3)]
+    np.testing.assert_allclose(np.exp(res.log_ratio), ratio, rtol=1e-12)
     assert res.approximated == 0
     missed = [1 - beta[g.track == t].sum() for t in range(3)]
     np.testing.assert_allclose(res.beta_missed, missed, atol=1e-12)
 
 
-def test_cheap_jpda_beyond_the_cap_exact_for_a_lone_track():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_cheap_jpda_beyond_the_cap_exact_for_a_lone_track(compiled):
     rng = np.random.default_rng(3)
     g, r = _random_gating(rng, 3, 4, density=0.9)
-    res = jpda(g, r, max_events=1)
+    res = jpda(g, r, max_events=1, compiled=compiled)
     assert res.approximated == 1
     assert np.all(res.beta >= 0) and np.all(res.beta_missed >= 0)
     # one track: cheap JPDA is the exact single-track PDA weight
     lone = Gating(np.zeros(3, np.intp), np.arange(3), np.ones(3), np.zeros(3), 1, 3)
     rr = np.array([0.5, -1.0, 2.0])
-    np.testing.assert_allclose(jpda(lone, rr, max_events=1).beta, np.exp(rr) / (1 + np.exp(rr).sum()), rtol=1e-12)
+    lone_beta = jpda(lone, rr, max_events=1, compiled=compiled).beta
+    np.testing.assert_allclose(lone_beta, np.exp(rr) / (1 + np.exp(rr).sum()), rtol=1e-12)
 
 
 def test_clusters_are_connected_components():

@@ -183,3 +183,35 @@ def test_the_compiled_two_point_start_equals_the_reference(name):
 
         np.testing.assert_array_equal(got.P[:5, 2, 2], _two_point_priors(fast).prior[2])
         np.testing.assert_array_equal(got.P[:5, 2, :2], 0.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seeds, st.integers(1, 5), st.integers(0, 12))
+def test_the_compiled_pda_merge_equals_moment_matching(seed, n_tracks, n_posts):
+    """Predictions and their updates (headings near ±π) merged with their association weights."""
+    from egotrack.filters.mixture import moment_match
+    from egotrack.tracking.compiled import pda_merge
+
+    rng = np.random.default_rng(seed)
+    n = 6
+    x = rng.normal(size=(n_tracks, n))
+    x[:, 2] = rng.choice([-1, 1], n_tracks) * (np.pi - rng.uniform(0, 0.2, n_tracks))
+    A = rng.normal(size=(n_tracks, n, n))
+    P = A @ np.swapaxes(A, 1, 2)
+    owner = np.sort(rng.integers(0, n_tracks, n_posts))
+    x_post = x[owner] + rng.normal(size=(n_posts, n)) * 0.3
+    B = rng.normal(size=(n_posts, n, n))
+    P_post = B @ np.swapaxes(B, 1, 2)
+    beta = rng.uniform(0.01, 1, n_posts)
+    missed = rng.uniform(0.01, 1, n_tracks)
+    angles = np.zeros(n, dtype=bool)
+    angles[2] = True
+    mean, cov = pda_merge(x, P, missed, x_post, P_post, owner, beta, angles)
+    for i in range(n_tracks):
+        mine = owner == i
+        w = np.concatenate([[missed[i]], beta[mine]])
+        m_ref, c_ref = moment_match((w / w.sum())[None], np.concatenate([x[i:i + 1], x_post[mine]])[None],
+                                    np.concatenate([P[i:i + 1], P_post[mine]])[None], angle_indices=(2,),
+                                    reference=np.zeros(1, int))
+        np.testing.assert_allclose(mean[i], m_ref[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(cov[i], c_ref[0], rtol=1e-11, atol=1e-12)

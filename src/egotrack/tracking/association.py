@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .compiled import lone_assignment
+from .compiled import cluster_labels, lone_assignment, lone_marginals
 from .gating import Gating
 
 #: A cost no real pair reaches (keeps an impossible pair out of the assignment).
@@ -167,12 +167,15 @@ def _assign_cluster(gating: Gating, r: np.ndarray, tracks: np.ndarray, pairs: np
 @dataclass(frozen=True)
 class JPDAResult:
     """``beta`` (G,): P(pair's detection is the track's), ``beta_missed`` (T,): P(track undetected),
-    ``approximated`` — clusters solved by cheap JPDA, ``largest_cluster`` (tracks)."""
+    ``approximated`` — clusters solved by cheap JPDA, ``largest_cluster`` (tracks);
+    ``log_ratio`` (T,): log(1 + Σ_j e^r_ij), the log-likelihood ratio of the scan for each track
+    against its miss (the tracker's JPDA score gain adds log(1 - P_D P_G))."""
 
     beta: np.ndarray
     beta_missed: np.ndarray
     approximated: int
     largest_cluster: int
+    log_ratio: np.ndarray
 
 
 def _exact(ti: np.ndarray, di: np.ndarray, r: np.ndarray, k: int) -> np.ndarray:
@@ -208,7 +211,7 @@ def _cheap(ti: np.ndarray, di: np.ndarray, r: np.ndarray) -> np.ndarray:
     return G / (row[ti] + col[di] - G + 1.0)
 
 
-def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000) -> JPDAResult:
+def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000, *, compiled: bool = False) -> JPDAResult:
     """JPDA association probabilities (module docstring).
 
     Parameters
@@ -219,35 +222,53 @@ def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000) -> JPDAResult:
         Their log-likelihood ratios (:func:`pair_log_ratio`).
     max_events : int
         Clusters with more joint events (upper bound Π (|gate_i| + 1)) use cheap JPDA.
+    compiled : bool
+        Find the clusters and the lone tracks' marginals in one compiled call
+        (:func:`.compiled.lone_marginals`; the same marginals up to rounding).
 
     Returns
     -------
     JPDAResult
     """
+    T = gating.n_tracks
     beta = np.zeros(gating.track.size)
+    log_ratio = np.zeros(T)
     approximated, largest = 0, 0
-    if gating.track.size:
+    if gating.track.size and compiled:
+        cluster, n_clusters = cluster_labels(gating.track, gating.detection, T, gating.n_detections)
+        beta, log_ratio = lone_marginals(gating.track, r, cluster, T)
+        of_pair = cluster[gating.track]
+        groups = ((np.flatnonzero(cluster == c), np.flatnonzero(of_pair == c)) for c in range(n_clusters))
+        largest = int(np.bincount(cluster[cluster >= 0]).max()) if n_clusters else 1
+    elif gating.track.size:
+        t = gating.track
+        peak = np.zeros(T)
+        np.maximum.at(peak, t, r)
+        log_ratio = peak + np.log(np.bincount(t, weights=np.exp(r - peak[t]), minlength=T) + np.exp(-peak))
         cl = clusters(gating)
         largest = int(cl.size.max())
         single = _single(gating, cl)
         if single.size:  # one track: β_ij = e^r_ij / (1 + Σ_j e^r_ij), stably
             t = gating.track[single]
-            peak = np.zeros(gating.n_tracks)
+            peak = np.zeros(T)
             np.maximum.at(peak, t, r[single])
             e = np.exp(r[single] - peak[t])
-            total = np.bincount(t, weights=e, minlength=gating.n_tracks) + np.exp(-peak)
+            total = np.bincount(t, weights=e, minlength=T) + np.exp(-peak)
             beta[single] = e / total[t]
-        for tracks, pairs in _groups(gating, cl):
-            ti = np.searchsorted(tracks, gating.track[pairs])
-            _, di = np.unique(gating.detection[pairs], return_inverse=True)
-            events = np.prod(np.bincount(ti, minlength=tracks.size) + 1.0)
-            if events <= max_events:
-                beta[pairs] = _exact(ti, di, r[pairs], tracks.size)
-            else:
-                beta[pairs] = _cheap(ti, di, r[pairs])
-                approximated += 1
-    missed = 1.0 - np.bincount(gating.track, weights=beta, minlength=gating.n_tracks)
-    return JPDAResult(beta, np.clip(missed, 0.0, 1.0), approximated, largest)
+        groups = _groups(gating, cl)
+    else:
+        groups = ()
+    for tracks, pairs in groups:
+        ti = np.searchsorted(tracks, gating.track[pairs])
+        _, di = np.unique(gating.detection[pairs], return_inverse=True)
+        events = np.prod(np.bincount(ti, minlength=tracks.size) + 1.0)
+        if events <= max_events:
+            beta[pairs] = _exact(ti, di, r[pairs], tracks.size)
+        else:
+            beta[pairs] = _cheap(ti, di, r[pairs])
+            approximated += 1
+    missed = 1.0 - np.bincount(gating.track, weights=beta, minlength=T)
+    return JPDAResult(beta, np.clip(missed, 0.0, 1.0), approximated, largest, log_ratio)
 
 
 __all__ = ["Clusters", "JPDAResult", "clusters", "gnn", "gnn_pairs", "jpda", "pair_log_ratio"]

@@ -101,22 +101,13 @@ def _root(parent, i):  # pragma: no cover - compiled
 
 
 @_jit
-def lone_assignment(track, det, r, n_tracks, n_detections):  # pragma: no cover - compiled
-    """GNN for the tracks alone in their cluster (:func:`.association.gnn`): each one's best
-    pair, if it beats a miss (r > 0; the first of equals); and the clusters of two or more tracks
-    (tracks linked by a detection in both gates, :func:`.association.clusters`), for the caller
-    to solve by 2-D assignment.
-
-    Returns
-    -------
-    (pair, cluster, n_clusters)
-        ``pair`` (T,): the chosen pair of each lone track, -1 for none (and for every track of a
-        larger cluster); ``cluster`` (T,): 0..n_clusters-1 for the tracks of a larger cluster, -1
-        for a lone track.
-    """
+def cluster_labels(track, det, n_tracks, n_detections):  # pragma: no cover - compiled
+    """(cluster (T,), n_clusters): 0..n_clusters-1 for the tracks of a cluster of two or more
+    (tracks linked by a detection in both gates, :func:`.association.clusters`), -1 for a lone
+    track; by union-find over the pairs."""
     parent = np.arange(n_tracks)
     first = np.full(n_detections, -1, np.intp)
-    for p in range(det.size):  # union-find over the tracks that share a detection
+    for p in range(det.size):
         j = det[p]
         if first[j] < 0:
             first[j] = track[p]
@@ -137,12 +128,102 @@ def lone_assignment(track, det, r, n_tracks, n_detections):  # pragma: no cover 
                 label[root] = n_clusters
                 n_clusters += 1
             cluster[i] = label[root]
+    return cluster, n_clusters
+
+
+@_jit
+def lone_assignment(track, det, r, n_tracks, n_detections):  # pragma: no cover - compiled
+    """GNN for the tracks alone in their cluster (:func:`.association.gnn`): each one's best
+    pair, if it beats a miss (r > 0; the first of equals); and the clusters of two or more tracks,
+    for the caller to solve by 2-D assignment.
+
+    Returns
+    -------
+    (pair, cluster, n_clusters)
+        ``pair`` (T,): the chosen pair of each lone track, -1 for none (and for every track of a
+        larger cluster); ``cluster``, ``n_clusters``: as :func:`cluster_labels`.
+    """
+    cluster, n_clusters = cluster_labels(track, det, n_tracks, n_detections)
     pair = np.full(n_tracks, -1, np.intp)
     for p in range(track.size):
         i = track[p]
         if cluster[i] < 0 and r[p] > 0.0 and (pair[i] < 0 or r[p] > r[pair[i]]):
             pair[i] = p
     return pair, cluster, n_clusters
+
+
+@_jit
+def lone_marginals(track, r, cluster, n_tracks):  # pragma: no cover - compiled
+    """JPDA for the tracks alone in their cluster (:func:`.association.jpda`):
+    β_ij = e^r_ij / (1 + Σ_j e^r_ij), computed about m_i = max(0, max_j r_ij) as the reference does;
+    0 for the pairs of larger clusters.
+
+    Returns
+    -------
+    (beta, log_ratio)
+        ``beta`` (G,); ``log_ratio`` (T,): log(1 + Σ_j e^r_ij) over every pair of each track
+        (``JPDAResult.log_ratio``).
+    """
+    peak = np.zeros(n_tracks)
+    for p in range(track.size):
+        peak[track[p]] = max(peak[track[p]], r[p])
+    total = np.zeros(n_tracks)
+    for p in range(track.size):
+        total[track[p]] += math.exp(r[p] - peak[track[p]])
+    log_ratio = np.empty(n_tracks)
+    for i in range(n_tracks):
+        total[i] += math.exp(-peak[i])
+        log_ratio[i] = peak[i] + math.log(total[i])
+    beta = np.zeros(track.size)
+    for p in range(track.size):
+        i = track[p]
+        if cluster[i] < 0:
+            beta[p] = math.exp(r[p] - peak[i]) / total[i]
+    return beta, log_ratio
+
+
+@_jit
+def pda_merge(x, P, beta_missed, x_post, P_post, owner, beta, angles):  # pragma: no cover - compiled
+    """JPDA's combined update of Gaussian tracks (``Tracker._jpda_update``): per track i the
+    mixture of its prediction (x[i], P[i]) with weight β_i0 and of its updates (x_post[k], P_post[k])
+    of ``owner[k] == i`` with weights β_k (normalised per track), moment-matched about the
+    prediction as :func:`egotrack.filters.mixture.moment_match` does (angle differences wrapped,
+    the mean wrapped; the covariance made symmetric)."""
+    n_tracks, n = x.shape
+    total = beta_missed.copy()
+    for k in range(owner.size):
+        total[owner[k]] += beta[k]
+    shift = np.zeros((n_tracks, n))
+    d = np.empty((owner.size, n))
+    for k in range(owner.size):
+        i = owner[k]
+        for a in range(n):
+            v = x_post[k, a] - x[i, a]
+            if angles[a]:
+                v = math.pi - (math.pi - v) % (2.0 * math.pi)
+            d[k, a] = v
+            shift[i, a] += beta[k] / total[i] * v
+    mean = np.empty((n_tracks, n))
+    cov = np.empty((n_tracks, n, n))
+    for i in range(n_tracks):
+        w0 = beta_missed[i] / total[i]
+        for a in range(n):
+            v = x[i, a] + shift[i, a]
+            mean[i, a] = math.pi - (math.pi - v) % (2.0 * math.pi) if angles[a] else v
+            for b in range(n):
+                cov[i, a, b] = w0 * (P[i, a, b] + shift[i, a] * shift[i, b])  # the prediction: e = -shift
+    for k in range(owner.size):
+        i = owner[k]
+        w = beta[k] / total[i]
+        for a in range(n):
+            ea = d[k, a] - shift[i, a]
+            for b in range(n):
+                cov[i, a, b] += w * (P_post[k, a, b] + ea * (d[k, b] - shift[i, b]))
+    for i in range(n_tracks):
+        for a in range(n):
+            for b in range(a):
+                cov[i, a, b] = cov[i, b, a] = 0.5 * (cov[i, a, b] + cov[i, b, a])
+    return mean, cov
 
 
 @_jit
@@ -284,4 +365,5 @@ def nearest_pairs(previous, current, radius):  # pragma: no cover - compiled
     return out_p[:k], out_c[:k]
 
 
-__all__ = ["assignment_outcome", "gate_pairs", "lone_assignment", "manage", "nearest_pairs", "outside"]
+__all__ = ["assignment_outcome", "cluster_labels", "gate_pairs", "lone_assignment", "lone_marginals", "manage",
+           "nearest_pairs", "outside", "pda_merge"]

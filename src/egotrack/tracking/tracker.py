@@ -51,7 +51,7 @@ from ..simulation.detections import FieldOfView
 from ..validation import MAX_STEP_S
 from .association import gnn_pairs, jpda, pair_log_ratio
 from .birth import Initiator, detection_positions, pair_detections
-from .compiled import assignment_outcome, manage, outside
+from .compiled import assignment_outcome, manage, outside, pda_merge
 from .config import TrackerConfig
 from .gating import gate, gate_threshold
 from .protocol import TrackFilter
@@ -404,16 +404,10 @@ class Tracker:
                 detection_track[assigned] = book.ids[hit]
             post = self.filter.update(prior, z_in, self.sensor, xe, pe, hit).state
         else:
-            res = jpda(g, r, cfg.jpda_max_events)
+            res = jpda(g, r, cfg.jpda_max_events, compiled=self._compiled)
             approximated = res.approximated
             post = self._jpda_update(prior, g, res, z, ego)
-            lse = np.zeros(n)
-            if g.track.size:
-                peak = np.zeros(n)
-                np.maximum.at(peak, g.track, r)
-                lse = peak + np.log(np.bincount(g.track, weights=np.exp(r - peak[g.track]), minlength=n)
-                                    + np.exp(-peak))
-            gain = log_miss + lse
+            gain = log_miss + res.log_ratio
             hit = res.beta_missed <= 0.5
             used = g.gated_detections
             likely = np.flatnonzero(res.beta >= 0.5)  # at most one track per detection (Σ_i β_ij <= 1)
@@ -430,6 +424,11 @@ class Tracker:
         tr = g.track[keep]
         rep = prior.take(tr)
         posts = self.filter.update(rep, z[g.detection[keep]], self.sensor, *ego.arguments(tr.size)).state
+        merge = getattr(self.filter, "merge", None)
+        if merge is None and self._compiled and type(prior) is Gaussian:
+            angles = np.zeros(self.filter.n, dtype=bool)
+            angles[list(getattr(self.filter, "angle_indices", ()))] = True
+            return frozen(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles))
         counts = 1 + np.bincount(tr, minlength=n)
         # alternatives track after track: the prediction first, then its updates
         owner = np.concatenate([np.arange(n), tr])
@@ -439,7 +438,6 @@ class Tracker:
         starts = np.r_[0, np.cumsum(counts)[:-1]]
         weights = weights / np.repeat(np.add.reduceat(weights, starts), counts)
         both = type(prior).concatenate([prior, posts])
-        merge = getattr(self.filter, "merge", None)
         if merge is not None:
             return merge(both.take(order), weights, counts)
         if type(prior) is not Gaussian:
