@@ -170,14 +170,13 @@ def test_clusters_are_connected_components():
     assert len({lab[0], lab[2], lab[3], lab[4]}) == 4
 
 
-@pytest.mark.parametrize("compiled", [False, True])
-def test_pairing_is_nearest_first_and_one_to_one(compiled):
+def test_pairing_is_nearest_first_and_one_to_one():
     prev = np.array([[0.0, 0.0], [10.0, 0.0]])
     cur = np.array([[0.5, 0.0], [0.2, 0.0], [30.0, 0.0]])
-    ip, ic = pair_detections(prev, cur, 2.0, compiled=compiled)
+    ip, ic = pair_detections(prev, cur, 2.0)
     assert list(zip(ip, ic, strict=True)) == [(0, 1)]
     big = np.random.default_rng(0).uniform(0, 100, size=(200, 2))  # the k-d tree path
-    ip, ic = pair_detections(big, big + 0.01, 0.5, compiled=compiled)
+    ip, ic = pair_detections(big, big + 0.01, 0.5)
     assert len(ip) == 200 and np.all(ip == ic)
 
 

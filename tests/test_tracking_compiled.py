@@ -2,6 +2,8 @@
 the same gated pairs, assignments, track management and birth pairs, and the same tracks from a
 whole run (the reference is itself held to brute force in test_tracking.py)."""
 
+import functools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -15,6 +17,19 @@ from egotrack.tracking.gating import Gating
 from egotrack.tracking.tracker import _RECORD, _Book
 
 seeds = st.integers(0, 2**32 - 1)
+
+
+@functools.cache
+def _model_c():
+    from egotrack.experiments.setup import NoiseModel, tracking_filter
+    from egotrack.simulation.detections import DetectionSettings
+
+    return tracking_filter("C", "exact", NoiseModel(), DetectionSettings(position_std_m=0.3))
+
+
+def _tracker(cfg: TrackerConfig) -> Tracker:
+    m, ekf, sensor = _model_c()
+    return Tracker(ekf, sensor, Initiator(m, sensor), cfg)
 
 
 @settings(max_examples=60, deadline=None)
@@ -87,10 +102,6 @@ def test_the_compiled_management_equals_the_reference(seed, n, confirmation, del
     A = rng.normal(size=(n, 6, 6)) * rng.uniform(0.1, 1.5, (n, 1, 1))
     P = A @ np.swapaxes(A, 1, 2)
 
-    class Half:  # the tracker's _manage on a stand-in, once compiled and once by the reference
-        config, position_indices = cfg, (0, 1)
-        _scored, _dead, _dying = Tracker._scored, Tracker._dead, Tracker._dying
-
     class State:
         pass
 
@@ -98,9 +109,9 @@ def test_the_compiled_management_equals_the_reference(seed, n, confirmation, del
     state.P = P
     out = {}
     for compiled in (False, True):
-        half = Half()
-        half._compiled = compiled
-        out[compiled] = Tracker._manage(half, state, book, hit, gain, nis)
+        tracker = _tracker(cfg)
+        tracker._compiled = compiled
+        out[compiled] = tracker._manage(state, book, hit, gain, nis)
     (ref, dead_ref), (got, dead) = out[False], out[True]
     np.testing.assert_array_equal(dead, dead_ref)
     for name in _RECORD.names:

@@ -163,8 +163,10 @@ def run_egotrack(prepared: PreparedScene, cfg: TrackingConfig, association: str,
     def make() -> Tracker:
         return Tracker(ekf, sensor, Initiator(m, sensor, tcfg.initiation), tcfg, coverage=cfg.detections.field_of_view)
 
-    # warm-up on the first scans (compiled kernels loaded, caches filled), so the timing is per scan
-    make().run(prepared.scene.t[:3], prepared.z[:3], prepared.x_ego[:3], prepared.P_ego[:3])
+    # warm-up: one untimed pass over the scene loads every compiled function the run uses (numba
+    # loads each from its cache on first use, ~0.1 s in all, once per process), so that the timing
+    # is the steady per-scan cost
+    make().run(prepared.scene.t, prepared.z, prepared.x_ego, prepared.P_ego)
     results = make().run(prepared.scene.t, prepared.z, prepared.x_ego, prepared.P_ego, progress)
     return TrackerRun(EGOTRACK_TRACKERS[association], prepared.scene.name, results, (0, 1), m.state_names)
 

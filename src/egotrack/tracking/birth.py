@@ -26,7 +26,6 @@ from ..filters import Gaussian, initialize_paper
 from ..filters.core import frozen
 from ..filters.init import two_point_estimate
 from ..sensors import Sensor
-from .compiled import nearest_pairs
 from .config import INITIATIONS
 
 #: Up to this many (previous, current) pairs the distances are computed directly; beyond, a k-d tree.
@@ -54,15 +53,12 @@ def detection_positions(sensor: Sensor, z: np.ndarray) -> tuple[np.ndarray, np.n
                      f"(range, azimuth, ...), got {sensor.component_names}")
 
 
-def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float, *,
-                    compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """Indices (i_previous, i_current) of position pairs at most *radius* apart, nearest first,
-    each position used at most once (*compiled*: by :func:`.compiled.nearest_pairs` up to
-    ``BRUTE_FORCE_PAIRS`` pairs, the same pairs)."""
+    each position used at most once (compiled: :func:`.compiled.nearest_pairs`, up to
+    ``BRUTE_FORCE_PAIRS`` pairs)."""
     if previous.shape[0] == 0 or current.shape[0] == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    if compiled and previous.shape[0] * current.shape[0] <= BRUTE_FORCE_PAIRS:
-        return nearest_pairs(np.ascontiguousarray(previous), np.ascontiguousarray(current), float(radius))
     if previous.shape[0] * current.shape[0] <= BRUTE_FORCE_PAIRS:
         d = np.hypot(current[:, None, 0] - previous[None, :, 0], current[:, None, 1] - previous[None, :, 1])
         cur, idx = np.nonzero(d <= radius)

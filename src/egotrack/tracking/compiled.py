@@ -292,41 +292,40 @@ def _popcount(bits):  # pragma: no cover - compiled
 
 
 @_jit
-def manage(status, score, peak, hits, age, hit, gain, P, i, j, max_variance, by_score, confirm_score,
-           delete_score, confirm_hits, confirm_window, delete_by_score, score_drop, delete_misses,
-           delete_window):  # pragma: no cover - compiled
-    """One scan of :meth:`.tracker.Tracker._manage`, ``_dying`` and ``_dead`` on every track:
-    the new status, score, peak, hit bits and age, and which tracks die (their position's largest
-    variance above *max_variance*, a tentative track that cannot be confirmed, a confirmed one
-    after its misses or its score's drop)."""
-    n = status.size
-    status, score, peak, hits, age = status.copy(), score.copy(), peak.copy(), hits.copy(), age.copy()
-    dead = np.zeros(n, np.bool_)
+def manage(rows, hit, gain, nis, P, i, j, max_variance, by_score, confirm_score, delete_score, confirm_hits,
+           confirm_window, delete_by_score, score_drop, delete_misses, delete_window):  # pragma: no cover
+    """One scan of :meth:`.tracker.Tracker._manage` on every track's record (``tracker._RECORD``,
+    changed in place): the hit bits, age, score and its peak, the status and this scan's NIS; and
+    which tracks die (the position's largest variance above *max_variance*, a tentative track that
+    cannot be confirmed, a confirmed one after its misses or its score's drop)."""
+    dead = np.zeros(rows.size, np.bool_)
     confirm_mask = _window(confirm_window)
     delete_mask = _window(delete_window)
-    for k in range(n):
-        hits[k] = (hits[k] << np.uint64(1)) | np.uint64(1 if hit[k] else 0)
-        age[k] += 1
-        score[k] += gain[k]
-        peak[k] = max(peak[k], score[k])
-        confirm = score[k] >= confirm_score if by_score else _popcount(hits[k] & confirm_mask) >= confirm_hits
-        if status[k] == 0 and confirm:
-            status[k] = 1
-            peak[k] = score[k]
-        if status[k] == 0:
+    for k in range(rows.size):
+        row = rows[k]
+        row.hits = (row.hits << np.uint64(1)) | np.uint64(1 if hit[k] else 0)
+        row.age += 1
+        row.score += gain[k]
+        row.peak = max(row.peak, row.score)
+        row.nis = nis[k]
+        confirm = row.score >= confirm_score if by_score else _popcount(row.hits & confirm_mask) >= confirm_hits
+        if row.status == 0 and confirm:
+            row.status = 1
+            row.peak = row.score
+        if row.status == 0:
             if by_score:
-                dead[k] = score[k] <= delete_score
+                dead[k] = row.score <= delete_score
             else:
-                misses = min(age[k], confirm_window) - _popcount(hits[k] & confirm_mask)
+                misses = min(row.age, confirm_window) - _popcount(row.hits & confirm_mask)
                 dead[k] = misses > confirm_window - confirm_hits
         elif delete_by_score:
-            dead[k] = peak[k] - score[k] >= score_drop
+            dead[k] = row.peak - row.score >= score_drop
         else:
-            dead[k] = min(age[k], delete_window) - _popcount(hits[k] & delete_mask) >= delete_misses
+            dead[k] = min(row.age, delete_window) - _popcount(row.hits & delete_mask) >= delete_misses
         a, b, c = P[k, i, i], P[k, j, j], P[k, i, j]
         largest = 0.5 * (a + b) + math.sqrt(0.25 * (a - b) ** 2 + c * c)
         dead[k] |= largest > max_variance
-    return status, score, peak, hits, age, dead
+    return dead
 
 
 @_jit
@@ -365,5 +364,29 @@ def nearest_pairs(previous, current, radius):  # pragma: no cover - compiled
     return out_p[:k], out_c[:k]
 
 
-__all__ = ["assignment_outcome", "cluster_labels", "gate_pairs", "lone_assignment", "lone_marginals", "manage",
-           "nearest_pairs", "outside", "pda_merge"]
+@_jit
+def birth_pairs(positions, used, previous, radius, room):  # pragma: no cover - compiled
+    """The pairs of one scan's two-point births (``Tracker._births``): the scan's unused
+    detections (``positions`` (D, 2) where not ``used``) paired with the previous scan's
+    leftovers *previous* (P, 2) as :func:`nearest_pairs` pairs them, the first *room* of them.
+
+    Returns
+    -------
+    (i_previous, i_detection, pending, found)
+        The pairs (rows of *previous*, rows of the scan), the positions of the unused detections
+        left unpaired (the next scan's *previous*), and the number of pairs before the cut.
+    """
+    free = np.flatnonzero(~used)
+    current = np.empty((free.size, 2))
+    for k in range(free.size):
+        current[k, 0], current[k, 1] = positions[free[k], 0], positions[free[k], 1]
+    i_prev, i_cur = nearest_pairs(previous, current, radius)
+    take = min(i_prev.size, room)
+    paired = np.zeros(free.size, np.bool_)
+    paired[i_cur[:take]] = True
+    pending = current[~paired]
+    return i_prev[:take], free[i_cur[:take]], pending, i_prev.size
+
+
+__all__ = ["assignment_outcome", "birth_pairs", "cluster_labels", "gate_pairs", "lone_assignment", "lone_marginals",
+           "manage", "nearest_pairs", "outside", "pda_merge"]

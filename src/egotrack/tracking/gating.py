@@ -14,8 +14,9 @@ pairs, so its cost is bounded by the gate, not by the number of detections.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.stats import chi2
@@ -27,13 +28,21 @@ from .compiled import gate_pairs
 BLOCK_PAIRS = 1 << 18
 
 
+@functools.cache
+def angle_mask(m: int, angle_components: tuple[int, ...]) -> np.ndarray:
+    """(m,) bool, read-only: True at the angle components."""
+    mask = np.zeros(m, dtype=bool)
+    mask[list(angle_components)] = True
+    mask.setflags(write=False)
+    return mask
+
+
 def gate_threshold(probability: float, dim: int) -> float:
     """γ: the χ² quantile with *dim* degrees of freedom at the gate probability."""
     return float(chi2.ppf(probability, dim))
 
 
-@dataclass(frozen=True)
-class Gating:
+class Gating(NamedTuple):
     """The pairs inside the gate, sorted by track then detection: ``track`` (G,), ``detection``
     (G,), ``d2`` (G,) and ``log_g`` (G,) = log N(ν; 0, S); ``n_tracks`` and ``n_detections``
     of the scan."""
@@ -80,10 +89,9 @@ def gate(z_pred: np.ndarray, S: np.ndarray, detections: np.ndarray, threshold: f
     T, m = z_pred.shape
     D = detections.shape[0]
     if compiled:
-        angles = np.zeros(m, dtype=bool)
-        angles[list(angle_components)] = True
         track, det, d2, log_g, ok = gate_pairs(np.ascontiguousarray(z_pred), np.ascontiguousarray(S),
-                                               np.ascontiguousarray(detections), float(threshold), angles)
+                                               np.ascontiguousarray(detections), float(threshold),
+                                               angle_mask(m, tuple(angle_components)))
         if ok:
             return Gating(track, det, d2, log_g, T, D)
     S_inv = np.linalg.inv(S)

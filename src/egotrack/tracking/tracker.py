@@ -50,10 +50,10 @@ from ..filters.mixture import moment_match
 from ..simulation.detections import FieldOfView
 from ..validation import MAX_STEP_S
 from .association import gnn_pairs, jpda, pair_log_ratio
-from .birth import Initiator, detection_positions, pair_detections
-from .compiled import assignment_outcome, manage, outside, pda_merge
+from .birth import BRUTE_FORCE_PAIRS, Initiator, detection_positions, pair_detections
+from .compiled import assignment_outcome, birth_pairs, manage, outside, pda_merge
 from .config import TrackerConfig
-from .gating import gate, gate_threshold
+from .gating import angle_mask, gate, gate_threshold
 from .protocol import TrackFilter
 
 TENTATIVE, CONFIRMED = 0, 1
@@ -212,6 +212,10 @@ class Tracker:
         self.gate = gate_threshold(self.config.gate_probability, sensor.dim)
         #: The per-scan bookkeeping runs compiled (:mod:`.compiled`) with a numba-backend filter.
         self._compiled = (getattr(filter, "backend", None) or default_backend()) == "numba"
+        cfg = self.config
+        self._rules = (cfg.max_position_std_m**2, cfg.confirmation == "score", cfg.confirm_score, cfg.delete_score,
+                       cfg.confirm_hits, cfg.confirm_window, cfg.deletion == "score", cfg.score_drop,
+                       cfg.delete_misses, cfg.delete_window)  # the management's settings, as compiled manage takes them
         self._state = None
         self._book = _Book()
         self._t: float | None = None
@@ -426,8 +430,7 @@ class Tracker:
         posts = self.filter.update(rep, z[g.detection[keep]], self.sensor, *ego.arguments(tr.size)).state
         merge = getattr(self.filter, "merge", None)
         if merge is None and self._compiled and type(prior) is Gaussian:
-            angles = np.zeros(self.filter.n, dtype=bool)
-            angles[list(getattr(self.filter, "angle_indices", ()))] = True
+            angles = angle_mask(self.filter.n, tuple(getattr(self.filter, "angle_indices", ())))
             return frozen(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles))
         counts = 1 + np.bincount(tr, minlength=n)
         # alternatives track after track: the prediction first, then its updates
@@ -457,15 +460,10 @@ class Tracker:
     def _manage(self, state, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray
                 ) -> tuple[_Book, np.ndarray]:
         """The book after this scan's hits and score gains, and which tracks die (module docstring, 5)."""
-        cfg = self.config
         if self._compiled:
-            i, j = self.position_indices
-            status, score, peak, hits, age, dead = manage(
-                book.status, book.score, book.peak, book.hits, book.age, hit, gain, np.asarray(state.P), i, j,
-                cfg.max_position_std_m**2, cfg.confirmation == "score", cfg.confirm_score, cfg.delete_score,
-                cfg.confirm_hits, cfg.confirm_window, cfg.deletion == "score", cfg.score_drop, cfg.delete_misses,
-                cfg.delete_window)
-            return _Book.of(ids=book.ids, status=status, score=score, peak=peak, hits=hits, age=age, nis=nis), dead
+            rows = book.rows.copy()
+            dead = manage(rows, hit, gain, nis, np.asarray(state.P), *self.position_indices, *self._rules)
+            return _Book(rows), dead
         book = self._scored(book, hit, gain, nis)
         return book, self._dead(state, book) | self._dying(book)
 
@@ -500,31 +498,36 @@ class Tracker:
             dead_c = misses_c >= cfg.delete_misses
         return np.where(tentative, dead_t, dead_c)
 
+    def _pair_births(self, positions: np.ndarray, used: np.ndarray, dt: float, room: int):
+        """(i_previous, i_detection, pending, found): the unused detections paired with the
+        previous scan's leftovers (:func:`.birth.pair_detections`), the first *room* pairs; the
+        unpaired ones' positions; the number of pairs before the cut."""
+        previous, radius = self._pending, self.config.max_birth_speed_mps * dt
+        if self._compiled and previous.shape[0] * (used.size - np.count_nonzero(used)) <= BRUTE_FORCE_PAIRS:
+            return birth_pairs(np.ascontiguousarray(positions), used, previous, radius, room)
+        free = np.flatnonzero(~used)
+        i_prev, i_cur = pair_detections(previous, positions[free], radius)
+        paired = np.zeros(free.size, dtype=bool)
+        paired[i_cur[:room]] = True
+        return i_prev[:room], free[i_cur[:room]], positions[free[~paired]], i_prev.size
+
     def _births(self, state, book: _Book, z, used, t, ego: _Ego):
         cfg = self.config
-        free = np.flatnonzero(~used)
         room = max(0, min(cfg.max_births_per_scan, cfg.max_tracks - int(book.ids.size)))
         init = self.initiator
         if init.two_point:
-            previous = self._pending
-            if free.size == 0:
-                return 0, 0, state, book, _NO_PENDING
-            now = detection_positions(self.sensor, z[free])
-            if self._t is None or previous.shape[0] == 0:
-                return 0, 0, state, book, now[0]
-            i_prev, i_now = pair_detections(previous, now[0], cfg.max_birth_speed_mps * (t - self._t),
-                                            compiled=self._compiled)
-            dropped = max(0, i_now.size - room)
-            i_prev, i_now = i_prev[:room], i_now[:room]
-            unpaired = np.ones(free.size, dtype=bool)
-            unpaired[i_now] = False
-            pending = now[0][unpaired]
+            positions = z[:, :2] if init.cartesian else detection_positions(self.sensor, z)[0]
+            if self._t is None:  # nothing to pair with yet
+                return 0, 0, state, book, positions[~used]
+            i_prev, i_now, pending, found = self._pair_births(positions, used, t - self._t, room)
+            dropped = max(0, found - room)
             if i_now.size == 0:
                 return 0, dropped, state, book, pending
-            born = init.start_at(now[0][i_now], now[1][i_now], ego.rows(i_now.size),
-                                 previous=previous[i_prev], dt=t - self._t)
+            born = init.start_at(*detection_positions(self.sensor, z[i_now]), ego.rows(i_now.size),
+                                 previous=self._pending[i_prev], dt=t - self._t)
         else:
             pending = _NO_PENDING
+            free = np.flatnonzero(~used)
             dropped = max(0, free.size - room)
             take = free[:room]
             if take.size == 0:
