@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from egotrack.tracking import Initiator, Tracker, TrackerConfig, gate
-from egotrack.tracking.association import clusters, gnn_pairs
+from egotrack.tracking.association import clusters, gnn_pairs, jpda
 from egotrack.tracking.birth import pair_detections
 from egotrack.tracking.compiled import lone_assignment, nearest_pairs
 from egotrack.tracking.gating import Gating
@@ -78,6 +78,22 @@ def test_the_compiled_assignment_equals_the_reference(seed, T, D, density):
     assert n_clusters == np.sum(ref.size >= 2)
     for c in range(n_clusters):  # the same partition, whatever the labels
         assert np.unique(ref.track_label[cluster == c]).size == 1
+
+
+@settings(max_examples=80, deadline=None)
+@given(seeds, st.integers(1, 6), st.integers(1, 10), st.floats(0.05, 0.7), st.sampled_from([1, 8, 5000]))
+def test_the_compiled_jpda_equals_the_reference(seed, T, D, density, max_events):
+    rng = np.random.default_rng(seed)
+    pairs = [(t, d) for t in range(T) for d in range(D) if rng.uniform() < density]
+    track = np.array([p[0] for p in pairs], dtype=np.intp)
+    det = np.array([p[1] for p in pairs], dtype=np.intp)
+    r = rng.normal(size=len(pairs)) * 3
+    g = Gating(track, det, np.ones(len(pairs)), np.zeros(len(pairs)), T, D)
+    ref, got = jpda(g, r, max_events), jpda(g, r, max_events, compiled=True)
+    np.testing.assert_allclose(got.beta, ref.beta, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(got.beta_missed, ref.beta_missed, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(got.log_ratio, ref.log_ratio, rtol=1e-12, atol=1e-14)
+    assert (got.approximated, got.largest_cluster) == (ref.approximated, ref.largest_cluster)
 
 
 @settings(max_examples=80, deadline=None)

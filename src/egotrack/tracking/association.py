@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .compiled import cluster_labels, lone_assignment, lone_marginals
+from .compiled import cluster_labels, cluster_marginals, lone_assignment, lone_marginals
 from .gating import Gating
 
 #: A cost no real pair reaches (keeps an impossible pair out of the assignment).
@@ -223,8 +223,8 @@ def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000, *, compiled: boo
     max_events : int
         Clusters with more joint events (upper bound Π (|gate_i| + 1)) use cheap JPDA.
     compiled : bool
-        Find the clusters and the lone tracks' marginals in one compiled call
-        (:func:`.compiled.lone_marginals`; the same marginals up to rounding).
+        Find the clusters and every marginal in compiled calls (:func:`.compiled.lone_marginals`,
+        :func:`.compiled.cluster_marginals`; the same marginals up to rounding).
 
     Returns
     -------
@@ -234,12 +234,16 @@ def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000, *, compiled: boo
     beta = np.zeros(gating.track.size)
     log_ratio = np.zeros(T)
     approximated, largest = 0, 0
+    groups = ()
     if gating.track.size and compiled:
         cluster, n_clusters = cluster_labels(gating.track, gating.detection, T, gating.n_detections)
         beta, log_ratio = lone_marginals(gating.track, r, cluster, T)
-        of_pair = cluster[gating.track]
-        groups = ((np.flatnonzero(cluster == c), np.flatnonzero(of_pair == c)) for c in range(n_clusters))
-        largest = int(np.bincount(cluster[cluster >= 0]).max()) if n_clusters else 1
+        largest = 1
+        if n_clusters:
+            shared, approximated = cluster_marginals(gating.track, gating.detection, r, cluster, n_clusters,
+                                                     gating.n_detections, max_events)
+            beta = beta + shared
+            largest = int(np.bincount(cluster[cluster >= 0]).max())
     elif gating.track.size:
         t = gating.track
         peak = np.zeros(T)
@@ -256,8 +260,6 @@ def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000, *, compiled: boo
             total = np.bincount(t, weights=e, minlength=T) + np.exp(-peak)
             beta[single] = e / total[t]
         groups = _groups(gating, cl)
-    else:
-        groups = ()
     for tracks, pairs in groups:
         ti = np.searchsorted(tracks, gating.track[pairs])
         _, di = np.unique(gating.detection[pairs], return_inverse=True)

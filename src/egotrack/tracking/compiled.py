@@ -183,6 +183,88 @@ def lone_marginals(track, r, cluster, n_tracks):  # pragma: no cover - compiled
 
 
 @_jit
+def cluster_marginals(track, det, r, cluster, n_clusters, n_detections, max_events):  # pragma: no cover
+    """JPDA's marginals β of the pairs of every cluster of two or more tracks (the loop of
+    :func:`.association.jpda` over ``_exact`` and ``_cheap``): by enumerating the cluster's joint
+    events while there are at most *max_events* of them (counted as Π (|gate_i| + 1)), else cheap
+    JPDA. *track* sorted (the gate's order), so each track's pairs are one run.
+
+    Returns
+    -------
+    (beta, approximated)
+        ``beta`` (G,), 0 outside the clusters; the number of clusters solved by cheap JPDA.
+    """
+    G, T = track.size, cluster.size
+    first = np.full(T, G, np.intp)
+    count = np.zeros(T, np.intp)
+    for p in range(G):
+        first[track[p]] = min(first[track[p]], p)
+        count[track[p]] += 1
+    beta = np.zeros(G)
+    approximated = 0
+    stamp = np.full(n_detections, -1, np.int64)  # the event a detection is used in (unmarked after each)
+    for c in range(n_clusters):
+        members = np.flatnonzero(cluster == c)
+        k = members.size
+        events = 1.0
+        for t in members:
+            events *= count[t] + 1.0
+        if events > max_events:  # cheap JPDA (Fitzgerald 1990)
+            approximated += 1
+            row = np.zeros(T)
+            col = np.zeros(n_detections)
+            for t in members:
+                for p in range(first[t], first[t] + count[t]):
+                    g = math.exp(min(r[p], 700.0))
+                    row[t] += g
+                    col[det[p]] += g
+            for t in members:
+                for p in range(first[t], first[t] + count[t]):
+                    g = math.exp(min(r[p], 700.0))
+                    beta[p] = g / (row[t] + col[det[p]] - g + 1.0)
+            continue
+        n_events = int(events)
+        choice = np.zeros(k, np.intp)  # 0: missed, q: the track's q-th pair
+        logw = np.full(n_events, -np.inf)
+        for e in range(n_events):  # mixed-radix enumeration; a detection used twice: invalid
+            rem = e
+            valid = True
+            s = 0.0
+            for a in range(k):
+                t = members[a]
+                choice[a] = rem % (count[t] + 1)
+                rem //= count[t] + 1
+                if choice[a]:
+                    p = first[t] + choice[a] - 1
+                    if stamp[det[p]] == e:  # already in this event
+                        valid = False
+                    stamp[det[p]] = e
+                    s += r[p]
+            for a in range(k):  # unmark
+                if choice[a]:
+                    stamp[det[first[members[a]] + choice[a] - 1]] = -1
+            if valid:
+                logw[e] = s
+        top = logw.max()
+        total = 0.0
+        for e in range(n_events):
+            if logw[e] > -np.inf:
+                total += math.exp(logw[e] - top)
+        for e in range(n_events):
+            if logw[e] == -np.inf:
+                continue
+            w = math.exp(logw[e] - top) / total
+            rem = e
+            for a in range(k):
+                t = members[a]
+                q = rem % (count[t] + 1)
+                rem //= count[t] + 1
+                if q:
+                    beta[first[t] + q - 1] += w
+    return beta, approximated
+
+
+@_jit
 def pda_merge(x, P, beta_missed, x_post, P_post, owner, beta, angles):  # pragma: no cover - compiled
     """JPDA's combined update of Gaussian tracks (``Tracker._jpda_update``): per track i the
     mixture of its prediction (x[i], P[i]) with weight β_i0 and of its updates (x_post[k], P_post[k])
@@ -388,5 +470,5 @@ def birth_pairs(positions, used, previous, radius, room):  # pragma: no cover - 
     return i_prev[:take], free[i_cur[:take]], pending, i_prev.size
 
 
-__all__ = ["assignment_outcome", "birth_pairs", "cluster_labels", "gate_pairs", "lone_assignment", "lone_marginals",
-           "manage", "nearest_pairs", "outside", "pda_merge"]
+__all__ = ["assignment_outcome", "birth_pairs", "cluster_labels", "cluster_marginals", "gate_pairs", "lone_assignment",
+           "lone_marginals", "manage", "nearest_pairs", "outside", "pda_merge"]
