@@ -167,9 +167,11 @@ def _entry_writes(out, entries, index: str, fmt) -> list[str]:
         for j in range(cols):
             if out.symmetric and j < i:
                 continue
-            lines.append(f"{out.name}[{index}, {i}, {j}] = {fmt(entries[i * cols + j])}")
-            if out.symmetric and j > i:
-                lines.append(f"{out.name}[{index}, {j}, {i}] = {out.name}[{index}, {i}, {j}]")
+            value = fmt(entries[i * cols + j])
+            lines.append(f"{out.name}[{index}, {i}, {j}] = {value}")
+            if out.symmetric and j > i:  # the mirror: the scalar again, or (arrays) a copy of the entry written
+                mirror = f"{out.name}[{index}, {i}, {j}]" if index == ":" else value
+                lines.append(f"{out.name}[{index}, {j}, {i}] = {mirror}")
     return lines
 
 

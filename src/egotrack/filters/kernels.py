@@ -13,7 +13,7 @@ the white-noise-jerk A, the zero B columns of the ego's position):
   so P⁻ is symmetric by construction;
 * update: ν = z − h(x⁻) (angles wrapped), R_eff = R + H_ego P_ego H_egoᵀ for sensors that see the
   ego, S = H P⁻ Hᵀ + R_eff, its Cholesky factor L unrolled (stable for any m, and log det S =
-  2 Σ log L_ii for free), K = P⁻ Hᵀ S⁻¹ by forward and back substitution, x⁺ = x⁻ + K ν,
+  log Π L_ii² for free), K = P⁻ Hᵀ S⁻¹ by forward and back substitution, x⁺ = x⁻ + K ν,
   the Joseph form P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R_eff Kᵀ (upper triangle), NIS = |L⁻¹ ν|²,
   log-likelihood = −½ (NIS + log det S + m log 2π).
 
@@ -182,9 +182,9 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
     m = sen.m
     zp, H, Reff, HP, S = _measurement(b, sen, n, xm, Pm, xu, Pu, R)
     innov = [b.let(Wrap(z.symbols[i] - zp[i]) if i in sen.angles else z.symbols[i] - zp[i], "nu") for i in range(m)]
-    # Cholesky S = L Lᵀ, unrolled
+    # Cholesky S = L Lᵀ, unrolled; one division per pivot (its reciprocal, then products)
     L = sp.zeros(m, m)
-    radicands = []
+    radicands, inv_diag = [], []
     for i in range(m):
         for j in range(i + 1):
             s = S[i, j] - _fold(L[i, k] * L[j, k] for k in range(j))
@@ -192,9 +192,9 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
                 d = b.let(s, "d")
                 radicands.append(d)
                 L[i, i] = b.let(sp.sqrt(d), "L")
+                inv_diag.append(b.let(1 / L[i, i], "il"))
             else:
-                L[i, j] = b.let(s / L[j, j], "L")
-    inv_diag = [b.let(1 / L[i, i], "il") for i in range(m)]
+                L[i, j] = b.let(s * inv_diag[j], "L")
 
     def forward(col):  # L⁻¹ col
         y = []
@@ -216,7 +216,7 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
             K[c, i] = kt[i]
     wv = forward(innov)
     nis = b.let(_fold(w * w for w in wv), "nis")
-    logdet = _fold(2 * sp.log(L[i, i]) for i in range(m))
+    logdet = sp.log(sp.Mul(*radicands))  # log det S = Σ 2 log L_ii = log Π d_i: one logarithm
     loglik = b.let(-sp.Rational(1, 2) * (nis + logdet + m * sp.log(2 * sp.pi)), "ll")
     xp = [b.let(xm[c] + _fold(K[c, i] * innov[i] for i in range(m)), "xp") for c in range(n)]
     xp = [b.let(Wrap(e), "xp") if c in angles_x else e for c, e in enumerate(xp)]
