@@ -423,6 +423,14 @@ def test_report_quantities():
         lam = r.eigenvalues[i, 0]
         np.testing.assert_allclose(G[i] @ r.weakest[i], lam * r.weakest[i], atol=1e-9 * r.eigenvalues[i, -1])
     assert r.describe(0).startswith("|G| = ") and "weakest direction" in r.describe(0)
+    # singular values only: the same numbers, and no directions to ask for
+    lean = ob.observability_report(ob.observability_matrix(A, H), W, ("p", "q", "v", "a"), directions=False)
+    np.testing.assert_allclose(lean.singular_values, r.singular_values, rtol=1e-12)
+    np.testing.assert_allclose(lean.determinant, r.determinant, rtol=1e-12)
+    np.testing.assert_array_equal(lean.rank, r.rank)
+    assert lean.directions is None
+    with pytest.raises(et.InputError, match="directions=False"):
+        lean.describe(0)
 
 
 def test_rank_tolerance_and_unobservable_basis():

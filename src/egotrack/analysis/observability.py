@@ -234,7 +234,7 @@ class ObservabilityReport:
       for W = I), descending; the eigenvalues of 𝒢 are their squares (:attr:`eigenvalues`);
     * ``directions`` (…, n, n): row i is the right singular vector of singular value i, a unit
       vector in state space signed so that its largest component is positive; the last row is the
-      weakest (least observable) direction (:attr:`weakest`);
+      weakest (least observable) direction (:attr:`weakest`); None for a report made with ``directions=False``;
     * ``determinant`` (…,): |𝒢|, computed as the product of the squared singular values (more
       accurate than an LU determinant of the ill-conditioned 𝒢);
     * ``rank`` (…,): the numerical rank, the number of singular values above ``tolerance``;
@@ -251,7 +251,7 @@ class ObservabilityReport:
     matrix: np.ndarray
     gramian: np.ndarray
     singular_values: np.ndarray
-    directions: np.ndarray
+    directions: np.ndarray | None
     determinant: np.ndarray
     rank: np.ndarray
     tolerance: np.ndarray
@@ -270,10 +270,15 @@ class ObservabilityReport:
         """Eigenvalues of 𝒢, ascending (…, n)."""
         return self.singular_values[..., ::-1] ** 2
 
+    def _directions(self) -> np.ndarray:
+        if self.directions is None:
+            raise InputError("this report holds no directions: it was made with directions=False")
+        return self.directions
+
     @property
     def weakest(self) -> np.ndarray:
         """The least observable direction (…, n): unit right singular vector of s_min."""
-        return self.directions[..., -1, :]
+        return self._directions()[..., -1, :]
 
     @property
     def observable(self) -> np.ndarray:
@@ -295,7 +300,7 @@ class ObservabilityReport:
         those two unit vectors rather than an arbitrary rotation of them."""
         idx = self._index(index)
         k = self.n - int(self.rank[idx])
-        Z = self.directions[idx][self.n - k:]
+        Z = self._directions()[idx][self.n - k:]
         return Z.copy() if k <= 1 else _canonical_basis(Z)
 
     def weakest_name(self, index: int | tuple[int, ...], digits: int = 2) -> str:
@@ -314,12 +319,13 @@ class ObservabilityReport:
 
 
 def observability_report(O: Any, W: Any = None, state_names: Sequence[str] | None = None,
-                         rtol: float | None = None) -> ObservabilityReport:
+                         rtol: float | None = None, *, directions: bool = True) -> ObservabilityReport:
     """Condense observability matrices O (…, rows, n) into an :class:`ObservabilityReport`.
 
     ``W``: measurement covariance (m, m) or (N, m, m), None for the identity (see :func:`gramian`);
     ``state_names``: names of the n state components (default ``x0, x1, …``); ``rtol``: relative
-    rank tolerance (default max(rows, n)·ε)."""
+    rank tolerance (default max(rows, n)·ε); ``directions=False``: singular values only (the
+    report's ``directions`` None; an SVD without vectors, about half the time)."""
     white = _whiten(O, W)
     rows, n = white.shape[-2:]
     names = tuple(state_names) if state_names is not None else tuple(f"x{i}" for i in range(n))
@@ -329,12 +335,17 @@ def observability_report(O: Any, W: Any = None, state_names: Sequence[str] | Non
         rtol = max(rows, n) * np.finfo(float).eps
     elif not (np.isfinite(rtol) and 0 <= rtol < 1):
         raise InputError(f"rtol: expected a relative tolerance in [0, 1), got {rtol!r}")
-    _, s, vh = np.linalg.svd(white, full_matrices=False)
+    if directions:
+        _, s, vh = np.linalg.svd(white, full_matrices=False)
+    else:
+        s, vh = np.linalg.svd(white, compute_uv=False), None
     if s.shape[-1] < n:  # fewer rows than states (blocks·m < n is refused by the builders)
         s = np.concatenate([s, np.zeros((*s.shape[:-1], n - s.shape[-1]))], axis=-1)
-        vh = np.linalg.svd(white, full_matrices=True)[2]
-    signs = np.sign(np.take_along_axis(vh, np.argmax(np.abs(vh), axis=-1)[..., None], axis=-1))
-    vh = vh * np.where(signs == 0, 1.0, signs)
+        if directions:
+            vh = np.linalg.svd(white, full_matrices=True)[2]
+    if directions:
+        signs = np.sign(np.take_along_axis(vh, np.argmax(np.abs(vh), axis=-1)[..., None], axis=-1))
+        vh = vh * np.where(signs == 0, 1.0, signs)
     tol = rtol * s[..., 0]
     s_min = s[..., -1]
     cond = np.divide(s[..., 0], s_min, out=np.full(s_min.shape, np.inf), where=s_min > 0)
@@ -355,7 +366,7 @@ def _sensor_jacobian(sensor: Sensor, x_rel: np.ndarray, x_ego: np.ndarray) -> np
 
 
 def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, blocks: int | None = None,
-            form: Form = "local", rtol: float | None = None) -> ObservabilityReport:
+            form: Form = "local", rtol: float | None = None, *, directions: bool = True) -> ObservabilityReport:
     """Observability of *model* at given states (sec_numerical_observability_analysis).
 
     Parameters
@@ -384,6 +395,9 @@ def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, 
         ``"local"`` or ``"time_varying"``.
     rtol : float, optional
         Relative tolerance of the rank decision.
+    directions : bool
+        Also the singular vectors (the weakest and unobservable directions); False: singular
+        values only (determinant, rank, condition), in about half the time.
 
     Returns
     -------
@@ -442,7 +456,7 @@ def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, 
     if W is not None and len(w_shape) in (2, 3) and w_shape[-1] == w_shape[-2] != m:
         raise InputError(f"W: expected shape ({m}, {m}) (or (N, {m}, {m})) for the {m} measurement rows of H, "
                          f"got {np.shape(W)}")
-    return observability_report(O, W, model.state_names, rtol)
+    return observability_report(O, W, model.state_names, rtol, directions=directions)
 
 
 __all__ = [

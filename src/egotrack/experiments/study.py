@@ -242,12 +242,12 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
             out["nis"][key] = nis.T
             # Local observability (sec_numerical_observability_analysis) at the filter's estimates,
             # W = I as in the paper's Table I.
-            rep = analyze(m, x.reshape(k * n, -1), ego_hist.x.reshape(k * n, -1), cfg.dt_s, sensor)
+            rep = analyze(m, x.reshape(k * n, -1), ego_hist.x.reshape(k * n, -1), cfg.dt_s, sensor, directions=False)
             out["gramian_det"][key] = rep.determinant.reshape(k, n).T
             out["condition"][key] = rep.condition.reshape(k, n).T
             out["min_singular"][key] = rep.singular_values[:, -1].reshape(k, n).T
             # ... and at the true states (what an oracle would see), for comparison
-            true_rep = analyze(m, truth.reshape(k * n, -1), e.reshape(k * n, -1), cfg.dt_s, sensor)
+            true_rep = analyze(m, truth.reshape(k * n, -1), e.reshape(k * n, -1), cfg.dt_s, sensor, directions=False)
             out["gramian_det_true"][key] = true_rep.determinant.reshape(k, n).T
             out["position_var"][key] = (P[:, :, 0, 0] + P[:, :, 1, 1]).T
             if keep_examples:

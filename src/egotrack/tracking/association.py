@@ -32,7 +32,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from .compiled import cluster_labels, cluster_marginals, lone_assignment, lone_marginals
 from .gating import Gating
@@ -150,6 +149,8 @@ def gnn_pairs(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.nd
 
 def _assign_cluster(gating: Gating, r: np.ndarray, tracks: np.ndarray, pairs: np.ndarray, pair: np.ndarray) -> None:
     """The optimal 2-D assignment of one cluster (its sorted *tracks* and their *pairs*) into *pair*."""
+    from scipy.optimize import linear_sum_assignment  # (imported here: scipy.optimize takes a quarter second)
+
     dets = np.unique(gating.detection[pairs])
     k, d = tracks.size, dets.size
     cost = np.full((k, d + k), _FORBIDDEN)

@@ -17,7 +17,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .. import validation as check
 from ..compiled.relative import RelativeModel
@@ -64,6 +63,8 @@ def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float) ->
         cur, idx = np.nonzero(d <= radius)
         dist = d[cur, idx]
     else:
+        from scipy.spatial import cKDTree
+
         tree = cKDTree(previous)
         dist, idx = tree.query(current, k=min(4, previous.shape[0]), distance_upper_bound=radius)
         dist, idx = dist.reshape(current.shape[0], -1), idx.reshape(current.shape[0], -1)

@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
-from scipy.stats import chi2
 
 from ..geometry import wrap_angle
 from .compiled import gate_pairs
@@ -39,6 +38,8 @@ def angle_mask(m: int, angle_components: tuple[int, ...]) -> np.ndarray:
 
 def gate_threshold(probability: float, dim: int) -> float:
     """γ: the χ² quantile with *dim* degrees of freedom at the gate probability."""
+    from scipy.stats import chi2  # (imported here: scipy.stats takes a quarter second to import)
+
     return float(chi2.ppf(probability, dim))
 
 
