@@ -69,9 +69,15 @@ def test_the_compiled_assignment_equals_the_reference(seed, T, D, density):
     pairs = [(t, d) for t in range(T) for d in range(D) if rng.uniform() < density]
     track = np.array([p[0] for p in pairs], dtype=np.intp)
     det = np.array([p[1] for p in pairs], dtype=np.intp)
-    r = np.round(rng.normal(size=len(pairs)) * 2, 1)  # rounded: ties between a track's pairs happen
     g = Gating(track, det, np.ones(len(pairs)), np.zeros(len(pairs)), T, D)
+    r = rng.normal(size=len(pairs)) * 2
     np.testing.assert_array_equal(gnn_pairs(g, r, compiled=True), gnn_pairs(g, r))
+    # rounded: equal totals happen; both are then optimal, valid assignments (not always the same)
+    r = np.round(r, 1)
+    got, ref = gnn_pairs(g, r, compiled=True), gnn_pairs(g, r)
+    assert r[got[got >= 0]].sum() == pytest.approx(r[ref[ref >= 0]].sum(), abs=1e-9)
+    assert np.all(r[got[got >= 0]] > 0) and np.unique(det[got[got >= 0]]).size == np.sum(got >= 0)
+    np.testing.assert_array_equal(track[got[got >= 0]], np.flatnonzero(got >= 0))
     _, cluster, n_clusters = lone_assignment(track, det, r, T, D)
     ref = clusters(g)
     np.testing.assert_array_equal(cluster >= 0, ref.size[ref.track_label] >= 2)

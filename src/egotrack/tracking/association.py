@@ -33,11 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compiled import cluster_labels, cluster_marginals, lone_assignment, lone_marginals
+from .compiled import cluster_assignment, cluster_labels, cluster_marginals, lone_assignment, lone_marginals
 from .gating import Gating
 
 #: A cost no real pair reaches (keeps an impossible pair out of the assignment).
 _FORBIDDEN = 1e12
+#: The compiled GNN enumerates the joint events of a cluster up to this many (Π (|gate_i| + 1));
+#: larger clusters go to SciPy's 2-D assignment.
+ENUMERATED_ASSIGNMENTS = 512
 
 
 def pair_log_ratio(gating: Gating, detection_probability: float, gate_probability: float,
@@ -106,8 +109,10 @@ def gnn(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
     r : numpy.ndarray, shape (G,)
         Their log-likelihood ratios (:func:`pair_log_ratio`).
     compiled : bool
-        Decide the tracks alone in their cluster, and find the larger clusters, in one compiled
-        call (:func:`.compiled.lone_assignment`; the same assignment).
+        Decide in compiled calls: the tracks alone in their cluster (:func:`.compiled.lone_assignment`)
+        and the clusters of up to ``ENUMERATED_ASSIGNMENTS`` joint events by enumeration
+        (:func:`.compiled.cluster_assignment`); the same assignment, unless two have exactly equal
+        totals.
 
     Returns
     -------
@@ -127,8 +132,10 @@ def gnn_pairs(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.nd
         pair, cluster, n_clusters = lone_assignment(gating.track, gating.detection, r, gating.n_tracks,
                                                     gating.n_detections)
         if n_clusters:
+            left = cluster_assignment(gating.track, gating.detection, r, cluster, n_clusters, gating.n_detections,
+                                      pair, ENUMERATED_ASSIGNMENTS)
             of_pair = cluster[gating.track]
-            for c in range(n_clusters):
+            for c in np.flatnonzero(left):
                 _assign_cluster(gating, r, np.flatnonzero(cluster == c), np.flatnonzero(of_pair == c), pair)
         return pair
     pair = np.full(gating.n_tracks, -1, dtype=np.intp)

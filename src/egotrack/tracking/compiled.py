@@ -183,6 +183,52 @@ def lone_marginals(track, r, cluster, n_tracks):  # pragma: no cover - compiled
 
 
 @_jit
+def _runs(track, n_tracks):  # pragma: no cover - compiled
+    """(first, count) (T,): where each track's run of pairs starts in the sorted *track*, and its length."""
+    first = np.full(n_tracks, track.size, np.intp)
+    count = np.zeros(n_tracks, np.intp)
+    for p in range(track.size):
+        first[track[p]] = min(first[track[p]], p)
+        count[track[p]] += 1
+    return first, count
+
+
+@_jit
+def _events(members, count):  # pragma: no cover - compiled
+    """Π (|gate_i| + 1) over a cluster's tracks: its joint events, counted with the invalid ones."""
+    events = 1.0
+    for t in members:
+        events *= count[t] + 1.0
+    return events
+
+
+@_jit
+def _event_log_weight(e, members, first, count, det, r, stamp, usable):  # pragma: no cover - compiled
+    """Σ r of joint event *e* of a cluster (mixed radix over its tracks: digit 0 a miss, q the
+    track's q-th pair), or -inf if it uses a detection twice or a pair not *usable*; *stamp*
+    (D,) all -1 on entry and on return."""
+    s = 0.0
+    valid = True
+    rem = e
+    for t in members:
+        q = rem % (count[t] + 1)
+        rem //= count[t] + 1
+        if q:
+            p = first[t] + q - 1
+            if stamp[det[p]] == e or not usable[p]:
+                valid = False
+            stamp[det[p]] = e
+            s += r[p]
+    rem = e
+    for t in members:  # unmark
+        q = rem % (count[t] + 1)
+        rem //= count[t] + 1
+        if q:
+            stamp[det[first[t] + q - 1]] = -1
+    return s if valid else -np.inf
+
+
+@_jit
 def cluster_marginals(track, det, r, cluster, n_clusters, n_detections, max_events):  # pragma: no cover
     """JPDA's marginals β of the pairs of every cluster of two or more tracks (the loop of
     :func:`.association.jpda` over ``_exact`` and ``_cheap``): by enumerating the cluster's joint
@@ -194,21 +240,15 @@ def cluster_marginals(track, det, r, cluster, n_clusters, n_detections, max_even
     (beta, approximated)
         ``beta`` (G,), 0 outside the clusters; the number of clusters solved by cheap JPDA.
     """
-    G, T = track.size, cluster.size
-    first = np.full(T, G, np.intp)
-    count = np.zeros(T, np.intp)
-    for p in range(G):
-        first[track[p]] = min(first[track[p]], p)
-        count[track[p]] += 1
-    beta = np.zeros(G)
+    T = cluster.size
+    first, count = _runs(track, T)
+    beta = np.zeros(track.size)
     approximated = 0
-    stamp = np.full(n_detections, -1, np.int64)  # the event a detection is used in (unmarked after each)
+    stamp = np.full(n_detections, -1, np.int64)
+    usable = np.ones(track.size, np.bool_)
     for c in range(n_clusters):
         members = np.flatnonzero(cluster == c)
-        k = members.size
-        events = 1.0
-        for t in members:
-            events *= count[t] + 1.0
+        events = _events(members, count)
         if events > max_events:  # cheap JPDA (Fitzgerald 1990)
             approximated += 1
             row = np.zeros(T)
@@ -224,27 +264,9 @@ def cluster_marginals(track, det, r, cluster, n_clusters, n_detections, max_even
                     beta[p] = g / (row[t] + col[det[p]] - g + 1.0)
             continue
         n_events = int(events)
-        choice = np.zeros(k, np.intp)  # 0: missed, q: the track's q-th pair
-        logw = np.full(n_events, -np.inf)
-        for e in range(n_events):  # mixed-radix enumeration; a detection used twice: invalid
-            rem = e
-            valid = True
-            s = 0.0
-            for a in range(k):
-                t = members[a]
-                choice[a] = rem % (count[t] + 1)
-                rem //= count[t] + 1
-                if choice[a]:
-                    p = first[t] + choice[a] - 1
-                    if stamp[det[p]] == e:  # already in this event
-                        valid = False
-                    stamp[det[p]] = e
-                    s += r[p]
-            for a in range(k):  # unmark
-                if choice[a]:
-                    stamp[det[first[members[a]] + choice[a] - 1]] = -1
-            if valid:
-                logw[e] = s
+        logw = np.empty(n_events)
+        for e in range(n_events):
+            logw[e] = _event_log_weight(e, members, first, count, det, r, stamp, usable)
         top = logw.max()
         total = 0.0
         for e in range(n_events):
@@ -255,13 +277,46 @@ def cluster_marginals(track, det, r, cluster, n_clusters, n_detections, max_even
                 continue
             w = math.exp(logw[e] - top) / total
             rem = e
-            for a in range(k):
-                t = members[a]
+            for t in members:
                 q = rem % (count[t] + 1)
                 rem //= count[t] + 1
                 if q:
                     beta[first[t] + q - 1] += w
     return beta, approximated
+
+
+@_jit
+def cluster_assignment(track, det, r, cluster, n_clusters, n_detections, pair, max_events):  # pragma: no cover
+    """GNN for the clusters of two or more tracks: the joint event of largest Σ r over pairs with
+    r > 0 (the 2-D assignment of :func:`.association.gnn`; the first in enumeration order of
+    exactly equal totals), written into *pair*, for every cluster of at most *max_events* events.
+
+    Returns
+    -------
+    numpy.ndarray of bool, (n_clusters,)
+        The clusters left undecided (more events: the caller solves them by 2-D assignment).
+    """
+    first, count = _runs(track, cluster.size)
+    stamp = np.full(n_detections, -1, np.int64)
+    usable = r > 0.0
+    left = np.zeros(n_clusters, np.bool_)
+    for c in range(n_clusters):
+        members = np.flatnonzero(cluster == c)
+        events = _events(members, count)
+        if events > max_events:
+            left[c] = True
+            continue
+        best, best_e = -np.inf, 0
+        for e in range(int(events)):
+            s = _event_log_weight(e, members, first, count, det, r, stamp, usable)
+            if s > best:
+                best, best_e = s, e
+        rem = best_e
+        for t in members:
+            q = rem % (count[t] + 1)
+            rem //= count[t] + 1
+            pair[t] = first[t] + q - 1 if q else -1
+    return left
 
 
 @_jit
@@ -470,5 +525,5 @@ def birth_pairs(positions, used, previous, radius, room):  # pragma: no cover - 
     return i_prev[:take], free[i_cur[:take]], pending, i_prev.size
 
 
-__all__ = ["assignment_outcome", "birth_pairs", "cluster_labels", "cluster_marginals", "gate_pairs", "lone_assignment",
-           "lone_marginals", "manage", "nearest_pairs", "outside", "pda_merge"]
+__all__ = ["assignment_outcome", "birth_pairs", "cluster_assignment", "cluster_labels", "cluster_marginals",
+           "gate_pairs", "lone_assignment", "lone_marginals", "manage", "nearest_pairs", "outside", "pda_merge"]
