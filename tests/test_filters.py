@@ -450,6 +450,14 @@ def test_predicted_measurement_is_what_the_update_uses_and_tracks_can_be_taken_a
         ekf.predict_measurement(pred, sensors.radar(et.relative_model("B")), ego, P_EGO)
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.floats(1e-9, 1 - 1e-9), st.floats(0.5, 1e5))
+def test_chi2_quantile_is_scipy_stats_chi2_ppf_to_the_bit(probability, dim):
+    from egotrack.analysis.metrics import chi2_quantile
+
+    assert chi2_quantile(probability, dim) == float(chi2.ppf(probability, dim))
+
+
 def test_anees_interval_covers_pooled_correlated_sequences_of_unequal_length():
     """The ANEES interval (Welch-Satterthwaite over sequences of unequal length) against
     simulation: fully time-correlated sequences (one chi-square value repeated L_i times, the

@@ -67,10 +67,18 @@ def summarize(delta: np.ndarray, nees_values: np.ndarray | None = None, nis: np.
 
 def chi2_interval(dim: float, level: float = 0.95) -> tuple[float, float]:
     """The two-sided *level* interval of a chi-square variable with *dim* degrees of freedom."""
-    from scipy.stats import chi2
-
     a = (1 - level) / 2
-    return float(chi2.ppf(a, dim)), float(chi2.ppf(1 - a, dim))
+    return chi2_quantile(a, dim), chi2_quantile(1 - a, dim)
+
+
+def chi2_quantile(probability: float, dim: float) -> float:
+    """The *probability* quantile of a chi-square variable with *dim* degrees of freedom:
+    ``scipy.stats.chi2.ppf``'s own formula, 2 P⁻¹(dim/2, probability) with P the regularised
+    lower incomplete gamma function (the same bits), from ``scipy.special`` alone: importing
+    ``scipy.stats`` takes about half a second, a tenth of a warm ``egotrack reproduce``."""
+    from scipy.special import gammaincinv
+
+    return float(2 * gammaincinv(dim / 2, probability))
 
 
 def anees_interval(samples_per_sequence, dim: int, level: float = 0.95) -> tuple[float, float]:

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..analysis.metrics import chi2_quantile
 from ..geometry import wrap_angle
 from .compiled import gate_pairs
 
@@ -38,9 +39,7 @@ def angle_mask(m: int, angle_components: tuple[int, ...]) -> np.ndarray:
 
 def gate_threshold(probability: float, dim: int) -> float:
     """γ: the χ² quantile with *dim* degrees of freedom at the gate probability."""
-    from scipy.stats import chi2  # (imported here: scipy.stats takes a quarter second to import)
-
-    return float(chi2.ppf(probability, dim))
+    return chi2_quantile(probability, dim)
 
 
 class Gating(NamedTuple):
