@@ -248,3 +248,56 @@ def test_the_compiled_pda_merge_equals_moment_matching(seed, n_tracks, n_posts):
                                     reference=np.zeros(1, int))
         np.testing.assert_allclose(mean[i], m_ref[0], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(cov[i], c_ref[0], rtol=1e-11, atol=1e-12)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_pairs_not_sorted_by_track_give_the_same_association(compiled):
+    """A hand-made Gating in another order than the gate's: the compiled solvers need the gate's
+    order and leave anything else to the NumPy reference, which does not care."""
+    g = Gating(np.array([0, 1, 0, 1]), np.array([0, 0, 1, 1]), np.ones(4), np.zeros(4), 2, 2)
+    r = np.array([3.0, 0.5, 0.2, 2.0])
+    order = np.lexsort((g.detection, g.track))
+    s = Gating(g.track[order], g.detection[order], g.d2[order], g.log_g[order], 2, 2)
+    np.testing.assert_array_equal(gnn_pairs(g, r, compiled=compiled), [0, 3])
+    np.testing.assert_array_equal(order[gnn_pairs(s, r[order], compiled=compiled)], [0, 3])
+    np.testing.assert_allclose(jpda(g, r, compiled=compiled).beta_missed, jpda(s, r[order]).beta_missed, rtol=1e-12)
+
+
+def test_outside_equals_the_field_of_view_for_any_position():
+    from egotrack.simulation.detections import FieldOfView
+    from egotrack.tracking.compiled import outside
+
+    x = np.array([[10.0, 0.0], [np.inf, 0.0], [np.inf, np.nan], [np.nan, 1.0], [0.5, 0.0], [5.0, 9.0], [-3.0, 0.1]])
+    for fov in (FieldOfView(np.inf, 360.0), FieldOfView(80.0, 120.0, 1.0), FieldOfView(20.0, 360.0)):
+        got = outside(x, 0, 1, fov.min_range_m, fov.range_m, 0.5 * fov.angle_rad, fov.fov_deg < 360.0)
+        np.testing.assert_array_equal(got, ~fov.contains(x), err_msg=str(fov))
+
+
+def test_management_of_non_finite_scores_equals_the_reference():
+    rows = np.zeros(4, dtype=_RECORD)
+    rows["score"] = [1.0, np.nan, 2.0, 5.0]
+    rows["peak"] = [3.0, 3.0, np.nan, 5.0]
+    rows["age"] = 1
+    gain = np.array([np.nan, 1.0, 1.0, np.inf])
+    P = np.tile(np.eye(6), (4, 1, 1))
+
+    class State:
+        pass
+
+    state = State()
+    state.P = P
+    out = []
+    for compiled in (False, True):
+        tracker = _tracker(TrackerConfig())
+        tracker._compiled = compiled
+        out.append(tracker._manage(state, _Book(rows.copy()), np.ones(4, bool), gain, np.zeros(4)))
+    (ref, dead_ref), (got, dead) = out
+    np.testing.assert_array_equal(dead, dead_ref)
+    for name in _RECORD.names:
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+
+
+def test_the_settings_are_fixed_at_construction():
+    tracker = _tracker(TrackerConfig())
+    with pytest.raises(AttributeError):
+        tracker.config = TrackerConfig(confirmation="m_of_n")

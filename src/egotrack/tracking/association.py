@@ -33,7 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compiled import cluster_assignment, cluster_labels, cluster_marginals, lone_assignment, lone_marginals
+from .compiled import (
+    cluster_assignment,
+    cluster_labels,
+    cluster_marginals,
+    lone_assignment,
+    lone_marginals,
+    sorted_by_track,
+)
 from .gating import Gating
 
 #: A cost no real pair reaches (keeps an impossible pair out of the assignment).
@@ -128,7 +135,7 @@ def gnn(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
 
 def gnn_pairs(gating: Gating, r: np.ndarray, *, compiled: bool = False) -> np.ndarray:
     """:func:`gnn` as the index (T,) of the pair each track is assigned, -1 for none."""
-    if compiled:
+    if compiled and sorted_by_track(gating.track):
         pair, cluster, n_clusters = lone_assignment(gating.track, gating.detection, r, gating.n_tracks,
                                                     gating.n_detections)
         if n_clusters:
@@ -243,7 +250,7 @@ def jpda(gating: Gating, r: np.ndarray, max_events: int = 5000, *, compiled: boo
     log_ratio = np.zeros(T)
     approximated, largest = 0, 0
     groups = ()
-    if gating.track.size and compiled:
+    if gating.track.size and compiled and sorted_by_track(gating.track):
         cluster, n_clusters = cluster_labels(gating.track, gating.detection, T, gating.n_detections)
         beta, log_ratio = lone_marginals(gating.track, r, cluster, T)
         largest = 1

@@ -5,8 +5,9 @@ With a handful of tracks per scan, the tracker's time goes to the fixed cost of 
 NumPy calls its vectorised steps make, not to arithmetic. These functions do the same work in one
 compiled call each. The vectorised NumPy functions of :mod:`.gating`, :mod:`.association`,
 :mod:`.birth` and :mod:`.tracker` stay the reference: they run when the filter's backend is NumPy
-(``EGOTRACK_BACKEND=numpy``) and in the cases these do not cover (a detection in two gates, an
-innovation covariance that is not positive definite, many birth candidates);
+(``EGOTRACK_BACKEND=numpy``) and in the cases these do not cover (an innovation covariance
+without a Cholesky factor, a GNN cluster of more than ``association.ENUMERATED_ASSIGNMENTS`` joint
+events, pairs not sorted by track, many birth candidates);
 ``tests/test_tracking_compiled.py`` holds the two equal. numba caches the machine code beside this
 file (or in its user-wide cache folder) on first use.
 """
@@ -28,8 +29,9 @@ def gate_pairs(z_pred, S, z, threshold, angles):  # pragma: no cover - compiled
 
     Parameters
     ----------
-    z_pred : (T, m) float; S : (T, m, m) float, symmetric; z : (D, m) float; threshold : float;
-    angles : (m,) bool, the components wrapped to (-π, π] in the innovation.
+    z_pred : (T, m) float; S : (T, m, m) float, symmetric (its lower triangle is read);
+    z : (D, m) float; threshold : float; angles : (m,) bool, the components wrapped to (-π, π]
+    in the innovation.
 
     Returns
     -------
@@ -404,7 +406,7 @@ def outside(x, i, j, min_range, max_range, half_angle, sector):  # pragma: no co
     out = np.empty(n, np.bool_)
     for k in range(n):
         r = math.hypot(x[k, i], x[k, j])
-        inside = min_range <= r <= max_range
+        inside = math.isfinite(r) and min_range <= r <= max_range
         if sector:
             inside = inside and abs(math.atan2(x[k, j], x[k, i])) <= half_angle
         out[k] = not inside
@@ -443,7 +445,8 @@ def manage(rows, hit, gain, nis, P, i, j, max_variance, by_score, confirm_score,
         row.hits = (row.hits << np.uint64(1)) | np.uint64(1 if hit[k] else 0)
         row.age += 1
         row.score += gain[k]
-        row.peak = max(row.peak, row.score)
+        if row.score > row.peak or math.isnan(row.score):  # np.maximum: a NaN wins
+            row.peak = row.score
         row.nis = nis[k]
         confirm = row.score >= confirm_score if by_score else _popcount(row.hits & confirm_mask) >= confirm_hits
         if row.status == 0 and confirm:
@@ -525,5 +528,15 @@ def birth_pairs(positions, used, previous, radius, room):  # pragma: no cover - 
     return i_prev[:take], free[i_cur[:take]], pending, i_prev.size
 
 
+@_jit
+def sorted_by_track(track):  # pragma: no cover - compiled
+    """Whether the pairs' tracks never decrease (the gate's order, which the cluster solvers need)."""
+    for p in range(1, track.size):  # noqa: SIM110 - a loop numba compiles (not all() over a generator)
+        if track[p] < track[p - 1]:
+            return False
+    return True
+
+
 __all__ = ["assignment_outcome", "birth_pairs", "cluster_assignment", "cluster_labels", "cluster_marginals",
-           "gate_pairs", "lone_assignment", "lone_marginals", "manage", "nearest_pairs", "outside", "pda_merge"]
+           "gate_pairs", "lone_assignment", "lone_marginals", "manage", "nearest_pairs", "outside", "pda_merge",
+           "sorted_by_track"]

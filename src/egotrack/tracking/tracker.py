@@ -206,7 +206,7 @@ class Tracker:
         if config is not None and not isinstance(config, TrackerConfig):
             raise InputError(f"config: expected a TrackerConfig, got {type(config).__name__}")
         self.filter, self.sensor, self.initiator = filter, sensor, initiator
-        self.config = config or TrackerConfig()
+        self._config = config or TrackerConfig()
         self.coverage = coverage
         self.position_indices = tuple(position_indices)
         self.gate = gate_threshold(self.config.gate_probability, sensor.dim)
@@ -227,6 +227,12 @@ class Tracker:
         self._next_id = 0
 
     # -- what it holds ---------------------------------------------------------------------------
+
+    @property
+    def config(self) -> TrackerConfig:
+        """The settings (fixed at construction: the gate and the compiled management are built
+        from them; make a new tracker for others)."""
+        return self._config
 
     @property
     def n_tracks(self) -> int:
@@ -431,7 +437,8 @@ class Tracker:
         merge = getattr(self.filter, "merge", None)
         if merge is None and self._compiled and type(prior) is Gaussian:
             angles = angle_mask(self.filter.n, tuple(getattr(self.filter, "angle_indices", ())))
-            return frozen(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles))
+            # not marked checked, as the moment matching below: the next prediction validates it
+            return Gaussian(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles))
         counts = 1 + np.bincount(tr, minlength=n)
         # alternatives track after track: the prediction first, then its updates
         owner = np.concatenate([np.arange(n), tr])
