@@ -398,6 +398,32 @@ def assignment_outcome(pair, det, r, d2, z, ids, log_miss):  # pragma: no cover 
 
 
 @_jit
+def jpda_outcome(beta, beta_missed, log_ratio, track, det, d2, ids, log_miss, n_detections):  # pragma: no cover
+    """What a JPDA association gives the tracker, as the NumPy lines of ``Tracker._associate``
+    compute it.
+
+    Returns
+    -------
+    (gain, hit, used, detection_track, nis)
+        Per track: its score gain (``log_miss`` + the scan's log-likelihood ratio), whether it
+        was more likely detected than not, and the NIS of its most probable detection (β ≥ 0.5;
+        NaN for none); per detection: whether it lies in a gate, and the id of the track it most
+        probably belongs to (β ≥ 0.5; -1 for none).
+    """
+    gain = log_miss + log_ratio
+    hit = beta_missed <= 0.5
+    used = np.zeros(n_detections, np.bool_)
+    detection_track = np.full(n_detections, -1, np.int64)
+    nis = np.full(beta_missed.size, np.nan)
+    for p in range(track.size):
+        used[det[p]] = True
+        if beta[p] >= 0.5:
+            detection_track[det[p]] = ids[track[p]]
+            nis[track[p]] = d2[p]
+    return gain, hit, used, detection_track, nis
+
+
+@_jit
 def outside(x, i, j, min_range, max_range, half_angle, sector):  # pragma: no cover - compiled
     """(N,) bool: the positions (x[:, i], x[:, j]) outside the sensor's coverage, as
     ``not FieldOfView.contains``: a range in [min_range, max_range] and, for a *sector*, a
@@ -538,5 +564,5 @@ def sorted_by_track(track):  # pragma: no cover - compiled
 
 
 __all__ = ["assignment_outcome", "birth_pairs", "cluster_assignment", "cluster_labels", "cluster_marginals",
-           "gate_pairs", "lone_assignment", "lone_marginals", "manage", "nearest_pairs", "outside", "pda_merge",
-           "sorted_by_track"]
+           "gate_pairs", "jpda_outcome", "lone_assignment", "lone_marginals", "manage", "nearest_pairs", "outside",
+           "pda_merge", "sorted_by_track"]

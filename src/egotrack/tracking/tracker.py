@@ -51,7 +51,7 @@ from ..simulation.detections import FieldOfView
 from ..validation import MAX_STEP_S
 from .association import gnn_pairs, jpda, pair_log_ratio
 from .birth import BRUTE_FORCE_PAIRS, Initiator, detection_positions, pair_detections
-from .compiled import assignment_outcome, birth_pairs, manage, outside, pda_merge
+from .compiled import assignment_outcome, birth_pairs, jpda_outcome, manage, outside, pda_merge
 from .config import TrackerConfig
 from .gating import angle_mask, gate, gate_threshold
 from .protocol import TrackFilter
@@ -160,6 +160,16 @@ class _Ego:
     def rows(self, n: int) -> np.ndarray | None:
         """The mean, one row per track (for the initiator)."""
         return None if self.x is None else np.repeat(self.x[None], n, axis=0)
+
+
+def _merged(mean: np.ndarray, cov: np.ndarray) -> Gaussian:
+    """JPDA's moment-matched tracks: marked checked where finite (a mixture of the filter's own
+    estimates with non-negative weights is positive semi-definite by construction), so that the
+    next prediction takes them as the filter's own; anything not finite is left for that
+    prediction's checks to refuse."""
+    if np.isfinite(mean).all() and np.isfinite(cov).all():
+        return frozen(mean, cov)
+    return Gaussian(mean, cov)
 
 
 class Tracker:
@@ -417,13 +427,17 @@ class Tracker:
             res = jpda(g, r, cfg.jpda_max_events, compiled=self._compiled)
             approximated = res.approximated
             post = self._jpda_update(prior, g, res, z, ego)
-            gain = log_miss + res.log_ratio
-            hit = res.beta_missed <= 0.5
-            used = g.gated_detections
-            likely = np.flatnonzero(res.beta >= 0.5)  # at most one track per detection (Σ_i β_ij <= 1)
-            detection_track[g.detection[likely]] = book.ids[g.track[likely]]
-            nis = np.full(n, np.nan)
-            nis[g.track[likely]] = g.d2[likely]
+            if self._compiled:
+                gain, hit, used, detection_track, nis = jpda_outcome(res.beta, res.beta_missed, res.log_ratio, g.track,
+                                                                     g.detection, g.d2, book.ids, log_miss, z.shape[0])
+            else:
+                gain = log_miss + res.log_ratio
+                hit = res.beta_missed <= 0.5
+                used = g.gated_detections
+                likely = np.flatnonzero(res.beta >= 0.5)  # at most one track per detection (Σ_i β_ij <= 1)
+                detection_track[g.detection[likely]] = book.ids[g.track[likely]]
+                nis = np.full(n, np.nan)
+                nis[g.track[likely]] = g.d2[likely]
         return post, hit, gain, nis, used, detection_track, approximated, int(g.track.size)
 
     def _jpda_update(self, prior, g, res, z, ego: _Ego):
@@ -437,8 +451,7 @@ class Tracker:
         merge = getattr(self.filter, "merge", None)
         if merge is None and self._compiled and type(prior) is Gaussian:
             angles = angle_mask(self.filter.n, tuple(getattr(self.filter, "angle_indices", ())))
-            # not marked checked, as the moment matching below: the next prediction validates it
-            return Gaussian(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles))
+            return _merged(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles))
         counts = 1 + np.bincount(tr, minlength=n)
         # alternatives track after track: the prediction first, then its updates
         owner = np.concatenate([np.arange(n), tr])
@@ -462,7 +475,7 @@ class Tracker:
         w[owner[order], slot] = weights
         mean, cov = moment_match(w, both.x[index], both.P[index],
                                  angle_indices=getattr(self.filter, "angle_indices", ()), reference=np.zeros(n, int))
-        return Gaussian(mean, cov)
+        return _merged(mean, cov)
 
     def _manage(self, state, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray
                 ) -> tuple[_Book, np.ndarray]:
