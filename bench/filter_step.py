@@ -82,6 +82,7 @@ from _harness import Case, fmt_rate, fmt_time, run_cases
 from egotrack import sensors
 from egotrack.compiled.global_model import GlobalTransition
 from egotrack.filters import Gaussian, global_ekf, relative_ekf
+from egotrack.filters.core import _update_result, frozen
 from egotrack.sensors import compile_sensor
 from egotrack.symbolic.models import WHITE_NOISE_JERK
 
@@ -343,7 +344,7 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
     z = data.z[2, :n].copy()
     fn = ekf._pair_kernels(sensor, False)["step"]
     h = ekf._steps(DT, n)
-    mask = ekf._all_tracks(n)
+    mask = ekf._all_tracks(n).mask
     time_args = ekf._time_inputs(state, h, None, None)
     meas_args = ekf._measurement_inputs(sensor, z, mask, None, None)
 
@@ -362,10 +363,11 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
         ekf._time_inputs(state, h, None, None)
         ekf._measurement_inputs(sensor, z, mask, None, None)
 
-    def result():
+    def result():  # what _run_pair does after the kernel where every track went through
         x, P = np.empty((n, 6)), np.empty((n, 6, 6))
         st = np.zeros(n)
-        return ekf._finish(state, x, P, st, outs[2], outs[3], outs[4], outs[5], mask)
+        codes = ekf._failed(state, x, P, st) if np.count_nonzero(st) else ekf._all_tracks(n).codes
+        return _update_result(frozen(x, P), outs[2], outs[3], outs[4], outs[5], mask, codes)
 
     return {"one_step": Case("one fused step (ekf.step)", lambda: ekf.step(state, DT, z, sensor), n),
             "checks": Case("input checks", checks, n),

@@ -123,16 +123,18 @@ def frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
     """A checked estimate of the filter's own arrays, made read-only (so they stay valid)."""
     x.setflags(write=False)  # (half the cost of flags.writeable = False: this runs every step)
     P.setflags(write=False)
-    g = object.__new__(Gaussian)  # the fields directly: this is the filter's per-call hot path
-    g.__dict__.update(x=x, P=P, checked=True)
+    g = object.__new__(Gaussian)  # the fields directly, item by item: the filter's per-call hot path
+    d = g.__dict__
+    d["x"], d["P"], d["checked"] = x, P, True
     return g
 
 
 def _update_result(state, innovation, S, nis, log_likelihood, mask, status) -> Update:
     """An Update, built without the dataclass's per-field checks (the filter's hot path)."""
     u = object.__new__(Update)
-    u.__dict__.update(state=state, innovation=innovation, S=S, nis=nis, log_likelihood=log_likelihood, mask=mask,
-                      status=status)
+    d = u.__dict__
+    d["state"], d["innovation"], d["S"], d["nis"] = state, innovation, S, nis
+    d["log_likelihood"], d["mask"], d["status"] = log_likelihood, mask, status
     return u
 
 

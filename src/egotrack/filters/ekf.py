@@ -23,6 +23,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -175,6 +176,18 @@ class GlobalProcess:
         return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
 
 
+_FLOAT64 = np.dtype(np.float64)  # (an identity test of the dtype: a third of the cost of ==)
+
+
+class _EveryTrack(NamedTuple):
+    """Read-only arrays of n tracks for the common call (no mask: every track measured, every
+    track through): the mask, it as floats for the kernels, and the zero status codes."""
+
+    mask: np.ndarray
+    floats: np.ndarray
+    codes: np.ndarray
+
+
 def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
@@ -225,10 +238,8 @@ class ExtendedKalmanFilter:
         self.backend = process.backend
         self._V = _c(process.V)
         self._pairs: dict = {}
-        self._ones: dict[int, np.ndarray] = {}
-        self._floats: dict[int, np.ndarray] = {}
+        self._every: dict[int, _EveryTrack] = {}
         self._last_dt: tuple | None = None
-        self._codes: dict[int, np.ndarray] = {}
         self._fns: dict = {}
         self._accepted: Sensor | None = None
 
@@ -259,7 +270,7 @@ class ExtendedKalmanFilter:
     def _check_measurements(self, z, mask, sensor: Sensor, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(z, mask) with shapes and types checked; finiteness where the mask is on is checked by
         the kernels (status 4), and masked entries may be anything (the kernels ignore them)."""
-        if type(z) is np.ndarray and z.dtype == np.float64:
+        if type(z) is np.ndarray and z.dtype is _FLOAT64:
             z_arr = z
         else:
             try:
@@ -269,7 +280,7 @@ class ExtendedKalmanFilter:
         if z_arr.shape != (n, sensor.dim):
             raise InputError(f"z: expected shape ({n}, {sensor.dim}), got {z_arr.shape}")
         if mask is None:
-            return z_arr, self._all_tracks(n)
+            return z_arr, self._all_tracks(n).mask
         m = np.asarray(mask)
         if m.shape != (n,) or m.dtype != bool:
             raise InputError(f"mask: expected a boolean array of shape ({n},), got {m.dtype} {m.shape}")
@@ -286,15 +297,17 @@ class ExtendedKalmanFilter:
             self._last_dt = (n, dt, h)
         return h
 
-    def _all_tracks(self, n: int) -> np.ndarray:
-        """A read-only all-True mask of n tracks (cached: the common case costs nothing)."""
-        m = self._ones.get(n)
-        if m is None:
-            m = np.ones(n, dtype=bool)
-            m.flags.writeable = False
-            if len(self._ones) < 64:
-                self._ones[n] = m
-        return m
+    def _all_tracks(self, n: int) -> _EveryTrack:
+        """The read-only arrays of a call in which every one of n tracks has a measurement and
+        goes through (cached per n: the common case costs one dict lookup)."""
+        every = self._every.get(n)
+        if every is None:
+            every = _EveryTrack(np.ones(n, dtype=bool), np.ones(n), np.zeros(n, dtype=np.int8))
+            for a in every:
+                a.setflags(write=False)
+            if len(self._every) < 64:
+                self._every[n] = every
+        return every
 
     def _check_sensor_ego(self, sensor: Sensor, x_ego_z, P_ego_z, n: int):
         if not sensor.n_aux:
@@ -351,71 +364,62 @@ class ExtendedKalmanFilter:
         return args
 
     def _float_mask(self, m: np.ndarray) -> np.ndarray:
-        if m is self._ones.get(m.shape[0]):
-            f = self._floats.get(m.shape[0])
-            if f is None:
-                f = np.ones(m.shape[0])
-                f.flags.writeable = False
-                self._floats[m.shape[0]] = f
-            return f
-        return m.astype(float)
+        every = self._every.get(m.shape[0])
+        return every.floats if every is not None and m is every.mask else m.astype(float)
 
-    def _finish(self, prior: Gaussian, x, P, status, innov=None, S=None, nis=None, ll=None, mask=None):
-        failed = np.count_nonzero(status)
-        if failed:
-            refused = status == kernels.NON_FINITE_MEASUREMENT
-            if np.any(refused):
-                raise InputError(f"z: non-finite measurement for track {int(np.flatnonzero(refused)[0])}; mark it "
-                                 "missing with mask")
-            bad = status != 0
-            # the kernels already give the update's prior (the prediction) for S or the update
-            # failing; a prediction that is not finite falls back to the estimate the call began with
-            lost = status == kernels.NON_FINITE_PREDICTION
-            x[lost], P[lost] = prior.x[lost], prior.P[lost]
-            idx = np.flatnonzero(bad)
-            reasons = "; ".join(f"track {int(i)}: {kernels.STATUS_REASONS[int(status[i])]}" for i in idx[:10])
-            warnings.warn(FilterWarning(f"{idx.size} track(s) left at their prior ({reasons}"
-                                        f"{'; ...' if idx.size > 10 else ''})"), stacklevel=3)
-        out = frozen(x, P)
-        if nis is None:
-            return out
-        n = x.shape[0]
-        codes = status.astype(np.int8) if failed else self._zero_codes(n)
-        if mask is self._ones.get(n):  # the cached all-True mask is read-only: share it
-            return _update_result(out, innov, S, nis, ll, mask, codes)
-        return _update_result(out, innov, S, nis, ll, np.array(mask), codes)
-
-    def _zero_codes(self, n: int) -> np.ndarray:
-        codes = self._codes.get(n)
-        if codes is None:
-            codes = np.zeros(n, dtype=np.int8)
-            codes.flags.writeable = False
-            if len(self._codes) < 64:
-                self._codes[n] = codes
-        return codes
+    def _failed(self, prior: Gaussian, x, P, status) -> np.ndarray:
+        """After a kernel reported tracks it could not update (status != 0): refuse the call for a
+        non-finite measurement, put the estimate the call began with where the prediction is not
+        finite, warn which tracks kept their prior and why; returns the status codes (int8)."""
+        refused = status == kernels.NON_FINITE_MEASUREMENT
+        if np.any(refused):
+            raise InputError(f"z: non-finite measurement for track {int(np.flatnonzero(refused)[0])}; mark it "
+                             "missing with mask")
+        bad = status != 0
+        # the kernels already give the update's prior (the prediction) for S or the update
+        # failing; a prediction that is not finite falls back to the estimate the call began with
+        lost = status == kernels.NON_FINITE_PREDICTION
+        x[lost], P[lost] = prior.x[lost], prior.P[lost]
+        idx = np.flatnonzero(bad)
+        reasons = "; ".join(f"track {int(i)}: {kernels.STATUS_REASONS[int(status[i])]}" for i in idx[:10])
+        warnings.warn(FilterWarning(f"{idx.size} track(s) left at their prior ({reasons}"
+                                    f"{'; ...' if idx.size > 10 else ''})"), stacklevel=4)
+        return status.astype(np.int8)
 
     def _run_predict(self, state: Gaussian, h, xe, pe) -> Gaussian:
         n = state.n_tracks
         x, P, status = np.empty((n, self.n)), np.empty((n, self.n, self.n)), np.empty(n)
         self._predict_kernel()(*self._time_inputs(state, h, xe, pe), x, P, status)
-        return self._finish(state, x, P, status)
+        if np.count_nonzero(status):
+            self._failed(state, x, P, status)
+        return frozen(x, P)
 
     def _run_pair(self, which: str, state: Gaussian, sensor: Sensor, z, m, xu, pu, time_args=None) -> Update:
-        key = (sensor, pu is not None, which)  # the per-call path: one dict lookup for the kernel
+        """One update or step kernel over every track, and its results (the per-call path: one
+        dict lookup for the kernel; the result objects built directly where every track went
+        through, the common case)."""
+        key = (sensor, pu is not None, which)
         fn = self._fns.get(key)
         if fn is None:
             fn = self._fns[key] = self._pair_kernels(sensor, pu is not None)[which]
-        n, mdim, nx = state.x.shape[0], len(sensor.component_names), self.n
+        n, mdim, nx = state.x.shape[0], sensor.dim, self.n
         x, P, innov, S = np.empty((n, nx)), np.empty((n, nx, nx)), np.empty((n, mdim)), np.empty((n, mdim, mdim))
         nis, ll, status = np.empty(n), np.empty(n), np.empty(n)
         if time_args is None:
             time_args = [state.x, state.P] if state.checked else [_c(state.x), _c(state.P)]
+        every = self._every.get(n)
+        shared = every is not None and m is every.mask  # no mask given: the cached read-only arrays
         if sensor.n_aux:
             fn(*time_args, *self._measurement_inputs(sensor, z, m, xu, pu), x, P, innov, S, nis, ll, status)
         else:
-            fn(*time_args, z if z.flags.c_contiguous else _c(z), self._float_mask(m), sensor.R,
-               x, P, innov, S, nis, ll, status)
-        return self._finish(state, x, P, status, innov, S, nis, ll, m)
+            fn(*time_args, z if z.flags.c_contiguous else _c(z), every.floats if shared else m.astype(float),
+               sensor.R, x, P, innov, S, nis, ll, status)
+        if np.count_nonzero(status):
+            codes = self._failed(state, x, P, status)
+        else:
+            codes = every.codes if every is not None else self._all_tracks(n).codes
+        # a mask the caller gave is copied (the caller may reuse it)
+        return _update_result(frozen(x, P), innov, S, nis, ll, m if shared else np.array(m), codes)
 
     # -- the public steps -------------------------------------------------------------------
 
@@ -507,15 +511,18 @@ class ExtendedKalmanFilter:
         InputError
             As :meth:`predict` and :meth:`update`; nothing changes.
         """
-        self._check_sensor(sensor)
+        if sensor is not self._accepted:
+            self._check_sensor(sensor)
         state = self.check_state(state)
         n = state.n_tracks
         h = self._steps(dt, n)
         xe, pe = self.process.check_ego(x_ego, P_ego, n)
         z_arr, m = self._check_measurements(z, mask, sensor, n)
-        if sensor.n_aux and x_ego_z is None:
-            x_ego_z, P_ego_z = x_ego, P_ego
-        xu, pu = self._check_sensor_ego(sensor, x_ego_z, P_ego_z, n)
+        xu = pu = None
+        if sensor.n_aux:
+            if x_ego_z is None:
+                x_ego_z, P_ego_z = x_ego, P_ego
+            xu, pu = self._check_sensor_ego(sensor, x_ego_z, P_ego_z, n)
         return self._run_pair("step", state, sensor, z_arr, m, xu, pu, self._time_inputs(state, h, xe, pe))
 
     def predict_measurement(self, state: Gaussian, sensor: Sensor, x_ego=None, P_ego=None) -> MeasurementPrediction:
