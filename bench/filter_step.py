@@ -363,11 +363,9 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
         ekf._time_inputs(state, h, None, None)
         ekf._measurement_inputs(sensor, z, mask, None, None)
 
-    def result():  # what _run_pair does after the kernel where every track went through
+    def result():  # what _run_pair does after a kernel that reports no failed track
         x, P = np.empty((n, 6)), np.empty((n, 6, 6))
-        st = np.zeros(n)
-        codes = ekf._failed(state, x, P, st) if np.count_nonzero(st) else ekf._all_tracks(n).codes
-        return _update_result(frozen(x, P), outs[2], outs[3], outs[4], outs[5], mask, codes)
+        return _update_result(frozen(x, P), outs[2], outs[3], outs[4], outs[5], mask, ekf._all_tracks(n).codes)
 
     return {"one_step": Case("one fused step (ekf.step)", lambda: ekf.step(state, DT, z, sensor), n),
             "checks": Case("input checks", checks, n),

@@ -113,7 +113,7 @@ def kernel(fname: str, inputs: Inputs, outputs: Outputs) -> Kernel:
 
 def _spec(k: Kernel) -> dict:
     return {"inputs": [[i.name, i.kind, i.width] for i in k.inputs],
-            "outputs": [[o.name, list(o.shape)] for o in k.outputs]}
+            "outputs": [[o.name, list(o.shape)] for o in k.outputs], "counts": k.counted is not None}
 
 
 def _texts(kernels: Sequence[Kernel]) -> dict[str, str]:
@@ -190,7 +190,7 @@ def _quiet(fn: Callable) -> Callable:
 
     def run(*args):
         with np.errstate(all="ignore"):
-            fn(*args)
+            return fn(*args)
 
     run.__name__ = fn.__name__
     return run
@@ -238,7 +238,7 @@ def _signature(spec: dict):
 
     types = [_numba_type(_INPUT_NDIM[kind], True) for _, kind, _ in spec["inputs"]]
     types += [_numba_type(len(shape) + 1, False) for _, shape in spec["outputs"]]
-    return numba.void(*types)
+    return (numba.int64 if spec.get("counts") else numba.void)(*types)
 
 
 def _numba_module(ks: KernelSet):

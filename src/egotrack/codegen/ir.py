@@ -9,7 +9,9 @@ A :class:`Kernel` has
 * statements — ``(symbol, expression)`` pairs in order, every expression a scalar of earlier
   symbols and inputs (no loops, no arrays);
 * outputs — arrays of shape (N, ...) whose entries are symbols or numbers, symmetric outputs
-  written once per pair.
+  written once per pair;
+* optionally a counted expression: the kernel then returns how many tracks it is nonzero for
+  (the filters' status: the caller learns in the return value whether anything failed).
 
 Expressions may use, besides SymPy's elementary functions, the few functions below, which each
 printer maps to its own scalar or array form: :class:`Select` (``a if c else b``),
@@ -100,6 +102,8 @@ class Kernel:
     inputs: list[Input] = field(default_factory=list)
     statements: list[tuple[sp.Symbol, sp.Expr]] = field(default_factory=list)
     outputs: list[Output] = field(default_factory=list)
+    #: The kernel returns the number of tracks for which this expression is nonzero (None: nothing).
+    counted: sp.Expr | None = None
 
     def size(self) -> int:
         return len(self.statements)
@@ -185,8 +189,12 @@ class KernelBuilder:
         self.output(name, list(m), m.shape, symmetric=symmetric, when=when,
                     otherwise=None if otherwise is None else list(otherwise))
 
+    def count(self, expr) -> None:
+        """Make the kernel return the number of tracks for which *expr* is nonzero."""
+        self.kernel.counted = sp.sympify(expr)
+
     def build(self) -> Kernel:
-        used = set()
+        used = set() if self.kernel.counted is None else set(self.kernel.counted.free_symbols)
         for _, e in self.kernel.statements:
             used |= e.free_symbols
         for o in self.kernel.outputs:

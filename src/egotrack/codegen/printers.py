@@ -213,6 +213,9 @@ def numpy_source(kernel: Kernel) -> str:
     lines += ["    " + ln for ln in shared + tracked]
     lines += [f"    {s} = {printer.doprint(e)}" for s, e in kernel.statements]
     lines += ["    " + ln for ln in _writes(kernel, ":", printer)]
+    if kernel.counted is not None:
+        lines.append(f"    return int(numpy.count_nonzero(numpy.broadcast_to({printer.doprint(kernel.counted)}, "
+                     f"{_first_tracked(kernel)}.shape[:1])))")
     return "\n".join(lines) + "\n"
 
 
@@ -232,11 +235,17 @@ def numba_source(kernel: Kernel) -> str:
     shared, tracked = _reads(kernel, "_i", used)
     lines = [f"def {kernel.name}({', '.join(_arguments(kernel))}):"]
     lines += ["    " + ln for ln in shared]
+    if kernel.counted is not None:
+        lines.append("    _counted = 0")
     lines.append(f"    for _i in range({_first_tracked(kernel)}.shape[0]):")
     body = list(tracked)
     body += [f"{s} = {printer.doprint(e)}" for s, e in kernel.statements]
     body += _writes(kernel, "_i", printer)
+    if kernel.counted is not None:
+        body += [f"if ({printer.doprint(kernel.counted)}) != 0.0:", "    _counted += 1"]
     lines += ["        " + ln for ln in body]
+    if kernel.counted is not None:
+        lines.append("    return _counted")
     return "\n".join(lines) + "\n"
 
 

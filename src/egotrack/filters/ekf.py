@@ -389,8 +389,7 @@ class ExtendedKalmanFilter:
     def _run_predict(self, state: Gaussian, h, xe, pe) -> Gaussian:
         n = state.n_tracks
         x, P, status = np.empty((n, self.n)), np.empty((n, self.n, self.n)), np.empty(n)
-        self._predict_kernel()(*self._time_inputs(state, h, xe, pe), x, P, status)
-        if np.count_nonzero(status):
+        if self._predict_kernel()(*self._time_inputs(state, h, xe, pe), x, P, status):  # tracks that failed
             self._failed(state, x, P, status)
         return frozen(x, P)
 
@@ -410,11 +409,11 @@ class ExtendedKalmanFilter:
         every = self._every.get(n)
         shared = every is not None and m is every.mask  # no mask given: the cached read-only arrays
         if sensor.n_aux:
-            fn(*time_args, *self._measurement_inputs(sensor, z, m, xu, pu), x, P, innov, S, nis, ll, status)
+            failed = fn(*time_args, *self._measurement_inputs(sensor, z, m, xu, pu), x, P, innov, S, nis, ll, status)
         else:
-            fn(*time_args, z if z.flags.c_contiguous else _c(z), every.floats if shared else m.astype(float),
-               sensor.R, x, P, innov, S, nis, ll, status)
-        if np.count_nonzero(status):
+            failed = fn(*time_args, z if z.flags.c_contiguous else _c(z), every.floats if shared else m.astype(float),
+                        sensor.R, x, P, innov, S, nis, ll, status)
+        if failed:  # the kernels return the number of tracks whose status is not 0
             codes = self._failed(state, x, P, status)
         else:
             codes = every.codes if every is not None else self._all_tracks(n).codes

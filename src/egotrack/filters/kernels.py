@@ -22,7 +22,9 @@ non-finite updated estimate), 3 (a non-finite prediction), 4 (a non-finite measu
 mask says there is one). The filter refuses the call for 4; a track with 1 or 2 keeps the prior of
 its update (in a fused step: the prediction, as predict-then-update gives), a track with 3 the
 estimate it came in with, and a FilterWarning says which and why. Masked tracks (no measurement)
-get the prediction and NaN innovation, NIS and log-likelihood.
+get the prediction and NaN innovation, NIS and log-likelihood. The predict, update and step
+kernels return the number of tracks whose status is not 0, so that the common call, in which
+every track went through, looks at no status at all.
 """
 
 from __future__ import annotations
@@ -265,6 +267,7 @@ def _update_outputs(b, n, m, xm, Pm, xp, Pp, innov, S, nis, loglik, spd, finite,
     if prior_finite is not None:  # a prediction that is not finite comes first
         status = Select(prior_finite, status, NON_FINITE_PREDICTION)
     status = b.let(status, "st")
+    b.count(status)  # the kernel returns how many tracks failed (0: the caller skips the status)
     updated = b.let(Select(on, Select(status, 0, 1), 0), "up")  # 1: the track's update is used
     b.output("x_out", xp, (n,), when=updated, otherwise=xm)
     b.output_matrix("P_out", Pp, symmetric=True, when=updated, otherwise=Pm)
@@ -281,7 +284,9 @@ def predict_kernel(proc: ProcessSpec) -> Kernel:
     xm, Pm, finite = _predict(b, proc, proc.linearization(), x, P, dt, xe, Pe, V, Qx)
     b.output("x_out", xm, (proc.n,))
     b.output_matrix("P_out", Pm, symmetric=True)
-    b.output("status", [Select(finite, OK, NON_FINITE_PREDICTION)], ())
+    status = b.let(Select(finite, OK, NON_FINITE_PREDICTION), "st")
+    b.output("status", [status], ())
+    b.count(status)
     return b.build()
 
 
