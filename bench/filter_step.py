@@ -346,7 +346,7 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
     h = ekf._steps(DT, n)
     mask = ekf._all_tracks(n).mask
     time_args = ekf._time_inputs(state, h, None, None)
-    meas_args = ekf._measurement_inputs(sensor, z, mask, None, None)
+    meas_args = ekf._measurement_inputs(sensor, z, ekf._all_tracks(n).floats, None, None)
 
     def outputs():
         return (np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n),
@@ -361,7 +361,7 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
         ekf.process.check_ego(None, None, n)
         ekf._check_measurements(z, None, sensor, n)
         ekf._time_inputs(state, h, None, None)
-        ekf._measurement_inputs(sensor, z, mask, None, None)
+        ekf._measurement_inputs(sensor, z, ekf._all_tracks(n).floats, None, None)
 
     def result():  # what _run_pair does after a kernel that reports no failed track
         x, P = np.empty((n, 6)), np.empty((n, 6, 6))

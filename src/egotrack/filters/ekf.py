@@ -354,18 +354,16 @@ class ExtendedKalmanFilter:
             args.append(_c(self._extra(state.x, xe, h)))
         return args
 
-    def _measurement_inputs(self, sensor: Sensor, z, m, xu, pu) -> list:
-        args = [_c(z), self._float_mask(m)]
-        if sensor.n_aux:
-            args.append(_c(xu))
-            if pu is not None:
-                args.append(_c(pu))
-        args.append(sensor.R)  # float64, C-contiguous (the Sensor made it so)
-        return args
+    @staticmethod
+    def _aux_inputs(sensor: Sensor, xu, pu) -> list:
+        """The ego state at the measurement (and its covariance) for a sensor that sees the ego."""
+        if not sensor.n_aux:
+            return []
+        return [_c(xu)] if pu is None else [_c(xu), _c(pu)]
 
-    def _float_mask(self, m: np.ndarray) -> np.ndarray:
-        every = self._every.get(m.shape[0])
-        return every.floats if every is not None and m is every.mask else m.astype(float)
+    def _measurement_inputs(self, sensor: Sensor, z, mask_floats, xu, pu) -> list:
+        # R: float64, C-contiguous (the Sensor made it so)
+        return [_c(z), mask_floats, *self._aux_inputs(sensor, xu, pu), sensor.R]
 
     def _failed(self, prior: Gaussian, x, P, status) -> np.ndarray:
         """After a kernel reported tracks it could not update (status != 0): refuse the call for a
@@ -408,11 +406,13 @@ class ExtendedKalmanFilter:
             time_args = [state.x, state.P] if state.checked else [_c(state.x), _c(state.P)]
         every = self._every.get(n)
         shared = every is not None and m is every.mask  # no mask given: the cached read-only arrays
+        floats = every.floats if shared else m.astype(float)
         if sensor.n_aux:
-            failed = fn(*time_args, *self._measurement_inputs(sensor, z, m, xu, pu), x, P, innov, S, nis, ll, status)
-        else:
-            failed = fn(*time_args, z if z.flags.c_contiguous else _c(z), every.floats if shared else m.astype(float),
-                        sensor.R, x, P, innov, S, nis, ll, status)
+            failed = fn(*time_args, *self._measurement_inputs(sensor, z, floats, xu, pu), x, P, innov, S, nis, ll,
+                        status)
+        else:  # the common case, without building the argument list
+            failed = fn(*time_args, z if z.flags.c_contiguous else _c(z), floats, sensor.R, x, P, innov, S, nis, ll,
+                        status)
         if failed:  # the kernels return the number of tracks whose status is not 0
             codes = self._failed(state, x, P, status)
         else:
@@ -558,11 +558,7 @@ class ExtendedKalmanFilter:
         m = sensor.dim
         z_pred, S, H = np.empty((n, m)), np.empty((n, m, m)), np.empty((n, m, self.n))
         args = [state.x, state.P] if state.checked else [_c(state.x), _c(state.P)]
-        if sensor.n_aux:
-            args.append(_c(xu))
-            if pu is not None:
-                args.append(_c(pu))
-        fn(*args, sensor.R, z_pred, S, H)
+        fn(*args, *self._aux_inputs(sensor, xu, pu), sensor.R, z_pred, S, H)
         return MeasurementPrediction(z_pred, S, H)
 
 
