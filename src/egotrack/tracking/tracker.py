@@ -402,7 +402,6 @@ class Tracker:
                  compiled=self._compiled)
         r = pair_log_ratio(g, cfg.detection_probability, cfg.gate_probability, cfg.clutter_density)
         log_miss = math.log1p(-cfg.detection_probability * cfg.gate_probability)
-        detection_track = np.full(z.shape[0], -1, dtype=np.int64)
         approximated = 0
         if cfg.association == "gnn":
             pair = gnn_pairs(g, r, compiled=self._compiled)
@@ -421,6 +420,7 @@ class Tracker:
                 nis[hit] = g.d2[k]
                 used = np.zeros(z.shape[0], dtype=bool)
                 used[assigned] = True
+                detection_track = np.full(z.shape[0], -1, dtype=np.int64)
                 detection_track[assigned] = book.ids[hit]
             post = self.filter.update(prior, z_in, self.sensor, xe, pe, hit).state
         else:
@@ -435,6 +435,7 @@ class Tracker:
                 hit = res.beta_missed <= 0.5
                 used = g.gated_detections
                 likely = np.flatnonzero(res.beta >= 0.5)  # at most one track per detection (Σ_i β_ij <= 1)
+                detection_track = np.full(z.shape[0], -1, dtype=np.int64)
                 detection_track[g.detection[likely]] = book.ids[g.track[likely]]
                 nis = np.full(n, np.nan)
                 nis[g.track[likely]] = g.d2[likely]
@@ -536,14 +537,14 @@ class Tracker:
         room = max(0, min(cfg.max_births_per_scan, cfg.max_tracks - int(book.ids.size)))
         init = self.initiator
         if init.two_point:
-            positions = z[:, :2] if init.cartesian else detection_positions(self.sensor, z)[0]
+            positions, covariances = detection_positions(self.sensor, z)
             if self._t is None:  # nothing to pair with yet
                 return 0, 0, state, book, positions[~used]
             i_prev, i_now, pending, found = self._pair_births(positions, used, t - self._t, room)
             dropped = max(0, found - room)
             if i_now.size == 0:
                 return 0, dropped, state, book, pending
-            born = init.start_at(*detection_positions(self.sensor, z[i_now]), ego.rows(i_now.size),
+            born = init.start_at(positions[i_now], covariances[i_now], ego.rows(i_now.size),
                                  previous=self._pending[i_prev], dt=t - self._t)
         else:
             pending = _NO_PENDING
