@@ -1,6 +1,6 @@
-"""Code generation: one IR, two printers. The NumPy (structure of arrays) and numba (per-track
-loop) forms of the same statements compute the same numbers; the cache serves what was built and
-rebuilds what it cannot load."""
+"""Code generation: one IR, two printers. The NumPy (structure of arrays) and compiled (LLVM IR
+through numba, a per-track loop) forms of the same statements compute the same numbers; the cache
+serves what was built and rebuilds what it cannot load."""
 
 import warnings
 
@@ -11,7 +11,7 @@ import sympy as sp
 import egotrack as et
 from egotrack.codegen import generate as gen
 from egotrack.codegen.ir import Finite, KernelBuilder, Positive, Select, Wrap
-from egotrack.codegen.printers import numba_module, numpy_module
+from egotrack.codegen.printers import numpy_module
 
 
 def _ir_probe():
@@ -36,41 +36,72 @@ def _ir_probe():
     return b.build()
 
 
-def _run(text: str, name: str, args, outs):
-    ns: dict = {}
-    exec(text, ns)  # the numba module text runs as plain Python too (it imports math itself)
-    ns[name](*args, *outs)
-    return outs
-
-
-def test_the_two_printers_of_one_ir_compute_the_same_numbers_in_plain_python():
-    """Without compiling anything: exec the NumPy form and the loop form (as plain Python) of one
-    kernel and compare every output, NaNs and masked entries included."""
-    k = _ir_probe()
-    rng = np.random.default_rng(0)
-    n = 9
+def _probe_inputs(n: int, rng):
     v = rng.normal(size=(n, 2)) * 3
     t = rng.uniform(0.1, 1, n)
     A = rng.normal(size=(n, 2, 2))
     M = A @ np.swapaxes(A, 1, 2)
     c = np.array([[1.0, 0.3], [0.3, 2.0]])
     flag = (rng.uniform(size=n) > 0.5).astype(float)
-    args = [v, t, M, c, flag]
+    return [v, t, M, c, flag]
 
-    def outs():
-        return [np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 2)), np.empty(n)]
 
+def _probe_outputs(n: int):
+    return [np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 2)), np.empty(n)]
+
+
+def test_the_two_printers_of_one_ir_compute_the_same_numbers(tmp_path, monkeypatch):
+    """The NumPy form (exec'd) and the LLVM form (compiled through numba) of one kernel agree on
+    every output, NaNs and masked entries included, and the NumPy form is right by hand."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    k = _ir_probe()
+    n = 9
+    args = _probe_inputs(n, np.random.default_rng(0))
+    ns: dict = {}
+    exec(numpy_module([k]), ns)
+    a = _probe_outputs(n)
     with np.errstate(all="ignore"):
-        a = _run(numpy_module([k]), "probe", args, outs())
-    b = _run(numba_module([k]), "probe", args, outs())
+        ns["probe"](*args, *a)
+    b = _probe_outputs(n)
+    gen.cached_kernels("probe-printers", lambda: [k], backend="numba")["probe"](*args, *b)
     for x, y in zip(a, b, strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-14, atol=1e-14)
-    np.testing.assert_array_equal(a[1], np.swapaxes(a[1], 1, 2))  # symmetric by construction
-    assert np.all(np.isnan(a[2][flag == 0, 0])) and np.all(a[2][flag == 0, 1] == 0)
-    assert np.all(a[3] == 3)
+        np.testing.assert_allclose(x, y, rtol=1e-14, atol=1e-13)
+    v, _, _, _, flag = args
+    for out in (a, b):
+        np.testing.assert_array_equal(out[1], np.swapaxes(out[1], 1, 2))  # symmetric by construction
+        assert np.all(np.isnan(out[2][flag == 0, 0])) and np.all(out[2][flag == 0, 1] == 0)
+        assert np.all(out[3] == 3)
     wrapped = (a[0][:, 1] - np.where(v[:, 1] > 0, v[:, 1] ** 3, -(v[:, 0] ** -2.0))
                - (v[:, 0] ** 2 + 1) ** -1.5 - (v[:, 1] ** 2 + 2) ** (5 / 3))
     np.testing.assert_allclose(wrapped, np.angle(np.exp(7j * v[:, 0])), atol=1e-12)
+
+
+def test_the_compiled_form_keeps_numpy_semantics_at_the_edges(tmp_path, monkeypatch):
+    """Angles at and across +-pi (Python's float modulo: the wrap lands in (-pi, pi]), NaN and
+    inf through Finite, Positive and Select, division by zero and the count of nonzero tracks:
+    the compiled kernel gives what NumPy gives, bit for bit."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    b = KernelBuilder("edges")
+    x = b.input("x", "vector").symbols[0]
+    entries = [Wrap(x), Finite(x), Positive(x), Select(x, 1.0, 2.0), 1 / x, x ** sp.Rational(1, 2)]
+    b.output("y", entries, (len(entries),))
+    b.count(Finite(x))
+    k = b.build()
+    values = np.array([np.pi, -np.pi, 3 * np.pi, -3 * np.pi, np.nextafter(np.pi, 4), 7.0, -7.0, 0.0, -0.0, 1e300,
+                       np.inf, -np.inf, np.nan, -2.0, 2.0 * np.pi])
+    ns: dict = {}
+    exec(numpy_module([k]), ns)
+    want, got = np.empty((values.size, len(entries))), np.empty((values.size, len(entries)))
+    with np.errstate(all="ignore"):
+        count_numpy = ns["edges"](values, want)
+    count = gen.cached_kernels("probe-edges", lambda: [k], backend="numba")["edges"](values, got)
+    np.testing.assert_array_equal(got, want)
+    assert count == count_numpy == int(np.isfinite(values).sum())
+    finite = np.isfinite(values)
+    # [-pi, pi]: pi - mod(pi - a, 2 pi) rounds to -pi for a one ulp above pi (both backends, and
+    # egotrack.geometry.wrap_angle, use this formula)
+    assert np.all((got[finite, 0] >= -np.pi) & (got[finite, 0] <= np.pi))
+    assert got[4, 0] == -np.pi and got[0, 0] == got[1, 0] == np.pi
 
 
 def test_unknown_backend_is_named(monkeypatch):
@@ -164,3 +195,23 @@ def test_a_negative_power_of_zero_is_inf_in_both_backends(backend, tmp_path, mon
         out = fn(np.array([[0.0], [4.0]]))[0]
     assert np.isinf(out[0]).all()
     np.testing.assert_allclose(out[1], [4.0**-1.5, 4.0 ** (-1 / 3)], rtol=1e-14)
+
+
+def test_the_same_kernel_in_two_cache_entries_links_twice_in_one_process(tmp_path, monkeypatch):
+    """The LLVM function's symbol names its text's hash, so two cache entries holding one kernel
+    define the same (weak) symbol in two compiled functions: both load and compute, fresh and
+    from numba's cache."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    k = _ir_probe()
+    n = 5
+    args = _probe_inputs(n, np.random.default_rng(1))
+    results = []
+    for _ in range(2):  # compiled, then (a new process's view) loaded from numba's cache
+        gen._LOADED.clear()
+        for key in ("probe-twice-a", "probe-twice-b"):
+            out = _probe_outputs(n)
+            gen.cached_kernels(key, lambda: [k], backend="numba")["probe"](*args, *out)
+            results.append(out)
+    for other in results[1:]:
+        for x, y in zip(results[0], other, strict=True):
+            np.testing.assert_array_equal(x, y)

@@ -8,9 +8,10 @@ go the same way. :func:`cached_kernels` prints a set of kernels with both printe
 :mod:`egotrack.codegen.printers`, stores the two texts on disk (``egotrack.codegen.cache``), and
 compiles the one of the chosen backend:
 
-* ``numba`` (the default): the per-track loop, compiled by numba with explicit signatures
-  (float64, C-contiguous arrays) and numba's own on-disk cache beside the source file, so a
-  warm start neither runs SymPy nor compiles;
+* ``numba`` (the default): the per-track loop printed as LLVM IR (:mod:`egotrack.codegen.llvm`),
+  linked into a one-line numba function per kernel that numba compiles with an explicit
+  signature (float64, C-contiguous arrays) and keeps in its on-disk cache beside the source
+  file, so a warm start neither runs SymPy nor compiles;
 * ``numpy``: the structure-of-arrays form, executed as plain Python over NumPy (no compiler);
   ``EGOTRACK_BACKEND=numpy`` forces it everywhere.
 
@@ -45,7 +46,8 @@ from .cache import (
     write_verified,
 )
 from .ir import Kernel, KernelBuilder
-from .printers import numba_module, numpy_module
+from .llvm import numba_module
+from .printers import numpy_module
 
 Inputs = Sequence[tuple[str, Sequence[sp.Symbol] | sp.Symbol]]
 Outputs = Sequence[tuple[str, sp.Matrix]]
@@ -243,9 +245,7 @@ def _signature(spec: dict):
 
 def _numba_module(ks: KernelSet):
     """The kernels' module, imported from its file in the cache folder (numba's on-disk cache
-    keys on the file), with ``_wrap`` compiled."""
-    import numba
-
+    keys on the file)."""
     if ks._module is not None:
         return ks._module
     folder = cache_dir()
@@ -259,19 +259,9 @@ def _numba_module(ks: KernelSet):
     module = importlib.util.module_from_spec(mspec)
     sys.modules[name] = module  # numba's on-disk cache finds the module by name
     mspec.loader.exec_module(module)
-    # error_model="numpy": 0/0 gives nan and x/0 inf, as in the NumPy backend (not ZeroDivisionError)
-    module._wrap = numba.njit("float64(float64)", cache=True, error_model="numpy")(module._wrap)
     module._egotrack_path = path
     ks._module = module
     return module
-
-
-#: LLVM fast-math flags of the kernels: only "contract" (fused multiply-add, one rounding
-#: instead of two; about 11 % off the WNJ step at N = 1000, bench/filter_step.py). Never "nnan" or
-#: "ninf": the kernels test their results for finiteness. "reassoc" with "nsz" was measured to
-#: fold those tests away (a NaN measurement was no longer refused), and "reassoc" alone gave a
-#: few per cent more at the price of sums that depend on the compiler's order.
-FASTMATH = ("contract",)
 
 
 def _numba_kernel(ks: KernelSet, name: str) -> Callable:
@@ -279,8 +269,7 @@ def _numba_kernel(ks: KernelSet, name: str) -> Callable:
 
     def jit():
         module = _numba_module(ks)
-        return numba.njit(_signature(ks.spec[name]), cache=True, error_model="numpy",
-                          fastmath=set(FASTMATH))(getattr(module, name))
+        return numba.njit(_signature(ks.spec[name]), cache=True)(getattr(module, name))
 
     try:
         return jit()

@@ -194,12 +194,7 @@ class KernelBuilder:
         self.kernel.counted = sp.sympify(expr)
 
     def build(self) -> Kernel:
-        used = set() if self.kernel.counted is None else set(self.kernel.counted.free_symbols)
-        for _, e in self.kernel.statements:
-            used |= e.free_symbols
-        for o in self.kernel.outputs:
-            for e in (*o.entries, *(o.otherwise or ()), *((o.when,) if o.when is not None else ())):
-                used |= e.free_symbols
+        used = used_symbols(self.kernel)
         known = {s for inp in self.kernel.inputs for s in inp.symbols} | {s for s, _ in self.kernel.statements}
         unknown = used - known
         if unknown:
@@ -208,4 +203,40 @@ class KernelBuilder:
         return self.kernel
 
 
-__all__ = ["Finite", "Input", "Kernel", "KernelBuilder", "Output", "Positive", "Select", "Wrap"]
+def used_symbols(kernel: Kernel) -> set[sp.Symbol]:
+    """Every symbol the kernel's statements, outputs and count use."""
+    used = set() if kernel.counted is None else set(kernel.counted.free_symbols)
+    for _, e in kernel.statements:
+        used |= e.free_symbols
+    for o in kernel.outputs:
+        for e in (*o.entries, *(o.otherwise or ()), *((o.when,) if o.when is not None else ())):
+            used |= e.free_symbols
+    return used
+
+
+def read_entries(kernel: Kernel) -> list[tuple[Input, list[tuple[int, sp.Symbol]]]]:
+    """Per input, the (position, symbol) of each entry the kernel uses, each symbol once (a
+    symmetric matrix names (i, j) and (j, i) alike: read at its first position)."""
+    used = used_symbols(kernel)
+    seen, reads = set(), []
+    for inp in kernel.inputs:
+        entries = []
+        for pos, sym in enumerate(inp.symbols):
+            if sym not in seen and sym in used:
+                seen.add(sym)
+                entries.append((pos, sym))
+        if entries:
+            reads.append((inp, entries))
+    return reads
+
+
+def first_tracked(kernel: Kernel) -> int:
+    """The index of the kernel's first per-track input (its length is the kernel's N)."""
+    for k, inp in enumerate(kernel.inputs):
+        if inp.kind in ("rows", "vector", "matrix"):
+            return k
+    raise ValueError(f"kernel {kernel.name}: no per-track input to take N from")
+
+
+__all__ = ["Finite", "Input", "Kernel", "KernelBuilder", "Output", "Positive", "Select", "Wrap", "first_tracked",
+           "read_entries", "used_symbols"]
