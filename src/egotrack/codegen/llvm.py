@@ -173,6 +173,7 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     # (the calling function is added after it), and a weak one may exist in several compiled
     # functions (the symbol names the text's hash, so every definition is the same)
     fn.linkage = "weak_odr"
+    fn.attributes.add("noinline")  # one copy, called once per kernel call (inlined, LLVM kept a second)
     n, *pointers = fn.args
     by_input = dict(zip((i.name for i in kernel.inputs), pointers, strict=False))
     out_pointers = pointers[len(kernel.inputs):]
