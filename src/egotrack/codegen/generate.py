@@ -4,9 +4,9 @@
 ``(N, k)`` array, or a single symbol passed as an ``(N,)`` array) and named matrix outputs into a
 :class:`~egotrack.codegen.ir.Kernel` (common-subexpression elimination over all outputs
 together). Kernels built elsewhere (the fused filter steps of :mod:`egotrack.filters.kernels`)
-go the same way. :func:`cached_kernels` prints a set of kernels with both printers of
-:mod:`egotrack.codegen.printers`, stores the two texts on disk (``egotrack.codegen.cache``), and
-compiles the one of the chosen backend:
+go the same way. :func:`cached_kernels` prints a set of kernels with both printers
+(:mod:`egotrack.codegen.printers`, :mod:`egotrack.codegen.llvm`), stores the two texts on disk
+(``egotrack.codegen.cache``), and compiles the one of the chosen backend:
 
 * ``numba`` (the default): the per-track loop printed as LLVM IR (:mod:`egotrack.codegen.llvm`),
   linked into a one-line numba function per kernel that numba compiles with an explicit

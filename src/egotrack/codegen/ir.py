@@ -1,5 +1,6 @@
 """The intermediate representation every generated kernel is made of: one list of scalar
-assignments over named per-track inputs, printed by :mod:`egotrack.codegen.printers`.
+assignments over named per-track inputs, printed by :mod:`egotrack.codegen.printers` (NumPy) and
+:mod:`egotrack.codegen.llvm` (LLVM IR, the compiled backend).
 
 A :class:`Kernel` has
 
@@ -17,7 +18,7 @@ Expressions may use, besides SymPy's elementary functions, the few functions bel
 printer maps to its own scalar or array form: :class:`Select` (``a if c else b``),
 :class:`Wrap` (an angle to (-pi, pi]), :class:`Positive` (1.0 if x > 0 else 0.0) and
 :class:`Finite` (1.0 if x is finite else 0.0). One IR and two printers mean one set of numbers:
-the NumPy printer vectorises each statement over the track axis (structure of arrays), the numba
+the NumPy printer vectorises each statement over the track axis (structure of arrays), the LLVM
 printer loops over tracks.
 """
 
@@ -83,7 +84,7 @@ class Output:
     """An output array: name, shape after the track axis, and its entries (row-major) as
     symbols or numbers; ``symmetric`` (for (k, k)) means entry (i, j) is (j, i) mirrored and only
     i <= j is computed. With ``when`` (a flag symbol), the entries are written where the flag is
-    not 0 and ``otherwise`` (the same shape) elsewhere: the numba printer writes every output of
+    not 0 and ``otherwise`` (the same shape) elsewhere: the LLVM printer writes every output of
     one flag in a single if/else, so that a masked update costs one branch, not one per entry."""
 
     name: str
