@@ -20,7 +20,10 @@ class NumPyArrayPrinter(NumPyPrinter):
     """Expressions over (N,) arrays (and shared scalars)."""
 
     def __init__(self):
-        super().__init__({"fully_qualified_modules": True, "inline": True, "allow_unknown_functions": False})
+        # order "none": terms and factors in SymPy's argument order, as the LLVM printer takes
+        # them; sorting them for print was half of the printer's time
+        super().__init__({"fully_qualified_modules": True, "inline": True, "allow_unknown_functions": False,
+                          "order": "none"})
 
     def _print_Float(self, expr) -> str:
         value = float(expr)
