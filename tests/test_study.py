@@ -90,7 +90,10 @@ def test_parallel_warm_up_gives_every_other_variant_to_a_helper(monkeypatch, tmp
     assert cfg.variants == ("paper", "exact") and cfg.imm.enabled
     log = tmp_path / "log"
     main_pid = _record_warm_up(monkeypatch, log)
-    study.warm_up(cfg, workers=2)
+    study.warm_up(cfg, workers=2)  # the IMM (exact by default) with the half that builds the exact models
+    assert _warm_up_log(log, main_pid) == [("helper", "exact", "True", "6"), ("main", "paper", "False", "6")]
+    log.unlink()
+    study.warm_up(replace(cfg, imm=replace(cfg.imm, variant="paper")), workers=2)
     assert _warm_up_log(log, main_pid) == [("helper", "exact", "False", "6"), ("main", "paper", "True", "6")]
     log.unlink()
     study.warm_up(cfg, workers=1)  # one worker, or one variant: no helper
@@ -102,8 +105,8 @@ def test_parallel_warm_up_gives_every_other_variant_to_a_helper(monkeypatch, tmp
 def test_warm_up_survives_a_dead_helper(monkeypatch, tmp_path):
     log = tmp_path / "log"
     main_pid = _record_warm_up(monkeypatch, log, die_in_helper=True)
-    study.warm_up(small(), workers=2)
-    assert _warm_up_log(log, main_pid) == [("main", "paper", "True", "6")]
+    study.warm_up(small(), workers=2)  # (the workers then build the helper's part themselves)
+    assert _warm_up_log(log, main_pid) == [("main", "paper", "False", "6")]
 
 
 def test_seed_changes_results_and_summary_has_the_documented_fields():

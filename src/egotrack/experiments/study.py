@@ -412,9 +412,9 @@ def warm_up(cfg: StudyConfig, *, workers: int = 1, global_baseline: bool = False
     side), by running one task on a miniature of *cfg*.
 
     With ``workers >= 2`` and two or more variants, a helper process runs the miniature of every
-    other variant (without the IMM) at the same time, so that a cold cache derives and compiles
-    in about half the wall time; the workers load the helper's kernels from the cache (and if the
-    helper dies, compile them themselves).
+    other variant at the same time (the IMM with the half that holds its variant), so that a cold
+    cache derives and compiles in about half the wall time; the workers load the helper's kernels
+    from the cache (and if the helper dies, compile them themselves).
 
     Parameters
     ----------
@@ -428,10 +428,14 @@ def warm_up(cfg: StudyConfig, *, workers: int = 1, global_baseline: bool = False
     if workers < 2 or len(cfg.variants) < 2:
         _warm_up_task(cfg, global_baseline)
         return
-    helper_cfg = replace(cfg, variants=cfg.variants[1::2], imm=replace(cfg.imm, enabled=False))
+    # the IMM goes with the half that builds its variant's models (the other would derive them too)
+    halves = [cfg.variants[0::2], cfg.variants[1::2]]
+    imm_half = 1 if cfg.imm.variant in halves[1] and cfg.imm.variant not in halves[0] else 0
+    mine, helper_cfg = (replace(cfg, variants=v, imm=replace(cfg.imm, enabled=cfg.imm.enabled and k == imm_half))
+                        for k, v in enumerate(halves))
     with ProcessPoolExecutor(max_workers=1) as pool:
         helper = pool.submit(_warm_up_task, helper_cfg, global_baseline)
-        _warm_up_task(replace(cfg, variants=cfg.variants[0::2]), global_baseline)
+        _warm_up_task(mine, global_baseline)
         with contextlib.suppress(BrokenProcessPool):  # a dead helper: the workers compile its part
             helper.result()
 
