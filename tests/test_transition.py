@@ -127,6 +127,35 @@ def test_jacobians_match_central_differences(name, variant, yaw_rate):
     assert np.all(B[0][:, :2] == 0)  # translation invariance: the ego position never enters
 
 
+@pytest.mark.parametrize("name", list(COMBOS))
+@pytest.mark.parametrize("variant", ["exact", "paper"])
+def test_noise_hessian_matches_second_central_differences(name, variant):
+    """d^2 F_k / d nu_i d nu_j at nu = 0 (the second-order filter's term), from the noise
+    Jacobian's derivatives, against second differences of the compiled transition."""
+    rng = np.random.default_rng(12)
+    m = model(name, variant)
+    xr, e, dt = draw_rel(rng, name)[None], draw_ego(rng, 1)[None], 0.04
+    q = m.n_noise
+    H = m.kernels.noise_hessian(xr, e, np.array([dt]))[0].reshape(m.n, q, q)
+    h = 0.1  # F is smooth in nu: with h = 0.1 the differences agree to <= 2e-5 relative (measured),
+    # with h = 0.01 rounding reaches 2e-3 where the Hessian is tiny (paper B, C: 5e-9)
+
+    def f(i, a, j, b):
+        nu = np.zeros((1, q))
+        nu[0, i] += a
+        nu[0, j] += b
+        return m.transition(xr, e, dt, nu)[0]
+
+    want = np.zeros_like(H)
+    for i in range(q):
+        for j in range(q):
+            want[:, i, j] = (f(i, h, j, h) - f(i, h, j, -h) - f(i, -h, j, h) + f(i, -h, j, -h)) / (4 * h * h)
+    assert np.max(np.abs(want)) > 0
+    err = np.max(np.abs(H - want)) / np.max(np.abs(want))  # relative to the Hessian's own size
+    assert err < 1e-4, err
+    np.testing.assert_array_equal(H, np.swapaxes(H, 1, 2))  # each pair computed once
+
+
 def test_process_noise_of_A_is_heading_free_only_for_isotropic_jerk():
     """Claim after eq_pure_relative_highest_derivative (and for B likewise)."""
     rng = np.random.default_rng(3)
