@@ -215,3 +215,56 @@ def test_the_same_kernel_in_two_cache_entries_links_twice_in_one_process(tmp_pat
     for other in results[1:]:
         for x, y in zip(results[0], other, strict=True):
             np.testing.assert_array_equal(x, y)
+
+
+_x, _y = sp.symbols("x y", real=True)
+_MORE_FORMS = [sp.sign(_x), sp.Heaviside(_x), sp.Min(_x, _y, 0.5), sp.Max(_x, _y), sp.Mod(_x, _y), sp.Mod(_x, 2.5),
+               sp.floor(_x), sp.ceiling(_x), sp.asinh(_x), sp.atanh(_x / 200), sp.acosh(1 + _x * _x), sp.sec(_x),
+               sp.cot(_x), sp.Piecewise((_x, _x < _y), (_y * 2, sp.And(_x >= 1, sp.Not(sp.Eq(_y, 0)))), (-1, True)),
+               sp.Piecewise((_x, sp.Or(_x > 3, sp.Ne(_y, _y))), (0, True)), _x ** 0.5, _x ** -0.5, _y * _x ** -2.5,
+               sp.Abs(_x) * _y ** 7]
+
+
+@pytest.mark.parametrize("expr", _MORE_FORMS, ids=[str(e) for e in _MORE_FORMS])
+def test_every_elementary_form_compiles_as_numpy_computes_it(expr, tmp_path, monkeypatch):
+    """sign, Heaviside, Min/Max, Mod, floor/ceiling, inverse hyperbolic and reciprocal functions,
+    Piecewise with compound conditions and Float exponents (what user models may hold): the
+    compiled form equals the NumPy form at ordinary values and at NaN, +-inf and +-0."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    b = KernelBuilder("form")
+    x, y = (s for s in b.input("v", "rows", 2).symbols)
+    b.output("out", [expr.xreplace({_x: x, _y: y})], ())
+    k = b.build()
+    specials = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1.0, -3.0]
+    rng = np.random.default_rng(4)
+    v = np.array([(a, c) for a in specials for c in specials] + list(rng.normal(size=(40, 2)) * 4))
+    ns: dict = {}
+    exec(numpy_module([k]), ns)
+    want, got = np.empty(len(v)), np.empty(len(v))
+    with np.errstate(all="ignore"):
+        ns["form"](v, want)
+    gen.cached_kernels(f"probe-form-{abs(hash(str(expr)))}", lambda: [k], backend="numba")["form"](v, got)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=0)
+
+
+def test_compiled_kernels_refuse_arrays_of_the_wrong_shape(tmp_path, monkeypatch):
+    """The LLVM loop indexes with the declared widths and N: the numba wrapper checks every
+    shape first (a short input, a wide one, a short output), where a wrong one would read or
+    write past an array; dtype and layout are the signature's to refuse."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    fn = gen.cached_kernels("probe-shapes", lambda: [_ir_probe()], backend="numba")["probe"]
+    n = 4
+    good = _probe_inputs(n, np.random.default_rng(2))
+    fn(*good, *_probe_outputs(n))
+    bad_inputs = [[good[0], good[1][:2], *good[2:]], [np.hstack([good[0], good[0]]), *good[1:]],
+                  [*good[:3], np.eye(3), good[4]]]
+    for args in bad_inputs:
+        with pytest.raises(ValueError, match="expected arrays of shapes"):
+            fn(*args, *_probe_outputs(n))
+    outs = _probe_outputs(n)
+    outs[1] = np.empty((n - 1, 2, 2))
+    with pytest.raises(ValueError, match="expected arrays of shapes"):
+        fn(*good, *outs)
+    with pytest.raises(TypeError):
+        fn(good[0].astype(np.float32), *good[1:], *_probe_outputs(n))

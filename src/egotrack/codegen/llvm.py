@@ -46,9 +46,15 @@ FASTMATH = ("contract",)
 _TRACKED = {"vector": lambda w: 1, "rows": lambda w: w, "matrix": lambda w: w * w}
 
 #: SymPy functions and the LLVM intrinsic (``llvm.<name>.f64``) or C library function they call.
-_INTRINSICS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.log: "log", sp.Abs: "fabs"}
+_INTRINSICS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.log: "log", sp.Abs: "fabs", sp.floor: "floor",
+               sp.ceiling: "ceil"}
 _LIBM = {sp.tan: "tan", sp.atan: "atan", sp.asin: "asin", sp.acos: "acos", sp.sinh: "sinh", sp.cosh: "cosh",
-         sp.tanh: "tanh", sp.atan2: "atan2"}
+         sp.tanh: "tanh", sp.asinh: "asinh", sp.acosh: "acosh", sp.atanh: "atanh", sp.atan2: "atan2"}
+#: Reciprocal trigonometric functions, as 1 / their reciprocal's function.
+_RECIPROCAL = {sp.sec: sp.cos, sp.csc: sp.sin, sp.cot: sp.tan}
+#: Comparisons (ordered: False where either side is NaN, as NumPy's; != is True there).
+_COMPARISONS = {sp.StrictLessThan: "<", sp.LessThan: "<=", sp.StrictGreaterThan: ">", sp.GreaterThan: ">=",
+                sp.Equality: "=="}
 
 
 class _Emitter:
@@ -104,7 +110,7 @@ class _Emitter:
                 return b.fneg(self.value(rest))
             num, den = [], []
             for f in sp.Mul.make_args(expr):
-                if f.is_Pow and f.exp.is_Number and f.exp.is_negative:
+                if f.is_Pow and f.exp.is_Rational and f.exp.is_negative:  # as SymPy's printers do
                     den.append(sp.Pow(f.base, -f.exp))
                 else:
                     num.append(f)
@@ -116,9 +122,9 @@ class _Emitter:
                 return self._power(base, int(e))
             if e.is_Integer and -4 <= int(e) <= -1:
                 return b.fdiv(ir.Constant(_D, 1.0), self._power(base, -int(e)))
-            if e == sp.S.Half:
+            if _half(e) == 1:
                 return self._call("sqrt", self.value(base))
-            if e == -sp.S.Half:
+            if _half(e) == -1:
                 return b.fdiv(ir.Constant(_D, 1.0), self._call("sqrt", self.value(base)))
             if e.is_negative:  # 1/(x**p)
                 return b.fdiv(ir.Constant(_D, 1.0), self._pow(base, -e))
@@ -143,11 +149,75 @@ class _Emitter:
             return self._call(_INTRINSICS[func], self.value(expr.args[0]))
         if func in _LIBM:
             return self._call(_LIBM[func], *(self.value(a) for a in expr.args), intrinsic=False)
-        raise NotImplementedError(f"the LLVM printer has no form for {func.__name__} (in {expr})")
+        if func in _RECIPROCAL:
+            return b.fdiv(ir.Constant(_D, 1.0), self.value(_RECIPROCAL[func](expr.args[0])))
+        return self._piecewise(expr)
+
+    def _piecewise(self, expr) -> ir.Value:
+        """sign, Heaviside, Min, Max, Mod and Piecewise, with NumPy's handling of NaN."""
+        b, zero, one = self.b, ir.Constant(_D, 0.0), ir.Constant(_D, 1.0)
+        args = [self.value(a) for a in expr.args if not a.is_Boolean and not isinstance(a, tuple)] \
+            if not isinstance(expr, sp.Piecewise) else []
+        if isinstance(expr, sp.sign):  # 1, -1, the argument itself at +-0 and NaN
+            x = args[0]
+            return b.select(b.fcmp_ordered(">", x, zero), one,
+                            b.select(b.fcmp_ordered("<", x, zero), ir.Constant(_D, -1.0), x))
+        if isinstance(expr, sp.Heaviside):  # as SymPy prints it for NumPy: 0 below 0, H0 at 0, else 1 (NaN too)
+            x, h0 = args[0], (args[1] if len(args) > 1 else ir.Constant(_D, 0.5))
+            return b.select(b.fcmp_ordered("<", x, zero), zero, b.select(b.fcmp_ordered("==", x, zero), h0, one))
+        if isinstance(expr, (sp.Min, sp.Max)):  # numpy.minimum / maximum: a NaN argument gives NaN
+            out = args[0]
+            for y in args[1:]:
+                pick = b.fcmp_ordered("<" if isinstance(expr, sp.Min) else ">", out, y)
+                out = b.select(b.fcmp_unordered("uno", out, out), out, b.select(pick, out, y))
+            return out
+        if isinstance(expr, sp.Mod):  # Python's (and numpy.mod's) sign of the divisor
+            x, y = args
+            r = b.frem(x, y)
+            wrong = b.and_(b.fcmp_ordered("!=", r, zero),
+                           b.xor(b.fcmp_ordered("<", r, zero), b.fcmp_ordered("<", y, zero)))
+            return b.select(wrong, b.fadd(r, y, flags=FASTMATH), r)
+        if isinstance(expr, sp.Piecewise):  # numpy.select(conditions, values, default=nan)
+            out = ir.Constant(_D, math.nan)
+            for value, cond in reversed(expr.args):
+                out = b.select(self._condition(cond), self.value(value), out)
+            return out
+        raise NotImplementedError(f"the LLVM printer has no form for {expr.func.__name__} (in {expr})")
+
+    def _condition(self, cond) -> ir.Value:
+        """A SymPy boolean as an i1."""
+        b = self.b
+        if cond is sp.true or cond is sp.false:
+            return ir.Constant(ir.IntType(1), int(bool(cond)))
+        if type(cond) in _COMPARISONS:
+            return b.fcmp_ordered(_COMPARISONS[type(cond)], self.value(cond.lhs), self.value(cond.rhs))
+        if isinstance(cond, sp.Unequality):
+            return b.fcmp_unordered("!=", self.value(cond.lhs), self.value(cond.rhs))
+        parts = [self._condition(c) for c in cond.args]
+        if isinstance(cond, sp.And):
+            out = parts[0]
+            for p in parts[1:]:
+                out = b.and_(out, p)
+            return out
+        if isinstance(cond, sp.Or):
+            out = parts[0]
+            for p in parts[1:]:
+                out = b.or_(out, p)
+            return out
+        if isinstance(cond, sp.Not):
+            return b.not_(parts[0])
+        raise NotImplementedError(f"the LLVM printer has no form for the condition {cond}")
 
     def _pow(self, base, e) -> ir.Value:
         fn = self.module.declare_intrinsic("llvm.pow", [_D])
         return self.b.call(fn, [self.value(base), self.value(e)])
+
+
+def _half(e) -> int:
+    """1 for an exponent of 1/2 (Rational or Float), -1 for -1/2, else 0."""
+    if e.is_Number and abs(float(e)) == 0.5 and (e.is_Rational or e.is_Float):
+        return 1 if e > 0 else -1
+    return 0
 
 
 def _stores(b: ir.IRBuilder, em: _Emitter, pointer: ir.Value, offset: ir.Value, out, entries) -> list:
@@ -273,18 +343,33 @@ def linked(symbol: str, text: str, arity: int, first: int, counts: bool):
     return intrinsic(namespace[symbol])
 
 
+def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
+    """Each argument's expected shape, ``"n"`` the track count (the first per-track input's length)."""
+    want = {"rows": lambda w: ("n", w), "vector": lambda w: ("n",), "matrix": lambda w: ("n", w, w),
+            "shared_rows": lambda w: (w,), "shared_matrix": lambda w: (w, w)}
+    return ([(i.name, want[i.kind](i.width)) for i in kernel.inputs]
+            + [(o.name, ("n", *o.shape)) for o in kernel.outputs])
+
+
 def numba_module(kernels, head: str = "") -> str:
     """A module text defining every kernel as a numba-compilable function of its arrays (inputs,
-    then outputs) that calls the kernel's LLVM IR (:func:`linked`); the caller jits each with
-    its signature."""
+    then outputs): it checks their shapes (the LLVM function indexes with the declared widths and
+    N, so a wrong shape would read or write past an array) and calls the kernel's LLVM IR
+    (:func:`linked`); the caller jits each with its signature (dtype, dimensions, layout)."""
     lines = [head + "from egotrack.codegen.llvm import linked", ""]
     for k in kernels:
         symbol, text = kernel_symbol(k)
         counts = k.counted is not None
         params = ", ".join(arguments(k))
         call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {first_tracked(k)}, {counts})"
+        shapes = _shapes(k)
+        tests = " or ".join(f"{name}.shape[{d}] != {size}" for name, shape in shapes for d, size in enumerate(shape))
+        message = f"{k.name}: expected arrays of shapes " + ", ".join(
+            f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + " (n tracks)"
         body = f"{'return ' if counts else ''}_{k.name}_ir({params})"
-        lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):", f"    {body}"]
+        lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):",
+                  f"    n = {k.inputs[first_tracked(k)].name}.shape[0]",
+                  f"    if {tests}:", f"        raise ValueError({message!r})", f"    {body}"]
     return "\n".join(lines) + "\n"
 
 

@@ -42,13 +42,25 @@ class NumPyArrayPrinter(NumPyPrinter):
             return "(" + "*".join([b] * int(exp)) + ")"
         if exp.is_Integer and -4 <= int(exp) <= -1:
             return "(1.0/(" + "*".join([b] * -int(exp)) + "))"
-        if exp == sp.S.Half:
+        if exp == sp.S.Half or exp == sp.Float(0.5):  # (Float(0.5) != S.Half in SymPy)
             return f"numpy.sqrt({self._print(base)})"
-        if exp == -sp.S.Half:
+        if exp == -sp.S.Half or exp == sp.Float(-0.5):
             return f"(1.0/numpy.sqrt({self._print(base)}))"
         if exp.is_negative:  # 1/(x**p): a zero base gives inf, as in the compiled form
             return f"(1.0/({b}**({self._print(-exp)})))"
         return f"({b}**({self._print(exp)}))"  # the exponent parenthesised: x**(3/2), not (x**3)/2
+
+    def _print_Min(self, expr) -> str:  # SymPy's form needs functools; NumPy's NaN-propagating minimum
+        return self._fold("numpy.minimum", expr.args)
+
+    def _print_Max(self, expr) -> str:
+        return self._fold("numpy.maximum", expr.args)
+
+    def _fold(self, fn: str, args) -> str:
+        out = self._print(args[0])
+        for a in args[1:]:
+            out = f"{fn}({out}, {self._print(a)})"
+        return out
 
     def _print_Select(self, expr: Select) -> str:
         c, a, b = (self._print(x) for x in expr.args)
