@@ -268,3 +268,21 @@ def test_compiled_kernels_refuse_arrays_of_the_wrong_shape(tmp_path, monkeypatch
         fn(*good, *outs)
     with pytest.raises(TypeError):
         fn(good[0].astype(np.float32), *good[1:], *_probe_outputs(n))
+
+
+def test_a_form_only_numpy_prints_still_runs_on_the_numpy_backend(tmp_path, monkeypatch):
+    """sinc has a NumPy form but no LLVM one: the NumPy backend builds and runs the kernel (the
+    compiled text is not stored), and the numba backend says what it cannot print and where to
+    go instead."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    b = KernelBuilder("sinc")
+    x = b.input("v", "vector").symbols[0]
+    b.output("y", [sp.sinc(x)], ())
+    k = b.build()
+    out = np.empty(3)
+    gen.cached_kernels("probe-sinc", lambda: [k], backend="numpy")["sinc"](np.array([0.0, 1.0, np.pi]), out)
+    np.testing.assert_allclose(out, [1.0, np.sin(1.0), 0.0], atol=1e-16)
+    assert not list(tmp_path.glob("probe-sinc.numba.py"))
+    gen._LOADED.clear()
+    with pytest.raises(NotImplementedError, match="no form for sinc.*NumPy backend"):
+        gen.cached_kernels("probe-sinc", lambda: [k], backend="numba")

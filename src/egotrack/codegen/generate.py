@@ -22,6 +22,7 @@ the compiled models use.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -118,10 +119,11 @@ def _spec(k: Kernel) -> dict:
             "outputs": [[o.name, list(o.shape)] for o in k.outputs], "counts": k.counted is not None}
 
 
-def _texts(kernels: Sequence[Kernel]) -> dict[str, str]:
-    """The numpy and numba module texts of *kernels*, each headed by their specs."""
+def _text(kernels: Sequence[Kernel], backend: str) -> str:
+    """The *backend*'s module text of *kernels*, headed by their specs (NotImplementedError where
+    its printer has no form for an expression)."""
     head = "# egotrack generated kernels; do not edit\n# SPEC " + json.dumps({k.name: _spec(k) for k in kernels}) + "\n"
-    return {"numpy": numpy_module(kernels, head), "numba": numba_module(kernels, head)}
+    return (numpy_module if backend == "numpy" else numba_module)(kernels, head)
 
 
 def _loadable(text: str) -> None:
@@ -201,24 +203,27 @@ def _quiet(fn: Callable) -> Callable:
 def cached_kernels(key: str, build: Callable[[], Sequence[Kernel]], backend: str | None = None) -> KernelSet:
     """The kernels built by *build*, cached under *key* (memory, then disk), compiled on first use.
 
-    *build* runs only on a cold miss; both backends' texts are stored then. Each kernel has the
-    in-place signature ``fn(*inputs, *outputs)`` on float64 C-contiguous arrays."""
+    *build* runs only on a cold miss; both backends' texts are stored then (the other backend's
+    only where its printer has a form for every expression: the LLVM printer has none for a few
+    special functions, which the NumPy backend still runs). Each kernel has the in-place signature
+    ``fn(*inputs, *outputs)`` on float64 C-contiguous arrays; outputs must not alias inputs."""
     backend = backend or default_backend()
     if backend not in BACKENDS:
         raise unknown("backend", backend, BACKENDS)
     if (key, backend) in _LOADED:
         return _LOADED[key, backend]
-    store: dict[str, str] = {}
+    built: list[Sequence[Kernel]] = []
 
     def build_all(which: str) -> str:
-        if not store:
-            store.update(_texts(build()))
-        return store[which]
+        if not built:
+            built.append(build())
+        return _text(built[0], which)
 
     text = cached_text(key, f".{backend}.py", lambda: build_all(backend), check=_loadable)
-    if store:  # built now: store the other backend's text too, so switching never rebuilds
+    if built:  # built now: store the other backend's text too, so switching never rebuilds
         other = "numpy" if backend == "numba" else "numba"
-        cached_text(key, f".{other}.py", lambda: store[other])
+        with contextlib.suppress(NotImplementedError):  # that printer cannot: it says so if ever asked
+            cached_text(key, f".{other}.py", lambda: build_all(other))
     kernels = KernelSet(key, backend, text)
     _LOADED[key, backend] = kernels
     return kernels

@@ -182,7 +182,8 @@ class _Emitter:
             for value, cond in reversed(expr.args):
                 out = b.select(self._condition(cond), self.value(value), out)
             return out
-        raise NotImplementedError(f"the LLVM printer has no form for {expr.func.__name__} (in {expr})")
+        raise NotImplementedError(f"the LLVM printer has no form for {expr.func.__name__} (in {expr}); the NumPy "
+                                  "backend (backend='numpy' or EGOTRACK_BACKEND=numpy) runs it without compiling")
 
     def _condition(self, cond) -> ir.Value:
         """A SymPy boolean as an i1."""
