@@ -23,6 +23,7 @@ counts nothing).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 
@@ -30,7 +31,7 @@ import llvmlite.ir as ir
 import sympy as sp
 
 from .ir import Finite, Kernel, Positive, Select, Wrap, first_tracked, read_entries
-from .printers import arguments
+from .printers import arguments, square_root
 
 _D = ir.DoubleType()
 _I64 = ir.IntType(64)
@@ -42,8 +43,11 @@ _PTR = _D.as_pointer()
 #: alone gave a few per cent more at the price of sums that depend on the compiler's order.
 FASTMATH = ("contract",)
 
-#: Per-track arrays: (N,), (N, k), (N, k, k); elements per track.
-_TRACKED = {"vector": lambda w: 1, "rows": lambda w: w, "matrix": lambda w: w * w}
+#: Each input kind's shape given its width: after the track axis for the per-track kinds
+#: ((N,), (N, k), (N, k, k)), the whole array for the shared ones.
+_SHAPES = {"vector": lambda w: (), "rows": lambda w: (w,), "matrix": lambda w: (w, w),
+           "shared_rows": lambda w: (w,), "shared_matrix": lambda w: (w, w)}
+_TRACKED = ("vector", "rows", "matrix")
 
 #: SymPy functions and the LLVM intrinsic (``llvm.<name>.f64``) or C library function they call.
 _INTRINSICS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.log: "log", sp.Abs: "fabs", sp.floor: "floor",
@@ -122,9 +126,9 @@ class _Emitter:
                 return self._power(base, int(e))
             if e.is_Integer and -4 <= int(e) <= -1:
                 return b.fdiv(ir.Constant(_D, 1.0), self._power(base, -int(e)))
-            if _half(e) == 1:
+            if square_root(e) == 1:
                 return self._call("sqrt", self.value(base))
-            if _half(e) == -1:
+            if square_root(e) == -1:
                 return b.fdiv(ir.Constant(_D, 1.0), self._call("sqrt", self.value(base)))
             if e.is_negative:  # 1/(x**p)
                 return b.fdiv(ir.Constant(_D, 1.0), self._pow(base, -e))
@@ -156,8 +160,16 @@ class _Emitter:
     def _piecewise(self, expr) -> ir.Value:
         """sign, Heaviside, Min, Max, Mod and Piecewise, with NumPy's handling of NaN."""
         b, zero, one = self.b, ir.Constant(_D, 0.0), ir.Constant(_D, 1.0)
-        args = [self.value(a) for a in expr.args if not a.is_Boolean and not isinstance(a, tuple)] \
-            if not isinstance(expr, sp.Piecewise) else []
+        if isinstance(expr, sp.Piecewise):  # numpy.select(conditions, values, default=nan)
+            out = ir.Constant(_D, math.nan)
+            for value, cond in reversed(expr.args):
+                out = b.select(self._condition(cond), self.value(value), out)
+            return out
+        if not isinstance(expr, (sp.sign, sp.Heaviside, sp.Min, sp.Max, sp.Mod)):
+            raise NotImplementedError(f"the LLVM printer has no form for {expr.func.__name__} (in {expr}); the "
+                                      "NumPy backend (backend='numpy' or EGOTRACK_BACKEND=numpy) runs it without "
+                                      "compiling")
+        args = [self.value(a) for a in expr.args]
         if isinstance(expr, sp.sign):  # 1, -1, the argument itself at +-0 and NaN
             x = args[0]
             return b.select(b.fcmp_ordered(">", x, zero), one,
@@ -171,19 +183,10 @@ class _Emitter:
                 pick = b.fcmp_ordered("<" if isinstance(expr, sp.Min) else ">", out, y)
                 out = b.select(b.fcmp_unordered("uno", out, out), out, b.select(pick, out, y))
             return out
-        if isinstance(expr, sp.Mod):  # Python's (and numpy.mod's) sign of the divisor
-            x, y = args
-            r = b.frem(x, y)
-            wrong = b.and_(b.fcmp_ordered("!=", r, zero),
-                           b.xor(b.fcmp_ordered("<", r, zero), b.fcmp_ordered("<", y, zero)))
-            return b.select(wrong, b.fadd(r, y, flags=FASTMATH), r)
-        if isinstance(expr, sp.Piecewise):  # numpy.select(conditions, values, default=nan)
-            out = ir.Constant(_D, math.nan)
-            for value, cond in reversed(expr.args):
-                out = b.select(self._condition(cond), self.value(value), out)
-            return out
-        raise NotImplementedError(f"the LLVM printer has no form for {expr.func.__name__} (in {expr}); the NumPy "
-                                  "backend (backend='numpy' or EGOTRACK_BACKEND=numpy) runs it without compiling")
+        x, y = args  # Mod: Python's (and numpy.mod's) sign of the divisor
+        r = b.frem(x, y)
+        wrong = b.and_(b.fcmp_ordered("!=", r, zero), b.xor(b.fcmp_ordered("<", r, zero), b.fcmp_ordered("<", y, zero)))
+        return b.select(wrong, b.fadd(r, y, flags=FASTMATH), r)
 
     def _condition(self, cond) -> ir.Value:
         """A SymPy boolean as an i1."""
@@ -194,31 +197,16 @@ class _Emitter:
             return b.fcmp_ordered(_COMPARISONS[type(cond)], self.value(cond.lhs), self.value(cond.rhs))
         if isinstance(cond, sp.Unequality):
             return b.fcmp_unordered("!=", self.value(cond.lhs), self.value(cond.rhs))
-        parts = [self._condition(c) for c in cond.args]
-        if isinstance(cond, sp.And):
-            out = parts[0]
-            for p in parts[1:]:
-                out = b.and_(out, p)
-            return out
-        if isinstance(cond, sp.Or):
-            out = parts[0]
-            for p in parts[1:]:
-                out = b.or_(out, p)
-            return out
         if isinstance(cond, sp.Not):
-            return b.not_(parts[0])
-        raise NotImplementedError(f"the LLVM printer has no form for the condition {cond}")
+            return b.not_(self._condition(cond.args[0]))
+        combine = {sp.And: b.and_, sp.Or: b.or_}.get(type(cond))
+        if combine is None:
+            raise NotImplementedError(f"the LLVM printer has no form for the condition {cond}")
+        return functools.reduce(combine, (self._condition(c) for c in cond.args))
 
     def _pow(self, base, e) -> ir.Value:
         fn = self.module.declare_intrinsic("llvm.pow", [_D])
         return self.b.call(fn, [self.value(base), self.value(e)])
-
-
-def _half(e) -> int:
-    """1 for an exponent of 1/2 (Rational or Float), -1 for -1/2, else 0."""
-    if e.is_Number and abs(float(e)) == 0.5 and (e.is_Rational or e.is_Float):
-        return 1 if e > 0 else -1
-    return 0
 
 
 def _stores(b: ir.IRBuilder, em: _Emitter, pointer: ir.Value, offset: ir.Value, out, entries) -> list:
@@ -271,7 +259,7 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     em = _Emitter(b, track)
     for inp, entries in reads:  # this track's inputs: every read before any write (outputs may alias them)
         if inp.kind in _TRACKED:
-            base = b.mul(i, ir.Constant(_I64, _TRACKED[inp.kind](inp.width)))
+            base = b.mul(i, ir.Constant(_I64, math.prod(_SHAPES[inp.kind](inp.width))))
             for pos, sym in entries:
                 track[sym] = b.load(b.gep(by_input[inp.name], [b.add(base, ir.Constant(_I64, pos))]))
     for sym, expr in kernel.statements:
@@ -313,7 +301,7 @@ def kernel_symbol(kernel: Kernel) -> tuple[str, str]:
     that two different bodies never share one (the definitions are weak: see :func:`kernel_ir`)."""
     draft = kernel_ir(kernel, "egotrack_kernel")
     symbol = f"egotrack_{kernel.name}_{hashlib.sha256(draft.encode()).hexdigest()[:16]}"
-    return symbol, draft.replace('"egotrack_kernel"', f'"{symbol}"').replace("@egotrack_kernel(", f"@{symbol}(")
+    return symbol, draft.replace('"egotrack_kernel"', f'"{symbol}"')  # llvmlite quotes every name
 
 
 def linked(symbol: str, text: str, arity: int, first: int, counts: bool):
@@ -346,9 +334,7 @@ def linked(symbol: str, text: str, arity: int, first: int, counts: bool):
 
 def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
     """Each argument's expected shape, ``"n"`` the track count (the first per-track input's length)."""
-    want = {"rows": lambda w: ("n", w), "vector": lambda w: ("n",), "matrix": lambda w: ("n", w, w),
-            "shared_rows": lambda w: (w,), "shared_matrix": lambda w: (w, w)}
-    return ([(i.name, want[i.kind](i.width)) for i in kernel.inputs]
+    return ([(i.name, ("n",) * (i.kind in _TRACKED) + _SHAPES[i.kind](i.width)) for i in kernel.inputs]
             + [(o.name, ("n", *o.shape)) for o in kernel.outputs])
 
 
@@ -364,12 +350,14 @@ def numba_module(kernels, head: str = "") -> str:
         params = ", ".join(arguments(k))
         call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {first_tracked(k)}, {counts})"
         shapes = _shapes(k)
-        tests = " or ".join(f"{name}.shape[{d}] != {size}" for name, shape in shapes for d, size in enumerate(shape))
+        first = k.inputs[first_tracked(k)].name  # whose length n is: nothing to test there
+        tests = " or ".join(f"{name}.shape[{d}] != {size}" for name, shape in shapes for d, size in enumerate(shape)
+                            if (name, d) != (first, 0)) or "False"
         message = f"{k.name}: expected arrays of shapes " + ", ".join(
             f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + " (n tracks)"
         body = f"{'return ' if counts else ''}_{k.name}_ir({params})"
         lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):",
-                  f"    n = {k.inputs[first_tracked(k)].name}.shape[0]",
+                  f"    n = {first}.shape[0]",
                   f"    if {tests}:", f"        raise ValueError({message!r})", f"    {body}"]
     return "\n".join(lines) + "\n"
 

@@ -10,10 +10,17 @@ the compiled form; the tests compare them to 1e-10).
 
 from __future__ import annotations
 
-import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
 from .ir import Finite, Kernel, Positive, Select, Wrap, first_tracked, read_entries
+
+
+def square_root(exp) -> int:
+    """1 for an exponent of 1/2, -1 for -1/2 (Rational or Float: SymPy's Float(0.5) != S.Half),
+    else 0: the powers both printers compute as square roots."""
+    if exp.is_Number and (exp.is_Rational or exp.is_Float) and abs(float(exp)) == 0.5:
+        return 1 if exp > 0 else -1
+    return 0
 
 
 class NumPyArrayPrinter(NumPyPrinter):
@@ -42,9 +49,9 @@ class NumPyArrayPrinter(NumPyPrinter):
             return "(" + "*".join([b] * int(exp)) + ")"
         if exp.is_Integer and -4 <= int(exp) <= -1:
             return "(1.0/(" + "*".join([b] * -int(exp)) + "))"
-        if exp == sp.S.Half or exp == sp.Float(0.5):  # (Float(0.5) != S.Half in SymPy)
+        if square_root(exp) == 1:
             return f"numpy.sqrt({self._print(base)})"
-        if exp == -sp.S.Half or exp == sp.Float(-0.5):
+        if square_root(exp) == -1:
             return f"(1.0/numpy.sqrt({self._print(base)}))"
         if exp.is_negative:  # 1/(x**p): a zero base gives inf, as in the compiled form
             return f"(1.0/({b}**({self._print(-exp)})))"
@@ -158,4 +165,4 @@ def numpy_module(kernels, head: str = "") -> str:
     return head + "import numpy\n\n\n" + "\n\n".join(numpy_source(k) for k in kernels)
 
 
-__all__ = ["numpy_module", "numpy_source"]
+__all__ = ["arguments", "numpy_module", "numpy_source", "square_root"]
