@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 
 import numpy as np
@@ -17,6 +18,7 @@ from egotrack.cli import main
 from egotrack.errors import InputError
 from egotrack.experiments import study
 from egotrack.experiments.config import ConfigError, default_config_text, load_config
+from egotrack.experiments.executors import task_pool
 from egotrack.experiments.study import estimate_jerk_noise, run_study
 
 SMALL = {"trajectories": 6}
@@ -64,49 +66,49 @@ _WARM_UP_LOG: dict = {}
 
 def _recording_warm_up_task(cfg, global_baseline):
     """Stands in for the warm-up's miniature task: appends "pid variants imm trajectories" to the
-    log (a forked helper inherits this module and the patch), or dies in a helper when asked."""
-    if _WARM_UP_LOG["die_in_helper"] and os.getpid() != _WARM_UP_LOG["main_pid"]:
+    log (a forked worker inherits this module and the patch), or dies in a worker when asked."""
+    if _WARM_UP_LOG["die_in_worker"] and os.getpid() != _WARM_UP_LOG["main_pid"]:
         os._exit(1)
     with open(_WARM_UP_LOG["path"], "a") as f:
         f.write(f"{os.getpid()} {','.join(cfg.variants)} {cfg.imm.enabled} {cfg.trajectories}\n")
 
 
-def _record_warm_up(monkeypatch, log, die_in_helper=False):
+def _record_warm_up(monkeypatch, log, die_in_worker=False):
     monkeypatch.setitem(_WARM_UP_LOG, "path", str(log))
     monkeypatch.setitem(_WARM_UP_LOG, "main_pid", os.getpid())
-    monkeypatch.setitem(_WARM_UP_LOG, "die_in_helper", die_in_helper)
+    monkeypatch.setitem(_WARM_UP_LOG, "die_in_worker", die_in_worker)
     monkeypatch.setattr(study, "_warm_up_task", _recording_warm_up_task)
     return os.getpid()
 
 
 def _warm_up_log(log, main_pid):
     rows = [line.split() for line in log.read_text().splitlines()]
-    return sorted(("main" if int(pid) == main_pid else "helper", *rest) for pid, *rest in rows)
+    return sorted(("main" if int(pid) == main_pid else "worker", *rest) for pid, *rest in rows)
 
 
-@pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked helper only")
-def test_parallel_warm_up_gives_every_other_variant_to_a_helper(monkeypatch, tmp_path):
+@pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked worker only")
+def test_warm_up_splits_the_variants_over_the_pool(monkeypatch, tmp_path):
     cfg = small()
     assert cfg.variants == ("paper", "exact") and cfg.imm.enabled
     log = tmp_path / "log"
     main_pid = _record_warm_up(monkeypatch, log)
-    study.warm_up(cfg, workers=2)  # the IMM (exact by default) with the half that builds the exact models
-    assert _warm_up_log(log, main_pid) == [("helper", "exact", "True", "6"), ("main", "paper", "False", "6")]
-    log.unlink()
-    study.warm_up(replace(cfg, imm=replace(cfg.imm, variant="paper")), workers=2)
-    assert _warm_up_log(log, main_pid) == [("helper", "exact", "False", "6"), ("main", "paper", "True", "6")]
-    log.unlink()
-    study.warm_up(cfg, workers=1)  # one worker, or one variant: no helper
-    study.warm_up(replace(cfg, variants=("exact",)), workers=2)
-    assert _warm_up_log(log, main_pid) == [("main", "exact", "True", "6"), ("main", "paper,exact", "True", "6")]
+    with task_pool(None, 2) as pool:
+        study.warm_up(cfg, executor=pool)  # the IMM (exact by default) with the half that builds the exact models
+        assert _warm_up_log(log, main_pid) == [("worker", "exact", "True", "6"), ("worker", "paper", "False", "6")]
+        log.unlink()
+        study.warm_up(replace(cfg, imm=replace(cfg.imm, variant="paper")), executor=pool)
+        assert _warm_up_log(log, main_pid) == [("worker", "exact", "False", "6"), ("worker", "paper", "True", "6")]
+        log.unlink()
+        study.warm_up(replace(cfg, variants=("exact",)), executor=pool)  # one variant: one task
+        study.warm_up(cfg)  # no executor: here, whole
+    assert _warm_up_log(log, main_pid) == [("main", "paper,exact", "True", "6"), ("worker", "exact", "True", "6")]
 
 
-@pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked helper only")
-def test_warm_up_survives_a_dead_helper(monkeypatch, tmp_path):
-    log = tmp_path / "log"
-    main_pid = _record_warm_up(monkeypatch, log, die_in_helper=True)
-    study.warm_up(small(), workers=2)  # (the workers then build the helper's part themselves)
-    assert _warm_up_log(log, main_pid) == [("main", "paper", "False", "6")]
+@pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked worker only")
+def test_a_worker_dying_in_the_warm_up_is_an_error_not_a_hang(monkeypatch, tmp_path):
+    _record_warm_up(monkeypatch, tmp_path / "log", die_in_worker=True)
+    with pytest.raises(BrokenProcessPool), task_pool(None, 2) as pool:
+        study.warm_up(small(), executor=pool)
 
 
 def test_seed_changes_results_and_summary_has_the_documented_fields():
@@ -165,6 +167,28 @@ def test_reproduce_cli_writes_everything(tmp_path, capsys):
     assert data["trajectories"] == 3 and data["seed"] == 0
     assert "![" in (out / "report.md").read_text()
     assert not [p for p in out.iterdir() if p.name.startswith(".partial")]
+
+
+def test_figures_drawn_side_by_side_are_the_same_files(tmp_path):
+    from egotrack.experiments.study_figures import draw
+
+    result = run_study(small(duration_s=1.0))
+    (tmp_path / "one").mkdir()
+    (tmp_path / "two").mkdir()
+    names = draw(result, tmp_path / "one", workers=1)
+    assert names == ["trajectories.png", "error_over_time.png", "max_error_distribution.png"]
+    assert draw(result, tmp_path / "two", workers=2) == names
+    for name in names:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+
+
+def test_the_study_command_imports_matplotlib_only_to_draw():
+    """With 2 workers the figures are drawn in worker processes: importing what the main process of
+    ``egotrack reproduce`` runs does not import matplotlib (about 1 s of a warm run)."""
+    code = ("import sys; import egotrack.cli, egotrack.experiments.study_report, egotrack.experiments.study; "
+            "print(sorted(m for m in ('matplotlib', 'matplotlib.figure') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_print_config_round_trips(capsys):

@@ -10,6 +10,7 @@ import os
 import signal
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import replace
 
 import pytest
@@ -18,7 +19,7 @@ from egotrack.cli import main as cli_main
 from egotrack.errors import EgotrackError
 from egotrack.experiments import sweep as sweep_mod
 from egotrack.experiments.config import load_config
-from egotrack.experiments.executors import ExecutorError, make_executor
+from egotrack.experiments.executors import ExecutorError, make_executor, map_tasks, task_pool
 from egotrack.experiments.sweep import SweepError, grid_configs, parse_param, parse_value, run_sweep
 
 GRID = {"sensors.position_std_m": [0.5, 1.0], "filters.jerk_noise": ["estimate", 325]}
@@ -117,6 +118,18 @@ def test_writes_csv_parquet_json_and_figures(reference, tmp_path):
     pq = pytest.importorskip("pyarrow.parquet")
     assert pq.read_table(tmp_path / "sweep.parquet").to_pylist() == reference.table()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".partial-")]
+
+
+def test_task_pool_holds_one_pool_for_several_rounds():
+    with task_pool(None, 1) as inline:
+        assert inline is None
+    with ThreadPoolExecutor(1) as theirs, task_pool(theirs, 2) as given:
+        assert given is theirs
+    with task_pool(None, 2) as pool:
+        pids = {pid for _ in range(2) for pid in map_tasks(os.getpid, [()] * 4, executor=pool)}
+        assert isinstance(pool, ProcessPoolExecutor) and os.getpid() not in pids and 1 <= len(pids) <= 2
+    with pytest.raises(RuntimeError):  # shut down on exit
+        pool.submit(os.getpid)
 
 
 def test_make_executor_process_and_errors():

@@ -2,7 +2,9 @@
 
 :func:`map_tasks` runs ``fn(*task)`` for every task through any ``concurrent.futures.Executor``,
 in order, with progress; with no executor and ``workers > 1`` it creates and shuts down a
-process pool, with ``workers == 1`` it runs inline.
+process pool, with ``workers == 1`` it runs inline. An experiment that maps several rounds of
+tasks (a warm-up, then the work) holds one pool for all of them with :func:`task_pool`: its
+workers start once and keep what they loaded (compiled kernels) from round to round.
 
 :func:`make_executor` is a context manager that yields what :func:`map_tasks` takes as
 ``executor``:
@@ -60,6 +62,32 @@ def map_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], *, executor: Execu
     finally:
         if own:
             pool.shutdown(cancel_futures=True)
+
+
+@contextlib.contextmanager
+def task_pool(executor: Executor | None = None, workers: int = 1) -> Iterator[Executor | None]:
+    """The executor for several rounds of :func:`map_tasks`: *executor* itself if given, else a
+    process pool of *workers* (shut down on exit), or None (inline) for one worker.
+
+    Parameters
+    ----------
+    executor : Executor, optional
+        A caller's executor (a Dask client's, ...): yielded as it is and left open.
+    workers : int
+        The size of the pool made when *executor* is None.
+
+    Yields
+    ------
+    Executor or None
+    """
+    if executor is not None or workers <= 1:
+        yield executor
+        return
+    pool = ProcessPoolExecutor(max_workers=workers)
+    try:
+        yield pool
+    finally:
+        pool.shutdown(cancel_futures=True)
 
 
 EXECUTORS = ("process", "dask")

@@ -21,6 +21,7 @@ from matplotlib.figure import Figure
 
 from ..simulation.scenarios import STOP_BRAKE_S, STOP_PULL_AWAY_S, STOP_STANDSTILL_S
 from .config import StudyConfig, top_variant
+from .executors import task_pool
 from .outputs import json_text, write_atomically
 from .study import POOR_CONDITION, StudyResult, run_study
 
@@ -87,8 +88,9 @@ def run_observability(cfg: StudyConfig, *, executor: Executor | None = None, wor
     The stopping part reports model C only (the model that loses observability at standstill),
     so it is empty without C; the global baseline is compared with C, or with the last
     configured model without C (``global_vs_relative["relative_model"]`` says which)."""
-    main = run_study(cfg, executor=executor, workers=workers, progress=progress, global_baseline=True)
-    stop = run_study(stopping_config(cfg), executor=executor, workers=workers, global_baseline=True)
+    with task_pool(executor, workers) as pool:  # the workers keep their kernels for the second study
+        main = run_study(cfg, executor=pool, progress=progress, global_baseline=True)
+        stop = run_study(stopping_config(cfg), executor=pool, global_baseline=True)
     variant = top_variant(cfg.variants)
     model = _relative_model(cfg.models)
     g, r = main.position_var["global"], main.position_var[f"{variant}/{model}"]

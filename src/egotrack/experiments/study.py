@@ -13,10 +13,8 @@ workers.
 
 from __future__ import annotations
 
-import contextlib
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Executor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -24,15 +22,15 @@ import numpy as np
 from ..analysis.bounds import pcrb
 from ..analysis.metrics import anees_interval, canonical_heading, nees, position_error, summarize
 from ..analysis.observability import analyze
-from ..compiled.relative import relative_model
 from ..errors import InputError
 from ..filters import run_filter
 from ..filters.imm_smoother import smooth_imm
 from ..filters.smoother import iterated_rts_smoother, rts_smoother_many
 from ..geometry import global_to_ego
 from ..simulation.scenarios import cartesian, generate
+from ..symbolic.derive import derive
 from .config import StudyConfig, top_variant
-from .executors import Progress, map_tasks
+from .executors import Progress, map_tasks, task_pool
 from .setup import (
     BOUND_MODEL,
     NoiseModel,
@@ -111,6 +109,12 @@ def estimate_jerk_noise(cfg: StudyConfig, executor: Executor | None = None, work
     reference trajectories as the paper does (it reports ~325)."""
     parts = map_tasks(_jerk_task, [(cfg, lo, hi) for lo, hi in _chunks(cfg)], executor=executor, workers=workers)
     return sum(p[0] for p in parts) / sum(p[1] for p in parts)
+
+
+def _state_dimension(model: str) -> int:
+    """The number of states of paper model *model* (the NEES's degrees of freedom), without
+    compiling the model or computing its cache key."""
+    return len(derive(model).state_names)
 
 
 def _relative_truth(model, traj) -> np.ndarray:
@@ -307,7 +311,7 @@ class StudyResult:
         J trajectories of K steps give chi2(J n) / J; errors are correlated in time, so the
         J K n interval would be too narrow; tests/test_filters.py)."""
         J, K = self.delta[f"{variant}/{model}"].shape
-        return anees_interval([K] * J, relative_model(model, variant=variant).n)
+        return anees_interval([K] * J, _state_dimension(model))
 
     def _bound_metrics(self, variant: str, model: str) -> dict:
         """ANEES's 95 % interval, the PCRB and efficiency = RMSE / PCRB RMSE, and the smoother's
@@ -342,7 +346,7 @@ class StudyResult:
         out["output_mode"] = cfg.imm.output
         J, K = d["delta"].shape
         out["anees_95_interval"] = list(anees_interval(
-            [K] * J, relative_model(cfg.imm.models[cfg.imm.output], variant=cfg.imm.variant).n))
+            [K] * J, _state_dimension(cfg.imm.models[cfg.imm.output])))
         out["mode_probability_mean"] = [float(v) for v in d["mode_probabilities"].mean(axis=(0, 1))]
         out["smoother"] = summarize(d["smooth_delta"], d["smooth_nees"])
         top = top_variant(cfg.variants)
@@ -406,38 +410,35 @@ def _warm_up_task(cfg: StudyConfig, global_baseline: bool) -> None:
     _study_task(mini, 0, 1, 1.0, False, global_baseline)
 
 
-def warm_up(cfg: StudyConfig, *, workers: int = 1, global_baseline: bool = False) -> None:
-    """Build (or load) every compiled model and filter kernel the study's tasks use, before any
-    worker starts (the workers then load them from the cache instead of compiling them side by
-    side), by running one task on a miniature of *cfg*.
+def warm_up(cfg: StudyConfig, *, executor: Executor | None = None, global_baseline: bool = False) -> None:
+    """Build (or load) every compiled model and filter kernel the study's tasks use, before the
+    tasks run (so that the workers load them from the cache instead of compiling them side by
+    side), by running one study task on a miniature of *cfg*.
 
-    With ``workers >= 2`` and two or more variants, a helper process runs the miniature of every
-    other variant at the same time (the IMM with the half that holds its variant), so that a cold
-    cache derives and compiles in about half the wall time; the workers load the helper's kernels
-    from the cache (and if the helper dies, compile them themselves).
+    With an *executor* (the study's process pool, :func:`~.executors.task_pool`, or a Dask
+    client's) the miniature runs there, split into two halves of the variants that run at the
+    same time (the IMM with the half that holds its variant): a cold cache derives and compiles
+    in about half the wall time, and each worker keeps what it built or loaded for the study's
+    tasks. Without one it runs in this process.
 
     Parameters
     ----------
     cfg : StudyConfig
         The study whose kernels to build.
-    workers : int
-        The study's process-pool size (a helper process only with 2 or more).
+    executor : Executor, optional
+        Where the miniature runs (None: here).
     global_baseline : bool
         Also build the global joint baseline's kernels (the observability study runs it).
     """
-    if workers < 2 or len(cfg.variants) < 2:
+    if executor is None:
         _warm_up_task(cfg, global_baseline)
         return
+    halves = [cfg.variants[0::2], cfg.variants[1::2]] if len(cfg.variants) > 1 else [cfg.variants]
     # the IMM goes with the half that builds its variant's models (the other would derive them too)
-    halves = [cfg.variants[0::2], cfg.variants[1::2]]
-    imm_half = 1 if cfg.imm.variant in halves[1] and cfg.imm.variant not in halves[0] else 0
-    mine, helper_cfg = (replace(cfg, variants=v, imm=replace(cfg.imm, enabled=cfg.imm.enabled and k == imm_half))
-                        for k, v in enumerate(halves))
-    with ProcessPoolExecutor(max_workers=1) as pool:
-        helper = pool.submit(_warm_up_task, helper_cfg, global_baseline)
-        _warm_up_task(mine, global_baseline)
-        with contextlib.suppress(BrokenProcessPool):  # a dead helper: the workers compile its part
-            helper.result()
+    imm_half = 1 if len(halves) > 1 and cfg.imm.variant in halves[1] else 0
+    parts = [replace(cfg, variants=v, imm=replace(cfg.imm, enabled=cfg.imm.enabled and k == imm_half))
+             for k, v in enumerate(halves)]
+    map_tasks(_warm_up_task, [(c, global_baseline) for c in parts], executor=executor)
 
 
 def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
@@ -447,11 +448,12 @@ def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: in
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise InputError(f"chunk: expected a number of trajectories per task >= 1, got {chunk!r}")
     t0 = time.perf_counter()
-    warm_up(cfg, workers=workers if executor is None else 1, global_baseline=global_baseline)
-    jerk = (estimate_jerk_noise(cfg, executor, workers) if cfg.filters.jerk_noise == "estimate"
-            else float(cfg.filters.jerk_noise))
-    tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg, chunk)]
-    parts = map_tasks(_study_task, tasks, executor=executor, workers=workers, progress=progress)
+    with task_pool(executor, workers) as pool:  # one pool: its workers keep the kernels they load
+        warm_up(cfg, executor=pool, global_baseline=global_baseline)
+        jerk = (estimate_jerk_noise(cfg, pool) if cfg.filters.jerk_noise == "estimate"
+                else float(cfg.filters.jerk_noise))
+        tasks = [(cfg, lo, hi, jerk, lo == 0, global_baseline) for lo, hi in _chunks(cfg, chunk)]
+        parts = map_tasks(_study_task, tasks, executor=pool, progress=progress)
     fields_ = ("delta", "nees", "nis", "gramian_det", "condition", "position_var", "min_singular",
                "gramian_det_true", "smooth_delta", "smooth_nees", "bound")
     cat = {f: {key: np.concatenate([p[f][key] for p in parts]) for key in parts[0][f]} for f in fields_}

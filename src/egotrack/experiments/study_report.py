@@ -12,11 +12,11 @@ import csv
 from pathlib import Path
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from .outputs import json_text, write_atomically
 from .setup import BOUND_MODEL
 from .study import PAPER_GRAMIAN, PAPER_TABLE, StudyResult
+from .study_figures import draw
 
 
 def _fmt(x: float | list | None, spec: str = ".2f") -> str:
@@ -79,60 +79,6 @@ def _imm_lines(imm: dict, cfg) -> list[str]:
             f"    RMSE [m] per target kind, IMM | best single model: {kinds}"]
 
 
-def _figures(result: StudyResult, folder: Path) -> list[str]:
-    cfg = result.config
-    t = np.arange(cfg.steps) * cfg.dt_s
-    names = []
-    ex = result.examples
-    if ex:
-        n_show = min(3, ex["ego"].shape[1])
-        fig = Figure(figsize=(12, 5))
-        axes = fig.subplots(1, 2)
-        for j in range(n_show):
-            (line,) = axes[0].plot(ex["ego"][:, j, 0], ex["ego"][:, j, 1], "-", lw=1.5, label=f"ego {j}")
-            axes[0].plot(ex["target"][:, j, 0], ex["target"][:, j, 1], "--", color=line.get_color(), lw=1.2,
-                         label=f"target {j} ({ex['kinds'][j]})")
-            axes[1].plot(ex["relative"][:, j, 0], ex["relative"][:, j, 1], "-", color=line.get_color(), lw=1.5,
-                         label=f"true {j}")
-            for key, style in (("exact/C", ":"), ("exact/A", "-.")):
-                if key in ex.get("estimates", {}):
-                    est = ex["estimates"][key][:, j]
-                    axes[1].plot(est[:, 0], est[:, 1], style, color=line.get_color(), lw=0.8,
-                                 label=f"{key} {j}" if j == 0 else None)
-        axes[0].set(title="global frame (reference trajectories)", xlabel="x [m]", ylabel="y [m]", aspect="equal")
-        axes[1].set(title="ego frame: true and estimated relative position", xlabel="x_rel [m]", ylabel="y_rel [m]")
-        for ax in axes:
-            ax.legend(fontsize=7)
-            ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(folder / "trajectories.png", dpi=110)
-        names.append("trajectories.png")
-    fig = Figure(figsize=(6 * len(cfg.variants), 4.5))
-    axes = fig.subplots(1, len(cfg.variants), sharey=True, squeeze=False)
-    for ax, v in zip(axes[0], cfg.variants, strict=True):
-        for m in cfg.models:
-            d = result.delta[f"{v}/{m}"]
-            lo, med, hi = np.percentile(d, [10, 50, 90], axis=0)
-            (line,) = ax.plot(t, med, lw=1.3, label=f"{m} median")
-            ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.2, label=f"{m} 10-90%")
-        ax.set(title=f"Δ over time, variant {v}", xlabel="t [s]", ylabel="Δ [m]", yscale="log")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(folder / "error_over_time.png", dpi=110)
-    names.append("error_over_time.png")
-    fig = Figure(figsize=(7, 4.5))
-    ax = fig.subplots()
-    keys = [f"{v}/{m}" for v in cfg.variants for m in cfg.models]
-    ax.boxplot([result.delta[k].max(axis=1) for k in keys], tick_labels=keys)
-    ax.set(title="per-trajectory maximum error max_k Δ_jk", ylabel="[m]")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(folder / "max_error_distribution.png", dpi=110)
-    names.append("max_error_distribution.png")
-    return names
-
-
 def _csv(result: StudyResult, path: Path) -> None:
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
@@ -183,15 +129,17 @@ FILES = ("trajectories.png", "error_over_time.png", "max_error_distribution.png"
          "timings.json", "results.json")
 
 
-def write_outputs(result: StudyResult, out: str | Path, *, figures: bool = True) -> list[Path]:
+def write_outputs(result: StudyResult, out: str | Path, *, figures: bool = True, workers: int = 1) -> list[Path]:
     """Write results.json, errors.csv, figures, report.md and timings.json into *out*, published as
     one set (:func:`egotrack.experiments.outputs.write_atomically`, family ``reproduce``).
 
     results.json holds only what the configuration and seed determine, so two runs with the same
-    configuration write it byte for byte the same; the wall-clock run time goes to timings.json."""
+    configuration write it byte for byte the same; the wall-clock run time goes to timings.json.
+    With ``workers > 1`` the figures are drawn side by side in that many processes
+    (:func:`~.study_figures.draw`)."""
 
     def write(tmp: Path) -> list[str]:
-        names = _figures(result, tmp) if figures else []
+        names = draw(result, tmp, workers) if figures else []
         _csv(result, tmp / "errors.csv")
         (tmp / "report.md").write_text(_report(result, names), encoding="utf-8")
         (tmp / "timings.json").write_text(json_text({"seconds": result.seconds}), encoding="utf-8")

@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 
 from ..errors import EgotrackError
 from .config import ConfigError, StudyConfig, parse_config
-from .executors import Progress, map_tasks
+from .executors import Progress, map_tasks, task_pool
 
 #: The metrics reduced over seeds, in table order.
 METRICS = ("av_max_error_m", "av_mean_error_m", "rmse_m", "anees")
@@ -362,10 +362,11 @@ def run_sweep(base_cfg: StudyConfig, grid: dict[str, list], seeds: int, executor
     t0 = time.perf_counter()
     from .study import warm_up
 
-    for cfg in {(c.variants, c.models, c.sensors.position_std_m): c for c in cfgs}.values():
-        warm_up(cfg, workers=workers if executor is None else 1)  # compile every model once, before the workers
-    tasks = [(i, s, replace(cfg, seed=s)) for i, cfg in enumerate(cfgs) for s in range(seeds)]
-    results = map_tasks(_sweep_task, tasks, executor=executor, workers=workers, progress=progress)
+    with task_pool(executor, workers) as pool:
+        for cfg in {(c.variants, c.models, c.sensors.position_std_m): c for c in cfgs}.values():
+            warm_up(cfg, executor=pool)  # compile every model once, before the tasks
+        tasks = [(i, s, replace(cfg, seed=s)) for i, cfg in enumerate(cfgs) for s in range(seeds)]
+        results = map_tasks(_sweep_task, tasks, executor=pool, progress=progress)
     runs: dict[tuple[int, int], dict] = {}
     jerk: dict[tuple[int, int], float] = {}
     for (i, s, _), (ri, rs, metrics, q) in zip(tasks, results, strict=True):
