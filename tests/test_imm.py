@@ -27,6 +27,7 @@ from egotrack.defaults import PAPER_CTRA_NOISE, unmeasured_sigma
 from egotrack.errors import InputError, ModelError
 from egotrack.filters import Gaussian, initialize_paper, relative_ekf, run_filter
 from egotrack.filters.conversion import state_conversion, state_from_kinematics
+from egotrack.filters.core import reset_to_prior
 from egotrack.filters.imm import IMMState, InteractingMultipleModel, ModeSensors
 from egotrack.filters.imm_smoother import smooth_imm
 from egotrack.filters.mixture import moment_match
@@ -397,6 +398,33 @@ def test_conversion_jacobians_match_finite_differences(pair):
             args_m[arg] = args_m[arg] - step
             fd = wrap_angle(conv.convert(*args_p) - conv.convert(*args_m)) / (2 * h)
             assert np.allclose(jac[:, :, i], fd, rtol=1e-6, atol=1e-6), (pair, arg, i)
+
+
+@pytest.mark.parametrize("pair", ["BC", "CB", "AC", "CA"])
+def test_conversion_moments_kernel_is_the_first_order_formula(pair):
+    """The one-kernel moments (the IMM's hot path) against J P Jᵀ + J_ego P_ego J_egoᵀ and P Jᵀ
+    from the conversion's Jacobians (checked against finite differences above), per track."""
+    rng = np.random.default_rng(5)
+    xb, xe = random_states(rng, 7)
+    src, dst = (et.relative_model(m) for m in pair)
+    conv = state_conversion(src, dst)
+    x = xb if pair[0] != "C" else state_conversion(et.relative_model("B"), src).convert(xb, xe)
+    L = rng.standard_normal((7, 6, 6)) * 0.03  # small enough that nothing is reset to its prior
+    P = L @ np.swapaxes(L, 1, 2) + 1e-3 * np.eye(6)
+    Pe = np.diag([0.1, 0.01, 0.3, 0.2, 0.01, 0.02])
+    J, Je = conv.jacobians(x, xe)
+    y, Py, C = conv.moments(x, P, xe, Pe, cross=True)
+    want = J @ P @ np.swapaxes(J, 1, 2) + (Je @ Pe @ np.swapaxes(Je, 1, 2) if conv.needs_ego else 0.0)
+    # the components the conversion cannot determine here are reset to their prior, as the formula's would be
+    want_y, want, reset = reset_to_prior(conv.convert(x, xe), (want + np.swapaxes(want, 1, 2)) / 2, conv._cap,
+                                         conv._prior)
+    assert np.allclose(y, want_y, rtol=1e-13, atol=1e-13)
+    assert np.array_equal(Py, np.swapaxes(Py, 1, 2))  # symmetric by construction
+    assert np.allclose(Py, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    assert np.allclose(C, np.where(reset[:, None, :], 0.0, P @ np.swapaxes(J, 1, 2)), rtol=1e-12, atol=1e-12)
+    assert conv.needs_ego == (pair[0] == "A" or pair[1] == "A")
+    if conv.needs_ego:  # the ego's covariance enters; without one the kernel gets zeros
+        assert not np.allclose(conv.moments(x, P, xe, None)[1], Py)
 
 
 def test_first_order_conversion_against_a_monte_carlo_of_the_map():

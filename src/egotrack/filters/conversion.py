@@ -43,14 +43,16 @@ import sympy as sp
 
 from .. import validation as check
 from ..codegen import cached_functions, kernel
+from ..codegen.ir import Kernel, KernelBuilder, Wrap
 from ..compiled.relative import RelativeModel
 from ..defaults import UNMEASURED_SIGMA, unmeasured_sigma
 from ..errors import InputError, ModelError
 from ..geometry import wrap_angle
 from ..symbolic.coordinates import rotation
 from ..symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
-from ..symbolic.models import GlobalModel, Kinematics
-from .core import Gaussian, reset_to_prior, symmetric
+from ..symbolic.models import GlobalModel, Kinematics, is_angle_name
+from .core import Gaussian, reset_to_prior
+from .kernels import sym_product_of
 
 #: Heading-model states that :func:`state_from_kinematics` can fill, by name (after x, y, psi).
 HEADING_COMPONENTS = ("psi_dot", "v", "a")
@@ -118,11 +120,39 @@ def conversion_expression(source: RelativeDynamics, target: RelativeDynamics) ->
     return target.coordinates.forward(target.target, xt_new, ego)
 
 
+def _moments_kernel(source: RelativeDynamics, target: RelativeDynamics, x_new: sp.Matrix) -> Kernel:
+    """The Gaussian through the conversion in one kernel (:meth:`StateConversion.moments`): x_T
+    (angles wrapped), P_T = J P Jᵀ (+ J_ego P_ego J_egoᵀ where the map uses the ego state) and the
+    cross-covariance P Jᵀ, the structural zeros of J expanded away."""
+    b = KernelBuilder("moments")
+    xs = b.input("xs", "rows", len(source.state))
+    P = b.input_matrix(b.input("P", "matrix", len(source.state), symmetric=True))
+    xe = b.input("xe", "rows", len(source.ego_state))
+    J, Je = x_new.jacobian(source.state), x_new.jacobian(source.ego_state)
+    rename = dict(zip([*source.state, *source.ego_state], [*xs.symbols, *xe.symbols], strict=True))
+    n = x_new.shape[0]
+    reduced = b.cse([sp.sympify(e).xreplace(rename) for e in (*x_new, *J, *Je)], "c")
+    angles = {i for i, name in enumerate(target.state_names) if is_angle_name(name)}
+    mean = [b.let(Wrap(e) if i in angles else e, "y") for i, e in enumerate(reduced[:n])]
+    J = b.let_matrix(sp.Matrix(n, J.shape[1], reduced[n:n + J.shape[0] * J.shape[1]]), "j")
+    JP = b.let_matrix(J * P, "jp")
+    Py = sym_product_of(JP, J)
+    Je = b.let_matrix(sp.Matrix(n, Je.shape[1], reduced[n + J.shape[0] * J.shape[1]:]), "je")
+    if x_new.free_symbols & set(source.ego_state):  # the map uses the ego state (not between B and C)
+        Pe = b.input_matrix(b.input("P_ego", "matrix", Je.shape[1], symmetric=True))
+        Py = Py + sym_product_of(b.let_matrix(Je * Pe, "jep"), Je)
+    b.output("y", mean, (n,))
+    b.output_matrix("P_y", b.let_matrix(Py, "py", symmetric=True), symmetric=True)
+    b.output_matrix("C", JP.T)
+    return b.build()
+
+
 def _build(source: RelativeDynamics, target: RelativeDynamics) -> list:
     x_new = conversion_expression(source, target)
     inputs = [("xs", list(source.state)), ("xe", list(source.ego_state))]
     return [kernel("convert", inputs, [("x", x_new), ("J", x_new.jacobian(source.state)),
-                                       ("Je", x_new.jacobian(source.ego_state))])]
+                                       ("Je", x_new.jacobian(source.ego_state))]),
+            _moments_kernel(source, target, x_new)]
 
 
 class StateConversion:
@@ -139,19 +169,19 @@ class StateConversion:
         self.source, self.target = source, target
         self.n_source, self.n_target = source.n, target.n
         self.identity = source.state_space == target.state_space
-        self._kernel = None
+        self._kernel = self._moments = None
         #: Whether the converted state depends on the ego state (not between B and C).
         self.needs_ego = False
         if not self.identity:
             expr = conversion_expression(source.dynamics, target.dynamics)  # cheap: no derivatives
             self.needs_ego = bool(expr.free_symbols & set(source.dynamics.ego_state))
-            text = "\n".join([DERIVATION_VERSION, "conversion", source.dynamics.definition(),
+            text = "\n".join([DERIVATION_VERSION, "conversion", "moments", source.dynamics.definition(),
                               target.dynamics.definition()])
             key = "conversion-" + hashlib.sha256(text.encode()).hexdigest()[:20]
-            # NumPy semantics (inf/nan, no exception) where the map is undefined: zero speed into a
-            # heading model; such rows are reset to the prior (see the module docstring).
-            self._kernel = cached_functions(key, lambda: _build(source.dynamics, target.dynamics),
-                                            ("convert",), backend="numpy")["convert"]
+            # NumPy semantics in both backends (inf/nan, no exception) where the map is undefined:
+            # zero speed into a heading model; such rows are reset to the prior (module docstring).
+            fns = cached_functions(key, lambda: _build(source.dynamics, target.dynamics), ("convert", "moments"))
+            self._kernel, self._moments = fns["convert"], fns["moments"]
         #: A converted component is reset to its unmeasured prior (``_prior``) where it is not
         #: finite or its variance exceeds ``_cap``: the prior of the components that
         #: UNMEASURED_SIGMA names (velocities, ...), never for positions; for angles
@@ -201,19 +231,17 @@ class StateConversion:
         the converted one, P J^T (N, n_source, n_target), zero in the columns that were reset."""
         if self.identity:
             return (x, P, P) if cross else (x, P)
-        y, J, Je = self.apply(x, x_ego)
-        with np.errstate(invalid="ignore"):
-            Jt = np.swapaxes(J, 1, 2)
-            Py = J @ P @ Jt
-            if P_ego is not None:
-                Py = Py + Je @ P_ego @ np.swapaxes(Je, 1, 2)
-        y, Py, reset = reset_to_prior(y, symmetric(Py), self._cap, self._prior)
+        ego = ()
+        if self.needs_ego:  # the kernel's P_ego input
+            n_ego = x_ego.shape[1]
+            ego = (np.broadcast_to(np.zeros((n_ego, n_ego)) if P_ego is None else P_ego, (x.shape[0], n_ego, n_ego)),)
+        with np.errstate(divide="ignore", invalid="ignore"):  # the NumPy backend: NaN where undefined
+            y, Py, C = self._moments(x, P, x_ego, *ego)
+        y, Py, reset = reset_to_prior(y, Py, self._cap, self._prior)
         if reference is not None and np.any(reset):
             y = np.where(reset, reference, y)
         if not cross:
             return y, Py
-        with np.errstate(invalid="ignore"):
-            C = P @ Jt
         return y, Py, np.where(reset[:, None, :], 0.0, C)
 
     def gaussian(self, state: Gaussian, x_ego, P_ego=None) -> Gaussian:

@@ -91,7 +91,11 @@ def _fold(terms) -> sp.Expr:
 
 def _sym_product(b: KernelBuilder, X: sp.Matrix, M: sp.Matrix, prefix: str) -> sp.Matrix:
     """X M Xᵀ for symmetric M, upper triangle computed (X M bound entry by entry first)."""
-    XM = b.let_matrix(X * M, prefix)
+    return sym_product_of(b.let_matrix(X * M, prefix), X)
+
+
+def sym_product_of(XM: sp.Matrix, X: sp.Matrix) -> sp.Matrix:
+    """X M Xᵀ from the bound product XM = X M (M symmetric): the upper triangle, mirrored."""
     n = X.shape[0]
     out = sp.zeros(n, n)
     for i in range(n):
