@@ -17,6 +17,8 @@ import itertools
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.stats import chi2
 
 import egotrack as et
@@ -307,14 +309,16 @@ def test_imm_and_its_smoother_approximate_the_exact_switching_posterior(linear_c
 # -- moment matching ------------------------------------------------------------------------------
 
 
-def test_moment_matching_equals_a_monte_carlo_of_the_mixture():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_moment_matching_equals_a_monte_carlo_of_the_mixture(compiled):
     """Three Gaussians, one component an angle near +-pi: the matched mean and covariance are
-    the mixture's (sample moments of 400 000 draws, angles unwrapped about the reference)."""
+    the mixture's (sample moments of 400 000 draws, angles unwrapped about the reference), in
+    the NumPy form and the compiled one."""
     rng = np.random.default_rng(2)
     w = np.array([0.5, 0.3, 0.2])
     means = np.array([[1.0, 3.1], [2.0, -3.05], [-1.0, 2.9]])
     covs = np.array([np.diag([0.3, 0.01]), [[0.5, 0.02], [0.02, 0.02]], np.diag([0.1, 0.005])])
-    mean, cov = moment_match(w[None], means[None], covs[None], angle_indices=(1,))
+    mean, cov = moment_match(w[None], means[None], covs[None], angle_indices=(1,), compiled=compiled)
     n = 400_000
     comp = rng.choice(3, size=n, p=w)
     draws = means[comp] + np.einsum("nij,nj->ni", np.linalg.cholesky(covs)[comp], rng.normal(size=(n, 2)))
@@ -325,7 +329,8 @@ def test_moment_matching_equals_a_monte_carlo_of_the_mixture():
     assert np.allclose(cov[0], mc_cov, rtol=0.02, atol=1e-4)
 
 
-def test_moment_matching_aligns_the_heading_branch():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_moment_matching_aligns_the_heading_branch(compiled):
     """(psi, v, a) and (psi + pi, -v, -a) are the same motion: a C state on the other branch
     averages like the same state."""
     names = et.relative_model("C").state_names
@@ -336,9 +341,35 @@ def test_moment_matching_aligns_the_heading_branch():
     other[2] = wrap_angle(x[2] + np.pi)
     P = np.diag([1.0, 1.0, 0.01, 0.01, 0.5, 0.2])
     mean, cov = moment_match(np.array([[0.6, 0.4]]), np.stack([x, other])[None], np.stack([P, P])[None],
-                             angle_indices=(2,), symmetry=heading_symmetry(names))
+                             angle_indices=(2,), symmetry=heading_symmetry(names), compiled=compiled)
     assert np.allclose(mean[0], x, atol=1e-12)
     assert np.allclose(cov[0], P, atol=1e-12)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 6), st.integers(1, 4), st.integers(0, 2**32 - 1), st.booleans(), st.booleans(), st.booleans())
+def test_compiled_moment_matching_is_the_numpy_form(n, k, seed, with_covs, with_reference, zero_weight):
+    """The compiled form (the numba backend's IMM) against the NumPy reference: C's states with
+    headings and means scattered across ±π and both branches, any reference, weights with zeros."""
+    from egotrack.filters.mixture import heading_symmetry
+
+    rng = np.random.default_rng(seed)
+    means = rng.normal(size=(n, k, 6)) * [5, 5, 3, 0.3, 8, 1]
+    means[..., 2] = rng.uniform(-np.pi, np.pi, size=(n, k))
+    L = rng.normal(size=(n, k, 6, 6)) * 0.2
+    covs = L @ np.swapaxes(L, -1, -2) if with_covs else None
+    w = rng.uniform(size=(n, k))
+    if zero_weight and k > 1:
+        w[:, 0] = 0.0
+    w /= w.sum(axis=1, keepdims=True)
+    ref = rng.integers(0, k, size=n) if with_reference else None
+    kw = {"angle_indices": (2,), "symmetry": heading_symmetry(et.relative_model("C").state_names), "reference": ref}
+    mean, cov = moment_match(w, means, covs, **kw)
+    got_mean, got_cov = moment_match(w, means, covs, compiled=True, **kw)
+    assert got_mean.shape == (n, 6) and got_cov.shape == (n, 6, 6)
+    assert np.allclose(wrap_angle(got_mean - mean), 0.0, atol=1e-12)
+    assert np.allclose(got_cov, cov, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(got_cov, np.swapaxes(got_cov, 1, 2))
 
 
 # -- state conversion ------------------------------------------------------------------------------

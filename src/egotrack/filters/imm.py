@@ -278,6 +278,8 @@ class InteractingMultipleModel:
             tuple(state_conversion(a, b) for b in self.models) for a in self.models)
         #: Each mode's heading symmetry (:func:`~egotrack.filters.mixture.heading_symmetry`), or None.
         self.symmetries = tuple(heading_symmetry(mm.state_names) for mm in self.models)
+        #: Moment matching in one compiled call when every mode's filter runs on the numba backend.
+        self.compiled = all(getattr(f, "backend", None) == "numba" for f in self.filters)
 
     @property
     def n_modes(self) -> int:
@@ -332,7 +334,7 @@ class InteractingMultipleModel:
         o = self.output
         parts = [self._convert(i, o, mode, xe, pe, modes[o].x) for i, mode in enumerate(modes)]
         return moment_match(mu, np.stack([p[0] for p in parts], axis=1), np.stack([p[1] for p in parts], axis=1),
-                            angle_indices=self.angle_indices, symmetry=self.symmetries[o])
+                            angle_indices=self.angle_indices, symmetry=self.symmetries[o], compiled=self.compiled)
 
     def initial_state(self, estimate: Gaussian | Sequence[Gaussian], probabilities=None, *, x_ego=None,
                       P_ego=None) -> IMMState:
@@ -424,7 +426,7 @@ class InteractingMultipleModel:
             parts = [self._convert(i, j, state.modes[i], xe, pe, state.modes[j].x) for i in range(m)]
             x0, P0 = moment_match(w[:, :, j], np.stack([p[0] for p in parts], axis=1),
                                   np.stack([p[1] for p in parts], axis=1), angle_indices=self.models[j].angle_indices,
-                                  symmetry=self.symmetries[j], reference=np.full(n, j))
+                                  symmetry=self.symmetries[j], reference=np.full(n, j), compiled=self.compiled)
             mixed.append(frozen(x0, P0))
         return c, tuple(mixed)
 
@@ -461,7 +463,7 @@ class InteractingMultipleModel:
     def _measurement_mixture(self, preds: Sequence[MeasurementPrediction], c: np.ndarray,
                              angle_components: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         return moment_match(c, np.stack([p.z for p in preds], axis=1), np.stack([p.S for p in preds], axis=1),
-                            angle_indices=angle_components)
+                            angle_indices=angle_components, compiled=self.compiled)
 
     def predict_measurement(self, state: Gaussian, sensor, x_ego=None, P_ego=None) -> MeasurementPrediction:
         """The mixture's predicted measurement and innovation covariance (for gating).
@@ -591,7 +593,7 @@ class InteractingMultipleModel:
             with np.errstate(invalid="ignore", divide="ignore"):
                 wj = np.where(mu[:, j:j + 1] > 0, joint[:, :, j] / mu[:, j:j + 1], beta)
             x, P = moment_match(wj, g.x[index], g.P[index], angle_indices=self.models[j].angle_indices,
-                                symmetry=self.symmetries[j], reference=np.zeros(n, dtype=int))
+                                symmetry=self.symmetries[j], reference=np.zeros(n, dtype=int), compiled=self.compiled)
             modes.append(frozen(x, P))
         mu = mu / mu.sum(axis=1, keepdims=True)
         xe, pe = self._ego(x_ego, P_ego, n, self._needs_ego((i, self.output) for i in range(self.n_modes)))

@@ -191,7 +191,8 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
                 cand_x.append(x_ij)
                 cand_P.append(symmetric(P_ij))
             xm, Pm = moment_match(W[:, i, :], np.stack(cand_x, axis=1), np.stack(cand_P, axis=1),
-                                  angle_indices=imm.models[i].angle_indices, symmetry=imm.symmetries[i])
+                                  angle_indices=imm.models[i].angle_indices, symmetry=imm.symmetries[i],
+                                  compiled=imm.compiled)
             new_x.append(xm)
             new_P.append(Pm)
         for i in range(m):

@@ -29,7 +29,10 @@ import numpy as np
 
 from ..geometry import wrap_angle
 from ..symbolic.models import is_angle_name
+from . import _moment_match
 from .core import symmetric
+
+_NO_COVS = np.zeros((0, 0, 0, 0))
 
 
 def heading_symmetry(state_names: Sequence[str]) -> tuple[int, np.ndarray] | None:
@@ -75,7 +78,7 @@ def difference(x: np.ndarray, reference: np.ndarray, angle_indices: Sequence[int
 
 def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None = None, *,
                  angle_indices: Sequence[int] = (), symmetry: tuple[int, np.ndarray] | None = None,
-                 reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 reference: np.ndarray | None = None, compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Mean (N, n) and covariance (N, n, n) of N mixtures of K Gaussians each.
 
     Parameters
@@ -91,6 +94,9 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None
         :func:`heading_symmetry` of the state: components are aligned to the reference's branch.
     reference : ndarray of int, shape (N,), optional
         The component each mixture's differences are taken about (default: the largest weight).
+    compiled : bool
+        In one compiled call (:mod:`._moment_match`, for filters on the numba backend) instead of
+        NumPy's; the same up to rounding.
 
     Returns
     -------
@@ -100,6 +106,15 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None
     w = np.asarray(weights, dtype=float)
     n_mix = means.shape[0]
     ref_index = np.argmax(w, axis=1) if reference is None else np.asarray(reference)
+    if compiled:
+        n = means.shape[-1]
+        angles = np.zeros(n, dtype=bool)
+        angles[list(angle_indices)] = True
+        ipsi, sign = (-1, np.ones(n)) if symmetry is None else symmetry
+        return _moment_match.moment_match(
+            np.ascontiguousarray(w), np.ascontiguousarray(means, dtype=float),
+            _NO_COVS if covs is None else np.ascontiguousarray(covs, dtype=float), angles, ipsi,
+            np.asarray(sign, dtype=float), np.ascontiguousarray(ref_index, dtype=np.intp))
     ref = means[np.arange(n_mix), ref_index][:, None, :]  # (N, 1, n)
     means, covs = align_branch(means, ref, symmetry, covs)
     d = difference(means, ref, angle_indices)

@@ -1,0 +1,76 @@
+"""Moment matching of batched Gaussian mixtures (:func:`egotrack.filters.mixture.moment_match`),
+compiled (numba) for filters on the numba backend: the IMM matches mixtures of a few components
+for a few tracks several times per step, and the NumPy form is some twenty small array calls per
+match. The NumPy form stays the reference (and the NumPy backend's path); ``tests/test_imm.py``
+holds the two equal."""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _wrap(a):  # pragma: no cover - compiled
+    """:func:`egotrack.geometry.wrap_angle` of one angle (the same formula)."""
+    return math.pi - (math.pi - a) % (2 * math.pi)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def moment_match(w, means, covs, angles, ipsi, sign, ref_index):  # pragma: no cover - compiled
+    """Mean (N, n) and covariance (N, n, n) of N mixtures of K Gaussians each.
+
+    Parameters
+    ----------
+    w : (N, K) float, the weights; means : (N, K, n) float; covs : (N, K, n, n) float, or
+    (0, 0, 0, 0) for none (the spread of the means only); angles : (n,) bool, the components whose
+    differences and mean are wrapped to (-π, π]; ipsi : int, the heading of the heading symmetry
+    (-1: none) and sign : (n,) float its sign per component; ref_index : (N,) int, the component
+    each mixture's differences are taken about.
+
+    Returns
+    -------
+    (mean, cov)
+        As the NumPy form: components whose heading differs from the reference's by more than
+        π/2 first taken to its branch, x = ref + Σ w d, P = Σ w (P_k + e eᵀ), e = d - Σ w d,
+        symmetric (the upper triangle, mirrored).
+    """
+    N, K, n = means.shape
+    has_covs = covs.shape[0] > 0
+    mean = np.empty((N, n))
+    cov = np.empty((N, n, n))
+    d = np.empty((K, n))
+    flip = np.empty(K, np.bool_)
+    shift = np.empty(n)
+    for t in range(N):
+        r = ref_index[t]
+        for k in range(K):
+            f = ipsi >= 0 and abs(_wrap(means[t, k, ipsi] - means[t, r, ipsi])) > math.pi / 2
+            flip[k] = f
+            for i in range(n):
+                v = means[t, k, i]
+                if f:
+                    v = _wrap(v + math.pi) if i == ipsi else v * sign[i]
+                di = v - means[t, r, i]  # the reference itself is never flipped
+                d[k, i] = _wrap(di) if angles[i] else di
+        for i in range(n):
+            s = 0.0
+            for k in range(K):
+                s += w[t, k] * d[k, i]
+            shift[i] = s
+            m = means[t, r, i] + s
+            mean[t, i] = _wrap(m) if angles[i] else m
+        for i in range(n):
+            for j in range(i, n):
+                s = 0.0
+                for k in range(K):
+                    c = (d[k, i] - shift[i]) * (d[k, j] - shift[j])
+                    if has_covs:
+                        p = covs[t, k, i, j]
+                        c += p * sign[i] * sign[j] if flip[k] else p
+                    s += w[t, k] * c
+                cov[t, i, j] = s
+                cov[t, j, i] = s
+    return mean, cov
