@@ -93,8 +93,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     show = not args.quiet and sys.stderr.isatty()
     with make_executor(args.executor, args.workers, args.scheduler) as executor:
         result = run_study(cfg, executor=executor, workers=args.workers, progress=_Progress("trajectories", show))
-    print(table(result))
     written = write_outputs(result, args.out, figures=not args.no_figures, workers=args.workers)
+    print(table(result))
     print(f"wrote {len(written)} files to {Path(args.out)} ({', '.join(p.name for p in written)})")
     return 0
 

@@ -8,6 +8,8 @@ files are the same either way.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -92,8 +94,11 @@ def _call(fn, *args):
     return fn(*args)
 
 
-def draw(result: StudyResult, folder: Path, workers: int = 1) -> list[str]:
-    """Draw the study's figures into *folder*, in up to *workers* processes at once.
+@contextlib.contextmanager
+def drawing(result: StudyResult, folder: Path, workers: int = 1) -> Iterator[Callable[[], list[str]]]:
+    """Start drawing the study's figures into *folder*, in up to *workers* processes at once, and
+    yield a function that waits for them and returns the files' names (in the report's order):
+    the caller writes its other files meanwhile. With one worker they are drawn here, when asked.
 
     Parameters
     ----------
@@ -103,13 +108,21 @@ def draw(result: StudyResult, folder: Path, workers: int = 1) -> list[str]:
     workers : int
         Processes to draw in (1: here, one after the other).
 
-    Returns
-    -------
-    list of str
-        The files' names, in the report's order.
+    Yields
+    ------
+    callable
+        ``() -> list of str``.
     """
     jobs = [(*job, folder) for job in _drawings(result)]
     if workers <= 1 or len(jobs) < 2:
-        return [_call(*job) for job in jobs]
+        yield lambda: [_call(*job) for job in jobs]
+        return
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-        return [f.result() for f in [pool.submit(_call, *job) for job in jobs]]
+        futures = [pool.submit(_call, *job) for job in jobs]
+        yield lambda: [f.result() for f in futures]
+
+
+def draw(result: StudyResult, folder: Path, workers: int = 1) -> list[str]:
+    """Draw the study's figures into *folder* (:func:`drawing`) and return the files' names."""
+    with drawing(result, folder, workers) as names:
+        return names()

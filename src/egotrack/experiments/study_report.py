@@ -8,6 +8,7 @@ failed run never leaves a partial set that looks like a result.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 from .outputs import json_text, write_atomically
 from .setup import BOUND_MODEL
 from .study import PAPER_GRAMIAN, PAPER_TABLE, StudyResult
-from .study_figures import draw
+from .study_figures import drawing
 
 
 def _fmt(x: float | list | None, spec: str = ".2f") -> str:
@@ -136,14 +137,16 @@ def write_outputs(result: StudyResult, out: str | Path, *, figures: bool = True,
     results.json holds only what the configuration and seed determine, so two runs with the same
     configuration write it byte for byte the same; the wall-clock run time goes to timings.json.
     With ``workers > 1`` the figures are drawn side by side in that many processes
-    (:func:`~.study_figures.draw`)."""
+    (:func:`~.study_figures.drawing`)."""
 
     def write(tmp: Path) -> list[str]:
-        names = draw(result, tmp, workers) if figures else []
-        _csv(result, tmp / "errors.csv")
+        # the figures are drawn (in worker processes) while the other files are written
+        with drawing(result, tmp, workers) if figures else contextlib.nullcontext(list) as figure_names:
+            _csv(result, tmp / "errors.csv")
+            (tmp / "timings.json").write_text(json_text({"seconds": result.seconds}), encoding="utf-8")
+            (tmp / "results.json").write_text(json_text(result.summary()), encoding="utf-8")
+            names = figure_names()
         (tmp / "report.md").write_text(_report(result, names), encoding="utf-8")
-        (tmp / "timings.json").write_text(json_text({"seconds": result.seconds}), encoding="utf-8")
-        (tmp / "results.json").write_text(json_text(result.summary()), encoding="utf-8")
         return [*names, "errors.csv", "report.md", "timings.json", "results.json"]
 
     return write_atomically(out, write, "reproduce")
