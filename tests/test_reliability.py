@@ -189,6 +189,26 @@ def test_fields_json_is_parsed_not_evaluated(private_cache, tmp_path):
     assert derive_module.derived_fields(dyn)["exact"] == dyn.field_along_ego("exact")  # from the cache now
 
 
+def test_sensor_kinematics_are_cached_and_a_forged_entry_is_rebuilt(private_cache, tmp_path):
+    """The sensors' relative kinematics are read from ``<key>-kinematics.json`` like the fields (a
+    warm start derives nothing): a forged entry is parsed, fails and is rebuilt, never run; the
+    rebuilt and the cached expressions are the derivation's."""
+    import egotrack.sensors as sensors_module
+
+    dyn = et.derive(target="ctrv", coordinates="mixed_ctra")
+    marker = tmp_path / "PWNED"
+    evil = f"__import__('pathlib').Path({str(marker)!r}).touch()"
+    private_cache.mkdir(mode=0o700)
+    write_verified(private_cache / f"{dyn.key()}-kinematics.json", json.dumps({"p": [evil] * 2, "dv": [evil] * 2}))
+    with pytest.warns(CacheWarning, match="fails to load"):
+        p, dv = sensors_module.relative_kinematics(dyn)
+    assert not marker.exists()
+    want = sensors_module._relative_kinematics(dyn)
+    assert (p, dv) == want
+    sensors_module._KINEMATICS.clear()  # the next model object reads the entry written above
+    assert sensors_module.relative_kinematics(et.derive(target="ctrv", coordinates="mixed_ctra")) == want
+
+
 @pytest.mark.parametrize("text", [
     "__import__('os').system('echo hi')", "Symbol('x').__class__", "Symbol(x)", "Add(1, 2)",
     "Symbol('x', foo=True)", "Symbol('x', real=1)", "Function('f')(Symbol('x'))", "lambda: 1",

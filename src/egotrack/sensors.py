@@ -33,7 +33,7 @@ from .codegen.generate import cached_functions, kernel
 from .errors import InputError, ModelError
 from .geometry import wrap_angle
 from .symbolic.coordinates import rotation
-from .symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
+from .symbolic.derive import DERIVATION_VERSION, RelativeDynamics, cached_matrices, tidy
 from .symbolic.models import CTRA, GlobalModel
 
 
@@ -145,16 +145,19 @@ _KINEMATICS: dict[str, tuple[sp.Matrix, sp.Matrix]] = {}
 
 def relative_kinematics(dyn: RelativeDynamics) -> tuple[sp.Matrix, sp.Matrix]:
     """Target position relative to the ego and target-minus-ego velocity over ground, both in
-    ego axes, as expressions in the relative state and the ego state (memoised per model)."""
+    ego axes, as expressions in the relative state and the ego state (memoised per model, and
+    cached on disk beside the model's fields: :func:`~egotrack.symbolic.derive.cached_matrices`)."""
     key = dyn.key()
     if key not in _KINEMATICS:
-        _KINEMATICS[key] = _relative_kinematics(dyn)
+        if dyn.target.kinematics_fn is None:
+            raise ModelError(f"target model {dyn.target.name!r} defines no kinematics")
+        m = cached_matrices(key + "-kinematics", lambda: dict(zip(("p", "dv"), _relative_kinematics(dyn), strict=True)),
+                            {"p": 2, "dv": 2})
+        _KINEMATICS[key] = m["p"], m["dv"]
     return _KINEMATICS[key]
 
 
 def _relative_kinematics(dyn: RelativeDynamics) -> tuple[sp.Matrix, sp.Matrix]:
-    if dyn.target.kinematics_fn is None:
-        raise ModelError(f"target model {dyn.target.name!r} defines no kinematics")
     ego0 = sp.Matrix([0, 0, *dyn.ego_state[2:]])
     kin_e = dyn.ego.kinematics(ego0)
     xt = dyn.coordinates.inverse(dyn.target, dyn.state, kin_e)

@@ -30,6 +30,7 @@ expanded to first order in the angular (psi_ddot) noises, as the paper does.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -312,32 +313,43 @@ def derive(model: str | None = None, *, target: GlobalModel | str | None = None,
     return RelativeDynamics(target, ego or "ctra", coordinates)
 
 
-def derived_fields(dyn: RelativeDynamics) -> dict[str, sp.Matrix]:
-    """The continuous fields of *dyn*, cached on disk by model definition.
+def cached_matrices(key: str, build: Callable[[], dict[str, sp.Matrix]], rows: dict[str, int]) -> dict[str, sp.Matrix]:
+    """Column matrices of SymPy expressions cached on disk as ``<key>.json`` (each expression's
+    ``srepr``), built on a miss.
 
-    Keys: ``general`` (eq_cont_dynamics), ``exact`` and ``paper`` (eq_cont_dynamics_general
-    with the ego trajectory inserted, axes following the actual / the nominal ego rotation).
-    The cache entry (``<key>-fields.json``) holds each expression's ``srepr``; it is verified by
-    its hash and read back by :func:`egotrack.symbolic.serialize.loads`, which parses it without
-    evaluating anything, so an edited entry is rebuilt (with a warning) and never executed.
+    The entry is verified by its hash and read back by :func:`egotrack.symbolic.serialize.loads`,
+    which parses it without evaluating anything, so an edited entry is rebuilt (with a warning)
+    and never executed; one whose names or lengths differ from *rows* (name -> number of
+    expressions) is rebuilt too.
     """
     import json
 
     from .serialize import dumps, loads
 
-    def build() -> str:
-        return json.dumps({"general": [dumps(e) for e in dyn.field_general],
-                           "exact": [dumps(e) for e in dyn.field_along_ego("exact")],
-                           "paper": [dumps(e) for e in dyn.field_along_ego("paper")]})
-
     def parse(text: str) -> dict[str, sp.Matrix]:
         data = json.loads(text)
-        if not isinstance(data, dict) or set(data) != {"general", "exact", "paper"} or any(
-                not isinstance(v, list) or len(v) != dyn.state.rows or not all(isinstance(e, str) for e in v)
-                for v in data.values()):
-            raise ModelError(f"expected the three fields of {dyn.state.rows} expressions each")
+        if not isinstance(data, dict) or set(data) != set(rows) or any(
+                not isinstance(v, list) or len(v) != rows[k] or not all(isinstance(e, str) for e in v)
+                for k, v in data.items()):
+            raise ModelError(f"expected {', '.join(f'{n} of {r} expressions' for n, r in rows.items())}")
         return {k: sp.Matrix([loads(e) for e in v]) for k, v in data.items()}
 
     parsed: list[dict[str, sp.Matrix]] = []
-    text = cached_text(dyn.key("exact") + "-fields", ".json", build, check=lambda t: parsed.append(parse(t)))
+    text = cached_text(key, ".json", lambda: json.dumps({k: [dumps(e) for e in m] for k, m in build().items()}),
+                       check=lambda t: parsed.append(parse(t)))
     return parsed[-1] if parsed else parse(text)
+
+
+def derived_fields(dyn: RelativeDynamics) -> dict[str, sp.Matrix]:
+    """The continuous fields of *dyn*, cached on disk by model definition (:func:`cached_matrices`).
+
+    Keys: ``general`` (eq_cont_dynamics), ``exact`` and ``paper`` (eq_cont_dynamics_general
+    with the ego trajectory inserted, axes following the actual / the nominal ego rotation), in
+    the entry ``<key>-fields.json``.
+    """
+    def build() -> dict[str, sp.Matrix]:
+        return {"general": dyn.field_general, "exact": dyn.field_along_ego("exact"),
+                "paper": dyn.field_along_ego("paper")}
+
+    n = dyn.state.rows
+    return cached_matrices(dyn.key("exact") + "-fields", build, {"general": n, "exact": n, "paper": n})
