@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.stats import chi2
 
 import egotrack as et
@@ -212,3 +214,30 @@ def test_bad_arguments_are_named_and_one_step_passes_through():
     one = History(hist.x[:1], hist.P[:1], hist.nis[:1], hist.log_likelihood[:1], hist.innovation[:1])
     s = rts_smoother(ekf, one, DT, x_ego=xe[:1], P_ego=p_ego[:1])
     np.testing.assert_array_equal(s.x, hist.x[:1])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 6), st.integers(0, 5), st.integers(0, 2**32 - 1), st.booleans())
+def test_compiled_backward_recursion_is_the_numpy_form(K, N, seed, means):
+    """The compiled recursion (filters on the numba backend) against the NumPy loop: random
+    SPD covariances and transitions, per-track angle components, with and without means."""
+    from egotrack.filters.smoother import rts_backward
+
+    rng = np.random.default_rng(seed)
+    n = 4
+
+    def spd(*lead):
+        L = rng.normal(size=(*lead, n, n))
+        return L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(n)
+
+    P, P_pred, A = spd(K, N), spd(K - 1, N), np.eye(n) + 0.3 * rng.normal(size=(K - 1, N, n, n))
+    x, x_pred = (rng.uniform(-4, 4, size=(K, N, n)), rng.uniform(-4, 4, size=(K - 1, N, n))) if means else (None, None)
+    angles = rng.random((N, n)) < 0.4
+    want = rts_backward(P, P_pred, A, x, x_pred, angles)
+    got = rts_backward(P, P_pred, A, x, x_pred, angles, compiled=True)
+    assert np.allclose(got[1], want[1], rtol=1e-11, atol=1e-11 * max(1.0, np.abs(want[1]).max(initial=0)))
+    assert np.array_equal(got[1], np.swapaxes(got[1], -1, -2))
+    if means:
+        assert np.allclose(wrap_angle(got[0] - want[0]), 0.0, atol=1e-11)
+    else:
+        assert got[0] is None and want[0] is None

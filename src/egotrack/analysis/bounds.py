@@ -127,7 +127,7 @@ def pcrb(ekf: ExtendedKalmanFilter, truth, dt, sensor: Sensor, P0, *, x_ego=None
     position = _position(tuple(names)) if names is not None else (0, 1)
     P_smooth = None
     if smoother:
-        P_smooth = rts_backward(Ps, P_pred, lp.A)[1] if Ps.shape[0] > 1 else Ps.copy()
+        P_smooth = rts_backward(Ps, P_pred, lp.A, compiled=ekf.backend == "numba")[1] if Ps.shape[0] > 1 else Ps.copy()
     return Bound(Ps, P_pred, P_smooth, position)
 
 

@@ -28,6 +28,7 @@ import numpy as np
 from .. import validation as check
 from ..errors import InputError
 from ..geometry import wrap_angle
+from . import _rts_backward
 from .core import Gaussian, predict, symmetric, update
 from .ekf import ExtendedKalmanFilter
 from .mixture import difference
@@ -43,8 +44,8 @@ class Smoothed:
 
 
 def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray | None = None,
-                 x_pred: np.ndarray | None = None, angle_indices: Sequence[int] | np.ndarray = ()
-                 ) -> tuple[np.ndarray | None, np.ndarray]:
+                 x_pred: np.ndarray | None = None, angle_indices: Sequence[int] | np.ndarray = (), *,
+                 compiled: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
     """The RTS backward recursion on given moments.
 
     Parameters
@@ -58,6 +59,9 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
     angle_indices : sequence of int, or bool ndarray (N, n)
         Components wrapped to (-pi, pi]: the same for every track, or per track (tracks of
         several models smoothed together).
+    compiled : bool
+        The recursion in one compiled call (:mod:`._rts_backward`, for filters on the numba
+        backend) instead of NumPy's loop; the same up to rounding.
 
     Returns
     -------
@@ -73,6 +77,14 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
     wrap = bool(np.any(angles))
     # C_k = P_k A^T P_pred^-1 = (P_pred^-1 A P_k)^T, P_pred symmetric: one batched solve.
     gain = np.swapaxes(np.linalg.solve(P_pred, A @ P[:-1]), -1, -2)
+    if compiled:
+        none = np.zeros((0, 0, 0))
+        xs, Ps = _rts_backward.backward(
+            np.ascontiguousarray(P, dtype=float), np.ascontiguousarray(P_pred, dtype=float), np.ascontiguousarray(gain),
+            none if x is None else np.ascontiguousarray(x, dtype=float),
+            none if x is None else np.ascontiguousarray(x_pred, dtype=float),
+            np.ascontiguousarray(np.broadcast_to(angles, P.shape[1:3])))
+        return (None if x is None else xs), symmetric(Ps)
     gain_t = np.swapaxes(gain, -1, -2)
     Ps = np.empty_like(P)
     Ps[-1] = P[-1]
@@ -190,7 +202,8 @@ def rts_smoother_many(passes: Sequence[tuple]) -> list[Smoothed]:
             angles[start:start + size, list(passes[i][0].angle_indices)] = True
             start += size
         x, P, x_pred, P_pred, A = (np.concatenate([moments[i][j] for i in members], axis=1) for j in range(5))
-        xs, Ps = rts_backward(P, P_pred, A, x, x_pred, angles)
+        xs, Ps = rts_backward(P, P_pred, A, x, x_pred, angles,
+                              compiled=all(passes[i][0].backend == "numba" for i in members))
         start = 0
         for i, size in zip(members, sizes, strict=True):
             out[i] = Smoothed(xs[:, start:start + size], Ps[:, start:start + size])
@@ -342,7 +355,8 @@ def iterated_rts_smoother(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, s
     nominal = start
     for _ in range(iterations):
         lp = linearized_pass(ekf, nominal.x, dt, sensor, initial, z=z, x_ego=x_ego, P_ego=P_ego, mask=mask)
-        xs, Ps = rts_backward(lp.P, lp.P_pred, lp.A, lp.x, lp.x_pred, ekf.angle_indices) if lp.A.size else \
+        xs, Ps = rts_backward(lp.P, lp.P_pred, lp.A, lp.x, lp.x_pred, ekf.angle_indices,
+                              compiled=ekf.backend == "numba") if lp.A.size else \
             (lp.x, lp.P)
         nominal = Smoothed(xs, Ps)
     return nominal
