@@ -191,6 +191,16 @@ def test_the_study_command_imports_matplotlib_only_to_draw():
     assert out.strip() == "[]"
 
 
+def test_the_console_command_exits_with_mains_code(tmp_path):
+    """``egotrack`` (cli.run) ends its process with main's return code: 0, or 2 for bad input."""
+    code = "import sys; sys.argv = ['egotrack', *sys.argv[1:]]; from egotrack.cli import run; run()"
+    ok = subprocess.run([sys.executable, "-c", code, "reproduce", "--print-config"], capture_output=True, text=True)
+    assert ok.returncode == 0 and "[scenario]" in ok.stdout
+    bad = subprocess.run([sys.executable, "-c", code, "reproduce", "--workers", "0", "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--workers" in bad.stderr
+
+
 def test_print_config_round_trips(capsys):
     assert main(["reproduce", "--print-config"]) == 0
     text = capsys.readouterr().out
