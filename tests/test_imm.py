@@ -372,6 +372,30 @@ def test_compiled_moment_matching_is_the_numpy_form(n, k, seed, with_covs, with_
     assert np.array_equal(got_cov, np.swapaxes(got_cov, 1, 2))
 
 
+def test_compiled_moment_matching_takes_what_the_numpy_form_takes():
+    """Broadcast weights, covariances and references, non-symmetric covariances (their symmetric
+    part) and integer means give the NumPy form's result; a reference out of range is refused by
+    both (the compiled loop itself checks nothing)."""
+    from egotrack.filters.mixture import heading_symmetry
+
+    rng = np.random.default_rng(9)
+    means = rng.normal(size=(5, 3, 6)) * 3
+    L = rng.normal(size=(1, 3, 6, 6))
+    lopsided = L @ np.swapaxes(L, -1, -2) + 0.01 * rng.normal(size=(1, 3, 6, 6))  # (1, K, n, n), not symmetric
+    kw = {"angle_indices": (2,), "symmetry": heading_symmetry(et.relative_model("C").state_names)}
+    for w, covs, ref in ((np.array([[0.2, 0.5, 0.3]]), lopsided, 1), (np.full((5, 3), 1 / 3), None, -1),
+                         (np.full((5, 3), 1 / 3), lopsided[0], np.array([0, 2, 1, 0, -3]))):
+        want = moment_match(w, means, covs, reference=ref, **kw)
+        got = moment_match(w, means, covs, reference=ref, compiled=True, **kw)
+        assert np.allclose(wrap_angle(got[0] - want[0]), 0.0, atol=1e-12) and np.allclose(got[1], want[1], atol=1e-12)
+    ints = np.rint(means).astype(int)
+    assert np.allclose(moment_match(np.full((5, 3), 1 / 3), ints, compiled=True, **kw)[1],
+                       moment_match(np.full((5, 3), 1 / 3), ints, **kw)[1], atol=1e-12)
+    for compiled in (False, True):
+        with pytest.raises(IndexError):
+            moment_match(np.full((5, 3), 1 / 3), means, reference=np.full(5, 3), compiled=compiled, **kw)
+
+
 # -- state conversion ------------------------------------------------------------------------------
 
 

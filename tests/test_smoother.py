@@ -241,3 +241,7 @@ def test_compiled_backward_recursion_is_the_numpy_form(K, N, seed, means):
         assert np.allclose(wrap_angle(got[0] - want[0]), 0.0, atol=1e-11)
     else:
         assert got[0] is None and want[0] is None
+    if K > 1 and N > 0:  # a prediction shared by the tracks (broadcast), as the NumPy form takes it
+        shared = (P, P_pred[:, :1], A[:, :1], x, None if x_pred is None else x_pred[:, :1], angles)
+        want, got = rts_backward(*shared), rts_backward(*shared, compiled=True)
+        assert np.allclose(got[1], want[1], rtol=1e-11, atol=1e-11 * max(1.0, np.abs(want[1]).max()))

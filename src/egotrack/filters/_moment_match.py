@@ -11,11 +11,7 @@ import math
 import numba
 import numpy as np
 
-
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def _wrap(a):  # pragma: no cover - compiled
-    """:func:`egotrack.geometry.wrap_angle` of one angle (the same formula)."""
-    return math.pi - (math.pi - a) % (2 * math.pi)
+from .._wrap import wrap as _wrap
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -67,8 +63,8 @@ def moment_match(w, means, covs, angles, ipsi, sign, ref_index):  # pragma: no c
                 s = 0.0
                 for k in range(K):
                     c = (d[k, i] - shift[i]) * (d[k, j] - shift[j])
-                    if has_covs:
-                        p = covs[t, k, i, j]
+                    if has_covs:  # the symmetric part, as the NumPy form's symmetrisation
+                        p = 0.5 * (covs[t, k, i, j] + covs[t, k, j, i])
                         c += p * sign[i] * sign[j] if flip[k] else p
                     s += w[t, k] * c
                 cov[t, i, j] = s

@@ -5,16 +5,10 @@ NumPy backend's path); ``tests/test_smoother.py`` holds the two equal."""
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 
-
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def _wrap(a):  # pragma: no cover - compiled
-    """:func:`egotrack.geometry.wrap_angle` of one angle (the same formula)."""
-    return math.pi - (math.pi - a) % (2 * math.pi)
+from .._wrap import wrap as _wrap
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -70,7 +70,7 @@ def align_branch(x: np.ndarray, reference: np.ndarray, symmetry: tuple[int, np.n
 
 def difference(x: np.ndarray, reference: np.ndarray, angle_indices: Sequence[int] = ()) -> np.ndarray:
     """x - reference with the angle components wrapped to (-pi, pi]."""
-    d = x - reference
+    d = np.asarray(x, dtype=float) - reference
     for i in angle_indices:
         d[..., i] = wrap_angle(d[..., i])
     return d
@@ -107,14 +107,7 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None
     n_mix = means.shape[0]
     ref_index = np.argmax(w, axis=1) if reference is None else np.asarray(reference)
     if compiled:
-        n = means.shape[-1]
-        angles = np.zeros(n, dtype=bool)
-        angles[list(angle_indices)] = True
-        ipsi, sign = (-1, np.ones(n)) if symmetry is None else symmetry
-        return _moment_match.moment_match(
-            np.ascontiguousarray(w), np.ascontiguousarray(means, dtype=float),
-            _NO_COVS if covs is None else np.ascontiguousarray(covs, dtype=float), angles, ipsi,
-            np.asarray(sign, dtype=float), np.ascontiguousarray(ref_index, dtype=np.intp))
+        return _compiled_match(w, means, covs, angle_indices, symmetry, ref_index)
     ref = means[np.arange(n_mix), ref_index][:, None, :]  # (N, 1, n)
     means, covs = align_branch(means, ref, symmetry, covs)
     d = difference(means, ref, angle_indices)
@@ -126,6 +119,24 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None
     spread = np.einsum("nk,nki,nkj->nij", w, e, e)
     cov = spread if covs is None else np.einsum("nk,nkij->nij", w, covs) + spread
     return mean, symmetric(cov)
+
+
+def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`moment_match` in one compiled call: the arrays broadcast to their full shapes and
+    the references checked as NumPy's indexing would (the compiled loop checks nothing)."""
+    means = np.asarray(means, dtype=float)
+    n_mix, k, n = means.shape
+    ref = np.broadcast_to(np.asarray(ref_index), (n_mix,))
+    if ref.dtype.kind not in "iu" or np.any((ref < -k) | (ref >= k)):
+        raise IndexError(f"reference: expected component indices in [-{k}, {k}), got {ref_index!r}")
+    angles = np.zeros(n, dtype=bool)
+    angles[list(angle_indices)] = True
+    ipsi, sign = (-1, np.ones(n)) if symmetry is None else (symmetry[0] % n, symmetry[1])
+    return _moment_match.moment_match(
+        np.ascontiguousarray(np.broadcast_to(w, (n_mix, k))), np.ascontiguousarray(means),
+        _NO_COVS if covs is None else np.ascontiguousarray(np.broadcast_to(np.asarray(covs, dtype=float),
+                                                                           (n_mix, k, n, n))),
+        angles, ipsi, np.asarray(sign, dtype=float), np.ascontiguousarray(ref % k, dtype=np.intp))
 
 
 __all__ = ["align_branch", "difference", "heading_symmetry", "moment_match"]

@@ -68,6 +68,7 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
     (x_s, P_s)
         Smoothed means (None without *x*) and covariances, shaped like *x* and *P*.
     """
+    P, x = np.asarray(P, dtype=float), None if x is None else np.asarray(x, dtype=float)
     K, n = P.shape[0], P.shape[2]
     angles = np.asarray(angle_indices)
     if angles.dtype != bool:
@@ -77,13 +78,14 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
     wrap = bool(np.any(angles))
     # C_k = P_k A^T P_pred^-1 = (P_pred^-1 A P_k)^T, P_pred symmetric: one batched solve.
     gain = np.swapaxes(np.linalg.solve(P_pred, A @ P[:-1]), -1, -2)
-    if compiled:
-        none = np.zeros((0, 0, 0))
-        xs, Ps = _rts_backward.backward(
-            np.ascontiguousarray(P, dtype=float), np.ascontiguousarray(P_pred, dtype=float), np.ascontiguousarray(gain),
-            none if x is None else np.ascontiguousarray(x, dtype=float),
-            none if x is None else np.ascontiguousarray(x_pred, dtype=float),
-            np.ascontiguousarray(np.broadcast_to(angles, P.shape[1:3])))
+    if compiled:  # the arrays at their full shapes: the compiled loop checks nothing
+        N = P.shape[1]
+        full = [np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), shape)) for a, shape in
+                ((P, P.shape), (P_pred, (K - 1, N, n, n)), (gain, (K - 1, N, n, n)))]
+        means = [np.zeros((0, 0, 0))] * 2 if x is None else \
+            [np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), shape)) for a, shape in
+             ((x, (K, N, n)), (x_pred, (K - 1, N, n)))]
+        xs, Ps = _rts_backward.backward(*full, *means, np.ascontiguousarray(np.broadcast_to(angles, (N, n))))
         return (None if x is None else xs), symmetric(Ps)
     gain_t = np.swapaxes(gain, -1, -2)
     Ps = np.empty_like(P)

@@ -19,6 +19,8 @@ import math
 import numba
 import numpy as np
 
+from .._wrap import wrap
+
 _jit = numba.njit(cache=True, error_model="numpy")
 
 
@@ -70,7 +72,7 @@ def gate_pairs(z_pred, S, z, threshold, angles):  # pragma: no cover - compiled
             for c in range(m):  # d² = |L⁻¹ ν|²
                 v = z[j, c] - z_pred[i, c]
                 if angles[c]:
-                    v = math.pi - (math.pi - v) % (2.0 * math.pi)  # geometry.wrap_angle
+                    v = wrap(v)
                 for k in range(c):
                     v -= L[c, k] * nu[k]
                 nu[c] = v / L[c, c]
@@ -339,7 +341,7 @@ def pda_merge(x, P, beta_missed, x_post, P_post, owner, beta, angles):  # pragma
         for a in range(n):
             v = x_post[k, a] - x[i, a]
             if angles[a]:
-                v = math.pi - (math.pi - v) % (2.0 * math.pi)
+                v = wrap(v)
             d[k, a] = v
             shift[i, a] += beta[k] / total[i] * v
     mean = np.empty((n_tracks, n))
@@ -348,7 +350,7 @@ def pda_merge(x, P, beta_missed, x_post, P_post, owner, beta, angles):  # pragma
         w0 = beta_missed[i] / total[i]
         for a in range(n):
             v = x[i, a] + shift[i, a]
-            mean[i, a] = math.pi - (math.pi - v) % (2.0 * math.pi) if angles[a] else v
+            mean[i, a] = wrap(v) if angles[a] else v
             for b in range(n):
                 cov[i, a, b] = w0 * (P[i, a, b] + shift[i, a] * shift[i, b])  # the prediction: e = -shift
     for k in range(owner.size):

@@ -475,8 +475,7 @@ class Tracker:
         index[owner[order], slot] = order
         w[owner[order], slot] = weights
         mean, cov = moment_match(w, both.x[index], both.P[index],
-                                 angle_indices=getattr(self.filter, "angle_indices", ()), reference=np.zeros(n, int),
-                                 compiled=self._compiled)
+                                 angle_indices=getattr(self.filter, "angle_indices", ()), reference=np.zeros(n, int))
         return _merged(mean, cov)
 
     def _manage(self, state, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray
