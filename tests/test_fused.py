@@ -21,7 +21,7 @@ from egotrack.filters import (
     reference_step,
     relative_ekf,
 )
-from egotrack.filters.global_baseline import PAIR, joint_sensor
+from egotrack.filters.global_baseline import joint_sensor, pair_model
 
 BACKENDS = ("numba", "numpy")
 P_EGO = np.diag([0.0, 0.0, 1e-4, 1e-4, 1e-2, 4e-2])
@@ -128,7 +128,7 @@ def test_global_baseline_and_ego_estimator_kernels_equal_the_reference(backend):
     rng = np.random.default_rng(5)
     est = EgoEstimator()
     ego_ekf = global_ekf("ctra", np.diag(PAPER_CTRA_NOISE), backend=backend)
-    joint = global_ekf(PAIR, np.diag([*PAPER_CTRA_NOISE, *PAPER_CTRA_NOISE]), backend=backend)
+    joint = global_ekf(pair_model(), np.diag([*PAPER_CTRA_NOISE, *PAPER_CTRA_NOISE]), backend=backend)
     cases = [(ego_ekf, est.sensor, 6), (joint, joint_sensor([0.5, 0.7], est.sensor), 12)]
     for ekf, sensor, nx in cases:
         assert ekf.backend == backend

@@ -28,7 +28,7 @@ import numpy as np
 from ..compiled.relative import RelativeModel, relative_model
 from ..defaults import EGO_POSE_SIGMA, PAPER_CTRA_NOISE, PAPER_JERK_NOISE, unmeasured_sigma
 from ..filters import EgoEstimator, ExtendedKalmanFilter, Gaussian, initialize_paper, initialize_two_point, relative_ekf
-from ..filters.global_baseline import PAIR, joint_global_ekf, joint_sensor
+from ..filters.global_baseline import joint_global_ekf, joint_sensor, pair_model
 from ..filters.imm import IMMState, InteractingMultipleModel, ModeSensors
 from ..filters.perturbation import heading_perturbation
 from ..sensors import Sensor, proprioceptive, radar, relative_position
@@ -150,7 +150,7 @@ def global_baseline_initial(z0, R, x_ego0, P_ego0) -> Gaussian:
     (covariance *R*), its unmeasured components zero with their UNMEASURED_SIGMA."""
     z0 = np.asarray(z0, dtype=float)
     n = z0.shape[0]
-    names = PAIR.state_names
+    names = pair_model().state_names
     x0 = np.zeros((n, 12))
     P0 = np.zeros((n, 12, 12))
     x0[:, :2] = z0                          # ego at the origin, heading 0: global = relative
