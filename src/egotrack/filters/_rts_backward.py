@@ -30,11 +30,10 @@ def backward(P, P_pred, gain, x, x_pred, angles):  # pragma: no cover - compiled
     """
     K, N, n = P.shape[0], P.shape[1], P.shape[2]
     means = x.shape[0] > 0
-    Ps = np.empty_like(P)
-    Ps[K - 1] = P[K - 1]
-    xs = np.empty_like(x)
-    if means:
-        xs[K - 1] = x[K - 1]
+    # the last step's smoothed estimate is its filtered one, the others are overwritten (copies,
+    # not slice assignments: numba's code for those took LLVM 6 of 8 s to compile)
+    Ps = P.copy()
+    xs = x.copy()
     D = np.empty((n, n))
     CD = np.empty((n, n))
     d = np.empty(n)
