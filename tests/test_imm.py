@@ -770,3 +770,45 @@ def test_evaluate_runs_the_imm_on_a_recording():
     # against the labels: the smoother beats the filter, which beats the raw measurements
     assert s["smoother"]["rmse_m"] < s["rmse_m"] < res.summary()["baselines"]["measurement"]["rmse_m"]
     assert "imm smoother" in res.table()
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_imm_is_filterpys_imm_estimator_on_a_linear_task(compiled):
+    """An independent implementation: FilterPy's IMMEstimator of two KalmanFilters with the jerk
+    chain's F and Q (written out, wnj_matrices) against this IMM of two model-B modes with the ego
+    at rest, step by step, combined means, covariances and mode probabilities. (With residuals of
+    3 m against σ = 0.2 m FilterPy parts from it: its likelihoods underflow, e^-757, and are
+    clamped to the smallest float for both modes, which then keep their predicted probabilities;
+    this IMM works with log-likelihoods.)"""
+    fp = pytest.importorskip("filterpy.kalman")
+    rng = np.random.default_rng(11)
+    n, k = 6, 12
+    markov = np.array([[0.9, 0.1], [0.2, 0.8]])
+    x0 = np.array([20.0, -2.0, 5.0, 1.0, 0.5, -0.5]) + rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0_LIN).T
+    z = x0[None, :, :2] + rng.normal(size=(k, n, 2)) * 1.0  # measurements that make the modes disagree
+    B = et.relative_model("B")
+    imm = InteractingMultipleModel([linear_mode(q) for q in Q_LEVELS], markov, [0.4, 0.6])
+    imm.compiled = compiled
+    sensor = sensors.relative_position(B, 0.2)
+    xe = np.broadcast_to(EGO_AT_REST, (n, 6)).copy()
+    pe = np.zeros((n, 6, 6))
+    state = imm.initial_state(Gaussian(x0, np.broadcast_to(P0_LIN, (n, 6, 6)).copy()), x_ego=xe, P_ego=pe)
+    peers = []
+    for i in range(n):
+        kfs = []
+        for q in Q_LEVELS:
+            f = fp.KalmanFilter(dim_x=6, dim_z=2)
+            f.F, f.Q = wnj_matrices(q, DT_LIN)
+            f.H, f.R = H_LIN, R_LIN
+            f.x, f.P = x0[i][:, None].copy(), P0_LIN.copy()
+            kfs.append(f)
+        peers.append(fp.IMMEstimator(kfs, np.array([0.4, 0.6]), markov))
+    for j in range(1, k):
+        state = imm.step(state, DT_LIN, z[j], sensor, xe, pe).state
+        for i, peer in enumerate(peers):
+            peer.predict()
+            peer.update(z[j, i][:, None])
+        assert np.allclose(state.x, [p.x[:, 0] for p in peers], rtol=0, atol=1e-9), j
+        assert np.allclose(state.P, [p.P for p in peers], rtol=0, atol=1e-9), j
+        assert np.allclose(state.mode_probabilities, [p.mu for p in peers], rtol=0, atol=1e-12), j
+    assert np.ptp(state.mode_probabilities[:, 0]) > 0.05  # the modes were told apart differently per track
