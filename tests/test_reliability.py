@@ -189,12 +189,13 @@ def test_fields_json_is_parsed_not_evaluated(private_cache, tmp_path):
     assert derive_module.derived_fields(dyn)["exact"] == dyn.field_along_ego("exact")  # from the cache now
 
 
-def test_sensor_kinematics_are_cached_and_a_forged_entry_is_rebuilt(private_cache, tmp_path):
+def test_sensor_kinematics_are_cached_and_a_forged_entry_is_rebuilt(private_cache, tmp_path, monkeypatch):
     """The sensors' relative kinematics are read from ``<key>-kinematics.json`` like the fields (a
     warm start derives nothing): a forged entry is parsed, fails and is rebuilt, never run; the
     rebuilt and the cached expressions are the derivation's."""
     import egotrack.sensors as sensors_module
 
+    monkeypatch.setattr(sensors_module, "_KINEMATICS", {})  # not what an earlier test memoised
     dyn = et.derive(target="ctrv", coordinates="mixed_ctra")
     marker = tmp_path / "PWNED"
     evil = f"__import__('pathlib').Path({str(marker)!r}).touch()"
@@ -205,7 +206,7 @@ def test_sensor_kinematics_are_cached_and_a_forged_entry_is_rebuilt(private_cach
     assert not marker.exists()
     want = sensors_module._relative_kinematics(dyn)
     assert (p, dv) == want
-    sensors_module._KINEMATICS.clear()  # the next model object reads the entry written above
+    monkeypatch.setattr(sensors_module, "_KINEMATICS", {})  # the next lookup reads the entry written above
     assert sensors_module.relative_kinematics(et.derive(target="ctrv", coordinates="mixed_ctra")) == want
 
 
