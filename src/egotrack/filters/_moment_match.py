@@ -42,6 +42,10 @@ def moment_match(w, means, covs, angles, ipsi, sign, ref_index):  # pragma: no c
     shift = np.empty(n)
     for t in range(N):
         r = ref_index[t]
+        if r < 0:  # from the end, as NumPy's indexing
+            r += K
+        if r < 0 or r >= K:
+            raise IndexError("reference: a component index out of range")
         for k in range(K):
             f = ipsi >= 0 and abs(_wrap(means[t, k, ipsi] - means[t, r, ipsi])) > math.pi / 2
             flip[k] = f

@@ -33,6 +33,7 @@ from . import _moment_match
 from .core import symmetric
 
 _NO_COVS = np.zeros((0, 0, 0, 0))
+_NO_SIGN = np.ones(0)  # no heading symmetry: the sign is never read
 
 
 def heading_symmetry(state_names: Sequence[str]) -> tuple[int, np.ndarray] | None:
@@ -121,22 +122,41 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None
     return mean, symmetric(cov)
 
 
+_ANGLE_MASKS: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
+
+
+def _angle_mask(n: int, angle_indices: Sequence[int]) -> np.ndarray:
+    """The (n,) mask of *angle_indices*, made once per state layout (read-only)."""
+    key = (n, tuple(angle_indices))
+    mask = _ANGLE_MASKS.get(key)
+    if mask is None:
+        mask = np.zeros(n, dtype=bool)
+        mask[list(angle_indices)] = True
+        mask.flags.writeable = False
+        _ANGLE_MASKS[key] = mask
+    return mask
+
+
+def _full(a, shape: tuple[int, ...]) -> np.ndarray:
+    """*a* as a C-contiguous float array of *shape* (broadcast where it is smaller)."""
+    a = np.asarray(a, dtype=float)
+    return np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape))
+
+
 def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`moment_match` in one compiled call: the arrays broadcast to their full shapes and
-    the references checked as NumPy's indexing would (the compiled loop checks nothing)."""
-    means = np.asarray(means, dtype=float)
+    """:func:`moment_match` in one compiled call: the arrays at their full shapes (the compiled
+    loop reads them as they are), a reference out of range refused there as NumPy's indexing
+    would (IndexError)."""
+    means = _full(means, np.shape(means))
     n_mix, k, n = means.shape
-    ref = np.broadcast_to(np.asarray(ref_index), (n_mix,))
-    if ref.dtype.kind not in "iu" or np.any((ref < -k) | (ref >= k)):
-        raise IndexError(f"reference: expected component indices in [-{k}, {k}), got {ref_index!r}")
-    angles = np.zeros(n, dtype=bool)
-    angles[list(angle_indices)] = True
-    ipsi, sign = (-1, np.ones(n)) if symmetry is None else (symmetry[0] % n, symmetry[1])
+    ref = np.asarray(ref_index)
+    if ref.dtype.kind not in "iu":
+        raise IndexError(f"reference: expected integer component indices, got {ref_index!r}")
+    ipsi, sign = (-1, _NO_SIGN) if symmetry is None else (symmetry[0] % n, symmetry[1])
     return _moment_match.moment_match(
-        np.ascontiguousarray(np.broadcast_to(w, (n_mix, k))), np.ascontiguousarray(means),
-        _NO_COVS if covs is None else np.ascontiguousarray(np.broadcast_to(np.asarray(covs, dtype=float),
-                                                                           (n_mix, k, n, n))),
-        angles, ipsi, np.asarray(sign, dtype=float), np.ascontiguousarray(ref % k, dtype=np.intp))
+        _full(w, (n_mix, k)), means, _NO_COVS if covs is None else _full(covs, (n_mix, k, n, n)),
+        _angle_mask(n, angle_indices), ipsi, np.asarray(sign, dtype=float),
+        np.ascontiguousarray(ref if ref.shape == (n_mix,) else np.broadcast_to(ref, (n_mix,)), dtype=np.intp))
 
 
 __all__ = ["align_branch", "difference", "heading_symmetry", "moment_match"]
