@@ -24,6 +24,13 @@ def symmetric(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
+def full_array(a, shape: tuple[int, ...]) -> np.ndarray:
+    """*a* as a C-contiguous float array of *shape*, broadcast where it is smaller: what the
+    hand-written compiled loops read (they index every entry and check nothing)."""
+    a = np.asarray(a, dtype=float)
+    return np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape))
+
+
 def reset_to_prior(x: np.ndarray, P: np.ndarray, cap: np.ndarray, prior: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Components not finite or less certain than their cap reset to their prior, uncorrelated.

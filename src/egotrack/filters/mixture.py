@@ -30,7 +30,7 @@ import numpy as np
 from ..geometry import wrap_angle
 from ..symbolic.models import is_angle_name
 from . import _moment_match
-from .core import symmetric
+from .core import full_array, symmetric
 
 _NO_COVS = np.zeros((0, 0, 0, 0))
 _NO_SIGN = np.ones(0)  # no heading symmetry: the sign is never read
@@ -137,24 +137,18 @@ def _angle_mask(n: int, angle_indices: Sequence[int]) -> np.ndarray:
     return mask
 
 
-def _full(a, shape: tuple[int, ...]) -> np.ndarray:
-    """*a* as a C-contiguous float array of *shape* (broadcast where it is smaller)."""
-    a = np.asarray(a, dtype=float)
-    return np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape))
-
-
 def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple[np.ndarray, np.ndarray]:
     """:func:`moment_match` in one compiled call: the arrays at their full shapes (the compiled
     loop reads them as they are), a reference out of range refused there as NumPy's indexing
     would (IndexError)."""
-    means = _full(means, np.shape(means))
+    means = full_array(means, np.shape(means))
     n_mix, k, n = means.shape
     ref = np.asarray(ref_index)
     if ref.dtype.kind not in "iu":
         raise IndexError(f"reference: expected integer component indices, got {ref_index!r}")
     ipsi, sign = (-1, _NO_SIGN) if symmetry is None else (symmetry[0] % n, symmetry[1])
     return _moment_match.moment_match(
-        _full(w, (n_mix, k)), means, _NO_COVS if covs is None else _full(covs, (n_mix, k, n, n)),
+        full_array(w, (n_mix, k)), means, _NO_COVS if covs is None else full_array(covs, (n_mix, k, n, n)),
         _angle_mask(n, angle_indices), ipsi, np.asarray(sign, dtype=float),
         np.ascontiguousarray(ref if ref.shape == (n_mix,) else np.broadcast_to(ref, (n_mix,)), dtype=np.intp))
 

@@ -29,7 +29,7 @@ from .. import validation as check
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _rts_backward
-from .core import Gaussian, predict, symmetric, update
+from .core import Gaussian, full_array, predict, symmetric, update
 from .ekf import ExtendedKalmanFilter
 from .mixture import difference
 from .run import History, run_filter
@@ -80,12 +80,11 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
     gain = np.swapaxes(np.linalg.solve(P_pred, A @ P[:-1]), -1, -2)
     if compiled:  # the arrays at their full shapes: the compiled loop checks nothing
         N = P.shape[1]
-        full = [np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), shape)) for a, shape in
-                ((P, P.shape), (P_pred, (K - 1, N, n, n)), (gain, (K - 1, N, n, n)))]
         means = [np.zeros((0, 0, 0))] * 2 if x is None else \
-            [np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), shape)) for a, shape in
-             ((x, (K, N, n)), (x_pred, (K - 1, N, n)))]
-        xs, Ps = _rts_backward.backward(*full, *means, np.ascontiguousarray(np.broadcast_to(angles, (N, n))))
+            [full_array(x, (K, N, n)), full_array(x_pred, (K - 1, N, n))]
+        xs, Ps = _rts_backward.backward(full_array(P, P.shape), full_array(P_pred, (K - 1, N, n, n)),
+                                        full_array(gain, (K - 1, N, n, n)), *means,
+                                        np.ascontiguousarray(np.broadcast_to(angles, (N, n))))
         return (None if x is None else xs), symmetric(Ps)
     gain_t = np.swapaxes(gain, -1, -2)
     Ps = np.empty_like(P)
