@@ -1,7 +1,7 @@
 """The study's figures (``egotrack reproduce``): example trajectories, the error over time and the
 distribution of the per-trajectory maximum error.
 
-Each figure is drawn by its own function from the arrays it shows, so that :func:`draw` can draw
+Each figure is drawn by its own function from the arrays it shows, so that :func:`drawing` can draw
 them side by side in worker processes (the main process then never imports matplotlib); the PNG
 files are the same either way.
 """
@@ -90,10 +90,6 @@ def _drawings(result: StudyResult) -> list[tuple]:
             (_max_error_distribution, {k: result.delta[k].max(axis=1) for k in keys})]
 
 
-def _call(fn, *args):
-    return fn(*args)
-
-
 @contextlib.contextmanager
 def drawing(result: StudyResult, folder: Path, workers: int = 1) -> Iterator[Callable[[], list[str]]]:
     """Start drawing the study's figures into *folder*, in up to *workers* processes at once, and
@@ -115,10 +111,10 @@ def drawing(result: StudyResult, folder: Path, workers: int = 1) -> Iterator[Cal
     """
     jobs = [(*job, folder) for job in _drawings(result)]
     if workers <= 1 or len(jobs) < 2:
-        yield lambda: [_call(*job) for job in jobs]
+        yield lambda: [fn(*args) for fn, *args in jobs]
         return
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-        futures = [pool.submit(_call, *job) for job in jobs]
+        futures = [pool.submit(*job) for job in jobs]
         yield lambda: [f.result() for f in futures]
 
 

@@ -279,7 +279,7 @@ class InteractingMultipleModel:
         #: Each mode's heading symmetry (:func:`~egotrack.filters.mixture.heading_symmetry`), or None.
         self.symmetries = tuple(heading_symmetry(mm.state_names) for mm in self.models)
         #: Moment matching in one compiled call when every mode's filter runs on the numba backend.
-        self.compiled = all(getattr(f, "backend", None) == "numba" for f in self.filters)
+        self.compiled = all(f.backend == "numba" for f in self.filters)
 
     @property
     def n_modes(self) -> int:
