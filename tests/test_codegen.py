@@ -270,6 +270,26 @@ def test_compiled_kernels_refuse_arrays_of_the_wrong_shape(tmp_path, monkeypatch
         fn(good[0].astype(np.float32), *good[1:], *_probe_outputs(n))
 
 
+@pytest.mark.parametrize("backend", gen.BACKENDS)
+def test_a_per_track_input_of_one_row_is_shared_by_every_track(tmp_path, monkeypatch, backend):
+    """A per-track input given as one row (one ego estimate for all targets) is read in place for
+    every track: the same numbers as that row repeated n times, for each input alone and for all
+    of them at once; n comes from the outputs."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    fn = gen.cached_kernels("probe-one-row", lambda: [_ir_probe()], backend=backend)["probe"]
+    n = 5
+    args = _probe_inputs(n, np.random.default_rng(4))
+    tracked = [0, 1, 2, 4]  # v, t, M, flag (c is shared by kind)
+    for which in [[k] for k in tracked] + [tracked]:
+        one = [a[:1] if k in which else a for k, a in enumerate(args)]
+        repeated = [np.repeat(a[:1], n, axis=0) if k in which else a for k, a in enumerate(args)]
+        want, got = _probe_outputs(n), _probe_outputs(n)
+        fn(*repeated, *want)
+        fn(*one, *got)
+        for w, g in zip(want, got, strict=True):
+            np.testing.assert_array_equal(g, w)
+
+
 def test_a_form_only_numpy_prints_still_runs_on_the_numpy_backend(tmp_path, monkeypatch):
     """sinc has a NumPy form but no LLVM one: the NumPy backend builds and runs the kernel (the
     compiled text is not stored), and the numba backend says what it cannot print and where to

@@ -124,6 +124,39 @@ def test_fused_step_equals_the_reference_equations(name, sensor_kind, backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("sensor_kind", ["position", "radar"])
+def test_one_ego_for_every_target_is_read_in_place_with_the_same_numbers(sensor_kind, backend):
+    """The tracker's case: one ego estimate (a broadcast view, and one P_ego) for all N targets.
+    The kernels read its single row for every track instead of a copy per track; the step,
+    predict and update equal the reference given the ego repeated N times, and the views given
+    are left as they were."""
+    rng = np.random.default_rng(11)
+    m, ekf = _filter("C", backend)
+    sensor = sensors.relative_position(m, [0.4, 0.6]) if sensor_kind == "position" else sensors.radar(m, 0.5, 0.01,
+                                                                                                       0.3)
+    n = 9
+    state = _states(m, n, rng)
+    ego, ego_z = _ego(1, rng)[0], _ego(1, rng)[0]
+    shared, shared_z = np.broadcast_to(ego, (n, 6)), np.broadcast_to(ego_z, (n, 6))
+    tiled, tiled_z = np.tile(ego, (n, 1)), np.tile(ego_z, (n, 1))
+    dt = rng.uniform(0.01, 0.2, n)
+    mask = rng.uniform(size=n) > 0.3
+    z = sensor.h(m.transition(state.x, tiled, dt), tiled_z) + rng.normal(size=(n, sensor.dim)) * 0.05
+    z[~mask] = np.nan
+    fused = ekf.step(state, dt, z, sensor, shared, P_EGO, x_ego_z=shared_z, P_ego_z=P_EGO, mask=mask)
+    _same_update(fused, reference_step(ekf, state, dt, z, sensor, tiled, P_EGO, tiled_z, P_EGO, mask))
+    one = Gaussian(shared, np.broadcast_to(P_EGO, (n, 6, 6)))  # the ego estimator's Gaussian, broadcast
+    prior = ekf.predict(state, dt, one)
+    F, A, Q = ekf.process.terms(state.x, dt, tiled, P_EGO)
+    ref_prior = core.predict(F, A, state.P, Q, ekf.angle_indices)
+    _close(prior.x, ref_prior.x, "predicted x")
+    _close(prior.P, ref_prior.P, "predicted P")
+    apart = ekf.update(prior, z, sensor, shared_z, P_EGO, mask=mask)
+    _same_update(apart, reference_step(ekf, prior, None, z, sensor, tiled_z, P_EGO, mask=mask, update_only=True))
+    assert np.array_equal(shared, tiled) and np.array_equal(shared_z, tiled_z)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_global_baseline_and_ego_estimator_kernels_equal_the_reference(backend):
     rng = np.random.default_rng(5)
     est = EgoEstimator()

@@ -312,7 +312,7 @@ def cached_functions(key: str, build: Callable[[], Sequence[Kernel]], names: Seq
 def _allocating(kernels: KernelSet, name: str) -> Callable:
     spec = kernels.spec[name]
     kinds = [kind for _, kind, _ in spec["inputs"]]
-    first = next(i for i, kind in enumerate(kinds) if kind in ("rows", "vector", "matrix"))
+    tracked = [i for i, kind in enumerate(kinds) if kind in ("rows", "vector", "matrix")]
     shapes = [tuple(shape) for _, shape in spec["outputs"]]
     compiled: list[Callable] = []
 
@@ -320,7 +320,7 @@ def _allocating(kernels: KernelSet, name: str) -> Callable:
         if not compiled:
             compiled.append(kernels[name])
         arrays = [np.ascontiguousarray(a, dtype=float) for a in args]
-        n = arrays[first].shape[0]
+        n = next((m for m in (arrays[i].shape[0] for i in tracked) if m != 1), 1)  # one row: shared by all
         outs = [np.empty((n, *shape)) for shape in shapes]
         compiled[0](*arrays, *outs)
         return tuple(outs)

@@ -231,13 +231,5 @@ def read_entries(kernel: Kernel) -> list[tuple[Input, list[tuple[int, sp.Symbol]
     return reads
 
 
-def first_tracked(kernel: Kernel) -> int:
-    """The index of the kernel's first per-track input (its length is the kernel's N)."""
-    for k, inp in enumerate(kernel.inputs):
-        if inp.kind in ("rows", "vector", "matrix"):
-            return k
-    raise ValueError(f"kernel {kernel.name}: no per-track input to take N from")
-
-
-__all__ = ["Finite", "Input", "Kernel", "KernelBuilder", "Output", "Positive", "Select", "Wrap", "first_tracked",
+__all__ = ["Finite", "Input", "Kernel", "KernelBuilder", "Output", "Positive", "Select", "Wrap",
            "read_entries", "used_symbols"]

@@ -15,10 +15,12 @@ per-track loop printer it replaces compiled to): IEEE division (x/0 = inf, 0/0 =
 ``math`` functions from LLVM's intrinsics or the C library, Python's float modulo for the angle
 wrap, and the "contract" flag (fused multiply-add) on every add, subtract and multiply.
 
-The function printed has the signature ``i64 symbol(i64 n, double* a0, double* a1, ...)``:
-``n`` tracks, one pointer per input and output in the kernel's order (C-contiguous float64
-arrays), returning the number of tracks whose counted expression is nonzero (0 when the kernel
-counts nothing).
+The function printed has the signature ``i64 symbol(i64 n, i64 s0, ..., double* a0, double* a1,
+...)``: ``n`` tracks; per per-track input, in order, its step in entries from one track to the
+next (its width, or 0 for an input of one row that every track shares: one ego estimate for all
+targets, read in place instead of copied N times); one pointer per input and output in the
+kernel's order (C-contiguous float64 arrays). It returns the number of tracks whose counted
+expression is nonzero (0 when the kernel counts nothing).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import math
 import llvmlite.ir as ir
 import sympy as sp
 
-from .ir import Finite, Kernel, Positive, Select, Wrap, first_tracked, read_entries
+from .ir import Finite, Kernel, Positive, Select, Wrap, read_entries
 from .printers import arguments, square_root
 
 _D = ir.DoubleType()
@@ -227,13 +229,16 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     """The LLVM IR text of *kernel* as the function *symbol* (module docstring)."""
     module = ir.Module(name=symbol)
     n_args = len(kernel.inputs) + len(kernel.outputs)
-    fn = ir.Function(module, ir.FunctionType(_I64, [_I64] + [_PTR] * n_args), name=symbol)
+    tracked = [inp.name for inp in kernel.inputs if inp.kind in _TRACKED]
+    fn = ir.Function(module, ir.FunctionType(_I64, [_I64] * (1 + len(tracked)) + [_PTR] * n_args), name=symbol)
     # weak_odr, not linkonce_odr: LLVM's linker drops a link-once definition nothing references yet
     # (the calling function is added after it), and a weak one may exist in several compiled
     # functions (the symbol names the text's hash, so every definition is the same)
     fn.linkage = "weak_odr"
     fn.attributes.add("noinline")  # one copy, called once per kernel call (inlined, LLVM kept a second)
-    n, *pointers = fn.args
+    n, *rest = fn.args
+    steps = dict(zip(tracked, rest, strict=False))  # each per-track input's entries per track: its width, or 0
+    pointers = rest[len(tracked):]
     by_input = dict(zip((i.name for i in kernel.inputs), pointers, strict=False))
     out_pointers = pointers[len(kernel.inputs):]
     entry, cond, body, done = (fn.append_basic_block(s) for s in ("entry", "cond", "body", "done"))
@@ -259,7 +264,7 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     em = _Emitter(b, track)
     for inp, entries in reads:  # this track's inputs: every read before any write (outputs may alias them)
         if inp.kind in _TRACKED:
-            base = b.mul(i, ir.Constant(_I64, math.prod(_SHAPES[inp.kind](inp.width))))
+            base = b.mul(i, steps[inp.name])
             for pos, sym in entries:
                 track[sym] = b.load(b.gep(by_input[inp.name], [b.add(base, ir.Constant(_I64, pos))]))
     for sym, expr in kernel.statements:
@@ -304,10 +309,13 @@ def kernel_symbol(kernel: Kernel) -> tuple[str, str]:
     return symbol, draft.replace('"egotrack_kernel"', f'"{symbol}"')  # llvmlite quotes every name
 
 
-def linked(symbol: str, text: str, arity: int, first: int, counts: bool):
+def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], ...], first_output: int,
+           counts: bool):
     """A numba intrinsic of *arity* array arguments that calls the LLVM function *symbol* (IR
     *text*, linked into the calling function's code library) on them, with ``n`` the length of
-    argument *first*; it returns the count (int64) if *counts*, else nothing."""
+    argument *first_output* and, per (argument, entries per track) in *tracked*, the step 0 where
+    that argument has one row (shared by every track), else its entries per track; it returns the
+    count (int64) if *counts*, else nothing."""
     import llvmlite.binding as llvm
     from numba import types
     from numba.core import cgutils
@@ -317,9 +325,14 @@ def linked(symbol: str, text: str, arity: int, first: int, counts: bool):
         module = llvm.parse_assembly(text)
         module.triple, module.data_layout = builder.module.triple, builder.module.data_layout
         context.active_code_library.add_llvm_module(module)
-        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_I64, [_I64] + [_PTR] * arity), symbol)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_I64, [_I64] * (1 + len(tracked))
+                                                                            + [_PTR] * arity), symbol)
         views = [context.make_array(t)(context, builder, a) for t, a in zip(signature.args, args, strict=True)]
-        count = builder.call(fn, [builder.extract_value(views[first].shape, 0), *(v.data for v in views)])
+        one, zero = ir.Constant(_I64, 1), ir.Constant(_I64, 0)
+        steps = [builder.select(builder.icmp_signed("==", builder.extract_value(views[k].shape, 0), one), zero,
+                                ir.Constant(_I64, width)) for k, width in tracked]
+        count = builder.call(fn, [builder.extract_value(views[first_output].shape, 0), *steps,
+                                  *(v.data for v in views)])
         return count if counts else context.get_dummy_value()
 
     def typer(typingctx, *arrays):
@@ -338,6 +351,23 @@ def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
             + [(o.name, ("n", *o.shape)) for o in kernel.outputs])
 
 
+def _shape_tests(kernel: Kernel, shapes: list[tuple[str, tuple]]) -> str:
+    """The test (Python source) that an argument's shape is wrong: outputs have the first output's
+    n rows; a per-track input n, or one row that every track shares."""
+    first = kernel.outputs[0].name
+    tracked = {i.name for i in kernel.inputs if i.kind in _TRACKED}
+    tests = []
+    for name, shape in shapes:
+        for d, size in enumerate(shape):
+            if (name, d) == (first, 0):
+                continue  # it is n
+            if name in tracked and d == 0:
+                tests.append(f"({name}.shape[0] != n and {name}.shape[0] != 1)")
+            else:
+                tests.append(f"{name}.shape[{d}] != {size}")
+    return " or ".join(tests) or "False"
+
+
 def numba_module(kernels, head: str = "") -> str:
     """A module text defining every kernel as a numba-compilable function of its arrays (inputs,
     then outputs): it checks their shapes (the LLVM function indexes with the declared widths and
@@ -348,13 +378,15 @@ def numba_module(kernels, head: str = "") -> str:
         symbol, text = kernel_symbol(k)
         counts = k.counted is not None
         params = ", ".join(arguments(k))
-        call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {first_tracked(k)}, {counts})"
+        tracked = tuple((j, math.prod(_SHAPES[inp.kind](inp.width))) for j, inp in enumerate(k.inputs)
+                        if inp.kind in _TRACKED)
+        call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {tracked}, {len(k.inputs)}, {counts})"
         shapes = _shapes(k)
-        first = k.inputs[first_tracked(k)].name  # whose length n is: nothing to test there
-        tests = " or ".join(f"{name}.shape[{d}] != {size}" for name, shape in shapes for d, size in enumerate(shape)
-                            if (name, d) != (first, 0)) or "False"
+        first = k.outputs[0].name  # whose length n is
+        tests = _shape_tests(k, shapes)
         message = f"{k.name}: expected arrays of shapes " + ", ".join(
-            f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + " (n tracks)"
+            f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + \
+            " (n tracks; an input may have one row for all)"
         body = f"{'return ' if counts else ''}_{k.name}_ir({params})"
         lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):",
                   f"    n = {first}.shape[0]",

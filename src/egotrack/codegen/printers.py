@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from sympy.printing.numpy import NumPyPrinter
 
-from .ir import Finite, Kernel, Positive, Select, Wrap, first_tracked, read_entries
+from .ir import Finite, Kernel, Positive, Select, Wrap, read_entries
 
 
 def square_root(exp) -> int:
@@ -153,10 +153,9 @@ def numpy_source(kernel: Kernel) -> str:
     lines += ["    " + ln for ln in shared + tracked]
     lines += [f"    {s} = {printer.doprint(e)}" for s, e in kernel.statements]
     lines += ["    " + ln for ln in _writes(kernel, printer)]
-    if kernel.counted is not None:
-        first = kernel.inputs[first_tracked(kernel)].name
+    if kernel.counted is not None:  # over the first output's n tracks (an input may have one row for all)
         lines.append(f"    return int(numpy.count_nonzero(numpy.broadcast_to({printer.doprint(kernel.counted)}, "
-                     f"{first}.shape[:1])))")
+                     f"{kernel.outputs[0].name}.shape[:1])))")
     return "\n".join(lines) + "\n"
 
 
