@@ -288,6 +288,13 @@ def test_a_per_track_input_of_one_row_is_shared_by_every_track(tmp_path, monkeyp
         fn(*one, *got)
         for w, g in zip(want, got, strict=True):
             np.testing.assert_array_equal(g, w)
+    # the allocating wrappers pass a broadcast view (strides 0 along the tracks) as its one row
+    alloc = gen.cached_functions("probe-one-row", lambda: [_ir_probe()], ["probe"], backend=backend)["probe"]
+    views = [np.broadcast_to(a[:1], a.shape) if k in tracked[:3] else a for k, a in enumerate(args)]
+    full = [np.ascontiguousarray(v) for v in views]
+    assert all(v.strides[0] == 0 for v in views[:3])
+    for w, g in zip(alloc(*full), alloc(*views), strict=True):
+        np.testing.assert_array_equal(g, w)
 
 
 def test_a_form_only_numpy_prints_still_runs_on_the_numpy_backend(tmp_path, monkeypatch):

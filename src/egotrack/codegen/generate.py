@@ -309,6 +309,16 @@ def cached_functions(key: str, build: Callable[[], Sequence[Kernel]], names: Seq
     return {name: _allocating(kernels, name) for name in names}
 
 
+def track_rows(a) -> np.ndarray:
+    """A per-track kernel input as C-contiguous float64; an array that repeats one row for every
+    track (a broadcast view: one ego estimate, or one covariance, for all targets) as that row
+    alone, which the kernels read in place for every track instead of a copy per track."""
+    a = np.asarray(a)
+    if a.ndim and a.shape[0] > 1 and a.strides[0] == 0:
+        a = a[:1]
+    return np.ascontiguousarray(a, dtype=float)
+
+
 def _allocating(kernels: KernelSet, name: str) -> Callable:
     spec = kernels.spec[name]
     kinds = [kind for _, kind, _ in spec["inputs"]]
@@ -319,7 +329,7 @@ def _allocating(kernels: KernelSet, name: str) -> Callable:
     def run(*args):
         if not compiled:
             compiled.append(kernels[name])
-        arrays = [np.ascontiguousarray(a, dtype=float) for a in args]
+        arrays = [track_rows(a) if k in tracked else np.ascontiguousarray(a, dtype=float) for k, a in enumerate(args)]
         n = next((m for m in (arrays[i].shape[0] for i in tracked) if m != 1), 1)  # one row: shared by all
         outs = [np.empty((n, *shape)) for shape in shapes]
         compiled[0](*arrays, *outs)
@@ -330,4 +340,4 @@ def _allocating(kernels: KernelSet, name: str) -> Callable:
 
 
 __all__ = ["BACKENDS", "KernelCacheWarning", "KernelSet", "cached_functions", "cached_kernels", "default_backend",
-           "kernel"]
+           "kernel", "track_rows"]

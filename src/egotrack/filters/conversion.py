@@ -232,9 +232,10 @@ class StateConversion:
         if self.identity:
             return (x, P, P) if cross else (x, P)
         ego = ()
-        if self.needs_ego:  # the kernel's P_ego input
+        if self.needs_ego:  # the kernel's P_ego input: one for all tracks is passed as one row
             n_ego = x_ego.shape[1]
-            ego = (np.broadcast_to(np.zeros((n_ego, n_ego)) if P_ego is None else P_ego, (x.shape[0], n_ego, n_ego)),)
+            pe = np.zeros((n_ego, n_ego)) if P_ego is None else P_ego
+            ego = (pe[None] if pe.ndim == 2 else pe,)
         with np.errstate(divide="ignore", invalid="ignore"):  # the NumPy backend: NaN where undefined
             y, Py, C = self._moments(x, P, x_ego, *ego)
         y, Py, reset = reset_to_prior(y, Py, self._cap, self._prior)

@@ -28,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import validation as check
+from ..codegen.generate import track_rows
 from ..compiled.global_model import GlobalTransition
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
@@ -192,13 +193,6 @@ def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
 
-def _rows(a) -> np.ndarray:
-    """A per-track kernel input: C-contiguous float64, and an array that repeats one row for every
-    track (a broadcast view: one ego estimate, or one covariance, for all targets) as that row
-    alone, which the kernels read in place for every track instead of a copy per track."""
-    if a.ndim and a.shape[0] > 1 and a.strides[0] == 0:
-        a = a[:1]
-    return np.ascontiguousarray(a, dtype=float)
 
 
 def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True):
@@ -353,14 +347,14 @@ class ExtendedKalmanFilter:
         return self._pairs[key]
 
     def _time_inputs(self, state: Gaussian, h, xe, pe) -> list:
-        args = [state.x, state.P, h] if state.checked else [_rows(state.x), _rows(state.P), h]
+        args = [state.x, state.P, h] if state.checked else [track_rows(state.x), track_rows(state.P), h]
         if self.process.n_ego:
-            args.append(_rows(xe))
+            args.append(track_rows(xe))
             if self.process.input_noise:
-                args.append(_rows(pe))
+                args.append(track_rows(pe))
         args.append(self._V)
         if self.process.extra_noise is not None:
-            args.append(_rows(self._extra(state.x, xe, h)))
+            args.append(track_rows(self._extra(state.x, xe, h)))
         return args
 
     @staticmethod
@@ -368,11 +362,11 @@ class ExtendedKalmanFilter:
         """The ego state at the measurement (and its covariance) for a sensor that sees the ego."""
         if not sensor.n_aux:
             return []
-        return [_rows(xu)] if pu is None else [_rows(xu), _rows(pu)]
+        return [track_rows(xu)] if pu is None else [track_rows(xu), track_rows(pu)]
 
     def _measurement_inputs(self, sensor: Sensor, z, mask_floats, xu, pu) -> list:
         # R: float64, C-contiguous (the Sensor made it so)
-        return [_rows(z), mask_floats, *self._aux_inputs(sensor, xu, pu), sensor.R]
+        return [track_rows(z), mask_floats, *self._aux_inputs(sensor, xu, pu), sensor.R]
 
     def _failed(self, prior: Gaussian, x, P, status) -> np.ndarray:
         """After a kernel reported tracks it could not update (status != 0): refuse the call for a
@@ -412,7 +406,7 @@ class ExtendedKalmanFilter:
         x, P, innov, S = np.empty((n, nx)), np.empty((n, nx, nx)), np.empty((n, mdim)), np.empty((n, mdim, mdim))
         nis, ll, status = np.empty(n), np.empty(n), np.empty(n)
         if time_args is None:
-            time_args = [state.x, state.P] if state.checked else [_rows(state.x), _rows(state.P)]
+            time_args = [state.x, state.P] if state.checked else [track_rows(state.x), track_rows(state.P)]
         every = self._every.get(n)
         shared = every is not None and m is every.mask  # no mask given: the cached read-only arrays
         floats = every.floats if shared else m.astype(float)
@@ -420,7 +414,7 @@ class ExtendedKalmanFilter:
             failed = fn(*time_args, *self._measurement_inputs(sensor, z, floats, xu, pu), x, P, innov, S, nis, ll,
                         status)
         else:  # the common case, without building the argument list
-            failed = fn(*time_args, z if z.flags.c_contiguous else _rows(z), floats, sensor.R, x, P, innov, S, nis, ll,
+            failed = fn(*time_args, z if z.flags.c_contiguous else _c(z), floats, sensor.R, x, P, innov, S, nis, ll,
                         status)
         if failed:  # the kernels return the number of tracks whose status is not 0
             codes = self._failed(state, x, P, status)
@@ -566,7 +560,7 @@ class ExtendedKalmanFilter:
                 self.n, self._sensor_spec(sensor, pu is not None), self.backend)["measurement"]
         m = sensor.dim
         z_pred, S, H = np.empty((n, m)), np.empty((n, m, m)), np.empty((n, m, self.n))
-        args = [state.x, state.P] if state.checked else [_rows(state.x), _rows(state.P)]
+        args = [state.x, state.P] if state.checked else [track_rows(state.x), track_rows(state.P)]
         fn(*args, *self._aux_inputs(sensor, xu, pu), sensor.R, z_pred, S, H)
         return MeasurementPrediction(z_pred, S, H)
 
