@@ -812,3 +812,23 @@ def test_imm_is_filterpys_imm_estimator_on_a_linear_task(compiled):
         assert np.allclose(state.P, [p.P for p in peers], rtol=0, atol=1e-9), j
         assert np.allclose(state.mode_probabilities, [p.mu for p in peers], rtol=0, atol=1e-12), j
     assert np.ptp(state.mode_probabilities[:, 0]) > 0.05  # the modes were told apart differently per track
+
+
+def test_the_imm_smoothers_gain_of_a_row_does_not_depend_on_the_other_rows():
+    """G = C P⁻¹ per row: one exactly singular P in the batch takes the pseudo-inverse for its own
+    row only; a nearly singular neighbour keeps its solve, the same bits as alone (the study's
+    results must not depend on how its trajectories are split into tasks)."""
+    from egotrack.filters.imm_smoother import _gain
+
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(3, 4, 4))
+    P = A @ np.swapaxes(A, 1, 2)
+    P[1] = np.diag([2.0, 1.0, 0.0, 0.0])  # singular (a rank-deficient converted prediction)
+    u = np.linalg.qr(rng.normal(size=(4, 4)))[0]
+    P[2] = u @ np.diag([1.0, 1e-3, 1e-9, 1e-13]) @ u.T  # nearly singular, not exactly
+    C = rng.normal(size=(3, 4, 4)) @ P  # in the range of P
+    G = _gain(C, P)
+    for r in (0, 2):
+        np.testing.assert_array_equal(G[r], _gain(C[r:r + 1], P[r:r + 1])[0])
+    np.testing.assert_allclose(G[1], C[1] @ np.linalg.pinv(P[1], hermitian=True), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(G[1] @ P[1], C[1], atol=1e-12)

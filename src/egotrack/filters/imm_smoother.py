@@ -87,12 +87,23 @@ def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarr
 def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
     """G = C P_pred^-1 from the solve P_pred G^T = C^T (P_pred symmetric); where P_pred is singular
     (a converted prediction can be: at zero speed C's velocity converts to a B velocity of rank
-    one) its pseudo-inverse, which is exact there because C lies in the range of P_pred."""
+    one) its pseudo-inverse, which is exact there because C lies in the range of P_pred.
+
+    Row by row: a singular P_pred takes the pseudo-inverse for its own row only, so that no row's
+    gain depends on the other rows of the batch (a pseudo-inverse for every row, once one was
+    singular, truncated the small singular values of nearly singular neighbours too, and made the
+    study's IMM smoother depend on how its trajectories were split into tasks)."""
     Ct = np.swapaxes(C, 1, 2)
     try:
         return np.swapaxes(np.linalg.solve(P_pred, Ct), 1, 2)
-    except np.linalg.LinAlgError:
-        return C @ np.linalg.pinv(P_pred, hermitian=True)
+    except np.linalg.LinAlgError:  # some P_pred singular: each row on its own (the same LAPACK solve)
+        G = np.empty(C.shape)
+        for r in range(C.shape[0]):
+            try:
+                G[r] = np.linalg.solve(P_pred[r], Ct[r]).T
+            except np.linalg.LinAlgError:
+                G[r] = C[r] @ np.linalg.pinv(P_pred[r], hermitian=True)
+        return G
 
 
 def _pair_probabilities(imm: InteractingMultipleModel, mu: np.ndarray, mu_next: np.ndarray) -> np.ndarray:
