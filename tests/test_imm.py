@@ -815,20 +815,32 @@ def test_imm_is_filterpys_imm_estimator_on_a_linear_task(compiled):
 
 
 def test_the_imm_smoothers_gain_of_a_row_does_not_depend_on_the_other_rows():
-    """G = C P⁻¹ per row: one exactly singular P in the batch takes the pseudo-inverse for its own
-    row only; a nearly singular neighbour keeps its solve, the same bits as alone (the study's
-    results must not depend on how its trajectories are split into tasks)."""
-    from egotrack.filters.imm_smoother import _gain
+    """G = C P⁻¹ per row: an exactly singular P, and one singular but for rounding (a converted
+    prediction's rank-deficient velocity: smallest eigenvalue 1e-17 of the largest), take the
+    pseudo-inverse for their own rows only, a bounded gain with G P = C; a regular but poorly
+    conditioned neighbour (1e-9) keeps its solve, the same bits as alone; a non-finite row gives
+    NaN (the study's results must not depend on how its trajectories are split into tasks)."""
+    from egotrack.filters.imm_smoother import SINGULAR_RTOL, _gain
 
     rng = np.random.default_rng(8)
-    A = rng.normal(size=(3, 4, 4))
-    P = A @ np.swapaxes(A, 1, 2)
-    P[1] = np.diag([2.0, 1.0, 0.0, 0.0])  # singular (a rank-deficient converted prediction)
     u = np.linalg.qr(rng.normal(size=(4, 4)))[0]
-    P[2] = u @ np.diag([1.0, 1e-3, 1e-9, 1e-13]) @ u.T  # nearly singular, not exactly
-    C = rng.normal(size=(3, 4, 4)) @ P  # in the range of P
+    A = rng.normal(size=(5, 4, 4))
+    P = A @ np.swapaxes(A, 1, 2)
+    P[1] = np.diag([2.0, 1.0, 0.0, 0.0])  # exactly singular
+    P[2] = u @ np.diag([900.0, 25.0, 1.0, 900.0 * 1e-9]) @ u.T  # regular, condition 1e9
+    P[3] = u @ np.diag([900.0, 25.0, 1.0, 900.0 * 1e-17]) @ u.T  # singular but for rounding
+    C = rng.normal(size=(5, 4, 4)) @ np.where(np.arange(5)[:, None, None] == 3,
+                                              u @ np.diag([900.0, 25.0, 1.0, 0.0]) @ u.T, P)  # in the range of P
+    C[3] += 1e-10 * np.abs(C[3]).max() * np.outer(rng.normal(size=4), u[:, 3])  # rounding out of the range
+    P[4, 0, 0] = np.nan
+    assert np.abs(np.linalg.solve(P[3], C[3].T)).max() > 1e4 * np.abs(C[3]).max()  # what a plain solve gives
     G = _gain(C, P)
     for r in (0, 2):
         np.testing.assert_array_equal(G[r], _gain(C[r:r + 1], P[r:r + 1])[0])
-    np.testing.assert_allclose(G[1], C[1] @ np.linalg.pinv(P[1], hermitian=True), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(G[1] @ P[1], C[1], atol=1e-12)
+        np.testing.assert_array_equal(G[r], np.linalg.solve(P[r], C[r].T).T)
+    for r in (1, 3):
+        np.testing.assert_allclose(G[r], C[r] @ np.linalg.pinv(P[r], rtol=SINGULAR_RTOL, hermitian=True),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(G[r] @ P[r], C[r], atol=1e-9 * np.abs(C[r]).max())
+    assert np.abs(G[3]).max() < 10 * np.abs(C[3]).max()
+    assert np.all(np.isnan(G[4]))

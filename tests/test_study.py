@@ -294,3 +294,17 @@ def test_observability_columns_and_command(tmp_path, capsys):
     gv = data["global_vs_relative"]
     assert gv["global_final_median_m2"] > gv["relative_C_final_median_m2"]
     assert (tmp_path / "o" / "observability.png").stat().st_size > 1000
+
+
+def test_the_imm_smoother_improves_on_the_filter_at_the_first_step():
+    """At step 0 the IMM smoother pairs a mode's estimate with a converted prediction whose
+    covariance is singular but for rounding (C's velocity at the two-point start converts to a B
+    velocity of rank one). A plain solve there gave gains of rounding noise and smoothed
+    positions kilometres off (20 m on average in one trajectory of six over 20 s); with the
+    pseudo-inverse the smoother is, on average over the trajectories, better than the filter at
+    every step but the last (where the two are one estimate), as it should be."""
+    r = run_study(small(duration_s=2.0), workers=1)
+    filt, smooth = r.imm["delta"].mean(axis=0), r.imm["smooth_delta"].mean(axis=0)
+    assert np.all(np.isfinite(smooth))
+    assert np.all(smooth[:-1] < filt[:-1]), (smooth[:5], filt[:5])
+    assert smooth[-1] == filt[-1]

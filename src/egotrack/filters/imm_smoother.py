@@ -84,26 +84,35 @@ def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarr
     return prediction.x, prediction.P, cross @ np.swapaxes(A, 1, 2)
 
 
+#: A predicted covariance whose smallest eigenvalue is below this fraction of its largest counts as
+#: singular (:func:`_gain`). Rounding leaves about 1e-16 of the largest in every eigenvalue of a
+#: rank-deficient converted prediction (measured: 3.4e-16 against 901 in the study); the process
+#: noise keeps the real ones above about 1e-9 of it (40 ms jerk steps).
+SINGULAR_RTOL = 1e-12
+
+
 def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
     """G = C P_pred^-1 from the solve P_pred G^T = C^T (P_pred symmetric); where P_pred is singular
     (a converted prediction can be: at zero speed C's velocity converts to a B velocity of rank
     one) its pseudo-inverse, which is exact there because C lies in the range of P_pred.
 
-    Row by row: a singular P_pred takes the pseudo-inverse for its own row only, so that no row's
-    gain depends on the other rows of the batch (a pseudo-inverse for every row, once one was
-    singular, truncated the small singular values of nearly singular neighbours too, and made the
-    study's IMM smoother depend on how its trajectories were split into tasks)."""
+    Singular means numerically: the smallest eigenvalue below ``SINGULAR_RTOL`` of the largest.
+    A solve with such a matrix does not fail but returns a gain of rounding noise (entries of 796
+    and a smoothed position 2.8 km off, in the study's IMM smoother at step 0). Row by row: no
+    row's gain depends on the other rows of the batch. Rows that are not finite get NaN."""
+    finite = np.isfinite(P_pred).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2))
+    regular = np.zeros(len(P_pred), dtype=bool)
+    if np.any(finite):
+        w = np.linalg.eigvalsh(P_pred[finite])  # ascending
+        regular[finite] = w[:, 0] > SINGULAR_RTOL * np.abs(w[:, -1])
     Ct = np.swapaxes(C, 1, 2)
-    try:
+    if np.all(regular):
         return np.swapaxes(np.linalg.solve(P_pred, Ct), 1, 2)
-    except np.linalg.LinAlgError:  # some P_pred singular: each row on its own (the same LAPACK solve)
-        G = np.empty(C.shape)
-        for r in range(C.shape[0]):
-            try:
-                G[r] = np.linalg.solve(P_pred[r], Ct[r]).T
-            except np.linalg.LinAlgError:
-                G[r] = C[r] @ np.linalg.pinv(P_pred[r], hermitian=True)
-        return G
+    G = np.full(C.shape, np.nan)
+    G[regular] = np.swapaxes(np.linalg.solve(P_pred[regular], Ct[regular]), 1, 2)
+    singular = finite & ~regular
+    G[singular] = C[singular] @ np.linalg.pinv(P_pred[singular], rtol=SINGULAR_RTOL, hermitian=True)
+    return G
 
 
 def _pair_probabilities(imm: InteractingMultipleModel, mu: np.ndarray, mu_next: np.ndarray) -> np.ndarray:
@@ -170,8 +179,9 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
         xf, Pf = xs[i][:-1].reshape(rows, dims[i]), Ps[i][:-1].reshape(rows, dims[i], dims[i])
         for j in range(m):
             xp, Pp, C = _pair_predictions(imm, i, j, xf, Pf, h, xe, pe, xs[j][:-1].reshape(rows, dims[j]))
+            # the gains depend on the forward run only: one batched solve per pair for every step
             pred[i, j] = (xp.reshape(k_steps - 1, n, dims[j]), Pp.reshape(k_steps - 1, n, dims[j], dims[j]),
-                          C.reshape(k_steps - 1, n, dims[i], dims[j]))
+                          _gain(C, Pp).reshape(k_steps - 1, n, dims[i], dims[j]))
     mu_s = mu.copy()
     out_x, out_P = np.empty_like(history.x), np.empty_like(history.P)
     out_x[-1], out_P[-1] = history.x[-1], history.P[-1]
@@ -189,12 +199,11 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
         for i in range(m):
             cand_x, cand_P = [], []
             for j in range(m):
-                xp, Pp, C = (a[k] for a in pred[i, j])
+                xp, Pp, G = (a[k] for a in pred[i, j])
                 x_next, P_next = xs[j][k + 1], Ps[j][k + 1]
                 if not imm.conversion(i, j).identity:  # a converted prediction: take x_next to its branch
                     x_next, P_next = align_branch(x_next, xp, imm.symmetries[j], P_next)
                 diff = difference(x_next, xp, imm.models[j].angle_indices)
-                G = _gain(C, Pp)
                 x_ij = xs[i][k] + np.einsum("nab,nb->na", G, diff)
                 for a in imm.models[i].angle_indices:
                     x_ij[:, a] = wrap_angle(x_ij[:, a])
