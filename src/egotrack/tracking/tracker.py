@@ -137,8 +137,9 @@ class _Book:
 
 class _Ego:
     """One scan's ego estimate, checked once by the tracker, in the form the filter takes for
-    *n* tracks: a checked :class:`~egotrack.filters.Gaussian` of one row per track (which the
-    filter does not check again), built once per track count; without P_ego the mean alone."""
+    *n* tracks: a checked :class:`~egotrack.filters.Gaussian` of one row per track (read-only
+    broadcast views, which the filter does not check again), built once per track count; without
+    P_ego the mean alone."""
 
     def __init__(self, x: np.ndarray | None, P: np.ndarray | None):
         self.x, self.P = x, P
@@ -152,8 +153,9 @@ class _Ego:
                 tiles = (None, self.P)
             elif self.P is None:
                 tiles = (np.broadcast_to(self.x, (n, self.x.size)), None)
-            else:
-                tiles = (frozen(np.repeat(self.x[None], n, axis=0), np.repeat(self.P[None], n, axis=0)), None)
+            else:  # broadcast views: the filters' kernels read the one row in place for every track
+                tiles = (frozen(np.broadcast_to(self.x, (n, self.x.size)), np.broadcast_to(self.P, (n, *self.P.shape))),
+                         None)
             self._tiles[n] = tiles
         return tiles
 
