@@ -365,6 +365,28 @@ def _sensor_jacobian(sensor: Sensor, x_rel: np.ndarray, x_ego: np.ndarray) -> np
     return sensor.evaluate(x_rel, x_ego if sensor.n_aux else None)[1]
 
 
+def local_linearization(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any) -> tuple[np.ndarray, Any]:
+    """(A, H) of :func:`analyze`'s local form: the model's Jacobians A_k at the states (N, n, n)
+    and H as given or, for a Sensor, its Jacobian there (N, m, n).
+
+    Parameters
+    ----------
+    model, x_rel, x_ego, dt, H
+        As for :func:`analyze` (``form="local"``).
+
+    Returns
+    -------
+    tuple
+        ``(A, H)``, what :func:`observability_matrix` takes.
+    """
+    if not hasattr(model, "jacobians") or not hasattr(model, "state_names"):
+        raise InputError(f"model: expected a RelativeModel, got {type(model).__name__}")
+    xr = check.batch("x_rel", x_rel, model.n)
+    xe = check.batch("x_ego", x_ego, model.n_ego, xr.shape[0])
+    A = model.jacobians(xr, xe, dt)[0]
+    return A, (_sensor_jacobian(H, xr, xe) if isinstance(H, Sensor) else H)
+
+
 def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, blocks: int | None = None,
             form: Form = "local", rtol: float | None = None, *, directions: bool = True) -> ObservabilityReport:
     """Observability of *model* at given states (sec_numerical_observability_analysis).
@@ -423,10 +445,7 @@ def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, 
         raise InputError(f"model: expected a RelativeModel, got {type(model).__name__}")
     n, n_ego = model.n, model.n_ego
     if form == "local":
-        xr = check.batch("x_rel", x_rel, n)
-        xe = check.batch("x_ego", x_ego, n_ego, xr.shape[0])
-        A = model.jacobians(xr, xe, dt)[0]
-        h = _sensor_jacobian(H, xr, xe) if isinstance(H, Sensor) else H
+        A, h = local_linearization(model, x_rel, x_ego, dt, H)
         O = observability_matrix(A, h, blocks)
     elif form == "time_varying":
         xr = _array("x_rel", x_rel, (3,))
@@ -460,6 +479,6 @@ def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, 
 
 
 __all__ = [
-    "ObservabilityReport", "analyze", "describe_direction", "gramian", "observability_matrix",
-    "observability_report", "time_varying_observability_matrix",
+    "ObservabilityReport", "analyze", "describe_direction", "gramian", "local_linearization",
+    "observability_matrix", "observability_report", "time_varying_observability_matrix",
 ]

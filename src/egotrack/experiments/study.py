@@ -21,7 +21,7 @@ import numpy as np
 
 from ..analysis.bounds import pcrb
 from ..analysis.metrics import anees_interval, canonical_heading, nees, position_error, summarize
-from ..analysis.observability import analyze
+from ..analysis.observability import analyze, local_linearization, observability_matrix, observability_report
 from ..errors import InputError
 from ..filters import run_filter
 from ..filters.imm_smoother import smooth_imm
@@ -220,6 +220,7 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
                  "realism": {"ego": e[..., 3:6].astype(np.float32), "target": traj.target[..., 3:6].astype(np.float32)}}
     R = np.diag(np.asarray(s.position_std_m) ** 2)
     runs: list[tuple] = []  # what the smoothers need, smoothed together after the loop
+    at_truth: dict[str, tuple] = {}  # per model: (A, H, report) at the true states, see below
     for variant in cfg.variants:
         for name in cfg.models:
             m, ekf, sensor = relative_filter(name, variant, noise_cfg, s.position_std_m,
@@ -250,8 +251,17 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
             out["gramian_det"][key] = rep.determinant.reshape(k, n).T
             out["condition"][key] = rep.condition.reshape(k, n).T
             out["min_singular"][key] = rep.singular_values[:, -1].reshape(k, n).T
-            # ... and at the true states (what an oracle would see), for comparison
-            true_rep = analyze(m, truth.reshape(k * n, -1), e.reshape(k * n, -1), cfg.dt_s, sensor, directions=False)
+            # ... and at the true states (what an oracle would see), for comparison. The variants of
+            # one model differ in their noise terms only, so at the truth their Jacobians are as a
+            # rule the same: where A and H are equal bit for bit the report is too (its SVDs once)
+            A_t, H_t = local_linearization(m, truth.reshape(k * n, -1), e.reshape(k * n, -1), cfg.dt_s, sensor)
+            seen = at_truth.get(name)
+            if seen is not None and np.array_equal(seen[0], A_t) and np.array_equal(seen[1], H_t):
+                true_rep = seen[2]
+            else:
+                true_rep = observability_report(observability_matrix(A_t, H_t), None, m.state_names,
+                                                directions=False)
+                at_truth[name] = (A_t, H_t, true_rep)
             out["gramian_det_true"][key] = true_rep.determinant.reshape(k, n).T
             out["position_var"][key] = (P[:, :, 0, 0] + P[:, :, 1, 1]).T
             if keep_examples:
