@@ -36,41 +36,25 @@ from .base import GlobalModel, Kinematics, Layout
 QUADRATURE_NODES = 8
 
 
-def _gauss_legendre_pairs(n: int) -> list[tuple[sp.Float, sp.Float]]:
-    """The n-point Gauss-Legendre rule on [0, 1] (n even) as its symmetric node pairs 1/2 ± d:
-    (d, weight of each node of the pair) as SymPy floats."""
-    if n % 2:
-        raise ValueError(f"the rule's nodes are taken in symmetric pairs: n = {n} must be even")
-    nodes, weights = np.polynomial.legendre.leggauss(n)  # ascending, symmetric about 0
-    return [(sp.Float(repr(float(-x / 2.0)), 17), sp.Float(repr(float(w / 2.0)), 17))
-            for x, w in zip(nodes[:n // 2], weights[:n // 2], strict=True)]
+def _gauss_legendre_unit(n: int) -> list[tuple[sp.Float, sp.Float]]:
+    """Nodes and weights of the n-point Gauss-Legendre rule on [0, 1] as SymPy floats."""
+    nodes, weights = np.polynomial.legendre.leggauss(n)
+    return [(sp.Float(repr(float((x + 1.0) / 2.0)), 17), sp.Float(repr(float(w / 2.0)), 17))
+            for x, w in zip(nodes, weights, strict=True)]
 
 
-_PAIRS = _gauss_legendre_pairs(QUADRATURE_NODES)
+_RULE = _gauss_legendre_unit(QUADRATURE_NODES)
 
 
 def _displacement(psi0, psi_dot0, psi_ddot, v0, a0, a_dot, t) -> tuple[sp.Expr, sp.Expr]:
-    """int_0^t v(s) (cos psi(s), sin psi(s)) ds by Gauss-Legendre quadrature (symbolic sum).
-
-    The nodes come in pairs s = t/2 ± δ about the step's midpoint, where the heading is
-    ``m + e±`` with ``m = psi(t/2)`` and ``e± = ±(psi_dot0 + psi_ddot t/2) δ + psi_ddot δ²/2``;
-    each node's (cos, sin) is written by the angle-addition formulas in (cos, sin) of m and of
-    e±. Without noise (the filter's mean and its Jacobians, taken at zero noise) e− = −e+, so
-    the rule costs the sine and cosine of n/2 + 1 angles instead of n (5 instead of 8)."""
-    half = t / 2
-    mid = psi0 + psi_dot0 * half + psi_ddot * half**2 / 2
-    rate = psi_dot0 + psi_ddot * half  # the yaw rate at the midpoint
-    cm, sm = sp.cos(mid), sp.sin(mid)
+    """int_0^t v(s) (cos psi(s), sin psi(s)) ds by Gauss-Legendre quadrature (symbolic sum)."""
     dx, dy = [], []
-    for d, weight in _PAIRS:
-        delta = d * t
-        for sign in (1, -1):
-            e = sign * rate * delta + psi_ddot * delta**2 / 2
-            s = half + sign * delta
-            speed = v0 + a0 * s + a_dot * s**2 / 2
-            ce, se = sp.cos(e), sp.sin(e)
-            dx.append(weight * speed * (cm * ce - sm * se))
-            dy.append(weight * speed * (sm * ce + cm * se))
+    for node, weight in _RULE:
+        s = node * t
+        heading = psi0 + psi_dot0 * s + psi_ddot * s**2 / 2
+        speed = v0 + a0 * s + a_dot * s**2 / 2
+        dx.append(weight * speed * sp.cos(heading))
+        dy.append(weight * speed * sp.sin(heading))
     return t * sp.Add(*dx), t * sp.Add(*dy)
 
 
