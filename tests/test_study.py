@@ -299,8 +299,8 @@ def test_observability_columns_and_command(tmp_path, capsys):
 def test_the_imm_smoother_improves_on_the_filter_at_the_first_step():
     """At step 0 the IMM smoother pairs a mode's estimate with a converted prediction whose
     covariance is singular but for rounding (C's velocity at the two-point start converts to a B
-    velocity of rank one). A plain solve there gave gains of rounding noise and smoothed
-    positions kilometres off (20 m on average in one trajectory of six over 20 s); with the
+    velocity of rank one). A plain solve there gave gains of rounding noise (30 m of error at
+    step 0 in one trajectory of six over 20 s, where the filter had 1.6 m); with the
     pseudo-inverse the smoother is, on average over the trajectories, better than the filter at
     every step but the last (where the two are one estimate), as it should be."""
     r = run_study(small(duration_s=2.0), workers=1)

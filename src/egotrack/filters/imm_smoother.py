@@ -85,9 +85,9 @@ def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarr
 
 
 #: A predicted covariance whose smallest eigenvalue is below this fraction of its largest counts as
-#: singular (:func:`_gain`). Rounding leaves about 1e-16 of the largest in every eigenvalue of a
-#: rank-deficient converted prediction (measured: 3.4e-16 against 901 in the study); the process
-#: noise keeps the real ones above about 1e-9 of it (40 ms jerk steps).
+#: singular (:func:`_gain`). Rounding leaves the zero eigenvalue of a rank-deficient converted
+#: prediction near zero, of either sign (measured in the study, six trajectories: -2e-19 to 4e-19
+#: of the largest, and the smallest regular ones 6e-6).
 SINGULAR_RTOL = 1e-12
 
 
@@ -97,8 +97,9 @@ def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
     one) its pseudo-inverse, which is exact there because C lies in the range of P_pred.
 
     Singular means numerically: the smallest eigenvalue below ``SINGULAR_RTOL`` of the largest.
-    A solve with such a matrix does not fail but returns a gain of rounding noise (entries of 796
-    and a smoothed position 2.8 km off, in the study's IMM smoother at step 0). Row by row: no
+    A solve with such a matrix does not fail but returns a gain of rounding noise (entries up to
+    5.6e4, and a smoothed error of 30 m at step 0 where the filter had 1.6 m, in the study's IMM
+    smoother). Row by row: no
     row's gain depends on the other rows of the batch. Rows that are not finite get NaN."""
     finite = np.isfinite(P_pred).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2))
     regular = np.zeros(len(P_pred), dtype=bool)
