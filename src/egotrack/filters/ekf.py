@@ -193,8 +193,6 @@ def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
 
-
-
 def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True):
     """(x_ego, P_ego) checked: arrays, or one Gaussian (the ego estimate) in *x_ego*."""
     if isinstance(x_ego, Gaussian):

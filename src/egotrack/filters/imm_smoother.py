@@ -99,8 +99,8 @@ def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
     Singular means numerically: the smallest eigenvalue below ``SINGULAR_RTOL`` of the largest.
     A solve with such a matrix does not fail but returns a gain of rounding noise (entries up to
     5.6e4, and a smoothed error of 30 m at step 0 where the filter had 1.6 m, in the study's IMM
-    smoother). Row by row: no
-    row's gain depends on the other rows of the batch. Rows that are not finite get NaN."""
+    smoother). Row by row: no row's gain depends on the other rows of the batch. Rows that are not
+    finite get NaN."""
     finite = np.isfinite(P_pred).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2))
     regular = np.zeros(len(P_pred), dtype=bool)
     if np.any(finite):
