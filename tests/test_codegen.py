@@ -295,6 +295,32 @@ def test_a_per_track_input_of_one_row_is_shared_by_every_track(tmp_path, monkeyp
     assert all(v.strides[0] == 0 for v in views[:3])
     for w, g in zip(alloc(*full), alloc(*views), strict=True):
         np.testing.assert_array_equal(g, w)
+    # every per-track input a broadcast view: the outputs still have the n rows the views have
+    views = [np.broadcast_to(a[:1], a.shape) if k in tracked else a for k, a in enumerate(args)]
+    full = [np.ascontiguousarray(v) for v in views]
+    for w, g in zip(alloc(*full), alloc(*views), strict=True):
+        assert g.shape[0] == n
+        np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("backend", gen.BACKENDS)
+def test_compiled_models_and_sensors_keep_the_rows_of_broadcast_states(backend):
+    """A broadcast state (one row for every track) through a sensor's h and a model's maps: one
+    result row per track, equal to the repeated state's; a sensor without ego inputs passes an
+    empty (N, 0) array, which is not a broadcast row, and one of the wrong length is refused."""
+    m = et.relative_model("C", backend=backend)
+    position, radar = et.sensors.relative_position(m, 0.3), et.sensors.radar(m, 0.5, 0.01, 0.3)
+    x0 = np.array([30.0, 2.0, 0.1, 0.05, 20.0, 0.1])
+    e0 = np.array([1.0, -2.0, 0.3, 0.05, 20.0, 0.5])
+    n = 5
+    xb, eb = np.broadcast_to(x0, (n, 6)), np.broadcast_to(e0, (n, 6))
+    xt, et_ = np.tile(x0, (n, 1)), np.tile(e0, (n, 1))
+    for got, want in [(position.h(xb), position.h(xt)), (radar.h(xb, eb), radar.h(xt, et_)),
+                      (m.to_global(xb, eb), m.to_global(xt, et_))]:
+        assert got.shape[0] == n
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError):
+        position.kernel(xt, np.zeros((7, 0)))
 
 
 def test_a_form_only_numpy_prints_still_runs_on_the_numpy_backend(tmp_path, monkeypatch):

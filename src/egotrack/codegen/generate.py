@@ -314,7 +314,7 @@ def track_rows(a) -> np.ndarray:
     track (a broadcast view: one ego estimate, or one covariance, for all targets) as that row
     alone, which the kernels read in place for every track instead of a copy per track."""
     a = np.asarray(a)
-    if a.ndim and a.shape[0] > 1 and a.strides[0] == 0:
+    if a.ndim and a.shape[0] > 1 and a.strides[0] == 0 and a.size:  # (an empty array has zero strides too)
         a = a[:1]
     return np.ascontiguousarray(a, dtype=float)
 
@@ -329,8 +329,9 @@ def _allocating(kernels: KernelSet, name: str) -> Callable:
     def run(*args):
         if not compiled:
             compiled.append(kernels[name])
+        # n from the arguments as given: a broadcast view has its n rows, passed as its one row
+        n = next((m for m in (np.shape(args[i])[0] for i in tracked) if m != 1), 1)
         arrays = [track_rows(a) if k in tracked else np.ascontiguousarray(a, dtype=float) for k, a in enumerate(args)]
-        n = next((m for m in (arrays[i].shape[0] for i in tracked) if m != 1), 1)  # one row: shared by all
         outs = [np.empty((n, *shape)) for shape in shapes]
         compiled[0](*arrays, *outs)
         return tuple(outs)

@@ -262,7 +262,8 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     b.position_at_end(body)
     track = dict(values)
     em = _Emitter(b, track)
-    for inp, entries in reads:  # this track's inputs: every read before any write (outputs may alias them)
+    for inp, entries in reads:  # this track's inputs, every read before any write (outputs must not alias
+        # inputs: a one-row input, step 0, is read again by every track)
         if inp.kind in _TRACKED:
             base = b.mul(i, steps[inp.name])
             for pos, sym in entries:
@@ -346,7 +347,8 @@ def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], .
 
 
 def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
-    """Each argument's expected shape, ``"n"`` the track count (the first per-track input's length)."""
+    """Each argument's expected shape, ``"n"`` the track count (the first output's length; a per-track
+    input may instead have one row, see :func:`_shape_tests`)."""
     return ([(i.name, ("n",) * (i.kind in _TRACKED) + _SHAPES[i.kind](i.width)) for i in kernel.inputs]
             + [(o.name, ("n", *o.shape)) for o in kernel.outputs])
 
