@@ -716,6 +716,35 @@ def test_the_tracker_runs_an_imm_of_b_and_c(association):
     assert np.all(err < 1.0), err
 
 
+def test_the_trackers_jpda_hands_the_ego_to_an_imm_whose_conversions_need_it():
+    """An IMM of C (mixed) and A (pure relative) modes: their conversion depends on the ego state,
+    so JPDA's merge needs the scan's ego estimate; the tracker passes it (it used to call merge
+    without, and the IMM refused)."""
+    from egotrack.tracking import Initiator, Tracker, TrackerConfig
+
+    a, c = et.relative_model("A"), et.relative_model("C")
+    imm = InteractingMultipleModel([relative_ekf(c, np.diag([0.1, 2.5, *PAPER_CTRA_NOISE])),
+                                    relative_ekf(a, 0.5 * np.eye(a.n_noise))], [[0.95, 0.05], [0.05, 0.95]])
+    assert imm._needs_ego((i, imm.output) for i in range(imm.n_modes))
+    sens = imm.sensor(lambda m: sensors.relative_position(m, 0.3))
+    ego = {}
+    start = Initiator(c, sens.sensors[0], to_state=lambda g: imm.initial_state(
+        g, x_ego=np.repeat(ego["x"][None], g.n_tracks, 0), P_ego=ego["P"]))
+    tracker = Tracker(imm, sens, start, TrackerConfig(association="jpda", clutter_density=1e-4,
+                                                      new_target_density=1e-4))
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        ego["x"], ego["P"] = np.array([0.0, 0.0, 0.02 * k, 0.1, 15.0, 0.2]), np.diag([0, 0, 0, 1e-4, 0.01, 0.01])
+        truth = np.array([[30.0 - 0.2 * k, 1.0], [25.0, -5.0 + 0.3 * k]])
+        z = truth + rng.normal(size=(2, 2)) * 0.3
+        if k % 4 == 3:  # a second detection near the first target: a real JPDA merge
+            z = np.concatenate([z, z[:1] + np.array([1.0, 0.5])])
+        res = tracker.step(0.1 * k, z, ego["x"], ego["P"])
+    assert res.ids.size == 2 and isinstance(tracker.state, IMMState) and np.all(np.isfinite(res.x))
+    err = np.min(np.hypot(*(res.x[:, None, :2] - truth[None]).transpose(2, 0, 1)), axis=0)
+    assert np.all(err < 1.5), err
+
+
 # -- the configuration, the study and egotrack evaluate ---------------------------------------------
 
 

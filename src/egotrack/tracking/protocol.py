@@ -21,7 +21,9 @@ probabilities) take part fully:
 * ``filter.merge(components, weights, counts) -> state`` — JPDA's combined update:
   ``components`` holds ``counts[i]`` alternatives of track i one after the other (its
   prediction, then one update per gated detection), ``weights`` their association
-  probabilities (summing to 1 per track); without it, states must be
+  probabilities (summing to 1 per track); a ``merge`` with ``x_ego`` and ``P_ego`` keywords
+  also gets the scan's ego estimate (for the IMM, whose modes' conversions may depend on it);
+  without ``merge``, states must be
   :class:`egotrack.filters.Gaussian` and are merged by moment matching
   (:func:`egotrack.filters.mixture.moment_match`);
 * the initiator's ``to_state`` (``egotrack.tracking.birth.Initiator``) turns a newborn

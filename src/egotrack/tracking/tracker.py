@@ -34,6 +34,7 @@ it was; an empty scan is a scan in which every track is missed.
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -233,6 +234,11 @@ class Tracker:
         self._t: float | None = None
         self._ego: _Ego | None = None
         self._n_ego = max(int(getattr(filter, "n_ego", 0)), int(getattr(sensor, "n_aux", 0)))
+        #: Whether the filter's JPDA ``merge`` takes the scan's ego estimate (an IMM whose modes'
+        #: conversions depend on it: ``x_ego``, ``P_ego`` keywords); the protocol's three arguments
+        #: otherwise.
+        merge = getattr(filter, "merge", None)
+        self._merge_takes_ego = merge is not None and "x_ego" in inspect.signature(merge).parameters
         #: The positions of the previous scan's detections that no track used and no birth took
         #: (two-point births pair them with this scan's).
         self._pending = _NO_PENDING
@@ -465,6 +471,9 @@ class Tracker:
         weights = weights / np.repeat(np.add.reduceat(weights, starts), counts)
         both = type(prior).concatenate([prior, posts])
         if merge is not None:
+            if self._merge_takes_ego:
+                x_ego, P_ego = ego.arguments(n)  # for the n merged tracks
+                return merge(both.take(order), weights, counts, x_ego=x_ego, P_ego=P_ego)
             return merge(both.take(order), weights, counts)
         if type(prior) is not Gaussian:
             raise InputError(f"JPDA: the filter's states are {type(prior).__name__}, not plain Gaussians, and the "
