@@ -716,10 +716,11 @@ def test_the_tracker_runs_an_imm_of_b_and_c(association):
     assert np.all(err < 1.0), err
 
 
-def test_the_trackers_jpda_hands_the_ego_to_an_imm_whose_conversions_need_it():
+@pytest.mark.parametrize("association", ["gnn", "jpda"])
+def test_the_tracker_hands_the_ego_to_an_imm_whose_conversions_need_it(association):
     """An IMM of C (mixed) and A (pure relative) modes: their conversion depends on the ego state,
-    so JPDA's merge needs the scan's ego estimate; the tracker passes it (it used to call merge
-    without, and the IMM refused)."""
+    so the births' ``initial_state`` and JPDA's ``merge`` need the scan's ego estimate; the
+    tracker and the initiator pass it (both used to call them without, and the IMM refused)."""
     from egotrack.tracking import Initiator, Tracker, TrackerConfig
 
     a, c = et.relative_model("A"), et.relative_model("C")
@@ -728,9 +729,8 @@ def test_the_trackers_jpda_hands_the_ego_to_an_imm_whose_conversions_need_it():
     assert imm._needs_ego((i, imm.output) for i in range(imm.n_modes))
     sens = imm.sensor(lambda m: sensors.relative_position(m, 0.3))
     ego = {}
-    start = Initiator(c, sens.sensors[0], to_state=lambda g: imm.initial_state(
-        g, x_ego=np.repeat(ego["x"][None], g.n_tracks, 0), P_ego=ego["P"]))
-    tracker = Tracker(imm, sens, start, TrackerConfig(association="jpda", clutter_density=1e-4,
+    start = Initiator(c, sens.sensors[0], to_state=imm.initial_state)
+    tracker = Tracker(imm, sens, start, TrackerConfig(association=association, clutter_density=1e-4,
                                                       new_target_density=1e-4))
     rng = np.random.default_rng(0)
     for k in range(20):

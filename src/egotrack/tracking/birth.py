@@ -26,6 +26,7 @@ from ..filters.core import frozen
 from ..filters.init import two_point_estimate
 from ..sensors import Sensor
 from .config import INITIATIONS
+from .protocol import takes_ego
 
 #: Up to this many (previous, current) pairs the distances are computed directly; beyond, a k-d tree.
 BRUTE_FORCE_PAIRS = 4096
@@ -98,7 +99,9 @@ class Initiator:
         ``"two_point"`` or ``"paper"``.
     to_state : callable, optional
         Turns the newborn :class:`~egotrack.filters.Gaussian` into the filter's state (an IMM's
-        mode-conditioned form); default: the Gaussian itself.
+        mode-conditioned form, e.g. ``imm.initial_state``); default: the Gaussian itself. One
+        that takes ``x_ego`` and ``P_ego`` keywords also gets the ego estimate the tracks start
+        at (an IMM whose modes' conversions depend on the ego needs it).
     """
 
     def __init__(self, model: RelativeModel, sensor: Sensor, method: str = "two_point",
@@ -111,6 +114,7 @@ class Initiator:
                              "define from_motion (the state for a position and velocity over ground)")
         self.model, self.sensor, self.method = model, sensor, method
         self.to_state = to_state or (lambda g: g)
+        self._to_state_takes_ego = to_state is not None and takes_ego(to_state)
 
     @property
     def cartesian(self) -> bool:
@@ -122,10 +126,11 @@ class Initiator:
         return self.method == "two_point"
 
     def start(self, z: np.ndarray, x_ego: np.ndarray | None, *, z_previous: np.ndarray | None = None,
-              dt: float | None = None):
+              dt: float | None = None, P_ego: np.ndarray | None = None):
         """New tracks at the time of detections *z* (B, m): from them alone (``"paper"``) or with
         their partners *z_previous* (B, m) of the scan *dt* seconds earlier (``"two_point"``);
-        *x_ego* (B, n_ego) is the ego estimate now (None for a model without ego)."""
+        *x_ego* (B, n_ego) is the ego estimate now (None for a model without ego), *P_ego* its
+        covariance (n_ego, n_ego) or (B, n_ego, n_ego), for a ``to_state`` that takes it."""
         z = check.batch("z", z, self.sensor.dim)
         b = z.shape[0]
         if x_ego is not None:
@@ -134,10 +139,10 @@ class Initiator:
         if self.two_point:
             previous = detection_positions(self.sensor, check.batch("z_previous", z_previous, self.sensor.dim, b))[0]
             dt = float(check.steps("dt", dt, 1)[0])
-        return self.start_at(*detection_positions(self.sensor, z), x_ego, previous=previous, dt=dt)
+        return self.start_at(*detection_positions(self.sensor, z), x_ego, previous=previous, dt=dt, P_ego=P_ego)
 
     def start_at(self, positions: np.ndarray, covariances: np.ndarray, x_ego: np.ndarray | None, *,
-                 previous: np.ndarray | None = None, dt: float | None = None):
+                 previous: np.ndarray | None = None, dt: float | None = None, P_ego: np.ndarray | None = None):
         """:meth:`start` from the detections' positions (B, 2) and their covariances (B, 2, 2)
         (:func:`detection_positions`), and for ``"two_point"`` the partners' positions *previous*
         (B, 2) and *dt* > 0: the tracker's births, on a scan it has checked."""
@@ -156,6 +161,8 @@ class Initiator:
                                                             xe[i:i + 1], covariances[i]) for i in range(b)])
         # finite and positive semi-definite by construction (reset_to_prior): marked checked, so
         # the filter takes the tracks without checking every one of them again next scan
+        if self._to_state_takes_ego and x_ego is not None:
+            return self.to_state(frozen(born.x, born.P), x_ego=x_ego, P_ego=P_ego)
         return self.to_state(frozen(born.x, born.P))
 
 

@@ -32,6 +32,7 @@ probabilities) take part fully:
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -71,4 +72,14 @@ class TrackFilter(Protocol):
     def update(self, state: Any, z, sensor: Any, x_ego=None, P_ego=None, mask=None) -> Any: ...
 
 
-__all__ = ["TrackFilter", "TrackState"]
+def takes_ego(fn: Any) -> bool:
+    """Whether the optional hook *fn* (``merge``, an initiator's ``to_state``) takes the ego
+    estimate: an ``x_ego`` keyword (and then ``P_ego``); a callable whose signature cannot be
+    read does not."""
+    try:
+        return "x_ego" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+__all__ = ["TrackFilter", "TrackState", "takes_ego"]

@@ -34,7 +34,6 @@ it was; an empty scan is a scan in which every track is missed.
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -55,7 +54,7 @@ from .birth import BRUTE_FORCE_PAIRS, Initiator, detection_positions, pair_detec
 from .compiled import assignment_outcome, birth_pairs, jpda_outcome, manage, outside, pda_merge
 from .config import TrackerConfig
 from .gating import angle_mask, gate, gate_threshold
-from .protocol import TrackFilter
+from .protocol import TrackFilter, takes_ego
 
 TENTATIVE, CONFIRMED = 0, 1
 _ALL_BITS = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -238,7 +237,7 @@ class Tracker:
         #: conversions depend on it: ``x_ego``, ``P_ego`` keywords); the protocol's three arguments
         #: otherwise.
         merge = getattr(filter, "merge", None)
-        self._merge_takes_ego = merge is not None and "x_ego" in inspect.signature(merge).parameters
+        self._merge_takes_ego = merge is not None and takes_ego(merge)
         #: The positions of the previous scan's detections that no track used and no birth took
         #: (two-point births pair them with this scan's).
         self._pending = _NO_PENDING
@@ -556,7 +555,7 @@ class Tracker:
             if i_now.size == 0:
                 return 0, dropped, state, book, pending
             born = init.start_at(positions[i_now], covariances[i_now], ego.rows(i_now.size),
-                                 previous=self._pending[i_prev], dt=t - self._t)
+                                 previous=self._pending[i_prev], dt=t - self._t, P_ego=ego.P)
         else:
             pending = _NO_PENDING
             free = np.flatnonzero(~used)
@@ -564,7 +563,7 @@ class Tracker:
             take = free[:room]
             if take.size == 0:
                 return 0, dropped, state, book, pending
-            born = init.start_at(*detection_positions(self.sensor, z[take]), ego.rows(take.size))
+            born = init.start_at(*detection_positions(self.sensor, z[take]), ego.rows(take.size), P_ego=ego.P)
         b = born.n_tracks
         start = np.log(cfg.new_target_density / cfg.clutter_density)
         if init.two_point and init.cartesian:
