@@ -14,6 +14,8 @@ derivation is :func:`egotrack.symbolic.coordinates.rotation`.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -36,6 +38,15 @@ def wrap_angle(angle):
     -1.5707963267948966
     """
     return np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2 * np.pi)
+
+
+@functools.cache
+def angle_mask(n: int, angle_indices: tuple[int, ...]) -> np.ndarray:
+    """(n,) bool, read-only, made once per layout: True at the angle components."""
+    mask = np.zeros(n, dtype=bool)
+    mask[list(angle_indices)] = True
+    mask.setflags(write=False)
+    return mask
 
 
 def rotation(theta) -> np.ndarray:
@@ -102,4 +113,4 @@ def ego_to_global(x, y, ego_x, ego_y, ego_yaw) -> tuple[np.ndarray, np.ndarray]:
     return ego_x + c * x - s * y, ego_y + s * x + c * y
 
 
-__all__ = ["ego_to_global", "global_to_ego", "rotation", "wrap_angle"]
+__all__ = ["angle_mask", "ego_to_global", "global_to_ego", "rotation", "wrap_angle"]

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..geometry import wrap_angle
+from ..geometry import angle_mask, wrap_angle
 from ..symbolic.models import is_angle_name
 from . import _moment_match
 from .core import full_array, symmetric
@@ -122,21 +122,6 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None
     return mean, symmetric(cov)
 
 
-_ANGLE_MASKS: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
-
-
-def _angle_mask(n: int, angle_indices: Sequence[int]) -> np.ndarray:
-    """The (n,) mask of *angle_indices*, made once per state layout (read-only)."""
-    key = (n, tuple(angle_indices))
-    mask = _ANGLE_MASKS.get(key)
-    if mask is None:
-        mask = np.zeros(n, dtype=bool)
-        mask[list(angle_indices)] = True
-        mask.flags.writeable = False
-        _ANGLE_MASKS[key] = mask
-    return mask
-
-
 def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple[np.ndarray, np.ndarray]:
     """:func:`moment_match` in one compiled call: the arrays at their full shapes (the compiled
     loop reads them as they are), a reference out of range refused there as NumPy's indexing
@@ -149,7 +134,7 @@ def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple
     ipsi, sign = (-1, _NO_SIGN) if symmetry is None else (symmetry[0] % n, symmetry[1])
     return _moment_match.moment_match(
         full_array(w, (n_mix, k)), means, _NO_COVS if covs is None else full_array(covs, (n_mix, k, n, n)),
-        _angle_mask(n, angle_indices), ipsi, np.asarray(sign, dtype=float),
+        angle_mask(n, tuple(angle_indices)), ipsi, np.asarray(sign, dtype=float),
         np.ascontiguousarray(ref if ref.shape == (n_mix,) else np.broadcast_to(ref, (n_mix,)), dtype=np.intp))
 
 

@@ -14,27 +14,17 @@ pairs, so its cost is bounded by the gate, not by the number of detections.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 
 from ..analysis.metrics import chi2_quantile
-from ..geometry import wrap_angle
+from ..geometry import angle_mask, wrap_angle
 from .compiled import gate_pairs
 
 #: Pairs (tracks × detections) evaluated per block.
 BLOCK_PAIRS = 1 << 18
-
-
-@functools.cache
-def angle_mask(m: int, angle_components: tuple[int, ...]) -> np.ndarray:
-    """(m,) bool, read-only: True at the angle components."""
-    mask = np.zeros(m, dtype=bool)
-    mask[list(angle_components)] = True
-    mask.setflags(write=False)
-    return mask
 
 
 def gate_threshold(probability: float, dim: int) -> float:

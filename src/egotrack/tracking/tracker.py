@@ -47,13 +47,14 @@ from ..errors import InputError
 from ..filters import Gaussian
 from ..filters.core import frozen
 from ..filters.mixture import moment_match
+from ..geometry import angle_mask
 from ..simulation.detections import FieldOfView
 from ..validation import MAX_STEP_S
 from .association import gnn_pairs, jpda, pair_log_ratio
 from .birth import BRUTE_FORCE_PAIRS, Initiator, detection_positions, pair_detections
 from .compiled import assignment_outcome, birth_pairs, jpda_outcome, manage, outside, pda_merge
 from .config import TrackerConfig
-from .gating import angle_mask, gate, gate_threshold
+from .gating import gate, gate_threshold
 from .protocol import TrackFilter, takes_ego
 
 TENTATIVE, CONFIRMED = 0, 1
