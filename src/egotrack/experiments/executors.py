@@ -42,16 +42,14 @@ def map_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], *, executor: Execu
               progress: Progress | None = None) -> list[Any]:
     """``[fn(*t) for t in tasks]``, possibly in parallel; results keep the order of *tasks*."""
     total = len(tasks)
-    if executor is None and workers <= 1:
-        out = []
-        for i, t in enumerate(tasks):
-            out.append(fn(*t))
-            if progress:
-                progress(i + 1, total)
-        return out
-    own = executor is None
-    pool = ProcessPoolExecutor(max_workers=workers) if own else executor
-    try:
+    with task_pool(executor, workers) as pool:
+        if pool is None:
+            out = []
+            for i, t in enumerate(tasks):
+                out.append(fn(*t))
+                if progress:
+                    progress(i + 1, total)
+            return out
         futures = {pool.submit(fn, *t): i for i, t in enumerate(tasks)}
         results: list[Any] = [None] * total
         for done, fut in enumerate(as_completed(futures), start=1):
@@ -59,9 +57,6 @@ def map_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], *, executor: Execu
             if progress:
                 progress(done, total)
         return results
-    finally:
-        if own:
-            pool.shutdown(cancel_futures=True)
 
 
 @contextlib.contextmanager
