@@ -24,10 +24,11 @@ def symmetric(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
-def full_array(a, shape: tuple[int, ...]) -> np.ndarray:
-    """*a* as a C-contiguous float array of *shape*, broadcast where it is smaller: what the
-    hand-written compiled loops read (they index every entry and check nothing)."""
-    a = np.asarray(a, dtype=float)
+def full_array(a, shape: tuple[int, ...], dtype=float) -> np.ndarray:
+    """*a* as a C-contiguous array of *shape* and *dtype* (float unless given), broadcast where it
+    is smaller: what the hand-written compiled loops read (they index every entry and check
+    nothing)."""
+    a = np.asarray(a, dtype=dtype)
     return np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape))
 
 

@@ -36,7 +36,6 @@ def pair_model() -> GlobalModel:
         angular_noises=[nt[0], ne[0]], description="target CTRA and ego CTRA over ground, jointly")
 
 
-
 def joint_sensor(position_sigma, ego_sensor: Sensor) -> Sensor:
     """Relative position of the target plus the ego's proprioceptive channels, on the joint state;
     ``position_sigma`` (m): one value for x and y, or two."""

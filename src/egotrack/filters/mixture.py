@@ -135,7 +135,7 @@ def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple
     return _moment_match.moment_match(
         full_array(w, (n_mix, k)), means, _NO_COVS if covs is None else full_array(covs, (n_mix, k, n, n)),
         angle_mask(n, tuple(angle_indices)), ipsi, np.asarray(sign, dtype=float),
-        np.ascontiguousarray(ref if ref.shape == (n_mix,) else np.broadcast_to(ref, (n_mix,)), dtype=np.intp))
+        full_array(ref, (n_mix,), np.intp))
 
 
 __all__ = ["align_branch", "difference", "heading_symmetry", "moment_match"]

@@ -84,7 +84,7 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
             [full_array(x, (K, N, n)), full_array(x_pred, (K - 1, N, n))]
         xs, Ps = _rts_backward.backward(full_array(P, P.shape), full_array(P_pred, (K - 1, N, n, n)),
                                         full_array(gain, (K - 1, N, n, n)), *means,
-                                        np.ascontiguousarray(np.broadcast_to(angles, (N, n))))
+                                        full_array(angles, (N, n), bool))
         return (None if x is None else xs), symmetric(Ps)
     gain_t = np.swapaxes(gain, -1, -2)
     Ps = np.empty_like(P)
