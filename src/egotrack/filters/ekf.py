@@ -364,7 +364,7 @@ class ExtendedKalmanFilter:
 
     def _measurement_inputs(self, sensor: Sensor, z, mask_floats, xu, pu) -> list:
         # R: float64, C-contiguous (the Sensor made it so)
-        return [track_rows(z), mask_floats, *self._aux_inputs(sensor, xu, pu), sensor.R]
+        return [_c(z), mask_floats, *self._aux_inputs(sensor, xu, pu), sensor.R]
 
     def _failed(self, prior: Gaussian, x, P, status) -> np.ndarray:
         """After a kernel reported tracks it could not update (status != 0): refuse the call for a
