@@ -50,6 +50,10 @@ FASTMATH = ("contract",)
 _SHAPES = {"vector": lambda w: (), "rows": lambda w: (w,), "matrix": lambda w: (w, w),
            "shared_rows": lambda w: (w,), "shared_matrix": lambda w: (w, w)}
 _TRACKED = ("vector", "rows", "matrix")
+#: Tracks per pass of a kernel's loop, one per vector lane (measured, bench/filter_step.py).
+LANES = 4
+#: What LLVM computes on whole vectors; every other function is called once per lane.
+_VECTOR_INTRINSICS = ("sqrt", "fabs", "floor", "ceil")
 
 #: SymPy functions and the LLVM intrinsic (``llvm.<name>.f64``) or C library function they call.
 _INTRINSICS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.log: "log", sp.Abs: "fabs", sp.floor: "floor",
@@ -64,19 +68,38 @@ _COMPARISONS = {sp.StrictLessThan: "<", sp.LessThan: "<=", sp.StrictGreaterThan:
 
 
 class _Emitter:
-    """SymPy expressions to LLVM values at the builder's position, each subexpression once."""
+    """SymPy expressions to LLVM values of *lanes* tracks (vectors of doubles) at the builder's
+    position, each subexpression once."""
 
-    def __init__(self, builder: ir.IRBuilder, values: dict):
+    def __init__(self, builder: ir.IRBuilder, values: dict, lanes: int):
         self.b = builder
         self.values = values  # symbol or subexpression -> ir.Value
         self.module = builder.module
+        self.lanes = lanes
+        self.type = ir.VectorType(_D, lanes)
+
+    def const(self, c: float) -> ir.Constant:
+        return ir.Constant(self.type, [float(c)] * self.lanes)
+
+    def flag(self, c: bool) -> ir.Constant:
+        return ir.Constant(ir.VectorType(ir.IntType(1), self.lanes), [int(c)] * self.lanes)
 
     def _call(self, name: str, *args: ir.Value, intrinsic: bool = True) -> ir.Value:
-        if intrinsic:
-            fn = self.module.declare_intrinsic(f"llvm.{name}", [_D])
-        else:
-            fn = self.module.globals.get(name) or ir.Function(self.module, ir.FunctionType(_D, [_D] * len(args)), name)
-        return self.b.call(fn, list(args))
+        """*name* on every lane: LLVM's vector intrinsic for what the vector units do (square root,
+        magnitude, rounding), else one scalar call per lane (the C library's functions, and LLVM's
+        scalar sine and cosine, which it fuses into one ``sincos`` per lane)."""
+        b, module = self.b, self.module
+        if name in _VECTOR_INTRINSICS:
+            symbol = f"llvm.{name}.v{self.lanes}f64"
+            fn = module.globals.get(symbol) or ir.Function(module, ir.FunctionType(self.type, [self.type]), symbol)
+            return b.call(fn, list(args))
+        symbol = f"llvm.{name}.f64" if intrinsic else name
+        fn = module.globals.get(symbol) or ir.Function(module, ir.FunctionType(_D, [_D] * len(args)), symbol)
+        out = ir.Constant(self.type, ir.Undefined)
+        for lane in range(self.lanes):
+            k = ir.Constant(_I64, lane)
+            out = b.insert_element(out, b.call(fn, [b.extract_element(a, k) for a in args]), k)
+        return out
 
     def value(self, expr) -> ir.Value:
         got = self.values.get(expr)
@@ -97,7 +120,7 @@ class _Emitter:
     def _emit(self, expr) -> ir.Value:
         b = self.b
         if expr.is_Number or expr.is_NumberSymbol:
-            return ir.Constant(_D, float(expr))
+            return self.const(expr)
         if expr.is_Symbol:
             raise KeyError(f"symbol {expr} is neither an input nor an earlier statement")
         if expr.is_Add:
@@ -120,50 +143,50 @@ class _Emitter:
                     den.append(sp.Pow(f.base, -f.exp))
                 else:
                     num.append(f)
-            top = self._product(num) if num else ir.Constant(_D, 1.0)
+            top = self._product(num) if num else self.const(1.0)
             return b.fdiv(top, self._product(den)) if den else top
         if expr.is_Pow:
             base, e = expr.args
             if e.is_Integer and 2 <= int(e) <= 4:
                 return self._power(base, int(e))
             if e.is_Integer and -4 <= int(e) <= -1:
-                return b.fdiv(ir.Constant(_D, 1.0), self._power(base, -int(e)))
+                return b.fdiv(self.const(1.0), self._power(base, -int(e)))
             if square_root(e) == 1:
                 return self._call("sqrt", self.value(base))
             if square_root(e) == -1:
-                return b.fdiv(ir.Constant(_D, 1.0), self._call("sqrt", self.value(base)))
+                return b.fdiv(self.const(1.0), self._call("sqrt", self.value(base)))
             if e.is_negative:  # 1/(x**p)
-                return b.fdiv(ir.Constant(_D, 1.0), self._pow(base, -e))
+                return b.fdiv(self.const(1.0), self._pow(base, -e))
             return self._pow(base, e)
         if isinstance(expr, Select):
             c, x, y = (self.value(a) for a in expr.args)
-            return b.select(b.fcmp_unordered("!=", c, ir.Constant(_D, 0.0)), x, y)
+            return b.select(b.fcmp_unordered("!=", c, self.const(0.0)), x, y)
         if isinstance(expr, Wrap):  # pi - ((pi - a) mod 2 pi), Python's float modulo (sign of the divisor)
-            two_pi = ir.Constant(_D, 2.0 * math.pi)
-            r = b.frem(b.fsub(ir.Constant(_D, math.pi), self.value(expr.args[0]), flags=FASTMATH), two_pi)
-            r = b.select(b.fcmp_ordered("<", r, ir.Constant(_D, 0.0)), b.fadd(r, two_pi, flags=FASTMATH), r)
-            return b.fsub(ir.Constant(_D, math.pi), r, flags=FASTMATH)
+            two_pi = self.const(2.0 * math.pi)
+            r = b.frem(b.fsub(self.const(math.pi), self.value(expr.args[0]), flags=FASTMATH), two_pi)
+            r = b.select(b.fcmp_ordered("<", r, self.const(0.0)), b.fadd(r, two_pi, flags=FASTMATH), r)
+            return b.fsub(self.const(math.pi), r, flags=FASTMATH)
         if isinstance(expr, Positive):
-            return b.select(b.fcmp_ordered(">", self.value(expr.args[0]), ir.Constant(_D, 0.0)),
-                            ir.Constant(_D, 1.0), ir.Constant(_D, 0.0))
+            return b.select(b.fcmp_ordered(">", self.value(expr.args[0]), self.const(0.0)),
+                            self.const(1.0), self.const(0.0))
         if isinstance(expr, Finite):
             magnitude = self._call("fabs", self.value(expr.args[0]))
-            return b.select(b.fcmp_ordered("<", magnitude, ir.Constant(_D, math.inf)),
-                            ir.Constant(_D, 1.0), ir.Constant(_D, 0.0))
+            return b.select(b.fcmp_ordered("<", magnitude, self.const(math.inf)),
+                            self.const(1.0), self.const(0.0))
         func = expr.func
         if func in _INTRINSICS:
             return self._call(_INTRINSICS[func], self.value(expr.args[0]))
         if func in _LIBM:
             return self._call(_LIBM[func], *(self.value(a) for a in expr.args), intrinsic=False)
         if func in _RECIPROCAL:
-            return b.fdiv(ir.Constant(_D, 1.0), self.value(_RECIPROCAL[func](expr.args[0])))
+            return b.fdiv(self.const(1.0), self.value(_RECIPROCAL[func](expr.args[0])))
         return self._piecewise(expr)
 
     def _piecewise(self, expr) -> ir.Value:
         """sign, Heaviside, Min, Max, Mod and Piecewise, with NumPy's handling of NaN."""
-        b, zero, one = self.b, ir.Constant(_D, 0.0), ir.Constant(_D, 1.0)
+        b, zero, one = self.b, self.const(0.0), self.const(1.0)
         if isinstance(expr, sp.Piecewise):  # numpy.select(conditions, values, default=nan)
-            out = ir.Constant(_D, math.nan)
+            out = self.const(math.nan)
             for value, cond in reversed(expr.args):
                 out = b.select(self._condition(cond), self.value(value), out)
             return out
@@ -175,9 +198,9 @@ class _Emitter:
         if isinstance(expr, sp.sign):  # 1, -1, the argument itself at +-0 and NaN
             x = args[0]
             return b.select(b.fcmp_ordered(">", x, zero), one,
-                            b.select(b.fcmp_ordered("<", x, zero), ir.Constant(_D, -1.0), x))
+                            b.select(b.fcmp_ordered("<", x, zero), self.const(-1.0), x))
         if isinstance(expr, sp.Heaviside):  # as SymPy prints it for NumPy: 0 below 0, H0 at 0, else 1 (NaN too)
-            x, h0 = args[0], (args[1] if len(args) > 1 else ir.Constant(_D, 0.5))
+            x, h0 = args[0], (args[1] if len(args) > 1 else self.const(0.5))
             return b.select(b.fcmp_ordered("<", x, zero), zero, b.select(b.fcmp_ordered("==", x, zero), h0, one))
         if isinstance(expr, (sp.Min, sp.Max)):  # numpy.minimum / maximum: a NaN argument gives NaN
             out = args[0]
@@ -194,7 +217,7 @@ class _Emitter:
         """A SymPy boolean as an i1."""
         b = self.b
         if cond is sp.true or cond is sp.false:
-            return ir.Constant(ir.IntType(1), int(bool(cond)))
+            return self.flag(bool(cond))
         if type(cond) in _COMPARISONS:
             return b.fcmp_ordered(_COMPARISONS[type(cond)], self.value(cond.lhs), self.value(cond.rhs))
         if isinstance(cond, sp.Unequality):
@@ -207,26 +230,46 @@ class _Emitter:
         return functools.reduce(combine, (self._condition(c) for c in cond.args))
 
     def _pow(self, base, e) -> ir.Value:
-        fn = self.module.declare_intrinsic("llvm.pow", [_D])
-        return self.b.call(fn, [self.value(base), self.value(e)])
+        return self._call("pow", self.value(base), self.value(e))
 
 
-def _stores(b: ir.IRBuilder, em: _Emitter, pointer: ir.Value, offset: ir.Value, out, entries) -> list:
-    """(pointer, value) of every entry of output *out* for one track (symmetric: each pair's
-    value computed once, written twice); values are emitted now, stores later."""
-    writes = []
-    shape = out.shape
-    cols = shape[1] if len(shape) == 2 else 1
-    for k, e in enumerate(entries):
-        i, j = divmod(k, cols)
-        if out.symmetric and j < i:
-            e = entries[j * cols + i]
-        writes.append((b.gep(pointer, [b.add(offset, ir.Constant(_I64, k))]), em.value(e)))
-    return writes
+def _entries(out, entries) -> list:
+    """The value of every entry of output *out* of one track, in order (symmetric: each pair's
+    value computed once, written twice)."""
+    cols = out.shape[1] if len(out.shape) == 2 else 1
+    return [entries[(k % cols) * cols + k // cols] if out.symmetric and k % cols < k // cols else e
+            for k, e in enumerate(entries)]
+
+
+def _lane_loop(b: ir.IRBuilder, count: ir.Value, name: str):
+    """A loop ``for lane in range(count)`` (count >= 1) at the builder's position: returns the
+    lane (i64) and a callable that closes the loop; the body goes between. A loop, not unrolled
+    code: a kernel's text then grows with its entries, not with entries × lanes."""
+    before = b.block
+    loop = b.append_basic_block(name)
+    b.branch(loop)
+    b.position_at_end(loop)
+    lane = b.phi(_I64, name=f"{name}_lane")
+    lane.add_incoming(ir.Constant(_I64, 0), before)
+
+    def close():
+        following = b.add(lane, ir.Constant(_I64, 1))
+        lane.add_incoming(following, b.block)
+        after = b.append_basic_block(f"{name}_done")
+        b.cbranch(b.icmp_signed("<", following, count), loop, after)
+        b.position_at_end(after)
+
+    return lane, close
 
 
 def kernel_ir(kernel: Kernel, symbol: str) -> str:
-    """The LLVM IR text of *kernel* as the function *symbol* (module docstring)."""
+    """The LLVM IR text of *kernel* as the function *symbol* (module docstring).
+
+    The loop takes :data:`LANES` tracks at a time, one vector lane each: their entries are copied
+    into a staging buffer (lane by lane), read from it as vectors, every statement is evaluated
+    once for all lanes, and the results go back through a second buffer to the outputs, lane by
+    lane for the tracks before n. Lanes past the last track hold whatever the buffer had (zeros,
+    or an earlier block's tracks) and are neither written nor counted."""
     module = ir.Module(name=symbol)
     n_args = len(kernel.inputs) + len(kernel.outputs)
     tracked = [inp.name for inp in kernel.inputs if inp.kind in _TRACKED]
@@ -241,64 +284,103 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     pointers = rest[len(tracked):]
     by_input = dict(zip((i.name for i in kernel.inputs), pointers, strict=False))
     out_pointers = pointers[len(kernel.inputs):]
-    entry, cond, body, done = (fn.append_basic_block(s) for s in ("entry", "cond", "body", "done"))
-
-    b = ir.IRBuilder(entry)
-    index, counted = b.alloca(_I64, name="i"), b.alloca(_I64, name="counted")
-    b.store(ir.Constant(_I64, 0), index)
-    b.store(ir.Constant(_I64, 0), counted)
     reads = read_entries(kernel)
-    values: dict = {}
-    for inp, entries in reads:  # shared inputs: read once
+    per_track = [(inp, entries) for inp, entries in reads if inp.kind in _TRACKED]
+    n_in = sum(len(entries) for _, entries in per_track)
+
+    entry = fn.append_basic_block("entry")
+    b = ir.IRBuilder(entry)
+    em = _Emitter(b, {}, LANES)
+    vector = em.type.as_pointer()
+
+    def slot(buffer, k: int, lane=None) -> ir.Value:
+        """Entry *k*'s vector in a staging buffer, or its element of *lane*."""
+        at = ir.Constant(_I64, k * LANES)
+        return b.gep(buffer, [at if lane is None else b.add(at, lane)])
+
+    staged_in = b.alloca(_D, size=ir.Constant(_I64, max(n_in, 1) * LANES), name="staged_in")
+    staged_in.align = 64
+    for k in range(n_in):  # zeros in the lanes no track fills
+        b.store(em.const(0.0), b.bitcast(slot(staged_in, k), vector), align=8)
+    shared = {}
+    for inp, entries in reads:  # shared inputs: read once, one value in every lane
         if inp.kind not in _TRACKED:
             for pos, sym in entries:
-                values[sym] = b.load(b.gep(by_input[inp.name], [ir.Constant(_I64, pos)]))
+                v = b.insert_element(ir.Constant(em.type, ir.Undefined),
+                                     b.load(b.gep(by_input[inp.name], [ir.Constant(_I64, pos)])), ir.Constant(_I64, 0))
+                shared[sym] = b.shuffle_vector(v, ir.Constant(em.type, ir.Undefined),
+                                               ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES))
+    cond, body, done = (fn.append_basic_block(name) for name in ("cond", "body", "done"))
     b.branch(cond)
 
     b.position_at_end(cond)
-    i = b.load(index)
+    i = b.phi(_I64, name="i")
+    counted = b.phi(_I64, name="counted")
+    i.add_incoming(ir.Constant(_I64, 0), entry)
+    counted.add_incoming(ir.Constant(_I64, 0), entry)
     b.cbranch(b.icmp_signed("<", i, n), body, done)
 
     b.position_at_end(body)
-    track = dict(values)
-    em = _Emitter(b, track)
-    for inp, entries in reads:  # this track's inputs, every read before any write (outputs must not alias
-        # inputs: a one-row input, step 0, is read again by every track)
-        if inp.kind in _TRACKED:
-            base = b.mul(i, steps[inp.name])
-            for pos, sym in entries:
-                track[sym] = b.load(b.gep(by_input[inp.name], [b.add(base, ir.Constant(_I64, pos))]))
+    left = b.sub(n, i)
+    filled = b.select(b.icmp_signed("<", left, ir.Constant(_I64, LANES)), left, ir.Constant(_I64, LANES))
+    lane, close = _lane_loop(b, filled, "read")
+    k = 0  # every read before any write (outputs must not alias inputs: a one-row input, step 0,
+    # is read again by every track)
+    for inp, entries in per_track:
+        base = b.mul(b.add(i, lane), steps[inp.name])
+        for pos, _ in entries:
+            value = b.load(b.gep(by_input[inp.name], [b.add(base, ir.Constant(_I64, pos))]))
+            b.store(value, slot(staged_in, k, lane))
+            k += 1
+    close()
+    em.values = track = dict(shared)
+    k = 0
+    for _, entries in per_track:
+        for _, sym in entries:
+            track[sym] = b.load(b.bitcast(slot(staged_in, k), vector), align=8)
+            k += 1
     for sym, expr in kernel.statements:
         track[sym] = em.value(expr)
 
-    def offset(out):
-        return b.mul(i, ir.Constant(_I64, math.prod(out.shape)))
-
-    outs = list(zip(kernel.outputs, out_pointers, strict=True))
-    for out, ptr in outs:
-        if out.when is None:
-            for p, v in _stores(b, em, ptr, offset(out), out, out.entries):
-                b.store(v, p)
-    for flag in dict.fromkeys(o.when for o in kernel.outputs if o.when is not None):
-        group = [(o, p) for o, p in outs if o.when == flag]
-        yes = [w for o, p in group for w in _stores(b, em, p, offset(o), o, o.entries)]
-        no = [w for o, p in group for w in _stores(b, em, p, offset(o), o, o.otherwise)]
-        test = b.fcmp_unordered("!=", em.value(flag), ir.Constant(_D, 0.0))
-        with b.if_else(test) as (then, otherwise):
-            with then:
-                for p, v in yes:
-                    b.store(v, p)
-            with otherwise:
-                for p, v in no:
-                    b.store(v, p)
-    if kernel.counted is not None:
-        nonzero = b.fcmp_unordered("!=", em.value(kernel.counted), ir.Constant(_D, 0.0))
-        b.store(b.add(b.load(counted), b.zext(nonzero, _I64)), counted)
-    b.store(b.add(i, ir.Constant(_I64, 1)), index)
+    zero = em.const(0.0)
+    results: dict = {}  # LLVM value -> its slot in the output buffer (a symmetric pair's value once)
+    writes = []  # (pointer, entries per track, slot of each entry)
+    for out, ptr in zip(kernel.outputs, out_pointers, strict=True):
+        values = [em.value(e) for e in _entries(out, out.entries)]
+        if out.when is not None:
+            use = b.fcmp_unordered("!=", em.value(out.when), zero)
+            values = [b.select(use, v, em.value(e)) for v, e in zip(values, _entries(out, out.otherwise),
+                                                                   strict=True)]
+        writes.append((ptr, math.prod(out.shape), [results.setdefault(v, len(results)) for v in values]))
+    at_entry = ir.IRBuilder(entry)  # an alloca in the loop would grow the stack every pass
+    at_entry.position_before(entry.terminator)
+    staged_out = at_entry.alloca(_D, size=ir.Constant(_I64, max(len(results), 1) * LANES), name="staged_out")
+    staged_out.align = 64
+    for v, k in results.items():
+        b.store(v, b.bitcast(slot(staged_out, k), vector), align=8)
+    total = counted
+    if kernel.counted is not None:  # the lanes before n whose counted expression is nonzero
+        valid = b.icmp_signed("<", ir.Constant(ir.VectorType(_I64, LANES), list(range(LANES))),
+                              b.shuffle_vector(b.insert_element(ir.Constant(ir.VectorType(_I64, LANES), ir.Undefined),
+                                                                filled, ir.Constant(_I64, 0)),
+                                               ir.Constant(ir.VectorType(_I64, LANES), ir.Undefined),
+                                               ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES)))
+        nonzero = b.and_(b.fcmp_unordered("!=", em.value(kernel.counted), zero), valid)
+        for j in range(LANES):
+            total = b.add(total, b.zext(b.extract_element(nonzero, ir.Constant(_I64, j)), _I64))
+    lane, close = _lane_loop(b, filled, "write")
+    t = b.add(i, lane)
+    for ptr, size, slots in writes:
+        start = b.mul(t, ir.Constant(_I64, size))
+        for k, at in enumerate(slots):
+            b.store(b.load(slot(staged_out, at, lane)), b.gep(ptr, [b.add(start, ir.Constant(_I64, k))]))
+    close()
+    i.add_incoming(b.add(i, ir.Constant(_I64, LANES)), b.block)
+    counted.add_incoming(total, b.block)
     b.branch(cond)
 
     b.position_at_end(done)
-    b.ret(b.load(counted))
+    b.ret(counted)
     return str(module)
 
 
