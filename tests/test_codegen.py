@@ -2,6 +2,7 @@
 through numba, a per-track loop) forms of the same statements compute the same numbers; the cache
 serves what was built and rebuilds what it cannot load."""
 
+import math
 import warnings
 
 import numpy as np
@@ -339,3 +340,59 @@ def test_a_form_only_numpy_prints_still_runs_on_the_numpy_backend(tmp_path, monk
     gen._LOADED.clear()
     with pytest.raises(NotImplementedError, match="no form for sinc.*NumPy backend"):
         gen.cached_kernels("probe-sinc", lambda: [k], backend="numba")
+
+
+def test_a_tracks_numbers_do_not_depend_on_its_lane_or_on_n(tmp_path, monkeypatch):
+    """The compiled loop evaluates LANES tracks at once, one per vector lane, the last block
+    partly filled: every n from 0 to 3 blocks and a half gives each track exactly the numbers
+    it gets alone and in the largest batch (outputs past n untouched), and the count of the
+    counted expression covers the tracks before n only."""
+    from egotrack.codegen.llvm import LANES
+
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    b = KernelBuilder("lanes")
+    x, y = b.input("v", "rows", 2).symbols
+    b.output("out", [sp.sin(x) * y + sp.sqrt(abs(y)), sp.atan2(y, x), sp.log(1 + x * x)], (3,))
+    b.count(Positive(x))
+    fn = gen.cached_kernels("probe-lanes", lambda: [b.build()], backend="numba")["lanes"]
+    largest = 3 * LANES + LANES // 2 + 1
+    v = np.random.default_rng(5).normal(size=(largest, 2)) * 3
+    full = np.empty((largest, 3))
+    assert fn(v, full) == int((v[:, 0] > 0).sum())
+    for n in range(largest):
+        room = np.full((n + LANES, 3), 7.0)  # the rows after n: where a stray lane would write
+        assert fn(v[:n], room[:n]) == int((v[:n, 0] > 0).sum())
+        np.testing.assert_array_equal(room[:n], full[:n])
+        assert np.all(room[n:] == 7.0)
+        alone = np.empty((1, 3))
+        if n:
+            fn(v[n - 1:n], alone)
+            np.testing.assert_array_equal(alone[0], full[n - 1])
+
+
+def test_the_compiled_sine_and_cosine_are_the_c_librarys_to_one_rounding(tmp_path, monkeypatch):
+    """The compiled kernels compute sin and cos in vector arithmetic (Cephes' reduction and
+    polynomials, llvm.py): within 2.3e-16 of the C library's (``math``) at every multiple of
+    pi/4 and its neighbours, and for |x| up to 1e8; the C library's own values beyond 1e8, mixed
+    with near lanes in one vector; NaN at NaN and +-inf; sin(-0) = -0."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    b = KernelBuilder("sincos")
+    x = b.input("x", "vector").symbols[0]
+    b.output("y", [sp.sin(x), sp.cos(x)], (2,))
+    fn = gen.cached_kernels("probe-sincos", lambda: [b.build()], backend="numba")["sincos"]
+    rng = np.random.default_rng(6)
+    quarters = np.arange(-400, 401) * (np.pi / 4)
+    near = np.concatenate([quarters, np.nextafter(quarters, np.inf), np.nextafter(quarters, -np.inf),
+                           rng.uniform(-10, 10, 4000), rng.uniform(-1e3, 1e3, 4000),
+                           np.exp(rng.uniform(np.log(1e3), np.log(1e8), 4000)) * rng.choice([-1, 1], 4000),
+                           [0.0, 5e-324, -5e-324, 1e-300, -1e-8, 1e8, -1e8]])
+    far = np.concatenate([np.exp(rng.uniform(np.log(1.01e8), np.log(1e300), 500)), [np.nextafter(1e8, 2e8)]])
+    mixed = np.ravel(np.column_stack([far[:300], near[:300]]))  # far and near lanes in one vector
+    for values, tolerance in [(near, 2.3e-16), (far, 0.0), (mixed, 2.3e-16)]:
+        got = np.empty((values.size, 2))
+        fn(values, got)
+        want = np.array([[math.sin(a), math.cos(a)] for a in values])
+        assert np.max(np.abs(got - want)) <= tolerance
+    got = np.empty((4, 2))
+    fn(np.array([np.nan, np.inf, -np.inf, -0.0]), got)
+    assert np.all(np.isnan(got[:3])) and np.signbit(got[3, 0]) and got[3, 0] == 0.0 and got[3, 1] == 1.0

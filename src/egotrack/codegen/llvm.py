@@ -13,7 +13,15 @@ signature (argument checks, unboxing) and keeps it in its on-disk cache as befor
 Semantics are numba's with ``error_model="numpy"`` and ``fastmath={"contract"}`` (what the
 per-track loop printer it replaces compiled to): IEEE division (x/0 = inf, 0/0 = nan),
 ``math`` functions from LLVM's intrinsics or the C library, Python's float modulo for the angle
-wrap, and the "contract" flag (fused multiply-add) on every add, subtract and multiply.
+wrap, and the "contract" flag (fused multiply-add) on every add, subtract and multiply. The
+exceptions are sine and cosine: computed in vector arithmetic (Cephes' algorithm, within one
+rounding, 1.1·10⁻¹⁶, of the C library's for |x| ≤ 1e8 as measured in the tests; the C library's
+beyond).
+
+The loop evaluates :data:`LANES` tracks at once, one per lane of LLVM vectors (SIMD across
+tracks: the arithmetic of a WNJ step at N = 1000 about halves, model C's more with the vector
+sine and cosine; docs/transitions.md has the measurements). Each track's numbers are the same
+whatever its lane and whatever n: every lane runs the same instructions.
 
 The function printed has the signature ``i64 symbol(i64 n, i64 s0, ..., double* a0, double* a1,
 ...)``: ``n`` tracks; per per-track input, in order, its step in entries from one track to the
@@ -50,14 +58,25 @@ FASTMATH = ("contract",)
 _SHAPES = {"vector": lambda w: (), "rows": lambda w: (w,), "matrix": lambda w: (w, w),
            "shared_rows": lambda w: (w,), "shared_matrix": lambda w: (w, w)}
 _TRACKED = ("vector", "rows", "matrix")
-#: Tracks per pass of a kernel's loop, one per vector lane (measured, bench/filter_step.py).
+#: Tracks per pass of a kernel's loop, one per vector lane: 4 (256-bit vectors, what AVX2 and
+#: Zen 4's units take in one operation) measured as fast as 8 on this project's machine, with
+#: less code to compile (docs/transitions.md).
 LANES = 4
+#: Cephes' sine and cosine (``sin.c``): π/4 in three parts (Cody and Waite's reduction), and the
+#: polynomials' coefficients on [-π/4, π/4], highest power first.
+_PI_4 = (7.85398125648498535156e-1, 3.77489470793079817668e-8, 2.69515142907905952645e-15)
+_SIN_COEFFICIENTS = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
+                     -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
+_COS_COEFFICIENTS = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
+                     2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
+#: The largest |angle| the reduction is trusted with; beyond it, and for NaN and infinity, the C library's.
+_SINCOS_RANGE = 1e8
 #: What LLVM computes on whole vectors; every other function is called once per lane.
 _VECTOR_INTRINSICS = ("sqrt", "fabs", "floor", "ceil")
 
-#: SymPy functions and the LLVM intrinsic (``llvm.<name>.f64``) or C library function they call.
-_INTRINSICS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.log: "log", sp.Abs: "fabs", sp.floor: "floor",
-               sp.ceiling: "ceil"}
+#: SymPy functions and the LLVM intrinsic (``llvm.<name>.f64``) or C library function they call
+#: (sine and cosine: :meth:`_Emitter._sincos`).
+_INTRINSICS = {sp.exp: "exp", sp.log: "log", sp.Abs: "fabs", sp.floor: "floor", sp.ceiling: "ceil"}
 _LIBM = {sp.tan: "tan", sp.atan: "atan", sp.asin: "asin", sp.acos: "acos", sp.sinh: "sinh", sp.cosh: "cosh",
          sp.tanh: "tanh", sp.asinh: "asinh", sp.acosh: "acosh", sp.atanh: "atanh", sp.atan2: "atan2"}
 #: Reciprocal trigonometric functions, as 1 / their reciprocal's function.
@@ -93,8 +112,13 @@ class _Emitter:
             symbol = f"llvm.{name}.v{self.lanes}f64"
             fn = module.globals.get(symbol) or ir.Function(module, ir.FunctionType(self.type, [self.type]), symbol)
             return b.call(fn, list(args))
-        symbol = f"llvm.{name}.f64" if intrinsic else name
-        fn = module.globals.get(symbol) or ir.Function(module, ir.FunctionType(_D, [_D] * len(args)), symbol)
+        return self._lanes(f"llvm.{name}.f64" if intrinsic else name, *args)
+
+    def _lanes(self, symbol: str, *args: ir.Value) -> ir.Value:
+        """The scalar function *symbol* called once per lane."""
+        b = self.b
+        fn = self.module.globals.get(symbol) or ir.Function(self.module, ir.FunctionType(_D, [_D] * len(args)),
+                                                            symbol)
         out = ir.Constant(self.type, ir.Undefined)
         for lane in range(self.lanes):
             k = ir.Constant(_I64, lane)
@@ -174,6 +198,9 @@ class _Emitter:
             return b.select(b.fcmp_ordered("<", magnitude, self.const(math.inf)),
                             self.const(1.0), self.const(0.0))
         func = expr.func
+        if func in (sp.sin, sp.cos):
+            sine, cosine = self._sincos(expr.args[0])
+            return sine if func is sp.sin else cosine
         if func in _INTRINSICS:
             return self._call(_INTRINSICS[func], self.value(expr.args[0]))
         if func in _LIBM:
@@ -229,6 +256,70 @@ class _Emitter:
             raise NotImplementedError(f"the LLVM printer has no form for the condition {cond}")
         return functools.reduce(combine, (self._condition(c) for c in cond.args))
 
+    def _sincos(self, angle) -> tuple[ir.Value, ir.Value]:
+        """(sin, cos) of *angle* on every lane, one call of the module's :meth:`_sincos_function`
+        (cached under both expressions)."""
+        pair = self.b.call(self._sincos_function(), [self.value(angle)])
+        sine, cosine = (self.b.extract_value(pair, k) for k in range(2))
+        self.values[sp.sin(angle)], self.values[sp.cos(angle)] = sine, cosine
+        return sine, cosine
+
+    def _sincos_function(self) -> ir.Function:
+        """The module's vector sine and cosine, x -> (sin x, cos x), out of line (one copy for every
+        angle: inline, its 45 instructions per angle doubled the optimisation time of model C's step).
+
+        Cephes' ``sin``/``cos``: the angle reduced to [-π/4, π/4] by Cody and Waite's three-part
+        π/4, then its polynomials, in vector arithmetic (what the C library does once per lane).
+        Lanes with |x| > :data:`_SINCOS_RANGE`, where the reduction loses digits, and NaN lanes get
+        the C library's values (a branch taken only then)."""
+        name = "egotrack_sincos"
+        fn = self.module.globals.get(name)
+        if fn is not None:
+            return fn
+        pair = ir.LiteralStructType([self.type, self.type])
+        fn = ir.Function(self.module, ir.FunctionType(pair, [self.type]), name)
+        fn.linkage = "internal"
+        fn.attributes.add("noinline")
+        b = ir.IRBuilder(fn.append_basic_block("entry"))
+        em = _Emitter(b, {}, self.lanes)
+        c, x = em.const, fn.args[0]
+        ax = em._call("fabs", x)
+        y = em._call("floor", b.fmul(ax, c(4 / math.pi), flags=FASTMATH))
+        y = b.fadd(y, b.fsub(y, b.fmul(c(2.0), em._call("floor", b.fmul(y, c(0.5), flags=FASTMATH)),
+                                       flags=FASTMATH), flags=FASTMATH), flags=FASTMATH)  # even: zeros at 0
+        j = b.fsub(y, b.fmul(c(8.0), em._call("floor", b.fmul(y, c(0.125), flags=FASTMATH)), flags=FASTMATH),
+                   flags=FASTMATH)  # octant: 0, 2, 4 or 6
+        z = ax
+        for part in _PI_4:
+            z = b.fsub(z, b.fmul(y, c(part), flags=FASTMATH), flags=FASTMATH)
+        zz = b.fmul(z, z, flags=FASTMATH)
+        polys = []
+        for coefficients in (_SIN_COEFFICIENTS, _COS_COEFFICIENTS):
+            p = c(coefficients[0])
+            for a in coefficients[1:]:
+                p = b.fadd(b.fmul(p, zz, flags=FASTMATH), c(a), flags=FASTMATH)
+            polys.append(p)
+        ps = b.fadd(z, b.fmul(b.fmul(z, zz, flags=FASTMATH), polys[0], flags=FASTMATH), flags=FASTMATH)
+        pc = b.fadd(b.fsub(c(1.0), b.fmul(c(0.5), zz, flags=FASTMATH), flags=FASTMATH),
+                    b.fmul(b.fmul(zz, zz, flags=FASTMATH), polys[1], flags=FASTMATH), flags=FASTMATH)
+        two, four, six = (b.fcmp_ordered("==", j, c(v)) for v in (2.0, 4.0, 6.0))
+        swap = b.or_(two, six)
+        sin_negative = b.xor(b.fcmp_ordered(">=", j, c(4.0)), b.fcmp_ordered("<", x, c(0.0)))
+        sine = b.select(swap, pc, ps)
+        sine = b.select(sin_negative, b.fneg(sine), sine)
+        sine = b.select(b.fcmp_ordered("==", x, c(0.0)), x, sine)  # sin(-0) = -0
+        cosine = b.select(swap, ps, pc)
+        cosine = b.select(b.or_(two, four), b.fneg(cosine), cosine)
+        fast = ir.Constant(pair, ir.Undefined)
+        fast = b.insert_value(b.insert_value(fast, sine, 0), cosine, 1)
+        far = b.fcmp_unordered(">", ax, c(_SINCOS_RANGE))  # or NaN
+        lanes = ir.IntType(self.lanes)
+        with b.if_then(b.icmp_unsigned("!=", b.bitcast(far, lanes), lanes(0)), likely=False):
+            library = [b.select(far, em._lanes(f"llvm.{f}.f64", x), v) for f, v in (("sin", sine), ("cos", cosine))]
+            b.ret(b.insert_value(b.insert_value(fast, library[0], 0), library[1], 1))
+        b.ret(fast)
+        return fn
+
     def _pow(self, base, e) -> ir.Value:
         return self._call("pow", self.value(base), self.value(e))
 
@@ -241,25 +332,38 @@ def _entries(out, entries) -> list:
             for k, e in enumerate(entries)]
 
 
-def _lane_loop(b: ir.IRBuilder, count: ir.Value, name: str):
-    """A loop ``for lane in range(count)`` (count >= 1) at the builder's position: returns the
-    lane (i64) and a callable that closes the loop; the body goes between. A loop, not unrolled
-    code: a kernel's text then grows with its entries, not with entries × lanes."""
+def _per_lane(b: ir.IRBuilder, count: ir.Value, name: str, args: list, fill) -> None:
+    """``for lane in range(count): name(lane, *args)`` (count >= 1) at the builder's position, the
+    function *name* (internal, not inlined) written by ``fill(builder, lane, params)``. Its own
+    function: the loop then holds one call, which LLVM's loop passes see through at once (their
+    memory-dependence analysis of the copies inline took a fifth of a kernel's optimisation)."""
+    module = b.module
+    fn = ir.Function(module, ir.FunctionType(ir.VoidType(), [_I64] + [a.type for a in args]), name)
+    fn.linkage = "internal"
+    fn.attributes.add("noinline")
+    inner = ir.IRBuilder(fn.append_basic_block("entry"))
+    fill(inner, fn.args[0], fn.args[1:])
+    inner.ret_void()
     before = b.block
     loop = b.append_basic_block(name)
     b.branch(loop)
     b.position_at_end(loop)
     lane = b.phi(_I64, name=f"{name}_lane")
     lane.add_incoming(ir.Constant(_I64, 0), before)
+    b.call(fn, [lane, *args])
+    following = b.add(lane, ir.Constant(_I64, 1))
+    lane.add_incoming(following, loop)
+    after = b.append_basic_block(f"{name}_done")
+    b.cbranch(b.icmp_signed("<", following, count), loop, after)
+    b.position_at_end(after)
 
-    def close():
-        following = b.add(lane, ir.Constant(_I64, 1))
-        lane.add_incoming(following, b.block)
-        after = b.append_basic_block(f"{name}_done")
-        b.cbranch(b.icmp_signed("<", following, count), loop, after)
-        b.position_at_end(after)
 
-    return lane, close
+def _slot(b: ir.IRBuilder, buffer: ir.Value, k: int, lane: ir.Value | None = None) -> ir.Value:
+    """Entry *k*'s vector in a staging buffer (``k * LANES`` onwards), or its element of *lane*."""
+    at = ir.Constant(_I64, k * LANES)
+    if lane is None:
+        return b.bitcast(b.gep(buffer, [at]), ir.VectorType(_D, LANES).as_pointer())
+    return b.gep(buffer, [b.add(at, lane)])
 
 
 def kernel_ir(kernel: Kernel, symbol: str) -> str:
@@ -291,17 +395,11 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     entry = fn.append_basic_block("entry")
     b = ir.IRBuilder(entry)
     em = _Emitter(b, {}, LANES)
-    vector = em.type.as_pointer()
-
-    def slot(buffer, k: int, lane=None) -> ir.Value:
-        """Entry *k*'s vector in a staging buffer, or its element of *lane*."""
-        at = ir.Constant(_I64, k * LANES)
-        return b.gep(buffer, [at if lane is None else b.add(at, lane)])
 
     staged_in = b.alloca(_D, size=ir.Constant(_I64, max(n_in, 1) * LANES), name="staged_in")
     staged_in.align = 64
     for k in range(n_in):  # zeros in the lanes no track fills
-        b.store(em.const(0.0), b.bitcast(slot(staged_in, k), vector), align=8)
+        b.store(em.const(0.0), _slot(b, staged_in, k), align=8)
     shared = {}
     for inp, entries in reads:  # shared inputs: read once, one value in every lane
         if inp.kind not in _TRACKED:
@@ -323,21 +421,27 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     b.position_at_end(body)
     left = b.sub(n, i)
     filled = b.select(b.icmp_signed("<", left, ir.Constant(_I64, LANES)), left, ir.Constant(_I64, LANES))
-    lane, close = _lane_loop(b, filled, "read")
-    k = 0  # every read before any write (outputs must not alias inputs: a one-row input, step 0,
-    # is read again by every track)
-    for inp, entries in per_track:
-        base = b.mul(b.add(i, lane), steps[inp.name])
-        for pos, _ in entries:
-            value = b.load(b.gep(by_input[inp.name], [b.add(base, ir.Constant(_I64, pos))]))
-            b.store(value, slot(staged_in, k, lane))
-            k += 1
-    close()
+    tracked_steps = [steps[inp.name] for inp, _ in per_track]
+    tracked_pointers = [by_input[inp.name] for inp, _ in per_track]
+
+    def stage_in(h: ir.IRBuilder, lane, params):  # every read before any write (outputs must not alias
+        # inputs: a one-row input, step 0, is read again by every track)
+        start, *rest = params
+        strides, sources, buffer = rest[:len(per_track)], rest[len(per_track):-1], rest[-1]
+        t, k = h.add(start, lane), 0
+        for (_, entries), stride, source in zip(per_track, strides, sources, strict=True):
+            base = h.mul(t, stride)
+            for pos, _ in entries:
+                h.store(h.load(h.gep(source, [h.add(base, ir.Constant(_I64, pos))])), _slot(h, buffer, k, lane))
+                k += 1
+
+    if per_track:
+        _per_lane(b, filled, "stage_in", [i, *tracked_steps, *tracked_pointers, staged_in], stage_in)
     em.values = track = dict(shared)
     k = 0
     for _, entries in per_track:
         for _, sym in entries:
-            track[sym] = b.load(b.bitcast(slot(staged_in, k), vector), align=8)
+            track[sym] = b.load(_slot(b, staged_in, k), align=8)
             k += 1
     for sym, expr in kernel.statements:
         track[sym] = em.value(expr)
@@ -357,7 +461,7 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     staged_out = at_entry.alloca(_D, size=ir.Constant(_I64, max(len(results), 1) * LANES), name="staged_out")
     staged_out.align = 64
     for v, k in results.items():
-        b.store(v, b.bitcast(slot(staged_out, k), vector), align=8)
+        b.store(v, _slot(b, staged_out, k), align=8)
     total = counted
     if kernel.counted is not None:  # the lanes before n whose counted expression is nonzero
         valid = b.icmp_signed("<", ir.Constant(ir.VectorType(_I64, LANES), list(range(LANES))),
@@ -368,13 +472,16 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
         nonzero = b.and_(b.fcmp_unordered("!=", em.value(kernel.counted), zero), valid)
         for j in range(LANES):
             total = b.add(total, b.zext(b.extract_element(nonzero, ir.Constant(_I64, j)), _I64))
-    lane, close = _lane_loop(b, filled, "write")
-    t = b.add(i, lane)
-    for ptr, size, slots in writes:
-        start = b.mul(t, ir.Constant(_I64, size))
-        for k, at in enumerate(slots):
-            b.store(b.load(slot(staged_out, at, lane)), b.gep(ptr, [b.add(start, ir.Constant(_I64, k))]))
-    close()
+
+    def stage_out(h: ir.IRBuilder, lane, params):
+        start, *targets, buffer = params
+        t = h.add(start, lane)
+        for (_, size, slots), target in zip(writes, targets, strict=True):
+            first = h.mul(t, ir.Constant(_I64, size))
+            for k, at in enumerate(slots):
+                h.store(h.load(_slot(h, buffer, at, lane)), h.gep(target, [h.add(first, ir.Constant(_I64, k))]))
+
+    _per_lane(b, filled, "stage_out", [i, *(ptr for ptr, _, _ in writes), staged_out], stage_out)
     i.add_incoming(b.add(i, ir.Constant(_I64, LANES)), b.block)
     counted.add_incoming(total, b.block)
     b.branch(cond)
