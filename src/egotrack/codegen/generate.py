@@ -8,10 +8,10 @@ go the same way. :func:`cached_kernels` prints a set of kernels with both printe
 (:mod:`egotrack.codegen.printers`, :mod:`egotrack.codegen.llvm`), stores the two texts on disk
 (``egotrack.codegen.cache``), and compiles the one of the chosen backend:
 
-* ``numba`` (the default): the per-track loop printed as LLVM IR (:mod:`egotrack.codegen.llvm`),
-  linked into a one-line numba function per kernel that numba compiles with an explicit
-  signature (float64, C-contiguous arrays) and keeps in its on-disk cache beside the source
-  file, so a warm start neither runs SymPy nor compiles;
+* ``numba`` (the default): a loop over the tracks, four per pass in vector lanes, printed as
+  LLVM IR (:mod:`egotrack.codegen.llvm`), linked into a one-line numba function per kernel
+  that numba compiles with an explicit signature (float64, C-contiguous arrays) and keeps in
+  its on-disk cache beside the source file, so a warm start neither runs SymPy nor compiles;
 * ``numpy``: the structure-of-arrays form, executed as plain Python over NumPy (no compiler);
   ``EGOTRACK_BACKEND=numpy`` forces it everywhere.
 
@@ -53,7 +53,7 @@ from .printers import numpy_module
 Inputs = Sequence[tuple[str, Sequence[sp.Symbol] | sp.Symbol]]
 Outputs = Sequence[tuple[str, sp.Matrix]]
 
-#: Backends for generated code: "numba" (a compiled per-track loop; the default) and "numpy"
+#: Backends for generated code: "numba" (a compiled loop over the tracks; the default) and "numpy"
 #: (structure of arrays over NumPy; no compiler). ``EGOTRACK_BACKEND`` chooses the default.
 BACKENDS = ("numba", "numpy")
 
