@@ -370,11 +370,13 @@ def test_a_tracks_numbers_do_not_depend_on_its_lane_or_on_n(tmp_path, monkeypatc
             np.testing.assert_array_equal(alone[0], full[n - 1])
 
 
-def test_the_compiled_sine_and_cosine_are_the_c_librarys_to_one_rounding(tmp_path, monkeypatch):
+def test_the_compiled_sine_and_cosine_are_the_c_librarys_to_two_units_in_the_last_place(tmp_path, monkeypatch):
     """The compiled kernels compute sin and cos in vector arithmetic (Cephes' reduction and
-    polynomials, llvm.py): within 2.3e-16 of the C library's (``math``) at every multiple of
-    pi/4 and its neighbours, and for |x| up to 1e8; the C library's own values beyond 1e8, mixed
-    with near lanes in one vector; NaN at NaN and +-inf; sin(-0) = -0."""
+    polynomials, llvm.py): within 2 units in the last place of the C library's (``math``),
+    relatively, at every multiple of pi/4 and its neighbours, next to the zeros of sin and cos
+    (the doubles nearest k pi/2, where the reduction's absolute error would be a large relative
+    one) and for |x| up to 1e8; the C library's own values beyond 1e8, mixed with near lanes in
+    one vector; NaN at NaN and +-inf; sin(-0) = -0."""
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
     b = KernelBuilder("sincos")
     x = b.input("x", "vector").symbols[0]
@@ -382,17 +384,19 @@ def test_the_compiled_sine_and_cosine_are_the_c_librarys_to_one_rounding(tmp_pat
     fn = gen.cached_kernels("probe-sincos", lambda: [b.build()], backend="numba")["sincos"]
     rng = np.random.default_rng(6)
     quarters = np.arange(-400, 401) * (np.pi / 4)
-    near = np.concatenate([quarters, np.nextafter(quarters, np.inf), np.nextafter(quarters, -np.inf),
-                           rng.uniform(-10, 10, 4000), rng.uniform(-1e3, 1e3, 4000),
+    zeros = np.concatenate([np.arange(1, 20001) * (np.pi / 2), np.exp(rng.uniform(0, np.log(2e7), 4000)).round()
+                            * (np.pi / 2), [321307.9594422229, 11661.591930125313, 23437789.16025358]])
+    near = np.concatenate([quarters, np.nextafter(quarters, np.inf), np.nextafter(quarters, -np.inf), zeros,
+                           np.nextafter(zeros, 0), rng.uniform(-10, 10, 4000), rng.uniform(-1e3, 1e3, 4000),
                            np.exp(rng.uniform(np.log(1e3), np.log(1e8), 4000)) * rng.choice([-1, 1], 4000),
-                           [0.0, 5e-324, -5e-324, 1e-300, -1e-8, 1e8, -1e8]])
+                           [0.0, 5e-324, -5e-324, 1e-300, -1e-8, 1e8, -1e8, 2.343312935045155]])
     far = np.concatenate([np.exp(rng.uniform(np.log(1.01e8), np.log(1e300), 500)), [np.nextafter(1e8, 2e8)]])
     mixed = np.ravel(np.column_stack([far[:300], near[:300]]))  # far and near lanes in one vector
-    for values, tolerance in [(near, 2.3e-16), (far, 0.0), (mixed, 2.3e-16)]:
+    for values, ulps in [(near, 2), (far, 0), (mixed, 2)]:
         got = np.empty((values.size, 2))
         fn(values, got)
         want = np.array([[math.sin(a), math.cos(a)] for a in values])
-        assert np.max(np.abs(got - want)) <= tolerance
+        assert np.all(np.abs(got - want) <= ulps * np.spacing(np.abs(want)))
     got = np.empty((4, 2))
     fn(np.array([np.nan, np.inf, -np.inf, -0.0]), got)
     assert np.all(np.isnan(got[:3])) and np.signbit(got[3, 0]) and got[3, 0] == 0.0 and got[3, 1] == 1.0

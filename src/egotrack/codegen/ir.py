@@ -84,8 +84,7 @@ class Output:
     """An output array: name, shape after the track axis, and its entries (row-major) as
     symbols or numbers; ``symmetric`` (for (k, k)) means entry (i, j) is (j, i) mirrored and only
     i <= j is computed. With ``when`` (a flag symbol), the entries are written where the flag is
-    not 0 and ``otherwise`` (the same shape) elsewhere: the LLVM printer writes every output of
-    one flag in a single if/else, so that a masked update costs one branch, not one per entry."""
+    not 0 and ``otherwise`` (the same shape) elsewhere (a select per entry in both printers)."""
 
     name: str
     shape: tuple[int, ...]

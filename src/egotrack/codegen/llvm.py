@@ -14,9 +14,9 @@ Semantics are numba's with ``error_model="numpy"`` and ``fastmath={"contract"}``
 per-track loop printer it replaces compiled to): IEEE division (x/0 = inf, 0/0 = nan),
 ``math`` functions from LLVM's intrinsics or the C library, Python's float modulo for the angle
 wrap, and the "contract" flag (fused multiply-add) on every add, subtract and multiply. The
-exceptions are sine and cosine: computed in vector arithmetic (Cephes' algorithm, within one
-rounding, 1.1·10⁻¹⁶, of the C library's for |x| ≤ 1e8 as measured in the tests; the C library's
-beyond).
+exceptions are sine and cosine: computed in vector arithmetic (Cephes' algorithm: within two
+units in the last place of the C library's for |x| ≤ 1e8, relatively, zeros included, as the
+tests measure; the C library's beyond).
 
 The loop evaluates :data:`LANES` tracks at once, one per lane of LLVM vectors (SIMD across
 tracks: the arithmetic of a WNJ step at N = 1000 about halves, model C's more with the vector
@@ -71,6 +71,9 @@ _COS_COEFFICIENTS = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.
                      2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
 #: The largest |angle| the reduction is trusted with; beyond it, and for NaN and infinity, the C library's.
 _SINCOS_RANGE = 1e8
+#: A reduced angle below this times the multiple of π/4 taken off is next to a zero of sin or
+#: cos: the C library's values there (the relative error stays below 6·10⁻¹⁷ above it).
+_SINCOS_TINY = 1e-14
 #: What LLVM computes on whole vectors; every other function is called once per lane.
 _VECTOR_INTRINSICS = ("sqrt", "fabs", "floor", "ceil")
 
@@ -100,13 +103,20 @@ class _Emitter:
     def const(self, c: float) -> ir.Constant:
         return ir.Constant(self.type, [float(c)] * self.lanes)
 
+    def splat(self, value: ir.Value) -> ir.Value:
+        """A scalar *value* in every lane."""
+        kind = ir.VectorType(value.type, self.lanes)
+        first = self.b.insert_element(ir.Constant(kind, ir.Undefined), value, ir.Constant(_I64, 0))
+        return self.b.shuffle_vector(first, ir.Constant(kind, ir.Undefined),
+                                     ir.Constant(ir.VectorType(ir.IntType(32), self.lanes), [0] * self.lanes))
+
     def flag(self, c: bool) -> ir.Constant:
         return ir.Constant(ir.VectorType(ir.IntType(1), self.lanes), [int(c)] * self.lanes)
 
     def _call(self, name: str, *args: ir.Value, intrinsic: bool = True) -> ir.Value:
         """*name* on every lane: LLVM's vector intrinsic for what the vector units do (square root,
-        magnitude, rounding), else one scalar call per lane (the C library's functions, and LLVM's
-        scalar sine and cosine, which it fuses into one ``sincos`` per lane)."""
+        magnitude, rounding), else one scalar call per lane: LLVM's scalar intrinsic
+        ``llvm.<name>.f64`` if *intrinsic*, else the C library's function *name*."""
         b, module = self.b, self.module
         if name in _VECTOR_INTRINSICS:
             symbol = f"llvm.{name}.v{self.lanes}f64"
@@ -261,7 +271,8 @@ class _Emitter:
         (cached under both expressions)."""
         pair = self.b.call(self._sincos_function(), [self.value(angle)])
         sine, cosine = (self.b.extract_value(pair, k) for k in range(2))
-        self.values[sp.sin(angle)], self.values[sp.cos(angle)] = sine, cosine
+        # unevaluated: an evaluated sin(angle) may simplify into another expression's key
+        self.values[sp.sin(angle, evaluate=False)], self.values[sp.cos(angle, evaluate=False)] = sine, cosine
         return sine, cosine
 
     def _sincos_function(self) -> ir.Function:
@@ -270,8 +281,11 @@ class _Emitter:
 
         Cephes' ``sin``/``cos``: the angle reduced to [-π/4, π/4] by Cody and Waite's three-part
         π/4, then its polynomials, in vector arithmetic (what the C library does once per lane).
-        Lanes with |x| > :data:`_SINCOS_RANGE`, where the reduction loses digits, and NaN lanes get
-        the C library's values (a branch taken only then)."""
+        The C library's values (a branch taken only then) in the lanes with |x| >
+        :data:`_SINCOS_RANGE`, where the reduction loses digits, NaN lanes, and those whose
+        reduced angle is below :data:`_SINCOS_TINY` times the multiple of π/4 taken off (next to
+        a zero of sin or cos, where the reduction's absolute error, about 6·10⁻³¹ per multiple,
+        would be a relative one of more than one rounding)."""
         name = "egotrack_sincos"
         fn = self.module.globals.get(name)
         if fn is not None:
@@ -312,7 +326,8 @@ class _Emitter:
         cosine = b.select(b.or_(two, four), b.fneg(cosine), cosine)
         fast = ir.Constant(pair, ir.Undefined)
         fast = b.insert_value(b.insert_value(fast, sine, 0), cosine, 1)
-        far = b.fcmp_unordered(">", ax, c(_SINCOS_RANGE))  # or NaN
+        far = b.or_(b.fcmp_unordered(">", ax, c(_SINCOS_RANGE)),  # or NaN
+                    b.fcmp_ordered("<", em._call("fabs", z), b.fmul(y, c(_SINCOS_TINY), flags=FASTMATH)))
         lanes = ir.IntType(self.lanes)
         with b.if_then(b.icmp_unsigned("!=", b.bitcast(far, lanes), lanes(0)), likely=False):
             library = [b.select(far, em._lanes(f"llvm.{f}.f64", x), v) for f, v in (("sin", sine), ("cos", cosine))]
@@ -328,8 +343,11 @@ def _entries(out, entries) -> list:
     """The value of every entry of output *out* of one track, in order (symmetric: each pair's
     value computed once, written twice)."""
     cols = out.shape[1] if len(out.shape) == 2 else 1
-    return [entries[(k % cols) * cols + k // cols] if out.symmetric and k % cols < k // cols else e
-            for k, e in enumerate(entries)]
+    values = []
+    for k, e in enumerate(entries):
+        i, j = divmod(k, cols)
+        values.append(entries[j * cols + i] if out.symmetric and j < i else e)  # below the diagonal: its mirror
+    return values
 
 
 def _per_lane(b: ir.IRBuilder, count: ir.Value, name: str, args: list, fill) -> None:
@@ -404,10 +422,7 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
     for inp, entries in reads:  # shared inputs: read once, one value in every lane
         if inp.kind not in _TRACKED:
             for pos, sym in entries:
-                v = b.insert_element(ir.Constant(em.type, ir.Undefined),
-                                     b.load(b.gep(by_input[inp.name], [ir.Constant(_I64, pos)])), ir.Constant(_I64, 0))
-                shared[sym] = b.shuffle_vector(v, ir.Constant(em.type, ir.Undefined),
-                                               ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES))
+                shared[sym] = em.splat(b.load(b.gep(by_input[inp.name], [ir.Constant(_I64, pos)])))
     cond, body, done = (fn.append_basic_block(name) for name in ("cond", "body", "done"))
     b.branch(cond)
 
@@ -464,11 +479,7 @@ def kernel_ir(kernel: Kernel, symbol: str) -> str:
         b.store(v, _slot(b, staged_out, k), align=8)
     total = counted
     if kernel.counted is not None:  # the lanes before n whose counted expression is nonzero
-        valid = b.icmp_signed("<", ir.Constant(ir.VectorType(_I64, LANES), list(range(LANES))),
-                              b.shuffle_vector(b.insert_element(ir.Constant(ir.VectorType(_I64, LANES), ir.Undefined),
-                                                                filled, ir.Constant(_I64, 0)),
-                                               ir.Constant(ir.VectorType(_I64, LANES), ir.Undefined),
-                                               ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES)))
+        valid = b.icmp_signed("<", ir.Constant(ir.VectorType(_I64, LANES), list(range(LANES))), em.splat(filled))
         nonzero = b.and_(b.fcmp_unordered("!=", em.value(kernel.counted), zero), valid)
         for j in range(LANES):
             total = b.add(total, b.zext(b.extract_element(nonzero, ir.Constant(_I64, j)), _I64))
