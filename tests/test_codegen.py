@@ -305,6 +305,29 @@ def test_a_per_track_input_of_one_row_is_shared_by_every_track(tmp_path, monkeyp
 
 
 @pytest.mark.parametrize("backend", gen.BACKENDS)
+def test_one_row_inputs_meet_full_ones_in_every_form(tmp_path, monkeypatch, backend):
+    """A one-row input combined with a full one inside And, Or, Min, Max, Piecewise and Mod (the
+    NumPy printer's SymPy forms stacked such arrays into one and failed, found by review): the
+    same numbers as the row repeated."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    b = KernelBuilder("mixed")
+    x, y = b.input("v", "rows", 2).symbols
+    t = b.input("t", "vector").symbols[0]
+    b.output("out", [sp.Piecewise((x, sp.And(x > 0, t > 0.5)), (y, sp.Or(y < 0, t < 0.2, x > 2)), (t, True)),
+                     sp.Min(x, t, y), sp.Max(t, x), sp.Mod(t, x), sp.Heaviside(x - t)], (5,))
+    fn = gen.cached_kernels("probe-mixed", lambda: [b.build()], backend=backend)["mixed"]
+    rng = np.random.default_rng(7)
+    n = 9
+    v, t_ = rng.normal(size=(n, 2)) * 2, rng.uniform(0, 1, n)
+    for args in ([v[:1], t_], [v, t_[:1]]):
+        want, got = np.empty((n, 5)), np.empty((n, 5))
+        with np.errstate(all="ignore"):
+            fn(*[np.repeat(a, n, axis=0) if len(a) == 1 else a for a in args], want)
+            fn(*args, got)
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("backend", gen.BACKENDS)
 def test_compiled_models_and_sensors_keep_the_rows_of_broadcast_states(backend):
     """A broadcast state (one row for every track) through a sensor's h and a model's maps: one
     result row per track, equal to the repeated state's; a sensor without ego inputs passes an

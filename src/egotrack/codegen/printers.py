@@ -63,6 +63,12 @@ class NumPyArrayPrinter(NumPyPrinter):
     def _print_Max(self, expr) -> str:
         return self._fold("numpy.maximum", expr.args)
 
+    def _print_And(self, expr) -> str:  # SymPy's logical_and.reduce of a tuple fails on (1,) and (N,) arrays
+        return self._fold("numpy.logical_and", expr.args)
+
+    def _print_Or(self, expr) -> str:
+        return self._fold("numpy.logical_or", expr.args)
+
     def _fold(self, fn: str, args) -> str:
         out = self._print(args[0])
         for a in args[1:]:
