@@ -28,6 +28,12 @@ measurements drawn once and shared), all with the Joseph-form covariance update:
 * ``NumPy loop``: the textbook equations on (6,), (6, 6) arrays, one track at a time.
 * ``NumPy batched (reference)``: the same equations hand-vectorised over N as stacked (N, 6, 6)
   matrix products, with no validation, NIS or likelihood.
+* ``NumPy SoA, hand-written``: the step written by hand for this model on structure-of-arrays
+  blocks (x as (6, N), P as (6, 6, N), one (N,) row per entry), F's 2×2-block structure used
+  row block by row block, the 2×2 S inverted in closed form, no validation or status: with the
+  Joseph form, NIS and the log-likelihood (what egotrack returns but the status, innovation and
+  S), and in the simple form P − K H P without NIS (the least a Kalman step can do). What a
+  NumPy expert reaches without a compiler, for the NumPy backend's aim.
 
 The one-track-at-a-time methods do not depend on N: they are timed once, on the first tracks
 only (a per-method cap), and reported per track-step. Model C (``et.relative_model("C")``,
@@ -238,6 +244,51 @@ def run_numpy_batched(data: Data, n: int, k: int) -> tuple[np.ndarray, np.ndarra
         I_KH = I - K @ H
         P = I_KH @ P @ np.swapaxes(I_KH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
     return x, P
+
+
+def run_numpy_soa(data: Data, n: int, k: int, joseph: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The step hand-written on structure-of-arrays blocks, x (6, n) and P (6, 6, n), with F's
+    2×2-block structure (F = [[I, dt I, dt²/2 I], [0, I, dt I], [0, 0, I]]) and H = [I 0 0] used
+    block by block; *joseph*: the Joseph form plus NIS and log-likelihood, else P − K H P only."""
+    dt, l1 = DT, DT * DT / 2
+    Q = wnj_matrices(DT)[2][:, :, None]
+    r00, r01, r11 = R_POS[0, 0], R_POS[0, 1], R_POS[1, 1]
+    x = np.ascontiguousarray(data.x0[:n].T)
+    P = np.ascontiguousarray(np.moveaxis(data.P0[:n], 0, -1))
+    z = np.ascontiguousarray(np.swapaxes(data.z[:, :n], 1, 2))  # (K + 1, 2, n)
+    FP, Pm, xm = np.empty_like(P), np.empty_like(P), np.empty_like(x)
+    for j in range(1, k + 1):
+        FP[0:2] = P[0:2] + dt * P[2:4] + l1 * P[4:6]  # F P, row blocks
+        FP[2:4] = P[2:4] + dt * P[4:6]
+        FP[4:6] = P[4:6]
+        Pm[:, 0:2] = FP[:, 0:2] + dt * FP[:, 2:4] + l1 * FP[:, 4:6]  # (F P) Fᵀ, column blocks
+        Pm[:, 2:4] = FP[:, 2:4] + dt * FP[:, 4:6]
+        Pm[:, 4:6] = FP[:, 4:6]
+        Pm += Q
+        xm[0:2] = x[0:2] + dt * x[2:4] + l1 * x[4:6]
+        xm[2:4] = x[2:4] + dt * x[4:6]
+        xm[4:6] = x[4:6]
+        s00, s01, s11 = Pm[0, 0] + r00, Pm[0, 1] + r01, Pm[1, 1] + r11  # S = H Pm Hᵀ + R
+        det = s00 * s11 - s01 * s01
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+        C0, C1 = Pm[:, 0], Pm[:, 1]  # Pm Hᵀ
+        K0, K1 = C0 * i00 + C1 * i01, C0 * i01 + C1 * i11
+        nu0, nu1 = z[j, 0] - xm[0], z[j, 1] - xm[1]
+        x = xm + K0 * nu0 + K1 * nu1
+        if joseph:  # (I − K H) Pm (I − K H)ᵀ + K R Kᵀ, the products with I − K H as egotrack forms them:
+            A0, A1 = -K0, -K1  # the columns 0, 1 of I − K H (the others are those of I)
+            A0[0] += 1.0
+            A1[1] += 1.0
+            M = A0[:, None] * Pm[0][None] + A1[:, None] * Pm[1][None]  # M = (I − K H) Pm
+            M[2:] += Pm[2:]
+            P = M[:, 0][:, None] * A0[None] + M[:, 1][:, None] * A1[None]  # M (I − K H)ᵀ
+            P[:, 2:] += M[:, 2:]
+            P += (K0 * r00 + K1 * r01)[:, None] * K0[None] + (K0 * r01 + K1 * r11)[:, None] * K1[None]
+            nis = nu0 * (i00 * nu0 + i01 * nu1) + nu1 * (i01 * nu0 + i11 * nu1)
+            _log_likelihood = -np.log(2 * np.pi) - 0.5 * (nis + np.log(det))
+        else:
+            P = Pm - K0[:, None] * C0[None] - K1[:, None] * C1[None]
+    return np.ascontiguousarray(x.T), np.ascontiguousarray(np.moveaxis(P, -1, 0))
 
 
 def run_numpy_loop(data: Data, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -482,6 +533,10 @@ def bench(settings: Settings) -> dict:
         cases["np", n] = Case(f"egotrack numpy backend, N = {n}",
                               functools.partial(run_egotrack, ekf_np, sensor, data, n, k), n * k)
         cases["ref", n] = Case(f"NumPy batched, N = {n}", functools.partial(run_numpy_batched, data, n, k), n * k)
+        cases["soa", n] = Case(f"NumPy SoA hand-written, N = {n}", functools.partial(run_numpy_soa, data, n, k),
+                               n * k)
+        cases["soa_simple", n] = Case(f"NumPy SoA simple form, N = {n}",
+                                      functools.partial(run_numpy_soa, data, n, k, False), n * k)
         cases["c", n] = Case(f"egotrack model C, N = {n}",
                              functools.partial(run_egotrack_c, ekf_c, sensor_c, data_c, egos[n], n, k), n * k)
     parts_at = [n for n in (1, 10_000) if n in settings.sizes]
@@ -500,6 +555,8 @@ def bench(settings: Settings) -> dict:
         "stonesoup_ekf": (run_stonesoup(ss["ekf"], data, n_ss, k), n_ss),
         "numpy_loop": (run_numpy_loop(data, n_fp, k), n_fp),
         "numpy_batched": (run_numpy_batched(data, n_max, k), n_max),
+        "numpy_soa": (run_numpy_soa(data, n_max, k), n_max),
+        "numpy_soa_simple": (run_numpy_soa(data, n_max, k, False), n_max),
         "numpy_backend": ((x_np, P_np), n_max),
     }
     agreement = {key: {"tracks": n, "x": max_abs(x, x_ego[:n]), "P": max_abs(P, P_ego[:n])}
@@ -509,12 +566,16 @@ def bench(settings: Settings) -> dict:
     fp_rate = figures(peers["filterpy_kf"])["track_steps_per_s"]
     per_n = {}
     for n in settings.sizes:
-        ego, npb, ref, cc = (figures(cases[key, n]) for key in ("ego", "np", "ref", "c"))
-        per_n[str(n)] = {"n": n, "egotrack": ego, "numpy_backend": npb, "numpy_batched": ref, "model_c": cc,
+        ego, npb, ref, soa, simple, cc = (figures(cases[key, n]) for key in ("ego", "np", "ref", "soa", "soa_simple",
+                                                                               "c"))
+        per_n[str(n)] = {"n": n, "egotrack": ego, "numpy_backend": npb, "numpy_batched": ref, "numpy_soa": soa,
+                         "numpy_soa_simple": simple, "model_c": cc,
                          "speedup_vs_filterpy": ego["track_steps_per_s"] / fp_rate,
                          "numpy_backend_speedup_vs_filterpy": npb["track_steps_per_s"] / fp_rate,
                          "model_c_speedup_vs_filterpy": cc["track_steps_per_s"] / fp_rate,
-                         "numpy_batched_speedup_vs_filterpy": ref["track_steps_per_s"] / fp_rate}
+                         "numpy_batched_speedup_vs_filterpy": ref["track_steps_per_s"] / fp_rate,
+                         "numpy_soa_speedup_vs_filterpy": soa["track_steps_per_s"] / fp_rate,
+                         "numpy_soa_simple_speedup_vs_filterpy": simple["track_steps_per_s"] / fp_rate}
     parts = {str(n): {key: figures(cases["part", n, key]) for key in ("one_step", "checks", "allocation", "kernel",
                                                                        "result")} for n in parts_at}
     bandwidth = copy_bandwidth()
@@ -570,12 +631,14 @@ def report(res: dict, settings: Settings) -> None:
     for f in res["peers"].values():
         print(_row(f["label"], f, fp_rate, "*"))
     print("\negotrack (one fused ekf.step per time step for all N tracks), its NumPy backend, and the hand-written "
-          "batched NumPy reference")
+          "NumPy references (stacked matrices; structure-of-arrays)")
     print(head)
     for r in res["sizes"].values():
         print(_row(r["egotrack"]["label"], r["egotrack"], fp_rate))
         print(_row("  " + r["numpy_backend"]["label"], r["numpy_backend"], fp_rate))
         print(_row("  " + r["numpy_batched"]["label"] + " (no checks, ref.)", r["numpy_batched"], fp_rate))
+        print(_row("  " + r["numpy_soa"]["label"] + " (Joseph, NIS)", r["numpy_soa"], fp_rate))
+        print(_row("  " + r["numpy_soa_simple"]["label"], r["numpy_soa_simple"], fp_rate))
     print("\nmodel C (relative CTRA target, CTRA ego input + P_ego, relative position), egotrack (numba); ratio vs "
           "FilterPy KF on the WNJ model (a different, linear model) for scale")
     print(head)
@@ -585,7 +648,8 @@ def report(res: dict, settings: Settings) -> None:
     print("\nagreement after K steps, max |difference| vs egotrack (same tracks):")
     sc = res["final_estimates_max_abs_value"]
     labels = {**{k: v["label"] for k, v in res["peers"].items()}, "numpy_batched": "NumPy batched (ref.)",
-              "numpy_backend": "egotrack numpy backend"}
+              "numpy_backend": "egotrack numpy backend", "numpy_soa": "NumPy SoA hand-written",
+              "numpy_soa_simple": "NumPy SoA simple form"}
     for key, a in res["final_estimates_max_abs_diff_vs_egotrack"].items():
         print(f"  {labels[key]:<32}{a['tracks']:>6} tracks   mean {a['x']:.1e}   covariance {a['P']:.1e}")
     print(f"  (largest |mean| {sc['x']:.1e}, largest |covariance entry| {sc['P']:.1e})")
@@ -607,10 +671,12 @@ def report(res: dict, settings: Settings) -> None:
           f"cold, {res['setup_warm_s']:.2f} s warm")
 
     print("\nspeed-up per track-step over FilterPy KalmanFilter, same run (the headline):")
-    print(f"  {'N':>7}{'WNJ':>11}{'WNJ numpy':>12}{'model C':>11}{'NumPy batched ref.':>21}")
+    print(f"  {'N':>7}{'WNJ':>11}{'WNJ numpy':>12}{'model C':>11}{'NumPy batched ref.':>21}"
+          f"{'NumPy SoA (Joseph)':>21}{'SoA simple':>13}")
     for n, r in res["sizes"].items():
         print(f"  {n:>7}{r['speedup_vs_filterpy']:>10.2f}x{r['numpy_backend_speedup_vs_filterpy']:>11.2f}x"
-              f"{r['model_c_speedup_vs_filterpy']:>10.2f}x{r['numpy_batched_speedup_vs_filterpy']:>20.2f}x")
+              f"{r['model_c_speedup_vs_filterpy']:>10.2f}x{r['numpy_batched_speedup_vs_filterpy']:>20.2f}x"
+              f"{r['numpy_soa_speedup_vs_filterpy']:>20.2f}x{r['numpy_soa_simple_speedup_vs_filterpy']:>12.2f}x")
     sp, npb, mc = res["speedup_vs_filterpy"], res["numpy_backend_speedup_vs_filterpy"], res["model_c_track_steps_per_s"]
     aims = [(sp, "1000", 200.0, "WNJ at N = 1000 >= 200x FilterPy"), (sp, "1", 3.0, "WNJ at N = 1 >= 3x FilterPy"),
             (npb, "1000", 100.0, "NumPy backend at N = 1000 >= 100x FilterPy"),
