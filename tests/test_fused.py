@@ -20,8 +20,10 @@ from egotrack.filters import (
     global_ekf,
     reference_step,
     relative_ekf,
+    run_filter,
 )
 from egotrack.filters.global_baseline import joint_sensor, pair_model
+from egotrack.filters.imm import InteractingMultipleModel
 
 BACKENDS = ("numba", "numpy")
 P_EGO = np.diag([0.0, 0.0, 1e-4, 1e-4, 1e-2, 4e-2])
@@ -239,6 +241,60 @@ class TestGuards:
             ekf.predict(state, 1e5, xe, P_EGO)
         np.testing.assert_array_equal(state.x, x_before)
         np.testing.assert_array_equal(state.P, P_before)
+
+    def test_the_ego_at_the_measurement_is_named_as_given(self):
+        m, ekf, state, xe = self._setup()
+        sensor = sensors.radar(m)
+        z = sensor.h(state.x, xe)
+        bad = xe.copy()
+        bad[3, 2] = np.inf
+        with pytest.raises(et.InputError, match=r"x_ego_z: non-finite entry inf for track 3"):
+            ekf.step(state, 0.04, z, sensor, xe, P_EGO, x_ego_z=bad, P_ego_z=P_EGO)
+        bad_pe = np.tile(P_EGO, (5, 1, 1))
+        bad_pe[1, 2, 2] = np.inf
+        with pytest.raises(et.InputError, match=r"P_ego_z: covariance of track 1 has non-finite entries"):
+            ekf.step(state, 0.04, z, sensor, xe, P_EGO, x_ego_z=xe, P_ego_z=bad_pe)
+        with pytest.raises(et.InputError, match=r"x_ego: non-finite entry inf for track 3"):  # no x_ego_z: x_ego
+            ekf.step(state, 0.04, z, sensor, bad, P_EGO)
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_a_bad_measurement_is_refused_also_where_the_prediction_is_not_finite(self, backend):
+        """The kernels report a prediction that is not finite (status 3) before the measurement's
+        own fault; the call is refused all the same, and nothing changes."""
+        m, ekf, state, xe = self._setup(backend)
+        sensor = sensors.relative_position(m, 0.5)
+        z = sensor.h(state.x, xe)
+        huge = state.x.copy()
+        huge[0, 4] = 1e300  # speed: the prediction overflows
+        start = Gaussian(huge, state.P)
+        bad_z = z.copy()
+        bad_z[0, 1] = np.nan
+        with pytest.raises(et.InputError, match="z: non-finite measurement for track 0"):
+            ekf.step(start, 0.04, bad_z, sensor, xe, P_EGO)
+        with pytest.warns(FilterWarning, match="track 0"):  # masked off: no fault of the caller's
+            ekf.step(start, 0.04, bad_z, sensor, xe, P_EGO, mask=np.array([False, True, True, True, True]))
+        np.testing.assert_array_equal(start.x, huge)
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_a_bad_ego_sequence_is_named_by_step_and_track(self, backend):
+        m, ekf, state, xe = self._setup(backend)
+        sensor = sensors.relative_position(m, 0.5)
+        k, n = 4, 3
+        start = Gaussian(state.x[:n], state.P[:n])
+        z = np.tile(sensor.h(start.x, xe[:n]), (k, 1, 1))
+        ego, pe = np.tile(xe[0], (k, n, 1)), np.tile(P_EGO, (k, n, 1, 1))
+        bad_x, bad_p = ego.copy(), pe.copy()
+        bad_x[2, 1, 4] = np.nan
+        bad_p[3, 2, 5, 5] = -1.0
+        imm = InteractingMultipleModel([ekf, ekf], [[0.9, 0.1], [0.1, 0.9]], [0.5, 0.5])
+        for run in (lambda **kw: run_filter(ekf, start, np.full(k, 0.04), z, sensor, **kw),
+                    lambda **kw: imm.run(imm.initial_state(start), np.full(k, 0.04), z, sensor, **kw)):
+            with pytest.raises(et.InputError, match=r"x_ego: non-finite entry nan at step 2, track 1 \(index \(2, 1"):
+                run(x_ego=bad_x, P_ego=pe)
+            with pytest.raises(et.InputError, match="P_ego: covariance at step 3, track 2 is not positive semi-def"):
+                run(x_ego=ego, P_ego=bad_p)
+            with pytest.raises(et.InputError, match=r"P_ego: expected one entry per step and track, shape \(4, 3, "):
+                run(x_ego=ego, P_ego=pe[:, :2])
 
     @pytest.mark.parametrize("backend", BACKENDS)
     def test_a_radar_update_at_range_zero_leaves_the_track_at_its_prior_in_both_backends(self, backend):

@@ -529,11 +529,11 @@ class TestBadInput:
         O = ob.observability_matrix(self.A, H_POS)
         with pytest.raises(et.InputError, match="W: the measurement covariance must be square"):
             ob.gramian(O, np.zeros((2, 3)))
-        with pytest.raises(et.InputError, match="W: covariance 0 is not symmetric"):
+        with pytest.raises(et.InputError, match="W: covariance of track 0 is not symmetric"):
             ob.gramian(O, np.array([[1.0, 0.5], [0.0, 1.0]]))
-        with pytest.raises(et.InputError, match="W: covariance 0 is not positive definite"):
+        with pytest.raises(et.InputError, match="W: covariance of track 0 is not positive definite"):
             ob.gramian(O, np.diag([1.0, -1.0]))
-        with pytest.raises(et.InputError, match="W: covariance 0 is not positive definite"):
+        with pytest.raises(et.InputError, match="W: covariance of track 0 is not positive definite"):
             ob.gramian(O, np.zeros((2, 2)))
         with pytest.raises(et.InputError, match="W: O has 12 rows, not a whole number of blocks of m = 5"):
             ob.gramian(O, np.eye(5))

@@ -84,8 +84,8 @@ def test_a_singular_matrix_is_not_positive_definite():
     assert validation.covariance("R", R + 1e-6 * np.eye(2), 2, 1, definite=True) is not None
 
 
-@pytest.mark.parametrize("fault, message", [("indefinite", "covariance 3 is not positive semi-definite"),
-                                            ("asymmetric", "covariance 3 is not symmetric"),
+@pytest.mark.parametrize("fault, message", [("indefinite", "covariance of track 3 is not positive semi-definite"),
+                                            ("asymmetric", "covariance of track 3 is not symmetric"),
                                             ("nan", "covariance of track 3 has non-finite entries")])
 def test_a_fault_the_screen_finds_is_named_by_the_numpy_checks(fault, message):
     P = _stack(7, 6, 4, fault, 3)

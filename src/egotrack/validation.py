@@ -7,6 +7,7 @@ its input.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 
 import numpy as np
 
@@ -95,7 +96,8 @@ def _screen_passes(arr: np.ndarray, tol: float, shift: float) -> bool:
     return covariances_pass(np.ascontiguousarray(arr), tol, shift)
 
 
-def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definite: bool = False) -> np.ndarray:
+def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definite: bool = False,
+               where: Callable[[int], str] | None = None) -> np.ndarray:
     """An ``(N, dim, dim)`` (or broadcast ``(dim, dim)``) symmetric positive semi-definite array
     (positive definite with ``definite=True``: the Cholesky test of ``P - 1e-12 * scale * I``, so
     that a matrix singular to working precision is refused although rounding may let its own
@@ -105,7 +107,8 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
     fails are the eigenvalues computed, to name the offending matrix. A compiled screen makes the
     same tests in one pass (measured 8× faster at N = 1, 4× at N = 1000, 7× at N = 10⁴); only
     when it finds a fault do the NumPy checks run, to name it (``EGOTRACK_BACKEND=numpy``: the
-    NumPy checks alone)."""
+    NumPy checks alone). A fault names the matrix: "of track i", or ``where(i)``."""
+    label = where or (lambda i: f"of track {i}")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -119,18 +122,47 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
         return arr
     finite = np.isfinite(arr).all(axis=(1, 2))
     if not np.all(finite):
-        raise InputError(f"{name}: covariance of track {int(np.flatnonzero(~finite)[0])} has non-finite entries")
+        raise InputError(f"{name}: covariance {label(int(np.flatnonzero(~finite)[0]))} has non-finite entries")
     scale = np.maximum(np.max(np.abs(arr), axis=(1, 2)), 1e-300)
     asym = np.max(np.abs(arr - np.swapaxes(arr, 1, 2)), axis=(1, 2)) / scale
     if np.any(asym > tol):
         i = int(np.argmax(asym))
-        raise InputError(f"{name}: covariance {i} is not symmetric (relative asymmetry {asym[i]:.2e})")
+        raise InputError(f"{name}: covariance {label(i)} is not symmetric (relative asymmetry {asym[i]:.2e})")
     try:
         np.linalg.cholesky(arr + (shift * scale)[:, None, None] * np.eye(dim))
     except np.linalg.LinAlgError:
         eig_min = np.linalg.eigvalsh(arr).min(axis=1) / scale
         i = int(np.argmin(eig_min))
         kind = "positive definite" if definite else "positive semi-definite"
-        raise InputError(f"{name}: covariance {i} is not {kind} "
+        raise InputError(f"{name}: covariance {label(i)} is not {kind} "
                          f"(smallest eigenvalue {eig_min[i] * scale[i]:.3e})") from None
     return arr
+
+
+def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
+    if arr.shape != (k, n, *entry):
+        raise InputError(f"{name}: expected one entry per step and track, shape {(k, n, *entry)}, got {arr.shape}")
+    return arr
+
+
+def batch_per_step(name: str, value, width: int, k: int, n: int) -> np.ndarray:
+    """A ``(K, N, width)`` float array, one row per step and track, finite; a fault is named by
+    its step and track."""
+    arr = _per_step(name, value, k, n, (width,))
+    if not np.all(np.isfinite(arr)):
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise InputError(f"{name}: non-finite entry {arr[bad]} at step {bad[0]}, track {bad[1]} (index {bad})")
+    return arr
+
+
+def covariance_per_step(name: str, value, dim: int, k: int, n: int) -> np.ndarray:
+    """A ``(K, N, dim, dim)`` C-contiguous array, one covariance per step and track, checked as
+    :func:`covariance` checks them (in one pass over all K·N); a fault is named by its step and track."""
+    arr = _per_step(name, value, k, n, (dim, dim))
+    flat = covariance(name, arr.reshape(k * n, dim, dim), dim, k * n,
+                      where=lambda i: f"at step {i // n}, track {i % n}")
+    return np.ascontiguousarray(flat).reshape(k, n, dim, dim)

@@ -193,18 +193,21 @@ def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
 
-def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True):
-    """(x_ego, P_ego) checked: arrays, or one Gaussian (the ego estimate) in *x_ego*."""
+def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True,
+               names: tuple[str, str] = ("x_ego", "P_ego")):
+    """(x_ego, P_ego) checked: arrays, or one Gaussian (the ego estimate) in *x_ego*; *names*:
+    the arguments' names in the messages."""
+    xn, pn = names
     if isinstance(x_ego, Gaussian):
         if P_ego is not None:
-            raise InputError("x_ego: give the ego estimate as a Gaussian or as x_ego and P_ego, not both")
+            raise InputError(f"{xn}: give the ego estimate as a Gaussian or as {xn} and {pn}, not both")
         if x_ego.checked and x_ego.x.shape == (n, n_ego) and x_ego.P.shape == (n, n_ego, n_ego):
             return x_ego.x, x_ego.P
-        return check.batch("x_ego", x_ego.x, n_ego, n), check.covariance("P_ego", x_ego.P, n_ego, n)
+        return check.batch(xn, x_ego.x, n_ego, n), check.covariance(pn, x_ego.P, n_ego, n)
     if x_ego is None or (P_ego is None and need_covariance):
-        raise InputError("a relative model needs the ego estimate: x_ego and P_ego (or a Gaussian in x_ego)")
-    xe = check.batch("x_ego", x_ego, n_ego, n)
-    return xe, None if P_ego is None else check.covariance("P_ego", P_ego, n_ego, n)
+        raise InputError(f"a relative model needs the ego estimate: {xn} and {pn} (or a Gaussian in {xn})")
+    xe = check.batch(xn, x_ego, n_ego, n)
+    return xe, None if P_ego is None else check.covariance(pn, P_ego, n_ego, n)
 
 
 class ExtendedKalmanFilter:
@@ -310,12 +313,12 @@ class ExtendedKalmanFilter:
                 self._every[n] = every
         return every
 
-    def _check_sensor_ego(self, sensor: Sensor, x_ego_z, P_ego_z, n: int):
+    def _check_sensor_ego(self, sensor: Sensor, x_ego_z, P_ego_z, n: int, names=("x_ego", "P_ego")):
         if not sensor.n_aux:
             return None, None
         if x_ego_z is None:
-            raise InputError(f"sensor {sensor.name!r} needs the ego state at the measurement (x_ego)")
-        return ego_arrays(x_ego_z, P_ego_z, sensor.n_aux, n, need_covariance=False)
+            raise InputError(f"sensor {sensor.name!r} needs the ego state at the measurement ({names[0]})")
+        return ego_arrays(x_ego_z, P_ego_z, sensor.n_aux, n, need_covariance=False, names=names)
 
     def _extra(self, x, xe, h):
         q = self.process.extra_noise(x, xe, h)
@@ -366,11 +369,15 @@ class ExtendedKalmanFilter:
         # R: float64, C-contiguous (the Sensor made it so)
         return [_c(z), mask_floats, *self._aux_inputs(sensor, xu, pu), sensor.R]
 
-    def _failed(self, prior: Gaussian, x, P, status) -> np.ndarray:
+    def _failed(self, prior: Gaussian, x, P, status, z=None, mask=None) -> np.ndarray:
         """After a kernel reported tracks it could not update (status != 0): refuse the call for a
-        non-finite measurement, put the estimate the call began with where the prediction is not
-        finite, warn which tracks kept their prior and why; returns the status codes (int8)."""
+        non-finite measurement (*z* where *mask*; also where the prediction is not finite, whose
+        status the kernels report first), put the estimate the call began with where the
+        prediction is not finite, warn which tracks kept their prior and why; returns the status
+        codes (int8)."""
         refused = status == kernels.NON_FINITE_MEASUREMENT
+        if z is not None:
+            refused |= (status != 0) & mask & ~np.isfinite(z).all(axis=1)
         if np.any(refused):
             raise InputError(f"z: non-finite measurement for track {int(np.flatnonzero(refused)[0])}; mark it "
                              "missing with mask")
@@ -415,7 +422,7 @@ class ExtendedKalmanFilter:
             failed = fn(*time_args, z if z.flags.c_contiguous else _c(z), floats, sensor.R, x, P, innov, S, nis, ll,
                         status)
         if failed:  # the kernels return the number of tracks whose status is not 0
-            codes = self._failed(state, x, P, status)
+            codes = self._failed(state, x, P, status, z, m)
         else:
             codes = every.codes if every is not None else self._all_tracks(n).codes
         # a mask the caller gave is copied (the caller may reuse it)
@@ -520,9 +527,10 @@ class ExtendedKalmanFilter:
         z_arr, m = self._check_measurements(z, mask, sensor, n)
         xu = pu = None
         if sensor.n_aux:
+            names = ("x_ego_z", "P_ego_z")
             if x_ego_z is None:
-                x_ego_z, P_ego_z = x_ego, P_ego
-            xu, pu = self._check_sensor_ego(sensor, x_ego_z, P_ego_z, n)
+                x_ego_z, P_ego_z, names = x_ego, P_ego, ("x_ego", "P_ego")
+            xu, pu = self._check_sensor_ego(sensor, x_ego_z, P_ego_z, n, names)
         return self._run_pair("step", state, sensor, z_arr, m, xu, pu, self._time_inputs(state, h, xe, pe))
 
     def predict_measurement(self, state: Gaussian, sensor: Sensor, x_ego=None, P_ego=None) -> MeasurementPrediction:
@@ -600,15 +608,8 @@ class ExtendedKalmanFilter:
             raise InputError(f"z: non-finite measurement at step {k + 1}, track {i}; mark it missing with mask")
         z = np.where(masks[..., None], z, 0.0)
         ne = self.process.n_ego or sensor.n_aux
-        for name, arr, shape in (("x_ego", x_ego, (k_steps, n, ne)), ("P_ego", P_ego, (k_steps, n, ne, ne))):
-            if arr is not None and np.shape(arr) != shape:
-                raise InputError(f"{name}: expected one entry per step and track, shape {shape}, got {np.shape(arr)}")
-        xe = pe = None
-        if x_ego is not None:
-            xe = check.batch("x_ego", np.reshape(x_ego, (k_steps * n, ne)), ne).reshape(k_steps, n, ne)
-        if P_ego is not None:
-            pe = check.covariance("P_ego", np.reshape(P_ego, (k_steps * n, ne, ne)), ne, k_steps * n)
-            pe = np.ascontiguousarray(pe).reshape(k_steps, n, ne, ne)
+        xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, ne, k_steps, n)
+        pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, ne, k_steps, n)
         if self.process.n_ego and (xe is None or pe is None):
             raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
         if sensor.n_aux and xe is None:

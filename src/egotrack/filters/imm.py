@@ -648,12 +648,9 @@ class InteractingMultipleModel:
                                  f"got {np.shape(arr)}")
         if x_ego is not None:  # the whole ego sequence checked once; each step then gets a checked Gaussian
             ne = np.shape(x_ego)[2]
-            x_ego = check.batch("x_ego", np.reshape(x_ego, (k_steps * n, ne)), ne).reshape(k_steps, n, ne)
+            x_ego = check.batch_per_step("x_ego", x_ego, ne, k_steps, n)
             if P_ego is not None:
-                if np.shape(P_ego) != (k_steps, n, ne, ne):
-                    raise InputError(f"P_ego: expected shape ({k_steps}, {n}, {ne}, {ne}), got {np.shape(P_ego)}")
-                P_ego = np.ascontiguousarray(check.covariance(
-                    "P_ego", np.reshape(P_ego, (k_steps * n, ne, ne)), ne, k_steps * n)).reshape(k_steps, n, ne, ne)
+                P_ego = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n)
                 egos = [Gaussian(x_ego[k], P_ego[k], checked=True) for k in range(k_steps)]
                 x_ego, P_ego = egos, None
         if dts.ndim == 1:
