@@ -8,6 +8,7 @@ import zlib
 
 import numpy as np
 import pytest
+import sympy as sp
 
 import egotrack as et
 from egotrack import sensors
@@ -24,18 +25,32 @@ from egotrack.filters import (
 )
 from egotrack.filters.global_baseline import joint_sensor, pair_model
 from egotrack.filters.imm import InteractingMultipleModel
+from egotrack.filters.perturbation import heading_perturbation
 
 BACKENDS = ("numba", "numpy")
 P_EGO = np.diag([0.0, 0.0, 1e-4, 1e-4, 1e-2, 4e-2])
 V_CTRA = np.diag([*PAPER_CTRA_NOISE, *PAPER_CTRA_NOISE])
 
 
+def _unicycle() -> et.GlobalModel:
+    """A user's own target model: a unicycle whose speed relaxes to 25 m/s (from expressions)."""
+    x, y, psi, v = sp.symbols("x y psi v", real=True)
+    w_psi, w_v = sp.symbols("w_psi w_v", real=True)
+    v_dot = (25 - v) / 5
+    return et.GlobalModel.from_expressions(
+        "unicycle", [x, y, psi, v], [w_psi, w_v], [v * sp.cos(psi), v * sp.sin(psi), w_psi, v_dot + w_v],
+        layout=et.Layout("heading"),
+        kinematics=[x, y, psi, 0, v * sp.cos(psi), v * sp.sin(psi), v_dot * sp.cos(psi), v_dot * sp.sin(psi)])
+
+
 def _model(name: str, backend: str):
     if name == "user":  # constant-velocity target in ego-fixed coordinates, a combination of the user's
         return et.relative_model(target="wna", coordinates="pure_relative", backend=backend)
+    if name == "unicycle":  # derived from the user's expressions (the Lie series of a non-polynomial field)
+        return et.RelativeModel(et.derive(target=_unicycle(), coordinates="mixed_ctra"), backend=backend)
     if name == "ctrv":
         return et.relative_model(target="ctrv", coordinates="mixed_ctra", backend=backend)
-    return et.relative_model(name, backend=backend)
+    return et.relative_model(name.removesuffix("+extra"), backend=backend)
 
 
 def _filter(name: str, backend: str):
@@ -43,7 +58,8 @@ def _filter(name: str, backend: str):
     q = m.n_noise - 2
     V = np.diag([*([30.0] * q if m.dynamics.target.layout.kind == "cartesian" else [1.0, 25.0][:q]),
                  *PAPER_CTRA_NOISE])
-    return m, relative_ekf(m, V, second_order=(name == "A"))
+    extra = heading_perturbation(m, 1e-3) if name.endswith("+extra") else None  # a user's further noise
+    return m, relative_ekf(m, V, second_order=(name == "A"), extra_noise=extra)
 
 
 def _states(m, n: int, rng):
@@ -91,7 +107,8 @@ def _same_update(fused, ref):
     assert np.array_equal(fused.mask, ref.mask)
 
 
-CASES = [(name, sensor) for name in ("A", "B", "C", "user", "ctrv") for sensor in ("position", "radar")]
+CASES = [(name, sensor) for name in ("A", "B", "C", "C+extra", "user", "ctrv", "unicycle")
+         for sensor in ("position", "radar")]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -113,6 +130,9 @@ def test_fused_step_equals_the_reference_equations(name, sensor_kind, backend):
         ref = reference_step(ekf, state, dt, z, sensor, x_ego, P_EGO, x_ego_z, P_EGO, mask)
         _same_update(fused, ref)
         assert fused.state.checked and not np.any(fused.status)
+        if sensor.n_aux:  # the ego at the measurement without its covariance: the kernel without that input
+            _same_update(ekf.step(state, dt, z, sensor, x_ego, P_EGO, x_ego_z=x_ego_z, mask=mask),
+                         reference_step(ekf, state, dt, z, sensor, x_ego, P_EGO, x_ego_z, None, mask))
         # predict, then update: the same as the fused step
         prior = ekf.predict(state, dt, x_ego, P_EGO)
         F, A, Q = ekf.process.terms(state.x, dt, x_ego, P_EGO)
