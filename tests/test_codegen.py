@@ -3,6 +3,7 @@ through numba, a per-track loop) forms of the same statements compute the same n
 serves what was built and rebuilds what it cannot load."""
 
 import math
+import struct
 import warnings
 
 import numpy as np
@@ -154,8 +155,9 @@ def test_the_cache_serves_what_was_built_and_both_backends_texts_are_stored(tmp_
 
 
 def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
-    """Garbage in numba's index or object files: the kernel is compiled again, with a
-    KernelCacheWarning, never an UnpicklingError."""
+    """Garbage in numba's index or object files, with no hashes recorded for them (a cache of an
+    older version): the kernel is compiled again, with a KernelCacheWarning, never an
+    UnpicklingError."""
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
     x = sp.Symbol("x", real=True)
     key = "probe-numba-cache"
@@ -165,10 +167,11 @@ def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
 
     gen._LOADED.clear()
     assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[2.0]]))[0][0, 0] == 8.0
-    cache_files = list((tmp_path / "__pycache__").glob("egotrack_kernels_probe_numba_cache.cube*"))
+    cache_files = list((tmp_path / "__pycache__").glob("egotrack_kernels_probe_numba_cache.cube-*"))
     assert cache_files, "numba wrote no cache"
     for p in cache_files:
         p.write_bytes(b"\x80garbage, not a pickle")
+    (tmp_path / "__pycache__" / "egotrack_kernels_probe_numba_cache.cube.sha256").unlink()
     gen._LOADED.clear()
     with pytest.warns(gen.KernelCacheWarning, match="could not be loaded"):
         out = gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[3.0]]))[0][0, 0]
@@ -178,6 +181,36 @@ def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
         warnings.simplefilter("error")  # rebuilt and stored again: loads without a warning now
         assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[1.5]]))[0][0, 0] \
             == 3.375
+
+
+def test_a_numba_object_file_altered_so_that_it_still_loads_is_not_run(tmp_path, monkeypatch):
+    """An object file whose constant 2.5 was changed to 3.5 still unpickles; without the hashes
+    recorded when it was written, numba would run it (1 + 2.5 = 3.5, no warning: found by review).
+    It is removed with a KernelCacheWarning and compiled again; the new files are recorded."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    x = sp.Symbol("x", real=True)
+    key = "probe-numba-tamper"
+
+    def build():
+        return [gen.kernel("addc", [("v", [x])], [("y", sp.Matrix([x + sp.Float(2.5)]))])]
+
+    def run():
+        gen._LOADED.clear()
+        return gen.cached_functions(key, build, ["addc"], backend="numba")["addc"](np.array([[1.0]]))[0][0, 0]
+
+    assert run() == 3.5
+    pycache = tmp_path / "__pycache__"
+    assert list(pycache.glob("egotrack_kernels_probe_numba_tamper.addc.sha256")), "no hashes recorded"
+    (obj,) = pycache.glob("egotrack_kernels_probe_numba_tamper.addc-*.nbc")
+    raw = obj.read_bytes()
+    old, new = struct.pack("<d", 2.5), struct.pack("<d", 3.5)
+    assert raw.count(old) == 1
+    obj.write_bytes(raw.replace(old, new))
+    with pytest.warns(gen.KernelCacheWarning, match="does not match the hashes recorded"):
+        assert run() == 3.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # compiled again and recorded: loads without a warning
+        assert run() == 3.5
 
 
 @pytest.mark.parametrize("backend", ["numba", "numpy"])

@@ -23,6 +23,7 @@ the compiled models use.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import importlib.util
 import json
 import os
@@ -270,23 +271,77 @@ def _numba_module(ks: KernelSet):
 
 
 def _numba_kernel(ks: KernelSet, name: str) -> Callable:
+    """The compiled kernel *name*: numba's cached object code when its files still have the
+    hashes recorded after they were written (else they are removed, with a warning, and the
+    kernel is compiled again), or a fresh compilation; the hashes are recorded afterwards."""
     import numba
 
     def jit():
         module = _numba_module(ks)
         return numba.njit(_signature(ks.spec[name]), cache=True)(getattr(module, name))
 
+    path = _numba_module(ks)._egotrack_path
+    recorded = _check_recorded(ks, path, name)
     try:
-        return jit()
+        fn = jit()
     except numba.core.errors.NumbaError:
         raise  # a compilation error is ours, not the cache's
     except Exception as exc:  # a corrupt numba cache (index, object files): drop it and compile anew
-        path = ks._module._egotrack_path if ks._module is not None else None
-        removed = _purge_numba_cache(path) if path is not None else 0
+        removed = _purge_numba_cache(path)
         ks._module = None
         warnings.warn(KernelCacheWarning(f"numba cache of {ks.key} could not be loaded ({type(exc).__name__}: "
                                          f"{exc}); removed {removed} cache file(s) and compiled again"), stacklevel=4)
-        return jit()
+        fn, recorded = jit(), None
+    now = _hashes(_kernel_files(path, name))
+    if now and now != recorded:
+        write_verified(_record(path, name), json.dumps(now, sort_keys=True))
+    return fn
+
+
+def _kernel_files(module: Path, name: str) -> list[Path]:
+    """numba's index and object files of the function *name* of the kernel module *module*."""
+    return [p for p in numba_files(module) if p.name.startswith(f"{module.stem}.{name}-") and p.suffix in
+            (".nbi", ".nbc")]
+
+
+def _record(module: Path, name: str) -> Path:
+    """Where the hashes of *name*'s numba files are kept: beside them (so a purge removes it)."""
+    return module.parent / "__pycache__" / f"{module.stem}.{name}.sha256"
+
+
+def _hashes(files: Sequence[Path]) -> dict[str, str]:
+    out = {}
+    for p in files:
+        with contextlib.suppress(OSError):  # removed meanwhile by another process: not ours to check
+            out[p.name] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def _check_recorded(ks: KernelSet, module: Path, name: str) -> dict | None:
+    """The recorded hashes of *name*'s numba files if they match the files; files that do not
+    match (an object file edited or corrupted so that it still unpickles would run with wrong
+    numbers) are removed with a warning, and None returned. Files without a record (written by
+    numba in a process that has not recorded them yet) are left to numba, as before."""
+    record = _record(module, name)
+    files = _kernel_files(module, name)
+    if not files or not record.exists():
+        return None
+    text = read_verified(record)  # a record that does not verify warns itself
+    try:
+        recorded = json.loads(text) if text is not None else None
+    except ValueError:
+        recorded = None
+    if recorded == _hashes(files):
+        return recorded
+    removed = 0
+    for p in [*files, record]:
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed += 1
+    warnings.warn(KernelCacheWarning(f"numba cache of {ks.key} ({name}) does not match the hashes recorded when it "
+                                     f"was written (edited or corrupted); removed {removed} file(s), compiling again"),
+                  stacklevel=5)
+    return None
 
 
 def _purge_numba_cache(path: Path) -> int:
