@@ -304,6 +304,43 @@ def test_compiled_kernels_refuse_arrays_of_the_wrong_shape(tmp_path, monkeypatch
         fn(good[0].astype(np.float32), *good[1:], *_probe_outputs(n))
 
 
+def test_compiled_kernels_refuse_strided_arrays_and_accept_one_row_views(tmp_path, monkeypatch):
+    """The kernels are called without numba's type dispatch, which would refuse a strided array
+    for the C-layout signature; the function checks the strides itself (a transposed matrix, a
+    column slice, every other row, a strided output), where a strided array would be read as if
+    packed. A length-one dimension may have any stride (NumPy calls such an array contiguous)."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    fn = gen.cached_kernels("probe-layout", lambda: [_ir_probe()], backend="numba")["probe"]
+    n = 4
+    good = _probe_inputs(n, np.random.default_rng(3))
+    want = _probe_outputs(n)
+    fn(*good, *want)
+    strided = [[good[0][::-1], *good[1:]],  # negative row stride
+               [np.repeat(good[0], 2, axis=0)[::2], *good[1:]],  # every other row
+               [good[0], np.repeat(good[1], 2)[::2], *good[2:]],  # a strided vector
+               [*good[:2], np.swapaxes(np.swapaxes(good[2], 1, 2).copy(), 1, 2), *good[3:]],  # transposed entries
+               [*good[:3], np.asfortranarray(good[3] + [[0, 1e-3], [0, 0]]), good[4]]]  # a shared matrix
+    for args in strided:
+        assert not all(a.flags.c_contiguous for a in args)
+        with pytest.raises(ValueError, match="expected C-contiguous arrays"):
+            fn(*args, *_probe_outputs(n))
+    outs = _probe_outputs(n)
+    outs[0] = np.empty((n, 4))[:, ::2]
+    with pytest.raises(ValueError, match="expected C-contiguous arrays"):
+        fn(*good, *outs)
+    one = np.repeat(good[0][:1], 3, axis=0)[::3]  # (1, 2) with a row stride of 48 bytes
+    assert one.shape == (1, 2) and one.strides[0] == 48 and one.flags.c_contiguous
+    got, ref = _probe_outputs(n), _probe_outputs(n)
+    fn(one, *good[1:], *got)
+    fn(np.ascontiguousarray(one), *good[1:], *ref)
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+    empty = [np.broadcast_to(a[:1], (0, *a.shape[1:])) if a.ndim and a.shape[0] == n else a for a in good]
+    empty[0] = np.zeros((0, 2))[:, ::-1]  # no tracks: any strides do (NumPy's own empty arrays have odd ones)
+    assert empty[0].strides[1] != 8 and empty[2].strides[0] == 0
+    fn(*empty, *_probe_outputs(0))
+
+
 @pytest.mark.parametrize("backend", gen.BACKENDS)
 def test_a_per_track_input_of_one_row_is_shared_by_every_track(tmp_path, monkeypatch, backend):
     """A per-track input given as one row (one ego estimate for all targets) is read in place for

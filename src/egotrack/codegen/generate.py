@@ -12,6 +12,8 @@ go the same way. :func:`cached_kernels` prints a set of kernels with both printe
   LLVM IR (:mod:`egotrack.codegen.llvm`), linked into a one-line numba function per kernel
   that numba compiles with an explicit signature (float64, C-contiguous arrays) and keeps in
   its on-disk cache beside the source file, so a warm start neither runs SymPy nor compiles;
+  the kernel is then called through that compiled overload's entry point, past numba's type
+  dispatch (the function checks shapes and strides itself);
 * ``numpy``: the structure-of-arrays form, executed as plain Python over NumPy (no compiler);
   ``EGOTRACK_BACKEND=numpy`` forces it everywhere.
 
@@ -295,7 +297,11 @@ def _numba_kernel(ks: KernelSet, name: str) -> Callable:
     now = _hashes(_kernel_files(path, name))
     if now and now != recorded:
         write_verified(_record(path, name), json.dumps(now, sort_keys=True))
-    return fn
+    # Its one compiled overload, called without numba's type dispatch (0.54 µs of a 1.24 µs call
+    # of the WNJ step at N = 1, measured): the dtype and dimensions are still checked when the
+    # arrays are unboxed, the layout by the function itself (numba_module).
+    (compiled,) = fn.overloads.values()
+    return compiled.entry_point
 
 
 def _kernel_files(module: Path, name: str) -> list[Path]:

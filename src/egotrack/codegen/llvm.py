@@ -570,11 +570,31 @@ def _shape_tests(kernel: Kernel, shapes: list[tuple[str, tuple]]) -> str:
     return " or ".join(tests) or "False"
 
 
+def _layout_tests(shapes: list[tuple[str, tuple]]) -> str:
+    """The test (Python source) that an argument is not C-contiguous: each dimension longer than
+    one has the stride of a packed float64 array (the stride of a dimension of length one does
+    not matter, nor any stride of an empty array: NumPy calls both contiguous)."""
+    tests = []
+    for name, shape in shapes:
+        own = []
+        for d, size in enumerate(shape):
+            stride = 8 * math.prod(shape[d + 1:])
+            if size == "n":
+                own.append(f"({name}.shape[{d}] > 1 and {name}.strides[{d}] != {stride})")
+            elif size > 1:
+                own.append(f"{name}.strides[{d}] != {stride}")
+        if own:
+            tests.append(f"({name}.size > 0 and ({' or '.join(own)}))")
+    return " or ".join(tests) or "False"
+
+
 def numba_module(kernels, head: str = "") -> str:
     """A module text defining every kernel as a numba-compilable function of its arrays (inputs,
-    then outputs): it checks their shapes (the LLVM function indexes with the declared widths and
-    N, so a wrong shape would read or write past an array) and calls the kernel's LLVM IR
-    (:func:`linked`); the caller jits each with its signature (dtype, dimensions, layout)."""
+    then outputs): it checks their shapes and layout (the LLVM function indexes with the declared
+    widths and N, so a wrong shape would read or write past an array, and a strided one would be
+    read wrongly) and calls the kernel's LLVM IR (:func:`linked`); the caller jits each with its
+    signature (dtype, dimensions, C layout). The layout test is what lets a caller skip numba's
+    type dispatch (a C-layout signature does not make numba check the strides it is handed)."""
     lines = [head + "from egotrack.codegen.llvm import linked", ""]
     for k in kernels:
         symbol, text = kernel_symbol(k)
@@ -590,9 +610,11 @@ def numba_module(kernels, head: str = "") -> str:
             f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + \
             " (n tracks; an input may have one row for all)"
         body = f"{'return ' if counts else ''}_{k.name}_ir({params})"
+        layout = f"{k.name}: expected C-contiguous arrays (" + ", ".join(name for name, _ in shapes) + ")"
         lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):",
                   f"    n = {first}.shape[0]",
-                  f"    if {tests}:", f"        raise ValueError({message!r})", f"    {body}"]
+                  f"    if {tests}:", f"        raise ValueError({message!r})",
+                  f"    if {_layout_tests(shapes)}:", f"        raise ValueError({layout!r})", f"    {body}"]
     return "\n".join(lines) + "\n"
 
 
