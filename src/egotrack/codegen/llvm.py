@@ -546,6 +546,45 @@ def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], .
     return intrinsic(namespace[symbol])
 
 
+def packed(symbol: str, strides: tuple[tuple[int, ...], ...]):
+    """A numba intrinsic of ``len(strides)`` array arguments: 1 (int64) where each array has the
+    byte *strides* of a packed C-order float64 array in every dimension longer than one, or no
+    entries at all (NumPy calls both contiguous, whatever their strides), else 0. Computed from
+    the arrays' structures in LLVM IR: the same test written in the numba function (attribute
+    reads and comparisons) added 0.3–0.4 s to the compilation of model C's radar step."""
+    from numba import types
+    from numba.extending import intrinsic
+
+    def codegen(context, builder, signature, args):
+        bit = ir.IntType(1)
+        one, zero = ir.Constant(_I64, 1), ir.Constant(_I64, 0)
+        ok = ir.Constant(bit, 1)
+        for t, a, expected in zip(signature.args, args, strides, strict=True):
+            view = context.make_array(t)(context, builder, a)
+            empty, good = ir.Constant(bit, 0), ir.Constant(bit, 1)
+            for d, stride in enumerate(expected):
+                length = builder.extract_value(view.shape, d)
+                empty = builder.or_(empty, builder.icmp_signed("==", length, zero))
+                good = builder.and_(good, builder.or_(builder.icmp_signed("<=", length, one), builder.icmp_signed(
+                    "==", builder.extract_value(view.strides, d), ir.Constant(_I64, stride))))
+            ok = builder.and_(ok, builder.or_(empty, good))
+        return builder.zext(ok, _I64)
+
+    def typer(typingctx, *arrays):
+        return types.int64(*arrays), codegen
+
+    params = ", ".join(f"a{k}" for k in range(len(strides)))  # named parameters, as in linked()
+    namespace = {"typer": typer}
+    exec(f"def {symbol}(typingctx, {params}):\n    return typer(typingctx, {params})\n", namespace)
+    return intrinsic(namespace[symbol])
+
+
+def _strides(shapes: list[tuple[str, tuple]]) -> tuple[tuple[int, ...], ...]:
+    """The byte strides of each argument packed in C order (the track count n at dimension 0 is
+    not needed: a stride depends on the later dimensions only)."""
+    return tuple(tuple(8 * math.prod(shape[d + 1:]) for d in range(len(shape))) for _, shape in shapes)
+
+
 def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
     """Each argument's expected shape, ``"n"`` the track count (the first output's length; a per-track
     input may instead have one row, see :func:`_shape_tests`)."""
@@ -570,24 +609,6 @@ def _shape_tests(kernel: Kernel, shapes: list[tuple[str, tuple]]) -> str:
     return " or ".join(tests) or "False"
 
 
-def _layout_tests(shapes: list[tuple[str, tuple]]) -> str:
-    """The test (Python source) that an argument is not C-contiguous: each dimension longer than
-    one has the stride of a packed float64 array (the stride of a dimension of length one does
-    not matter, nor any stride of an empty array: NumPy calls both contiguous)."""
-    tests = []
-    for name, shape in shapes:
-        own = []
-        for d, size in enumerate(shape):
-            stride = 8 * math.prod(shape[d + 1:])
-            if size == "n":
-                own.append(f"({name}.shape[{d}] > 1 and {name}.strides[{d}] != {stride})")
-            elif size > 1:
-                own.append(f"{name}.strides[{d}] != {stride}")
-        if own:
-            tests.append(f"({name}.size > 0 and ({' or '.join(own)}))")
-    return " or ".join(tests) or "False"
-
-
 def numba_module(kernels, head: str = "") -> str:
     """A module text defining every kernel as a numba-compilable function of its arrays (inputs,
     then outputs): it checks their shapes and layout (the LLVM function indexes with the declared
@@ -595,7 +616,7 @@ def numba_module(kernels, head: str = "") -> str:
     read wrongly) and calls the kernel's LLVM IR (:func:`linked`); the caller jits each with its
     signature (dtype, dimensions, C layout). The layout test is what lets a caller skip numba's
     type dispatch (a C-layout signature does not make numba check the strides it is handed)."""
-    lines = [head + "from egotrack.codegen.llvm import linked", ""]
+    lines = [head + "from egotrack.codegen.llvm import linked, packed", ""]
     for k in kernels:
         symbol, text = kernel_symbol(k)
         counts = k.counted is not None
@@ -611,11 +632,12 @@ def numba_module(kernels, head: str = "") -> str:
             " (n tracks; an input may have one row for all)"
         body = f"{'return ' if counts else ''}_{k.name}_ir({params})"
         layout = f"{k.name}: expected C-contiguous arrays (" + ", ".join(name for name, _ in shapes) + ")"
-        lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):",
+        check = f"packed({symbol + '_packed'!r}, {_strides(shapes)})"
+        lines += ["", f"_{k.name}_ir = {call}", f"_{k.name}_packed = {check}", "", "", f"def {k.name}({params}):",
                   f"    n = {first}.shape[0]",
                   f"    if {tests}:", f"        raise ValueError({message!r})",
-                  f"    if {_layout_tests(shapes)}:", f"        raise ValueError({layout!r})", f"    {body}"]
+                  f"    if not _{k.name}_packed({params}):", f"        raise ValueError({layout!r})", f"    {body}"]
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["FASTMATH", "kernel_ir", "kernel_symbol", "linked", "numba_module"]
+__all__ = ["FASTMATH", "kernel_ir", "kernel_symbol", "linked", "numba_module", "packed"]
