@@ -511,12 +511,18 @@ def kernel_symbol(kernel: Kernel) -> tuple[str, str]:
 
 
 def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], ...], first_output: int,
-           counts: bool):
+           strides: tuple[tuple[int, ...], ...]):
     """A numba intrinsic of *arity* array arguments that calls the LLVM function *symbol* (IR
     *text*, linked into the calling function's code library) on them, with ``n`` the length of
     argument *first_output* and, per (argument, entries per track) in *tracked*, the step 0 where
     that argument has one row (shared by every track), else its entries per track; it returns the
-    count (int64) if *counts*, else nothing."""
+    function's count (int64; 0 for a kernel that counts nothing), or -1 without calling it where
+    an array is not packed: each array must have the byte *strides* of a C-order float64 array in
+    every dimension longer than one, or no entries at all (NumPy calls both contiguous, whatever
+    their strides). The test is made here, in IR, because the numba function is called past
+    numba's type dispatch (a C-layout signature makes numba trust the strides it is handed);
+    written as stride comparisons in the numba function it added 0.3–0.4 s to compiling model C's
+    radar step."""
     import llvmlite.binding as llvm
     from numba import types
     from numba.core import cgutils
@@ -530,37 +536,9 @@ def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], .
                                                                             + [_PTR] * arity), symbol)
         views = [context.make_array(t)(context, builder, a) for t, a in zip(signature.args, args, strict=True)]
         one, zero = ir.Constant(_I64, 1), ir.Constant(_I64, 0)
-        steps = [builder.select(builder.icmp_signed("==", builder.extract_value(views[k].shape, 0), one), zero,
-                                ir.Constant(_I64, width)) for k, width in tracked]
-        count = builder.call(fn, [builder.extract_value(views[first_output].shape, 0), *steps,
-                                  *(v.data for v in views)])
-        return count if counts else context.get_dummy_value()
-
-    def typer(typingctx, *arrays):
-        return (types.int64 if counts else types.none)(*arrays), codegen
-
-    # numba's intrinsics take named parameters only (no *args): a typing function of this arity
-    params = ", ".join(f"a{k}" for k in range(arity))
-    namespace = {"typer": typer}
-    exec(f"def {symbol}(typingctx, {params}):\n    return typer(typingctx, {params})\n", namespace)
-    return intrinsic(namespace[symbol])
-
-
-def packed(symbol: str, strides: tuple[tuple[int, ...], ...]):
-    """A numba intrinsic of ``len(strides)`` array arguments: 1 (int64) where each array has the
-    byte *strides* of a packed C-order float64 array in every dimension longer than one, or no
-    entries at all (NumPy calls both contiguous, whatever their strides), else 0. Computed from
-    the arrays' structures in LLVM IR: the same test written in the numba function (attribute
-    reads and comparisons) added 0.3–0.4 s to the compilation of model C's radar step."""
-    from numba import types
-    from numba.extending import intrinsic
-
-    def codegen(context, builder, signature, args):
         bit = ir.IntType(1)
-        one, zero = ir.Constant(_I64, 1), ir.Constant(_I64, 0)
         ok = ir.Constant(bit, 1)
-        for t, a, expected in zip(signature.args, args, strides, strict=True):
-            view = context.make_array(t)(context, builder, a)
+        for view, expected in zip(views, strides, strict=True):
             empty, good = ir.Constant(bit, 0), ir.Constant(bit, 1)
             for d, stride in enumerate(expected):
                 length = builder.extract_value(view.shape, d)
@@ -568,12 +546,25 @@ def packed(symbol: str, strides: tuple[tuple[int, ...], ...]):
                 good = builder.and_(good, builder.or_(builder.icmp_signed("<=", length, one), builder.icmp_signed(
                     "==", builder.extract_value(view.strides, d), ir.Constant(_I64, stride))))
             ok = builder.and_(ok, builder.or_(empty, good))
-        return builder.zext(ok, _I64)
+        steps = [builder.select(builder.icmp_signed("==", builder.extract_value(views[k].shape, 0), one), zero,
+                                ir.Constant(_I64, width)) for k, width in tracked]
+        with builder.if_else(ok) as (packed, strided):
+            with packed:
+                count = builder.call(fn, [builder.extract_value(views[first_output].shape, 0), *steps,
+                                          *(v.data for v in views)])
+                packed_block = builder.block
+            with strided:
+                strided_block = builder.block
+        result = builder.phi(_I64)
+        result.add_incoming(count, packed_block)
+        result.add_incoming(ir.Constant(_I64, -1), strided_block)
+        return result
 
     def typer(typingctx, *arrays):
         return types.int64(*arrays), codegen
 
-    params = ", ".join(f"a{k}" for k in range(len(strides)))  # named parameters, as in linked()
+    # numba's intrinsics take named parameters only (no *args): a typing function of this arity
+    params = ", ".join(f"a{k}" for k in range(arity))
     namespace = {"typer": typer}
     exec(f"def {symbol}(typingctx, {params}):\n    return typer(typingctx, {params})\n", namespace)
     return intrinsic(namespace[symbol])
@@ -616,28 +607,28 @@ def numba_module(kernels, head: str = "") -> str:
     read wrongly) and calls the kernel's LLVM IR (:func:`linked`); the caller jits each with its
     signature (dtype, dimensions, C layout). The layout test is what lets a caller skip numba's
     type dispatch (a C-layout signature does not make numba check the strides it is handed)."""
-    lines = [head + "from egotrack.codegen.llvm import linked, packed", ""]
+    lines = [head + "from egotrack.codegen.llvm import linked", ""]
     for k in kernels:
         symbol, text = kernel_symbol(k)
         counts = k.counted is not None
         params = ", ".join(arguments(k))
         tracked = tuple((j, math.prod(_SHAPES[inp.kind](inp.width))) for j, inp in enumerate(k.inputs)
                         if inp.kind in _TRACKED)
-        call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {tracked}, {len(k.inputs)}, {counts})"
         shapes = _shapes(k)
+        call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {tracked}, {len(k.inputs)}, {_strides(shapes)})"
         first = k.outputs[0].name  # whose length n is
         tests = _shape_tests(k, shapes)
         message = f"{k.name}: expected arrays of shapes " + ", ".join(
             f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + \
             " (n tracks; an input may have one row for all)"
-        body = f"{'return ' if counts else ''}_{k.name}_ir({params})"
         layout = f"{k.name}: expected C-contiguous arrays (" + ", ".join(name for name, _ in shapes) + ")"
-        check = f"packed({symbol + '_packed'!r}, {_strides(shapes)})"
-        lines += ["", f"_{k.name}_ir = {call}", f"_{k.name}_packed = {check}", "", "", f"def {k.name}({params}):",
+        lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):",
                   f"    n = {first}.shape[0]",
                   f"    if {tests}:", f"        raise ValueError({message!r})",
-                  f"    if not _{k.name}_packed({params}):", f"        raise ValueError({layout!r})", f"    {body}"]
+                  f"    count = _{k.name}_ir({params})",
+                  "    if count < 0:", f"        raise ValueError({layout!r})"]
+        lines += ["    return count"] if counts else []
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["FASTMATH", "kernel_ir", "kernel_symbol", "linked", "numba_module", "packed"]
+__all__ = ["FASTMATH", "kernel_ir", "kernel_symbol", "linked", "numba_module"]
