@@ -294,11 +294,11 @@ def test_compiled_kernels_refuse_arrays_of_the_wrong_shape(tmp_path, monkeypatch
     bad_inputs = [[good[0], good[1][:2], *good[2:]], [np.hstack([good[0], good[0]]), *good[1:]],
                   [*good[:3], np.eye(3), good[4]]]
     for args in bad_inputs:
-        with pytest.raises(ValueError, match="expected arrays of shapes"):
+        with pytest.raises(ValueError, match="expected C-contiguous arrays of shapes"):
             fn(*args, *_probe_outputs(n))
     outs = _probe_outputs(n)
     outs[1] = np.empty((n - 1, 2, 2))
-    with pytest.raises(ValueError, match="expected arrays of shapes"):
+    with pytest.raises(ValueError, match="expected C-contiguous arrays of shapes"):
         fn(*good, *outs)
     with pytest.raises(TypeError):
         fn(good[0].astype(np.float32), *good[1:], *_probe_outputs(n))
@@ -322,11 +322,11 @@ def test_compiled_kernels_refuse_strided_arrays_and_accept_one_row_views(tmp_pat
                [*good[:3], np.asfortranarray(good[3] + [[0, 1e-3], [0, 0]]), good[4]]]  # a shared matrix
     for args in strided:
         assert not all(a.flags.c_contiguous for a in args)
-        with pytest.raises(ValueError, match="expected C-contiguous arrays"):
+        with pytest.raises(ValueError, match="expected C-contiguous arrays of shapes"):
             fn(*args, *_probe_outputs(n))
     outs = _probe_outputs(n)
     outs[0] = np.empty((n, 4))[:, ::2]
-    with pytest.raises(ValueError, match="expected C-contiguous arrays"):
+    with pytest.raises(ValueError, match="expected C-contiguous arrays of shapes"):
         fn(*good, *outs)
     one = np.repeat(good[0][:1], 3, axis=0)[::3]  # (1, 2) with a row stride of 48 bytes
     assert one.shape == (1, 2) and one.strides[0] == 48 and one.flags.c_contiguous

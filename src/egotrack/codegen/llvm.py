@@ -511,18 +511,22 @@ def kernel_symbol(kernel: Kernel) -> tuple[str, str]:
 
 
 def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], ...], first_output: int,
-           strides: tuple[tuple[int, ...], ...]):
+           dims: tuple[tuple[int, ...], ...]):
     """A numba intrinsic of *arity* array arguments that calls the LLVM function *symbol* (IR
     *text*, linked into the calling function's code library) on them, with ``n`` the length of
     argument *first_output* and, per (argument, entries per track) in *tracked*, the step 0 where
-    that argument has one row (shared by every track), else its entries per track; it returns the
+    that argument has one row (shared by every track), else its entries per track. It returns the
     function's count (int64; 0 for a kernel that counts nothing), or -1 without calling it where
-    an array is not packed: each array must have the byte *strides* of a C-order float64 array in
-    every dimension longer than one, or no entries at all (NumPy calls both contiguous, whatever
-    their strides). The test is made here, in IR, because the numba function is called past
-    numba's type dispatch (a C-layout signature makes numba trust the strides it is handed);
-    written as stride comparisons in the numba function it added 0.3–0.4 s to compiling model C's
-    radar step."""
+    an array has the wrong shape or is not packed. *dims* gives each argument's shape: a length,
+    ``N_TRACKS`` (n) or ``N_OR_ONE`` (n, or one row for every track); each dimension longer than
+    one must have the stride of a C-order float64 array, unless the array has no entries (NumPy
+    calls both contiguous, whatever their strides).
+
+    The tests are made here, in IR: the LLVM function indexes with the declared widths and n (a
+    wrong shape would read or write past an array), and the numba function is called past numba's
+    type dispatch (a C-layout signature makes numba trust the strides it is handed). Written as
+    comparisons in the numba function, the stride tests alone added 0.3–0.4 s to compiling model
+    C's radar step."""
     import llvmlite.binding as llvm
     from numba import types
     from numba.core import cgutils
@@ -536,28 +540,33 @@ def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], .
                                                                             + [_PTR] * arity), symbol)
         views = [context.make_array(t)(context, builder, a) for t, a in zip(signature.args, args, strict=True)]
         one, zero = ir.Constant(_I64, 1), ir.Constant(_I64, 0)
-        bit = ir.IntType(1)
-        ok = ir.Constant(bit, 1)
-        for view, expected in zip(views, strides, strict=True):
-            empty, good = ir.Constant(bit, 0), ir.Constant(bit, 1)
-            for d, stride in enumerate(expected):
+        n = builder.extract_value(views[first_output].shape, 0)
+        ok = ir.Constant(ir.IntType(1), 1)
+        for view, shape in zip(views, dims, strict=True):
+            empty, packed = ir.Constant(ir.IntType(1), 0), ir.Constant(ir.IntType(1), 1)
+            for d, size in enumerate(shape):
                 length = builder.extract_value(view.shape, d)
+                if size == N_OR_ONE:
+                    right = builder.or_(builder.icmp_signed("==", length, n), builder.icmp_signed("==", length, one))
+                else:
+                    right = builder.icmp_signed("==", length, n if size == N_TRACKS else ir.Constant(_I64, size))
+                ok = builder.and_(ok, right)
+                stride = ir.Constant(_I64, 8 * math.prod(shape[d + 1:]))  # later dimensions are lengths
                 empty = builder.or_(empty, builder.icmp_signed("==", length, zero))
-                good = builder.and_(good, builder.or_(builder.icmp_signed("<=", length, one), builder.icmp_signed(
-                    "==", builder.extract_value(view.strides, d), ir.Constant(_I64, stride))))
-            ok = builder.and_(ok, builder.or_(empty, good))
+                packed = builder.and_(packed, builder.or_(builder.icmp_signed("<=", length, one), builder.icmp_signed(
+                    "==", builder.extract_value(view.strides, d), stride)))
+            ok = builder.and_(ok, builder.or_(empty, packed))
         steps = [builder.select(builder.icmp_signed("==", builder.extract_value(views[k].shape, 0), one), zero,
                                 ir.Constant(_I64, width)) for k, width in tracked]
-        with builder.if_else(ok) as (packed, strided):
-            with packed:
-                count = builder.call(fn, [builder.extract_value(views[first_output].shape, 0), *steps,
-                                          *(v.data for v in views)])
-                packed_block = builder.block
-            with strided:
-                strided_block = builder.block
+        with builder.if_else(ok) as (right, wrong):
+            with right:
+                count = builder.call(fn, [n, *steps, *(v.data for v in views)])
+                right_block = builder.block
+            with wrong:
+                wrong_block = builder.block
         result = builder.phi(_I64)
-        result.add_incoming(count, packed_block)
-        result.add_incoming(ir.Constant(_I64, -1), strided_block)
+        result.add_incoming(count, right_block)
+        result.add_incoming(ir.Constant(_I64, -1), wrong_block)
         return result
 
     def typer(typingctx, *arrays):
@@ -570,10 +579,8 @@ def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], .
     return intrinsic(namespace[symbol])
 
 
-def _strides(shapes: list[tuple[str, tuple]]) -> tuple[tuple[int, ...], ...]:
-    """The byte strides of each argument packed in C order (the track count n at dimension 0 is
-    not needed: a stride depends on the later dimensions only)."""
-    return tuple(tuple(8 * math.prod(shape[d + 1:]) for d in range(len(shape))) for _, shape in shapes)
+#: The shape codes of :func:`linked`: the track count n, and n or one row for every track.
+N_TRACKS, N_OR_ONE = -1, -2
 
 
 def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
@@ -583,51 +590,34 @@ def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
             + [(o.name, ("n", *o.shape)) for o in kernel.outputs])
 
 
-def _shape_tests(kernel: Kernel, shapes: list[tuple[str, tuple]]) -> str:
-    """The test (Python source) that an argument's shape is wrong: outputs have the first output's
-    n rows; a per-track input n, or one row that every track shares."""
-    first = kernel.outputs[0].name
+def _dims(kernel: Kernel, shapes: list[tuple[str, tuple]]) -> tuple[tuple[int, ...], ...]:
+    """:func:`linked`'s shape codes: outputs have the first output's n rows; a per-track input n,
+    or one row that every track shares."""
     tracked = {i.name for i in kernel.inputs if i.kind in _TRACKED}
-    tests = []
-    for name, shape in shapes:
-        for d, size in enumerate(shape):
-            if (name, d) == (first, 0):
-                continue  # it is n
-            if name in tracked and d == 0:
-                tests.append(f"({name}.shape[0] != n and {name}.shape[0] != 1)")
-            else:
-                tests.append(f"{name}.shape[{d}] != {size}")
-    return " or ".join(tests) or "False"
+    return tuple(tuple((N_OR_ONE if name in tracked else N_TRACKS) if size == "n" else size for size in shape)
+                 for name, shape in shapes)
 
 
 def numba_module(kernels, head: str = "") -> str:
     """A module text defining every kernel as a numba-compilable function of its arrays (inputs,
-    then outputs): it checks their shapes and layout (the LLVM function indexes with the declared
-    widths and N, so a wrong shape would read or write past an array, and a strided one would be
-    read wrongly) and calls the kernel's LLVM IR (:func:`linked`); the caller jits each with its
-    signature (dtype, dimensions, C layout). The layout test is what lets a caller skip numba's
-    type dispatch (a C-layout signature does not make numba check the strides it is handed)."""
+    then outputs) that calls the kernel's LLVM IR (:func:`linked`, which checks their shapes and
+    strides first) and raises ValueError where they are wrong; the caller jits each with its
+    signature (dtype, dimensions, C layout)."""
     lines = [head + "from egotrack.codegen.llvm import linked", ""]
     for k in kernels:
         symbol, text = kernel_symbol(k)
-        counts = k.counted is not None
         params = ", ".join(arguments(k))
         tracked = tuple((j, math.prod(_SHAPES[inp.kind](inp.width))) for j, inp in enumerate(k.inputs)
                         if inp.kind in _TRACKED)
         shapes = _shapes(k)
-        call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {tracked}, {len(k.inputs)}, {_strides(shapes)})"
-        first = k.outputs[0].name  # whose length n is
-        tests = _shape_tests(k, shapes)
-        message = f"{k.name}: expected arrays of shapes " + ", ".join(
+        call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {tracked}, {len(k.inputs)}, {_dims(k, shapes)})"
+        message = f"{k.name}: expected C-contiguous arrays of shapes " + ", ".join(
             f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + \
             " (n tracks; an input may have one row for all)"
-        layout = f"{k.name}: expected C-contiguous arrays (" + ", ".join(name for name, _ in shapes) + ")"
         lines += ["", f"_{k.name}_ir = {call}", "", "", f"def {k.name}({params}):",
-                  f"    n = {first}.shape[0]",
-                  f"    if {tests}:", f"        raise ValueError({message!r})",
                   f"    count = _{k.name}_ir({params})",
-                  "    if count < 0:", f"        raise ValueError({layout!r})"]
-        lines += ["    return count"] if counts else []
+                  "    if count < 0:", f"        raise ValueError({message!r})"]
+        lines += ["    return count"] if k.counted is not None else []
     return "\n".join(lines) + "\n"
 
 
