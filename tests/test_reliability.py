@@ -549,6 +549,30 @@ def test_ctrl_c_prints_a_message_and_exits_130(tmp_path, monkeypatch, capsys):
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.name == "nt", reason="POSIX signals")
+def test_a_ctrl_c_inside_numba_is_an_interrupt_too(monkeypatch, capsys):
+    """A SIGINT while numba's dispatcher loads cached code surfaces as a SystemError whose cause
+    is the KeyboardInterrupt (seen once in the real-run test below): exit 130, no traceback.
+    Other SystemErrors are not swallowed."""
+    import egotrack.cli as cli
+
+    def interrupted_in_numba(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("CPUDispatcher(...) returned a result with an exception set") from exc
+
+    monkeypatch.setattr(cli, "_cache", interrupted_in_numba)
+    assert main(["cache"]) == 130
+    assert "egotrack: interrupted" in capsys.readouterr().err
+
+    def broken(args):
+        raise SystemError("something else")
+
+    monkeypatch.setattr(cli, "_cache", broken)
+    with pytest.raises(SystemError, match="something else"):
+        main(["cache"])
+
+
 def test_ctrl_c_on_a_real_run_exits_130_without_a_traceback(tmp_path):
     """A real SIGINT while the study runs (inline, and with a process pool)."""
     for workers in ("1", "2"):

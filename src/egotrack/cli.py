@@ -357,9 +357,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"egotrack: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: a message, not a traceback; 130 = 128 + SIGINT, as shells do
-        print("egotrack: interrupted (Ctrl-C); output folders keep whole sets only (docs/reliability.md)",
-              file=sys.stderr)
-        return 130
+        return _interrupted()
+    except SystemError as exc:  # numba's dispatcher reports a Ctrl-C that came while it loaded code so
+        if not _from_interrupt(exc):
+            raise
+        return _interrupted()
+
+
+def _interrupted() -> int:
+    print("egotrack: interrupted (Ctrl-C); output folders keep whole sets only (docs/reliability.md)", file=sys.stderr)
+    return 130
+
+
+def _from_interrupt(exc: BaseException) -> bool:
+    """Whether *exc* was raised because of a KeyboardInterrupt (its causes and contexts)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def run() -> NoReturn:
