@@ -2,6 +2,7 @@
 through numba, a per-track loop) forms of the same statements compute the same numbers; the cache
 serves what was built and rebuilds what it cannot load."""
 
+import json
 import math
 import struct
 import warnings
@@ -213,6 +214,36 @@ def test_a_numba_object_file_altered_so_that_it_still_loads_is_not_run(tmp_path,
         assert run() == 3.5
 
 
+def test_a_record_of_another_module_text_is_replaced_without_a_warning(tmp_path, monkeypatch):
+    """After a generator change a kernel module's text changes under the same name; numba then
+    compiles again itself, and the old record is stale, not a sign of corruption: no warning."""
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    x = sp.Symbol("x", real=True)
+
+    def run():
+        gen._LOADED.clear()
+        build = lambda: [gen.kernel("twice", [("v", [x])], [("y", sp.Matrix([2 * x]))])]  # noqa: E731
+        return gen.cached_functions("probe-stale-record", build, ["twice"], backend="numba")["twice"](
+            np.array([[1.5]]))[0][0, 0]
+
+    assert run() == 3.0
+    (record,) = (tmp_path / "__pycache__").glob("egotrack_kernels_probe_stale_record.twice.sha256")
+    stale = json.loads(record.read_text())
+    stale["module"] = "0" * 64
+    stale["files"] = dict.fromkeys(stale["files"], "f" * 64)
+    record.write_text(json.dumps(stale))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert run() == 3.0
+    assert json.loads(record.read_text())["module"] != "0" * 64
+
+
+def test_entry_point_leaves_a_numpy_kernel_as_it_is(tmp_path, monkeypatch):
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    fn = gen.cached_kernels("probe-entry", lambda: [_ir_probe()], backend="numpy")["probe"]
+    assert gen.entry_point(fn) is fn
+
+
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
 def test_a_negative_power_of_zero_is_inf_in_both_backends(backend, tmp_path, monkeypatch):
     """x**(-3/2) at x = 0: numba's own ** raises ZeroDivisionError there even with the NumPy
@@ -305,12 +336,15 @@ def test_compiled_kernels_refuse_arrays_of_the_wrong_shape(tmp_path, monkeypatch
 
 
 def test_compiled_kernels_refuse_strided_arrays_and_accept_one_row_views(tmp_path, monkeypatch):
-    """The kernels are called without numba's type dispatch, which would refuse a strided array
-    for the C-layout signature; the function checks the strides itself (a transposed matrix, a
-    column slice, every other row, a strided output), where a strided array would be read as if
-    packed. A length-one dimension may have any stride (NumPy calls such an array contiguous)."""
+    """The filters call kernels past numba's type dispatch (``entry_point``), which refuses a
+    strided array for the C-layout signature; the kernel checks the strides itself (a transposed
+    matrix, a column slice, every other row, a strided output), where a strided array would be
+    read as if packed. A length-one dimension may have any stride (NumPy calls such an array
+    contiguous)."""
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
-    fn = gen.cached_kernels("probe-layout", lambda: [_ir_probe()], backend="numba")["probe"]
+    dispatched = gen.cached_kernels("probe-layout", lambda: [_ir_probe()], backend="numba")["probe"]
+    fn = gen.entry_point(dispatched)
+    assert fn is not dispatched
     n = 4
     good = _probe_inputs(n, np.random.default_rng(3))
     want = _probe_outputs(n)
@@ -324,6 +358,8 @@ def test_compiled_kernels_refuse_strided_arrays_and_accept_one_row_views(tmp_pat
         assert not all(a.flags.c_contiguous for a in args)
         with pytest.raises(ValueError, match="expected C-contiguous arrays of shapes"):
             fn(*args, *_probe_outputs(n))
+        with pytest.raises(TypeError):  # what numba's dispatch says
+            dispatched(*args, *_probe_outputs(n))
     outs = _probe_outputs(n)
     outs[0] = np.empty((n, 4))[:, ::2]
     with pytest.raises(ValueError, match="expected C-contiguous arrays of shapes"):

@@ -262,6 +262,24 @@ class TestGuards:
         np.testing.assert_array_equal(state.x, x_before)
         np.testing.assert_array_equal(state.P, P_before)
 
+    def test_a_state_marked_checked_by_hand_is_still_typed_and_shaped_before_the_kernels(self):
+        """The kernels are called past numba's type dispatch, which refused a wrong dtype or number
+        of dimensions: a user's Gaussian marked checked with int64 entries or an extra dimension is
+        validated as any user's state is (the same numbers as the float64 one; a clear error)."""
+        m, ekf, state, xe = self._setup()
+        sensor = sensors.relative_position(m, 0.5)
+        z = sensor.h(state.x, xe)
+        want = ekf.step(state, 0.04, z, sensor, xe, P_EGO)
+        as_int = Gaussian(np.round(state.x).astype(np.int64), state.P, checked=True)
+        got = ekf.step(as_int, 0.04, z, sensor, xe, P_EGO)
+        ref = ekf.step(Gaussian(np.round(state.x), state.P), 0.04, z, sensor, xe, P_EGO)
+        np.testing.assert_array_equal(got.state.x, ref.state.x)
+        assert not np.array_equal(got.state.x, want.state.x)  # (rounded: a different state, same path)
+        with pytest.raises(et.InputError, match="state.P"):
+            ekf.step(Gaussian(state.x, state.P[..., None], checked=True), 0.04, z, sensor, xe, P_EGO)
+        with pytest.raises(et.InputError, match="state.x"):
+            ekf.predict(Gaussian(state.x[:, :, None], state.P, checked=True), 0.04, xe, P_EGO)
+
     def test_the_ego_at_the_measurement_is_named_as_given(self):
         m, ekf, state, xe = self._setup()
         sensor = sensors.radar(m)

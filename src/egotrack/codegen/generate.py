@@ -12,8 +12,8 @@ go the same way. :func:`cached_kernels` prints a set of kernels with both printe
   LLVM IR (:mod:`egotrack.codegen.llvm`), linked into a one-line numba function per kernel
   that numba compiles with an explicit signature (float64, C-contiguous arrays) and keeps in
   its on-disk cache beside the source file, so a warm start neither runs SymPy nor compiles;
-  the kernel is then called through that compiled overload's entry point, past numba's type
-  dispatch (the function checks shapes and strides itself);
+  the filters call it through that compiled overload's entry point, past numba's type dispatch
+  (:func:`entry_point`; the kernel checks shapes and strides itself);
 * ``numpy``: the structure-of-arrays form, executed as plain Python over NumPy (no compiler);
   ``EGOTRACK_BACKEND=numpy`` forces it everywhere.
 
@@ -295,13 +295,24 @@ def _numba_kernel(ks: KernelSet, name: str) -> Callable:
         warnings.warn(KernelCacheWarning(f"numba cache of {ks.key} could not be loaded ({type(exc).__name__}: "
                                          f"{exc}); removed {removed} cache file(s) and compiled again"), stacklevel=4)
         fn, recorded = jit(), None
-    now = _hashes(_kernel_files(path, name))
-    if now and now != recorded:
-        write_verified(_record(path, name), json.dumps(now, sort_keys=True))
-    # Its one compiled overload, called without numba's type dispatch (0.54 µs of a 1.24 µs call
-    # of the WNJ step at N = 1, measured): the dtype and dimensions are still checked when the
-    # arrays are unboxed, the layout by the function itself (numba_module).
-    (compiled,) = fn.overloads.values()
+    now = {"module": _text_hash(ks.text), "files": _hashes(_kernel_files(path, name))}
+    if now["files"] and now != recorded:
+        _write_record(_record(path, name), now)
+    return fn
+
+
+def entry_point(fn: Callable) -> Callable:
+    """*fn* (a compiled kernel of :func:`cached_kernels`) as its one compiled overload's entry
+    point, called past numba's type dispatch (0.54 µs of the WNJ step's 1.24 µs kernel call at
+    N = 1, measured); a NumPy-backend kernel as it is. Only for callers whose arrays are all
+    their own: float64 ndarrays of the kernel's dimensions, outputs writable. The kernel checks
+    shapes and strides itself (:func:`egotrack.codegen.llvm.linked`), but unboxing checks neither
+    the dtype (an int64 array would be read as doubles) nor the number of dimensions (extra ones
+    overrun numba's array structure) nor that an output is writable, which the dispatcher did."""
+    overloads = getattr(fn, "overloads", None)
+    if not overloads:
+        return fn
+    (compiled,) = overloads.values()
     return compiled.entry_point
 
 
@@ -324,21 +335,45 @@ def _hashes(files: Sequence[Path]) -> dict[str, str]:
     return out
 
 
+def _text_hash(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _write_record(path: Path, record: dict) -> None:
+    """*record* as JSON at *path*, atomically (a failure only costs the check next time)."""
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".sha256")
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(record, fh, sort_keys=True)
+        os.replace(tmp, path)
+        tmp = None
+    except OSError:
+        pass
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
 def _check_recorded(ks: KernelSet, module: Path, name: str) -> dict | None:
-    """The recorded hashes of *name*'s numba files if they match the files; files that do not
-    match (an object file edited or corrupted so that it still unpickles would run with wrong
-    numbers) are removed with a warning, and None returned. Files without a record (written by
-    numba in a process that has not recorded them yet) are left to numba, as before."""
+    """The record of *name*'s numba files (the kernel module's text hash and the files' hashes)
+    if the files match it; files that do not match (an object file edited or corrupted so that
+    it still unpickles would run with wrong numbers) are removed with a warning, and None
+    returned. Files without a record (written by numba in a process that has not recorded them
+    yet), or whose record is of another text of the module (numba compiles such files again
+    itself), are left to numba, as before."""
     record = _record(module, name)
     files = _kernel_files(module, name)
-    if not files or not record.exists():
+    if not files:
         return None
-    text = read_verified(record)  # a record that does not verify warns itself
     try:
-        recorded = json.loads(text) if text is not None else None
-    except ValueError:
-        recorded = None
-    if recorded == _hashes(files):
+        recorded = json.loads(record.read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # none yet, or unreadable: recorded afresh after the load
+        return None
+    if not isinstance(recorded, dict) or recorded.get("module") != _text_hash(ks.text):
+        return None
+    if recorded.get("files") == _hashes(files):
         return recorded
     removed = 0
     for p in [*files, record]:

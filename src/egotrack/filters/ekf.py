@@ -28,13 +28,15 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import validation as check
-from ..codegen.generate import track_rows
+from ..codegen.generate import entry_point, track_rows
 from ..compiled.global_model import GlobalTransition
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..sensors import Sensor
 from . import kernels
 from .core import Gaussian, History, Update, _update_result, frozen, predict, update
+
+_F64 = np.dtype(np.float64)
 
 
 class FilterWarning(UserWarning):
@@ -251,9 +253,13 @@ class ExtendedKalmanFilter:
 
     def check_state(self, state: Gaussian) -> Gaussian:
         """*state* itself if the filter produced it; else its x and P checked (shape, finite,
-        symmetric positive semi-definite P)."""
-        if state.checked and state.x.shape[1:] == (self.n,):
-            return state
+        symmetric positive semi-definite P). A state marked checked still has its arrays' types,
+        dtypes and shapes confirmed (cheaply: the kernels take them past numba's type dispatch)."""
+        if state.checked:
+            x, P = state.x, state.P
+            if type(x) is np.ndarray and type(P) is np.ndarray and x.dtype is _F64 and P.dtype is _F64 \
+                    and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n):
+                return state
         if not isinstance(state, Gaussian):
             raise InputError(f"state: expected a Gaussian, got {type(state).__name__}")
         x = check.batch("state.x", state.x, self.n)
@@ -329,7 +335,7 @@ class ExtendedKalmanFilter:
     def _predict_kernel(self):
         key = None
         if key not in self._pairs:
-            self._pairs[key] = kernels.predict_kernels(self.process.spec(), self.backend)["predict"]
+            self._pairs[key] = entry_point(kernels.predict_kernels(self.process.spec(), self.backend)["predict"])
         return self._pairs[key]
 
     @staticmethod
@@ -406,7 +412,7 @@ class ExtendedKalmanFilter:
         key = (sensor, pu is not None, which)
         fn = self._fns.get(key)
         if fn is None:
-            fn = self._fns[key] = self._pair_kernels(sensor, pu is not None)[which]
+            fn = self._fns[key] = entry_point(self._pair_kernels(sensor, pu is not None)[which])  # our arrays only
         n, mdim, nx = state.x.shape[0], sensor.dim, self.n
         x, P, innov, S = np.empty((n, nx)), np.empty((n, nx, nx)), np.empty((n, mdim)), np.empty((n, mdim, mdim))
         nis, ll, status = np.empty(n), np.empty(n), np.empty(n)
@@ -562,8 +568,8 @@ class ExtendedKalmanFilter:
         key = (sensor, pu is not None, "measurement")
         fn = self._fns.get(key)
         if fn is None:
-            fn = self._fns[key] = kernels.measurement_kernels(
-                self.n, self._sensor_spec(sensor, pu is not None), self.backend)["measurement"]
+            fn = self._fns[key] = entry_point(kernels.measurement_kernels(
+                self.n, self._sensor_spec(sensor, pu is not None), self.backend)["measurement"])
         m = sensor.dim
         z_pred, S, H = np.empty((n, m)), np.empty((n, m, m)), np.empty((n, m, self.n))
         args = [state.x, state.P] if state.checked else [track_rows(state.x), track_rows(state.P)]
