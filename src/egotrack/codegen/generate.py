@@ -209,8 +209,7 @@ def cached_kernels(key: str, build: Callable[[], Sequence[Kernel]], backend: str
     *build* runs only on a cold miss; both backends' texts are stored then (the other backend's
     only where its printer has a form for every expression: the LLVM printer has none for a few
     special functions, which the NumPy backend still runs). Each kernel has the in-place signature
-    ``fn(*inputs, *outputs)`` on float64 C-contiguous arrays; outputs must be writable (the
-    compiled form does not check it: the callers allocate them) and must not alias inputs."""
+    ``fn(*inputs, *outputs)`` on float64 C-contiguous arrays; outputs must not alias inputs."""
     backend = backend or default_backend()
     if backend not in BACKENDS:
         raise unknown("backend", backend, BACKENDS)
