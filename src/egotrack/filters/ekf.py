@@ -36,8 +36,6 @@ from ..sensors import Sensor
 from . import kernels
 from .core import Gaussian, History, Update, _update_result, frozen, predict, update
 
-_F64 = np.dtype(np.float64)
-
 
 class FilterWarning(UserWarning):
     """Some tracks could not be updated (non-finite result, S not positive definite) and were left
@@ -257,7 +255,7 @@ class ExtendedKalmanFilter:
         dtypes and shapes confirmed (cheaply: the kernels take them past numba's type dispatch)."""
         if state.checked:
             x, P = state.x, state.P
-            if type(x) is np.ndarray and type(P) is np.ndarray and x.dtype is _F64 and P.dtype is _F64 \
+            if type(x) is np.ndarray and type(P) is np.ndarray and x.dtype is _FLOAT64 and P.dtype is _FLOAT64 \
                     and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n):
                 return state
         if not isinstance(state, Gaussian):
