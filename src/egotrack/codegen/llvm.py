@@ -7,8 +7,9 @@ operation in Python; a fused filter step of a few thousand scalar operations too
 study compiles some thirty kernels. Printed here as LLVM instructions directly (one per
 operation, with llvmlite's IR builder), the same statements go straight to LLVM's optimiser.
 numba still provides the entry point: the generated module defines, per kernel, a one-line
-function that calls :func:`linked`'s intrinsic, and numba compiles that with an explicit
-signature (argument checks, unboxing) and keeps it in its on-disk cache as before.
+function that calls :func:`linked`'s intrinsic (which checks the arrays' shapes and strides),
+and numba compiles that with an explicit signature (dtype and dimensions, unboxing) and keeps it
+in its on-disk cache as before.
 
 Semantics are numba's with ``error_model="numpy"`` and ``fastmath={"contract"}`` (what the
 per-track loop printer it replaces compiled to): IEEE division (x/0 = inf, 0/0 = nan),
@@ -510,17 +511,16 @@ def kernel_symbol(kernel: Kernel) -> tuple[str, str]:
     return symbol, draft.replace('"egotrack_kernel"', f'"{symbol}"')  # llvmlite quotes every name
 
 
-def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], ...], first_output: int,
-           dims: tuple[tuple[int, ...], ...]):
-    """A numba intrinsic of *arity* array arguments that calls the LLVM function *symbol* (IR
-    *text*, linked into the calling function's code library) on them, with ``n`` the length of
-    argument *first_output* and, per (argument, entries per track) in *tracked*, the step 0 where
-    that argument has one row (shared by every track), else its entries per track. It returns the
-    function's count (int64; 0 for a kernel that counts nothing), or -1 without calling it where
-    an array has the wrong shape or is not packed. *dims* gives each argument's shape: a length,
-    ``N_TRACKS`` (n) or ``N_OR_ONE`` (n, or one row for every track); each dimension longer than
-    one must have the stride of a C-order float64 array, unless the array has no entries (NumPy
-    calls both contiguous, whatever their strides).
+def linked(symbol: str, text: str, dims: tuple[tuple[int, ...], ...]):
+    """A numba intrinsic of ``len(dims)`` array arguments that calls the LLVM function *symbol*
+    (IR *text*, linked into the calling function's code library) on them. *dims* gives each
+    argument's shape: a length, ``N_TRACKS`` (n, an output's) or ``N_OR_ONE`` (n, or one row for
+    every track: a per-track input's). ``n`` is the length of the first output; each per-track
+    input gets the step 0 where it has one row (shared by every track), else its entries per
+    track. The intrinsic returns the function's count (int64; 0 for a kernel that counts
+    nothing), or -1 without calling it where an array has the wrong shape or is not packed: each
+    dimension longer than one must have the stride of a C-order float64 array, unless the array
+    has no entries (NumPy calls both contiguous, whatever their strides).
 
     The tests are made here, in IR: the LLVM function indexes with the declared widths and n (a
     wrong shape would read or write past an array), and the numba function is called past numba's
@@ -531,6 +531,10 @@ def linked(symbol: str, text: str, arity: int, tracked: tuple[tuple[int, int], .
     from numba import types
     from numba.core import cgutils
     from numba.extending import intrinsic
+
+    arity = len(dims)
+    tracked = [(k, math.prod(shape[1:])) for k, shape in enumerate(dims) if shape[:1] == (N_OR_ONE,)]
+    first_output = next(k for k, shape in enumerate(dims) if shape[:1] == (N_TRACKS,))
 
     def codegen(context, builder, signature, args):
         module = llvm.parse_assembly(text)
@@ -585,7 +589,7 @@ N_TRACKS, N_OR_ONE = -1, -2
 
 def _shapes(kernel: Kernel) -> list[tuple[str, tuple]]:
     """Each argument's expected shape, ``"n"`` the track count (the first output's length; a per-track
-    input may instead have one row, see :func:`_shape_tests`)."""
+    input may instead have one row, see :func:`_dims`)."""
     return ([(i.name, ("n",) * (i.kind in _TRACKED) + _SHAPES[i.kind](i.width)) for i in kernel.inputs]
             + [(o.name, ("n", *o.shape)) for o in kernel.outputs])
 
@@ -607,10 +611,8 @@ def numba_module(kernels, head: str = "") -> str:
     for k in kernels:
         symbol, text = kernel_symbol(k)
         params = ", ".join(arguments(k))
-        tracked = tuple((j, math.prod(_SHAPES[inp.kind](inp.width))) for j, inp in enumerate(k.inputs)
-                        if inp.kind in _TRACKED)
         shapes = _shapes(k)
-        call = f"linked({symbol!r}, {text!r}, {len(arguments(k))}, {tracked}, {len(k.inputs)}, {_dims(k, shapes)})"
+        call = f"linked({symbol!r}, {text!r}, {_dims(k, shapes)})"
         message = f"{k.name}: expected C-contiguous arrays of shapes " + ", ".join(
             f"{name} {tuple(shape)}".replace("'", "") for name, shape in shapes) + \
             " (n tracks; an input may have one row for all)"
