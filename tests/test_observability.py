@@ -16,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import egotrack as et
+from egotrack.analysis import _singular_values
 from egotrack.analysis import observability as ob
 from egotrack.compiled.global_model import GlobalTransition
 from egotrack.sensors import compile_sensor, relative_position
@@ -431,6 +432,65 @@ def test_report_quantities():
     assert lean.directions is None
     with pytest.raises(et.InputError, match="directions=False"):
         lean.describe(0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 7), st.integers(0, 5), st.integers(0, 3), st.floats(-6, 6))
+def test_compiled_singular_values_equal_lapack(seed, n, extra_rows, rank_drop, grade):
+    """The compiled pass (Householder QR, then one-sided Jacobi) against LAPACK's SVD: tall
+    matrices, rank-deficient ones and columns graded over up to 12 decades; equal to 1e-13 of
+    the largest singular value, in LAPACK's order."""
+    rng = np.random.default_rng(seed)
+    m, N = n + extra_rows, 9
+    O = rng.normal(size=(N, m, n)) * 10.0 ** (grade * np.linspace(-1, 1, n))
+    drop = min(rank_drop, n - 1)
+    if drop:  # the last columns combinations of the others: rank n - drop
+        O[:, :, n - drop:] = O[:, :, : n - drop] @ rng.normal(size=(n - drop, drop))
+    ref = np.linalg.svd(O, compute_uv=False)
+    got = _singular_values.singular_values(O)
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * ref[:, :1].max())
+    assert np.all(np.diff(got, axis=1) <= 0)
+
+
+def test_compiled_singular_values_of_graded_matrices_keep_the_small_ones():
+    """Jacobi's relative accuracy: a diagonal-dominant matrix with singular values 1 … 1e-12 has
+    each small one to 1e-12 relative, where LAPACK guarantees only 1e-16 of the largest."""
+    rng = np.random.default_rng(7)
+    d = 10.0 ** -np.arange(0, 13, 2.0)  # 1 … 1e-12
+    Q = np.linalg.qr(rng.normal(size=(9, 7)))[0]
+    O = (Q * d)[None]  # orthonormal columns scaled: singular values exactly d (to rounding)
+    np.testing.assert_allclose(_singular_values.singular_values(O)[0], d, rtol=1e-12)
+
+
+def test_compiled_report_equals_the_lapack_report_on_model_C_and_falls_back_where_rotations_do_not_settle(
+        monkeypatch):
+    """The study's use: model C's lean report, its unobservable states (a target standing still)
+    included, is the same with the compiled singular values; rows whose rotations do not converge
+    go to LAPACK."""
+    rng = np.random.default_rng(13)
+    n = 40
+    xr, ego = draw_ctra(rng, n), draw_ego(rng, n)
+    xr[:10, 4:] = 0.0
+    xr[:10, 3] = 0.0
+    m = model("C")
+    A = ob.local_linearization(m, xr, ego, 0.04, H_POS)[0]
+    O = ob.observability_matrix(A, H_POS)
+    fast, slow = (ob.observability_report(O, None, m.state_names, directions=False, compiled=c) for c in (True, False))
+    np.testing.assert_allclose(fast.singular_values, slow.singular_values, rtol=0,
+                               atol=1e-13 * slow.singular_values[:, :1].max())
+    np.testing.assert_array_equal(fast.rank, slow.rank)
+    assert np.all(fast.rank[:10] == 4) and np.all(fast.rank[10:] == 6)
+    np.testing.assert_allclose(fast.determinant[10:], slow.determinant[10:], rtol=1e-9)
+    np.testing.assert_array_equal(ob.analyze(m, xr, ego, 0.04, H_POS, directions=False).singular_values,
+                                  (fast if m.backend == "numba" else slow).singular_values)  # the model's backend
+
+    def unsettled(O, out):  # every matrix reported as not converged: LAPACK answers for all
+        out[:] = -1.0
+        return np.zeros(len(O), dtype=bool)
+    monkeypatch.setattr(_singular_values, "compiled_pass", lambda: unsettled)
+    O = rng.normal(size=(4, 5, 3))
+    np.testing.assert_array_equal(_singular_values.singular_values(O), np.linalg.svd(O, compute_uv=False))
 
 
 def test_rank_tolerance_and_unobservable_basis():

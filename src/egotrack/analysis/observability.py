@@ -32,8 +32,10 @@ from typing import Any, Literal
 import numpy as np
 
 from .. import validation as check
+from ..codegen.generate import default_backend
 from ..errors import InputError
 from ..sensors import Sensor
+from ._singular_values import singular_values
 
 Form = Literal["local", "time_varying"]
 
@@ -319,13 +321,17 @@ class ObservabilityReport:
 
 
 def observability_report(O: Any, W: Any = None, state_names: Sequence[str] | None = None,
-                         rtol: float | None = None, *, directions: bool = True) -> ObservabilityReport:
+                         rtol: float | None = None, *, directions: bool = True,
+                         compiled: bool | None = None) -> ObservabilityReport:
     """Condense observability matrices O (…, rows, n) into an :class:`ObservabilityReport`.
 
     ``W``: measurement covariance (m, m) or (N, m, m), None for the identity (see :func:`gramian`);
     ``state_names``: names of the n state components (default ``x0, x1, …``); ``rtol``: relative
     rank tolerance (default max(rows, n)·ε); ``directions=False``: singular values only (the
-    report's ``directions`` None; an SVD without vectors, about half the time)."""
+    report's ``directions`` None; an SVD without vectors, about half the time); ``compiled``: the
+    singular values without vectors from the compiled pass (:mod:`._singular_values`, 2–4× faster
+    than LAPACK's per-matrix calls on the study's (12, 6) matrices, equal to 1e-13 of the largest),
+    default on the numba backend (:func:`~egotrack.codegen.generate.default_backend`)."""
     white = _whiten(O, W)
     rows, n = white.shape[-2:]
     names = tuple(state_names) if state_names is not None else tuple(f"x{i}" for i in range(n))
@@ -335,8 +341,12 @@ def observability_report(O: Any, W: Any = None, state_names: Sequence[str] | Non
         rtol = max(rows, n) * np.finfo(float).eps
     elif not (np.isfinite(rtol) and 0 <= rtol < 1):
         raise InputError(f"rtol: expected a relative tolerance in [0, 1), got {rtol!r}")
+    if compiled is None:
+        compiled = default_backend() == "numba"
     if directions:
         _, s, vh = np.linalg.svd(white, full_matrices=False)
+    elif compiled and rows >= n and white.size:
+        s, vh = singular_values(white), None
     else:
         s, vh = np.linalg.svd(white, compute_uv=False), None
     if s.shape[-1] < n:  # fewer rows than states (blocks·m < n is refused by the builders)
@@ -475,7 +485,8 @@ def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, 
     if W is not None and len(w_shape) in (2, 3) and w_shape[-1] == w_shape[-2] != m:
         raise InputError(f"W: expected shape ({m}, {m}) (or (N, {m}, {m})) for the {m} measurement rows of H, "
                          f"got {np.shape(W)}")
-    return observability_report(O, W, model.state_names, rtol, directions=directions)
+    return observability_report(O, W, model.state_names, rtol, directions=directions,
+                                compiled=getattr(model, "backend", None) == "numba")
 
 
 __all__ = [

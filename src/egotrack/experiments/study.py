@@ -260,7 +260,7 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
                 true_rep = seen[2]
             else:
                 true_rep = observability_report(observability_matrix(A_t, H_t), None, m.state_names,
-                                                directions=False)
+                                                directions=False, compiled=m.backend == "numba")
                 at_truth[name] = (A_t, H_t, true_rep)
             out["gramian_det_true"][key] = true_rep.determinant.reshape(k, n).T
             out["position_var"][key] = (P[:, :, 0, 0] + P[:, :, 1, 1]).T

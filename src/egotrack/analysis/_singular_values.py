@@ -1,0 +1,125 @@
+"""Singular values of a stack of small tall matrices, compiled (numba), for
+:func:`egotrack.analysis.observability.observability_report` on the numba backend.
+
+NumPy's ``svd`` calls LAPACK once per matrix, about 4–6 µs for one (12, 6) observability matrix of
+the study; here each matrix is reduced to its (n, n) triangle R by Householder reflections and R's
+singular values come from one-sided (Hestenes) Jacobi rotations of its columns, which meet the
+same rounding bound as LAPACK (``tests/test_observability.py`` holds the two equal to 1e-13 of the
+largest singular value) and give the small ones to high relative accuracy. A matrix whose rotations
+have not settled after :data:`MAX_SWEEPS` sweeps is flagged, and the caller asks LAPACK for it.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numba
+import numpy as np
+
+#: Sweeps over all column pairs before a matrix is given up on (the study's matrices settle in 3 to 6).
+MAX_SWEEPS = 40
+
+_SIGNATURE = numba.boolean[:](numba.types.Array(numba.float64, 3, "C", readonly=True), numba.float64[:, ::1])
+
+
+def _singular_values(O, out):  # pragma: no cover - compiled below
+    """Fill *out* (N, n) with the singular values of each O[k] (N, m, n), m >= n and finite, in
+    descending order; returns (N,) True where the rotations converged."""
+    N, m, n = O.shape
+    a = np.empty((m, n))
+    norm2 = np.empty(n)
+    converged = np.ones(N, dtype=np.bool_)
+    tol = n * 2.220446049250313e-16  # rotate while |r_p . r_q| > tol |r_p| |r_q|
+    for t in range(N):
+        for i in range(m):
+            for j in range(n):
+                a[i, j] = O[t, i, j]
+        # Householder QR: afterwards R is the upper triangle of a's first n rows (same singular values)
+        for k in range(n):
+            s = 0.0
+            for i in range(k, m):
+                s += a[i, k] * a[i, k]
+            if s == 0.0:
+                continue
+            alpha = -math.copysign(math.sqrt(s), a[k, k])
+            v0 = a[k, k] - alpha
+            vv = s - a[k, k] * a[k, k] + v0 * v0  # |v|^2, v = (v0, a[k+1:, k])
+            a[k, k] = v0
+            for j in range(k + 1, n):
+                dot = 0.0
+                for i in range(k, m):
+                    dot += a[i, k] * a[i, j]
+                f = 2.0 * dot / vv
+                for i in range(k, m):
+                    a[i, j] -= f * a[i, k]
+            a[k, k] = alpha
+        for i in range(1, n):
+            for j in range(i):
+                a[i, j] = 0.0
+        for j in range(n):
+            s = 0.0
+            for i in range(j + 1):
+                s += a[i, j] * a[i, j]
+            norm2[j] = s
+        settled = False
+        for _ in range(MAX_SWEEPS):
+            rotated = False
+            for p in range(n - 1):
+                for q in range(p + 1, n):
+                    g = 0.0
+                    for i in range(n):
+                        g += a[i, p] * a[i, q]
+                    if g == 0.0 or abs(g) <= tol * math.sqrt(norm2[p] * norm2[q]):
+                        continue
+                    rotated = True
+                    zeta = (norm2[q] - norm2[p]) / (2.0 * g)
+                    tn = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                    c = 1.0 / math.sqrt(1.0 + tn * tn)
+                    sn = c * tn
+                    for i in range(n):
+                        x = a[i, p]
+                        y = a[i, q]
+                        a[i, p] = c * x - sn * y
+                        a[i, q] = sn * x + c * y
+                    norm2[p] -= tn * g
+                    norm2[q] += tn * g
+            if not rotated:
+                settled = True
+                break
+        converged[t] = settled
+        for j in range(n):  # the column norms, recomputed (the running ones drift by rounding)
+            s = 0.0
+            for i in range(n):
+                s += a[i, j] * a[i, j]
+            out[t, j] = math.sqrt(s)
+        for j in range(1, n):  # descending, as LAPACK
+            v = out[t, j]
+            i = j - 1
+            while i >= 0 and out[t, i] < v:
+                out[t, i + 1] = out[t, i]
+                i -= 1
+            out[t, i + 1] = v
+    return converged
+
+
+@functools.cache
+def compiled_pass():
+    """The compiled pass, built (or loaded from numba's cache) on first use: importing the
+    observability module costs nothing, and a study compiles it in a worker, beside its kernels."""
+    try:  # numba caches it beside this file, or in its user-wide cache folder
+        return numba.njit(_SIGNATURE, cache=True, error_model="numpy")(_singular_values)
+    except RuntimeError:  # no writable place for numba's cache: compiled for this process only
+        return numba.njit(_SIGNATURE, error_model="numpy")(_singular_values)
+
+
+def singular_values(O: np.ndarray) -> np.ndarray:
+    """Singular values (..., n) of finite matrices O (..., m, n) with m >= n, descending; the
+    compiled pass, with LAPACK for any matrix whose rotations did not converge."""
+    lead, (m, n) = O.shape[:-2], O.shape[-2:]
+    flat = np.ascontiguousarray(O, dtype=float).reshape(-1, m, n)
+    out = np.empty((flat.shape[0], n))
+    ok = compiled_pass()(flat, out)
+    if not ok.all():
+        out[~ok] = np.linalg.svd(flat[~ok], compute_uv=False)
+    return out.reshape(*lead, n)
