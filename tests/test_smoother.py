@@ -238,7 +238,8 @@ def test_compiled_backward_recursion_is_the_numpy_form(K, N, seed, means):
     assert np.allclose(got[1], want[1], rtol=1e-11, atol=1e-11 * max(1.0, np.abs(want[1]).max(initial=0)))
     assert np.array_equal(got[1], np.swapaxes(got[1], -1, -2))
     if means:
-        assert np.allclose(wrap_angle(got[0] - want[0]), 0.0, atol=1e-11)
+        # to rounding of the means' scale (the gains come from two solvers, LAPACK's and the compiled one)
+        assert np.allclose(wrap_angle(got[0] - want[0]), 0.0, atol=1e-11 * max(1.0, np.abs(want[0]).max(initial=0)))
     else:
         assert got[0] is None and want[0] is None
     if K > 1 and N > 0:  # a prediction shared by the tracks (broadcast), as the NumPy form takes it

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._batched_solve import solve as batched_solve
+from ..codegen.generate import default_backend
 from ..geometry import wrap_angle
 from ..symbolic.models import is_angle_name
 
@@ -19,12 +21,17 @@ def position_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.hypot(estimate[..., 0] - truth[..., 0], estimate[..., 1] - truth[..., 1])
 
 
-def nees(truth: np.ndarray, estimate: np.ndarray, P: np.ndarray, angle_indices=()) -> np.ndarray:
-    """Normalised estimation error squared e^T P^-1 e, angles wrapped; (..., n) -> (...)."""
+def nees(truth: np.ndarray, estimate: np.ndarray, P: np.ndarray, angle_indices=(), *,
+         compiled: bool | None = None) -> np.ndarray:
+    """Normalised estimation error squared e^T P^-1 e, angles wrapped; (..., n) -> (...).
+    ``compiled``: the solves in one compiled loop (:mod:`egotrack._batched_solve`), default on
+    the numba backend (:func:`~egotrack.codegen.generate.default_backend`)."""
     e = truth - estimate
     for i in angle_indices:
         e[..., i] = wrap_angle(e[..., i])
-    return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
+    if compiled is None:
+        compiled = default_backend() == "numba"
+    return np.einsum("...i,...i->...", e, batched_solve(P, e[..., None], compiled)[..., 0])
 
 
 def canonical_heading(x: np.ndarray, P: np.ndarray | None, state_names) -> tuple[np.ndarray, np.ndarray | None]:

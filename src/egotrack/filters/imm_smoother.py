@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation as check
+from .._batched_solve import solve as batched_solve
 from ..errors import InputError
 from ..geometry import wrap_angle
 from .core import Gaussian, predict, symmetric
@@ -91,7 +92,7 @@ def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarr
 SINGULAR_RTOL = 1e-12
 
 
-def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
+def _gain(C: np.ndarray, P_pred: np.ndarray, compiled: bool = False) -> np.ndarray:
     """G = C P_pred^-1 from the solve P_pred G^T = C^T (P_pred symmetric); where P_pred is singular
     (a converted prediction can be: at zero speed C's velocity converts to a B velocity of rank
     one) its pseudo-inverse, which is exact there because C lies in the range of P_pred.
@@ -100,7 +101,8 @@ def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
     A solve with such a matrix does not fail but returns a gain of rounding noise (entries up to
     5.6e4, and a smoothed error of 30 m at step 0 where the filter had 1.6 m, in the study's IMM
     smoother). Row by row: no row's gain depends on the other rows of the batch. Rows that are not
-    finite get NaN."""
+    finite get NaN. ``compiled``: the solves in one compiled loop (:mod:`egotrack._batched_solve`,
+    for an IMM on the numba backend)."""
     finite = np.isfinite(P_pred).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2))
     regular = np.zeros(len(P_pred), dtype=bool)
     if np.any(finite):
@@ -108,9 +110,9 @@ def _gain(C: np.ndarray, P_pred: np.ndarray) -> np.ndarray:
         regular[finite] = w[:, 0] > SINGULAR_RTOL * np.abs(w[:, -1])
     Ct = np.swapaxes(C, 1, 2)
     if np.all(regular):
-        return np.swapaxes(np.linalg.solve(P_pred, Ct), 1, 2)
+        return np.swapaxes(batched_solve(P_pred, Ct, compiled), 1, 2)
     G = np.full(C.shape, np.nan)
-    G[regular] = np.swapaxes(np.linalg.solve(P_pred[regular], Ct[regular]), 1, 2)
+    G[regular] = np.swapaxes(batched_solve(P_pred[regular], Ct[regular], compiled), 1, 2)
     singular = finite & ~regular
     G[singular] = C[singular] @ np.linalg.pinv(P_pred[singular], rtol=SINGULAR_RTOL, hermitian=True)
     return G
@@ -182,7 +184,7 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
             xp, Pp, C = _pair_predictions(imm, i, j, xf, Pf, h, xe, pe, xs[j][:-1].reshape(rows, dims[j]))
             # the gains depend on the forward run only: one batched solve per pair for every step
             pred[i, j] = (xp.reshape(k_steps - 1, n, dims[j]), Pp.reshape(k_steps - 1, n, dims[j], dims[j]),
-                          _gain(C, Pp).reshape(k_steps - 1, n, dims[i], dims[j]))
+                          _gain(C, Pp, imm.compiled).reshape(k_steps - 1, n, dims[i], dims[j]))
     mu_s = mu.copy()
     out_x, out_P = np.empty_like(history.x), np.empty_like(history.P)
     out_x[-1], out_P[-1] = history.x[-1], history.P[-1]

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation as check
+from .._batched_solve import solve as batched_solve
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _rts_backward
@@ -77,7 +78,7 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
         angles = mask
     wrap = bool(np.any(angles))
     # C_k = P_k A^T P_pred^-1 = (P_pred^-1 A P_k)^T, P_pred symmetric: one batched solve.
-    gain = np.swapaxes(np.linalg.solve(P_pred, A @ P[:-1]), -1, -2)
+    gain = np.swapaxes(batched_solve(P_pred, A @ P[:-1], compiled), -1, -2)
     if compiled:  # the arrays at their full shapes: the compiled loop checks nothing
         N = P.shape[1]
         means = [np.zeros((0, 0, 0))] * 2 if x is None else \

@@ -1,0 +1,81 @@
+"""Solves of stacks of small linear systems A X = B, compiled (numba), for the loops that solve
+one system per track and step (the smoothers' gains, NEES): NumPy's ``linalg.solve`` calls LAPACK
+once per matrix, about 2 µs for a 6 × 6 system; here LU with partial pivoting (the factorisation
+LAPACK's ``gesv`` uses) runs in one compiled loop. A batch with a pivot that is exactly zero or not
+finite (where LAPACK reports a singular matrix) is left to NumPy, which raises as before; otherwise
+the two agree to rounding (``tests/test_batched_solve.py``)."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numba
+import numpy as np
+
+_SIGNATURE = numba.boolean(numba.types.Array(numba.float64, 3, "C", readonly=True),
+                           numba.types.Array(numba.float64, 3, "C", readonly=True), numba.float64[:, :, ::1])
+
+
+def _solve_pass(A, B, X):  # pragma: no cover - compiled below
+    """X[t] = A[t]⁻¹ B[t] for A (N, n, n), B and X (N, n, k); False (X incomplete) at the first
+    pivot that is exactly zero or not finite."""
+    N, n, k = B.shape
+    LU = np.empty((n, n))
+    for t in range(N):
+        for i in range(n):
+            for j in range(n):
+                LU[i, j] = A[t, i, j]
+            for j in range(k):
+                X[t, i, j] = B[t, i, j]
+        for c in range(n):
+            p = c
+            big = abs(LU[c, c])
+            for i in range(c + 1, n):
+                if abs(LU[i, c]) > big:
+                    big = abs(LU[i, c])
+                    p = i
+            if LU[p, c] == 0.0 or not math.isfinite(LU[p, c]):  # NumPy decides (it raises)
+                return False
+            if p != c:
+                for j in range(n):
+                    LU[c, j], LU[p, j] = LU[p, j], LU[c, j]
+                for j in range(k):
+                    X[t, c, j], X[t, p, j] = X[t, p, j], X[t, c, j]
+            for i in range(c + 1, n):
+                f = LU[i, c] / LU[c, c]
+                LU[i, c] = f
+                for j in range(c + 1, n):
+                    LU[i, j] -= f * LU[c, j]
+                for j in range(k):
+                    X[t, i, j] -= f * X[t, c, j]
+        for c in range(n - 1, -1, -1):
+            for j in range(k):
+                s = X[t, c, j]
+                for i in range(c + 1, n):
+                    s -= LU[c, i] * X[t, i, j]
+                X[t, c, j] = s / LU[c, c]
+    return True
+
+
+@functools.cache
+def compiled_pass():
+    """The compiled pass, built (or loaded from numba's cache) on first use."""
+    try:  # numba caches it beside this file, or in its user-wide cache folder
+        return numba.njit(_SIGNATURE, cache=True, error_model="numpy")(_solve_pass)
+    except RuntimeError:  # no writable place for numba's cache: compiled for this process only
+        return numba.njit(_SIGNATURE, error_model="numpy")(_solve_pass)
+
+
+def solve(A: np.ndarray, B: np.ndarray, compiled: bool = True) -> np.ndarray:
+    """``np.linalg.solve(A, B)`` for stacks A (..., n, n) and B (..., n, k) of the same leading
+    shape: with *compiled*, in one compiled loop (NumPy's call where a pivot is exactly zero or not
+    finite, so that a singular or non-finite system raises ``LinAlgError`` as before)."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    if not compiled or A.ndim < 3 or B.ndim != A.ndim or B.shape[:-1] != A.shape[:-1] or A.shape[-1] != A.shape[-2]:
+        return np.linalg.solve(A, B)
+    lead, n, k = A.shape[:-2], A.shape[-1], B.shape[-1]
+    X = np.empty((int(np.prod(lead, dtype=np.int64)), n, k))
+    if compiled_pass()(np.ascontiguousarray(A).reshape(-1, n, n), np.ascontiguousarray(B).reshape(-1, n, k), X):
+        return X.reshape(*lead, n, k)
+    return np.linalg.solve(A, B)
