@@ -64,13 +64,13 @@ def test_warm_up_builds_every_kernel_a_study_task_uses():
 _WARM_UP_LOG: dict = {}
 
 
-def _recording_warm_up_task(cfg, global_baseline):
-    """Stands in for the warm-up's miniature task: appends "pid variants imm trajectories" to the
-    log (a forked worker inherits this module and the patch), or dies in a worker when asked."""
+def _recording_warm_up_task(cfg, global_baseline, helpers=False):
+    """Stands in for the warm-up's miniature task: appends "pid variants imm trajectories helpers"
+    to the log (a forked worker inherits this module and the patch), or dies in a worker when asked."""
     if _WARM_UP_LOG["die_in_worker"] and os.getpid() != _WARM_UP_LOG["main_pid"]:
         os._exit(1)
     with open(_WARM_UP_LOG["path"], "a") as f:
-        f.write(f"{os.getpid()} {','.join(cfg.variants)} {cfg.imm.enabled} {cfg.trajectories}\n")
+        f.write(f"{os.getpid()} {','.join(cfg.variants)} {cfg.imm.enabled} {cfg.trajectories} {helpers}\n")
 
 
 def _record_warm_up(monkeypatch, log, die_in_worker=False):
@@ -93,15 +93,19 @@ def test_warm_up_splits_the_variants_over_the_pool(monkeypatch, tmp_path):
     log = tmp_path / "log"
     main_pid = _record_warm_up(monkeypatch, log)
     with task_pool(None, 2) as pool:
-        study.warm_up(cfg, executor=pool)  # the IMM (exact by default) with the half that builds the exact models
-        assert _warm_up_log(log, main_pid) == [("worker", "exact", "True", "6"), ("worker", "paper", "False", "6")]
+        # the IMM (exact by default) with the half that builds the exact models, the helpers with the other
+        study.warm_up(cfg, executor=pool)
+        assert _warm_up_log(log, main_pid) == [("worker", "exact", "True", "6", "False"),
+                                               ("worker", "paper", "False", "6", "True")]
         log.unlink()
         study.warm_up(replace(cfg, imm=replace(cfg.imm, variant="paper")), executor=pool)
-        assert _warm_up_log(log, main_pid) == [("worker", "exact", "False", "6"), ("worker", "paper", "True", "6")]
+        assert _warm_up_log(log, main_pid) == [("worker", "exact", "False", "6", "True"),
+                                               ("worker", "paper", "True", "6", "False")]
         log.unlink()
         study.warm_up(replace(cfg, variants=("exact",)), executor=pool)  # one variant: one task
         study.warm_up(cfg)  # no executor: here, whole
-    assert _warm_up_log(log, main_pid) == [("main", "paper,exact", "True", "6"), ("worker", "exact", "True", "6")]
+    assert _warm_up_log(log, main_pid) == [("main", "paper,exact", "True", "6", "False"),
+                                           ("worker", "exact", "True", "6", "False")]
 
 
 @pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked worker only")

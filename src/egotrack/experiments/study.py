@@ -19,6 +19,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .._batched_solve import compiled_pass as batched_solve_pass
+from ..analysis._singular_values import compiled_pass as singular_values_pass
 from ..analysis.bounds import pcrb
 from ..analysis.metrics import anees_interval, canonical_heading, nees, position_error, summarize
 from ..analysis.observability import analyze, local_linearization, observability_matrix, observability_report
@@ -413,9 +415,14 @@ class StudyResult:
 WARM_UP_STEPS = 4
 
 
-def _warm_up_task(cfg: StudyConfig, global_baseline: bool) -> None:
+def _warm_up_task(cfg: StudyConfig, global_baseline: bool, helpers: bool = False) -> None:
     """One study task on a miniature of *cfg* (one trajectory of a few steps): it builds, or loads,
-    every compiled model and kernel the real tasks use, and nothing else."""
+    every compiled model and kernel the real tasks use, and nothing else. *helpers*: first the
+    hand-written compiled loops every task calls (singular values, batched solves; 1–1.5 s each
+    to compile), so that the other half of a split warm-up finds them in numba's cache."""
+    if helpers:
+        singular_values_pass()
+        batched_solve_pass()
     mini = replace(cfg, trajectories=1, duration_s=WARM_UP_STEPS * cfg.dt_s)
     _study_task(mini, 0, 1, 1.0, False, global_baseline)
 
@@ -427,9 +434,9 @@ def warm_up(cfg: StudyConfig, *, executor: Executor | None = None, global_baseli
 
     With an *executor* (the study's process pool, :func:`~.executors.task_pool`, or a Dask
     client's) the miniature runs there, split into two halves of the variants that run at the
-    same time (the IMM with the half that holds its variant): a cold cache derives and compiles
-    in about half the wall time, and each worker keeps what it built or loaded for the study's
-    tasks. Without one it runs in this process.
+    same time (the IMM with the half that holds its variant, the shared compiled helpers with the
+    other): a cold cache derives and compiles in about half the wall time, and each worker keeps
+    what it built or loaded for the study's tasks. Without one it runs in this process.
 
     Parameters
     ----------
@@ -448,7 +455,9 @@ def warm_up(cfg: StudyConfig, *, executor: Executor | None = None, global_baseli
     imm_half = 1 if len(halves) > 1 and cfg.imm.variant in halves[1] else 0
     parts = [replace(cfg, variants=v, imm=replace(cfg.imm, enabled=cfg.imm.enabled and k == imm_half))
              for k, v in enumerate(halves)]
-    map_tasks(_warm_up_task, [(c, global_baseline) for c in parts], executor=executor)
+    # the half without the IMM (the lighter) compiles the shared helpers first, for both
+    map_tasks(_warm_up_task, [(c, global_baseline, len(parts) > 1 and k != imm_half) for k, c in enumerate(parts)],
+              executor=executor)
 
 
 def run_study(cfg: StudyConfig, *, executor: Executor | None = None, workers: int = 1,
