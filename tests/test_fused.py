@@ -280,6 +280,29 @@ class TestGuards:
         with pytest.raises(et.InputError, match="state.x"):
             ekf.predict(Gaussian(state.x[:, :, None], state.P, checked=True), 0.04, xe, P_EGO)
 
+    def test_a_checked_state_with_an_equal_but_distinct_float64_dtype_is_not_validated_again(self, monkeypatch):
+        """Arrays returned by numba functions loaded from its disk cache (the IMM's mixed estimates)
+        carry a float64 dtype object of their own; an identity test alone sent every such state
+        through the full validation (1000 covariance checks per study task). A pickled array has
+        such a dtype too."""
+        import pickle
+
+        from egotrack import validation
+
+        m, ekf, state, xe = self._setup()
+        x, P = pickle.loads(pickle.dumps((np.array(state.x), np.array(state.P))))
+        assert x.dtype is not np.dtype(np.float64) and x.dtype == np.float64  # what this test is about
+        want = ekf.predict(state, 0.04, xe, P_EGO)
+        calls = []
+        real = validation.covariance
+        monkeypatch.setattr(validation, "covariance", lambda name, *a, **k: calls.append(name) or real(name, *a, **k))
+        got = ekf.predict(Gaussian(x, P, checked=True), 0.04, xe, P_EGO)
+        assert "state.P" not in calls
+        np.testing.assert_array_equal(got.x, want.x)
+        np.testing.assert_array_equal(got.P, want.P)
+        big_endian = Gaussian(x.astype(">f8"), P, checked=True)  # equal values, not native float64: validated
+        np.testing.assert_array_equal(ekf.predict(big_endian, 0.04, xe, P_EGO).x, want.x)
+
     def test_the_ego_at_the_measurement_is_named_as_given(self):
         m, ekf, state, xe = self._setup()
         sensor = sensors.radar(m)

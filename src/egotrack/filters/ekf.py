@@ -177,7 +177,9 @@ class GlobalProcess:
         return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
 
 
-_FLOAT64 = np.dtype(np.float64)  # (an identity test of the dtype: a third of the cost of ==)
+#: Native float64. The checks test identity first (a third of the cost of ==), then equality:
+#: arrays returned by numba functions loaded from its disk cache carry a dtype object of their own.
+_FLOAT64 = np.dtype(np.float64)
 
 
 class _EveryTrack(NamedTuple):
@@ -255,8 +257,9 @@ class ExtendedKalmanFilter:
         dtypes and shapes confirmed (cheaply: the kernels take them past numba's type dispatch)."""
         if state.checked:
             x, P = state.x, state.P
-            if type(x) is np.ndarray and type(P) is np.ndarray and x.dtype is _FLOAT64 and P.dtype is _FLOAT64 \
-                    and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n):
+            if type(x) is np.ndarray and type(P) is np.ndarray and (x.dtype is _FLOAT64 or x.dtype == _FLOAT64) \
+                    and (P.dtype is _FLOAT64 or P.dtype == _FLOAT64) and x.ndim == 2 and x.shape[1] == self.n \
+                    and P.shape == (x.shape[0], self.n, self.n):
                 return state
         if not isinstance(state, Gaussian):
             raise InputError(f"state: expected a Gaussian, got {type(state).__name__}")
