@@ -289,7 +289,7 @@ class TestGuards:
 
         from egotrack import validation
 
-        m, ekf, state, xe = self._setup()
+        _, ekf, state, xe = self._setup()
         x, P = pickle.loads(pickle.dumps((np.array(state.x), np.array(state.P))))
         assert x.dtype is not np.dtype(np.float64) and x.dtype == np.float64  # what this test is about
         want = ekf.predict(state, 0.04, xe, P_EGO)
