@@ -504,6 +504,36 @@ def test_first_order_conversion_against_a_monte_carlo_of_the_map():
     assert np.all(np.abs(g.P[0] - mc_cov) < 5 * se_cov + 0.01 * np.outer(sd, sd))
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 6), st.integers(1, 7))
+def test_compiled_reset_to_prior_is_the_numpy_form(seed, N, n):
+    """The compiled reset (the conversions on the numba backend) against the NumPy reference, bit
+    for bit: variances above their cap, non-finite variances and means, components never capped;
+    where nothing is reset the caller keeps its arrays."""
+    from egotrack.filters import _reset
+
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(N, n, n))
+    P = M @ np.swapaxes(M, 1, 2)
+    x = rng.normal(size=(N, n))
+    x[rng.random((N, n)) < 0.1] = np.nan
+    if N and rng.random() < 0.4:
+        i = rng.integers(n)
+        P[rng.integers(N), i, i] = np.inf
+    cap = np.where(rng.random(n) < 0.4, np.inf, rng.uniform(0.1, 3.0, n))
+    prior = rng.uniform(1.0, 5.0, n)
+    x.setflags(write=False)
+    P.setflags(write=False)
+    want_x, want_P, want_reset = reset_to_prior(x, P, cap, prior)
+    reset, got_x, got_P = _reset.reset_to_prior(x, P, cap, prior)
+    np.testing.assert_array_equal(reset, want_reset)
+    if reset.any():
+        np.testing.assert_array_equal(got_x, want_x)
+        np.testing.assert_array_equal(got_P, want_P)
+    else:
+        assert got_x.size == 0 and want_x is x and want_P is P
+
+
 def test_conversion_at_zero_speed_resets_the_undefined_heading_to_its_prior():
     B, C = et.relative_model("B"), et.relative_model("C")
     g = state_conversion(B, C).gaussian(Gaussian(np.array([[20.0, 1.0, 0, 0, 0, 0]]), np.eye(6)[None]),

@@ -43,6 +43,7 @@ import sympy as sp
 
 from .. import validation as check
 from ..codegen import cached_functions, kernel
+from ..codegen.generate import default_backend
 from ..codegen.ir import Kernel, KernelBuilder, Wrap
 from ..compiled.relative import RelativeModel
 from ..defaults import UNMEASURED_SIGMA, unmeasured_sigma
@@ -51,6 +52,7 @@ from ..geometry import wrap_angle
 from ..symbolic.coordinates import rotation
 from ..symbolic.derive import DERIVATION_VERSION, RelativeDynamics, tidy
 from ..symbolic.models import GlobalModel, Kinematics, is_angle_name
+from . import _reset
 from .core import Gaussian, reset_to_prior
 from .kernels import sym_product_of
 
@@ -192,6 +194,8 @@ class StateConversion:
             cap[i] = min(cap[i], ANGLE_STD_LIMIT**2)
         self._cap = np.array(cap)
         self._prior = np.array([unmeasured_sigma(n) ** 2 for n in names])
+        #: The reset in one compiled call (:mod:`._reset`) where the kernels are numba's.
+        self._compiled_reset = not self.identity and default_backend() == "numba"
 
     def __repr__(self) -> str:
         return f"StateConversion({self.source.name!r} -> {self.target.name!r})"
@@ -238,7 +242,12 @@ class StateConversion:
             ego = (pe[None] if pe.ndim == 2 else pe,)
         with np.errstate(divide="ignore", invalid="ignore"):  # the NumPy backend: NaN where undefined
             y, Py, C = self._moments(x, P, x_ego, *ego)
-        y, Py, reset = reset_to_prior(y, Py, self._cap, self._prior)
+        if self._compiled_reset:
+            reset, y_reset, P_reset = _reset.reset_to_prior(y, Py, self._cap, self._prior)
+            if len(y_reset):
+                y, Py = y_reset, P_reset
+        else:
+            y, Py, reset = reset_to_prior(y, Py, self._cap, self._prior)
         if reference is not None and np.any(reset):
             y = np.where(reset, reference, y)
         if not cross:
