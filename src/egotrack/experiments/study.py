@@ -26,6 +26,7 @@ from ..analysis.metrics import anees_interval, canonical_heading, nees, position
 from ..analysis.observability import analyze, local_linearization, observability_matrix, observability_report
 from ..errors import InputError
 from ..filters import run_filter
+from ..filters._reset import prepare as prepare_reset
 from ..filters.imm_smoother import smooth_imm
 from ..filters.smoother import iterated_rts_smoother, rts_smoother_many
 from ..geometry import global_to_ego
@@ -418,11 +419,13 @@ WARM_UP_STEPS = 4
 def _warm_up_task(cfg: StudyConfig, global_baseline: bool, helpers: bool = False) -> None:
     """One study task on a miniature of *cfg* (one trajectory of a few steps): it builds, or loads,
     every compiled model and kernel the real tasks use, and nothing else. *helpers*: first the
-    hand-written compiled loops every task calls (singular values, batched solves; 1–1.5 s each
-    to compile), so that the other half of a split warm-up finds them in numba's cache."""
+    hand-written compiled loops added since the split (singular values, batched solves, the
+    conversions' reset; 1–1.6 s each to compile), so that the other half finds them in numba's
+    cache instead of compiling them at the same time."""
     if helpers:
         singular_values_pass()
         batched_solve_pass()
+        prepare_reset()
     mini = replace(cfg, trajectories=1, duration_s=WARM_UP_STEPS * cfg.dt_s)
     _study_task(mini, 0, 1, 1.0, False, global_baseline)
 

@@ -43,3 +43,9 @@ def reset_to_prior(x, P, cap, prior):  # pragma: no cover - compiled
             if reset[t, i]:
                 P_out[t, i, i] = prior[i]
     return reset, x_out, P_out
+
+
+def prepare() -> None:
+    """Compile the reset (or load it from numba's cache) for the arrays the conversions pass it:
+    float64 in C order, writable (the moments kernel's outputs and the caps)."""
+    reset_to_prior(np.zeros((1, 1)), np.zeros((1, 1, 1)), np.zeros(1), np.zeros(1))
