@@ -419,9 +419,9 @@ WARM_UP_STEPS = 4
 def _warm_up_task(cfg: StudyConfig, global_baseline: bool, helpers: bool = False) -> None:
     """One study task on a miniature of *cfg* (one trajectory of a few steps): it builds, or loads,
     every compiled model and kernel the real tasks use, and nothing else. *helpers*: first the
-    hand-written compiled loops added since the split (singular values, batched solves, the
-    conversions' reset; 1–1.6 s each to compile), so that the other half finds them in numba's
-    cache instead of compiling them at the same time."""
+    hand-written compiled loops that both halves would compile at the same time, or the IMM's
+    half on top of its heavier work (singular values, batched solves, the conversions' reset;
+    1–1.6 s each to compile): the other half then finds them in numba's cache."""
     if helpers:
         singular_values_pass()
         batched_solve_pass()
