@@ -903,3 +903,13 @@ def test_the_imm_smoothers_gain_of_a_row_does_not_depend_on_the_other_rows():
         np.testing.assert_allclose(G[r] @ P[r], C[r], atol=1e-9 * np.abs(C[r]).max())
     assert np.abs(G[3]).max() < 10 * np.abs(C[3]).max()
     assert np.all(np.isnan(G[4]))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 5), st.integers(1, 4), st.lists(st.integers(1, 4), min_size=0, max_size=2), st.integers(0, 99))
+def test_components_are_np_stack_along_the_second_axis(n, k, rest, seed):
+    from egotrack.filters.mixture import components
+
+    rng = np.random.default_rng(seed)
+    arrays = [rng.normal(size=(n, *rest)) for _ in range(k)] if rest else [rng.normal(size=(n, 3)) for _ in range(k)]
+    np.testing.assert_array_equal(components(arrays), np.stack(arrays, axis=1))

@@ -56,7 +56,7 @@ from ..sensors import Sensor
 from .conversion import StateConversion, state_conversion
 from .core import Gaussian, History, Update, frozen
 from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays
-from .mixture import heading_symmetry, moment_match
+from .mixture import components, heading_symmetry, moment_match
 
 #: Rows of a Markov matrix and probability vectors must sum to one within this.
 PROBABILITY_TOLERANCE = 1e-9
@@ -333,7 +333,7 @@ class InteractingMultipleModel:
         or None: the ego for the conversions)."""
         o = self.output
         parts = [self._convert(i, o, mode, xe, pe, modes[o].x) for i, mode in enumerate(modes)]
-        return moment_match(mu, np.stack([p[0] for p in parts], axis=1), np.stack([p[1] for p in parts], axis=1),
+        return moment_match(mu, components([p[0] for p in parts]), components([p[1] for p in parts]),
                             angle_indices=self.angle_indices, symmetry=self.symmetries[o], compiled=self.compiled)
 
     def initial_state(self, estimate: Gaussian | Sequence[Gaussian], probabilities=None, *, x_ego=None,
@@ -424,8 +424,8 @@ class InteractingMultipleModel:
         mixed = []
         for j in range(m):
             parts = [self._convert(i, j, state.modes[i], xe, pe, state.modes[j].x) for i in range(m)]
-            x0, P0 = moment_match(w[:, :, j], np.stack([p[0] for p in parts], axis=1),
-                                  np.stack([p[1] for p in parts], axis=1), angle_indices=self.models[j].angle_indices,
+            x0, P0 = moment_match(w[:, :, j], components([p[0] for p in parts]),
+                                  components([p[1] for p in parts]), angle_indices=self.models[j].angle_indices,
                                   symmetry=self.symmetries[j], reference=np.full(n, j), compiled=self.compiled)
             mixed.append(frozen(x0, P0))
         return c, tuple(mixed)
@@ -462,7 +462,7 @@ class InteractingMultipleModel:
 
     def _measurement_mixture(self, preds: Sequence[MeasurementPrediction], c: np.ndarray,
                              angle_components: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        return moment_match(c, np.stack([p.z for p in preds], axis=1), np.stack([p.S for p in preds], axis=1),
+        return moment_match(c, components([p.z for p in preds]), components([p.S for p in preds]),
                             angle_indices=angle_components, compiled=self.compiled)
 
     def predict_measurement(self, state: Gaussian, sensor, x_ego=None, P_ego=None) -> MeasurementPrediction:

@@ -53,7 +53,7 @@ from ..errors import InputError
 from ..geometry import wrap_angle
 from .core import Gaussian, predict, symmetric
 from .imm import IMMHistory, InteractingMultipleModel
-from .mixture import align_branch, difference, moment_match
+from .mixture import align_branch, components, difference, moment_match
 
 
 @dataclass(frozen=True)
@@ -213,7 +213,7 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
                 P_ij = Ps[i][k] + G @ (P_next - Pp) @ np.swapaxes(G, 1, 2)
                 cand_x.append(x_ij)
                 cand_P.append(symmetric(P_ij))
-            xm, Pm = moment_match(W[:, i, :], np.stack(cand_x, axis=1), np.stack(cand_P, axis=1),
+            xm, Pm = moment_match(W[:, i, :], components(cand_x), components(cand_P),
                                   angle_indices=imm.models[i].angle_indices, symmetry=imm.symmetries[i],
                                   compiled=imm.compiled)
             new_x.append(xm)

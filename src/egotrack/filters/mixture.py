@@ -77,6 +77,14 @@ def difference(x: np.ndarray, reference: np.ndarray, angle_indices: Sequence[int
     return d
 
 
+def components(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """K arrays of one shape (N, ...) as the components (N, K, ...) of N mixtures, what
+    ``np.stack(arrays, axis=1)`` gives, in one ``concatenate`` (a third of np.stack's cost on the
+    IMM's small arrays, which it stacks a dozen times a step)."""
+    first = arrays[0]
+    return np.concatenate(arrays, axis=1).reshape(first.shape[0], len(arrays), *first.shape[1:])
+
+
 def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray | None = None, *,
                  angle_indices: Sequence[int] = (), symmetry: tuple[int, np.ndarray] | None = None,
                  reference: np.ndarray | None = None, compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -138,4 +146,4 @@ def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple
         full_array(ref, (n_mix,), np.intp))
 
 
-__all__ = ["align_branch", "difference", "heading_symmetry", "moment_match"]
+__all__ = ["align_branch", "components", "difference", "heading_symmetry", "moment_match"]
