@@ -434,33 +434,40 @@ def test_report_quantities():
         lean.describe(0)
 
 
-@settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(1, 7), st.integers(0, 5), st.integers(0, 3), st.floats(-6, 6))
-def test_compiled_singular_values_equal_lapack(seed, n, extra_rows, rank_drop, grade):
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 7), st.integers(0, 5), st.integers(0, 3), st.floats(-6, 6),
+       st.integers(-300, 300))
+def test_compiled_singular_values_equal_lapack(seed, n, extra_rows, rank_drop, grade, exponent):
     """The compiled pass (Householder QR, then one-sided Jacobi) against LAPACK's SVD: tall
-    matrices, rank-deficient ones and columns graded over up to 12 decades; equal to 1e-13 of
-    the largest singular value, in LAPACK's order."""
+    matrices, rank-deficient ones, columns graded over up to 12 decades, at scales from 1e-300 to
+    1e300; the rotations settle by themselves (no matrix left to LAPACK) and agree to 1e-13 of the
+    largest singular value, in LAPACK's order."""
     rng = np.random.default_rng(seed)
     m, N = n + extra_rows, 9
     O = rng.normal(size=(N, m, n)) * 10.0 ** (grade * np.linspace(-1, 1, n))
     drop = min(rank_drop, n - 1)
     if drop:  # the last columns combinations of the others: rank n - drop
         O[:, :, n - drop:] = O[:, :, : n - drop] @ rng.normal(size=(n - drop, drop))
+    O = O / np.abs(O).max() * 10.0 ** exponent
     ref = np.linalg.svd(O, compute_uv=False)
-    got = _singular_values.singular_values(O)
-    assert got.shape == ref.shape
+    got = np.empty((N, n))
+    assert _singular_values.compiled_pass()(O, got).all()
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * ref[:, :1].max())
     assert np.all(np.diff(got, axis=1) <= 0)
+    np.testing.assert_array_equal(_singular_values.singular_values(O), got)
 
 
-def test_compiled_singular_values_of_graded_matrices_keep_the_small_ones():
-    """Jacobi's relative accuracy: a diagonal-dominant matrix with singular values 1 … 1e-12 has
-    each small one to 1e-12 relative, where LAPACK guarantees only 1e-16 of the largest."""
+def test_compiled_singular_values_of_column_graded_matrices_keep_the_small_ones():
+    """Jacobi's relative accuracy: orthonormal columns scaled by 1 … 1e-12 have exactly those
+    singular values, and the pass (its rotations settled, no LAPACK) gives each small one to
+    1e-12 relative."""
     rng = np.random.default_rng(7)
     d = 10.0 ** -np.arange(0, 13, 2.0)  # 1 … 1e-12
     Q = np.linalg.qr(rng.normal(size=(9, 7)))[0]
-    O = (Q * d)[None]  # orthonormal columns scaled: singular values exactly d (to rounding)
-    np.testing.assert_allclose(_singular_values.singular_values(O)[0], d, rtol=1e-12)
+    O = (Q * d)[None]
+    got = np.empty((1, 7))
+    assert _singular_values.compiled_pass()(O, got).all()
+    np.testing.assert_allclose(got[0], d, rtol=1e-12)
 
 
 def test_compiled_report_equals_the_lapack_report_on_model_C_and_falls_back_where_rotations_do_not_settle(
@@ -476,7 +483,11 @@ def test_compiled_report_equals_the_lapack_report_on_model_C_and_falls_back_wher
     m = model("C")
     A = ob.local_linearization(m, xr, ego, 0.04, H_POS)[0]
     O = ob.observability_matrix(A, H_POS)
+    calls = []
+    monkeypatch.setattr(ob, "singular_values", lambda a: calls.append(a.shape) or _singular_values.singular_values(a))
     fast, slow = (ob.observability_report(O, None, m.state_names, directions=False, compiled=c) for c in (True, False))
+    assert calls == [O.shape]  # the compiled pass ran for the compiled report only
+    monkeypatch.undo()
     np.testing.assert_allclose(fast.singular_values, slow.singular_values, rtol=0,
                                atol=1e-13 * slow.singular_values[:, :1].max())
     np.testing.assert_array_equal(fast.rank, slow.rank)

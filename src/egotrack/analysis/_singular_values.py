@@ -2,10 +2,16 @@
 :func:`egotrack.analysis.observability.observability_report` on the numba backend.
 
 NumPy's ``svd`` calls LAPACK once per matrix, about 4–6 µs for one (12, 6) observability matrix of
-the study; here each matrix is reduced to its (n, n) triangle R by Householder reflections and R's
-singular values come from one-sided (Hestenes) Jacobi rotations of its columns, which meet the
-same rounding bound as LAPACK (``tests/test_observability.py`` holds the two equal to 1e-13 of the
-largest singular value) and give the small ones to high relative accuracy. A matrix whose rotations
+the study; here each matrix, scaled by a power of two to a largest entry in [0.5, 1) (exact, and
+safe from overflow and underflow at any scale), is reduced to its (n, n) triangle R by Householder
+reflections, and R's singular values come from one-sided (Hestenes) Jacobi rotations of its
+columns. The column norms are recomputed at every sweep and a column whose squared norm is below
+ε² of R's squared Frobenius norm counts as settled (it is zero to working precision), so that
+rank-deficient matrices converge too. ``tests/test_observability.py`` holds the pass to LAPACK's
+results to 1e-13 of the largest singular value at scales from 1e-300 to 1e300, full-rank,
+graded and rank-deficient (measured: within 2·10⁻¹⁵), and checks that the rotations settle there;
+for matrices whose columns are graded (a well-conditioned matrix times a diagonal scaling),
+Jacobi gives even the small singular values to high relative accuracy. A matrix whose rotations
 have not settled after :data:`MAX_SWEEPS` sweeps is flagged, and the caller asks LAPACK for it.
 """
 
@@ -19,6 +25,7 @@ import numpy as np
 
 #: Sweeps over all column pairs before a matrix is given up on (the study's matrices settle in 3 to 6).
 MAX_SWEEPS = 40
+EPS = 2.220446049250313e-16
 
 _SIGNATURE = numba.boolean[:](numba.types.Array(numba.float64, 3, "C", readonly=True), numba.float64[:, ::1])
 
@@ -30,11 +37,17 @@ def _singular_values(O, out):  # pragma: no cover - compiled below
     a = np.empty((m, n))
     norm2 = np.empty(n)
     converged = np.ones(N, dtype=np.bool_)
-    tol = n * 2.220446049250313e-16  # rotate while |r_p . r_q| > tol |r_p| |r_q|
+    tol = n * EPS  # rotate while |r_p . r_q| > tol |r_p| |r_q|
     for t in range(N):
+        big = 0.0
         for i in range(m):
             for j in range(n):
-                a[i, j] = O[t, i, j]
+                big = max(big, abs(O[t, i, j]))
+        # a power of two (exact), the exponent kept where 1/scale is finite (subnormal entries)
+        scale = 1.0 if big == 0.0 else math.ldexp(1.0, -max(math.frexp(big)[1], -1021))
+        for i in range(m):
+            for j in range(n):
+                a[i, j] = O[t, i, j] * scale
         # Householder QR: afterwards R is the upper triangle of a's first n rows (same singular values)
         for k in range(n):
             s = 0.0
@@ -54,23 +67,29 @@ def _singular_values(O, out):  # pragma: no cover - compiled below
                 for i in range(k, m):
                     a[i, j] -= f * a[i, k]
             a[k, k] = alpha
-        for i in range(1, n):
-            for j in range(i):
-                a[i, j] = 0.0
-        for j in range(n):
-            s = 0.0
-            for i in range(j + 1):
-                s += a[i, j] * a[i, j]
-            norm2[j] = s
+        total = 0.0
+        for i in range(n):
+            for j in range(n):
+                if j < i:
+                    a[i, j] = 0.0
+                total += a[i, j] * a[i, j]
+        floor = EPS * EPS * total  # a column below this is zero to working precision: settled
         settled = False
         for _ in range(MAX_SWEEPS):
+            for j in range(n):  # recomputed each sweep: the running updates drift (below zero for a null column)
+                s = 0.0
+                for i in range(n):
+                    s += a[i, j] * a[i, j]
+                norm2[j] = s
             rotated = False
             for p in range(n - 1):
                 for q in range(p + 1, n):
+                    if norm2[p] <= floor or norm2[q] <= floor:
+                        continue
                     g = 0.0
                     for i in range(n):
                         g += a[i, p] * a[i, q]
-                    if g == 0.0 or abs(g) <= tol * math.sqrt(norm2[p] * norm2[q]):
+                    if abs(g) <= tol * math.sqrt(norm2[p]) * math.sqrt(norm2[q]):
                         continue
                     rotated = True
                     zeta = (norm2[q] - norm2[p]) / (2.0 * g)
@@ -92,7 +111,7 @@ def _singular_values(O, out):  # pragma: no cover - compiled below
             s = 0.0
             for i in range(n):
                 s += a[i, j] * a[i, j]
-            out[t, j] = math.sqrt(s)
+            out[t, j] = math.sqrt(s) / scale
         for j in range(1, n):  # descending, as LAPACK
             v = out[t, j]
             i = j - 1
