@@ -1,9 +1,12 @@
 """Solves of stacks of small linear systems A X = B, compiled (numba), for the loops that solve
 one system per track and step (the smoothers' gains, NEES): NumPy's ``linalg.solve`` calls LAPACK
 once per matrix, about 2 µs for a 6 × 6 system; here LU with partial pivoting (the factorisation
-LAPACK's ``gesv`` uses) runs in one compiled loop. A batch with a pivot that is exactly zero or not
-finite (where LAPACK reports a singular matrix) is left to NumPy, which raises as before; otherwise
-the two agree to rounding (``tests/test_batched_solve.py``)."""
+LAPACK's ``gesv`` uses) runs in one compiled loop. A system with a pivot not above n·ε times its
+largest entry (singular, or so near it that LAPACK's rounding and this loop's could disagree on
+whether it is), or not finite, is solved by NumPy instead, alone: what NumPy does with it (raise
+``LinAlgError``, or return NaN for some non-finite systems) is what the caller gets, and no other
+system's result depends on it. Otherwise the two agree to rounding (``tests/test_batched_solve.py``).
+"""
 
 from __future__ import annotations
 
@@ -13,21 +16,25 @@ import math
 import numba
 import numpy as np
 
-_SIGNATURE = numba.boolean(numba.types.Array(numba.float64, 3, "C", readonly=True),
-                           numba.types.Array(numba.float64, 3, "C", readonly=True), numba.float64[:, :, ::1])
+_SIGNATURE = numba.boolean[:](numba.types.Array(numba.float64, 3, "C", readonly=True),
+                              numba.types.Array(numba.float64, 3, "C", readonly=True), numba.float64[:, :, ::1])
 
 
 def _solve_pass(A, B, X):  # pragma: no cover - compiled below
-    """X[t] = A[t]⁻¹ B[t] for A (N, n, n), B and X (N, n, k); False (X incomplete) at the first
-    pivot that is exactly zero or not finite."""
+    """X[t] = A[t]⁻¹ B[t] for A (N, n, n), B and X (N, n, k); (N,) False where a pivot is not
+    above n·ε·max|A[t]| or not finite (X[t] is then incomplete)."""
     N, n, k = B.shape
     LU = np.empty((n, n))
+    done = np.ones(N, dtype=np.bool_)
     for t in range(N):
+        amax = 0.0
         for i in range(n):
             for j in range(n):
                 LU[i, j] = A[t, i, j]
+                amax = max(amax, abs(A[t, i, j]))
             for j in range(k):
                 X[t, i, j] = B[t, i, j]
+        small = n * 2.220446049250313e-16 * amax
         for c in range(n):
             p = c
             big = abs(LU[c, c])
@@ -35,8 +42,9 @@ def _solve_pass(A, B, X):  # pragma: no cover - compiled below
                 if abs(LU[i, c]) > big:
                     big = abs(LU[i, c])
                     p = i
-            if LU[p, c] == 0.0 or not math.isfinite(LU[p, c]):  # NumPy decides (it raises)
-                return False
+            if not abs(LU[p, c]) > small or not math.isfinite(LU[p, c]):  # NumPy decides
+                done[t] = False
+                break
             if p != c:
                 for j in range(n):
                     LU[c, j], LU[p, j] = LU[p, j], LU[c, j]
@@ -49,13 +57,15 @@ def _solve_pass(A, B, X):  # pragma: no cover - compiled below
                     LU[i, j] -= f * LU[c, j]
                 for j in range(k):
                     X[t, i, j] -= f * X[t, c, j]
+        if not done[t]:
+            continue
         for c in range(n - 1, -1, -1):
             for j in range(k):
                 s = X[t, c, j]
                 for i in range(c + 1, n):
                     s -= LU[c, i] * X[t, i, j]
                 X[t, c, j] = s / LU[c, c]
-    return True
+    return done
 
 
 @functools.cache
@@ -68,14 +78,18 @@ def compiled_pass():
 
 
 def solve(A: np.ndarray, B: np.ndarray, compiled: bool = True) -> np.ndarray:
-    """``np.linalg.solve(A, B)`` for stacks A (..., n, n) and B (..., n, k) of the same leading
-    shape: with *compiled*, in one compiled loop (NumPy's call where a pivot is exactly zero or not
-    finite, so that a singular or non-finite system raises ``LinAlgError`` as before)."""
-    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
-    if not compiled or A.ndim < 3 or B.ndim != A.ndim or B.shape[:-1] != A.shape[:-1] or A.shape[-1] != A.shape[-2]:
+    """``np.linalg.solve(A, B)`` for stacks A (..., n, n) and B (..., n, k) of float64 with the
+    same leading shape: with *compiled*, in one compiled loop, NumPy's call for the systems the
+    loop hands back (module docstring); any other input goes to NumPy as it is."""
+    A, B = np.asarray(A), np.asarray(B)
+    if not compiled or A.dtype != np.float64 or B.dtype != np.float64 or A.ndim < 3 or B.ndim != A.ndim \
+            or B.shape[:-1] != A.shape[:-1] or A.shape[-1] != A.shape[-2] or A.size == 0 or B.size == 0:
         return np.linalg.solve(A, B)
     lead, n, k = A.shape[:-2], A.shape[-1], B.shape[-1]
-    X = np.empty((int(np.prod(lead, dtype=np.int64)), n, k))
-    if compiled_pass()(np.ascontiguousarray(A).reshape(-1, n, n), np.ascontiguousarray(B).reshape(-1, n, k), X):
-        return X.reshape(*lead, n, k)
-    return np.linalg.solve(A, B)
+    flat_A, flat_B = np.ascontiguousarray(A).reshape(-1, n, n), np.ascontiguousarray(B).reshape(-1, n, k)
+    X = np.empty((flat_A.shape[0], n, k))
+    done = compiled_pass()(flat_A, flat_B, X)
+    if not done.all():
+        rest = ~done
+        X[rest] = np.linalg.solve(flat_A[rest], flat_B[rest])
+    return X.reshape(*lead, n, k)
