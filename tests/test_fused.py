@@ -281,10 +281,11 @@ class TestGuards:
             ekf.predict(Gaussian(state.x[:, :, None], state.P, checked=True), 0.04, xe, P_EGO)
 
     def test_a_checked_state_with_an_equal_but_distinct_float64_dtype_is_not_validated_again(self, monkeypatch):
-        """Arrays returned by numba functions loaded from its disk cache (the IMM's mixed estimates)
-        carry a float64 dtype object of their own; an identity test alone sent every such state
-        through the full validation (1000 covariance checks per study task). A pickled array has
-        such a dtype too."""
+        """Arrays returned by numba functions loaded from its disk cache (the IMM's mixed estimates,
+        frozen) carry a float64 dtype object of their own; an identity test alone sent every such
+        state through the full validation (1000 covariance checks per study task). A pickled array
+        has such a dtype too: read-only it is taken as checked, writable (an unpickled estimate,
+        which may have been changed) it is validated again."""
         import pickle
 
         from egotrack import validation
@@ -296,10 +297,16 @@ class TestGuards:
         calls = []
         real = validation.covariance
         monkeypatch.setattr(validation, "covariance", lambda name, *a, **k: calls.append(name) or real(name, *a, **k))
-        got = ekf.predict(Gaussian(x, P, checked=True), 0.04, xe, P_EGO)
+        got = ekf.predict(Gaussian(x, P, checked=True), 0.04, xe, P_EGO)  # writable: validated
+        assert "state.P" in calls
+        calls.clear()
+        x.setflags(write=False)
+        P.setflags(write=False)
+        frozen_got = ekf.predict(Gaussian(x, P, checked=True), 0.04, xe, P_EGO)
         assert "state.P" not in calls
-        np.testing.assert_array_equal(got.x, want.x)
-        np.testing.assert_array_equal(got.P, want.P)
+        for g in (got, frozen_got):
+            np.testing.assert_array_equal(g.x, want.x)
+            np.testing.assert_array_equal(g.P, want.P)
         big_endian = Gaussian(x.astype(">f8"), P, checked=True)  # equal values, not native float64: validated
         np.testing.assert_array_equal(ekf.predict(big_endian, 0.04, xe, P_EGO).x, want.x)
 

@@ -177,9 +177,17 @@ class GlobalProcess:
         return F, A, G @ self.V @ np.swapaxes(G, 1, 2)
 
 
-#: Native float64. The checks test identity first (a third of the cost of ==), then equality:
-#: arrays returned by numba functions loaded from its disk cache carry a dtype object of their own.
+#: Native float64 (tested by identity first: a third of the cost of ==).
 _FLOAT64 = np.dtype(np.float64)
+
+
+def _own_float64(a: np.ndarray) -> bool:
+    """*a* is float64 as the filter's own arrays are: the one dtype object, or an equal one on a
+    read-only array (numba functions loaded from its disk cache return arrays with a dtype object of
+    their own, e.g. the IMM's mixed estimates, which the filter freezes; an unpickled estimate has
+    one too, and writable, it is validated again)."""
+    d = a.dtype
+    return d is _FLOAT64 or (d == _FLOAT64 and not a.flags.writeable)
 
 
 class _EveryTrack(NamedTuple):
@@ -257,9 +265,8 @@ class ExtendedKalmanFilter:
         dtypes and shapes confirmed (cheaply: the kernels take them past numba's type dispatch)."""
         if state.checked:
             x, P = state.x, state.P
-            if type(x) is np.ndarray and type(P) is np.ndarray and (x.dtype is _FLOAT64 or x.dtype == _FLOAT64) \
-                    and (P.dtype is _FLOAT64 or P.dtype == _FLOAT64) and x.ndim == 2 and x.shape[1] == self.n \
-                    and P.shape == (x.shape[0], self.n, self.n):
+            if type(x) is np.ndarray and type(P) is np.ndarray and _own_float64(x) and _own_float64(P) \
+                    and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n):
                 return state
         if not isinstance(state, Gaussian):
             raise InputError(f"state: expected a Gaussian, got {type(state).__name__}")
