@@ -913,3 +913,5 @@ def test_components_are_np_stack_along_the_second_axis(n, k, rest, seed):
     rng = np.random.default_rng(seed)
     arrays = [rng.normal(size=(n, *rest)) for _ in range(k)] if rest else [rng.normal(size=(n, 3)) for _ in range(k)]
     np.testing.assert_array_equal(components(arrays), np.stack(arrays, axis=1))
+    with pytest.raises(ValueError, match="one shape"):
+        components([rng.normal(size=(n, 2, 3)), rng.normal(size=(n, 1, 3))])

@@ -78,10 +78,12 @@ def difference(x: np.ndarray, reference: np.ndarray, angle_indices: Sequence[int
 
 
 def components(arrays: Sequence[np.ndarray]) -> np.ndarray:
-    """K arrays of one shape (N, ...) as the components (N, K, ...) of N mixtures, what
+    """K >= 1 arrays of one shape (N, ...), N >= 0, as the components (N, K, ...) of N mixtures, what
     ``np.stack(arrays, axis=1)`` gives, in one ``concatenate`` (a third of np.stack's cost on the
     IMM's small arrays, which it stacks a dozen times a step)."""
     first = arrays[0]
+    if any(a.shape != first.shape for a in arrays):
+        raise ValueError(f"components: expected arrays of one shape, got {[a.shape for a in arrays]}")
     return np.concatenate(arrays, axis=1).reshape(first.shape[0], len(arrays), *first.shape[1:])
 
 
