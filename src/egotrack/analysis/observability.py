@@ -329,9 +329,10 @@ def observability_report(O: Any, W: Any = None, state_names: Sequence[str] | Non
     ``state_names``: names of the n state components (default ``x0, x1, …``); ``rtol``: relative
     rank tolerance (default max(rows, n)·ε); ``directions=False``: singular values only (the
     report's ``directions`` None; an SVD without vectors, about half the time); ``compiled``: the
-    singular values without vectors from the compiled pass (:mod:`._singular_values`, 2–4× faster
-    than LAPACK's per-matrix calls on the study's (12, 6) matrices, equal to 1e-13 of the largest),
-    default on the numba backend (:func:`~egotrack.codegen.generate.default_backend`)."""
+    singular values without vectors from the compiled pass (:mod:`._singular_values`, 1.4–3.4×
+    faster than LAPACK's per-matrix calls on the study's (12, 6) matrices, within 1e-13 of the
+    largest singular value of LAPACK's), default on the numba backend
+    (:func:`~egotrack.codegen.generate.default_backend`)."""
     white = _whiten(O, W)
     rows, n = white.shape[-2:]
     names = tuple(state_names) if state_names is not None else tuple(f"x{i}" for i in range(n))
