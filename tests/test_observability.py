@@ -452,9 +452,26 @@ def test_compiled_singular_values_equal_lapack(seed, n, extra_rows, rank_drop, g
     ref = np.linalg.svd(O, compute_uv=False)
     got = np.empty((N, n))
     assert _singular_values.compiled_pass()(O, got).all()
-    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * ref[:, :1].max())
+    assert np.all(np.abs(got - ref) <= 1e-13 * ref[:, :1])  # per matrix, of its largest
     assert np.all(np.diff(got, axis=1) <= 0)
     np.testing.assert_array_equal(_singular_values.singular_values(O), got)
+
+
+@pytest.mark.parametrize("exponent", [-150, -156, -160, -170, -300])
+def test_compiled_singular_values_with_one_column_tiny_beside_the_others(exponent):
+    """A column 1e-150 … 1e-300 of the largest entry: its Householder reflector is formed from the
+    column scaled by a power of two (found by review: unscaled, its sum of squares went subnormal
+    and the pass reported 7e-4 errors as converged); also columns of random scales over 600
+    decades."""
+    rng = np.random.default_rng(-exponent)
+    O = rng.normal(size=(50, 12, 6))
+    O[:, :, 0] *= 10.0 ** exponent
+    mixed = rng.normal(size=(50, 12, 6)) * 10.0 ** rng.uniform(-300, 300, size=(50, 1, 6))
+    for M in (O, mixed, np.array([[[10.0 ** exponent, 1.0], [10.0 ** exponent, -1.0]]])):
+        got = np.empty(M.shape[::2])
+        assert _singular_values.compiled_pass()(M, got).all()
+        ref = np.linalg.svd(M, compute_uv=False)
+        assert np.all(np.abs(got - ref) <= 1e-13 * ref[:, :1])  # per matrix, of its largest
 
 
 def test_compiled_singular_values_of_column_graded_matrices_keep_the_small_ones():

@@ -2,17 +2,22 @@
 :func:`egotrack.analysis.observability.observability_report` on the numba backend.
 
 NumPy's ``svd`` calls LAPACK once per matrix, about 4–6 µs for one (12, 6) observability matrix of
-the study; here each matrix, scaled by a power of two to a largest entry in [0.5, 1) (exact, and
-safe from overflow and underflow at any scale), is reduced to its (n, n) triangle R by Householder
-reflections, and R's singular values come from one-sided (Hestenes) Jacobi rotations of its
-columns. The column norms are recomputed at every sweep and a column whose squared norm is below
-ε² of R's squared Frobenius norm counts as settled (it is zero to working precision), so that
-rank-deficient matrices converge too. ``tests/test_observability.py`` holds the pass to LAPACK's
-results to 1e-13 of the largest singular value at scales from 1e-300 to 1e300, full-rank,
-graded and rank-deficient (measured: within 2·10⁻¹⁵), and checks that the rotations settle there;
-for matrices whose columns are graded (a well-conditioned matrix times a diagonal scaling),
-Jacobi gives even the small singular values to high relative accuracy. A matrix whose rotations
-have not settled after :data:`MAX_SWEEPS` sweeps is flagged, and the caller asks LAPACK for it.
+the study. Here each matrix, scaled by a power of two to a largest entry in [0.5, 1) (exact, and
+safe from overflow and underflow at any scale of the whole matrix), is reduced to its (n, n)
+triangle R by Householder reflections (each formed from its column scaled the same way, so that
+a column tiny beside the others does not underflow), and R's singular values come from one-sided
+(Hestenes) Jacobi rotations of its columns. The column norms are recomputed at every sweep, and a
+column whose squared norm is below ε² of R's squared Frobenius norm counts as settled (zero to
+working precision), so that rank-deficient matrices converge too.
+
+``tests/test_observability.py`` holds the pass to LAPACK's results to 1e-13 of the largest
+singular value (measured: within 2·10⁻¹⁵) at scales from 1e-300 to 1e300, full-rank, graded,
+rank-deficient and with columns of very different scales, and checks that the rotations settle
+by themselves there. For matrices whose columns are graded (a well-conditioned matrix times a
+diagonal scaling) Jacobi gives the small singular values to high relative accuracy down to about
+ε·‖R‖_F; below that the settled-column floor applies and the error is within LAPACK's bound
+(ε·‖R‖_F absolute). A matrix whose rotations have not settled after :data:`MAX_SWEEPS` sweeps is
+flagged, and the caller asks LAPACK for it.
 """
 
 from __future__ import annotations
@@ -48,16 +53,26 @@ def _singular_values(O, out):  # pragma: no cover - compiled below
         for i in range(m):
             for j in range(n):
                 a[i, j] = O[t, i, j] * scale
-        # Householder QR: afterwards R is the upper triangle of a's first n rows (same singular values)
+        # Householder QR: afterwards R is the upper triangle of a's first n rows (same singular values).
+        # Each reflector is formed from its column scaled by a power of two to a largest entry in
+        # [0.5, 1): a column tiny beside the matrix's largest entry would otherwise have its sum of
+        # squares in the subnormal range (found by review: 7e-4 errors at 1e-160, flagged converged);
+        # the reflection does not depend on the length of v, and for ordinary columns the scaled
+        # arithmetic is the unscaled one times a power of two, bit for bit.
         for k in range(n):
+            cmax = 0.0
+            for i in range(k, m):
+                cmax = max(cmax, abs(a[i, k]))
+            if cmax == 0.0:
+                continue
+            cs = math.ldexp(1.0, -max(math.frexp(cmax)[1], -1021))
             s = 0.0
             for i in range(k, m):
+                a[i, k] *= cs
                 s += a[i, k] * a[i, k]
-            if s == 0.0:
-                continue
             alpha = -math.copysign(math.sqrt(s), a[k, k])
             v0 = a[k, k] - alpha
-            vv = s - a[k, k] * a[k, k] + v0 * v0  # |v|^2, v = (v0, a[k+1:, k])
+            vv = s - a[k, k] * a[k, k] + v0 * v0  # |v|^2, v = (v0, a[k+1:, k]), all scaled by cs
             a[k, k] = v0
             for j in range(k + 1, n):
                 dot = 0.0
@@ -66,7 +81,7 @@ def _singular_values(O, out):  # pragma: no cover - compiled below
                 f = 2.0 * dot / vv
                 for i in range(k, m):
                     a[i, j] -= f * a[i, k]
-            a[k, k] = alpha
+            a[k, k] = alpha / cs
         total = 0.0
         for i in range(n):
             for j in range(n):
