@@ -1,11 +1,18 @@
 """Solves of stacks of small linear systems A X = B, compiled (numba), for the loops that solve
 one system per track and step (the smoothers' gains, NEES): NumPy's ``linalg.solve`` calls LAPACK
 once per matrix, about 2 µs for a 6 × 6 system; here LU with partial pivoting (the factorisation
-LAPACK's ``gesv`` uses) runs in one compiled loop. A system with a pivot not above n·ε times its
-largest entry (singular, or so near it that LAPACK's rounding and this loop's could disagree on
-whether it is), or not finite, is solved by NumPy instead, alone: what NumPy does with it (raise
-``LinAlgError``, or return NaN for some non-finite systems) is what the caller gets, and no other
-system's result depends on it. Otherwise the two agree to rounding (``tests/test_batched_solve.py``).
+LAPACK's ``gesv`` uses) runs in one compiled loop.
+
+A system with a pivot not above :data:`PIVOT_MARGIN`·n·ε times its column's size (the column's
+largest entry in A, or in U above the pivot), or not finite, is solved by NumPy instead, alone:
+what NumPy does with it (raise ``LinAlgError``, or return NaN for some non-finite systems) is what
+the caller gets, and no other system's result depends on it. That makes it rare, not impossible,
+that a system LAPACK's rounding finds exactly singular is solved here instead of raising (2 in
+120 000 exactly rank-deficient systems, rows and columns also scaled over 8 decades, measured;
+573 in 5000 with a test for an exactly zero pivot); the threshold is relative to the column, so
+badly scaled but regular covariances stay in the loop (all of 20 000 SPD ones with standard
+deviations over 8 decades).
+Otherwise the two agree to rounding (``tests/test_batched_solve.py``).
 """
 
 from __future__ import annotations
@@ -16,25 +23,29 @@ import math
 import numba
 import numpy as np
 
+#: How far above n·ε of its column's size a pivot must be for the loop to go on with it.
+PIVOT_MARGIN = 16.0
+
 _SIGNATURE = numba.boolean[:](numba.types.Array(numba.float64, 3, "C", readonly=True),
                               numba.types.Array(numba.float64, 3, "C", readonly=True), numba.float64[:, :, ::1])
 
 
 def _solve_pass(A, B, X):  # pragma: no cover - compiled below
     """X[t] = A[t]⁻¹ B[t] for A (N, n, n), B and X (N, n, k); (N,) False where a pivot is not
-    above n·ε·max|A[t]| or not finite (X[t] is then incomplete)."""
+    above PIVOT_MARGIN·n·ε times its column's size, or not finite (X[t] is then incomplete)."""
     N, n, k = B.shape
     LU = np.empty((n, n))
+    col = np.empty(n)
     done = np.ones(N, dtype=np.bool_)
     for t in range(N):
-        amax = 0.0
+        for j in range(n):
+            col[j] = 0.0
         for i in range(n):
             for j in range(n):
                 LU[i, j] = A[t, i, j]
-                amax = max(amax, abs(A[t, i, j]))
+                col[j] = max(col[j], abs(A[t, i, j]))
             for j in range(k):
                 X[t, i, j] = B[t, i, j]
-        small = n * 2.220446049250313e-16 * amax
         for c in range(n):
             p = c
             big = abs(LU[c, c])
@@ -42,7 +53,11 @@ def _solve_pass(A, B, X):  # pragma: no cover - compiled below
                 if abs(LU[i, c]) > big:
                     big = abs(LU[i, c])
                     p = i
-            if not abs(LU[p, c]) > small or not math.isfinite(LU[p, c]):  # NumPy decides
+            scale = col[c]  # the column's size: its entries in A, and in U above the pivot
+            for r in range(c):
+                scale = max(scale, abs(LU[r, c]))
+            if not abs(LU[p, c]) > PIVOT_MARGIN * n * 2.220446049250313e-16 * scale \
+                    or not math.isfinite(LU[p, c]):  # NumPy decides
                 done[t] = False
                 break
             if p != c:
