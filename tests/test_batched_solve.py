@@ -39,7 +39,7 @@ def _outcome(fn, A, B):
 
 def test_pivoting_and_non_finite_systems():
     """A zero leading entry needs the row exchange. With NaN or inf in A, NumPy's outcome (NaN,
-    or LinAlgError, depending on where) is the pass's too, since such a pivot hands the batch to
+    or LinAlgError, depending on where) is the pass's too, since such a pivot hands that system to
     NumPy; a NaN in B only gives NaN in that system, as LAPACK's."""
     A = np.array([[[0.0, 1.0], [1.0, 0.0]], [[2.0, 1.0], [1.0, 3.0]]])
     B = np.array([[[1.0], [2.0]], [[1.0], [0.0]]])

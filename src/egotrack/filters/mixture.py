@@ -78,9 +78,9 @@ def difference(x: np.ndarray, reference: np.ndarray, angle_indices: Sequence[int
 
 
 def components(arrays: Sequence[np.ndarray]) -> np.ndarray:
-    """K >= 1 arrays of one shape (N, ...), N >= 0, as the components (N, K, ...) of N mixtures, what
-    ``np.stack(arrays, axis=1)`` gives, in one ``concatenate`` (a third of np.stack's cost on the
-    IMM's small arrays, which it stacks a dozen times a step)."""
+    """K >= 1 arrays of one shape (N, ...), two or more dimensions, as the components (N, K, ...)
+    of N mixtures: what ``np.stack(arrays, axis=1)`` gives, in one ``concatenate`` (a third of
+    np.stack's cost on the IMM's small arrays, which it stacks a dozen times a step)."""
     first = arrays[0]
     if any(a.shape != first.shape for a in arrays):
         raise ValueError(f"components: expected arrays of one shape, got {[a.shape for a in arrays]}")
