@@ -329,7 +329,7 @@ def observability_report(O: Any, W: Any = None, state_names: Sequence[str] | Non
     ``state_names``: names of the n state components (default ``x0, x1, …``); ``rtol``: relative
     rank tolerance (default max(rows, n)·ε); ``directions=False``: singular values only (the
     report's ``directions`` None; an SVD without vectors, about half the time); ``compiled``: the
-    singular values without vectors from the compiled pass (:mod:`._singular_values`, 1.4–3.4×
+    singular values without vectors from the compiled pass (:mod:`._singular_values`, 1.4–3.0×
     faster than LAPACK's per-matrix calls on the study's (12, 6) matrices, within 1e-13 of the
     largest singular value of LAPACK's), default on the numba backend
     (:func:`~egotrack.codegen.generate.default_backend`)."""
