@@ -181,13 +181,10 @@ class GlobalProcess:
 _FLOAT64 = np.dtype(np.float64)
 
 
-def _own_float64(a: np.ndarray) -> bool:
-    """*a* is float64 as the filter's own arrays are: the one dtype object, or an equal one on a
-    read-only array (numba functions loaded from its disk cache return arrays with a dtype object of
-    their own, e.g. the IMM's mixed estimates, which the filter freezes; an unpickled estimate has
-    one too, and writable, it is validated again)."""
-    d = a.dtype
-    return d is _FLOAT64 or (d == _FLOAT64 and not a.flags.writeable)
+# _own_float64(a), the test check_state writes out: a is float64 as the filter's own arrays are, the
+# one dtype object, or an equal one on a read-only array (numba functions loaded from its disk
+# cache return arrays with a dtype object of their own, e.g. the IMM's mixed estimates, which the
+# filter freezes; an unpickled estimate has one too, and writable, it is validated again).
 
 
 class _EveryTrack(NamedTuple):
@@ -265,7 +262,10 @@ class ExtendedKalmanFilter:
         dtypes and shapes confirmed (cheaply: the kernels take them past numba's type dispatch)."""
         if state.checked:
             x, P = state.x, state.P
-            if type(x) is np.ndarray and type(P) is np.ndarray and _own_float64(x) and _own_float64(P) \
+            # float64 as the filter's own arrays are (_own_float64, written out: this runs every step)
+            if type(x) is np.ndarray and type(P) is np.ndarray \
+                    and (x.dtype is _FLOAT64 or (x.dtype == _FLOAT64 and not x.flags.writeable)) \
+                    and (P.dtype is _FLOAT64 or (P.dtype == _FLOAT64 and not P.flags.writeable)) \
                     and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n):
                 return state
         if not isinstance(state, Gaussian):
