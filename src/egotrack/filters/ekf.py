@@ -181,12 +181,6 @@ class GlobalProcess:
 _FLOAT64 = np.dtype(np.float64)
 
 
-# _own_float64(a), the test check_state writes out: a is float64 as the filter's own arrays are, the
-# one dtype object, or an equal one on a read-only array (numba functions loaded from its disk
-# cache return arrays with a dtype object of their own, e.g. the IMM's mixed estimates, which the
-# filter freezes; an unpickled estimate has one too, and writable, it is validated again).
-
-
 class _EveryTrack(NamedTuple):
     """Read-only arrays of n tracks for the common call (no mask: every track measured, every
     track through): the mask, it as floats for the kernels, and the zero status codes."""
@@ -262,7 +256,10 @@ class ExtendedKalmanFilter:
         dtypes and shapes confirmed (cheaply: the kernels take them past numba's type dispatch)."""
         if state.checked:
             x, P = state.x, state.P
-            # float64 as the filter's own arrays are (_own_float64, written out: this runs every step)
+            # float64 as the filter's own arrays are: the one dtype object, or an equal one on a
+            # read-only array (numba functions loaded from its disk cache return arrays with a dtype
+            # object of their own, e.g. the IMM's mixed estimates, which the filter freezes; an
+            # unpickled estimate has one too and is writable: validated again)
             if type(x) is np.ndarray and type(P) is np.ndarray \
                     and (x.dtype is _FLOAT64 or (x.dtype == _FLOAT64 and not x.flags.writeable)) \
                     and (P.dtype is _FLOAT64 or (P.dtype == _FLOAT64 and not P.flags.writeable)) \
