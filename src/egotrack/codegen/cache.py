@@ -224,18 +224,26 @@ def write_verified(path: str | Path, text: str) -> bool:
     *path*, a read-only or full disk) gives a :class:`CacheWarning` and False: the cache only
     costs speed. The folder is created (mode 0700) if needed."""
     path = Path(path)
-    tmp = None
     try:
         path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(_header(path.name, text) + text)
-        os.replace(tmp, path)
-        tmp = None
+        replace_atomically(path, _header(path.name, text) + text)
         return True
     except OSError as exc:
         _warn(f"cache entry {path}: cannot be stored ({exc.strerror or exc}); it is rebuilt in every process")
         return False
+
+
+def replace_atomically(path: Path, text: str) -> None:
+    """*text* written to *path* through a temporary file in its folder and ``os.replace``, so
+    that a reader sees the old file or the new one, never a part; the temporary file is removed
+    whatever happens, and an OSError (no folder, a read-only or full disk) is the caller's."""
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+        tmp = None
     finally:
         if tmp is not None:
             with contextlib.suppress(OSError):

@@ -47,6 +47,7 @@ from .cache import (
     cached_text,
     numba_files,
     read_verified,
+    replace_atomically,
     write_verified,
 )
 from .ir import Kernel, KernelBuilder
@@ -340,19 +341,8 @@ def _text_hash(text: str) -> str:
 
 def _write_record(path: Path, record: dict) -> None:
     """*record* as JSON at *path*, atomically (a failure only costs the check next time)."""
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".sha256")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(record, fh, sort_keys=True)
-        os.replace(tmp, path)
-        tmp = None
-    except OSError:
-        pass
-    finally:
-        if tmp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
+    with contextlib.suppress(OSError):
+        replace_atomically(path, json.dumps(record, sort_keys=True))
 
 
 def _check_recorded(ks: KernelSet, module: Path, name: str) -> dict | None:
