@@ -921,3 +921,28 @@ def test_prune_refuses_an_untrusted_folder_and_the_cli_reports(tmp_path, monkeyp
         folder.chmod(0o700)
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", "")
     assert main(["cache"]) == 0 and "disabled" in capsys.readouterr().out
+
+
+def test_hand_written_functions_compile_without_a_writable_numba_cache(monkeypatch):
+    """_jit.cached_njit: where numba finds no writable place for its cache (it raises RuntimeError
+    for cache=True), the function is compiled for this process only and gives the same numbers."""
+    import numba
+
+    from egotrack import _jit
+
+    real = numba.njit
+    asked = []
+
+    def njit(*args, **kwargs):
+        asked.append(kwargs.get("cache", False))
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function: no locator available")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(_jit.numba, "njit", njit)
+
+    def twice(a):  # pragma: no cover - compiled
+        return 2.0 * a
+
+    fn = _jit.cached_njit(numba.float64(numba.float64), twice)
+    assert asked[:2] == [True, False] and fn(1.5) == 3.0  # (numba calls njit itself while compiling)

@@ -23,6 +23,8 @@ import math
 import numba
 import numpy as np
 
+from ._jit import cached_njit
+
 #: How far above n·ε of its column's size a pivot must be for the loop to go on with it.
 PIVOT_MARGIN = 16.0
 
@@ -86,10 +88,7 @@ def _solve_pass(A, B, X):  # pragma: no cover - compiled below
 @functools.cache
 def compiled_pass():
     """The compiled pass, built (or loaded from numba's cache) on first use."""
-    try:  # numba caches it beside this file, or in its user-wide cache folder
-        return numba.njit(_SIGNATURE, cache=True, error_model="numpy")(_solve_pass)
-    except RuntimeError:  # no writable place for numba's cache: compiled for this process only
-        return numba.njit(_SIGNATURE, error_model="numpy")(_solve_pass)
+    return cached_njit(_SIGNATURE, _solve_pass)
 
 
 def solve(A: np.ndarray, B: np.ndarray, compiled: bool = True) -> np.ndarray:

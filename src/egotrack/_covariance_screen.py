@@ -9,6 +9,8 @@ import math
 import numba
 import numpy as np
 
+from ._jit import cached_njit
+
 #: A pivot must exceed this times max|P[k]| for the screen to accept: far above the rounding of
 #: the factorisation (≈ n·2.2e-16), so that a matrix on the edge (exactly singular, say) goes to
 #: the NumPy checks and is decided as before.
@@ -54,7 +56,4 @@ def _covariances_pass(P, tol, shift):  # pragma: no cover - compiled below
     return True
 
 
-try:  # numba caches it beside this file, or in its user-wide cache folder
-    covariances_pass = numba.njit(_SIGNATURE, cache=True, error_model="numpy")(_covariances_pass)
-except RuntimeError:  # no writable place for numba's cache: compiled for this process only
-    covariances_pass = numba.njit(_SIGNATURE, error_model="numpy")(_covariances_pass)
+covariances_pass = cached_njit(_SIGNATURE, _covariances_pass)

@@ -28,6 +28,8 @@ import math
 import numba
 import numpy as np
 
+from .._jit import cached_njit
+
 #: Sweeps over all column pairs before a matrix is given up on (the study's matrices settle in 3 to 6).
 MAX_SWEEPS = 40
 EPS = 2.220446049250313e-16
@@ -141,10 +143,7 @@ def _singular_values(O, out):  # pragma: no cover - compiled below
 def compiled_pass():
     """The compiled pass, built (or loaded from numba's cache) on first use: importing the
     observability module costs nothing, and a study compiles it in a worker, beside its kernels."""
-    try:  # numba caches it beside this file, or in its user-wide cache folder
-        return numba.njit(_SIGNATURE, cache=True, error_model="numpy")(_singular_values)
-    except RuntimeError:  # no writable place for numba's cache: compiled for this process only
-        return numba.njit(_SIGNATURE, error_model="numpy")(_singular_values)
+    return cached_njit(_SIGNATURE, _singular_values)
 
 
 def singular_values(O: np.ndarray) -> np.ndarray:
