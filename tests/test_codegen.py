@@ -168,11 +168,14 @@ def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
 
     gen._LOADED.clear()
     assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[2.0]]))[0][0, 0] == 8.0
-    cache_files = list((tmp_path / "__pycache__").glob("egotrack_kernels_probe_numba_cache.cube-*"))
-    assert cache_files, "numba wrote no cache"
+    pycache = tmp_path / "__pycache__"
+    cache_files = [*pycache.glob("egotrack_kernels_probe_numba_cache.cube-*.nbi"),
+                   *pycache.glob("egotrack_kernels_probe_numba_cache.cube-*.nbc")]
+    assert len(cache_files) == 2, "numba wrote no cache"
     for p in cache_files:
         p.write_bytes(b"\x80garbage, not a pickle")
-    (tmp_path / "__pycache__" / "egotrack_kernels_probe_numba_cache.cube.sha256").unlink()
+    (record,) = pycache.glob("egotrack_kernels_probe_numba_cache.cube-*.sha256")
+    record.unlink()
     gen._LOADED.clear()
     with pytest.warns(gen.KernelCacheWarning, match="could not be loaded"):
         out = gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[3.0]]))[0][0, 0]
@@ -201,7 +204,7 @@ def test_a_numba_object_file_altered_so_that_it_still_loads_is_not_run(tmp_path,
 
     assert run() == 3.5
     pycache = tmp_path / "__pycache__"
-    assert list(pycache.glob("egotrack_kernels_probe_numba_tamper.addc.sha256")), "no hashes recorded"
+    assert list(pycache.glob("egotrack_kernels_probe_numba_tamper.addc-*.sha256")), "no hashes recorded"
     (obj,) = pycache.glob("egotrack_kernels_probe_numba_tamper.addc-*.nbc")
     raw = obj.read_bytes()
     old, new = struct.pack("<d", 2.5), struct.pack("<d", 3.5)
@@ -214,29 +217,28 @@ def test_a_numba_object_file_altered_so_that_it_still_loads_is_not_run(tmp_path,
         assert run() == 3.5
 
 
-def test_a_record_of_another_module_text_is_replaced_without_a_warning(tmp_path, monkeypatch):
-    """After a generator change a kernel module's text changes under the same name; numba then
-    compiles again itself, and the old record is stale, not a sign of corruption: no warning."""
+def test_a_kernel_module_rewritten_under_its_name_is_compiled_again_without_a_warning(tmp_path, monkeypatch):
+    """A kernel module whose text changes under the same name (its text entry rebuilt): numba's
+    files and their record are of the old text, untouched, so not a sign of corruption; numba
+    sees the new source and compiles again, and the new files are recorded. No warning."""
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
     x = sp.Symbol("x", real=True)
+    key = "probe-rewritten"
 
-    def run():
+    def run(factor):
         gen._LOADED.clear()
-        build = lambda: [gen.kernel("twice", [("v", [x])], [("y", sp.Matrix([2 * x]))])]  # noqa: E731
-        return gen.cached_functions("probe-stale-record", build, ["twice"], backend="numba")["twice"](
-            np.array([[1.5]]))[0][0, 0]
+        build = lambda: [gen.kernel("scale", [("v", [x])], [("y", sp.Matrix([factor * x]))])]  # noqa: E731
+        return gen.cached_functions(key, build, ["scale"], backend="numba")["scale"](np.array([[1.5]]))[0][0, 0]
 
-    assert run() == 3.0
-    (record,) = (tmp_path / "__pycache__").glob("egotrack_kernels_probe_stale_record.twice.sha256")
-    stale = json.loads(record.read_text())
-    stale["module"] = "0" * 64
-    stale["files"] = dict.fromkeys(stale["files"], "f" * 64)
-    record.write_text(json.dumps(stale))
+    assert run(2) == 3.0
+    (record,) = (tmp_path / "__pycache__").glob("egotrack_kernels_probe_rewritten.scale-*.sha256")
+    before = json.loads(record.read_text())
+    for text in tmp_path.glob(f"{key}.*.py"):  # the text entries gone: rebuilt from the new build
+        text.unlink()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert run() == 3.0
-    assert json.loads(record.read_text())["module"] != "0" * 64
-
+        assert run(3) == 4.5
+    assert json.loads(record.read_text()) != before
 
 def test_entry_point_leaves_a_numpy_kernel_as_it_is(tmp_path, monkeypatch):
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))

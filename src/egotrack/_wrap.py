@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import math
 
-import numba
+from ._jit import cached_jit
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
+@cached_jit(inline="always")
 def wrap(a):  # pragma: no cover - compiled
     """*a* (rad) wrapped to (-pi, pi], as :func:`egotrack.geometry.wrap_angle`."""
     return math.pi - (math.pi - a) % (2 * math.pi)

@@ -1,4 +1,4 @@
-"""Exceptions raised by egotrack.
+"""Exceptions raised by egotrack, and the warnings it gives.
 
 Every error names the offending argument, what it got and what was expected, so that a
 caller can fix the call without reading the source.
@@ -34,3 +34,12 @@ def unknown(kind: str, name: object, valid: list[str] | tuple[str, ...]) -> Unkn
 class ConfigError(EgotrackError, ValueError):
     """A configuration value is missing, unknown, of the wrong type or out of range; the message
     names the field (a dotted path in nested sections)."""
+
+
+class CacheWarning(UserWarning):
+    """A cache entry was not used (it did not verify, or could not be stored): it is rebuilt."""
+
+
+class KernelCacheWarning(CacheWarning):
+    """numba's cached machine code of a kernel or of a compiled function could not be loaded, or
+    did not match the hashes recorded when it was written: removed and compiled again."""

@@ -46,7 +46,6 @@ import contextlib
 import hashlib
 import os
 import stat
-import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -54,7 +53,8 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-from ..errors import EgotrackError
+from .._files import replace_atomically
+from ..errors import CacheWarning, EgotrackError
 
 #: Set to 1 to accept a cache folder that others can write (see the module docstring).
 SHARED_ENV = "EGOTRACK_CACHE_SHARED"
@@ -67,10 +67,6 @@ _PACKAGE = Path(__file__).resolve().parents[1]
 
 class CacheError(EgotrackError, OSError):
     """The cache folder cannot be trusted (writable by others, or another user's)."""
-
-
-class CacheWarning(UserWarning):
-    """A cache entry was not used (it did not verify, or could not be stored): it is rebuilt."""
 
 
 @cache
@@ -231,23 +227,6 @@ def write_verified(path: str | Path, text: str) -> bool:
     except OSError as exc:
         _warn(f"cache entry {path}: cannot be stored ({exc.strerror or exc}); it is rebuilt in every process")
         return False
-
-
-def replace_atomically(path: Path, text: str) -> None:
-    """*text* written to *path* through a temporary file in its folder and ``os.replace``, so
-    that a reader sees the old file or the new one, never a part; the temporary file is removed
-    whatever happens, and an OSError (no folder, a read-only or full disk) is the caller's."""
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-        tmp = None
-    finally:
-        if tmp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
 
 
 def cached_text(key: str, suffix: str, build: Callable[[], str],

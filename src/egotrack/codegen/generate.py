@@ -25,29 +25,24 @@ the compiled models use.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import importlib.util
 import json
 import os
 import sys
 import tempfile
 import time
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import sympy as sp
 
-from ..errors import unknown
+from ..errors import KernelCacheWarning, unknown
 from .cache import (
     KERNEL_MODULE_PREFIX,
-    CacheWarning,
     cache_dir,
     cached_text,
-    numba_files,
     read_verified,
-    replace_atomically,
     write_verified,
 )
 from .ir import Kernel, KernelBuilder
@@ -60,10 +55,6 @@ Outputs = Sequence[tuple[str, sp.Matrix]]
 #: Backends for generated code: "numba" (a compiled loop over the tracks; the default) and "numpy"
 #: (structure of arrays over NumPy; no compiler). ``EGOTRACK_BACKEND`` chooses the default.
 BACKENDS = ("numba", "numpy")
-
-
-class KernelCacheWarning(CacheWarning):
-    """A cached kernel (numba's compiled code) could not be loaded and was rebuilt."""
 
 
 def default_backend() -> str:
@@ -274,31 +265,12 @@ def _numba_module(ks: KernelSet):
 
 
 def _numba_kernel(ks: KernelSet, name: str) -> Callable:
-    """The compiled kernel *name*: numba's cached object code when its files still have the
-    hashes recorded after they were written (else they are removed, with a warning, and the
-    kernel is compiled again), or a fresh compilation; the hashes are recorded afterwards."""
-    import numba
+    """The compiled kernel *name*: numba's cached machine code, checked against the hashes
+    recorded when it was written (:mod:`egotrack._jit`: removed with a warning, and the kernel
+    compiled again, where it does not match or cannot be loaded), or a fresh compilation."""
+    from .._jit import cached_njit
 
-    def jit():
-        module = _numba_module(ks)
-        return numba.njit(_signature(ks.spec[name]), cache=True)(getattr(module, name))
-
-    path = _numba_module(ks)._egotrack_path
-    recorded = _check_recorded(ks, path, name)
-    try:
-        fn = jit()
-    except numba.core.errors.NumbaError:
-        raise  # a compilation error is ours, not the cache's
-    except Exception as exc:  # a corrupt numba cache (index, object files): drop it and compile anew
-        removed = _purge_numba_cache(path)
-        ks._module = None
-        warnings.warn(KernelCacheWarning(f"numba cache of {ks.key} could not be loaded ({type(exc).__name__}: "
-                                         f"{exc}); removed {removed} cache file(s) and compiled again"), stacklevel=4)
-        fn, recorded = jit(), None
-    now = {"module": _text_hash(ks.text), "files": _hashes(_kernel_files(path, name))}
-    if now["files"] and now != recorded:
-        _write_record(_record(path, name), now)
-    return fn
+    return cached_njit(_signature(ks.spec[name]), getattr(_numba_module(ks), name), error_model="python")
 
 
 def entry_point(fn: Callable) -> Callable:
@@ -314,76 +286,6 @@ def entry_point(fn: Callable) -> Callable:
         return fn
     (compiled,) = overloads.values()
     return compiled.entry_point
-
-
-def _kernel_files(module: Path, name: str) -> list[Path]:
-    """numba's index and object files of the function *name* of the kernel module *module*."""
-    return [p for p in numba_files(module) if p.name.startswith(f"{module.stem}.{name}-") and p.suffix in
-            (".nbi", ".nbc")]
-
-
-def _record(module: Path, name: str) -> Path:
-    """Where the hashes of *name*'s numba files are kept: beside them (so a purge removes it)."""
-    return module.parent / "__pycache__" / f"{module.stem}.{name}.sha256"
-
-
-def _hashes(files: Sequence[Path]) -> dict[str, str]:
-    out = {}
-    for p in files:
-        with contextlib.suppress(OSError):  # removed meanwhile by another process: not ours to check
-            out[p.name] = hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
-
-
-def _text_hash(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-def _write_record(path: Path, record: dict) -> None:
-    """*record* as JSON at *path*, atomically (a failure only costs the check next time)."""
-    with contextlib.suppress(OSError):
-        replace_atomically(path, json.dumps(record, sort_keys=True))
-
-
-def _check_recorded(ks: KernelSet, module: Path, name: str) -> dict | None:
-    """The record of *name*'s numba files (the kernel module's text hash and the files' hashes)
-    if the files match it; files that do not match (an object file edited or corrupted so that
-    it still unpickles would run with wrong numbers) are removed with a warning, and None
-    returned. Files without a record (written by numba in a process that has not recorded them
-    yet), or whose record is of another text of the module (numba compiles such files again
-    itself), are left to numba, as before."""
-    record = _record(module, name)
-    files = _kernel_files(module, name)
-    if not files:
-        return None
-    try:
-        recorded = json.loads(record.read_text(encoding="utf-8"))
-    except (OSError, ValueError):  # none yet, or unreadable: recorded afresh after the load
-        return None
-    if not isinstance(recorded, dict) or recorded.get("module") != _text_hash(ks.text):
-        return None
-    if recorded.get("files") == _hashes(files):
-        return recorded
-    removed = 0
-    for p in [*files, record]:
-        with contextlib.suppress(OSError):
-            p.unlink()
-            removed += 1
-    warnings.warn(KernelCacheWarning(f"numba cache of {ks.key} ({name}) does not match the hashes recorded when it "
-                                     f"was written (edited or corrupted); removed {removed} file(s), compiling again"),
-                  stacklevel=5)
-    return None
-
-
-def _purge_numba_cache(path: Path) -> int:
-    count = 0
-    for p in numba_files(path):
-        try:
-            p.unlink()
-            count += 1
-        except OSError:
-            pass
-    return count
 
 
 def cached_functions(key: str, build: Callable[[], Sequence[Kernel]], names: Sequence[str],

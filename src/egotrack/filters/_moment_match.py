@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from .._jit import cached_jit
 from .._wrap import wrap as _wrap
 
 
-@numba.njit(cache=True, error_model="numpy")
+@cached_jit
 def moment_match(w, means, covs, angles, ipsi, sign, ref_index):  # pragma: no cover - compiled
     """Mean (N, n) and covariance (N, n, n) of N mixtures of K Gaussians each.
 

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from .._jit import cached_jit
 
-@numba.njit(cache=True, error_model="numpy")
+
+@cached_jit
 def reset_to_prior(x, P, cap, prior):  # pragma: no cover - compiled
     """(reset, x_out, P_out): the (N, n) mask of components of x (N, n), P (N, n, n) that are not
     finite or whose variance exceeds cap (n,), and, where any is, copies of x and P with those

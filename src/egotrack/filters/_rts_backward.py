@@ -5,13 +5,13 @@ NumPy backend's path); ``tests/test_smoother.py`` holds the two equal."""
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from .._jit import cached_jit
 from .._wrap import wrap as _wrap
 
 
-@numba.njit(cache=True, error_model="numpy")
+@cached_jit
 def backward(P, P_pred, gain, x, x_pred, angles):  # pragma: no cover - compiled
     """Smoothed means and (not yet symmetrised) covariances from the gains C_k.
 

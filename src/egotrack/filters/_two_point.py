@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from .._jit import cached_jit
 
-@numba.njit(cache=True, error_model="numpy")
+
+@cached_jit
 def two_point_covariance(x, J, M, R, dt, unmeasured, unmeasured_variance, cap, prior):  # pragma: no cover
     """(x, P) of two-point starts from ``from_motion``'s (x, J, M) (B, n), (B, n, 4), (B, n, k).
 

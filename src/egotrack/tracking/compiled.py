@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from .._jit import cached_jit
 from .._wrap import wrap
 
-_jit = numba.njit(cache=True, error_model="numpy")
+_jit = cached_jit
 
 
 @_jit
