@@ -74,7 +74,7 @@ def egotrack_imm(backend: str) -> tuple[InteractingMultipleModel, object]:
 def run_egotrack(imm, sensor, x0, z, n: int):
     k = z.shape[0]
     xe = np.broadcast_to(EGO_AT_REST, (n, 6)).copy()
-    pe = Gaussian(xe, np.zeros((n, 6, 6)), checked=True)  # the ego as the estimator hands it on
+    pe = Gaussian(xe, np.zeros((n, 6, 6))).validated()  # the ego as the estimator hands it on: checked
     state = imm.initial_state(Gaussian(x0[:n], np.broadcast_to(P0, (n, 6, 6)).copy()), x_ego=xe, P_ego=pe.P)
     for j in range(1, k):
         state = imm.step(state, DT, z[j, :n], sensor, pe).state

@@ -262,15 +262,16 @@ class TestGuards:
         np.testing.assert_array_equal(state.x, x_before)
         np.testing.assert_array_equal(state.P, P_before)
 
-    def test_a_state_marked_checked_by_hand_is_still_typed_and_shaped_before_the_kernels(self):
-        """The kernels are called past numba's type dispatch, which refused a wrong dtype or number
-        of dimensions: a user's Gaussian marked checked with int64 entries or an extra dimension is
-        validated as any user's state is (the same numbers as the float64 one; a clear error)."""
+    def test_a_state_marked_checked_by_hand_is_validated_as_any_users(self):
+        """``checked=True`` given to the constructor is dropped (only the filter's own estimates
+        are trusted): a user's Gaussian so marked, with int64 entries, an extra dimension or a
+        covariance that is not one, is validated as any user's state is."""
         m, ekf, state, xe = self._setup()
         sensor = sensors.relative_position(m, 0.5)
         z = sensor.h(state.x, xe)
         want = ekf.step(state, 0.04, z, sensor, xe, P_EGO)
         as_int = Gaussian(np.round(state.x).astype(np.int64), state.P, checked=True)
+        assert not as_int.checked
         got = ekf.step(as_int, 0.04, z, sensor, xe, P_EGO)
         ref = ekf.step(Gaussian(np.round(state.x), state.P), 0.04, z, sensor, xe, P_EGO)
         np.testing.assert_array_equal(got.state.x, ref.state.x)
@@ -279,13 +280,29 @@ class TestGuards:
             ekf.step(Gaussian(state.x, state.P[..., None], checked=True), 0.04, z, sensor, xe, P_EGO)
         with pytest.raises(et.InputError, match="state.x"):
             ekf.predict(Gaussian(state.x[:, :, None], state.P, checked=True), 0.04, xe, P_EGO)
+        with pytest.raises(et.InputError, match="state.P"):
+            ekf.predict(Gaussian(state.x, -np.array(state.P), checked=True), 0.04, xe, P_EGO)
+
+    def test_a_trusted_state_is_still_typed_and_shaped_before_the_kernels(self):
+        """The kernels are called past numba's type dispatch, which refused a wrong dtype or number
+        of dimensions: even an estimate trusted inside the library (core.trusted) is validated
+        when its arrays are not float64 of the filter's shapes (the same numbers, a clear error)."""
+        m, ekf, state, xe = self._setup()
+        sensor = sensors.relative_position(m, 0.5)
+        z = sensor.h(state.x, xe)
+        got = ekf.step(core.trusted(np.round(state.x).astype(np.int64), state.P), 0.04, z, sensor, xe, P_EGO)
+        ref = ekf.step(Gaussian(np.round(state.x), state.P), 0.04, z, sensor, xe, P_EGO)
+        np.testing.assert_array_equal(got.state.x, ref.state.x)
+        with pytest.raises(et.InputError, match="state.P"):
+            ekf.step(core.trusted(state.x, state.P[..., None]), 0.04, z, sensor, xe, P_EGO)
+        with pytest.raises(et.InputError, match="state.x"):
+            ekf.predict(core.trusted(state.x[:, :, None], state.P), 0.04, xe, P_EGO)
 
     def test_a_checked_state_with_an_equal_but_distinct_float64_dtype_is_not_validated_again(self, monkeypatch):
         """Arrays returned by numba functions loaded from its disk cache (the IMM's mixed estimates,
         frozen) carry a float64 dtype object of their own; an identity test alone sent every such
         state through the full validation (1000 covariance checks per study task). A pickled array
-        has such a dtype too: read-only it is taken as checked, writable (an unpickled estimate,
-        which may have been changed) it is validated again."""
+        has such a dtype too: read-only it is taken as checked, writable it is validated again."""
         import pickle
 
         from egotrack import validation
@@ -297,18 +314,52 @@ class TestGuards:
         calls = []
         real = validation.covariance
         monkeypatch.setattr(validation, "covariance", lambda name, *a, **k: calls.append(name) or real(name, *a, **k))
-        got = ekf.predict(Gaussian(x, P, checked=True), 0.04, xe, P_EGO)  # writable: validated
+        got = ekf.predict(core.trusted(x, P), 0.04, xe, P_EGO)  # writable: validated
         assert "state.P" in calls
         calls.clear()
-        x.setflags(write=False)
-        P.setflags(write=False)
-        frozen_got = ekf.predict(Gaussian(x, P, checked=True), 0.04, xe, P_EGO)
+        frozen_got = ekf.predict(core.frozen(x, P), 0.04, xe, P_EGO)
         assert "state.P" not in calls
         for g in (got, frozen_got):
             np.testing.assert_array_equal(g.x, want.x)
             np.testing.assert_array_equal(g.P, want.P)
-        big_endian = Gaussian(x.astype(">f8"), P, checked=True)  # equal values, not native float64: validated
+        big_endian = core.trusted(x.astype(">f8"), P)  # equal values, not native float64: validated
         np.testing.assert_array_equal(ekf.predict(big_endian, 0.04, xe, P_EGO).x, want.x)
+
+    def test_replace_and_copies_of_a_checked_state_keep_nothing_unchecked(self, monkeypatch):
+        """``dataclasses.replace`` of the filter's estimate with new arrays gives a user's
+        Gaussian (validated: a bad covariance is refused, naming it); ``copy.deepcopy`` and a
+        pickle round trip give read-only copies that stay checked (not validated again), the
+        original untouched. Before, replace kept the flag and a deepcopy's arrays were writable
+        and still trusted: a covariance changed in place after the copy went in unchecked."""
+        import copy
+        import dataclasses
+        import pickle
+
+        from egotrack import validation
+
+        _, ekf, state, xe = self._setup()
+        est = ekf.predict(state, 0.04, xe, P_EGO)
+        assert est.checked and not est.P.flags.writeable
+        bad = np.array(est.P)
+        bad[2, 0, 1] += 1.0  # no longer symmetric
+        replaced = dataclasses.replace(est, P=bad)
+        assert not replaced.checked
+        with pytest.raises(et.InputError, match="state.P: covariance of track 2"):
+            ekf.predict(replaced, 0.04, xe, P_EGO)
+        want = ekf.predict(est, 0.04, xe, P_EGO)
+        calls = []
+        real = validation.covariance
+        monkeypatch.setattr(validation, "covariance", lambda name, *a, **k: calls.append(name) or real(name, *a, **k))
+        for twin in (copy.deepcopy(est), pickle.loads(pickle.dumps(est)), copy.copy(est)):
+            assert twin.checked
+            assert not twin.x.flags.writeable and not twin.P.flags.writeable
+            with pytest.raises(ValueError, match="read-only"):
+                twin.P[0, 0, 0] = -1.0
+            got = ekf.predict(twin, 0.04, xe, P_EGO)
+            np.testing.assert_array_equal(got.x, want.x)
+            np.testing.assert_array_equal(got.P, want.P)
+        assert "state.P" not in calls
+        assert not est.P.flags.writeable  # the original as it was
 
     def test_the_ego_at_the_measurement_is_named_as_given(self):
         m, ekf, state, xe = self._setup()

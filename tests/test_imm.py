@@ -13,6 +13,8 @@ Independent truth:
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import itertools
 
 import numpy as np
@@ -690,6 +692,14 @@ def test_bad_arguments_are_refused_by_name_and_change_nothing():
     bad = IMMState(state.x, state.P, modes=state.modes, mode_probabilities=np.array([[0.5, 0.6]]))
     with pytest.raises(InputError, match="mode_probabilities"):
         imm.predict(bad, DT, xe, P_EGO)
+    # the IMM's own state, replaced or copied: a replaced one is validated, a copy frozen
+    assert state.checked
+    with pytest.raises(InputError, match="mode_probabilities"):
+        imm.predict(dataclasses.replace(state, mode_probabilities=np.array([[0.5, 0.6]])), DT, xe, P_EGO)
+    twin = copy.deepcopy(state)
+    assert twin.checked and not twin.mode_probabilities.flags.writeable
+    assert all(m.checked and not m.P.flags.writeable for m in twin.modes)
+    np.testing.assert_array_equal(imm.predict(twin, DT, xe, P_EGO).x, imm.predict(state, DT, xe, P_EGO).x)
     with pytest.raises(InputError, match="dt"):
         imm.predict(state, -1.0, xe, P_EGO)
     assert np.array_equal(state.x, before)

@@ -75,8 +75,23 @@ class Gaussian:
     x: np.ndarray
     P: np.ndarray
     #: Set on estimates the filter produced (their arrays are read-only, so they stay valid):
-    #: the filter does not validate them again. User-made Gaussians are always validated.
+    #: the filter does not validate them again. User-made Gaussians are always validated:
+    #: ``checked=True`` given to the constructor, or kept by ``dataclasses.replace`` (which
+    #: passes it on with the new arrays), is dropped; ``validated()`` is the way to check once.
     checked: bool = field(default=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.checked:  # (the filter's own estimates are made past __init__: frozen, trusted)
+            object.__setattr__(self, "checked", False)
+
+    def __setstate__(self, state: dict) -> None:
+        """A copy (``copy.deepcopy``) or an unpickled estimate stays checked only with its arrays
+        read-only, as the filter's own are: they are frozen here (the copies, not the originals)."""
+        if state.get("checked"):
+            for value in state.values():
+                if isinstance(value, np.ndarray):
+                    value.setflags(write=False)
+        self.__dict__.update(state)
 
     @property
     def n_tracks(self) -> int:
@@ -131,6 +146,12 @@ def frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
     """A checked estimate of the filter's own arrays, made read-only (so they stay valid)."""
     x.setflags(write=False)  # (half the cost of flags.writeable = False: this runs every step)
     P.setflags(write=False)
+    return trusted(x, P)
+
+
+def trusted(x: np.ndarray, P: np.ndarray) -> Gaussian:
+    """A checked estimate of arrays the caller has just checked (or made), as they are: for the
+    filter's own use within one call (a user's arrays, checked at the boundary, handed on)."""
     g = object.__new__(Gaussian)  # the fields directly, item by item: the filter's per-call hot path
     d = g.__dict__
     d["x"], d["P"], d["checked"] = x, P, True

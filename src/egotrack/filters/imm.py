@@ -54,7 +54,7 @@ from ..errors import InputError
 from ..geometry import wrap_angle
 from ..sensors import Sensor
 from .conversion import StateConversion, state_conversion
-from .core import Gaussian, History, Update, frozen
+from .core import Gaussian, History, Update, frozen, trusted
 from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays
 from .mixture import components, heading_symmetry, moment_match
 
@@ -145,10 +145,12 @@ class IMMState(Gaussian):
 
 
 def _state(x, P, modes, mu, checked: bool) -> IMMState:
-    if checked:
+    state = IMMState(x, P, modes=tuple(modes), mode_probabilities=mu)
+    if checked:  # the IMM's own arrays: frozen and trusted (the constructor drops a checked flag)
         for a in (x, P, mu):
             a.flags.writeable = False
-    return IMMState(x, P, checked=checked, modes=tuple(modes), mode_probabilities=mu)
+        object.__setattr__(state, "checked", True)
+    return state
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -316,7 +318,7 @@ class InteractingMultipleModel:
         if x_ego is None:
             return None, P_ego
         xe, pe = self._ego(x_ego, P_ego, n, False)
-        return (xe, None) if pe is None else (Gaussian(xe, pe, checked=True), None)
+        return (xe, None) if pe is None else (trusted(xe, pe), None)
 
     def conversion(self, i: int, j: int) -> StateConversion:
         """The conversion of mode *i*'s state space into mode *j*'s."""
@@ -651,7 +653,7 @@ class InteractingMultipleModel:
             x_ego = check.batch_per_step("x_ego", x_ego, ne, k_steps, n)
             if P_ego is not None:
                 P_ego = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n)
-                egos = [Gaussian(x_ego[k], P_ego[k], checked=True) for k in range(k_steps)]
+                egos = [trusted(x_ego[k], P_ego[k]) for k in range(k_steps)]
                 x_ego, P_ego = egos, None
         if dts.ndim == 1:
             dts = [float(v) for v in dts]
