@@ -31,15 +31,29 @@ class Case:
         return statistics.median(self.samples)
 
 
+def _calls_per_sample(fn: Callable[[], object], min_time: float) -> int:
+    """How many calls of *fn* last *min_time*: after one untimed call (first-call compilation or
+    loading, cold caches: calibrating on it gave model C at N = 1 in bench/filter_step.py one
+    call per sample, 41 µs per step against 15 µs timed warm), calls are timed in runs that
+    double until one lasts a quarter of *min_time*."""
+    fn()
+    number = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        elapsed = time.perf_counter() - t0
+        if elapsed >= min_time / 4 or number >= 1 << 20:
+            return max(1, int(np.ceil(number * min_time / max(elapsed, 1e-9))))
+        number *= 2
+
+
 def run_cases(cases: dict[object, Case], repeats: int, min_time: float, *, collect: bool = False) -> None:
     """Warm up and calibrate every case, then time them interleaved, ``repeats`` times each.
 
     ``min_time``: seconds per sample; ``collect``: run ``gc.collect()`` between repeats (untimed)."""
     for case in cases.values():
-        t0 = time.perf_counter()
-        case.fn()
-        once = time.perf_counter() - t0
-        case.number = max(1, int(np.ceil(min_time / max(once, 1e-9))))
+        case.number = _calls_per_sample(case.fn, min_time)
         case.samples = []
     enabled = gc.isenabled()
     gc.disable()

@@ -86,6 +86,7 @@ from stonesoup.updater.kalman import ExtendedKalmanUpdater, KalmanUpdater
 import egotrack as et
 from _harness import Case, fmt_rate, fmt_time, run_cases
 from egotrack import sensors
+from egotrack.codegen.generate import entry_point
 from egotrack.compiled.global_model import GlobalTransition
 from egotrack.filters import Gaussian, global_ekf, relative_ekf
 from egotrack.filters.core import _update_result, frozen
@@ -117,6 +118,8 @@ FULL = Settings(sizes=(1, 100, 1000, 10_000), steps=50, repeats=5, min_time=0.15
                 stonesoup_tracks=20)
 QUICK = Settings(sizes=(1, 100, 1000, 10_000), steps=10, repeats=3, min_time=0.03, filterpy_tracks=30,
                  stonesoup_tracks=4)
+#: The parts of one fused step that the breakdown times alone.
+PARTS = ("checks", "allocation", "kernel", "result")
 #: Bytes one WNJ track-step moves through the kernel: x (6) and P (36) read and written, z (2)
 #: and the mask read, innovation (2), S (4), NIS, log-likelihood and status written; float64.
 BYTES_PER_TRACK_STEP = 8 * (2 * 6 + 2 * 36 + 2 + 1 + 2 + 4 + 3)
@@ -393,7 +396,7 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
     allocation, the compiled kernel, and building the result (read-only estimate, Update)."""
     state = ekf.step(Gaussian(data.x0[:n].copy(), data.P0[:n].copy()), DT, data.z[1, :n], sensor).state
     z = data.z[2, :n].copy()
-    fn = ekf._pair_kernels(sensor, False)["step"]
+    fn = entry_point(ekf._pair_kernels(sensor, False)["step"])  # as ekf.step calls it, past numba's dispatch
     h = ekf._steps(DT, n)
     mask = ekf._all_tracks(n).mask
     time_args = ekf._time_inputs(state, h, None, None)
@@ -661,6 +664,9 @@ def report(res: dict, settings: Settings) -> None:
             label = next(iter(res["breakdown"].values()))[key]["label"]
             print(f"  {label:<44}" + "".join(f"{fmt_time(p[key]['best_s_per_call']):>13}"
                                               for p in res["breakdown"].values()))
+        rest = [p["one_step"]["best_s_per_call"] - sum(p[k]["best_s_per_call"] for k in PARTS)
+                for p in res["breakdown"].values()]
+        print(f"  {'the rest (calls between the parts; < 0: noise)':<44}" + "".join(f"{fmt_time(r):>13}" for r in rest))
     mem = res["memory"]
     print(f"\nmemory: {mem['bytes_per_track_step']} B per track-step through the kernel, measured copy bandwidth "
           f"{mem['copy_bandwidth_bytes_per_s'] / 1e9:.1f} GB/s -> ceiling {fmt_rate(mem['ceiling_track_steps_per_s'])};"
