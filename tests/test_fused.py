@@ -350,8 +350,9 @@ class TestGuards:
         calls = []
         real = validation.covariance
         monkeypatch.setattr(validation, "covariance", lambda name, *a, **k: calls.append(name) or real(name, *a, **k))
-        for twin in (copy.deepcopy(est), pickle.loads(pickle.dumps(est)), copy.copy(est)):
-            assert twin.checked
+        for twin, shares in ((copy.deepcopy(est), False), (pickle.loads(pickle.dumps(est)), False),
+                             (copy.copy(est), True)):
+            assert twin.checked and (twin.P is est.P) == shares
             assert not twin.x.flags.writeable and not twin.P.flags.writeable
             with pytest.raises(ValueError, match="read-only"):
                 twin.P[0, 0, 0] = -1.0
@@ -359,7 +360,13 @@ class TestGuards:
             np.testing.assert_array_equal(got.x, want.x)
             np.testing.assert_array_equal(got.P, want.P)
         assert "state.P" not in calls
-        assert not est.P.flags.writeable  # the original as it was
+        # the filter's own covariance made writable again by hand and changed in place: validated
+        edited = copy.deepcopy(est)
+        edited.P.flags.writeable = True
+        edited.P[1, 2, 2] = -1.0
+        assert edited.checked
+        with pytest.raises(et.InputError, match="state.P: covariance of track 1"):
+            ekf.predict(edited, 0.04, xe, P_EGO)
 
     def test_the_ego_at_the_measurement_is_named_as_given(self):
         m, ekf, state, xe = self._setup()

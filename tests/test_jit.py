@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import importlib.util
 import itertools
+import json
 import os
 import re
 import struct
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -58,7 +61,7 @@ def probe(tmp_path):
 
 
 def _files(path: Path, function: str, suffix: str) -> list[Path]:
-    return sorted((path.parent / "__pycache__").glob(f"probe.{function}-*{suffix}"))
+    return sorted((path.parent / "__pycache__").glob(f"{path.stem}.{function}-*{suffix}"))
 
 
 def test_both_forms_record_their_files(probe):
@@ -125,7 +128,136 @@ def test_files_of_another_source_text_are_not_loaded(probe):
 def test_every_compiled_function_of_the_package_is_guarded():
     """No numba.njit/jit outside egotrack._jit: everything compiled goes through its guard."""
     root = Path(__file__).resolve().parents[1] / "src" / "egotrack"
-    direct = re.compile(r"\bnumba\.(njit|jit)\b|\bfrom numba import [^\n]*\b(njit|jit)\b")
+    direct = re.compile(r"\bnumba\.(njit|jit|vectorize|guvectorize|cfunc|jit_module)\b|\bimport numba as\b"
+                        r"|\bfrom numba import [^\n]*\b(njit|jit|vectorize|guvectorize|cfunc|jit_module)\b")
     offenders = [str(p.relative_to(root)) for p in root.rglob("*.py")
                  if p.name != "_jit.py" and direct.search(p.read_text(encoding="utf-8"))]
     assert offenders == []
+
+
+HELPER = '''
+from egotrack._jit import cached_jit
+
+
+@cached_jit(inline="always")
+def shift(a):
+    return a + 1.0
+'''
+
+CALLER = '''
+from egotrack._jit import cached_jit
+from jit_probe_helper import shift
+
+
+@cached_jit
+def shifted(a):
+    return 2.0 * shift(a)
+'''
+
+
+def test_a_change_to_an_inlined_helper_in_another_file_is_compiled_again(tmp_path, monkeypatch):
+    """numba keys a function's files on its own source only: after the file of a helper it inlines
+    (as the hand-written loops inline egotrack._wrap) changes alone, numba would load the old
+    machine code. The record holds the helper's file too: compiled again, silently."""
+    (tmp_path / "jit_probe_helper.py").write_text(HELPER, encoding="utf-8")
+    caller = tmp_path / "caller.py"
+    caller.write_text(CALLER, encoding="utf-8")
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def run():
+        sys.modules.pop("jit_probe_helper", None)  # as a new process imports it
+        return _load(caller).shifted(1.0)
+
+    assert run() == 4.0
+    (record,) = _files(caller, "shifted", ".sha256")
+    assert set(json.loads(record.read_text())["sources"]) == {str(caller), str(tmp_path / "jit_probe_helper.py")}
+    helper = tmp_path / "jit_probe_helper.py"
+    helper.write_text(HELPER.replace("a + 1.0", "a + 5.0"), encoding="utf-8")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert run() == 12.0
+        assert run() == 12.0
+
+
+def test_numbas_own_recompile_leaves_a_record_that_matches(probe):
+    """Dispatcher.recompile flushes the index itself (past load and save): the guard records the
+    files after it too, so the next load is silent."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        module = _load(probe)
+        assert module.add_constant(1.0) == 3.5
+        module.add_constant.recompile()
+        assert module.add_constant(1.0) == 3.5
+        assert _run(probe) == (3.5, 8.5)
+
+
+def test_a_record_that_cannot_be_written_is_removed_not_left_stale(probe, monkeypatch):
+    from egotrack import _jit
+
+    def refuse(path, text):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(_jit, "replace_atomically", refuse)
+    for p in [*_files(probe, "add_constant", ".nbi"), *_files(probe, "add_constant", ".nbc")]:
+        p.unlink()  # compiled anew: the old record would no longer match the new files
+    (other,) = _files(probe, "_scaled", ".sha256")
+    module = _load(probe)
+    assert module.add_constant(1.0) == 3.5
+    assert _files(probe, "add_constant", ".sha256") == []
+    assert other.exists()  # the other function's, untouched
+    monkeypatch.undo()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # loaded unrecorded, as numba would, and recorded now
+        assert _run(probe) == (3.5, 8.5)
+    assert len(_files(probe, "add_constant", ".sha256")) == 1
+
+
+def test_with_numbas_jit_disabled_the_functions_are_python(monkeypatch):
+    """NUMBA_DISABLE_JIT=1 (numba's debugging switch) makes numba.njit return the function itself:
+    both forms then give it as it is, and egotrack imports and filters (on the NumPy backend)."""
+    import numba
+
+    from egotrack import _jit
+
+    monkeypatch.setattr(numba.config, "DISABLE_JIT", True)
+
+    def twice(a):
+        return 2.0 * a
+
+    assert _jit.cached_jit(twice) is twice
+    assert _jit.cached_njit(numba.float64(numba.float64), twice) is twice
+    script = ("import numpy as np, egotrack as et\n"
+              "from egotrack.filters import relative_ekf, initialize_paper\n"
+              "m = et.relative_model('C')\n"
+              "ekf = relative_ekf(m, np.diag([1.0, 25.0, 1.0, 25.0]))\n"
+              "s = et.sensors.relative_position(m, 0.5)\n"
+              "u = ekf.step(initialize_paper(m, [[20.0, 1.5]], s.R), 0.04, [[20.3, 1.6]], s,\n"
+              "             np.array([[0, 0, 0, .05, 15, 0.]]), np.eye(6) * 1e-4)\n"
+              "print(float(u.nis[0]))\n")
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1", EGOTRACK_BACKEND="numpy")
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert 0.0 <= float(out.stdout.strip().splitlines()[-1]) < 100.0
+
+
+@pytest.mark.skipif(os.name == "nt", reason="no fcntl: no lock")
+def test_a_load_waits_while_another_process_saves(probe):
+    """The check and load take the function's lock shared, a save and its record exclusive: a
+    process never checks files another is writing (found by review: a loader checking between
+    numba's index write and the record removed another process's new overload as corrupted)."""
+    import fcntl
+    import threading
+
+    (lock,) = _files(probe, "_scaled", ".lock")
+    fd = os.open(lock, os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # as a saving process holds it
+    got = []
+    loader = threading.Thread(target=lambda: got.append(_run(probe)))
+    try:
+        loader.start()
+        loader.join(0.5)
+        assert loader.is_alive() and not got  # waiting for the lock
+    finally:
+        os.close(fd)
+    loader.join(60)
+    assert got == [(3.5, 8.5)]

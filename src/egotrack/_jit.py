@@ -2,21 +2,25 @@
 writing the machine code beside the source in ``__pycache__`` (or in its user-wide cache
 folder), or, where neither is writable (numba raises RuntimeError), for this process only.
 
-numba loads what it finds there without a check: a garbage index raises on every run (at import,
-for a function compiled when its module is imported), and an object file edited so that it still
-unpickles runs with wrong numbers. So every function compiled here has its cache guarded
-(:class:`_CacheGuard`): the SHA-256 of its index and object files, and of its source file, is
-recorded whenever numba saves them, and checked before numba loads them. Files that do not match
-their record, or that numba cannot load, are removed with a
-:class:`~egotrack.errors.KernelCacheWarning` and the function is compiled again; files
-recorded for another text of the source are removed without a warning (numba would compile
-again itself, unless the new text had the old one's size and modification time, which is all
-numba compares). Files without a record (written before records were kept) are loaded as numba
-would, and recorded then.
+numba loads what it finds there with ``pickle`` and no check of its own: a garbage index raises
+on every run (at import, for a function compiled when its module is imported), and an object
+file edited so that it still unpickles runs with wrong numbers. And it keys the files on the
+function's own source file only, so a compiled function that calls or inlines one from another
+file (the angle wrap of :mod:`egotrack._wrap`) keeps the old machine code after that file alone
+changes. So every function compiled here has its cache guarded (:class:`_CacheGuard`): the
+SHA-256 of its index and object files, and of its source files (its own and those of the
+compiled functions it refers to, transitively), is recorded whenever numba saves, and checked
+before numba loads. Files that do not match their record, or that numba cannot load, are
+removed with a :class:`~egotrack.errors.KernelCacheWarning` and the function is compiled again;
+files recorded for other source texts are removed without a warning. Files without a record
+(written before records were kept) are loaded as numba would, and recorded then. A lock file
+beside them keeps a process from checking while another saves (shared to check and load,
+exclusive to save and record; where ``fcntl`` is missing, there is no lock).
 
 Both forms use ``error_model="numpy"`` unless told otherwise: :func:`cached_njit` compiles one
 explicit signature now (and no other), :func:`cached_jit` is the lazy decorator (one compilation
-per new argument types, on first call).
+per new argument types, on first call). With ``NUMBA_DISABLE_JIT=1`` both give the Python
+function itself, as numba does.
 """
 
 from __future__ import annotations
@@ -24,14 +28,22 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
+import types
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numba
+from numba.core.dispatcher import Dispatcher
 
 from ._files import replace_atomically
 from .errors import KernelCacheWarning
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: no lock
+    fcntl = None
 
 
 def cached_jit(fn: Callable | None = None, **options):
@@ -43,21 +55,25 @@ def cached_jit(fn: Callable | None = None, **options):
     fn : callable, optional
         The Python function (None: return the decorator).
     **options
-        numba.njit's options (``cache`` is always True where numba can cache).
+        numba.njit's options (``cache=False``: compiled for this process only).
 
     Returns
     -------
     numba dispatcher
-        Compiled on its first call for each new set of argument types.
+        Compiled on its first call for each new set of argument types (the Python function
+        itself where numba's JIT is disabled).
     """
     if fn is None:
         return lambda f: cached_jit(f, **options)
     options.setdefault("error_model", "numpy")
+    if not options.pop("cache", True):
+        return numba.njit(**options)(fn)
     try:
         dispatcher = numba.njit(cache=True, **options)(fn)
     except RuntimeError:  # no writable place for numba's cache: this process only
         return numba.njit(**options)(fn)
-    _CacheGuard(dispatcher._cache, f"{fn.__module__}.{fn.__qualname__}", Path(fn.__code__.co_filename))
+    if isinstance(dispatcher, Dispatcher):  # (else NUMBA_DISABLE_JIT: the function itself)
+        _CacheGuard(dispatcher, f"{fn.__module__}.{fn.__qualname__}")
     return dispatcher
 
 
@@ -65,8 +81,9 @@ def cached_njit(signature, fn: Callable, **options):
     """*fn* compiled now for *signature* alone (as ``numba.njit(signature, ...)`` does), from
     its guarded disk cache where it is there (:func:`cached_jit`)."""
     dispatcher = cached_jit(fn, **options)
-    dispatcher.compile(signature)
-    dispatcher.disable_compile()
+    if isinstance(dispatcher, Dispatcher):
+        dispatcher.compile(signature)
+        dispatcher.disable_compile()
     return dispatcher
 
 
@@ -77,20 +94,47 @@ def _sha256(path: Path) -> str | None:
         return None
 
 
+def _code_names(code: types.CodeType) -> Iterator[str]:
+    """The global names *code* and the code nested in it (comprehensions, closures) refer to."""
+    yield from code.co_names
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            yield from _code_names(const)
+
+
+def source_files(fn: Callable) -> list[Path]:
+    """The files whose text *fn*'s machine code depends on: its own, and, transitively, those of
+    the numba-compiled functions its code refers to by global name (called or inlined)."""
+    seen: dict[Callable, None] = {}
+    todo = [fn]
+    while todo:
+        f = todo.pop()
+        if f in seen:
+            continue
+        seen[f] = None
+        for name in _code_names(f.__code__):
+            value = f.__globals__.get(name)
+            if isinstance(value, Dispatcher):
+                todo.append(value.py_func)
+    return sorted({Path(f.__code__.co_filename) for f in seen})
+
+
 class _CacheGuard:
     """Checks one function's numba cache files against the hashes recorded when they were
-    written: installed on its ``numba.core.caching.FunctionCache`` in place of the cache's
-    ``load_overload`` and ``save_overload`` (numba calls them once per new signature: to load
-    before compiling, to save after)."""
+    written: installed on its dispatcher's ``numba.core.caching.FunctionCache`` in place of the
+    cache's ``load_overload``, ``save_overload`` and ``flush`` (numba calls the first two once per
+    new signature: to load before compiling, to save after; ``flush`` on a recompile)."""
 
-    def __init__(self, cache, label: str, source: Path):
+    def __init__(self, dispatcher: Dispatcher, label: str):
+        cache = dispatcher._cache
         self.label = label
-        self.source = source
+        self.py_func = dispatcher.py_func
         self.folder = Path(cache.cache_path)
         self.base = cache._impl.filename_base  # numba's "<file stem>.<function>-<line>.py<version>"
         self.record = self.folder / f"{self.base}.sha256"
-        self._load, self._save = cache.load_overload, cache.save_overload
-        cache.load_overload, cache.save_overload = self.load_overload, self.save_overload
+        self.lock_path = self.folder / f"{self.base}.lock"
+        self._load, self._save, self._flush = cache.load_overload, cache.save_overload, cache.flush
+        cache.load_overload, cache.save_overload, cache.flush = self.load_overload, self.save_overload, self.flush
 
     def files(self) -> list[Path]:
         """The function's index and object files (numba's temporary ``.tmp.*`` files excluded)."""
@@ -100,6 +144,11 @@ class _CacheGuard:
     def hashes(self) -> dict[str, str]:
         return {p.name: h for p in self.files() if (h := _sha256(p)) is not None}
 
+    def sources(self) -> dict[str, str | None]:
+        """The SHA-256 of each source file the machine code depends on (:func:`source_files`),
+        by path; resolved when numba first loads or saves (the module is imported by then)."""
+        return {str(p): _sha256(p) for p in source_files(self.py_func)}
+
     def recorded(self) -> dict | None:
         try:
             record = json.loads(self.record.read_text(encoding="utf-8"))
@@ -108,11 +157,28 @@ class _CacheGuard:
         return record if isinstance(record, dict) else None
 
     def write_record(self) -> None:
-        """The source's and the files' hashes now, written atomically (a failure only costs the
-        check next time)."""
-        with contextlib.suppress(OSError):
-            replace_atomically(self.record, json.dumps({"source": _sha256(self.source), "files": self.hashes()},
+        """The sources' and the files' hashes now, written atomically; where that fails, the old
+        record is removed (it would no longer match), which only costs the check next time."""
+        try:
+            replace_atomically(self.record, json.dumps({"sources": self.sources(), "files": self.hashes()},
                                                        sort_keys=True))
+        except OSError:
+            with contextlib.suppress(OSError):
+                self.record.unlink()
+
+    @contextlib.contextmanager
+    def locked(self, exclusive: bool) -> Iterator[None]:
+        """An advisory lock on the function's files (none where it cannot be had)."""
+        fd = None
+        if fcntl is not None:
+            with contextlib.suppress(OSError):
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o600)
+                fcntl.flock(fd, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        try:
+            yield
+        finally:
+            if fd is not None:
+                os.close(fd)  # (releases the lock)
 
     def purge(self, why: str | None) -> None:
         """Remove the files and their record; *why* is said in a warning (None: silently)."""
@@ -128,28 +194,35 @@ class _CacheGuard:
     def load_overload(self, sig, target_context):
         """numba's load, after the files are checked: None (compile) where they are not there,
         not as recorded, or cannot be loaded."""
-        now = self.hashes()
-        if not now:
-            return None
-        record = self.recorded()
-        if record is not None and record.get("source") != _sha256(self.source):
-            self.purge(None)  # compiled from another text of the source
-            return None
-        if record is not None and record.get("files") != now:
-            self.purge("does not match the hashes recorded when it was written (edited or corrupted)")
-            return None
-        try:
-            loaded = self._load(sig, target_context)
-        except Exception as exc:  # garbage in the index or an object file: numba's own errors vary
-            self.purge(f"could not be loaded ({type(exc).__name__}: {exc})")
-            return None
-        if record is None:
-            self.write_record()
-        return loaded
+        with self.locked(exclusive=False):
+            now = self.hashes()
+            if not now:
+                return None
+            record = self.recorded()
+            if record is not None and record.get("sources") != self.sources():
+                self.purge(None)  # compiled from other texts of the sources
+                return None
+            if record is not None and record.get("files") != now:
+                self.purge("does not match the hashes recorded when it was written (edited or corrupted)")
+                return None
+            try:
+                loaded = self._load(sig, target_context)
+            except Exception as exc:  # garbage in the index or an object file: numba's own errors vary
+                self.purge(f"could not be loaded ({type(exc).__name__}: {exc})")
+                return None
+            if record is None:
+                self.write_record()
+            return loaded
 
     def save_overload(self, sig, data) -> None:
-        self._save(sig, data)
-        self.write_record()
+        with self.locked(exclusive=True):
+            self._save(sig, data)
+            self.write_record()
+
+    def flush(self) -> None:
+        with self.locked(exclusive=True):
+            self._flush()
+            self.write_record()
 
 
 __all__ = ["cached_jit", "cached_njit"]

@@ -85,8 +85,9 @@ class Gaussian:
             object.__setattr__(self, "checked", False)
 
     def __setstate__(self, state: dict) -> None:
-        """A copy (``copy.deepcopy``) or an unpickled estimate stays checked only with its arrays
-        read-only, as the filter's own are: they are frozen here (the copies, not the originals)."""
+        """A copy or an unpickled estimate stays checked only with its arrays read-only, as the
+        filter's own are: they are frozen here (``copy.deepcopy`` and pickle freeze their new
+        arrays; ``copy.copy`` shares the originals, which a checked estimate has frozen already)."""
         if state.get("checked"):
             for value in state.values():
                 if isinstance(value, np.ndarray):

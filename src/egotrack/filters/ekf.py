@@ -258,11 +258,13 @@ class ExtendedKalmanFilter:
             x, P = state.x, state.P
             # float64 as the filter's own arrays are: the one dtype object, or an equal one on a
             # read-only array (numba functions loaded from its disk cache return arrays with a dtype
-            # object of their own, e.g. the IMM's mixed estimates, which the filter freezes; an
-            # unpickled estimate has one too and is writable: validated again)
+            # object of their own, e.g. the IMM's mixed estimates, which the filter freezes; so does
+            # an unpickled estimate, frozen on unpickling). P read-only as the filter left it: a
+            # covariance made writable again and changed in place is validated (x needs no such
+            # test: a non-finite mean is the kernels' status, and any finite one is a state)
             if type(x) is np.ndarray and type(P) is np.ndarray \
                     and (x.dtype is _FLOAT64 or (x.dtype == _FLOAT64 and not x.flags.writeable)) \
-                    and (P.dtype is _FLOAT64 or (P.dtype == _FLOAT64 and not P.flags.writeable)) \
+                    and (P.dtype is _FLOAT64 or P.dtype == _FLOAT64) and not P.flags.writeable \
                     and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n):
                 return state
         if not isinstance(state, Gaussian):
