@@ -261,3 +261,25 @@ def test_a_load_waits_while_another_process_saves(probe):
         os.close(fd)
     loader.join(60)
     assert got == [(3.5, 8.5)]
+
+
+@pytest.mark.skipif(os.name == "nt", reason="POSIX modes")
+def test_a_numba_cache_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
+    """The rule of egotrack's own cache folder holds for numba's: a folder others can write (a
+    shared NUMBA_CACHE_DIR, here the module's __pycache__) could hold object files planted to be
+    run; it is not used, with a CacheWarning, and nothing is written there. EGOTRACK_CACHE_SHARED=1
+    accepts it."""
+    from egotrack.errors import CacheWarning
+
+    monkeypatch.delenv("EGOTRACK_CACHE_SHARED", raising=False)
+    path = tmp_path / "probe.py"
+    path.write_text(SOURCE, encoding="utf-8")
+    pycache = tmp_path / "__pycache__"
+    pycache.mkdir()
+    pycache.chmod(0o777)
+    with pytest.warns(CacheWarning, match=r"numba cache folder .*__pycache__: not used because it is writable by oth"):
+        assert _run(path) == (3.5, 8.5)
+    assert list(pycache.iterdir()) == []
+    monkeypatch.setenv("EGOTRACK_CACHE_SHARED", "1")
+    assert _run(path) == (3.5, 8.5)
+    assert len(_files(path, "add_constant", ".nbc")) == 1

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import egotrack as et
+from egotrack import _files
 from egotrack.cli import main
 from egotrack.codegen import cache
 from egotrack.codegen.cache import (
@@ -275,7 +276,7 @@ def test_cache_folder_writable_by_a_shared_group_is_refused(private_cache):
     """Group-writable is refused unless the group is the user's private group (umask 002)."""
     private_cache.mkdir(mode=0o700)
     private_cache.chmod(0o770)
-    if not cache._private_group(private_cache.stat().st_gid, os.getuid()):
+    if not _files._private_group(private_cache.stat().st_gid, os.getuid()):
         with pytest.raises(CacheError, match="writable by its group"):
             cache.cache_dir()
     try:

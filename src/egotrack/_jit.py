@@ -17,6 +17,10 @@ files recorded for other source texts are removed without a warning. Files witho
 beside them keeps a process from checking while another saves (shared to check and load,
 exclusive to save and record; where ``fcntl`` is missing, there is no lock).
 
+numba's cache folder is held to the rule of egotrack's own (:mod:`egotrack.codegen.cache`): one
+that belongs to another user, or that others can write (a shared ``NUMBA_CACHE_DIR``), is not
+used, with a :class:`~egotrack.errors.CacheWarning`, unless ``EGOTRACK_CACHE_SHARED=1``.
+
 Both forms use ``error_model="numpy"`` unless told otherwise: :func:`cached_njit` compiles one
 explicit signature now (and no other), :func:`cached_jit` is the lazy decorator (one compilation
 per new argument types, on first call). With ``NUMBA_DISABLE_JIT=1`` both give the Python
@@ -35,10 +39,11 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numba
+from numba.core.caching import NullCache
 from numba.core.dispatcher import Dispatcher
 
-from ._files import replace_atomically
-from .errors import KernelCacheWarning
+from ._files import SHARED_ENV, folder_problems, replace_atomically
+from .errors import CacheWarning, KernelCacheWarning
 
 try:
     import fcntl
@@ -72,9 +77,33 @@ def cached_jit(fn: Callable | None = None, **options):
         dispatcher = numba.njit(cache=True, **options)(fn)
     except RuntimeError:  # no writable place for numba's cache: this process only
         return numba.njit(**options)(fn)
-    if isinstance(dispatcher, Dispatcher):  # (else NUMBA_DISABLE_JIT: the function itself)
+    if not isinstance(dispatcher, Dispatcher):  # NUMBA_DISABLE_JIT: the function itself
+        return dispatcher
+    if _trusted_folder(Path(dispatcher._cache.cache_path)):
         _CacheGuard(dispatcher, f"{fn.__module__}.{fn.__qualname__}")
+    else:  # what others can write there would be run: this process only
+        dispatcher._cache = NullCache()
     return dispatcher
+
+
+_REFUSED: set[Path] = set()
+
+
+def _trusted_folder(folder: Path) -> bool:
+    """Whether numba's cache folder *folder* may hold code this process runs: the rule of
+    egotrack's own cache folder (:func:`egotrack._files.folder_problems`); a refused folder is
+    said once per process, with a CacheWarning."""
+    try:
+        problems = folder_problems(folder)
+    except OSError as exc:
+        problems = [f"it cannot be inspected ({exc})"]
+    if problems and folder not in _REFUSED:
+        _REFUSED.add(folder)
+        warnings.warn(CacheWarning(f"numba cache folder {folder}: not used because {' and '.join(problems)} "
+                                   "(whatever is cached there would be run); compiling for this process only. Use a "
+                                   f"private folder (chmod go-w, or NUMBA_CACHE_DIR), or set {SHARED_ENV}=1 to "
+                                   "accept it"), stacklevel=4)
+    return not problems
 
 
 def cached_njit(signature, fn: Callable, **options):

@@ -45,7 +45,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import stat
 import time
 import warnings
 from collections.abc import Callable
@@ -53,11 +52,9 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-from .._files import replace_atomically
+from .._files import SHARED_ENV, folder_problems, replace_atomically
 from ..errors import CacheWarning, EgotrackError
 
-#: Set to 1 to accept a cache folder that others can write (see the module docstring).
-SHARED_ENV = "EGOTRACK_CACHE_SHARED"
 #: The parts of the package whose source text the generator fingerprint covers.
 GENERATOR_SOURCES = ("symbolic", "codegen", "compiled", "sensors.py", "filters/global_baseline.py",
                      "filters/kernels.py", "filters/perturbation.py", "filters/conversion.py")
@@ -96,39 +93,15 @@ def generator_fingerprint() -> str:
     return digest.hexdigest()[:20]
 
 
-def _private_group(gid: int, uid: int) -> bool:
-    """Whether *gid* is the user-private group of *uid* (the Debian/Ubuntu convention behind umask
-    002: a group of the user's name with no other members), so that group-writable is private."""
-    try:
-        import grp
-        import pwd
-
-        group, user = grp.getgrgid(gid), pwd.getpwuid(uid)
-    except (ImportError, KeyError):
-        return False
-    return group.gr_name == user.pw_name and user.pw_gid == gid and set(group.gr_mem) <= {user.pw_name}
-
-
 def _check_folder(folder: Path) -> None:
     """Refuse a folder that others can write or that belongs to someone else (POSIX only)."""
-    if os.environ.get(SHARED_ENV, "") == "1" or os.name == "nt":
-        return
     try:
-        st = os.stat(folder)
-    except FileNotFoundError:
-        return
+        problems = folder_problems(folder)
+    except NotADirectoryError:
+        raise CacheError(f"cache folder {folder}: exists and is not a folder; set EGOTRACK_CACHE_DIR to a folder "
+                         "(or to an empty string to disable the cache)") from None
     except OSError as exc:
         raise CacheError(f"cache folder {folder}: cannot inspect it ({exc.strerror or exc})") from None
-    if not stat.S_ISDIR(st.st_mode):
-        raise CacheError(f"cache folder {folder}: exists and is not a folder; set EGOTRACK_CACHE_DIR to a folder "
-                         "(or to an empty string to disable the cache)")
-    problems = []
-    if st.st_uid != os.getuid():
-        problems.append(f"it belongs to user id {st.st_uid}, not to you ({os.getuid()})")
-    if st.st_mode & stat.S_IWOTH:
-        problems.append(f"it is writable by others (mode {stat.filemode(st.st_mode)})")
-    elif st.st_mode & stat.S_IWGRP and not _private_group(st.st_gid, st.st_uid):
-        problems.append(f"it is writable by its group, gid {st.st_gid} (mode {stat.filemode(st.st_mode)})")
     if problems:
         raise CacheError(f"cache folder {folder}: refused because {' and '.join(problems)}; egotrack runs the code "
                          f"cached there. Use a private folder (chmod go-w {folder}, or set EGOTRACK_CACHE_DIR), or "
