@@ -3,14 +3,17 @@ finds on disk is loaded only when it matches the hashes recorded when it was wri
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import itertools
 import json
 import os
 import re
+import shutil
 import struct
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -58,6 +61,10 @@ def probe(tmp_path):
     path.write_text(SOURCE, encoding="utf-8")
     assert _run(path) == (3.5, 8.5)
     return path
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _files(path: Path, function: str, suffix: str) -> list[Path]:
@@ -111,9 +118,10 @@ def test_a_garbage_index_is_removed_and_compiled_again(probe, record):
 
 
 def test_files_of_another_source_text_are_not_loaded(probe):
-    """The source changed to a text of the same size, its modification time put back: numba,
-    which compares only those, would load the old machine code (2.5 added); the record's source
-    hash tells them apart. Not a corruption: no warning."""
+    """The source changed to a text of the same size, its modification time put back, in the
+    same process: numba keeps a file's content hash per path, size and modification time, so it
+    would load the old machine code (2.5 added); the record's source hash, taken as the module
+    is imported, tells them apart. Not a corruption: no warning."""
     stat = probe.stat()
     text = SOURCE.replace("a + 2.5", "a + 7.5").replace("a * 4.25", "a * 1.25")
     assert len(text) == len(SOURCE)
@@ -126,10 +134,26 @@ def test_files_of_another_source_text_are_not_loaded(probe):
 
 
 def test_every_compiled_function_of_the_package_is_guarded():
-    """No numba.njit/jit outside egotrack._jit: everything compiled goes through its guard."""
-    root = Path(__file__).resolve().parents[1] / "src" / "egotrack"
-    direct = re.compile(r"\bnumba\.(njit|jit|vectorize|guvectorize|cfunc|jit_module)\b|\bimport numba as\b"
-                        r"|\bfrom numba import [^\n]*\b(njit|jit|vectorize|guvectorize|cfunc|jit_module)\b")
+    """Every numba dispatcher in egotrack's modules has its cache guarded (made by egotrack._jit),
+    and the source calls none of numba's decorators itself."""
+    import pkgutil
+
+    from numba.core.dispatcher import Dispatcher
+
+    import egotrack
+
+    root = Path(egotrack.__file__).parent
+    found = 0
+    for info in pkgutil.walk_packages(egotrack.__path__, "egotrack."):
+        module = importlib.import_module(info.name)
+        for name, value in vars(module).items():
+            if isinstance(value, Dispatcher) and value.py_func.__module__ == info.name:
+                found += 1
+                assert getattr(value, "_egotrack_guard", None) is not None, f"{info.name}.{name} is not guarded"
+    assert found >= 20  # the hand-written loops (tracking/compiled.py alone has 21)
+    direct = re.compile(r"\bnumba\s*\.\s*(njit|jit|vectorize|guvectorize|cfunc|jit_module|stencil)\b|"
+                        r"\bimport numba as\b|\bfrom numba(\.\w+)* import\b[^\n]*(\(|\b(njit|jit|vectorize|"
+                        r"guvectorize|cfunc|jit_module|stencil|register_jitable|jitclass)\b)")
     offenders = [str(p.relative_to(root)) for p in root.rglob("*.py")
                  if p.name != "_jit.py" and direct.search(p.read_text(encoding="utf-8"))]
     assert offenders == []
@@ -170,8 +194,9 @@ def test_a_change_to_an_inlined_helper_in_another_file_is_compiled_again(tmp_pat
 
     assert run() == 4.0
     (record,) = _files(caller, "shifted", ".sha256")
-    assert set(json.loads(record.read_text())["sources"]) == {str(caller), str(tmp_path / "jit_probe_helper.py")}
     helper = tmp_path / "jit_probe_helper.py"
+    recorded = json.loads(record.read_text())["sources"]
+    assert {_sha(caller), _sha(helper)} <= set(recorded)
     helper.write_text(HELPER.replace("a + 1.0", "a + 5.0"), encoding="utf-8")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -267,8 +292,8 @@ def test_a_load_waits_while_another_process_saves(probe):
 def test_a_numba_cache_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
     """The rule of egotrack's own cache folder holds for numba's: a folder others can write (a
     shared NUMBA_CACHE_DIR, here the module's __pycache__) could hold object files planted to be
-    run; it is not used, with a CacheWarning, and nothing is written there. EGOTRACK_CACHE_SHARED=1
-    accepts it."""
+    run; it is not used, with a CacheWarning, and nothing is written there: numba's user-wide
+    folder is used instead. EGOTRACK_CACHE_SHARED=1 accepts it."""
     from egotrack.errors import CacheWarning
 
     monkeypatch.delenv("EGOTRACK_CACHE_SHARED", raising=False)
@@ -277,9 +302,108 @@ def test_a_numba_cache_folder_others_can_write_is_not_used(tmp_path, monkeypatch
     pycache = tmp_path / "__pycache__"
     pycache.mkdir()
     pycache.chmod(0o777)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "user"))  # numba's user-wide folder, here
     with pytest.warns(CacheWarning, match=r"numba cache folder .*__pycache__: not used because it is writable by oth"):
         assert _run(path) == (3.5, 8.5)
     assert list(pycache.iterdir()) == []
+    user_wide = sorted(p.name for p in (tmp_path / "user").rglob("probe.*"))
+    assert any(n.startswith("probe.add_constant-") and n.endswith(".nbc") for n in user_wide), user_wide
+    assert any(n.startswith("probe.add_constant-") and n.endswith(".sha256") for n in user_wide), user_wide
     monkeypatch.setenv("EGOTRACK_CACHE_SHARED", "1")
     assert _run(path) == (3.5, 8.5)
     assert len(_files(path, "add_constant", ".nbc")) == 1
+
+
+def test_a_helper_edited_between_import_and_first_call_is_not_recorded_as_compiled(tmp_path, monkeypatch):
+    """The machine code is compiled from the text imported, not from the file at the first call:
+    a helper edited in between must not be recorded as the text compiled (found by review: the
+    next processes then loaded the old machine code for good)."""
+    helper = tmp_path / "jit_probe_helper.py"
+    helper.write_text(HELPER, encoding="utf-8")
+    caller = tmp_path / "caller.py"
+    caller.write_text(CALLER, encoding="utf-8")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sys.modules.pop("jit_probe_helper", None)
+    module = _load(caller)  # imported with the helper's first text
+    helper.write_text(HELPER.replace("a + 1.0", "a + 5.0"), encoding="utf-8")
+    assert module.shifted(1.0) == 4.0  # compiled from what was imported
+    sys.modules.pop("jit_probe_helper", None)  # a new process: the new text
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _load(caller).shifted(1.0) == 12.0
+
+
+def test_a_moved_checkout_loads_its_cache(tmp_path):
+    """Sources are recorded by content, not by path: a copied or moved folder (a symlinked
+    checkout, a renamed one) loads the machine code it holds without compiling again."""
+    first = tmp_path / "a"
+    first.mkdir()
+    path = first / "probe.py"
+    path.write_text(SOURCE, encoding="utf-8")
+    assert _run(path) == (3.5, 8.5)
+    shutil.copytree(first, tmp_path / "b", copy_function=shutil.copy2)
+    moved = tmp_path / "b" / "probe.py"
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "b" / "__pycache__").iterdir()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _run(moved) == (3.5, 8.5)
+    after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "b" / "__pycache__").iterdir()}
+    assert {n: t for n, t in after.items() if not n.endswith(".lock")} == \
+        {n: t for n, t in before.items() if not n.endswith(".lock")}
+
+
+OPTIONS = '''
+import os
+from egotrack._jit import cached_jit
+
+
+def _inverse(a):
+    return 1.0 / a
+
+
+inverse = cached_jit(_inverse, error_model=os.environ["JIT_PROBE_ERROR_MODEL"])
+'''
+
+
+def test_the_compile_options_are_part_of_the_record(tmp_path, monkeypatch):
+    """numba's index key has no compile options: the same source compiled with another error model
+    would load the other's machine code (1/0 = inf where Python's model raises)."""
+    path = tmp_path / "options_probe.py"
+    path.write_text(OPTIONS, encoding="utf-8")
+    monkeypatch.setenv("JIT_PROBE_ERROR_MODEL", "numpy")
+    assert _load(path).inverse(0.0) == float("inf")
+    monkeypatch.setenv("JIT_PROBE_ERROR_MODEL", "python")
+    with pytest.raises(ZeroDivisionError):
+        _load(path).inverse(0.0)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork")
+def test_a_child_forked_while_a_lock_is_held_does_not_keep_it(tmp_path):
+    """A process forked while this one holds a function's lock (another thread loading) shares the
+    lock's open file: the child closes it at once, so the lock goes with the parent's release."""
+    import fcntl
+
+    from egotrack import _jit
+
+    lock = tmp_path / "f.lock"
+    fd = _jit._acquire(lock, True, "probe")
+    assert fd is not None
+    ready_r, ready_w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child (past the fork hooks): says so, then lives on a while, as a pool worker
+        os.write(ready_w, b"1")
+        time.sleep(3)
+        os._exit(0)
+    os.read(ready_r, 1)
+    os.close(ready_r)
+    os.close(ready_w)
+    try:
+        _jit._HELD.discard(fd)
+        os.close(fd)  # the parent's release
+        other = os.open(lock, os.O_RDWR)
+        try:
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)  # free now, child alive or not
+        finally:
+            os.close(other)
+    finally:
+        os.waitpid(pid, 0)

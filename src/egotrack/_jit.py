@@ -9,9 +9,10 @@ function's own source file only, so a compiled function that calls or inlines on
 file (the angle wrap of :mod:`egotrack._wrap`) keeps the old machine code after that file alone
 changes. So every function compiled here has its cache guarded (:class:`_CacheGuard`): the
 SHA-256 of its index and object files, and of its source files (its own and those of the
-compiled functions it refers to, transitively), is recorded whenever numba saves, and checked
-before numba loads. Files that do not match their record, or that numba cannot load, are
-removed with a :class:`~egotrack.errors.KernelCacheWarning` and the function is compiled again;
+compiled functions it refers to, transitively, each as imported), with this module's text and
+the compile options, is recorded whenever numba saves, and checked before numba loads. Files
+that do not match their record, or that numba cannot load, are removed with a
+:class:`~egotrack.errors.KernelCacheWarning` and the function is compiled again;
 files recorded for other source texts are removed without a warning. Files without a record
 (written before records were kept) are loaded as numba would, and recorded then. A lock file
 beside them keeps a process from checking while another saves (shared to check and load,
@@ -19,7 +20,8 @@ exclusive to save and record; where ``fcntl`` is missing, there is no lock).
 
 numba's cache folder is held to the rule of egotrack's own (:mod:`egotrack.codegen.cache`): one
 that belongs to another user, or that others can write (a shared ``NUMBA_CACHE_DIR``), is not
-used, with a :class:`~egotrack.errors.CacheWarning`, unless ``EGOTRACK_CACHE_SHARED=1``.
+used, with a :class:`~egotrack.errors.CacheWarning`, unless ``EGOTRACK_CACHE_SHARED=1``; numba's
+user-wide folder is used instead where it passes the same rule.
 
 Both forms use ``error_model="numpy"`` unless told otherwise: :func:`cached_njit` compiles one
 explicit signature now (and no other), :func:`cached_jit` is the lazy decorator (one compilation
@@ -37,9 +39,10 @@ import types
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import ClassVar
 
 import numba
-from numba.core.caching import NullCache
+from numba.core.caching import CompileResultCacheImpl, FunctionCache, NullCache, UserWideCacheLocator
 from numba.core.dispatcher import Dispatcher
 
 from ._files import SHARED_ENV, folder_problems, replace_atomically
@@ -79,11 +82,31 @@ def cached_jit(fn: Callable | None = None, **options):
         return numba.njit(**options)(fn)
     if not isinstance(dispatcher, Dispatcher):  # NUMBA_DISABLE_JIT: the function itself
         return dispatcher
-    if _trusted_folder(Path(dispatcher._cache.cache_path)):
+    if not _trusted_folder(Path(dispatcher._cache.cache_path)):
+        # what others can write there would be run: numba's user-wide folder, else this process only
+        dispatcher._cache = _user_wide_cache(fn)
+    if not isinstance(dispatcher._cache, NullCache):
         _CacheGuard(dispatcher, f"{fn.__module__}.{fn.__qualname__}")
-    else:  # what others can write there would be run: this process only
-        dispatcher._cache = NullCache()
     return dispatcher
+
+
+class _UserWideImpl(CompileResultCacheImpl):
+    _locator_classes: ClassVar[list] = [UserWideCacheLocator]
+
+
+class _UserWideCache(FunctionCache):
+    """numba's function cache in its user-wide folder only (``~/.cache/numba`` or the like)."""
+
+    _impl_class = _UserWideImpl
+
+
+def _user_wide_cache(fn: Callable):
+    """A cache of *fn* in numba's user-wide folder where that can be had and trusted, else none."""
+    try:
+        cache = _UserWideCache(fn)
+    except RuntimeError:  # no such folder can be made
+        return NullCache()
+    return cache if _trusted_folder(Path(cache.cache_path)) else NullCache()
 
 
 _REFUSED: set[Path] = set()
@@ -131,21 +154,72 @@ def _code_names(code: types.CodeType) -> Iterator[str]:
             yield from _code_names(const)
 
 
-def source_files(fn: Callable) -> list[Path]:
-    """The files whose text *fn*'s machine code depends on: its own, and, transitively, those of
-    the numba-compiled functions its code refers to by global name (called or inlined)."""
-    seen: dict[Callable, None] = {}
+def compiled_dependencies(fn: Callable) -> list[Dispatcher]:
+    """The numba-compiled functions *fn*'s code refers to by global name (called or inlined),
+    transitively: their machine code is part of *fn*'s."""
+    seen: dict[Callable, None] = {fn: None}
+    found: list[Dispatcher] = []
     todo = [fn]
     while todo:
         f = todo.pop()
-        if f in seen:
-            continue
-        seen[f] = None
         for name in _code_names(f.__code__):
             value = f.__globals__.get(name)
-            if isinstance(value, Dispatcher):
+            if isinstance(value, Dispatcher) and value.py_func not in seen:
+                seen[value.py_func] = None
+                found.append(value)
                 todo.append(value.py_func)
-    return sorted({Path(f.__code__.co_filename) for f in seen})
+    return found
+
+
+#: Seconds a process waits for another's lock on a function's files before going on without it.
+LOCK_WAIT_S = 30.0
+#: The lock files' descriptors this process holds now: closed in a forked child (which would
+#: otherwise hold the lock for its whole life, the descriptor shared with the parent's).
+_HELD: set[int] = set()
+
+
+def _acquire(path: Path, exclusive: bool, label: str) -> int | None:
+    """The descriptor of *path* locked (shared or exclusive), or None."""
+    import time
+
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        return None
+    mode = (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB
+    deadline, pause = time.monotonic() + LOCK_WAIT_S, 0.001
+    while True:
+        try:
+            fcntl.flock(fd, mode)
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                os.close(fd)
+                warnings.warn(KernelCacheWarning(f"numba cache of {label}: its lock {path} is still held after "
+                                                 f"{LOCK_WAIT_S:.0f} s; going on without it"), stacklevel=6)
+                return None
+            time.sleep(pause)
+            pause = min(2 * pause, 0.05)
+            continue
+        except OSError:  # no locks on this file system
+            os.close(fd)
+            return None
+        _HELD.add(fd)
+        return fd
+
+
+def _close_held_in_child() -> None:
+    for fd in list(_HELD):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _HELD.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_close_held_in_child)
+
+
+#: This module's text, as imported: a change to how functions are compiled compiles them again.
+_THIS_MODULE = _sha256(Path(__file__)) or ""
 
 
 class _CacheGuard:
@@ -158,6 +232,11 @@ class _CacheGuard:
         cache = dispatcher._cache
         self.label = label
         self.py_func = dispatcher.py_func
+        self.options = dict(dispatcher.targetoptions)
+        #: The source file's hash now, as its module is imported: the text whose bytecode numba
+        #: compiles, even if the file changes before the first call.
+        self.source_hash = _sha256(Path(self.py_func.__code__.co_filename))
+        dispatcher._egotrack_guard = self
         self.folder = Path(cache.cache_path)
         self.base = cache._impl.filename_base  # numba's "<file stem>.<function>-<line>.py<version>"
         self.record = self.folder / f"{self.base}.sha256"
@@ -173,10 +252,18 @@ class _CacheGuard:
     def hashes(self) -> dict[str, str]:
         return {p.name: h for p in self.files() if (h := _sha256(p)) is not None}
 
-    def sources(self) -> dict[str, str | None]:
-        """The SHA-256 of each source file the machine code depends on (:func:`source_files`),
-        by path; resolved when numba first loads or saves (the module is imported by then)."""
-        return {str(p): _sha256(p) for p in source_files(self.py_func)}
+    def sources(self) -> list[str]:
+        """What the machine code depends on besides its own bytecode: the hash of its source file
+        and of those of its :func:`compiled_dependencies` (each as its module was imported; a
+        dependency without a guard, as it is now), by content only (a moved or symlinked
+        checkout is the same), then this module's own text and the compile options (numba's
+        index key has neither)."""
+        hashes = {self.source_hash or ""}
+        for dep in compiled_dependencies(self.py_func):
+            guard = getattr(dep, "_egotrack_guard", None)
+            hashes.add((guard.source_hash if guard is not None else _sha256(Path(dep.py_func.__code__.co_filename)))
+                       or "")
+        return [*sorted(hashes), _THIS_MODULE, repr(sorted(self.options.items()))]
 
     def recorded(self) -> dict | None:
         try:
@@ -197,16 +284,14 @@ class _CacheGuard:
 
     @contextlib.contextmanager
     def locked(self, exclusive: bool) -> Iterator[None]:
-        """An advisory lock on the function's files (none where it cannot be had)."""
-        fd = None
-        if fcntl is not None:
-            with contextlib.suppress(OSError):
-                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o600)
-                fcntl.flock(fd, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        """An advisory lock on the function's files; none where it cannot be had, or after
+        :data:`LOCK_WAIT_S` (a holder stopped for good: a warning, and on without it)."""
+        fd = _acquire(self.lock_path, exclusive, self.label) if fcntl is not None else None
         try:
             yield
         finally:
             if fd is not None:
+                _HELD.discard(fd)
                 os.close(fd)  # (releases the lock)
 
     def purge(self, why: str | None) -> None:
