@@ -35,6 +35,7 @@ import contextlib
 import hashlib
 import json
 import os
+import time
 import types
 import warnings
 from collections.abc import Callable, Iterator
@@ -90,6 +91,16 @@ def cached_jit(fn: Callable | None = None, **options):
     return dispatcher
 
 
+def cached_njit(signature, fn: Callable, **options):
+    """*fn* compiled now for *signature* alone (as ``numba.njit(signature, ...)`` does), from
+    its guarded disk cache where it is there (:func:`cached_jit`)."""
+    dispatcher = cached_jit(fn, **options)
+    if isinstance(dispatcher, Dispatcher):
+        dispatcher.compile(signature)
+        dispatcher.disable_compile()
+    return dispatcher
+
+
 class _UserWideImpl(CompileResultCacheImpl):
     _locator_classes: ClassVar[list] = [UserWideCacheLocator]
 
@@ -123,20 +134,10 @@ def _trusted_folder(folder: Path) -> bool:
     if problems and folder not in _REFUSED:
         _REFUSED.add(folder)
         warnings.warn(CacheWarning(f"numba cache folder {folder}: not used because {' and '.join(problems)} "
-                                   "(whatever is cached there would be run); compiling for this process only. Use a "
-                                   f"private folder (chmod go-w, or NUMBA_CACHE_DIR), or set {SHARED_ENV}=1 to "
-                                   "accept it"), stacklevel=4)
+                                   "(whatever is cached there would be run); numba's user-wide folder is used where it "
+                                   "can be trusted, else nothing is cached. Use a private folder (chmod go-w, or "
+                                   f"NUMBA_CACHE_DIR), or set {SHARED_ENV}=1 to accept it"), stacklevel=4)
     return not problems
-
-
-def cached_njit(signature, fn: Callable, **options):
-    """*fn* compiled now for *signature* alone (as ``numba.njit(signature, ...)`` does), from
-    its guarded disk cache where it is there (:func:`cached_jit`)."""
-    dispatcher = cached_jit(fn, **options)
-    if isinstance(dispatcher, Dispatcher):
-        dispatcher.compile(signature)
-        dispatcher.disable_compile()
-    return dispatcher
 
 
 def _sha256(path: Path) -> str | None:
@@ -180,8 +181,6 @@ _HELD: set[int] = set()
 
 def _acquire(path: Path, exclusive: bool, label: str) -> int | None:
     """The descriptor of *path* locked (shared or exclusive), or None."""
-    import time
-
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
     except OSError:
