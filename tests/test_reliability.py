@@ -575,13 +575,20 @@ def test_a_ctrl_c_inside_numba_is_an_interrupt_too(monkeypatch, capsys):
 
 
 def test_ctrl_c_on_a_real_run_exits_130_without_a_traceback(tmp_path):
-    """A real SIGINT while the study runs (inline, and with a process pool)."""
+    """A real SIGINT while the study runs (inline, and with a process pool). The signal is sent
+    well after the imports (three times their time here): one that lands while Python imports
+    egotrack gets Python's own traceback and exit status -2 (measured at 0.8–1.5 s after the
+    start, old code and new alike), which a fixed 4 s wait met once in a full suite on a loaded
+    machine (2026-12-21)."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import egotrack.cli"], env=_env(), check=True)
+    wait = max(4.0, 3.0 * (time.perf_counter() - t0))
     for workers in ("1", "2"):
-        p = subprocess.Popen([sys.executable, "-m", "egotrack.cli", "reproduce", "--trajectories", "50", "--workers",
+        p = subprocess.Popen([sys.executable, "-m", "egotrack.cli", "reproduce", "--trajectories", "200", "--workers",
                               workers, "--out", str(tmp_path / workers), "--quiet"], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, env=_env(),
                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        time.sleep(4)
+        time.sleep(wait)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
         assert p.returncode == 130, err
