@@ -534,6 +534,11 @@ def test_compiled_reset_to_prior_is_the_numpy_form(seed, N, n):
         np.testing.assert_array_equal(got_P, want_P)
     else:
         assert got_x.size == 0 and want_x is x and want_P is P
+    via_x, via_P, via_reset = _reset.reset(x, P, cap, prior)  # the conversions' call, core's convention
+    np.testing.assert_array_equal(via_reset, want_reset)
+    np.testing.assert_array_equal(via_x, want_x)
+    np.testing.assert_array_equal(via_P, want_P)
+    assert (via_x is x and via_P is P) == (not reset.any())
 
 
 def test_conversion_at_zero_speed_resets_the_undefined_heading_to_its_prior():

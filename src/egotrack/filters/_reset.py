@@ -46,6 +46,13 @@ def reset_to_prior(x, P, cap, prior):  # pragma: no cover - compiled
     return reset, x_out, P_out
 
 
+def reset(x, P, cap, prior):
+    """:func:`egotrack.filters.core.reset_to_prior` through the compiled loop: (x, P, reset),
+    with the caller's x and P themselves where nothing is reset."""
+    mask, x_out, P_out = reset_to_prior(x, P, cap, prior)
+    return (x_out, P_out, mask) if len(x_out) else (x, P, mask)
+
+
 def prepare() -> None:
     """Compile the reset (or load it from numba's cache) for the arrays the conversions pass it:
     float64 in C order, writable (the moments kernel's outputs and the caps)."""

@@ -194,8 +194,8 @@ class StateConversion:
             cap[i] = min(cap[i], ANGLE_STD_LIMIT**2)
         self._cap = np.array(cap)
         self._prior = np.array([unmeasured_sigma(n) ** 2 for n in names])
-        #: The reset in one compiled call (:mod:`._reset`) where the kernels are numba's.
-        self._compiled_reset = not self.identity and default_backend() == "numba"
+        #: The reset, in one compiled call (:mod:`._reset`) where the kernels are numba's.
+        self._reset = _reset.reset if not self.identity and default_backend() == "numba" else reset_to_prior
 
     def __repr__(self) -> str:
         return f"StateConversion({self.source.name!r} -> {self.target.name!r})"
@@ -242,12 +242,7 @@ class StateConversion:
             ego = (pe[None] if pe.ndim == 2 else pe,)
         with np.errstate(divide="ignore", invalid="ignore"):  # the NumPy backend: NaN where undefined
             y, Py, C = self._moments(x, P, x_ego, *ego)
-        if self._compiled_reset:
-            reset, y_reset, P_reset = _reset.reset_to_prior(y, Py, self._cap, self._prior)
-            if len(y_reset):
-                y, Py = y_reset, P_reset
-        else:
-            y, Py, reset = reset_to_prior(y, Py, self._cap, self._prior)
+        y, Py, reset = self._reset(y, Py, self._cap, self._prior)
         if reference is not None and np.any(reset):
             y = np.where(reset, reference, y)
         if not cross:
