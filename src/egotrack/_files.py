@@ -5,6 +5,7 @@ folders nobody else can write, since what is cached there is run."""
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import stat
 import tempfile
@@ -30,6 +31,15 @@ def replace_atomically(path: Path, text: str) -> None:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
 
+
+
+def sha256_of(path: Path) -> str:
+    """The SHA-256 of the file at *path*, read in blocks (an OSError is the caller's)."""
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _private_group(gid: int, uid: int) -> bool:
@@ -74,4 +84,4 @@ def folder_problems(folder: Path) -> list[str]:
     return problems
 
 
-__all__ = ["SHARED_ENV", "folder_problems", "replace_atomically"]
+__all__ = ["SHARED_ENV", "folder_problems", "replace_atomically", "sha256_of"]

@@ -32,7 +32,6 @@ function itself, as numba does.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import time
@@ -46,7 +45,7 @@ import numba
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, NullCache, UserWideCacheLocator
 from numba.core.dispatcher import Dispatcher
 
-from ._files import SHARED_ENV, folder_problems, replace_atomically
+from ._files import SHARED_ENV, folder_problems, replace_atomically, sha256_of
 from .errors import CacheWarning, KernelCacheWarning
 
 try:
@@ -142,7 +141,7 @@ def _trusted_folder(folder: Path) -> bool:
 
 def _sha256(path: Path) -> str | None:
     try:
-        return hashlib.sha256(path.read_bytes()).hexdigest()
+        return sha256_of(path)
     except OSError:  # removed meanwhile (by another process): not there to check
         return None
 

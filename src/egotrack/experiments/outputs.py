@@ -26,7 +26,6 @@ that set's manifest then says it is incomplete; the family's next run removes wh
 from __future__ import annotations
 
 import fnmatch
-import hashlib
 import json
 import math
 import os
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from .._files import sha256_of
 from ..errors import EgotrackError
 
 MANIFEST_SUFFIX = "-manifest.json"
@@ -148,14 +148,6 @@ def check_output_dir(out: str | Path, family: str | None = None, names: Iterable
     return path
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _write_manifest(out: Path, family: str, data: dict, scratch: Path) -> None:
     tmp = scratch / ".manifest.tmp"
     tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
@@ -174,7 +166,7 @@ def published(out: str | Path, family: str) -> dict[str, Path] | None:
     for name, digest in data["files"].items():
         path = out / name
         try:
-            if not path.is_file() or _sha256(path) != digest:
+            if not path.is_file() or sha256_of(path) != digest:
                 return None
         except OSError:
             return None
@@ -229,7 +221,7 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
                                   "nothing was changed")
         if problem := _conflicts(out, family, names):
             raise OutputError(problem + "; nothing was changed")
-        digests = {name: _sha256(tmp / name) for name in names}
+        digests = {name: sha256_of(tmp / name) for name in names}
         previous = [n for n in (old or {}).get("files", {}) if safe_name(n, "") == n and n != manifest.name]
         stale = [n for n in previous if n not in digests and (out / n).is_file() and not (out / n).is_symlink()]
         _publish(out, family, tmp, names, stale, digests, old)
