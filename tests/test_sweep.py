@@ -5,6 +5,7 @@ a Dask worker killed mid-sweep losing or duplicating nothing."""
 from __future__ import annotations
 
 import csv
+import gc
 import importlib.util
 import os
 import signal
@@ -130,6 +131,16 @@ def test_task_pool_holds_one_pool_for_several_rounds():
         assert isinstance(pool, ProcessPoolExecutor) and os.getpid() not in pids and 1 <= len(pids) <= 2
     with pytest.raises(RuntimeError):  # shut down on exit
         pool.submit(os.getpid)
+
+
+def test_pool_workers_freeze_what_they_inherit():
+    """The pool's workers move the objects they start with out of the collector's reach (the
+    speed of a warm reproduce, docs/study.md); this process's collector is left alone."""
+    before = gc.get_freeze_count()
+    with task_pool(None, 2) as pool:
+        counts = map_tasks(gc.get_freeze_count, [()] * 2, executor=pool)
+    assert min(counts) > 10_000  # egotrack's imports alone leave hundreds of thousands of objects
+    assert gc.get_freeze_count() == before
 
 
 def test_make_executor_process_and_errors():

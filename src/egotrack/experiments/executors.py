@@ -27,6 +27,7 @@ still one result. Dask is imported only here, and only when asked for.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 from collections.abc import Callable, Iterator, Sequence
@@ -78,11 +79,32 @@ def task_pool(executor: Executor | None = None, workers: int = 1) -> Iterator[Ex
     if executor is not None or workers <= 1:
         yield executor
         return
-    pool = ProcessPoolExecutor(max_workers=workers)
+    pool = process_pool(workers)
     try:
         yield pool
     finally:
         pool.shutdown(cancel_futures=True)
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """A local pool of *workers* processes whose workers never collect what they inherited.
+
+    Each worker starts with ``gc.freeze()`` (the ``gc`` module's advice for forked children): the
+    objects copied from this process (SymPy's and numba's, hundreds of thousands) move to the
+    collector's permanent generation, so its full collections in the worker neither walk them nor
+    write to them, which would copy their memory pages one by one. This process's own collector is
+    left as it is. A warm ``egotrack reproduce`` gains about 0.5 s (docs/study.md).
+
+    Parameters
+    ----------
+    workers : int
+        The number of worker processes.
+
+    Returns
+    -------
+    concurrent.futures.ProcessPoolExecutor
+    """
+    return ProcessPoolExecutor(max_workers=workers, initializer=gc.freeze)
 
 
 EXECUTORS = ("process", "dask")
