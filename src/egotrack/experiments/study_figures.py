@@ -10,25 +10,39 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from .executors import process_pool
 from .study import StudyResult
 
 DPI = 110
 
 
-def _figure(figsize: tuple[float, float]):
+#: Margins in inches (left, right, bottom, top) and the gap between panels: fixed, instead of
+#: ``tight_layout``, which measures every tick label's text and took a third of the figures' time
+#: (0.15 s of 0.5 s for the error over time, measured).
+MARGINS_IN = (0.75, 0.15, 0.55, 0.4)
+PANEL_GAP_IN = 0.8
+
+
+def _figure(figsize: tuple[float, float], panels: int = 1):
+    """A figure of *figsize* inches laid out for a row of *panels* titled, labelled axes: the
+    margins :data:`MARGINS_IN` and gaps of :data:`PANEL_GAP_IN` between the panels."""
     from matplotlib.figure import Figure  # imported where a figure is drawn: a parallel draw's main process never does
 
-    return Figure(figsize=figsize)
+    fig = Figure(figsize=figsize)
+    (left, right, bottom, top), (w, h) = MARGINS_IN, figsize
+    panel = (w - left - right - (panels - 1) * PANEL_GAP_IN) / panels
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=PANEL_GAP_IN / panel)
+    return fig
 
 
 def _trajectories(ex: dict, folder: Path) -> str:
     n_show = min(3, ex["ego"].shape[1])
-    fig = _figure((12, 5))
+    fig = _figure((12, 5), panels=2)
     axes = fig.subplots(1, 2)
     for j in range(n_show):
         (line,) = axes[0].plot(ex["ego"][:, j, 0], ex["ego"][:, j, 1], "-", lw=1.5, label=f"ego {j}")
@@ -46,14 +60,13 @@ def _trajectories(ex: dict, folder: Path) -> str:
     for ax in axes:
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
     fig.savefig(folder / "trajectories.png", dpi=DPI)
     return "trajectories.png"
 
 
 def _error_over_time(t: np.ndarray, delta: dict[str, np.ndarray], variants: tuple[str, ...],
                      models: tuple[str, ...], folder: Path) -> str:
-    fig = _figure((6 * len(variants), 4.5))
+    fig = _figure((6 * len(variants), 4.5), panels=len(variants))
     axes = fig.subplots(1, len(variants), sharey=True, squeeze=False)
     for ax, v in zip(axes[0], variants, strict=True):
         for m in models:
@@ -63,7 +76,6 @@ def _error_over_time(t: np.ndarray, delta: dict[str, np.ndarray], variants: tupl
         ax.set(title=f"Δ over time, variant {v}", xlabel="t [s]", ylabel="Δ [m]", yscale="log")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
     fig.savefig(folder / "error_over_time.png", dpi=DPI)
     return "error_over_time.png"
 
@@ -74,7 +86,6 @@ def _max_error_distribution(maxima: dict[str, np.ndarray], folder: Path) -> str:
     ax.boxplot(list(maxima.values()), tick_labels=list(maxima))
     ax.set(title="per-trajectory maximum error max_k Δ_jk", ylabel="[m]")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
     fig.savefig(folder / "max_error_distribution.png", dpi=DPI)
     return "max_error_distribution.png"
 
@@ -113,7 +124,7 @@ def drawing(result: StudyResult, folder: Path, workers: int = 1) -> Iterator[Cal
     if workers <= 1 or len(jobs) < 2:
         yield lambda: [fn(*args) for fn, *args in jobs]
         return
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+    with process_pool(min(workers, len(jobs))) as pool:
         futures = [pool.submit(*job) for job in jobs]
         yield lambda: [f.result() for f in futures]
 
