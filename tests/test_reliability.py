@@ -889,8 +889,11 @@ def _cache_folder(tmp_path: Path) -> Path:
     (folder / "egotrack_kernels_nohead.py").write_text("x = 1\n")  # our name, no header: not ours either
     (pyc / "other.cpython-311.pyc").write_bytes(b"pyc")
     old, new = folder / ".tmp-old.py", folder / ".tmp-new.py"  # a killed write, and one in progress
-    old.write_text("half"), new.write_text("half")
-    os.utime(old, (time.time() - 7200, time.time() - 7200))
+    old_record, new_record = pyc / ".tmp-old.sha256", pyc / ".tmp-new.sha256"  # the same of the numba guard's records
+    for path in (old, new, old_record, new_record):
+        path.write_text("half")
+    for path in (old, old_record):
+        os.utime(path, (time.time() - 7200, time.time() - 7200))
     return folder
 
 
@@ -901,9 +904,11 @@ def test_prune_removes_only_entries_of_other_generators_and_their_numba_files(tm
     assert before.stale_bytes < before.bytes
     assert (folder / "stale.json").exists()  # survey alone removes nothing
     report = cache.prune(folder)
-    assert report.stale == 2 and report.removed == 2 + 2 + 2 + 1  # 2 entries, their 2 numba files, 2 of "gone", 1 temp
+    # 2 entries, their 2 numba files, 2 of "gone", 2 temporary files of killed writes
+    assert report.stale == 2 and report.removed == 2 + 2 + 2 + 2
     left = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
-    assert left == [".tmp-new.py", "__pycache__/egotrack_kernels_current.step-3.py311.1.nbc",
+    assert left == [".tmp-new.py", "__pycache__/.tmp-new.sha256",
+                    "__pycache__/egotrack_kernels_current.step-3.py311.1.nbc",
                     "__pycache__/egotrack_kernels_current.step-3.py311.nbi", "__pycache__/other.cpython-311.pyc",
                     "current.json", "egotrack_kernels_current.py", "egotrack_kernels_nohead.py", "notes.txt"]
     assert cache.read_verified(folder / "current.json") == "{}"
@@ -918,7 +923,7 @@ def test_prune_refuses_an_untrusted_folder_and_the_cli_reports(tmp_path, monkeyp
     assert main(["cache"]) == 0
     assert "4 entries" in capsys.readouterr().out and (folder / "stale.json").exists()
     assert main(["cache", "--prune"]) == 0
-    assert "removed 7 file(s)" in capsys.readouterr().out and not (folder / "stale.json").exists()
+    assert "removed 8 file(s)" in capsys.readouterr().out and not (folder / "stale.json").exists()
     folder.chmod(0o777)
     try:
         with pytest.raises(cache.CacheError, match="writable by others"):

@@ -302,8 +302,8 @@ def survey(folder: str | Path | None = None, *, remove: bool = False) -> CacheSu
     entries = size = stale = stale_size = removed = 0
     stale_paths: list[Path] = []
     for path in sorted(folder.iterdir()):
-        if path.name.startswith(".tmp-") and path.is_file():
-            if time.time() - path.stat().st_mtime > _TEMP_AGE_S:
+        if _temporary(path):
+            if _abandoned(path):
                 stale_paths.append(path)
                 stale_size += _size(path)
             continue
@@ -324,12 +324,26 @@ def survey(folder: str | Path | None = None, *, remove: bool = False) -> CacheSu
             if not (folder / (path.name.split(".", 1)[0] + ".py")).exists():
                 stale_paths.append(path)
                 stale_size += _size(path)
+        for path in sorted(pycache.glob(".tmp-*")):  # the numba guard's records of killed writes
+            if _temporary(path) and _abandoned(path):
+                stale_paths.append(path)
+                stale_size += _size(path)
     if remove:
         for path in stale_paths:
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
                 removed += 1
     return CacheSurvey(folder, entries, size, stale, stale_size, removed)
+
+
+def _temporary(path: Path) -> bool:
+    """Whether *path* is a temporary file of :func:`egotrack._files.replace_atomically`."""
+    return path.name.startswith(".tmp-") and path.is_file()
+
+
+def _abandoned(path: Path) -> bool:
+    """Whether a temporary file is old enough (:data:`_TEMP_AGE_S`) to belong to a killed write."""
+    return time.time() - path.stat().st_mtime > _TEMP_AGE_S
 
 
 def prune(folder: str | Path | None = None) -> CacheSurvey:
