@@ -930,3 +930,95 @@ def test_components_are_np_stack_along_the_second_axis(n, k, rest, seed):
     np.testing.assert_array_equal(components(arrays), np.stack(arrays, axis=1))
     with pytest.raises(ValueError, match="one shape"):
         components([rng.normal(size=(n, 2, 3)), rng.normal(size=(n, 1, 3))])
+
+
+class _KimStub:
+    """What the IMM smoother's backward pass reads of an IMM: modes of any dimension, angles,
+    heading symmetries and which pairs convert."""
+
+    def __init__(self, markov, dims, angles, symmetries, identity):
+        self.n_modes, self.markov = len(dims), markov
+        mode = dataclasses.make_dataclass("Mode", ["n", "angle_indices"])
+        self.models = [mode(d, a) for d, a in zip(dims, angles, strict=True)]
+        self.symmetries, self._identity = symmetries, identity
+
+    def conversion(self, i, j):
+        return dataclasses.make_dataclass("Conv", ["identity"])(self._identity[i][j])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(3, 6), min_size=1, max_size=3), st.integers(1, 4), st.integers(2, 6),
+       st.integers(0, 2**32 - 1), st.booleans())
+def test_compiled_kim_backward_pass_is_the_numpy_form(dims, n, k, seed, dead):
+    """smooth_imm's backward recursion compiled (the numba backend's IMM) against the NumPy
+    reference, on random arrays: modes of different dimensions (padded in the compiled form),
+    headings across ±π and predictions on the other branch (the alignment of converted pairs),
+    angles, and a mode nobody can reach (zero smoothed probability: its own pair)."""
+    from egotrack.filters import imm_smoother
+
+    rng = np.random.default_rng(seed)
+    m = len(dims)
+    markov = rng.uniform(0.05, 1.0, size=(m, m))
+    mu = rng.dirichlet(np.ones(m), size=(k, n))
+    if dead and m > 1:
+        markov[:, 0] = 0.0  # mode 0 unreachable, and absent from the start
+        mu[:, :, 0] = 0.0
+        mu /= mu.sum(axis=2, keepdims=True)
+    markov /= markov.sum(axis=1, keepdims=True)
+    angles = [(0,) if rng.uniform() < 0.7 else () for _ in dims]
+    symmetries = []
+    for d, a in zip(dims, angles, strict=True):
+        sign = np.where(rng.uniform(size=d) < 0.3, -1.0, 1.0)
+        sign[0] = 1.0
+        symmetries.append((0, sign) if a and rng.uniform() < 0.7 else None)
+    identity = [[i == j or (dims[i] == dims[j] and rng.uniform() < 0.3) for j in range(m)] for i in range(m)]
+    stub = _KimStub(markov, dims, angles, symmetries, identity)
+
+    def spd(*lead, d):
+        L = rng.normal(size=(*lead, d, d))
+        return L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(d)
+
+    def states(*lead, d, a):
+        x = rng.normal(size=(*lead, d)) * 3
+        if a:
+            x[..., 0] = rng.uniform(-np.pi, np.pi, size=lead)
+        return x
+
+    xs = [states(k, n, d=d, a=a) for d, a in zip(dims, angles, strict=True)]
+    Ps = [spd(k, n, d=d) for d in dims]
+    pred = {(i, j): (states(k - 1, n, d=dims[j], a=angles[j]), spd(k - 1, n, d=dims[j]),
+                     rng.normal(size=(k - 1, n, dims[i], dims[j])) * 0.5) for i in range(m) for j in range(m)}
+    want_x, want_P, want_mu = imm_smoother._backward(stub, mu, [a.copy() for a in xs], [a.copy() for a in Ps], pred)
+    got_x, got_P, got_mu = imm_smoother._backward_compiled(stub, mu, xs, Ps, pred)
+    np.testing.assert_allclose(got_mu, want_mu, rtol=1e-12, atol=1e-15)
+    for i, d in enumerate(dims):
+        assert got_x[i].shape == (k, n, d) and got_P[i].shape == (k, n, d, d)
+        diff = got_x[i] - want_x[i]
+        for a in angles[i]:
+            diff[..., a] = wrap_angle(diff[..., a])
+        assert np.max(np.abs(diff)) < 1e-11 * max(1.0, np.abs(want_x[i]).max())
+        assert np.max(np.abs(got_P[i] - want_P[i])) < 1e-11 * np.abs(want_P[i]).max()
+        assert np.array_equal(got_P[i], np.swapaxes(got_P[i], -1, -2))
+
+
+def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():
+    """The whole smoother of an IMM of B and C (a state conversion each way, C's heading
+    symmetry): its compiled backward pass and gains against the NumPy forms."""
+    rng = np.random.default_rng(8)
+    k, n = 40, 4
+    xe, pe = ego_track(k, n, rng)
+    imm = mixed_imm()
+    sens = imm.sensor(lambda mm: sensors.relative_position(mm, 0.3))
+    z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
+    start = [initialize_paper(mm, z[0], sens.R) for mm in imm.models]
+    h = imm.run(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), np.full(k, DT), z, sens, x_ego=xe, P_ego=pe)
+    assert imm.compiled
+    got = smooth_imm(imm, h, np.full(k, DT), x_ego=xe, P_ego=pe)
+    plain = copy.copy(imm)
+    plain.compiled = False
+    want = smooth_imm(plain, h, np.full(k, DT), x_ego=xe, P_ego=pe)
+    np.testing.assert_allclose(got.mode_probabilities, want.mode_probabilities, rtol=1e-10, atol=1e-14)
+    diff = got.x - want.x
+    diff[..., 2] = wrap_angle(diff[..., 2])
+    assert np.max(np.abs(diff)) < 1e-9 * np.abs(want.x).max()
+    assert np.max(np.abs(got.P - want.P)) < 1e-9 * np.abs(want.P).max()

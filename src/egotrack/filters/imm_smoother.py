@@ -51,6 +51,7 @@ from .. import validation as check
 from .._batched_solve import solve as batched_solve
 from ..errors import InputError
 from ..geometry import wrap_angle
+from . import _kim_backward
 from .core import Gaussian, predict, symmetric
 from .imm import IMMHistory, InteractingMultipleModel
 from .mixture import align_branch, components, difference, moment_match
@@ -185,10 +186,25 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
             # the gains depend on the forward run only: one batched solve per pair for every step
             pred[i, j] = (xp.reshape(k_steps - 1, n, dims[j]), Pp.reshape(k_steps - 1, n, dims[j], dims[j]),
                           _gain(C, Pp, imm.compiled).reshape(k_steps - 1, n, dims[i], dims[j]))
-    mu_s = mu.copy()
+    xs, Ps, mu_s = (_backward_compiled if imm.compiled else _backward)(imm, mu, xs, Ps, pred)
     out_x, out_P = np.empty_like(history.x), np.empty_like(history.P)
     out_x[-1], out_P[-1] = history.x[-1], history.P[-1]
-    for k in range(k_steps - 2, -1, -1):
+    # the combined estimate row by row (rows are independent): every step but the last at once
+    modes = [Gaussian(xs[i][:-1].reshape(rows, dims[i]), Ps[i][:-1].reshape(rows, dims[i], dims[i])) for i in range(m)]
+    x_c, P_c = imm.combine(modes, mu_s[:-1].reshape(rows, m), xe, pe)
+    out_x[:-1], out_P[:-1] = x_c.reshape(out_x[:-1].shape), P_c.reshape(out_P[:-1].shape)
+    return IMMSmoothed(out_x, out_P, mu_s, tuple(xs), tuple(Ps))
+
+
+def _backward(imm: InteractingMultipleModel, mu: np.ndarray, xs: list[np.ndarray], Ps: list[np.ndarray],
+              pred: dict) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Kim's steps 2 and 3 (module docstring) backwards from the last step, in NumPy (the
+    reference): the smoothed mode estimates (written into *xs*, *Ps*, each mode's (K, N, n_i)
+    and (K, N, n_i, n_i) filtered ones) and mode probabilities (K, N, M); *pred* holds per pair
+    (i, j) the predictions x, P (K - 1, N, n_j ...) and gains (K - 1, N, n_i, n_j)."""
+    m = imm.n_modes
+    mu_s = mu.copy()
+    for k in range(mu.shape[0] - 2, -1, -1):
         U = _pair_probabilities(imm, mu[k], mu_s[k + 1])
         mu_s[k] = U.sum(axis=2)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -214,15 +230,52 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
                 cand_x.append(x_ij)
                 cand_P.append(symmetric(P_ij))
             xm, Pm = moment_match(W[:, i, :], components(cand_x), components(cand_P),
-                                  angle_indices=imm.models[i].angle_indices, symmetry=imm.symmetries[i],
-                                  compiled=imm.compiled)
+                                  angle_indices=imm.models[i].angle_indices, symmetry=imm.symmetries[i])
             new_x.append(xm)
             new_P.append(Pm)
         for i in range(m):
             xs[i][k], Ps[i][k] = new_x[i], new_P[i]
-        out_x[k], out_P[k] = imm.combine([Gaussian(xs[i][k], Ps[i][k]) for i in range(m)], mu_s[k],
-                                         xe[k * n:(k + 1) * n], pe[k * n:(k + 1) * n])
-    return IMMSmoothed(out_x, out_P, mu_s, tuple(xs), tuple(Ps))
+    return xs, Ps, mu_s
+
+
+def _backward_compiled(imm: InteractingMultipleModel, mu: np.ndarray, xs: list[np.ndarray], Ps: list[np.ndarray],
+                       pred: dict) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """:func:`_backward` in one compiled call (:mod:`._kim_backward`): the modes' arrays stacked,
+    padded to the largest state dimension."""
+    m, (k_steps, n_tracks) = imm.n_modes, mu.shape[:2]
+    dims = [mm.n for mm in imm.models]
+    n = max(dims)
+
+    def padded(arrays, lead, trail):
+        """Arrays of shapes lead + (d_a...) into one (len, *lead, n ...) array, zero beyond each."""
+        out = np.zeros((len(arrays), *lead, *([n] * trail)))
+        for a, arr in enumerate(arrays):
+            out[(a, *(slice(None),) * len(lead), *(slice(0, d) for d in arr.shape[len(lead):]))] = arr
+        return out
+
+    pairs = [(i, j) for i in range(m) for j in range(m)]
+    shape_pairs = (m, m)
+    x_pred = padded([pred[p][0] for p in pairs], (k_steps - 1, n_tracks), 1).reshape(*shape_pairs, k_steps - 1,
+                                                                                    n_tracks, n)
+    P_pred = padded([pred[p][1] for p in pairs], (k_steps - 1, n_tracks), 2).reshape(*shape_pairs, k_steps - 1,
+                                                                                    n_tracks, n, n)
+    gain = padded([pred[p][2] for p in pairs], (k_steps - 1, n_tracks), 2).reshape(*shape_pairs, k_steps - 1,
+                                                                                  n_tracks, n, n)
+    angles = np.zeros((m, n), dtype=bool)
+    ipsi = np.full(m, -1, dtype=np.int64)
+    sign = np.ones((m, n))
+    for i, mm in enumerate(imm.models):
+        angles[i, list(mm.angle_indices)] = True
+        if imm.symmetries[i] is not None:
+            ipsi[i] = imm.symmetries[i][0] % dims[i]
+            sign[i, :dims[i]] = imm.symmetries[i][1]
+    identity = np.array([[imm.conversion(i, j).identity for j in range(m)] for i in range(m)])
+    xs_s, Ps_s, mu_s = _kim_backward.backward(
+        np.ascontiguousarray(mu, dtype=float), np.ascontiguousarray(imm.markov), padded(xs, (k_steps, n_tracks), 1),
+        padded(Ps, (k_steps, n_tracks), 2), x_pred, P_pred, gain, np.array(dims, dtype=np.int64), identity, angles,
+        ipsi, sign)
+    return ([np.ascontiguousarray(xs_s[i, ..., :d]) for i, d in enumerate(dims)],
+            [np.ascontiguousarray(Ps_s[i, ..., :d, :d]) for i, d in enumerate(dims)], mu_s)
 
 
 __all__ = ["IMMSmoothed", "smooth_imm"]
