@@ -1022,3 +1022,8 @@ def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():
     diff[..., 2] = wrap_angle(diff[..., 2])
     assert np.max(np.abs(diff)) < 1e-9 * np.abs(want.x).max()
     assert np.max(np.abs(got.P - want.P)) < 1e-9 * np.abs(want.P).max()
+    # the warm-up compiles the pass for exactly the arrays smooth_imm hands over (one signature)
+    from egotrack.filters import _kim_backward
+
+    _kim_backward.prepare()
+    assert len(_kim_backward.backward.signatures) == 1

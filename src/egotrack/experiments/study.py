@@ -26,6 +26,7 @@ from ..analysis.metrics import anees_interval, canonical_heading, nees, position
 from ..analysis.observability import analyze, local_linearization, observability_matrix, observability_report
 from ..errors import InputError
 from ..filters import run_filter
+from ..filters._kim_backward import prepare as prepare_imm_smoother
 from ..filters._reset import prepare as prepare_reset
 from ..filters.imm_smoother import smooth_imm
 from ..filters.smoother import iterated_rts_smoother, rts_smoother_many
@@ -420,12 +421,14 @@ def _warm_up_task(cfg: StudyConfig, global_baseline: bool, helpers: bool = False
     """One study task on a miniature of *cfg* (one trajectory of a few steps): it builds, or loads,
     every compiled model and kernel the real tasks use, and nothing else. *helpers*: first the
     hand-written compiled loops that both halves would compile at the same time, or the IMM's
-    half on top of its heavier work (singular values, batched solves, the conversions' reset;
-    1–1.6 s each to compile): the other half then finds them in numba's cache."""
+    half on top of its heavier work (singular values, batched solves, the conversions' reset,
+    1–1.6 s each to compile, and the IMM smoother's backward pass, 2.7 s): the other half then
+    finds them in numba's cache."""
     if helpers:
         singular_values_pass()
         batched_solve_pass()
         prepare_reset()
+        prepare_imm_smoother()
     mini = replace(cfg, trajectories=1, duration_s=WARM_UP_STEPS * cfg.dt_s)
     _study_task(mini, 0, 1, 1.0, False, global_baseline)
 

@@ -114,10 +114,26 @@ def backward(mu, markov, xs, Ps, x_pred, P_pred, gain, dims, identity, angles, i
                                 s += GD[a, c] * gain[i, j, k, t, b, c]
                             cand_P[t, j, a, b] = Ps[i, k, t, a, b] + s
             # the moment match symmetrises each candidate (its covariance term is (P + Pᵀ) / 2)
-            mean, cov = _match(w, cand_x, cand_P, angles[i, :ni].copy(), ipsi[i], sign[i, :ni].copy(), ref)
+            angles_i = np.empty(ni, np.bool_)  # mode i's rows, copied by hand (no slices: numba compiles
+            sign_i = np.empty(ni)  # those slowly, and their layout would need another moment match)
+            for a in range(ni):
+                angles_i[a] = angles[i, a]
+                sign_i[a] = sign[i, a]
+            mean, cov = _match(w, cand_x, cand_P, angles_i, ipsi[i], sign_i, ref)
             for t in range(N):
                 for a in range(ni):
                     xs[i, k, t, a] = mean[t, a]
                     for b in range(ni):
                         Ps[i, k, t, a, b] = cov[t, a, b]
     return xs, Ps, mu_s
+
+
+def prepare() -> None:
+    """Compile the backward pass (or load it from numba's cache) for the arrays
+    :func:`~egotrack.filters.imm_smoother.smooth_imm` passes it: float64, int64 and bool in C
+    order, writable (it hands over copies)."""
+    m, n = 1, 1
+    backward(np.ones((2, 1, m)), np.ones((m, m)), np.zeros((m, 2, 1, n)), np.ones((m, 2, 1, n, n)),
+             np.zeros((m, m, 1, 1, n)), np.ones((m, m, 1, 1, n, n)), np.zeros((m, m, 1, 1, n, n)),
+             np.ones(m, dtype=np.int64), np.ones((m, m), dtype=np.bool_), np.zeros((m, n), dtype=np.bool_),
+             np.full(m, -1, dtype=np.int64), np.ones((m, n)))

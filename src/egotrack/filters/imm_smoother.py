@@ -270,8 +270,8 @@ def _backward_compiled(imm: InteractingMultipleModel, mu: np.ndarray, xs: list[n
             ipsi[i] = imm.symmetries[i][0] % dims[i]
             sign[i, :dims[i]] = imm.symmetries[i][1]
     identity = np.array([[imm.conversion(i, j).identity for j in range(m)] for i in range(m)])
-    xs_s, Ps_s, mu_s = _kim_backward.backward(
-        np.ascontiguousarray(mu, dtype=float), np.ascontiguousarray(imm.markov), padded(xs, (k_steps, n_tracks), 1),
+    xs_s, Ps_s, mu_s = _kim_backward.backward(  # writable copies throughout: one compiled signature (prepare)
+        np.array(mu, dtype=float), np.array(imm.markov, dtype=float), padded(xs, (k_steps, n_tracks), 1),
         padded(Ps, (k_steps, n_tracks), 2), x_pred, P_pred, gain, np.array(dims, dtype=np.int64), identity, angles,
         ipsi, sign)
     return ([np.ascontiguousarray(xs_s[i, ..., :d]) for i, d in enumerate(dims)],

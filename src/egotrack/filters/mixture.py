@@ -142,9 +142,11 @@ def _compiled_match(w, means, covs, angle_indices, symmetry, ref_index) -> tuple
     if ref.dtype.kind not in "iu":
         raise IndexError(f"reference: expected integer component indices, got {ref_index!r}")
     ipsi, sign = (-1, _NO_SIGN) if symmetry is None else (symmetry[0] % n, symmetry[1])
+    # the mask as a writable copy: the type the IMM smoother's compiled pass hands over too, so that
+    # both use one compiled specialization (a cold run compiles one fewer)
     return _moment_match.moment_match(
         full_array(w, (n_mix, k)), means, _NO_COVS if covs is None else full_array(covs, (n_mix, k, n, n)),
-        angle_mask(n, tuple(angle_indices)), ipsi, np.asarray(sign, dtype=float),
+        np.array(angle_mask(n, tuple(angle_indices))), ipsi, np.asarray(sign, dtype=float),
         full_array(ref, (n_mix,), np.intp))
 
 
