@@ -64,6 +64,12 @@ def test_a_kalman_filter_attains_the_bound_in_the_linear_case():
     d = per_run - bound
     assert abs(d.mean()) < 4 * d.std(ddof=1) / np.sqrt(N), (per_run.mean(), bound.mean())
     assert b.position_rmse() == pytest.approx(np.sqrt(b.position_mse().mean()))
+    some = np.zeros((K, N), dtype=bool)
+    some[K // 2:, :3] = True
+    assert b.position_rmse(mask=some) == pytest.approx(np.sqrt(b.position_mse()[some].mean()))
+    for bad in (some.astype(int), some[:, 0], np.zeros((K, N), dtype=bool)):  # 0/1, one per step, nothing
+        with pytest.raises(InputError, match="mask"):
+            b.position_rmse(mask=bad)
 
 
 def test_more_noise_never_lowers_the_bound():
@@ -166,7 +172,7 @@ def test_reports_carry_the_bound_the_smoother_and_anees_interval():
         assert s["smoother"][m]["rmse_m"] == d["smoother_rmse_m"]
         assert s["smoother"][m]["efficiency"] == pytest.approx(d["smoother_rmse_m"] / s["smoother_bound_rmse_m"])
     text = table(r)
-    for row in ("ANEES 95% interval", "PCRB RMSE [m]", "RMSE / PCRB", "RTS smoother RMSE [m]", "RTS RMSE / bound"):
+    for row in ("ANEES 95% interval", "bound RMSE [m]", "RMSE / bound", "RTS smoother RMSE [m]", "RTS RMSE / bound"):
         assert row in text
     assert "not modelled (paper)" in text and "RTS smoother plain" in text
 
@@ -212,3 +218,35 @@ def test_evaluate_bounds_c_along_the_labels():
         assert s["models"][m]["efficiency"] > 0 and s["smoother"][m]["efficiency"] > 0
         lo, hi = s["models"][m]["anees_95_interval"]
         assert lo < 2 < hi
+
+
+def test_for_a_nonlinear_sensor_the_bound_along_the_truth_is_not_a_lower_bound():
+    """What docs/bounds.md says the number is not: with Jacobians at the true states and the
+    covariances averaged over trajectories it lies above the Bayesian bound (matrix inversion is
+    convex), and an estimator can beat it. A static position x ~ N(0, 1) seen through z = x³ + v
+    (r = 0.01): per trajectory the bound is 1 / (1 + 9 x⁴ / r), its average about 0.16; the exact
+    posterior mean (on a grid) has a mean square error about 0.04, and the Van Trees bound
+    (expectation inside) is 1 / (1 + 27 / r) = 3.7e-4."""
+    from egotrack.filters import global_ekf
+    from egotrack.sensors import compile_sensor
+    from egotrack.symbolic.models import WHITE_NOISE_JERK
+
+    r, n = 0.01, 4000
+    xs, _ = WHITE_NOISE_JERK.symbols()
+    sensor = compile_sensor("cubic", ("c", "y"), [xs[0] ** 3, xs[1]], list(xs), [], np.diag([r, 1.0]))
+    ekf = global_ekf(WHITE_NOISE_JERK, V=np.zeros((2, 2)))  # no process noise: the position stays
+    rng = np.random.default_rng(0)
+    x0 = np.zeros((n, 6))
+    x0[:, :2] = rng.normal(size=(n, 2))
+    b = pcrb(ekf, np.stack([x0, x0]), 0.04, sensor, np.diag([1.0, 1.0, 1e-12, 1e-12, 1e-12, 1e-12]),
+             smoother=False)
+    per_trajectory = b.P[1, :, 0, 0]
+    np.testing.assert_allclose(per_trajectory, 1 / (1 + 9 * x0[:, 0] ** 4 / r), rtol=1e-9)
+    z = x0[:, 0] ** 3 + rng.normal(size=n) * np.sqrt(r)
+    grid = np.linspace(-6, 6, 6001)
+    log_w = -0.5 * grid[None] ** 2 - 0.5 * (z[:, None] - grid[None] ** 3) ** 2 / r
+    w = np.exp(log_w - log_w.max(axis=1, keepdims=True))
+    mmse = np.mean((w @ grid / w.sum(axis=1) - x0[:, 0]) ** 2)
+    assert 0.03 < mmse < 0.05 and 0.14 < per_trajectory.mean() < 0.18
+    assert mmse < 0.4 * per_trajectory.mean()  # beaten by a factor of four
+    assert 1 / (1 + 27 / r) < mmse  # the Bayesian bound holds

@@ -1,4 +1,6 @@
-"""The posterior Cramér–Rao bound (PCRB) of relative tracking from a moving, uncertain ego.
+"""The bound of relative tracking from a moving, uncertain ego: the error covariance of the filter
+linearised along the true trajectory (the posterior Cramér–Rao bound, PCRB, of a linear-Gaussian
+model; for a nonlinear one an approximation of it, not a guaranteed lower bound: see below).
 
 For x_{k+1} = F(x_k) + w_k, z_k = h(x_k) + v_k the PCRB (Tichavský, Muravchik, Nehorai 1998)
 propagates the information J_k by
@@ -18,17 +20,22 @@ covariance form (Bergman 1999, sec. 4.2), which needs no inverse of Q:
 
 (computed here in Joseph form, by the filter's own equations, :mod:`egotrack.filters.core`, in
 :func:`egotrack.filters.smoother.linearized_pass` with zero innovations).
-It is the covariance an EKF would report if it were linearised at the truth: exact for a
-linear-Gaussian system, and for a nonlinear one the bound along the trajectory that the
-Monte Carlo average over trajectories turns into the study's bound. Q_k comes from the filter
+It is the covariance an EKF would report if it were linearised at the truth: the PCRB exactly
+for a linear-Gaussian system. For a nonlinear one it is not Tichavský's PCRB, whose expectations
+sit inside the information recursion: averaging these per-trajectory covariances over
+trajectories gives at least the inverse of the averaged information (matrix inversion is
+convex), and the information in Q's dependence on the state is left out, so an estimator can do
+better than the average (``tests/test_bounds.py`` has one: a cubic sensor, beaten fourfold by
+the posterior mean). It is a reference, tight where the noise is small against the curvature
+(the study's filters reach it), not a floor. Q_k comes from the filter
 it is given, evaluated at the truth — B P_ego B^T with the ego estimate's covariance (the ego
 estimate's error enters as white input noise, as the paper's decoupled ego estimator assumes),
 G V G^T with the true noise, and any ``extra_noise`` (the study's heading perturbation,
 :mod:`egotrack.filters.perturbation`). The prior is the covariance at step 0.
 
 The non-causal (smoother) bound is the Rauch-Tung-Striebel covariance recursion along the same
-truth (:func:`egotrack.filters.smoother.rts_backward`): the bound of any estimator that uses
-all K measurements. It is never above the causal bound.
+truth (:func:`egotrack.filters.smoother.rts_backward`), the same kind of reference for
+estimators that use all K measurements. It is never above the causal bound.
 """
 
 from __future__ import annotations
@@ -47,7 +54,8 @@ from ..sensors import Sensor
 
 @dataclass(frozen=True)
 class Bound:
-    """The PCRB along K steps of N true trajectories.
+    """The bound along K steps of N true trajectories (the PCRB of a linear-Gaussian model; the
+    module docstring says what it is for a nonlinear one).
 
     ``P`` (K, N, n, n): the causal (filtering) bound; ``P_pred`` (K - 1, N, n, n): the predicted
     bound of each step (row k: step k + 1); ``P_smooth`` (K, N, n, n) or None: the smoother
@@ -67,10 +75,23 @@ class Bound:
         return P[..., i, i] + P[..., j, j]
 
     def position_rmse(self, smoothed: bool = False, mask=None) -> float:
-        """sqrt of the mean of :meth:`position_mse` over all steps (or those where *mask* (K, N) is
-        True): the bound on the study's RMSE = sqrt(av_jk Delta_jk^2)."""
+        """sqrt of the mean of :meth:`position_mse` over all steps (or those where *mask*, (K, N)
+        bool, is True): the bound on the study's RMSE = sqrt(av_jk Delta_jk^2).
+
+        Raises
+        ------
+        InputError
+            If *mask* is not a (K, N) boolean array or selects nothing."""
         mse = self.position_mse(smoothed)
-        return float(np.sqrt(np.mean(mse if mask is None else mse[np.asarray(mask, dtype=bool)])))
+        if mask is None:
+            return float(np.sqrt(np.mean(mse)))
+        m = np.asarray(mask)
+        if m.dtype != bool or m.shape != mse.shape:
+            raise InputError(f"mask: expected a boolean array of shape {mse.shape} (steps, trajectories), "
+                             f"got {m.dtype} {m.shape}")
+        if not m.any():
+            raise InputError("mask: selects no step")
+        return float(np.sqrt(np.mean(mse[m])))
 
 
 def _position(names) -> tuple[int, int]:
@@ -82,8 +103,9 @@ def _position(names) -> tuple[int, int]:
 
 def pcrb(ekf: ExtendedKalmanFilter, truth, dt, sensor: Sensor, P0, *, x_ego=None, P_ego=None, mask=None,
          smoother: bool = True, state_names=None) -> Bound:
-    """The posterior Cramér–Rao bound along true trajectories (covariance form, see the module
-    docstring), batched over trajectories.
+    """The error covariance of *ekf* linearised along true trajectories, batched over them: the
+    posterior Cramér–Rao bound for a linear-Gaussian model (covariance form), for a nonlinear one
+    a reference that an estimator may beat (module docstring).
 
     Parameters
     ----------

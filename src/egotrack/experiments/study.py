@@ -141,7 +141,7 @@ def noise_model(cfg: StudyConfig, jerk_noise: float) -> NoiseModel:
 
 
 def _bound(cfg: StudyConfig, traj, z: np.ndarray, R: np.ndarray, P_ego: np.ndarray) -> dict:
-    """The position MSE bounds (n, K) along the truth, causal PCRB and smoother bound, of the
+    """The position MSE bounds (n, K) along the truth, causal and smoother bound (docs/bounds.md), of the
     :data:`~.setup.BOUND_MODEL` with the scenario's noise and heading perturbation."""
     m, ekf, sensor = relative_filter(BOUND_MODEL, "exact", scenario_noise(cfg.scenario), cfg.sensors.position_std_m)
     b = pcrb(ekf, _relative_truth(m, traj), cfg.dt_s, sensor, initial_estimate(m, z[0], R).P, x_ego=traj.ego,
@@ -328,7 +328,7 @@ class StudyResult:
         return anees_interval([K] * J, _state_dimension(model))
 
     def _bound_metrics(self, variant: str, model: str) -> dict:
-        """ANEES's 95 % interval, the PCRB and efficiency = RMSE / PCRB RMSE, and the smoother's
+        """ANEES's 95 % interval, the bound and efficiency = RMSE / bound RMSE, and the smoother's
         RMSE, ANEES and RMSE over the smoother bound (``smoother_*``)."""
         key = f"{variant}/{model}"
         lo, hi = self.anees_interval(variant, model)

@@ -43,7 +43,7 @@ def table(result: StudyResult) -> str:
             rows.append(("|G| max", "gramian_det_max", hi, ".2e"))
             rows.append(("poorly observable", "poorly_observable_fraction", None, ".1%"))
         rows += [("ANEES 95% interval", "anees_95_interval", None, ".2f"),
-                 ("PCRB RMSE [m]", "pcrb_rmse_m", None, ".2f"), ("RMSE / PCRB", "efficiency", None, ".2f"),
+                 ("bound RMSE [m]", "pcrb_rmse_m", None, ".2f"), ("RMSE / bound", "efficiency", None, ".2f"),
                  ("RTS smoother RMSE [m]", "smoother_rmse_m", None, ".2f"),
                  ("RTS RMSE / bound", "smoother_efficiency", None, ".2f"), ("RTS ANEES", "smoother_anees", None, ".1f")]
         for i, (label, key, paper, spec) in enumerate(rows):
@@ -54,8 +54,9 @@ def table(result: StudyResult) -> str:
                  f"jerk noise {result.jerk_noise:.0f} m^2/s^6; paper: ~325)")
     if result.bound:
         its = n.filters.smoother_iterations
-        lines.append(f"(bounds along the truth, model {BOUND_MODEL} exact with the scenario's noise and heading "
-                     f"perturbation: PCRB RMSE {summary['pcrb_rmse_m']:.3f} m, smoother bound "
+        lines.append(f"(bounds: model {BOUND_MODEL} exact with the scenario's noise and heading perturbation, "
+                     f"linearised along the truth, the PCRB for a linear-Gaussian model and not a guaranteed "
+                     f"lower bound here: RMSE {summary['pcrb_rmse_m']:.3f} m, smoother bound "
                      f"{summary['smoother_bound_rmse_m']:.3f} m; filters' heading perturbation "
                      f"{'modelled' if n.filters.matched_perturbation else 'not modelled (paper)'}; RTS smoother "
                      f"{f'iterated {its}x' if its else 'plain'}; ANEES interval: "

@@ -222,7 +222,7 @@ class EvaluationResult:
                          f"{f(r.get('efficiency'), '.2f'):>12}")
         if self.bound:
             iv = s["models"][self.config.models[0]].get("anees_95_interval") or [float("nan")] * 2
-            lines.append(f"  bound of {BOUND_MODEL}'s noise model along the labels: PCRB RMSE "
+            lines.append(f"  bound of {BOUND_MODEL}'s noise model linearised along the labels: RMSE "
                          f"{f(s['pcrb_rmse_m'])} m, smoother bound {f(s['smoother_bound_rmse_m'])} m (rows 'RTS': "
                          f"RMSE / smoother bound); ANEES(p) 95% interval "
                          f"[{iv[0]:.2f}, {iv[1]:.2f}] ({len(self.ids)} tracks of unequal length, 2 dof each)")
