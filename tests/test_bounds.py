@@ -143,6 +143,14 @@ def test_bad_arguments_are_named():
         pcrb(ekf, x, DT, sensor, P0, x_ego=xe[:, :1], P_ego=p_ego)
     with pytest.raises(InputError, match="ego estimate"):
         pcrb(ekf, x, DT, sensor, P0)
+    indefinite = p_ego.copy()
+    indefinite[2, 1, 3, 3] = -1.0  # named by step and track, not by the flattened row (5)
+    with pytest.raises(InputError, match="P_ego.*step 2, track 1"):
+        pcrb(ekf, x, DT, sensor, P0, x_ego=xe, P_ego=indefinite)
+    far = xe.copy()
+    far[4, 0, 1] = np.inf
+    with pytest.raises(InputError, match="x_ego.*step 4, track 0"):
+        pcrb(ekf, x, DT, sensor, P0, x_ego=far, P_ego=p_ego)
     with pytest.raises(InputError, match="ExtendedKalmanFilter"):
         pcrb(None, x, DT, sensor, P0, **ok)
     b = pcrb(ekf, x, DT, sensor, P0, smoother=False, **ok)
@@ -250,3 +258,5 @@ def test_for_a_nonlinear_sensor_the_bound_along_the_truth_is_not_a_lower_bound()
     assert 0.03 < mmse < 0.05 and 0.14 < per_trajectory.mean() < 0.18
     assert mmse < 0.4 * per_trajectory.mean()  # beaten by a factor of four
     assert 1 / (1 + 27 / r) < mmse  # the Bayesian bound holds
+    with pytest.raises(InputError, match="no ego"):  # a global model's filter has no use for one
+        pcrb(ekf, np.stack([x0, x0]), 0.04, sensor, np.eye(6), x_ego=np.zeros((2, n, 6)))

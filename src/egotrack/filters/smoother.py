@@ -284,9 +284,12 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     masks = np.ones((K, N), dtype=bool) if mask is None else np.asarray(mask)
     if masks.shape != (K, N) or masks.dtype != bool:
         raise InputError(f"mask: expected a boolean array of shape ({K}, {N}), got {masks.dtype} {masks.shape}")
-    xe, pe = _per_step("x_ego", x_ego, K, N), _per_step("P_ego", P_ego, K, N)
-    xe = None if xe is None else xe.reshape(K * N, -1)
-    pe = None if pe is None else pe.reshape(K * N, *pe.shape[2:])
+    n_ego = ekf.process.n_ego
+    if n_ego == 0 and (x_ego is not None or P_ego is not None):
+        raise InputError("x_ego, P_ego: this filter's process takes no ego state (a global model); pass neither")
+    # checked per step and track here, so that a fault is named by both (the flattened rows below are not)
+    xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, n_ego, K, N).reshape(K * N, n_ego)
+    pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, n_ego, K, N).reshape(K * N, n_ego, n_ego)
     start = ekf.check_state(initial)
     if start.n_tracks != N:
         raise InputError(f"initial: {start.n_tracks} tracks, but nominal has {N}")
