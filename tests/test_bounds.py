@@ -260,3 +260,6 @@ def test_for_a_nonlinear_sensor_the_bound_along_the_truth_is_not_a_lower_bound()
     assert 1 / (1 + 27 / r) < mmse  # the Bayesian bound holds
     with pytest.raises(InputError, match="no ego"):  # a global model's filter has no use for one
         pcrb(ekf, np.stack([x0, x0]), 0.04, sensor, np.eye(6), x_ego=np.zeros((2, n, 6)))
+    empty = pcrb(ekf, np.stack([x0, x0]), 0.04, sensor, np.diag([1.0, 1.0, 1e-12, 1e-12, 1e-12, 1e-12]),
+                 x_ego=np.zeros((2, n, 0)), P_ego=np.zeros((2, n, 0, 0)), smoother=False)  # an empty one, as run_filter
+    np.testing.assert_array_equal(empty.P, b.P)

@@ -948,12 +948,13 @@ class _KimStub:
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.integers(3, 6), min_size=1, max_size=3), st.integers(1, 4), st.integers(2, 6),
-       st.integers(0, 2**32 - 1), st.booleans())
-def test_compiled_kim_backward_pass_is_the_numpy_form(dims, n, k, seed, dead):
+       st.integers(0, 2**32 - 1), st.booleans(), st.booleans())
+def test_compiled_kim_backward_pass_is_the_numpy_form(dims, n, k, seed, dead, nan):
     """smooth_imm's backward recursion compiled (the numba backend's IMM) against the NumPy
     reference, on random arrays: modes of different dimensions (padded in the compiled form),
-    headings across ±π and predictions on the other branch (the alignment of converted pairs),
-    angles, and a mode nobody can reach (zero smoothed probability: its own pair)."""
+    headings across ±π (at C's index 2 where the mode has one) and predictions on the other
+    branch (the alignment of converted pairs), a mode nobody can reach (zero smoothed
+    probability: its own pair), and non-finite entries (the same NaN where the NumPy form has one)."""
     from egotrack.filters import imm_smoother
 
     rng = np.random.default_rng(seed)
@@ -965,12 +966,12 @@ def test_compiled_kim_backward_pass_is_the_numpy_form(dims, n, k, seed, dead):
         mu[:, :, 0] = 0.0
         mu /= mu.sum(axis=2, keepdims=True)
     markov /= markov.sum(axis=1, keepdims=True)
-    angles = [(0,) if rng.uniform() < 0.7 else () for _ in dims]
+    angles = [(2,) if rng.uniform() < 0.7 else () for _ in dims]
     symmetries = []
     for d, a in zip(dims, angles, strict=True):
         sign = np.where(rng.uniform(size=d) < 0.3, -1.0, 1.0)
-        sign[0] = 1.0
-        symmetries.append((0, sign) if a and rng.uniform() < 0.7 else None)
+        sign[2] = 1.0
+        symmetries.append((2, sign) if a and rng.uniform() < 0.7 else None)
     identity = [[i == j or (dims[i] == dims[j] and rng.uniform() < 0.3) for j in range(m)] for i in range(m)]
     stub = _KimStub(markov, dims, angles, symmetries, identity)
 
@@ -981,24 +982,68 @@ def test_compiled_kim_backward_pass_is_the_numpy_form(dims, n, k, seed, dead):
     def states(*lead, d, a):
         x = rng.normal(size=(*lead, d)) * 3
         if a:
-            x[..., 0] = rng.uniform(-np.pi, np.pi, size=lead)
+            x[..., 2] = rng.uniform(-np.pi, np.pi, size=lead)
         return x
 
     xs = [states(k, n, d=d, a=a) for d, a in zip(dims, angles, strict=True)]
     Ps = [spd(k, n, d=d) for d in dims]
     pred = {(i, j): (states(k - 1, n, d=dims[j], a=angles[j]), spd(k - 1, n, d=dims[j]),
                      rng.normal(size=(k - 1, n, dims[i], dims[j])) * 0.5) for i in range(m) for j in range(m)}
-    want_x, want_P, want_mu = imm_smoother._backward(stub, mu, [a.copy() for a in xs], [a.copy() for a in Ps], pred)
+    if nan:  # a track of the filter's history, and a gain, that are not finite
+        xs[-1][k - 1, n - 1, 0] = np.nan
+        pred[0, m - 1][2][0, 0, 0, 0] = np.inf
+        mu[k // 2, 0] = np.nan
+    with np.errstate(invalid="ignore"):  # inf - inf in the NumPy form's differences
+        want_x, want_P, want_mu = imm_smoother._backward(stub, mu, [a.copy() for a in xs], [a.copy() for a in Ps],
+                                                         pred)
     got_x, got_P, got_mu = imm_smoother._backward_compiled(stub, mu, xs, Ps, pred)
-    np.testing.assert_allclose(got_mu, want_mu, rtol=1e-12, atol=1e-15)
-    for i, d in enumerate(dims):
-        assert got_x[i].shape == (k, n, d) and got_P[i].shape == (k, n, d, d)
-        diff = got_x[i] - want_x[i]
-        for a in angles[i]:
-            diff[..., a] = wrap_angle(diff[..., a])
-        assert np.max(np.abs(diff)) < 1e-11 * max(1.0, np.abs(want_x[i]).max())
-        assert np.max(np.abs(got_P[i] - want_P[i])) < 1e-11 * np.abs(want_P[i]).max()
-        assert np.array_equal(got_P[i], np.swapaxes(got_P[i], -1, -2))
+
+    def close(got, want, angle_indices=()):
+        assert got.shape == want.shape
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        ok = np.isfinite(want)
+        assert np.array_equal(got[~ok & ~np.isnan(want)], want[~ok & ~np.isnan(want)])  # the same infinities
+        d = got - want
+        for a in angle_indices:
+            d[..., a] = wrap_angle(d[..., a])
+        scale = max(1.0, np.abs(want[ok]).max()) if ok.any() else 1.0
+        assert np.all(np.abs(d[ok]) < 1e-11 * scale)
+
+    close(got_mu, want_mu)
+    for i in range(m):
+        close(got_x[i], want_x[i], angles[i])
+        close(got_P[i], want_P[i])
+        assert np.array_equal(got_P[i], np.swapaxes(got_P[i], -1, -2), equal_nan=True)
+
+
+def test_imm_smoother_combines_each_step_with_its_own_ego():
+    """The combined smoothed estimate, formed for all steps in one call, against the combination
+    of the smoother's own mode estimates step by step with that step's ego, on an IMM of A and C
+    (whose conversions depend on the ego), with dropouts."""
+    rng = np.random.default_rng(12)
+    k, n = 25, 3
+    xe, pe = ego_track(k, n, rng)
+    A = et.relative_model("A")
+    imm = InteractingMultipleModel([relative_ekf(A, np.diag([30.0, 30.0, *np.diag(V_EGO)])), c_filter()],
+                                   [[0.95, 0.05], [0.05, 0.95]], output=1)
+    assert imm.conversion(0, 1).needs_ego
+    sens = imm.sensor(lambda mm: sensors.relative_position(mm, 0.3))
+    z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
+    mask = rng.uniform(size=(k, n)) > 0.25
+    mask[0] = True
+    z[~mask] = np.nan
+    start = [initialize_paper(mm, z[0], sens.R) for mm in imm.models]
+    h = imm.run(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), np.full(k, DT), z, sens, x_ego=xe, P_ego=pe,
+                mask=mask)
+    s = smooth_imm(imm, h, np.full(k, DT), x_ego=xe, P_ego=pe)
+    for step in range(k - 1):
+        x, P = imm.combine([Gaussian(s.mode_x[i][step], s.mode_cov[i][step]) for i in range(2)],
+                           s.mode_probabilities[step], xe[step], pe[step])
+        d = x - s.x[step]
+        d[:, 2] = wrap_angle(d[:, 2])
+        assert np.max(np.abs(d)) < 1e-12 * np.abs(x).max(), step
+        assert np.max(np.abs(P - s.P[step])) < 1e-12 * np.abs(P).max(), step
+    np.testing.assert_array_equal(s.x[-1], h.x[-1])
 
 
 def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():

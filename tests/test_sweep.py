@@ -139,7 +139,7 @@ def test_pool_workers_freeze_what_they_inherit():
     before = gc.get_freeze_count()
     with task_pool(None, 2) as pool:
         counts = map_tasks(gc.get_freeze_count, [()] * 2, executor=pool)
-    assert min(counts) > 10_000  # egotrack's imports alone leave hundreds of thousands of objects
+    assert min(counts) > 10_000  # measured: about 90 000 in a forked worker, 13 000 in a spawned one
     assert gc.get_freeze_count() == before
 
 

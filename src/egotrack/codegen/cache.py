@@ -342,8 +342,12 @@ def _temporary(path: Path) -> bool:
 
 
 def _abandoned(path: Path) -> bool:
-    """Whether a temporary file is old enough (:data:`_TEMP_AGE_S`) to belong to a killed write."""
-    return time.time() - path.stat().st_mtime > _TEMP_AGE_S
+    """Whether a temporary file is old enough (:data:`_TEMP_AGE_S`) to belong to a killed write
+    (one that a finishing write renamed away meanwhile is not)."""
+    try:
+        return time.time() - path.stat().st_mtime > _TEMP_AGE_S
+    except FileNotFoundError:
+        return False
 
 
 def prune(folder: str | Path | None = None) -> CacheSurvey:

@@ -265,7 +265,7 @@ def _backward_compiled(imm: InteractingMultipleModel, mu: np.ndarray, xs: list[n
     ipsi = np.full(m, -1, dtype=np.int64)
     sign = np.ones((m, n))
     for i, mm in enumerate(imm.models):
-        angles[i, list(mm.angle_indices)] = True
+        angles[i, [a % dims[i] for a in mm.angle_indices]] = True  # within the mode's own columns
         if imm.symmetries[i] is not None:
             ipsi[i] = imm.symmetries[i][0] % dims[i]
             sign[i, :dims[i]] = imm.symmetries[i][1]

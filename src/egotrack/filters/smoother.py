@@ -285,8 +285,10 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     if masks.shape != (K, N) or masks.dtype != bool:
         raise InputError(f"mask: expected a boolean array of shape ({K}, {N}), got {masks.dtype} {masks.shape}")
     n_ego = ekf.process.n_ego
-    if n_ego == 0 and (x_ego is not None or P_ego is not None):
-        raise InputError("x_ego, P_ego: this filter's process takes no ego state (a global model); pass neither")
+    if n_ego == 0:  # a global model: no ego, or an empty one (as run_filter takes)
+        if (x_ego is not None and np.size(x_ego)) or (P_ego is not None and np.size(P_ego)):
+            raise InputError("x_ego, P_ego: this filter's process takes no ego state (a global model); pass neither")
+        x_ego = P_ego = None
     # checked per step and track here, so that a fault is named by both (the flattened rows below are not)
     xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, n_ego, K, N).reshape(K * N, n_ego)
     pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, n_ego, K, N).reshape(K * N, n_ego, n_ego)
