@@ -254,3 +254,35 @@ def test_compiled_backward_recursion_is_the_numpy_form(K, N, seed, means):
         shared = (P, P_pred[:, :1], A[:, :1], x, None if x_pred is None else x_pred[:, :1], angles)
         want, got = rts_backward(*shared), rts_backward(*shared, compiled=True)
         assert np.allclose(got[1], want[1], rtol=1e-11, atol=1e-11 * max(1.0, np.abs(want[1]).max()))
+
+
+def test_a_global_models_smoother_refuses_an_ego_and_names_ego_faults_by_step_and_track():
+    """rts_smoother and the linearised pass check the ego per step and track (a fault names
+    both), and a global model's filter, which has no use for an ego, refuses one (an empty one,
+    as run_filter takes, goes through)."""
+    from egotrack.filters import global_ekf
+    from egotrack.sensors import compile_sensor
+    from egotrack.symbolic.models import WHITE_NOISE_JERK
+
+    xs, _ = WHITE_NOISE_JERK.symbols()
+    sensor = compile_sensor("position", ("x", "y"), [xs[0], xs[1]], list(xs), [], 0.09 * np.eye(2))
+    ekf = global_ekf(WHITE_NOISE_JERK, V=np.eye(2))
+    k, n = 4, 3
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(k, n, 2))
+    dt = np.full(k, DT)
+    hist = run_filter(ekf, Gaussian(np.zeros((n, 6)), np.broadcast_to(np.eye(6), (n, 6, 6)).copy()), dt, z, sensor)
+    with pytest.raises(InputError, match="no ego"):
+        rts_smoother(ekf, hist, DT, x_ego=np.zeros((k, n, 6)))
+    plain = rts_smoother(ekf, hist, DT)
+    empty = rts_smoother(ekf, hist, DT, x_ego=np.zeros((k, n, 0)), P_ego=np.zeros((k, n, 0, 0)))
+    np.testing.assert_array_equal(empty.x, plain.x)
+    model, V, xe, _, rel_sensor, zr, mask, P0 = linear_case("B", k, n, seed=2)
+    rel = relative_ekf(model, V)
+    start = Gaussian(np.zeros((n, 6)), np.broadcast_to(P0, (n, 6, 6)).copy())
+    p_ego = np.zeros((k, n, 6, 6))
+    h = run_filter(rel, start, dt, zr, rel_sensor, x_ego=xe, P_ego=p_ego, mask=mask)
+    bad = p_ego.copy()
+    bad[1, 2, 0, 0] = -1.0
+    with pytest.raises(InputError, match="P_ego.*step 1, track 2"):
+        rts_smoother(rel, h, DT, x_ego=xe, P_ego=bad)

@@ -114,13 +114,18 @@ def step_grid(dt, K: int, N: int) -> np.ndarray:
     return np.broadcast_to(dts if dts.ndim == 2 else dts.reshape((K, 1) if dts.ndim else ()), (K, N))
 
 
-def _per_step(name: str, value, K: int, N: int, width: int | None = None) -> np.ndarray | None:
-    if value is None:
-        return None
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim < 3 or arr.shape[:2] != (K, N) or (width is not None and arr.shape[2] != width):
-        raise InputError(f"{name}: expected one entry per step and track, shape ({K}, {N}, ...), got {arr.shape}")
-    return arr
+def _egos(ekf: ExtendedKalmanFilter, x_ego, P_ego, K: int, N: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """x_ego (K·N, n_ego) and P_ego (K·N, n_ego, n_ego) flattened step by step, each checked per
+    step and track first (so that a fault names both, not a flattened row); None where not given.
+    A global model's filter takes none (or an empty one, as ``run_filter`` does)."""
+    n_ego = ekf.process.n_ego
+    if n_ego == 0:
+        if (x_ego is not None and np.size(x_ego)) or (P_ego is not None and np.size(P_ego)):
+            raise InputError("x_ego, P_ego: this filter's process takes no ego state (a global model); pass neither")
+        return None, None
+    xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, n_ego, K, N).reshape(K * N, n_ego)
+    pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, n_ego, K, N).reshape(K * N, n_ego, n_ego)
+    return xe, pe
 
 
 def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
@@ -135,14 +140,13 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
                          f"got {x.shape} and {P.shape}")
     K, N, n = x.shape
     steps = step_grid(dt, K, N)
-    xe, pe = _per_step("x_ego", x_ego, K, N), _per_step("P_ego", P_ego, K, N)
+    xe, pe = _egos(ekf, x_ego, P_ego, K, N)
     if K < 2:
         return x, P, x[:0], P[:0], P[:0]
     m = (K - 1) * N
     h = check.steps("dt", steps[1:].reshape(m), m)
     flat = check.batch("history.x", x[:-1].reshape(m, n), n)
-    F, A, Q = ekf.process.terms(flat, h, None if xe is None else xe[:-1].reshape(m, -1),
-                                None if pe is None else pe[:-1].reshape(m, *pe.shape[2:]))
+    F, A, Q = ekf.process.terms(flat, h, None if xe is None else xe[:m], None if pe is None else pe[:m])
     pred = predict(F, A, P[:-1].reshape(m, n, n), Q, ekf.angle_indices)
     return x, P, pred.x.reshape(K - 1, N, n), pred.P.reshape(K - 1, N, n, n), A.reshape(K - 1, N, n, n)
 
@@ -284,14 +288,7 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     masks = np.ones((K, N), dtype=bool) if mask is None else np.asarray(mask)
     if masks.shape != (K, N) or masks.dtype != bool:
         raise InputError(f"mask: expected a boolean array of shape ({K}, {N}), got {masks.dtype} {masks.shape}")
-    n_ego = ekf.process.n_ego
-    if n_ego == 0:  # a global model: no ego, or an empty one (as run_filter takes)
-        if (x_ego is not None and np.size(x_ego)) or (P_ego is not None and np.size(P_ego)):
-            raise InputError("x_ego, P_ego: this filter's process takes no ego state (a global model); pass neither")
-        x_ego = P_ego = None
-    # checked per step and track here, so that a fault is named by both (the flattened rows below are not)
-    xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, n_ego, K, N).reshape(K * N, n_ego)
-    pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, n_ego, K, N).reshape(K * N, n_ego, n_ego)
+    xe, pe = _egos(ekf, x_ego, P_ego, K, N)
     start = ekf.check_state(initial)
     if start.n_tracks != N:
         raise InputError(f"initial: {start.n_tracks} tracks, but nominal has {N}")
