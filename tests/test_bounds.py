@@ -153,6 +153,8 @@ def test_bad_arguments_are_named():
         pcrb(ekf, x, DT, sensor, P0, x_ego=far, P_ego=p_ego)
     with pytest.raises(InputError, match="ExtendedKalmanFilter"):
         pcrb(None, x, DT, sensor, P0, **ok)
+    with pytest.raises(InputError, match="state_names"):
+        pcrb(ekf, x, DT, sensor, P0, state_names=("x", "y"), **ok)
     b = pcrb(ekf, x, DT, sensor, P0, smoother=False, **ok)
     with pytest.raises(InputError, match="smoother=False"):
         b.position_mse(smoothed=True)
