@@ -1057,10 +1057,9 @@ def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():
     z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
     start = [initialize_paper(mm, z[0], sens.R) for mm in imm.models]
     h = imm.run(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), np.full(k, DT), z, sens, x_ego=xe, P_ego=pe)
-    assert imm.compiled
-    got = smooth_imm(imm, h, np.full(k, DT), x_ego=xe, P_ego=pe)
-    plain = copy.copy(imm)
-    plain.compiled = False
+    fast, plain = copy.copy(imm), copy.copy(imm)  # the compiled passes run whatever the models' backend
+    fast.compiled, plain.compiled = True, False
+    got = smooth_imm(fast, h, np.full(k, DT), x_ego=xe, P_ego=pe)
     want = smooth_imm(plain, h, np.full(k, DT), x_ego=xe, P_ego=pe)
     np.testing.assert_allclose(got.mode_probabilities, want.mode_probabilities, rtol=1e-10, atol=1e-14)
     diff = got.x - want.x
