@@ -93,7 +93,7 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     objects copied from this process (SymPy's and numba's, hundreds of thousands) move to the
     collector's permanent generation, so its full collections in the worker neither walk them nor
     write to them, which would copy their memory pages one by one. This process's own collector is
-    left as it is. A warm ``egotrack reproduce`` gains about 0.5 s (docs/study.md).
+    left as it is. A warm ``egotrack reproduce`` spends about 0.9 s less CPU (docs/study.md).
 
     Parameters
     ----------
