@@ -37,8 +37,10 @@ probabilities stay near the filtered ones; the smoothed means do not suffer from
 (or identical modes) it is the EKF's RTS smoother exactly. Where mode i's prediction was
 converted into mode j's state space, x_{k+1|K}^j is first taken to its heading branch
 (:func:`egotrack.filters.mixture.align_branch`). The forward predictions of all steps
-are computed in one batched call per pair (they depend only on the filtered estimates); only the
-backward recursion loops over steps.
+are computed in one batched call per pair (they depend only on the filtered estimates), the
+combined estimates in one call after the recursion; only the backward recursion loops over steps,
+in one compiled call for an IMM on the numba backend (:mod:`._kim_backward`; the NumPy loop,
+``_backward``, is the reference).
 """
 
 from __future__ import annotations
