@@ -30,7 +30,7 @@ from .._batched_solve import solve as batched_solve
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _rts_backward
-from .core import Gaussian, full_array, predict, symmetric, update
+from .core import Gaussian, full_array, predict, symmetric, trusted, update
 from .ekf import ExtendedKalmanFilter
 from .mixture import difference
 from .run import History, run_filter
@@ -128,6 +128,15 @@ def _egos(ekf: ExtendedKalmanFilter, x_ego, P_ego, K: int, N: int) -> tuple[np.n
     return xe, pe
 
 
+def _ego_rows(xe: np.ndarray | None, pe: np.ndarray | None, rows: int):
+    """The first *rows* of the ego arrays :func:`_egos` checked, as the filter's calls take them:
+    one trusted Gaussian where both are given (so that they are not checked once more), else the
+    arrays themselves (None where not given)."""
+    if xe is not None and pe is not None:
+        return trusted(xe[:rows], pe[:rows]), None
+    return (None if xe is None else xe[:rows]), (None if pe is None else pe[:rows])
+
+
 def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
     """(x, P, x_pred, P_pred, A) of one forward pass: the filter's own predictions, in one batched call."""
     if not isinstance(ekf, ExtendedKalmanFilter):
@@ -146,7 +155,7 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
     m = (K - 1) * N
     h = check.steps("dt", steps[1:].reshape(m), m)
     flat = check.batch("history.x", x[:-1].reshape(m, n), n)
-    F, A, Q = ekf.process.terms(flat, h, None if xe is None else xe[:m], None if pe is None else pe[:m])
+    F, A, Q = ekf.process.terms(flat, h, *_ego_rows(xe, pe, m))
     pred = predict(F, A, P[:-1].reshape(m, n, n), Q, ekf.angle_indices)
     return x, P, pred.x.reshape(K - 1, N, n), pred.P.reshape(K - 1, N, n, n), A.reshape(K - 1, N, n, n)
 
@@ -292,7 +301,7 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     start = ekf.check_state(initial)
     if start.n_tracks != N:
         raise InputError(f"initial: {start.n_tracks} tracks, but nominal has {N}")
-    meas = ekf.predict_measurement(Gaussian(flat, np.zeros((K * N, n, n))), sensor, xe, pe)
+    meas = ekf.predict_measurement(Gaussian(flat, np.zeros((K * N, n, n))), sensor, *_ego_rows(xe, pe, K * N))
     hz = meas.z.reshape(K, N, -1)
     H = meas.H.reshape(K, N, -1, n)
     R = meas.S.reshape(K, N, *meas.S.shape[1:])  # H 0 H^T + R (+ the ego's part): the effective R
@@ -310,8 +319,7 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     if K > 1:
         m = (K - 1) * N
         h = check.steps("dt", steps[1:].reshape(m), m)
-        F_flat, A_flat, Q_flat = ekf.process.terms(flat[:m], h, None if xe is None else xe[:m],
-                                                   None if pe is None else pe[:m])
+        F_flat, A_flat, Q_flat = ekf.process.terms(flat[:m], h, *_ego_rows(xe, pe, m))
         F, A, Q = F_flat.reshape(K - 1, N, n), A_flat.reshape(K - 1, N, n, n), Q_flat.reshape(K - 1, N, n, n)
     angles = ekf.angle_indices
     for k in range(1, K):
