@@ -32,7 +32,6 @@ def replace_atomically(path: Path, text: str) -> None:
                 os.unlink(tmp)
 
 
-
 def sha256_of(path: Path) -> str:
     """The SHA-256 of the file at *path*, read in blocks (an OSError is the caller's)."""
     h = hashlib.sha256()

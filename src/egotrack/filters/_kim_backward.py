@@ -49,12 +49,18 @@ def backward(mu, markov, xs, Ps, x_pred, P_pred, gain, dims, identity, angles, i
     xs = xs.copy()
     Ps = Ps.copy()
     mu_s = mu.copy()
-    U = np.empty((M, M))
-    ratio = np.empty(M)
+    u = np.empty(M)  # Kim's U_k^{ij} of one mode i and track
+    ratio = np.empty((N, M))
     xn = np.empty(n)
     D = np.empty((n, n))
     GD = np.empty((n, n))
     for k in range(K - 2, -1, -1):
+        for t in range(N):  # mu_{k+1|K}^j / c_{k+1}^j, the forward prediction c = mu_k Π (zero where c is)
+            for j in range(M):
+                c = 0.0
+                for a in range(M):
+                    c += mu[k, t, a] * markov[a, j]
+                ratio[t, j] = mu_s[k + 1, t, j] / c if c > 0 else 0.0
         for i in range(M):
             ni = dims[i]
             w = np.empty((N, M))
@@ -62,19 +68,14 @@ def backward(mu, markov, xs, Ps, x_pred, P_pred, gain, dims, identity, angles, i
             cand_x = np.empty((N, M, ni))
             cand_P = np.empty((N, M, ni, ni))
             for t in range(N):
-                for j in range(M):
-                    c = 0.0
-                    for a in range(M):
-                        c += mu[k, t, a] * markov[a, j]
-                    ratio[j] = mu_s[k + 1, t, j] / c if c > 0 else 0.0
                 total = 0.0
                 for j in range(M):
-                    U[i, j] = mu[k, t, i] * markov[i, j] * ratio[j]
-                    total += U[i, j]
+                    u[j] = mu[k, t, i] * markov[i, j] * ratio[t, j]
+                    total += u[j]
                 mu_s[k, t, i] = total
                 best = 0
                 for j in range(M):
-                    w[t, j] = U[i, j] / total if total > 0 else (1.0 if j == i else 0.0)
+                    w[t, j] = u[j] / total if total > 0 else (1.0 if j == i else 0.0)
                     if w[t, j] > w[t, best]:
                         best = j
                 ref[t] = best

@@ -255,14 +255,10 @@ def _backward_compiled(imm: InteractingMultipleModel, mu: np.ndarray, xs: list[n
             out[(a, *(slice(None),) * len(lead), *(slice(0, d) for d in arr.shape[len(lead):]))] = arr
         return out
 
-    pairs = [(i, j) for i in range(m) for j in range(m)]
-    shape_pairs = (m, m)
-    x_pred = padded([pred[p][0] for p in pairs], (k_steps - 1, n_tracks), 1).reshape(*shape_pairs, k_steps - 1,
-                                                                                    n_tracks, n)
-    P_pred = padded([pred[p][1] for p in pairs], (k_steps - 1, n_tracks), 2).reshape(*shape_pairs, k_steps - 1,
-                                                                                    n_tracks, n, n)
-    gain = padded([pred[p][2] for p in pairs], (k_steps - 1, n_tracks), 2).reshape(*shape_pairs, k_steps - 1,
-                                                                                  n_tracks, n, n)
+    pairs, lead = [(i, j) for i in range(m) for j in range(m)], (k_steps - 1, n_tracks)
+    x_pred = padded([pred[p][0] for p in pairs], lead, 1).reshape(m, m, *lead, n)
+    P_pred = padded([pred[p][1] for p in pairs], lead, 2).reshape(m, m, *lead, n, n)
+    gain = padded([pred[p][2] for p in pairs], lead, 2).reshape(m, m, *lead, n, n)
     angles = np.zeros((m, n), dtype=bool)
     ipsi = np.full(m, -1, dtype=np.int64)
     sign = np.ones((m, n))
