@@ -64,13 +64,14 @@ def test_warm_up_builds_every_kernel_a_study_task_uses():
 _WARM_UP_LOG: dict = {}
 
 
-def _recording_warm_up_task(cfg, global_baseline, helpers=False):
+def _recording_warm_up_task(cfg, global_baseline, helpers=()):
     """Stands in for the warm-up's miniature task: appends "pid variants imm trajectories helpers"
     to the log (a forked worker inherits this module and the patch), or dies in a worker when asked."""
     if _WARM_UP_LOG["die_in_worker"] and os.getpid() != _WARM_UP_LOG["main_pid"]:
         os._exit(1)
+    loops = ",".join(fn.__module__.rsplit(".", 1)[-1] for fn in helpers) or "-"  # the helpers' modules
     with open(_WARM_UP_LOG["path"], "a") as f:
-        f.write(f"{os.getpid()} {','.join(cfg.variants)} {cfg.imm.enabled} {cfg.trajectories} {helpers}\n")
+        f.write(f"{os.getpid()} {','.join(cfg.variants)} {cfg.imm.enabled} {cfg.trajectories} {loops}\n")
 
 
 def _record_warm_up(monkeypatch, log, die_in_worker=False):
@@ -95,17 +96,22 @@ def test_warm_up_splits_the_variants_over_the_pool(monkeypatch, tmp_path):
     with task_pool(None, 2) as pool:
         # the IMM (exact by default) with the half that builds the exact models, the helpers with the other
         study.warm_up(cfg, executor=pool)
-        assert _warm_up_log(log, main_pid) == [("worker", "exact", "True", "6", "False"),
-                                               ("worker", "paper", "False", "6", "True")]
+        shared, with_imm = "_singular_values,_batched_solve", "_singular_values,_batched_solve,_reset,_kim_backward"
+        assert _warm_up_log(log, main_pid) == [("worker", "exact", "True", "6", "-"),
+                                               ("worker", "paper", "False", "6", with_imm)]
         log.unlink()
         study.warm_up(replace(cfg, imm=replace(cfg.imm, variant="paper")), executor=pool)
-        assert _warm_up_log(log, main_pid) == [("worker", "exact", "False", "6", "True"),
-                                               ("worker", "paper", "True", "6", "False")]
+        assert _warm_up_log(log, main_pid) == [("worker", "exact", "False", "6", with_imm),
+                                               ("worker", "paper", "True", "6", "-")]
+        log.unlink()
+        study.warm_up(replace(cfg, imm=replace(cfg.imm, enabled=False)), executor=pool)  # no IMM: nor its loops
+        assert _warm_up_log(log, main_pid) == [("worker", "exact", "False", "6", "-"),
+                                               ("worker", "paper", "False", "6", shared)]
         log.unlink()
         study.warm_up(replace(cfg, variants=("exact",)), executor=pool)  # one variant: one task
         study.warm_up(cfg)  # no executor: here, whole
-    assert _warm_up_log(log, main_pid) == [("main", "paper,exact", "True", "6", "False"),
-                                           ("worker", "exact", "True", "6", "False")]
+    assert _warm_up_log(log, main_pid) == [("main", "paper,exact", "True", "6", "-"),
+                                           ("worker", "exact", "True", "6", "-")]
 
 
 @pytest.mark.skipif(multiprocessing.get_start_method() != "fork", reason="the patch reaches a forked worker only")

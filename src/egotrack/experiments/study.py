@@ -14,6 +14,7 @@ workers.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field, replace
 
@@ -417,20 +418,24 @@ class StudyResult:
 WARM_UP_STEPS = 4
 
 
-def _warm_up_task(cfg: StudyConfig, global_baseline: bool, helpers: bool = False) -> None:
+def _warm_up_task(cfg: StudyConfig, global_baseline: bool, helpers: tuple[Callable[[], object], ...] = ()) -> None:
     """One study task on a miniature of *cfg* (one trajectory of a few steps): it builds, or loads,
-    every compiled model and kernel the real tasks use, and nothing else. *helpers*: first the
-    hand-written compiled loops that both halves would compile at the same time, or the IMM's
-    half on top of its heavier work (singular values, batched solves, the conversions' reset,
-    1–1.6 s each to compile, and the IMM smoother's backward pass, 2.7 s): the other half then
-    finds them in numba's cache."""
-    if helpers:
-        singular_values_pass()
-        batched_solve_pass()
-        prepare_reset()
-        prepare_imm_smoother()
+    every compiled model and kernel the real tasks use, and nothing else. *helpers* are called
+    first: the hand-written compiled loops (:func:`_helpers`) that both halves would compile at the
+    same time, or the IMM's half on top of its heavier work; the other half then finds them in
+    numba's cache."""
+    for prepare in helpers:
+        prepare()
     mini = replace(cfg, trajectories=1, duration_s=WARM_UP_STEPS * cfg.dt_s)
     _study_task(mini, 0, 1, 1.0, False, global_baseline)
+
+
+def _helpers(cfg: StudyConfig) -> tuple[Callable[[], object], ...]:
+    """The hand-written compiled loops *cfg*'s tasks use, each compiled (or loaded) by a call:
+    singular values and batched solves (1–1.6 s each to compile), and with the IMM the
+    conversions' reset (as long) and its smoother's backward pass (2.7 s)."""
+    imm = (prepare_reset, prepare_imm_smoother) if cfg.imm.enabled else ()
+    return (singular_values_pass, batched_solve_pass, *imm)
 
 
 def warm_up(cfg: StudyConfig, *, executor: Executor | None = None, global_baseline: bool = False) -> None:
@@ -462,7 +467,8 @@ def warm_up(cfg: StudyConfig, *, executor: Executor | None = None, global_baseli
     parts = [replace(cfg, variants=v, imm=replace(cfg.imm, enabled=cfg.imm.enabled and k == imm_half))
              for k, v in enumerate(halves)]
     # the half without the IMM (the lighter) compiles the shared helpers first, for both
-    map_tasks(_warm_up_task, [(c, global_baseline, len(parts) > 1 and k != imm_half) for k, c in enumerate(parts)],
+    helpers = _helpers(cfg) if len(parts) > 1 else ()
+    map_tasks(_warm_up_task, [(c, global_baseline, () if k == imm_half else helpers) for k, c in enumerate(parts)],
               executor=executor)
 
 
