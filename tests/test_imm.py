@@ -1071,3 +1071,62 @@ def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():
 
     _kim_backward.prepare()
     assert len(_kim_backward.backward.signatures) == 1
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 7), st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**32 - 1), st.booleans(),
+       st.booleans(), st.booleans())
+def test_compiled_mixture_update_is_the_numpy_form(n, m_modes, m, seed, from_innovation, dead, lost):
+    """The IMM update's mixture step compiled (the numba backend's IMM) against the NumPy
+    reference: masked tracks, modes that left a track at its prior (NaN log-likelihood), a mode of
+    zero predicted probability, angle components across ±π, and a non-finite innovation at a
+    measured track (both ask for the modes' predictions instead)."""
+    from egotrack.filters import _imm_update, imm
+
+    rng = np.random.default_rng(seed)
+    c = rng.dirichlet(np.ones(m_modes), size=n)
+    if dead and m_modes > 1 and n:
+        c[0, 0] = 0.0
+        c[0] /= c[0].sum()
+    # log-likelihoods hundreds apart too: exp of the terms about any but the largest overflows
+    ll = rng.normal(-5.0, 3.0, size=(n, m_modes)) * rng.choice([1.0, 200.0], size=(n, 1))
+    ll[rng.uniform(size=(n, m_modes)) < 0.25] = np.nan
+    mask = rng.uniform(size=n) < 0.75
+    angles = rng.uniform(size=m) < 0.5
+    z = rng.normal(0.0, 3.0, size=(n, m))
+    k = int(angles.sum())
+    z[:, angles] = rng.choice([-1.0, 1.0], size=(n, k)) * rng.uniform(3.0, np.pi, size=(n, k))  # about ±π
+    z[~mask] = np.nan
+    pred = rng.normal(0.0, 1.0, size=(n, m_modes, m))
+    if from_innovation:  # innovations, NaN where the track has no measurement (as the modes' updates give)
+        pred[~mask] = np.nan
+    else:  # predicted measurements: angles near ±π, on either side of the cut
+        pred[:, :, angles] = rng.choice([-1.0, 1.0], size=(n, m_modes, k)) * 3.1
+    if lost and n:
+        mask[0] = True
+        pred[0, -1, 0] = np.nan
+    L = rng.normal(size=(n, m_modes, m, m))
+    S = L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(m)
+    status = rng.integers(0, 3, size=(n, m_modes)).astype(np.int8)
+    args = (c, ll, mask, z, pred, S, status, angles, from_innovation)
+    with np.errstate(invalid="ignore"):
+        want = imm._mixture_update(*args)
+    got = _imm_update.mixture_update(*args)
+    assert got[0] == want[0] == (not (lost and n and from_innovation))
+    if not want[0]:
+        return
+    for name, g, w, angle in zip(("mu", "log_likelihood", "innovation", "S", "nis", "used", "status"), got[1:],
+                                 want[1:], (None, None, angles, None, None, None, None), strict=True):
+        assert g.shape == w.shape and g.dtype == w.dtype, name
+        if g.dtype.kind != "f":
+            assert np.array_equal(g, w), name
+            continue
+        assert np.array_equal(np.isnan(g), np.isnan(w)), name
+        assert np.array_equal(g[np.isinf(w)], w[np.isinf(w)]), name
+        ok = np.isfinite(w)
+        with np.errstate(invalid="ignore"):  # inf - inf where both are the same infinity
+            d = g - w
+        if angle is not None:
+            d[:, angle] = wrap_angle(d[:, angle])
+        assert np.all(np.abs(d[ok]) <= 1e-12 * (1.0 + np.abs(w[ok]))), name
+    assert np.array_equal(got[4], np.swapaxes(got[4], 1, 2), equal_nan=True)

@@ -96,7 +96,8 @@ def test_warm_up_splits_the_variants_over_the_pool(monkeypatch, tmp_path):
     with task_pool(None, 2) as pool:
         # the IMM (exact by default) with the half that builds the exact models, the helpers with the other
         study.warm_up(cfg, executor=pool)
-        shared, with_imm = "_singular_values,_batched_solve", "_singular_values,_batched_solve,_reset,_kim_backward"
+        shared = "_singular_values,_batched_solve"
+        with_imm = shared + ",_reset,_imm_update,_kim_backward"
         assert _warm_up_log(log, main_pid) == [("worker", "exact", "True", "6", "-"),
                                                ("worker", "paper", "False", "6", with_imm)]
         log.unlink()

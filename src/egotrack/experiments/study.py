@@ -27,6 +27,7 @@ from ..analysis.metrics import anees_interval, canonical_heading, nees, position
 from ..analysis.observability import analyze, local_linearization, observability_matrix, observability_report
 from ..errors import InputError
 from ..filters import run_filter
+from ..filters._imm_update import compiled_pass as imm_update_pass
 from ..filters._kim_backward import prepare as prepare_imm_smoother
 from ..filters._reset import prepare as prepare_reset
 from ..filters.imm_smoother import smooth_imm
@@ -433,8 +434,8 @@ def _warm_up_task(cfg: StudyConfig, global_baseline: bool, helpers: tuple[Callab
 def _helpers(cfg: StudyConfig) -> tuple[Callable[[], object], ...]:
     """The hand-written compiled loops *cfg*'s tasks use, each compiled (or loaded) by a call:
     singular values and batched solves (1–1.6 s each to compile), and with the IMM the
-    conversions' reset (as long) and its smoother's backward pass (2.7 s)."""
-    imm = (prepare_reset, prepare_imm_smoother) if cfg.imm.enabled else ()
+    conversions' reset (as long), its update's mixture step and its smoother's backward pass (2.7 s)."""
+    imm = (prepare_reset, imm_update_pass, prepare_imm_smoother) if cfg.imm.enabled else ()
     return (singular_values_pass, batched_solve_pass, *imm)
 
 

@@ -51,8 +51,9 @@ import numpy as np
 from .. import validation as check
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
-from ..geometry import wrap_angle
+from ..geometry import angle_mask, wrap_angle
 from ..sensors import Sensor
+from . import _imm_update
 from .conversion import StateConversion, state_conversion
 from .core import Gaussian, History, Update, frozen, trusted
 from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays
@@ -151,6 +152,35 @@ def _state(x, P, modes, mu, checked: bool) -> IMMState:
             a.flags.writeable = False
         object.__setattr__(state, "checked", True)
     return state
+
+
+def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_innovation):
+    """The NumPy form (the reference) of :func:`._imm_update.mixture_update`, the IMM update's
+    step after the modes' own updates: the same arguments and results."""
+    z_arr = np.where(mask[:, None], z, 0.0)
+    if from_innovation:  # each mode's predicted measurement from its innovation (z - h(x), angles wrapped)
+        if not np.all(np.isfinite(pred[mask])):
+            return (False,) + (None,) * 7
+        pred = np.where(mask[:, None, None], z_arr[:, None, :] - pred, 0.0)
+    used = mask & np.any(np.isfinite(ll), axis=1)
+    with np.errstate(divide="ignore"):
+        log_joint = np.log(c) + np.where(np.isfinite(ll), ll, -np.inf)
+    top = np.max(np.where(used[:, None], log_joint, 0.0), axis=1, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        joint = np.exp(log_joint - top)
+        total = joint.sum(axis=1, keepdims=True)
+        mu = np.where(used[:, None], joint / total, c)
+        log_likelihood = np.where(used, top[:, 0] + np.log(total[:, 0]), np.nan)
+    angle_z = tuple(int(i) for i in np.flatnonzero(angles))
+    z_mix, S = moment_match(c, pred, S_modes, angle_indices=angle_z)
+    innov = np.where(used[:, None], z_arr - z_mix, 0.0)
+    for i in angle_z:
+        innov[:, i] = wrap_angle(innov[:, i])
+    nis = np.einsum("ni,ni->n", innov, np.linalg.solve(S, innov[:, :, None])[:, :, 0])
+    nis = np.where(used, nis, np.nan)
+    innov[~used] = np.nan
+    return True, mu, log_likelihood, innov, S, nis, used, status_modes.max(axis=1, initial=0).astype(np.int8)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -510,41 +540,26 @@ class InteractingMultipleModel:
         x_ego, P_ego = self._checked_ego(x_ego, P_ego, n)
         ups = tuple(f.update(g, z, s, x_ego, P_ego, mask)
                     for f, g, s in zip(self.filters, state.modes, sensors, strict=True))
-        used = ups[0].mask
-        z_arr = np.where(used[:, None], np.asarray(z, dtype=float), 0.0)  # validated by the modes' updates
-        if all(np.all(np.isfinite(u.innovation[used])) for u in ups):
-            # each mode's predicted measurement from its innovation (z - h(x), angles wrapped)
-            preds = [MeasurementPrediction(np.where(used[:, None], z_arr - u.innovation, 0.0), u.S, None) for u in ups]
-        else:  # a mode left a track at its prior: ask the modes (the rare path)
+        mask = ups[0].mask
+        z_arr = np.asarray(z, dtype=float)  # validated by the modes' updates
+        ll = np.stack([u.log_likelihood for u in ups], axis=1)  # (N, M); NaN where a mode left its prior
+        S_modes = components([u.S for u in ups])
+        status_modes = np.stack([np.zeros(n, dtype=np.int8) if u.status is None else u.status for u in ups], axis=1)
+        angles = angle_mask(sensors[0].dim, tuple(sensors[0].angle_components))
+        update = _imm_update.mixture_update if self.compiled else _mixture_update
+        c = state.mode_probabilities
+        complete, *out = update(c, ll, mask, z_arr, components([u.innovation for u in ups]), S_modes, status_modes,
+                                angles, True)
+        if not complete:  # a mode left a track at its prior: ask the modes (the rare path)
             preds = [f.predict_measurement(g, s, x_ego, P_ego)
                      for f, g, s in zip(self.filters, state.modes, sensors, strict=True)]
-        c = state.mode_probabilities
-        ll = np.stack([u.log_likelihood for u in ups], axis=1)  # (N, M); NaN where a mode left its prior
-        used = used & np.any(np.isfinite(ll), axis=1)
-        with np.errstate(divide="ignore"):
-            log_joint = np.log(c) + np.where(np.isfinite(ll), ll, -np.inf)
-        top = np.max(np.where(used[:, None], log_joint, 0.0), axis=1, keepdims=True)
-        top = np.where(np.isfinite(top), top, 0.0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            joint = np.exp(log_joint - top)
-            total = joint.sum(axis=1, keepdims=True)
-            mu = np.where(used[:, None], joint / total, c)
-            log_likelihood = np.where(used, top[:, 0] + np.log(total[:, 0]), np.nan)
-        angle_z = sensors[0].angle_components
-        z_mix, S = self._measurement_mixture(preds, c, angle_z)
-        innov = np.where(used[:, None], z_arr - z_mix, 0.0)
-        for i in angle_z:
-            innov[:, i] = wrap_angle(innov[:, i])
-        nis = np.einsum("ni,ni->n", innov, np.linalg.solve(S, innov[:, :, None])[:, :, 0])
-        nis = np.where(used, nis, np.nan)
-        innov[~used] = np.nan
+            _, *out = update(c, ll, mask, z_arr, components([p.z for p in preds]), components([p.S for p in preds]),
+                             status_modes, angles, False)
+        mu, log_likelihood, innov, S, nis, used, status = out
         modes = tuple(u.state for u in ups)
         xe, pe = self._ego(x_ego, P_ego, n, self._needs_ego((i, self.output) for i in range(m)))
         x, P = self.combine(modes, mu, xe, pe)
-        status = np.max(np.stack([np.zeros(n, dtype=np.int8) if u.status is None else u.status for u in ups]),
-                        axis=0).astype(np.int8)
-        return IMMUpdate(_state(x, P, modes, mu, True), innov, S, nis, log_likelihood, used.copy(), status,
-                         modes=ups)
+        return IMMUpdate(_state(x, P, modes, mu, True), innov, S, nis, log_likelihood, used, status, modes=ups)
 
     def merge(self, components: IMMState, weights, counts, x_ego=None, P_ego=None) -> IMMState:
         """N tracks' alternatives merged into one IMM state each (the JPDA combination of

@@ -1,0 +1,192 @@
+"""The IMM update's mixture step (:meth:`egotrack.filters.imm.InteractingMultipleModel.update`
+after the modes' own updates), compiled (numba) for an IMM on the numba backend: the mode
+probabilities (11.6.6-15, in logarithms), the mixture's log-likelihood, the moment-matched
+predictive measurement, its innovation and NIS, and the tracks' status. The NumPy form
+(``imm._mixture_update``) is some thirty small array calls per step, which at a few tracks cost
+more than the modes' fused EKF steps; it stays the reference (and the NumPy backend's path), and
+``tests/test_imm.py`` holds the two equal."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numba
+import numpy as np
+
+from .._jit import cached_njit
+from .._wrap import wrap as _wrap
+
+
+def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_innovation,  # pragma: no cover
+                    mu, log_likelihood, innovation, S, nis, used, status):
+    """The mixture's update of N tracks with M modes and m-dimensional measurements, into the
+    outputs given (:func:`mixture_update` for the arguments and results); False, with the outputs
+    not filled, where a mode's innovation is not finite at a measured track (*from_innovation*)."""
+    N, M = c.shape
+    m = z.shape[1]
+    zm = np.empty((M, m))
+    d = np.empty((M, m))
+    shift = np.empty(m)
+    a = np.empty((m, m))
+    b = np.empty(m)
+    if from_innovation:
+        for t in range(N):
+            for j in range(M):
+                for i in range(m):
+                    if mask[t] and not math.isfinite(pred[t, j, i]):
+                        return False
+    for t in range(N):
+        code = status_modes[t, 0]
+        for j in range(1, M):
+            code = max(code, status_modes[t, j])
+        status[t] = code
+        finite = False
+        for j in range(M):
+            finite = finite or math.isfinite(ll[t, j])
+        u = mask[t] and finite
+        used[t] = u
+        # the mode probabilities and the mixture density, about the largest log-term
+        top = 0.0
+        if u:
+            top = -math.inf
+            for j in range(M):
+                lj = math.log(c[t, j]) + (ll[t, j] if math.isfinite(ll[t, j]) else -math.inf)
+                mu[t, j] = lj
+                top = max(top, lj)
+            if not math.isfinite(top):
+                top = 0.0
+            total = 0.0
+            for j in range(M):
+                e = math.exp(mu[t, j] - top)
+                mu[t, j] = e
+                total += e
+            for j in range(M):
+                mu[t, j] = mu[t, j] / total
+            log_likelihood[t] = top + math.log(total)
+        else:
+            for j in range(M):
+                mu[t, j] = c[t, j]
+            log_likelihood[t] = math.nan
+        # the predictive measurement mixture, weights c, about the mode of the largest c
+        r = 0
+        for j in range(1, M):
+            if c[t, j] > c[t, r]:
+                r = j
+        for j in range(M):
+            for i in range(m):
+                if from_innovation:
+                    zm[j, i] = z[t, i] - pred[t, j, i] if mask[t] else 0.0
+                else:
+                    zm[j, i] = pred[t, j, i]
+        for j in range(M):
+            for i in range(m):
+                di = zm[j, i] - zm[r, i]
+                d[j, i] = _wrap(di) if angles[i] else di
+        for i in range(m):
+            s = 0.0
+            for j in range(M):
+                s += c[t, j] * d[j, i]
+            shift[i] = s
+            zi = zm[r, i] + s
+            zi = _wrap(zi) if angles[i] else zi
+            nu = (z[t, i] if mask[t] else 0.0) - zi
+            innovation[t, i] = (_wrap(nu) if angles[i] else nu) if u else 0.0
+        for i in range(m):
+            for k in range(i, m):
+                s = 0.0
+                for j in range(M):
+                    s += c[t, j] * (0.5 * (S_modes[t, j, i, k] + S_modes[t, j, k, i])
+                                    + (d[j, i] - shift[i]) * (d[j, k] - shift[k]))
+                S[t, i, k] = s
+                S[t, k, i] = s
+        if not u:
+            nis[t] = math.nan
+            for i in range(m):
+                innovation[t, i] = math.nan
+            continue
+        # NIS = νᵀ S⁻¹ ν: S x = ν by LU with partial pivoting
+        for i in range(m):
+            b[i] = innovation[t, i]
+            for k in range(m):
+                a[i, k] = S[t, i, k]
+        for k in range(m):
+            p = k
+            for i in range(k + 1, m):
+                if abs(a[i, k]) > abs(a[p, k]):
+                    p = i
+            if p != k:
+                for q in range(m):
+                    a[k, q], a[p, q] = a[p, q], a[k, q]
+                b[k], b[p] = b[p], b[k]
+            for i in range(k + 1, m):
+                f = a[i, k] / a[k, k]
+                for q in range(k + 1, m):
+                    a[i, q] -= f * a[k, q]
+                b[i] -= f * b[k]
+        s = 0.0
+        for i in range(m - 1, -1, -1):
+            x = b[i]
+            for q in range(i + 1, m):
+                x -= a[i, q] * b[q]
+            b[i] = x / a[i, i]
+            s += innovation[t, i] * b[i]
+        nis[t] = s
+    return True
+
+
+def _array(dtype, ndim: int):
+    return numba.types.Array(dtype, ndim, "C", readonly=True)  # writable arrays convert to it
+
+
+def _out(dtype, ndim: int):
+    return numba.types.Array(dtype, ndim, "C")
+
+
+#: The one signature: C-contiguous inputs (read-only or not: one compiled form for both), then the outputs.
+_SIGNATURE = numba.boolean(
+    _array(numba.float64, 2), _array(numba.float64, 2), _array(numba.boolean, 1), _array(numba.float64, 2),
+    _array(numba.float64, 3), _array(numba.float64, 4), _array(numba.int8, 2), _array(numba.boolean, 1), numba.boolean,
+    _out(numba.float64, 2), _out(numba.float64, 1), _out(numba.float64, 2), _out(numba.float64, 3),
+    _out(numba.float64, 1), _out(numba.boolean, 1), _out(numba.int8, 1))
+
+
+@functools.cache
+def compiled_pass():
+    """The compiled step, built (or loaded from numba's cache) on first use; a study's warm-up
+    prepares it beside its other compiled loops."""
+    return cached_njit(_SIGNATURE, _mixture_update)
+
+
+def mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_innovation: bool):
+    """The IMM update's mixture step, compiled: the NumPy form's arguments and results.
+
+    Parameters
+    ----------
+    c : (N, M) the predicted mode probabilities; ll : (N, M) each mode's log-likelihood (NaN
+    where the mode did not update the track); mask : (N,) bool, True where the track has a
+    measurement; z : (N, m) the measurements (read only where *mask*); pred : (N, M, m) each
+    mode's innovation (*from_innovation*: its predicted measurement is z - innovation where
+    *mask*, 0 elsewhere) or its predicted measurement itself; S_modes : (N, M, m, m) each mode's
+    innovation covariance; status_modes : (N, M) int8; angles : (m,) bool, the angle components.
+
+    Returns
+    -------
+    (complete, mu, log_likelihood, innovation, S, nis, used, status)
+        *complete* False (and the rest None): a mode's innovation is not finite at a track with a
+        measurement (*from_innovation* only; the caller asks the modes for their predicted
+        measurements and calls again). Else as the NumPy form: used = mask and some mode's
+        log-likelihood finite; where used, mu_j = c_j Λ_j / Σ c_l Λ_l and log_likelihood =
+        log Σ c_j Λ_j (log-sum-exp about the largest term), else mu = c and NaN; the measurement
+        mixture moment-matched with the weights c about the mode of the largest c (angle
+        differences and the mean wrapped), S symmetric; the innovation z - z_mix (angles wrapped)
+        and NIS νᵀ S⁻¹ ν (LU with partial pivoting) where used, NaN elsewhere; status the largest
+        of the modes'.
+    """
+    n, m_modes, m = pred.shape
+    out = (np.empty((n, m_modes)), np.empty(n), np.empty((n, m)), np.empty((n, m, m)), np.empty(n),
+           np.empty(n, dtype=bool), np.empty(n, dtype=np.int8))
+    if not compiled_pass()(np.ascontiguousarray(c), ll, mask, np.ascontiguousarray(z), pred, S_modes, status_modes,
+                           angles, from_innovation, *out):
+        return (False,) + (None,) * 7
+    return (True, *out)
