@@ -12,9 +12,11 @@ task FilterPy can run too.
 Methods, timed in the same run on the same measurements:
 
 * ``egotrack`` (numba backend): ``InteractingMultipleModel.step`` for all N tracks per step;
-  moment matching compiled (``filters/_moment_match.py``).
-* ``egotrack, NumPy moment matching``: the same IMM with ``imm.compiled = False`` (the NumPy
-  form of mixing and combination, what the numba backend ran before 2026-12-20).
+  moment matching (``filters/_moment_match.py``) and the update's mixture step (mode
+  probabilities, predictive measurement, NIS: ``filters/_imm_update.py``) compiled.
+* ``egotrack, NumPy mixture steps``: the same IMM with ``imm.compiled = False`` (the NumPy form
+  of mixing, combination and the mixture step, what the numba backend ran before 2026-12-20; the
+  JSON keeps its key ``numpy_matching_speedup_vs_filterpy``).
 * ``egotrack numpy backend``: ``EGOTRACK_BACKEND=numpy``'s path (NumPy kernels and matching).
 * ``FilterPy IMMEstimator``: one estimator of two ``KalmanFilter`` s per track (F, Q, H, R written
   out here), per step ``predict()`` then ``update(z)``; timed on the first tracks only and
@@ -136,7 +138,7 @@ def main(argv=None) -> int:
     for n in sizes:
         cases["egotrack", n] = Case(f"egotrack, N = {n}", lambda n=n: run_egotrack(imm, sensor, x0, z, n),
                                     n * (k - 1))
-        cases["numpy_match", n] = Case(f"egotrack, NumPy moment matching, N = {n}",
+        cases["numpy_match", n] = Case(f"egotrack, NumPy mixture steps, N = {n}",
                                        lambda n=n: run_egotrack(imm_numpy_match, sensor, x0, z, n), n * (k - 1))
         cases["numpy", n] = Case(f"egotrack numpy backend, N = {n}",
                                  lambda n=n: run_egotrack(imm_np, sensor_np, x0, z, n), n * (k - 1))
