@@ -531,3 +531,32 @@ def test_the_compiled_sine_and_cosine_are_the_c_librarys_to_two_units_in_the_las
     got = np.empty((4, 2))
     fn(np.array([np.nan, np.inf, -np.inf, -0.0]), got)
     assert np.all(np.isnan(got[:3])) and np.signbit(got[3, 0]) and got[3, 0] == 0.0 and got[3, 1] == 1.0
+
+
+def test_a_cached_kernel_module_runs_the_code_its_check_compiled(tmp_path, monkeypatch):
+    """Read from the cache, a numba-backend kernel module is compiled once, by the check that it
+    loads, and that code is run: the code importing its file gives, line numbers included (numba's
+    on-disk cache keys on them), so numba loads what it stored instead of compiling again."""
+    import importlib.util
+
+    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
+    x = sp.Symbol("x", real=True)
+    key = "probe-compiled-once"
+
+    def build():
+        return [gen.kernel("cube", [("v", [x])], [("y", sp.Matrix([x**3]))])]
+
+    gen._LOADED.clear()
+    assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[2.0]]))[0][0, 0] == 8.0
+    gen._LOADED.clear()
+    kernels = gen.cached_kernels(key, build, "numba")
+    assert kernels._code is not None  # compiled by the check
+    fn = kernels["cube"]
+    assert sum(fn.stats.cache_hits.values()) == 1 and not fn.stats.cache_misses  # numba's stored machine code
+    spec = importlib.util.spec_from_file_location("probe_imported", kernels._module.__file__)
+    imported = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(imported)
+    ran, want = kernels._module.cube.__code__, imported.cube.__code__
+    assert any(c is ran for c in kernels._code.co_consts)  # the function of the check's code
+    assert (ran.co_code, ran.co_firstlineno, ran.co_filename) == (want.co_code, want.co_firstlineno, want.co_filename)
+    assert list(ran.co_lines()) == list(want.co_lines())

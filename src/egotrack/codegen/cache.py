@@ -131,6 +131,12 @@ def _digest(name: str, generator: str, body: str) -> str:
     return hashlib.sha256(f"{name}\n{generator}\n".encode() + body.encode("utf-8")).hexdigest()
 
 
+#: Lines that the verification header puts before a file's text (one): a numba-backend kernel
+#: module's code is compiled as importing its file compiles it, line numbers included, which
+#: numba's on-disk cache keys on.
+HEADER_LINES = 1
+
+
 def _header(name: str, body: str) -> str:
     gen = generator_fingerprint()
     return f"{_MAGIC} name={name} generator={gen} sha256={_digest(name, gen, body)}\n"

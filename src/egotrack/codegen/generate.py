@@ -33,12 +33,14 @@ import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from types import CodeType
 
 import numpy as np
 import sympy as sp
 
 from ..errors import KernelCacheWarning, unknown
 from .cache import (
+    HEADER_LINES,
     KERNEL_MODULE_PREFIX,
     cache_dir,
     cached_text,
@@ -121,14 +123,32 @@ def _text(kernels: Sequence[Kernel], backend: str) -> str:
     return (numpy_module if backend == "numpy" else numba_module)(kernels, head)
 
 
-def _loadable(text: str) -> None:
-    """Raise unless *text* is a kernel module: its spec reads and it compiles (a cache entry that
-    verifies but fails this is rebuilt)."""
+def _loadable(text: str, key: str, backend: str) -> CodeType:
+    """*text*'s code, compiled as :func:`_source` says; raise unless it is a kernel module: its
+    spec reads and it compiles (a cache entry that verifies but fails this is rebuilt)."""
     spec = _read_spec(text)
-    code = compile(text, "<egotrack kernels check>", "exec")
+    filename, offset = _source(key, backend)
+    code = compile("\n" * offset + text, filename, "exec", dont_inherit=True)
     missing = set(spec) - set(code.co_names)
     if missing:
         raise ValueError(f"kernels {sorted(missing)} are not defined")
+    return code
+
+
+def _module_name(key: str) -> str:
+    """The numba backend's module of the kernels of *key* (its file: this name + ".py")."""
+    return KERNEL_MODULE_PREFIX + key.replace("-", "_")
+
+
+def _source(key: str, backend: str) -> tuple[str, int]:
+    """The file name the kernels' code is compiled under, and the lines before their text there:
+    the numba backend's module file in the cache folder, below its verification header (numba's
+    on-disk cache keys on the file and on the functions' line numbers in it), else a name of its
+    own and none."""
+    folder = cache_dir() if backend == "numba" else None
+    if folder is None:
+        return f"<egotrack kernels {key}>", 0
+    return str(folder / f"{_module_name(key)}.py"), HEADER_LINES
 
 
 def _read_spec(text: str) -> dict:
@@ -150,11 +170,12 @@ class KernelSet(Mapping):
     a model costs only the functions a program calls. ``spec`` describes every kernel's inputs
     and outputs."""
 
-    def __init__(self, key: str, backend: str, text: str):
+    def __init__(self, key: str, backend: str, text: str, code: CodeType | None = None):
         self.key, self.backend, self.text = key, backend, text
         self.spec = _read_spec(text)
         self._fns: dict[str, Callable] = {}
         self._module = None
+        self._code = code  # the text compiled when it was checked (as _source(key, backend) says), if it was
 
     def __getitem__(self, name: str) -> Callable:
         fn = self._fns.get(name)
@@ -177,7 +198,8 @@ class KernelSet(Mapping):
         if self.backend == "numpy":
             if self._module is None:
                 namespace: dict[str, object] = {"numpy": np}
-                exec(compile(self.text, f"<egotrack kernels {self.key}>", "exec"), namespace)  # our own generated code
+                code = self._code or _loadable(self.text, self.key, "numpy")
+                exec(code, namespace)  # our own generated code
                 self._module = namespace
             return _quiet(self._module[name])
         return _numba_kernel(self, name)
@@ -214,12 +236,14 @@ def cached_kernels(key: str, build: Callable[[], Sequence[Kernel]], backend: str
             built.append(build())
         return _text(built[0], which)
 
-    text = cached_text(key, f".{backend}.py", lambda: build_all(backend), check=_loadable)
+    codes: list[CodeType] = []  # an entry read from the cache is compiled once, to check it, and run as compiled
+    text = cached_text(key, f".{backend}.py", lambda: build_all(backend),
+                       check=lambda t: codes.append(_loadable(t, key, backend)))
     if built:  # built now: store the other backend's text too, so switching never rebuilds
         other = "numpy" if backend == "numba" else "numba"
         with contextlib.suppress(NotImplementedError):  # that printer cannot: it says so if ever asked
             cached_text(key, f".{other}.py", lambda: build_all(other))
-    kernels = KernelSet(key, backend, text)
+    kernels = KernelSet(key, backend, text, codes[0] if codes else None)
     _LOADED[key, backend] = kernels
     return kernels
 
@@ -249,7 +273,7 @@ def _numba_module(ks: KernelSet):
     if ks._module is not None:
         return ks._module
     folder = cache_dir()
-    name = KERNEL_MODULE_PREFIX + ks.key.replace("-", "_")
+    name = _module_name(ks.key)
     path = folder / f"{name}.py" if folder is not None else None
     stored = path is not None and (read_verified(path) == ks.text or write_verified(path, ks.text))
     if not stored:  # no cache folder, or its name blocked: a module for this process only
@@ -258,7 +282,10 @@ def _numba_module(ks: KernelSet):
     mspec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(mspec)
     sys.modules[name] = module  # numba's on-disk cache finds the module by name
-    mspec.loader.exec_module(module)
+    if ks._code is not None and ks._code.co_filename == str(path):  # compiled from this very file's text
+        exec(ks._code, module.__dict__)
+    else:
+        mspec.loader.exec_module(module)
     module._egotrack_path = path
     ks._module = module
     return module
