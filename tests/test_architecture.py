@@ -137,3 +137,15 @@ def test_importing_and_running_a_study_leaves_the_plotting_backend_alone(tmp_pat
     assert before == after == "svg"
     assert pyplot == "False"
     assert (tmp_path / "out" / "error_over_time.png").is_file()
+
+
+def test_a_study_configuration_does_not_load_the_tracker():
+    """egotrack.tracking's names are imported on first use: reading the configuration (which
+    holds the tracker's) loads tracking.config only, not the tracker and its compiled loops (about
+    0.08 s of every command's start, measured); the names are all there on use."""
+    code = ("import sys, egotrack.experiments.config, egotrack.tracking as T\n"
+            "assert 'egotrack.tracking.config' in sys.modules\n"
+            "assert not {'egotrack.tracking.tracker', 'egotrack.tracking.compiled'} & set(sys.modules)\n"
+            "assert all(getattr(T, n) is not None for n in T.__all__) and set(T.__all__) <= set(dir(T))\n"
+            "assert 'egotrack.tracking.tracker' in sys.modules\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
