@@ -97,38 +97,3 @@ def test_definitions_are_made_once_and_do_not_change_equality():
     text = mixed.definition(CTRA)
     assert mixed.definition(CTRA) is text and text == mixed._definition(CTRA)
     assert mixed.definition(copy) is text  # keyed by the target's definition, not its identity
-
-
-def test_built_in_definitions_are_stored_and_read_back_and_a_users_never_are(tmp_path, monkeypatch):
-    """The definition texts (every cache key's source) of the built-in models and maps are kept in
-    the cache folder and read back by a later process: the same text SymPy prints. A model of the
-    user's, even one named like a built-in, is printed every time."""
-    import dataclasses
-
-    from egotrack.symbolic.coordinates import COORDINATE_MAPS
-    from egotrack.symbolic.models import MODELS
-
-    monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
-    ctra, mixed = MODELS["ctra"], COORDINATE_MAPS["mixed_ctra"]
-    printed_model, printed_map = ctra._definition(), mixed._definition(ctra)
-    for obj, attr in ((ctra, "_definition_text"), (mixed, "_definitions")):  # as a fresh process has them
-        monkeypatch.delitem(obj.__dict__, attr, raising=False)
-    assert ctra.definition() == printed_model and mixed.definition(ctra) == printed_map
-    for name in ("model-ctra", "map-mixed_ctra-ctra"):
-        assert len(list(tmp_path.glob(f"definition-*-{name}.txt"))) == 1
-    for obj, attr in ((ctra, "_definition_text"), (mixed, "_definitions")):
-        monkeypatch.delitem(obj.__dict__, attr)
-
-    def refuse(*args):
-        raise AssertionError("printed again")
-
-    monkeypatch.setattr(type(ctra), "_definition", refuse)
-    monkeypatch.setattr(type(mixed), "_definition", refuse)
-    assert ctra.definition() == printed_model and mixed.definition(ctra) == printed_map  # read back
-    # the user's model named "ctra" (another field) is printed, and so is the map for it
-    theirs = dataclasses.replace(ctra, description="mine")
-    with pytest.raises(AssertionError, match="printed again"):
-        theirs.definition()
-    monkeypatch.setitem(theirs.__dict__, "_definition_text", "the user's text")
-    with pytest.raises(AssertionError, match="printed again"):
-        mixed.definition(theirs)

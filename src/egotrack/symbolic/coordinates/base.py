@@ -13,7 +13,6 @@ from collections.abc import Callable, Sequence
 import sympy as sp
 
 from ...errors import ModelError
-from .._stored import stored_definition
 from ..models.base import GlobalModel, Kinematics
 
 
@@ -55,13 +54,7 @@ class CoordinateMap(ABC):
         """Canonical text of the map for *target* (a cache key); made once per map and target."""
         memo, key = self.__dict__.setdefault("_definitions", {}), target.definition()
         if key not in memo:
-            from ..models import MODELS
-            from . import COORDINATE_MAPS  # (the package's registry; it imports this module)
-
-            if COORDINATE_MAPS.get(self.name) is self and MODELS.get(target.name) is target:
-                memo[key] = stored_definition(f"map-{self.name}-{target.name}", lambda: self._definition(target))
-            else:
-                memo[key] = self._definition(target)
+            memo[key] = self._definition(target)
         return memo[key]
 
     def _definition(self, target: GlobalModel) -> str:

@@ -23,7 +23,6 @@ from functools import cache
 import sympy as sp
 
 from ...errors import ModelError
-from .._stored import stored_definition
 
 #: Names of the kinematic quantities of a vehicle, in the order of Kinematics.vector().
 KINEMATIC_NAMES = ("px", "py", "heading", "yaw_rate", "vx", "vy", "ax", "ay", "axes_heading", "axes_rate")
@@ -177,10 +176,7 @@ class GlobalModel:
         once per model (printing the expressions is a third of a warm start otherwise)."""
         text = self.__dict__.get("_definition_text")
         if text is None:
-            from . import MODELS  # (the package's registry; it imports this module)
-
-            builtin = MODELS.get(self.name) is self
-            text = stored_definition(f"model-{self.name}", self._definition) if builtin else self._definition()
+            text = self._definition()
             object.__setattr__(self, "_definition_text", text)  # a frozen dataclass: not a field, not compared
         return text
 
