@@ -1073,14 +1073,15 @@ def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():
     assert len(_kim_backward.backward.signatures) == 1
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.integers(0, 7), st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**32 - 1), st.booleans(),
-       st.booleans(), st.booleans())
-def test_compiled_mixture_update_is_the_numpy_form(n, m_modes, m, seed, from_innovation, dead, lost):
+       st.booleans(), st.booleans(), st.booleans())
+def test_compiled_mixture_update_is_the_numpy_form(n, m_modes, m, seed, from_innovation, dead, lost, singular):
     """The IMM update's mixture step compiled (the numba backend's IMM) against the NumPy
     reference: masked tracks, modes that left a track at its prior (NaN log-likelihood), a mode of
-    zero predicted probability, angle components across ±π, and a non-finite innovation at a
-    measured track (both ask for the modes' predictions instead)."""
+    zero predicted probability, angle components across ±π, a non-finite innovation at a measured
+    track (both ask for the modes' predictions instead), and a singular mixture S (NaN NIS for
+    that track alone, in both)."""
     from egotrack.filters import _imm_update, imm
 
     rng = np.random.default_rng(seed)
@@ -1107,6 +1108,10 @@ def test_compiled_mixture_update_is_the_numpy_form(n, m_modes, m, seed, from_inn
         pred[0, -1, 0] = np.nan
     L = rng.normal(size=(n, m_modes, m, m))
     S = L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(m)
+    if singular and n:  # a track whose mixture S is zero: every mode's S zero, the same prediction
+        t = n - 1
+        S[t] = 0.0
+        pred[t] = pred[t, :1]
     status = rng.integers(0, 3, size=(n, m_modes)).astype(np.int8)
     args = (c, ll, mask, z, pred, S, status, angles, from_innovation)
     with np.errstate(invalid="ignore"):

@@ -51,7 +51,9 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
         if u:
             top = -math.inf
             for j in range(M):
-                lj = math.log(c[t, j]) + (ll[t, j] if math.isfinite(ll[t, j]) else -math.inf)
+                cj = c[t, j]  # (log written out where NumPy's and numba's give -inf or NaN, plain Python raises)
+                log_c = math.log(cj) if cj > 0.0 else (-math.inf if cj == 0.0 else math.nan)
+                lj = log_c + (ll[t, j] if math.isfinite(ll[t, j]) else -math.inf)
                 mu[t, j] = lj
                 top = max(top, lj)
             if not math.isfinite(top):
@@ -61,9 +63,9 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
                 e = math.exp(mu[t, j] - top)
                 mu[t, j] = e
                 total += e
-            for j in range(M):
-                mu[t, j] = mu[t, j] / total
-            log_likelihood[t] = top + math.log(total)
+            for j in range(M):  # every term zero (no mode with c > 0 explains it): NaN, as 0/0
+                mu[t, j] = mu[t, j] / total if total > 0.0 else math.nan
+            log_likelihood[t] = top + (math.log(total) if total > 0.0 else -math.inf)
         else:
             for j in range(M):
                 mu[t, j] = c[t, j]
@@ -105,16 +107,20 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
             for i in range(m):
                 innovation[t, i] = math.nan
             continue
-        # NIS = νᵀ S⁻¹ ν: S x = ν by LU with partial pivoting
+        # NIS = νᵀ S⁻¹ ν: S x = ν by LU with partial pivoting; NaN for a singular S (a zero pivot)
         for i in range(m):
             b[i] = innovation[t, i]
             for k in range(m):
                 a[i, k] = S[t, i, k]
+        singular = False
         for k in range(m):
             p = k
             for i in range(k + 1, m):
                 if abs(a[i, k]) > abs(a[p, k]):
                     p = i
+            if a[p, k] == 0.0:
+                singular = True
+                break
             if p != k:
                 for q in range(m):
                     a[k, q], a[p, q] = a[p, q], a[k, q]
@@ -124,6 +130,9 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
                 for q in range(k + 1, m):
                     a[i, q] -= f * a[k, q]
                 b[i] -= f * b[k]
+        if singular:
+            nis[t] = math.nan
+            continue
         s = 0.0
         for i in range(m - 1, -1, -1):
             x = b[i]
@@ -180,7 +189,7 @@ def mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_inn
         log Σ c_j Λ_j (log-sum-exp about the largest term), else mu = c and NaN; the measurement
         mixture moment-matched with the weights c about the mode of the largest c (angle
         differences and the mean wrapped), S symmetric; the innovation z - z_mix (angles wrapped)
-        and NIS νᵀ S⁻¹ ν (LU with partial pivoting) where used, NaN elsewhere; status the largest
+        and NIS νᵀ S⁻¹ ν (LU with partial pivoting; NaN for a singular S) where used, NaN elsewhere; status the largest
         of the modes'.
     """
     n, m_modes, m = pred.shape

@@ -43,6 +43,7 @@ the reference); choose it for the nominal step.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -177,10 +178,23 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
     innov = np.where(used[:, None], z_arr - z_mix, 0.0)
     for i in angle_z:
         innov[:, i] = wrap_angle(innov[:, i])
-    nis = np.einsum("ni,ni->n", innov, np.linalg.solve(S, innov[:, :, None])[:, :, 0])
-    nis = np.where(used, nis, np.nan)
+    nis = _nis(S, innov, used)
     innov[~used] = np.nan
-    return True, mu, log_likelihood, innov, S, nis, used, status_modes.max(axis=1, initial=0).astype(np.int8)
+    return True, mu, log_likelihood, innov, S, nis, used, status_modes.max(axis=1).astype(np.int8)
+
+
+def _nis(S: np.ndarray, innov: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """νᵀ S⁻¹ ν of the *used* tracks (NaN elsewhere, and where S is singular: one track's S
+    does not stop the others')."""
+    nis = np.full(used.shape, np.nan)
+    rows = np.flatnonzero(used)
+    try:
+        nis[rows] = np.einsum("ni,ni->n", innov[rows], np.linalg.solve(S[rows], innov[rows][:, :, None])[:, :, 0])
+    except np.linalg.LinAlgError:  # some S is singular: track by track
+        for r in rows:
+            with contextlib.suppress(np.linalg.LinAlgError):
+                nis[r] = innov[r] @ np.linalg.solve(S[r], innov[r])
+    return nis
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -310,7 +324,8 @@ class InteractingMultipleModel:
             tuple(state_conversion(a, b) for b in self.models) for a in self.models)
         #: Each mode's heading symmetry (:func:`~egotrack.filters.mixture.heading_symmetry`), or None.
         self.symmetries = tuple(heading_symmetry(mm.state_names) for mm in self.models)
-        #: Moment matching in one compiled call when every mode's filter runs on the numba backend.
+        #: Moment matching, and the update's mixture step (:mod:`._imm_update`), in one compiled call
+        #: each when every mode's filter runs on the numba backend (False: the NumPy forms).
         self.compiled = all(f.backend == "numba" for f in self.filters)
 
     @property
