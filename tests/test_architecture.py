@@ -146,6 +146,8 @@ def test_a_study_configuration_does_not_load_the_tracker():
     code = ("import sys, egotrack.experiments.config, egotrack.tracking as T\n"
             "assert 'egotrack.tracking.config' in sys.modules\n"
             "assert not {'egotrack.tracking.tracker', 'egotrack.tracking.compiled'} & set(sys.modules)\n"
+            "assert 'egotrack.tracking.protocol' not in sys.modules\n"
+            "assert T.protocol is sys.modules['egotrack.tracking.protocol']\n"  # a module, reached as before
             "assert all(getattr(T, n) is not None for n in T.__all__) and set(T.__all__) <= set(dir(T))\n"
-            "assert 'egotrack.tracking.tracker' in sys.modules\n")
+            "assert 'egotrack.tracking.tracker' in sys.modules and set(T.__all__) == set(T._EXPORTS)\n")
     subprocess.run([sys.executable, "-c", code], check=True)

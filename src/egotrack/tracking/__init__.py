@@ -8,6 +8,16 @@ tidy table of its output (:mod:`.output`).
 """
 
 import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # what type checkers and editors see; at run time __getattr__ imports on first use
+    from .association import gnn, jpda, pair_log_ratio
+    from .birth import Initiator, detection_positions, pair_detections
+    from .config import TrackerConfig
+    from .gating import Gating, gate, gate_threshold
+    from .output import global_positions, tracks_table
+    from .protocol import TrackFilter, TrackState
+    from .tracker import CONFIRMED, TENTATIVE, ScanResult, Tracker
 
 #: Each public name and the module that defines it: imported on first use (PEP 562), so that what
 #: needs only the configuration (:mod:`.config`, read by every study's configuration) does not
@@ -22,10 +32,20 @@ _EXPORTS = {
     "CONFIRMED": "tracker", "TENTATIVE": "tracker", "ScanResult": "tracker", "Tracker": "tracker",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = [  # (the names of _EXPORTS, written out for the type checkers' sake)
+    "CONFIRMED", "TENTATIVE", "Gating", "Initiator", "ScanResult", "TrackFilter", "TrackState", "Tracker",
+    "TrackerConfig", "detection_positions", "gate", "gate_threshold", "global_positions", "gnn", "jpda",
+    "pair_detections", "pair_log_ratio", "tracks_table",
+]
+
+
+#: The package's modules, which ``egotrack.tracking.<module>`` reaches as before.
+_SUBMODULES = frozenset({"association", "birth", "compiled", "config", "gating", "output", "protocol", "tracker"})
 
 
 def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
