@@ -664,6 +664,35 @@ def test_b_and_c_modes_run_with_one_sensor_per_mode_and_track_subsets():
     assert np.allclose(lifted.mode_probabilities, imm.initial_probabilities)
 
 
+@pytest.mark.parametrize("compiled", [True, False])
+def test_step_is_predict_then_update(compiled):
+    """IMM.step, which forms no combined prediction and checks each ego once, gives the numbers of
+    predict then update bit for bit: B and C modes (conversions that need the ego), radar with
+    range rate (a sensor that reads the ego at the measurement, given apart), dropouts."""
+    rng = np.random.default_rng(11)
+    k, n = 12, 4
+    xe, pe = ego_track(k + 1, n, rng)
+    imm = mixed_imm()
+    imm.compiled = compiled
+    sens = imm.sensor(lambda m: sensors.radar(m, 0.3, 0.01, 0.2))
+    truth = np.array([20.0, 2.0]) + np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0)
+    z = np.concatenate([np.hypot(truth[..., :1], truth[..., 1:]), np.arctan2(truth[..., 1:], truth[..., :1]),
+                        rng.normal(0, 0.5, size=(k, n, 1))], axis=2)
+    start = [initialize_paper(m, truth[0], 0.1 * np.eye(2)) for m in imm.models]
+    fused = split = imm.initial_state(start, x_ego=xe[0], P_ego=pe[0])
+    for j in range(1, k):
+        mask = rng.uniform(size=n) < 0.8
+        a = imm.step(fused, DT, z[j], sens, xe[j - 1], pe[j - 1], x_ego_z=xe[j + 1], P_ego_z=pe[j + 1], mask=mask)
+        b = imm.update(imm.predict(split, DT, xe[j - 1], pe[j - 1]), z[j], sens, xe[j + 1], pe[j + 1], mask=mask)
+        for name in ("innovation", "S", "nis", "log_likelihood", "mask", "status"):
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=name != "mask"), name
+        for g, h in ((a.state, b.state), *zip(a.state.modes, b.state.modes, strict=True)):
+            assert np.array_equal(g.x, h.x) and np.array_equal(g.P, h.P)
+        assert np.array_equal(a.state.mode_probabilities, b.state.mode_probabilities)
+        fused, split = a.state, b.state
+    assert not np.any(np.isnan(fused.x))
+
+
 def test_bad_arguments_are_refused_by_name_and_change_nothing():
     ekf = c_filter()
     for markov, what in (([[0.9, 0.2], [0.1, 0.9]], "sum to 1"), ([[1.1, -0.1], [0.0, 1.0]], r"\[0, 1\]"),

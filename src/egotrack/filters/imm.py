@@ -482,11 +482,16 @@ class InteractingMultipleModel:
         mode's EKF prediction (module docstring). A plain Gaussian is taken as new tracks."""
         state = self.check_state(state, x_ego, P_ego)
         x_ego, P_ego = self._checked_ego(x_ego, P_ego, state.n_tracks)
-        c, mixed = self.mix(state, x_ego, P_ego)
-        modes = tuple(f.predict(g, dt, x_ego, P_ego) for f, g in zip(self.filters, mixed, strict=True))
+        c, modes = self._predicted_modes(state, dt, x_ego, P_ego)
         xe, pe = self._ego(x_ego, P_ego, state.n_tracks, self._needs_ego((i, self.output) for i in range(self.n_modes)))
         x, P = self.combine(modes, c, xe, pe)
         return _state(x, P, modes, c, True)
+
+    def _predicted_modes(self, state: IMMState, dt, x_ego, P_ego) -> tuple[np.ndarray, tuple[Gaussian, ...]]:
+        """The predicted mode probabilities c and each mode's prediction from its mixed initial
+        condition, on a validated state and the ego as :meth:`_checked_ego` hands it on."""
+        c, mixed = self.mix(state, x_ego, P_ego)
+        return c, tuple(f.predict(g, dt, x_ego, P_ego) for f, g in zip(self.filters, mixed, strict=True))
 
     def _mode_sensors(self, sensor) -> tuple[Sensor, ...]:
         m = self.n_modes
@@ -551,10 +556,17 @@ class InteractingMultipleModel:
         probabilities (module docstring for the sensor and the returned fields)."""
         sensors = self._mode_sensors(sensor)
         state = self.check_state(state, x_ego, P_ego)
-        n, m = state.n_tracks, self.n_modes
-        x_ego, P_ego = self._checked_ego(x_ego, P_ego, n)
-        ups = tuple(f.update(g, z, s, x_ego, P_ego, mask)
-                    for f, g, s in zip(self.filters, state.modes, sensors, strict=True))
+        x_ego, P_ego = self._checked_ego(x_ego, P_ego, state.n_tracks)
+        return self._update(state.modes, state.mode_probabilities, z, sensors, x_ego, P_ego, mask)
+
+    def _update(self, priors: Sequence[Gaussian], c: np.ndarray, z, sensors: Sequence[Sensor], x_ego, P_ego,
+                mask) -> IMMUpdate:
+        """:meth:`update` of the modes' predictions *priors* with the predicted mode probabilities
+        *c* (N, M), the sensors as :meth:`_mode_sensors` gives them and the ego as
+        :meth:`_checked_ego` hands it on."""
+        n, m = c.shape
+        per_mode = list(zip(self.filters, priors, sensors, strict=True))
+        ups = tuple(f.update(g, z, s, x_ego, P_ego, mask) for f, g, s in per_mode)
         mask = ups[0].mask
         z_arr = np.asarray(z, dtype=float)  # validated by the modes' updates
         ll = np.stack([u.log_likelihood for u in ups], axis=1)  # (N, M); NaN where a mode left its prior
@@ -562,12 +574,10 @@ class InteractingMultipleModel:
         status_modes = np.stack([np.zeros(n, dtype=np.int8) if u.status is None else u.status for u in ups], axis=1)
         angles = angle_mask(sensors[0].dim, tuple(sensors[0].angle_components))
         update = _imm_update.mixture_update if self.compiled else _mixture_update
-        c = state.mode_probabilities
         complete, *out = update(c, ll, mask, z_arr, components([u.innovation for u in ups]), S_modes, status_modes,
                                 angles, True)
         if not complete:  # a mode left a track at its prior: ask the modes (the rare path)
-            preds = [f.predict_measurement(g, s, x_ego, P_ego)
-                     for f, g, s in zip(self.filters, state.modes, sensors, strict=True)]
+            preds = [f.predict_measurement(g, s, x_ego, P_ego) for f, g, s in per_mode]
             _, *out = update(c, ll, mask, z_arr, components([p.z for p in preds]), components([p.S for p in preds]),
                              status_modes, angles, False)
         mu, log_likelihood, innov, S, nis, used, status = out
@@ -635,11 +645,15 @@ class InteractingMultipleModel:
     def step(self, state: Gaussian, dt, z, sensor, x_ego=None, P_ego=None, *, x_ego_z=None, P_ego_z=None,
              mask=None) -> IMMUpdate:
         """:meth:`predict` over *dt* (ego at the start of the step) then :meth:`update` with *z* (the ego
-        at the measurement ``x_ego_z``, ``P_ego_z``; default the prediction's)."""
-        prior = self.predict(state, dt, x_ego, P_ego)
-        if x_ego_z is None:
-            x_ego_z, P_ego_z = x_ego, P_ego
-        return self.update(prior, z, sensor, x_ego_z, P_ego_z, mask)
+        at the measurement ``x_ego_z``, ``P_ego_z``; default the prediction's): the same numbers,
+        without the combined prediction that the update does not use, and each ego checked once."""
+        sensors = self._mode_sensors(sensor)
+        state = self.check_state(state, x_ego, P_ego)
+        n = state.n_tracks
+        xp, pp = self._checked_ego(x_ego, P_ego, n)
+        c, modes = self._predicted_modes(state, dt, xp, pp)
+        xu, pu = (xp, pp) if x_ego_z is None else self._checked_ego(x_ego_z, P_ego_z, n)
+        return self._update(modes, c, z, sensors, xu, pu, mask)
 
     def run(self, initial: Gaussian, dt, z, sensor, *, x_ego=None, P_ego=None, mask=None,
             record_covariance: bool = True) -> IMMHistory:
