@@ -664,11 +664,42 @@ def test_b_and_c_modes_run_with_one_sensor_per_mode_and_track_subsets():
     assert np.allclose(lifted.mode_probabilities, imm.initial_probabilities)
 
 
+def test_the_mixture_step_runs_as_plain_python():
+    """The compiled mixture step's Python function (what NUMBA_DISABLE_JIT=1 runs) gives the NumPy
+    form's numbers without an error or a warning where NumPy's log and quotients give -inf and
+    NaN: a mode of zero predicted probability, a track that only such a mode explains, a singular
+    mixture S."""
+    import warnings
+
+    from egotrack.filters import _imm_update, imm
+
+    c = np.array([[0.0, 1.0], [1.0, 0.0], [0.5, 0.5]])
+    ll = np.array([[-1.0, -2.0], [np.nan, -3.0], [-1.0, -1.5]])  # track 1: only the mode of c = 0 updated
+    mask = np.ones(3, dtype=bool)
+    z = np.array([[1.0, 0.5], [0.2, -0.1], [0.3, 0.3]])
+    innov = np.array([[[0.1, 0.2], [0.3, -0.1]], [[0.2, 0.1], [0.2, 0.1]], [[0.0, 0.1], [0.0, 0.1]]])
+    S = np.stack([np.eye(2) * 0.5] * 2, axis=1).repeat(3, axis=0).reshape(3, 2, 2, 2).copy()
+    S[2] = 0.0  # track 2: the mixture S is zero (the same prediction in both modes)
+    status = np.zeros((3, 2), dtype=np.int8)
+    args = (c, ll, mask, z, innov, S, status, np.array([False, True]), True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        want = imm._mixture_update(*args)
+    outputs = (np.empty((3, 2)), np.empty(3), np.empty((3, 2)), np.empty((3, 2, 2)), np.empty(3),
+               np.empty(3, dtype=bool), np.empty(3, dtype=np.int8))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _imm_update._mixture_update(*args, *outputs) is True  # the Python function itself
+    assert np.isnan(want[1][1]).all() and want[2][1] == -np.inf and np.isnan(want[5][2])  # the cases are reached
+    for g, w in zip(outputs, want[1:], strict=True):
+        assert np.allclose(g, w, rtol=1e-12, atol=0.0, equal_nan=True)
+
+
 @pytest.mark.parametrize("compiled", [True, False])
 def test_step_is_predict_then_update(compiled):
     """IMM.step, which forms no combined prediction and checks each ego once, gives the numbers of
     predict then update bit for bit: B and C modes (conversions that need the ego), radar with
-    range rate (a sensor that reads the ego at the measurement, given apart), dropouts."""
+    range rate (a sensor that reads the ego at the measurement, given apart or by default the
+    prediction's), dropouts; a malformed ego at the measurement is named as such."""
     rng = np.random.default_rng(11)
     k, n = 12, 4
     xe, pe = ego_track(k + 1, n, rng)
@@ -682,8 +713,10 @@ def test_step_is_predict_then_update(compiled):
     fused = split = imm.initial_state(start, x_ego=xe[0], P_ego=pe[0])
     for j in range(1, k):
         mask = rng.uniform(size=n) < 0.8
-        a = imm.step(fused, DT, z[j], sens, xe[j - 1], pe[j - 1], x_ego_z=xe[j + 1], P_ego_z=pe[j + 1], mask=mask)
-        b = imm.update(imm.predict(split, DT, xe[j - 1], pe[j - 1]), z[j], sens, xe[j + 1], pe[j + 1], mask=mask)
+        at = j + 1 if j % 2 else j - 1  # the ego at the measurement: given apart, or (default) the prediction's
+        apart = {"x_ego_z": xe[at], "P_ego_z": pe[at]} if j % 2 else {}
+        a = imm.step(fused, DT, z[j], sens, xe[j - 1], pe[j - 1], mask=mask, **apart)
+        b = imm.update(imm.predict(split, DT, xe[j - 1], pe[j - 1]), z[j], sens, xe[at], pe[at], mask=mask)
         for name in ("innovation", "S", "nis", "log_likelihood", "mask", "status"):
             assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=name != "mask"), name
         for g, h in ((a.state, b.state), *zip(a.state.modes, b.state.modes, strict=True)):
@@ -691,6 +724,8 @@ def test_step_is_predict_then_update(compiled):
         assert np.array_equal(a.state.mode_probabilities, b.state.mode_probabilities)
         fused, split = a.state, b.state
     assert not np.any(np.isnan(fused.x))
+    with pytest.raises(InputError, match="x_ego_z"):
+        imm.step(fused, DT, z[1], sens, xe[0], pe[0], x_ego_z=xe[1][:2], P_ego_z=pe[1][:2])
 
 
 def test_bad_arguments_are_refused_by_name_and_change_nothing():
@@ -1132,15 +1167,14 @@ def test_compiled_mixture_update_is_the_numpy_form(n, m_modes, m, seed, from_inn
         pred[~mask] = np.nan
     else:  # predicted measurements: angles near ±π, on either side of the cut
         pred[:, :, angles] = rng.choice([-1.0, 1.0], size=(n, m_modes, k)) * 3.1
-    if lost and n:
-        mask[0] = True
-        pred[0, -1, 0] = np.nan
     L = rng.normal(size=(n, m_modes, m, m))
     S = L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(m)
     if singular and n:  # a track whose mixture S is zero: every mode's S zero, the same prediction
-        t = n - 1
-        S[t] = 0.0
-        pred[t] = pred[t, :1]
+        S[-1] = 0.0
+        pred[-1] = pred[-1, :1]
+    if lost and n:  # (after the singular track, which may be this one: its NaN stays)
+        mask[0] = True
+        pred[0, -1, 0] = np.nan
     status = rng.integers(0, 3, size=(n, m_modes)).astype(np.int8)
     args = (c, ll, mask, z, pred, S, status, angles, from_innovation)
     with np.errstate(invalid="ignore"):
@@ -1164,3 +1198,5 @@ def test_compiled_mixture_update_is_the_numpy_form(n, m_modes, m, seed, from_inn
             d[:, angle] = wrap_angle(d[:, angle])
         assert np.all(np.abs(d[ok]) <= 1e-12 * (1.0 + np.abs(w[ok]))), name
     assert np.array_equal(got[4], np.swapaxes(got[4], 1, 2), equal_nan=True)
+    if singular and n and want[6][-1]:  # the singular track, measured: NaN NIS (the other tracks' as they are)
+        assert np.isnan(got[5][-1])

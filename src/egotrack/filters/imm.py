@@ -184,16 +184,18 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
 
 
 def _nis(S: np.ndarray, innov: np.ndarray, used: np.ndarray) -> np.ndarray:
-    """νᵀ S⁻¹ ν of the *used* tracks (NaN elsewhere, and where S is singular: one track's S
-    does not stop the others')."""
+    """νᵀ S⁻¹ ν of the *used* tracks (NaN elsewhere, and where LAPACK's LU meets an exactly zero
+    pivot: one track's S does not stop the others' or change their numbers)."""
     nis = np.full(used.shape, np.nan)
     rows = np.flatnonzero(used)
     try:
-        nis[rows] = np.einsum("ni,ni->n", innov[rows], np.linalg.solve(S[rows], innov[rows][:, :, None])[:, :, 0])
-    except np.linalg.LinAlgError:  # some S is singular: track by track
-        for r in rows:
+        x = np.linalg.solve(S[rows], innov[rows][:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:  # some S is singular: track by track, NaN for those
+        x = np.full((rows.size, innov.shape[1]), np.nan)
+        for k, r in enumerate(rows):
             with contextlib.suppress(np.linalg.LinAlgError):
-                nis[r] = innov[r] @ np.linalg.solve(S[r], innov[r])
+                x[k] = np.linalg.solve(S[r], innov[r])
+    nis[rows] = np.einsum("ni,ni->n", innov[rows], x)
     return nis
 
 
@@ -347,22 +349,24 @@ class InteractingMultipleModel:
     def _needs_ego(self, pairs) -> bool:
         return any(self._conversions[i][j].needs_ego for i, j in pairs)
 
-    def _ego(self, x_ego, P_ego, n: int, needed: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """The validated ego state for conversions (zeros where no conversion uses it)."""
+    def _ego(self, x_ego, P_ego, n: int, needed: bool, names: tuple[str, str] = ("x_ego", "P_ego")
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The validated ego state for conversions (zeros where no conversion uses it); *names*:
+        the arguments' names in the messages."""
         n_ego = self.model.n_ego
         if x_ego is None:
             if needed:
                 raise InputError("x_ego: this IMM's modes live in state spaces whose conversion depends on the ego "
                                  "state; pass x_ego (and P_ego)")
             return np.zeros((n, n_ego)), None
-        return ego_arrays(x_ego, P_ego, n_ego, n, need_covariance=False)  # a checked Gaussian as it is
+        return ego_arrays(x_ego, P_ego, n_ego, n, need_covariance=False, names=names)  # a checked Gaussian as it is
 
-    def _checked_ego(self, x_ego, P_ego, n: int):
+    def _checked_ego(self, x_ego, P_ego, n: int, names: tuple[str, str] = ("x_ego", "P_ego")):
         """The ego arguments to hand on to the modes, conversions and sensors of one call: checked
         here once and passed as a checked Gaussian (so nothing below checks them again)."""
         if x_ego is None:
             return None, P_ego
-        xe, pe = self._ego(x_ego, P_ego, n, False)
+        xe, pe = self._ego(x_ego, P_ego, n, False, names)
         return (xe, None) if pe is None else (trusted(xe, pe), None)
 
     def conversion(self, i: int, j: int) -> StateConversion:
@@ -651,8 +655,8 @@ class InteractingMultipleModel:
         state = self.check_state(state, x_ego, P_ego)
         n = state.n_tracks
         xp, pp = self._checked_ego(x_ego, P_ego, n)
+        xu, pu = (xp, pp) if x_ego_z is None else self._checked_ego(x_ego_z, P_ego_z, n, ("x_ego_z", "P_ego_z"))
         c, modes = self._predicted_modes(state, dt, xp, pp)
-        xu, pu = (xp, pp) if x_ego_z is None else self._checked_ego(x_ego_z, P_ego_z, n)
         return self._update(modes, c, z, sensors, xu, pu, mask)
 
     def run(self, initial: Gaussian, dt, z, sensor, *, x_ego=None, P_ego=None, mask=None,
