@@ -16,6 +16,7 @@ import numpy as np
 
 from .._jit import cached_njit
 from .._wrap import wrap as _wrap
+from ._moment_match import match_track
 
 
 def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_innovation,  # pragma: no cover
@@ -25,18 +26,33 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
     not filled, where a mode's innovation is not finite at a measured track (*from_innovation*)."""
     N, M = c.shape
     m = z.shape[1]
-    zm = np.empty((M, m))
-    d = np.empty((M, m))
-    shift = np.empty(m)
     a = np.empty((m, m))
     b = np.empty(m)
-    if from_innovation:
-        for t in range(N):
-            for j in range(M):
-                for i in range(m):
-                    if mask[t] and not math.isfinite(pred[t, j, i]):
-                        return False
+    zm = np.empty((N, M, m))  # each mode's predicted measurement
+    z_mix = np.empty((N, m))
+    d = np.empty((M, m))
+    flip = np.empty(M, np.bool_)
+    shift = np.empty(m)
+    ones = np.ones(m)
     for t in range(N):
+        for j in range(M):
+            for i in range(m):
+                if not from_innovation:
+                    zm[t, j, i] = pred[t, j, i]
+                elif not mask[t]:
+                    zm[t, j, i] = 0.0
+                elif math.isfinite(pred[t, j, i]):
+                    zm[t, j, i] = z[t, i] - pred[t, j, i]
+                else:
+                    return False
+    for t in range(N):
+        # the predictive measurement mixture: weights c, about the mode of the largest c (the first of
+        # equals), no heading symmetry
+        r = 0
+        for j in range(1, M):
+            if c[t, j] > c[t, r]:
+                r = j
+        match_track(t, r, c, zm, S_modes, angles, -1, ones, z_mix, S, d, flip, shift)
         code = status_modes[t, 0]
         for j in range(1, M):
             code = max(code, status_modes[t, j])
@@ -70,44 +86,15 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
             for j in range(M):
                 mu[t, j] = c[t, j]
             log_likelihood[t] = math.nan
-        # the predictive measurement mixture, weights c, about the mode of the largest c
-        r = 0
-        for j in range(1, M):
-            if c[t, j] > c[t, r]:
-                r = j
-        for j in range(M):
-            for i in range(m):
-                if from_innovation:
-                    zm[j, i] = z[t, i] - pred[t, j, i] if mask[t] else 0.0
-                else:
-                    zm[j, i] = pred[t, j, i]
-        for j in range(M):
-            for i in range(m):
-                di = zm[j, i] - zm[r, i]
-                d[j, i] = _wrap(di) if angles[i] else di
         for i in range(m):
-            s = 0.0
-            for j in range(M):
-                s += c[t, j] * d[j, i]
-            shift[i] = s
-            zi = zm[r, i] + s
-            zi = _wrap(zi) if angles[i] else zi
-            nu = (z[t, i] if mask[t] else 0.0) - zi
+            nu = (z[t, i] if mask[t] else 0.0) - z_mix[t, i]
             innovation[t, i] = (_wrap(nu) if angles[i] else nu) if u else 0.0
-        for i in range(m):
-            for k in range(i, m):
-                s = 0.0
-                for j in range(M):
-                    s += c[t, j] * (0.5 * (S_modes[t, j, i, k] + S_modes[t, j, k, i])
-                                    + (d[j, i] - shift[i]) * (d[j, k] - shift[k]))
-                S[t, i, k] = s
-                S[t, k, i] = s
         if not u:
             nis[t] = math.nan
             for i in range(m):
                 innovation[t, i] = math.nan
             continue
-        # NIS = νᵀ S⁻¹ ν: S x = ν by LU with partial pivoting; NaN for a singular S (a zero pivot)
+        # NIS = νᵀ S⁻¹ ν: S x = ν by LU with partial pivoting; NaN at an exactly zero pivot
         for i in range(m):
             b[i] = innovation[t, i]
             for k in range(m):
@@ -189,7 +176,9 @@ def mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_inn
         log Σ c_j Λ_j (log-sum-exp about the largest term), else mu = c and NaN; the measurement
         mixture moment-matched with the weights c about the mode of the largest c (angle
         differences and the mean wrapped), S symmetric; the innovation z - z_mix (angles wrapped)
-        and NIS νᵀ S⁻¹ ν (LU with partial pivoting; NaN for a singular S) where used, NaN elsewhere; status the largest
+        and NIS νᵀ S⁻¹ ν (LU with partial pivoting; NaN at an exactly zero pivot, as the NumPy form
+        where LAPACK's LU meets one: a rank-deficient S that rounds otherwise gives a large NIS in
+        either) where used, NaN elsewhere; status the largest
         of the modes'.
     """
     n, m_modes, m = pred.shape
