@@ -686,9 +686,11 @@ def test_the_mixture_step_runs_as_plain_python():
         want = imm._mixture_update(*args)
     outputs = (np.empty((3, 2)), np.empty(3), np.empty((3, 2)), np.empty((3, 2, 2)), np.empty(3),
                np.empty(3, dtype=bool), np.empty(3, dtype=np.int8))
+    deferred = np.empty(3, dtype=bool)  # the systems its LU leaves to NumPy
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert _imm_update._mixture_update(*args, *outputs) is True  # the Python function itself
+        assert _imm_update._mixture_update(*args, *outputs, deferred) is True  # the Python function itself
+    assert deferred.tolist() == [False, False, True]  # the singular mixture S, its NIS NaN there
     assert np.isnan(want[1][1]).all() and want[2][1] == -np.inf and np.isnan(want[5][2])  # the cases are reached
     for g, w in zip(outputs, want[1:], strict=True):
         assert np.allclose(g, w, rtol=1e-12, atol=0.0, equal_nan=True)

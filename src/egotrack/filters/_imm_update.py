@@ -14,20 +14,24 @@ import math
 import numba
 import numpy as np
 
+from .._batched_solve import quadratic_forms, solve_system
 from .._jit import cached_njit
 from .._wrap import wrap as _wrap
 from ._moment_match import match_track
 
 
 def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_innovation,  # pragma: no cover
-                    mu, log_likelihood, innovation, S, nis, used, status):
+                    mu, log_likelihood, innovation, S, nis, used, status, deferred):
     """The mixture's update of N tracks with M modes and m-dimensional measurements, into the
-    outputs given (:func:`mixture_update` for the arguments and results); False, with the outputs
-    not filled, where a mode's innovation is not finite at a measured track (*from_innovation*)."""
+    outputs given (:func:`mixture_update` for the arguments and results), *deferred* True where
+    the NIS's system is left to NumPy (its NIS NaN here); False, with the outputs not filled, where
+    a mode's innovation is not finite at a measured track (*from_innovation*)."""
     N, M = c.shape
     m = z.shape[1]
-    a = np.empty((m, m))
-    b = np.empty(m)
+    nu3 = innovation.reshape((N, m, 1))  # the solve's right-hand sides, a view
+    x3 = np.empty((N, m, 1))
+    lu = np.empty((m, m))
+    col = np.empty(m)
     zm = np.empty((N, M, m))  # each mode's predicted measurement
     z_mix = np.empty((N, m))
     d = np.empty((M, m))
@@ -62,6 +66,7 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
             finite = finite or math.isfinite(ll[t, j])
         u = mask[t] and finite
         used[t] = u
+        deferred[t] = False
         # the mode probabilities and the mixture density, about the largest log-term
         top = 0.0
         if u:
@@ -94,40 +99,15 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
             for i in range(m):
                 innovation[t, i] = math.nan
             continue
-        # NIS = νᵀ S⁻¹ ν: S x = ν by LU with partial pivoting; NaN at an exactly zero pivot
-        for i in range(m):
-            b[i] = innovation[t, i]
-            for k in range(m):
-                a[i, k] = S[t, i, k]
-        singular = False
-        for k in range(m):
-            p = k
-            for i in range(k + 1, m):
-                if abs(a[i, k]) > abs(a[p, k]):
-                    p = i
-            if a[p, k] == 0.0:
-                singular = True
-                break
-            if p != k:
-                for q in range(m):
-                    a[k, q], a[p, q] = a[p, q], a[k, q]
-                b[k], b[p] = b[p], b[k]
-            for i in range(k + 1, m):
-                f = a[i, k] / a[k, k]
-                for q in range(k + 1, m):
-                    a[i, q] -= f * a[k, q]
-                b[i] -= f * b[k]
-        if singular:
+        # NIS = νᵀ S⁻¹ ν by the batched solves' LU; a system whose pivot it leaves to NumPy is deferred
+        if solve_system(S, nu3, x3, t, lu, col):
+            s = 0.0
+            for i in range(m):
+                s += innovation[t, i] * x3[t, i, 0]
+            nis[t] = s
+        else:
             nis[t] = math.nan
-            continue
-        s = 0.0
-        for i in range(m - 1, -1, -1):
-            x = b[i]
-            for q in range(i + 1, m):
-                x -= a[i, q] * b[q]
-            b[i] = x / a[i, i]
-            s += innovation[t, i] * b[i]
-        nis[t] = s
+            deferred[t] = True
     return True
 
 
@@ -144,7 +124,7 @@ _SIGNATURE = numba.boolean(
     _array(numba.float64, 2), _array(numba.float64, 2), _array(numba.boolean, 1), _array(numba.float64, 2),
     _array(numba.float64, 3), _array(numba.float64, 4), _array(numba.int8, 2), _array(numba.boolean, 1), numba.boolean,
     _out(numba.float64, 2), _out(numba.float64, 1), _out(numba.float64, 2), _out(numba.float64, 3),
-    _out(numba.float64, 1), _out(numba.boolean, 1), _out(numba.int8, 1))
+    _out(numba.float64, 1), _out(numba.boolean, 1), _out(numba.int8, 1), _out(numba.boolean, 1))
 
 
 @functools.cache
@@ -176,15 +156,19 @@ def mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_inn
         log Σ c_j Λ_j (log-sum-exp about the largest term), else mu = c and NaN; the measurement
         mixture moment-matched with the weights c about the mode of the largest c (angle
         differences and the mean wrapped), S symmetric; the innovation z - z_mix (angles wrapped)
-        and NIS νᵀ S⁻¹ ν (LU with partial pivoting; NaN at an exactly zero pivot, as the NumPy form
-        where LAPACK's LU meets one: a rank-deficient S that rounds otherwise gives a large NIS in
-        either) where used, NaN elsewhere; status the largest
-        of the modes'.
+        and NIS νᵀ S⁻¹ ν where used (the batched solves' LU, :func:`egotrack._batched_solve.solve_system`;
+        a system it leaves to NumPy, near-singular ones, solved by NumPy as in the NumPy form, NaN where
+        NumPy finds it singular), NaN elsewhere; status the largest of the modes'.
     """
     n, m_modes, m = pred.shape
     out = (np.empty((n, m_modes)), np.empty(n), np.empty((n, m)), np.empty((n, m, m)), np.empty(n),
            np.empty(n, dtype=bool), np.empty(n, dtype=np.int8))
+    deferred = np.empty(n, dtype=bool)
     if not compiled_pass()(np.ascontiguousarray(c), ll, mask, np.ascontiguousarray(z), pred, S_modes, status_modes,
-                           angles, from_innovation, *out):
+                           angles, from_innovation, *out, deferred):
         return (False,) + (None,) * 7
+    if deferred.any():  # the systems the compiled LU leaves to NumPy, as the batched solves do
+        rows = np.flatnonzero(deferred)
+        _, _, innovation, S, nis, _, _ = out
+        nis[rows] = quadratic_forms(S, innovation, rows)
     return (True, *out)

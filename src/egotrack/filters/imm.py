@@ -43,13 +43,13 @@ the reference); choose it for the nominal step.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .. import validation as check
+from .._batched_solve import quadratic_forms
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..geometry import angle_mask, wrap_angle
@@ -178,25 +178,11 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
     innov = np.where(used[:, None], z_arr - z_mix, 0.0)
     for i in angle_z:
         innov[:, i] = wrap_angle(innov[:, i])
-    nis = _nis(S, innov, used)
-    innov[~used] = np.nan
-    return True, mu, log_likelihood, innov, S, nis, used, status_modes.max(axis=1).astype(np.int8)
-
-
-def _nis(S: np.ndarray, innov: np.ndarray, used: np.ndarray) -> np.ndarray:
-    """νᵀ S⁻¹ ν of the *used* tracks (NaN elsewhere, and where LAPACK's LU meets an exactly zero
-    pivot: one track's S does not stop the others' or change their numbers)."""
     nis = np.full(used.shape, np.nan)
     rows = np.flatnonzero(used)
-    try:
-        x = np.linalg.solve(S[rows], innov[rows][:, :, None])[:, :, 0]
-    except np.linalg.LinAlgError:  # some S is singular: track by track, NaN for those
-        x = np.full((rows.size, innov.shape[1]), np.nan)
-        for k, r in enumerate(rows):
-            with contextlib.suppress(np.linalg.LinAlgError):
-                x[k] = np.linalg.solve(S[r], innov[r])
-    nis[rows] = np.einsum("ni,ni->n", innov[rows], x)
-    return nis
+    nis[rows] = quadratic_forms(S, innov, rows)  # NaN where NumPy finds S singular, for that track alone
+    innov[~used] = np.nan
+    return True, mu, log_likelihood, innov, S, nis, used, status_modes.max(axis=1).astype(np.int8)
 
 
 @dataclass(frozen=True, kw_only=True)
