@@ -155,19 +155,25 @@ def test_the_cache_serves_what_was_built_and_both_backends_texts_are_stored(tmp_
     assert len(builds) == 1
 
 
+def _cube_kernels():
+    """The probe kernel of the numba-cache tests, y = x³ (a ``build`` for the cache)."""
+    x = sp.Symbol("x", real=True)
+    return [gen.kernel("cube", [("v", [x])], [("y", sp.Matrix([x**3]))])]
+
+
+def _cube(key: str, value: float) -> float:
+    """The probe kernel under *key*, looked up afresh (nothing kept in memory), at *value*."""
+    gen._LOADED.clear()
+    return gen.cached_functions(key, _cube_kernels, ["cube"], backend="numba")["cube"](np.array([[value]]))[0][0, 0]
+
+
 def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
     """Garbage in numba's index or object files, with no hashes recorded for them (a cache of an
     older version): the kernel is compiled again, with a KernelCacheWarning, never an
     UnpicklingError."""
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
-    x = sp.Symbol("x", real=True)
     key = "probe-numba-cache"
-
-    def build():
-        return [gen.kernel("cube", [("v", [x])], [("y", sp.Matrix([x**3]))])]
-
-    gen._LOADED.clear()
-    assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[2.0]]))[0][0, 0] == 8.0
+    assert _cube(key, 2.0) == 8.0
     pycache = tmp_path / "__pycache__"
     cache_files = [*pycache.glob("egotrack_kernels_probe_numba_cache.cube-*.nbi"),
                    *pycache.glob("egotrack_kernels_probe_numba_cache.cube-*.nbc")]
@@ -176,15 +182,12 @@ def test_a_corrupt_numba_cache_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
         p.write_bytes(b"\x80garbage, not a pickle")
     (record,) = pycache.glob("egotrack_kernels_probe_numba_cache.cube-*.sha256")
     record.unlink()
-    gen._LOADED.clear()
     with pytest.warns(gen.KernelCacheWarning, match="could not be loaded"):
-        out = gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[3.0]]))[0][0, 0]
+        out = _cube(key, 3.0)
     assert out == 27.0
-    gen._LOADED.clear()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # rebuilt and stored again: loads without a warning now
-        assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[1.5]]))[0][0, 0] \
-            == 3.375
+        assert _cube(key, 1.5) == 3.375
 
 
 def test_a_numba_object_file_altered_so_that_it_still_loads_is_not_run(tmp_path, monkeypatch):
@@ -540,16 +543,10 @@ def test_a_cached_kernel_module_runs_the_code_its_check_compiled(tmp_path, monke
     import importlib.util
 
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
-    x = sp.Symbol("x", real=True)
     key = "probe-compiled-once"
-
-    def build():
-        return [gen.kernel("cube", [("v", [x])], [("y", sp.Matrix([x**3]))])]
-
+    assert _cube(key, 2.0) == 8.0
     gen._LOADED.clear()
-    assert gen.cached_functions(key, build, ["cube"], backend="numba")["cube"](np.array([[2.0]]))[0][0, 0] == 8.0
-    gen._LOADED.clear()
-    kernels = gen.cached_kernels(key, build, "numba")
+    kernels = gen.cached_kernels(key, _cube_kernels, "numba")
     assert kernels._code is not None  # compiled by the check
     fn = kernels["cube"]
     assert sum(fn.stats.cache_hits.values()) == 1 and not fn.stats.cache_misses  # numba's stored machine code
