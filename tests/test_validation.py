@@ -114,3 +114,35 @@ def test_read_only_and_strided_stacks_are_screened():
     assert _covariance_screen.covariances_pass(P, 1e-9, 1e-9)
     assert validation.covariance("P", np.broadcast_to(P[0], (5, 6, 6)), 6, 5).shape == (5, 6, 6)
     assert validation.covariance("P", P[::2], 6, 4).shape == (4, 6, 6)
+
+
+def test_a_broadcast_stack_is_checked_once_and_stays_a_view():
+    """One matrix broadcast to N tracks is checked as that one matrix (its fault named at track 0,
+    the first bad one), and what passes is returned as the same broadcast view of it."""
+    good = _stack(3, 1, 4, "none", 0)
+    view = np.broadcast_to(good, (7, 4, 4))
+    got = validation.covariance("P", view, 4, 7)
+    assert got.strides[0] == 0 and np.shares_memory(got, good)
+    np.testing.assert_array_equal(got, view)
+    for fault, message in (("indefinite", "not positive semi-definite"), ("nan", "non-finite")):
+        bad = np.broadcast_to(_stack(3, 1, 4, fault, 0), (7, 4, 4))
+        with pytest.raises(InputError, match=f"P: covariance of track 0 .*{message}"):
+            validation.covariance("P", bad, 4, 7)
+
+
+@pytest.mark.parametrize("fault, message", [("asymmetric", "not symmetric"),
+                                            ("indefinite", "not positive semi-definite"), ("nan", "non-finite")])
+def test_the_first_bad_matrix_is_named_not_the_worst(fault, message):
+    """Faults at tracks 1 and 3, the later one worse: track 1 is named (the asymmetry and the
+    eigenvalue tests named the worst, found by review)."""
+    P = _stack(5, 6, 3, "none", 0)
+    for k, size in ((1, 1e-3), (3, 1e-1)):
+        scale = np.abs(P[k]).max()
+        if fault == "asymmetric":
+            P[k, 0, 2] += size * scale
+        elif fault == "indefinite":
+            P[k] -= (np.linalg.eigvalsh(P[k]).min() + size * scale) * np.eye(3)
+        else:
+            P[k, 2, 0] = np.nan
+    with pytest.raises(InputError, match=f"P: covariance of track 1 .*{message}"):
+        validation.covariance("P", P, 3, 6)

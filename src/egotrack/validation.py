@@ -65,7 +65,7 @@ def steps(name: str, value, n: int) -> np.ndarray:
     """Time steps as an ``(N,)`` array of finite seconds in (0, MAX_STEP_S]."""
     if type(value) is float and 0.0 < value <= MAX_STEP_S:  # the common case, checked in a few ns
         return np.full(n, value)
-    if isinstance(value, str | bytes):
+    if isinstance(value, str | bytes) or np.asarray(value).dtype.kind == "b":  # (True is not 1 s)
         raise InputError(f"{name}: expected a number of seconds, got {value!r}")
     try:
         arr = np.asarray(value, dtype=float)
@@ -78,8 +78,9 @@ def steps(name: str, value, n: int) -> np.ndarray:
     bad = ~(np.isfinite(arr) & (arr > 0) & (arr <= MAX_STEP_S))
     if np.any(bad):
         i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{name}: time steps must be finite, > 0 and <= {MAX_STEP_S:g} s; track {i} has {arr[i]!r}")
-    return arr
+        raise InputError(f"{name}: time steps must be finite, > 0 and <= {MAX_STEP_S:g} s; track {i} has "
+                         f"{float(arr[i])!r}")
+    return np.ascontiguousarray(arr)  # (a strided or broadcast dt: the kernels read it in place)
 
 
 #: ``definite=True`` asks for the smallest eigenvalue above this times max|P| (about).
@@ -117,6 +118,8 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
         return np.broadcast_to(covariance(name, arr[None], dim, 1, tol=tol, definite=definite)[0], (n, dim, dim))
     if arr.shape != (n, dim, dim):
         raise InputError(f"{name}: expected shape ({dim}, {dim}) or ({n}, {dim}, {dim}), got {arr.shape}")
+    if n > 1 and arr.strides[0] == 0:  # a broadcast of one matrix: its first track is every track
+        return np.broadcast_to(covariance(name, arr[:1], dim, 1, tol=tol, definite=definite, where=where), arr.shape)
     shift = -DEFINITE_MARGIN if definite else tol
     if _screen_passes(arr, tol, shift):
         return arr
@@ -126,17 +129,57 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
     scale = np.maximum(np.max(np.abs(arr), axis=(1, 2)), 1e-300)
     asym = np.max(np.abs(arr - np.swapaxes(arr, 1, 2)), axis=(1, 2)) / scale
     if np.any(asym > tol):
-        i = int(np.argmax(asym))
+        i = int(np.flatnonzero(asym > tol)[0])  # the first, as for every fault named here
         raise InputError(f"{name}: covariance {label(i)} is not symmetric (relative asymmetry {asym[i]:.2e})")
+    shifted = arr + (shift * scale)[:, None, None] * np.eye(dim)
     try:
-        np.linalg.cholesky(arr + (shift * scale)[:, None, None] * np.eye(dim))
+        np.linalg.cholesky(shifted)
     except np.linalg.LinAlgError:
-        eig_min = np.linalg.eigvalsh(arr).min(axis=1) / scale
-        i = int(np.argmin(eig_min))
+        # the first that fails (one at a time, as the batch was factorised: only on this error path)
+        i = next((i for i in range(arr.shape[0]) if not _factorizes(shifted[i])), 0)
         kind = "positive definite" if definite else "positive semi-definite"
         raise InputError(f"{name}: covariance {label(i)} is not {kind} "
-                         f"(smallest eigenvalue {eig_min[i] * scale[i]:.3e})") from None
+                         f"(smallest eigenvalue {np.linalg.eigvalsh(arr[i]).min():.3e})") from None
     return arr
+
+
+def _factorizes(matrix: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(matrix)
+        return True
+    except np.linalg.LinAlgError:
+        return False
+
+
+def steps_per_step(name: str, value, k: int, n: int) -> np.ndarray:
+    """A run's time steps, ``(K,)`` or ``(K, N)``, as a C-contiguous ``(K, N)`` array; steps 1 .. K-1
+    finite seconds in (0, MAX_STEP_S] (step 0 is the initial estimate's and is not used), a fault
+    named by its step and track."""
+    if isinstance(value, str | bytes) or np.asarray(value).dtype.kind == "b":
+        raise InputError(f"{name}: expected seconds of shape ({k},) or ({k}, {n}), got {value!r}")
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected seconds of shape ({k},) or ({k}, {n}), got {type(value).__name__}"
+                         ) from None
+    if arr.shape not in ((k,), (k, n)):
+        raise InputError(f"{name}: expected shape ({k},) or ({k}, {n}), got {arr.shape}")
+    arr = np.ascontiguousarray(np.broadcast_to(arr.reshape(k, -1), (k, n)))
+    bad = ~(np.isfinite(arr[1:]) & (arr[1:] > 0) & (arr[1:] <= MAX_STEP_S))
+    if np.any(bad):
+        k, i = (int(v[0]) for v in np.nonzero(bad))  # the first bad one: steps counted from 1
+        raise InputError(f"{name}: time steps must be finite, > 0 and <= {MAX_STEP_S:g} s; step {k + 1}, track {i} "
+                         f"has {float(arr[k + 1, i])!r}")
+    return arr
+
+
+def measurements_per_step(name: str, z: np.ndarray, masks: np.ndarray) -> None:
+    """Refuse a run's non-finite measurement (z (K, N, m)) at steps 1 .. K-1 where the mask (K, N)
+    is on, named by its step and track (a masked one may be anything)."""
+    finite = np.isfinite(z).all(axis=2)
+    if not np.all(finite[1:][masks[1:]]):
+        k, i = (int(v[0]) for v in np.nonzero(~finite[1:] & masks[1:]))
+        raise InputError(f"{name}: non-finite measurement at step {k + 1}, track {i}; mark it missing with mask")
 
 
 def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.ndarray:

@@ -32,6 +32,16 @@ def full_array(a, shape: tuple[int, ...], dtype=float) -> np.ndarray:
     return np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape))
 
 
+def owned_copy(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous copy of *a* that nobody else can change; an array that repeats one row for
+    every track (a broadcast view: one ego estimate or covariance for all targets) stays a
+    broadcast, of a copy of that row, so that the kernels read the row in place
+    (:func:`egotrack.codegen.generate.track_rows`) instead of a copy of all N rows at every call."""
+    if a.ndim and a.shape[0] > 1 and a.strides[0] == 0:
+        return np.broadcast_to(np.array(a[:1], order="C"), a.shape)
+    return np.array(a, order="C")
+
+
 def reset_to_prior(x: np.ndarray, P: np.ndarray, cap: np.ndarray, prior: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Components not finite or less certain than their cap reset to their prior, uncorrelated.
@@ -112,7 +122,7 @@ class Gaussian:
             return self
         x = check.batch("x", self.x, np.shape(self.x)[-1] if np.ndim(self.x) == 2 else -1)
         P = check.covariance("P", self.P, x.shape[1], x.shape[0])
-        return frozen(np.array(x), np.array(P))
+        return frozen(owned_copy(x), owned_copy(P))
 
     def take(self, index) -> Gaussian:
         """The tracks at *index* (integer indices or a boolean mask), as a new estimate; a subset
@@ -174,9 +184,9 @@ class Update:
 
     ``state``: the updated estimate; ``innovation`` (N, m), angles wrapped, NaN where masked;
     ``S`` (N, m, m) the innovation covariance; ``nis`` and ``log_likelihood`` (N,), NaN where
-    masked; ``mask`` (N,) True where a measurement was used; ``status`` (N,) 0 where the track
-    was updated, else the reason code of ``egotrack.filters.kernels.STATUS_REASONS`` (the track
-    was left at its prior)."""
+    masked; ``mask`` (N,) True where a measurement was given; ``status`` (N,) 0 where the track
+    was updated with it, else the reason code of ``egotrack.filters.kernels.STATUS_REASONS`` (the
+    track was left at its prior)."""
 
     state: Gaussian
     innovation: np.ndarray
