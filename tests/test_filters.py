@@ -313,6 +313,42 @@ class TestBadInputMore:
                        sensors.relative_position(m), x_ego=ego, P_ego=p_ego)
 
 
+    def test_run_filter_names_the_step_and_track_of_a_bad_dt_or_z_before_any_step(self):
+        """A bad time step or measurement in a sequence is named by its step and track, for the EKF
+        and the IMM alike, before anything runs. The EKF named a flat index as the track ("track 4"
+        of 3), the IMM the track without the step, after running the steps before it (found by
+        review)."""
+        from egotrack.filters.imm import InteractingMultipleModel
+
+        m = et.relative_model("B")
+        ekf = relative_ekf(m, np.eye(4))
+        imm = InteractingMultipleModel([ekf, relative_ekf(m, 10 * np.eye(4))], [[0.9, 0.1], [0.1, 0.9]])
+        k, n = 4, 3
+        rng = np.random.default_rng(4)
+        z = np.array([10.0, 1.0]) + rng.normal(size=(k, n, 2))
+        init = initialize_paper(m, z[0], R_POS)
+        ego = np.tile([0.0, 0, 0, 0.05, 15, 0], (k, n, 1))
+        p_ego = np.tile(np.diag([0, 0, 1e-4, 1e-4, 1e-2, 1e-2]), (k, n, 1, 1))
+        sensor = sensors.relative_position(m)
+        bad_dt = np.full((k, n), DT)
+        bad_dt[2, 1] = -1.0
+        flat = np.full(k, DT)
+        flat[3] = np.nan
+        bad_z = z.copy()
+        bad_z[3, 2, 0] = np.inf
+        calls = []
+        for f in (ekf, imm):
+            real = f.step
+            f.step = lambda *a, real=real, **kw: calls.append(1) or real(*a, **kw)  # nothing may run first
+            for dt, zz, message in ((bad_dt, z, r"dt: .*step 2, track 1 has -1.0"),
+                                    (flat, z, r"dt: .*step 3, track 0 has nan"),
+                                    (np.full(k, DT), bad_z, r"z: non-finite measurement at step 3, track 2"),
+                                    (np.full((k, n), True), z, r"dt: expected seconds")):
+                with pytest.raises(et.InputError, match=message):
+                    run_filter(f, init, dt, zz, sensor, x_ego=ego, P_ego=p_ego)
+        assert not calls
+
+
 class TestBadInput:
     model = et.relative_model("C")
     sensor = sensors.relative_position(model)

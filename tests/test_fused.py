@@ -201,6 +201,29 @@ def test_global_baseline_and_ego_estimator_kernels_equal_the_reference(backend):
                                                                                     mask=mask))
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sensors_of_one_h_that_wrap_different_angles_get_their_own_kernels(backend):
+    """Two sensors of the same measurement function, one wrapping its component as an angle and
+    one not, used on one filter: each runs its own kernel, as the reference does. The filter had
+    keyed its kernels by the function alone, so the second sensor ran the first one's (found by
+    review: an unwrapped heading innovation of -6.2 came out as 0.083)."""
+    from egotrack.symbolic.models import CTRA
+
+    xs, _ = CTRA.symbols()
+    R = np.array([[1e-2]])
+    wrapped, plain = (sensors.compile_sensor("heading", ("psi",), [xs[2]], list(xs), [], R, angle_components=angles,
+                                             state_space=CTRA.key()) for angles in ((0,), ()))
+    assert wrapped.key == plain.key
+    ekf = global_ekf("ctra", np.diag(PAPER_CTRA_NOISE), backend=backend)
+    state = Gaussian(np.array([[0.0, 0.0, 3.1, 0.0, 10.0, 0.0]]), 0.1 * np.eye(6)[None])
+    z = np.array([[-3.1]])
+    for sensor in (wrapped, plain, wrapped):
+        got = ekf.update(state, z, sensor)
+        _same_update(got, reference_step(ekf, state, None, z, sensor, update_only=True))
+    np.testing.assert_allclose(ekf.update(state, z, plain).innovation, [[-6.2]], rtol=1e-12)
+    np.testing.assert_allclose(ekf.update(state, z, wrapped).innovation, [[2 * np.pi - 6.2]], rtol=1e-12)
+
+
 def test_the_two_backends_agree_on_a_long_radar_run_with_dropouts():
     """numba and numpy backends over 60 steps of radar with 30 % dropouts: the whole history to 1e-10."""
     from egotrack.filters import initialize_paper, run_filter
@@ -261,6 +284,68 @@ class TestGuards:
             ekf.predict(state, 1e5, xe, P_EGO)
         np.testing.assert_array_equal(state.x, x_before)
         np.testing.assert_array_equal(state.P, P_before)
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_a_validated_broadcast_ego_stays_one_private_row(self, backend):
+        """``validated()`` of one ego broadcast to every target keeps a broadcast, of a copy of its
+        row: the kernels read that row in place (before, a copy of all N rows at every call made
+        the bench's model C 23-46 % slower, found by review), the caller may change its row
+        afterwards, and the step's numbers are those of the same ego given as full arrays. A
+        transposed input is copied C-contiguous (what the kernels read without another copy)."""
+        m, ekf, state, xe = self._setup(backend)
+        sensor = sensors.relative_position(m, 0.5)
+        row, cov = xe[:1].copy(), P_EGO.copy()
+        ego = Gaussian(np.broadcast_to(row, (5, 6)), np.broadcast_to(cov, (5, 6, 6))).validated()
+        assert ego.checked and ego.x.strides[0] == 0 and ego.P.strides[0] == 0
+        assert not ego.x.flags.writeable and not ego.P.flags.writeable
+        assert not np.shares_memory(ego.x, row) and not np.shares_memory(ego.P, cov)
+        full_x, full_P = np.repeat(row, 5, axis=0), np.tile(cov, (5, 1, 1))
+        z = sensor.h(state.x, full_x)
+        want = ekf.step(state, 0.04, z, sensor, full_x, full_P)
+        row[0, 4] += 1.0  # the caller's arrays change: the validated ego does not
+        cov[2, 2] = -1.0
+        got = ekf.step(state, 0.04, z, sensor, ego)
+        for f in ("innovation", "S", "nis", "log_likelihood"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
+        np.testing.assert_array_equal(got.state.x, want.state.x)
+        np.testing.assert_array_equal(got.state.P, want.state.P)
+        transposed = Gaussian(np.asfortranarray(state.x), np.asfortranarray(state.P)).validated()
+        assert transposed.x.flags.c_contiguous and transposed.P.flags.c_contiguous
+        np.testing.assert_array_equal(transposed.P, state.P)
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_strided_steps_and_a_validated_broadcast_state_run_as_contiguous_ones(self, backend):
+        """A strided or broadcast dt, and a state that ``validated`` kept as a broadcast of one
+        track, give the numbers of the same values in contiguous arrays: the numba backend raised a
+        bare ValueError (C-contiguous arrays expected) for both (found by review). A boolean dt is
+        refused, not taken as 1 s."""
+        m, ekf, state, xe = self._setup(backend)
+        sensor = sensors.relative_position(m, 0.5)
+        z = sensor.h(state.x, xe)
+        want = ekf.step(state, np.full(5, 0.04), z, sensor, xe, P_EGO)
+        for dt in (np.full((5, 3), 0.04)[:, 0], np.broadcast_to(0.04, (5,))):
+            _same_update(ekf.step(state, dt, z, sensor, xe, P_EGO), want)
+        one = Gaussian(np.broadcast_to(state.x[0], (5, 6)), np.broadcast_to(state.P[0], (5, 6, 6))).validated()
+        full = Gaussian(np.repeat(state.x[:1], 5, axis=0), np.repeat(state.P[:1], 5, axis=0))
+        _same_update(ekf.step(one, 0.04, z, sensor, xe, P_EGO), ekf.step(full, 0.04, z, sensor, xe, P_EGO))
+        _same_update(ekf.update(one, z, sensor, xe, P_EGO), ekf.update(full, z, sensor, xe, P_EGO))
+        np.testing.assert_array_equal(ekf.predict(one, 0.04, xe, P_EGO).P, ekf.predict(full, 0.04, xe, P_EGO).P)
+        with pytest.raises(et.InputError, match="dt: expected a number of seconds"):
+            ekf.predict(state, True, xe, P_EGO)
+
+    @pytest.mark.parametrize("backend", BACKENDS)
+    def test_a_huge_innovation_covariance_keeps_a_finite_log_likelihood(self, backend):
+        """A radar update (m = 3) of covariances scaled by 1e105: det S (about 1e315) is beyond
+        double precision, its logarithm is not. The kernels took the log of the product of the
+        Cholesky pivots, which overflowed: every track was left at its prior ("not finite")
+        where the reference updates it (found by review)."""
+        m, ekf, state, xe = self._setup(backend)
+        sensor = sensors.radar(m)
+        z = sensor.h(state.x, xe) + 0.01
+        huge = Gaussian(state.x, state.P * 1e105)
+        got = ekf.update(huge, z, sensor, xe)
+        assert np.all(got.status == 0) and np.all(np.isfinite(got.log_likelihood))
+        _same_update(got, reference_step(ekf, huge, None, z, sensor, xe, update_only=True))
 
     def test_a_state_marked_checked_by_hand_is_validated_as_any_users(self):
         """``checked=True`` given to the constructor is dropped (only the filter's own estimates
@@ -382,6 +467,9 @@ class TestGuards:
             ekf.step(state, 0.04, z, sensor, xe, P_EGO, x_ego_z=xe, P_ego_z=bad_pe)
         with pytest.raises(et.InputError, match=r"x_ego: non-finite entry inf for track 3"):  # no x_ego_z: x_ego
             ekf.step(state, 0.04, z, sensor, bad, P_EGO)
+        for s in (sensor, sensors.relative_position(m, 0.5)):  # P_ego_z alone was dropped silently (review)
+            with pytest.raises(et.InputError, match=r"P_ego_z: given without x_ego_z"):
+                ekf.step(state, 0.04, s.h(state.x, xe), s, xe, P_EGO, P_ego_z=10 * P_EGO)
 
     @pytest.mark.parametrize("backend", BACKENDS)
     def test_a_bad_measurement_is_refused_also_where_the_prediction_is_not_finite(self, backend):

@@ -664,6 +664,26 @@ def test_b_and_c_modes_run_with_one_sensor_per_mode_and_track_subsets():
     assert np.allclose(lifted.mode_probabilities, imm.initial_probabilities)
 
 
+@pytest.mark.parametrize("kind", ["position", "radar"])
+def test_predict_measurement_takes_the_ego_as_the_update_does(kind):
+    """The mixture's predicted measurement (the tracker's gate), with a sensor that reads the ego
+    (radar: its range rate) or not: the ego as a Gaussian, as the tracker hands it on, gives what
+    the arrays give. It raised for the radar (found by review: a tracker of an IMM and a radar
+    failed at its second scan)."""
+    rng = np.random.default_rng(12)
+    n = 4
+    xe, pe = ego_track(1, n, rng)
+    imm = mixed_imm()
+    sens = imm.sensor(lambda m: sensors.radar(m) if kind == "radar" else sensors.relative_position(m, 0.3))
+    z0 = np.column_stack([rng.uniform(15, 40, n), rng.uniform(-5, 5, n)])
+    start = [initialize_paper(m, z0, 0.09 * np.eye(2)) for m in imm.models]
+    state = imm.predict(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), DT, xe[0], pe[0])
+    want = imm.predict_measurement(state, sens, xe[0], pe[0])
+    got = imm.predict_measurement(state, sens, Gaussian(xe[0], pe[0]).validated())
+    for f in ("z", "S", "H"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
+
+
 def test_the_mixture_step_runs_as_plain_python():
     """The compiled mixture step's Python function (what NUMBA_DISABLE_JIT=1 runs) gives the NumPy
     form's numbers without an error or a warning where NumPy's log and quotients give -inf and
@@ -763,6 +783,11 @@ def test_bad_arguments_are_refused_by_name_and_change_nothing():
     bad = IMMState(state.x, state.P, modes=state.modes, mode_probabilities=np.array([[0.5, 0.6]]))
     with pytest.raises(InputError, match="mode_probabilities"):
         imm.predict(bad, DT, xe, P_EGO)
+    two = imm.initial_state([initialize_paper(m, np.repeat(z0, 2, axis=0), np.eye(2)) for m in imm.models])
+    uneven = IMMState(state.x, state.P, modes=(state.modes[0], two.modes[1]),
+                      mode_probabilities=state.mode_probabilities)
+    with pytest.raises(InputError, match=r"state.modes: one estimate of every track per mode, got \[1, 2\]"):
+        imm.predict(uneven, DT, xe, P_EGO)  # (a bare ValueError of the moment matching before; review)
     # the IMM's own state, replaced or copied: a replaced one is validated, a copy frozen
     assert state.checked
     with pytest.raises(InputError, match="mode_probabilities"):

@@ -253,7 +253,9 @@ class ExtendedKalmanFilter:
     def check_state(self, state: Gaussian) -> Gaussian:
         """*state* itself if the filter produced it; else its x and P checked (shape, finite,
         symmetric positive semi-definite P). A state marked checked still has its arrays' types,
-        dtypes and shapes confirmed (cheaply: the kernels take them past numba's type dispatch)."""
+        dtypes, shapes and C order confirmed (cheaply: the kernels take them past numba's type
+        dispatch); a checked state of other arrays (a broadcast that ``validated`` kept) is checked
+        again, as a user's."""
         if state.checked:
             x, P = state.x, state.P
             # float64 as the filter's own arrays are: the one dtype object, or an equal one on a
@@ -265,7 +267,8 @@ class ExtendedKalmanFilter:
             if type(x) is np.ndarray and type(P) is np.ndarray \
                     and (x.dtype is _FLOAT64 or (x.dtype == _FLOAT64 and not x.flags.writeable)) \
                     and (P.dtype is _FLOAT64 or P.dtype == _FLOAT64) and not P.flags.writeable \
-                    and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n):
+                    and x.ndim == 2 and x.shape[1] == self.n and P.shape == (x.shape[0], self.n, self.n) \
+                    and x.flags.c_contiguous and P.flags.c_contiguous:  # what the kernels read in place
                 return state
         if not isinstance(state, Gaussian):
             raise InputError(f"state: expected a Gaussian, got {type(state).__name__}")
@@ -354,7 +357,8 @@ class ExtendedKalmanFilter:
                                   aux_cov)
 
     def _pair_kernels(self, sensor: Sensor, aux_cov: bool) -> dict:
-        key = (sensor.key, aux_cov)
+        # the sensor's key is its measurement function's: two sensors of one h may wrap different angles
+        key = (sensor.key, tuple(sensor.angle_components), aux_cov)
         if key not in self._pairs:
             self._pairs[key] = kernels.pair_kernels(self.process.spec(), self._sensor_spec(sensor, aux_cov),
                                                     self.backend)
@@ -484,7 +488,8 @@ class ExtendedKalmanFilter:
             A sensor built for this filter's model.
         x_ego, P_ego : array_like, optional
             The ego estimate at the measurement, for sensors that depend on it (radar); with
-            ``P_ego`` its uncertainty is added to R.
+            ``P_ego`` its uncertainty is added to R. A sensor that does not depend on the ego
+            neither reads nor checks them.
         mask : array_like of bool, shape (N,), optional
             True where a track has a measurement (default: all).
 
@@ -519,7 +524,8 @@ class ExtendedKalmanFilter:
             As for :meth:`update`.
         x_ego_z, P_ego_z : array_like, optional
             The ego estimate at the measurement, for sensors that depend on it (default: the
-            prediction's ``x_ego``/``P_ego``).
+            prediction's ``x_ego``/``P_ego``; ``P_ego_z`` alone is refused). A sensor that does
+            not depend on the ego neither reads nor checks them.
 
         Returns
         -------
@@ -538,6 +544,9 @@ class ExtendedKalmanFilter:
         h = self._steps(dt, n)
         xe, pe = self.process.check_ego(x_ego, P_ego, n)
         z_arr, m = self._check_measurements(z, mask, sensor, n)
+        if P_ego_z is not None and x_ego_z is None:
+            raise InputError("P_ego_z: given without x_ego_z; give the ego at the measurement as both, or neither "
+                             "(then x_ego and P_ego are used)")
         xu = pu = None
         if sensor.n_aux:
             names = ("x_ego_z", "P_ego_z")
@@ -601,13 +610,7 @@ class ExtendedKalmanFilter:
         state = self.check_state(initial)
         if state.n_tracks != n:
             raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")
-        dts = np.asarray(dt, dtype=float) if not isinstance(dt, str) else None
-        if dts is None or dts.shape not in ((k_steps,), (k_steps, n)):
-            raise InputError(f"dt: expected shape ({k_steps},) or ({k_steps}, {n}), got "
-                             f"{getattr(dts, 'shape', type(dt).__name__)}")
-        dts = np.ascontiguousarray(np.broadcast_to(dts.reshape(k_steps, -1), (k_steps, n)))
-        if k_steps > 1:
-            check.steps("dt", dts[1:].ravel(), (k_steps - 1) * n)
+        dts = check.steps_per_step("dt", dt, k_steps, n)
         if mask is None:
             masks = np.ones((k_steps, n), dtype=bool)
         else:
@@ -615,10 +618,7 @@ class ExtendedKalmanFilter:
             if masks.shape != (k_steps, n) or masks.dtype != bool:
                 raise InputError(f"mask: expected a boolean array of shape ({k_steps}, {n}), got {masks.dtype} "
                                  f"{masks.shape}")
-        finite = np.isfinite(z).all(axis=2)
-        if not np.all(finite[1:][masks[1:]]):
-            k, i = (int(v[0]) for v in np.nonzero(~finite[1:] & masks[1:]))
-            raise InputError(f"z: non-finite measurement at step {k + 1}, track {i}; mark it missing with mask")
+        check.measurements_per_step("z", z, masks)
         z = np.where(masks[..., None], z, 0.0)
         ne = self.process.n_ego or sensor.n_aux
         xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, ne, k_steps, n)
@@ -703,8 +703,7 @@ def relative_ekf(model: RelativeModel, V, *, input_noise: bool = True, second_or
     InputError
         If V is not a symmetric positive semi-definite (n_noise, n_noise) matrix.
     """
-    return ExtendedKalmanFilter(RelativeProcess(model, np.asarray(V, dtype=float), input_noise, second_order,
-                                                extra_noise))
+    return ExtendedKalmanFilter(RelativeProcess(model, V, input_noise, second_order, extra_noise))  # V checked there
 
 
 def global_ekf(model="ctra", V=None, backend: str | None = None) -> ExtendedKalmanFilter:
@@ -731,8 +730,7 @@ def global_ekf(model="ctra", V=None, backend: str | None = None) -> ExtendedKalm
         If V is not a symmetric positive semi-definite (n_noise, n_noise) matrix.
     """
     transition = GlobalTransition(model, backend)
-    v = np.eye(transition.n_noise) if V is None else np.asarray(V, dtype=float)
-    return ExtendedKalmanFilter(GlobalProcess(transition, v))
+    return ExtendedKalmanFilter(GlobalProcess(transition, np.eye(transition.n_noise) if V is None else V))
 
 
 __all__ = ["ExtendedKalmanFilter", "FilterWarning", "GlobalProcess", "MeasurementPrediction", "RelativeProcess",

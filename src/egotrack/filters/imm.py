@@ -435,6 +435,9 @@ class InteractingMultipleModel:
             return state
         modes = tuple(f.check_state(g) for f, g in zip(self.filters, state.modes, strict=True))
         n = modes[0].n_tracks
+        if any(g.n_tracks != n for g in modes):
+            raise InputError(f"state.modes: one estimate of every track per mode, got {[g.n_tracks for g in modes]} "
+                             "tracks")
         mu = mode_probabilities("state.mode_probabilities", state.mode_probabilities, m, n)
         if mu.shape != (n, m):
             raise InputError(f"state.mode_probabilities: expected shape ({n}, {m}), got {mu.shape}")
@@ -532,11 +535,12 @@ class InteractingMultipleModel:
         """
         sensors = self._mode_sensors(sensor)
         state = self.check_state(state, x_ego, P_ego)
+        x_ego, P_ego = self._checked_ego(x_ego, P_ego, state.n_tracks)
         preds = [f.predict_measurement(g, s, x_ego, P_ego)
                  for f, g, s in zip(self.filters, state.modes, sensors, strict=True)]
         z, S = self._measurement_mixture(preds, state.mode_probabilities, sensors[0].angle_components)
         out = sensors[self.output]
-        aux = x_ego if out.n_aux else None
+        aux = (x_ego.x if isinstance(x_ego, Gaussian) else x_ego) if out.n_aux else None
         H = out.evaluate(state.x, aux)[1]
         return MeasurementPrediction(z, S, H)
 
@@ -671,13 +675,12 @@ class InteractingMultipleModel:
         if z.ndim != 3:
             raise InputError(f"z: expected shape (K, N, m), got {z.shape}")
         k_steps, n, mdim = z.shape
-        dts = np.asarray(dt, dtype=float)
-        if dts.shape not in ((k_steps,), (k_steps, n)):
-            raise InputError(f"dt: expected shape ({k_steps},) or ({k_steps}, {n}), got {dts.shape}")
+        dts = check.steps_per_step("dt", dt, k_steps, n)
         masks = np.ones((k_steps, n), dtype=bool) if mask is None else np.asarray(mask)
         if masks.shape != (k_steps, n) or masks.dtype != bool:
             raise InputError(f"mask: expected a boolean array of shape ({k_steps}, {n}), got {masks.dtype} "
                              f"{masks.shape}")
+        check.measurements_per_step("z", z, masks)
         for name, arr in (("x_ego", x_ego), ("P_ego", P_ego)):
             if arr is not None and (np.ndim(arr) < 3 or np.shape(arr)[:2] != (k_steps, n)):
                 raise InputError(f"{name}: expected one entry per step and track, shape ({k_steps}, {n}, ...), "
@@ -689,8 +692,8 @@ class InteractingMultipleModel:
                 P_ego = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n)
                 egos = [trusted(x_ego[k], P_ego[k]) for k in range(k_steps)]
                 x_ego, P_ego = egos, None
-        if dts.ndim == 1:
-            dts = [float(v) for v in dts]
+        if np.ndim(dt) == 1:  # one step for every track: a float per step (the filters' scalar path)
+            dts = [float(v) for v in dts[:, 0]]
         state = self.check_state(initial, None if x_ego is None else x_ego[0], None if P_ego is None else P_ego[0])
         if state.n_tracks != n:
             raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")

@@ -222,7 +222,10 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
             K[c, i] = kt[i]
     wv = forward(innov)
     nis = b.let(_fold(w * w for w in wv), "nis")
-    logdet = sp.log(sp.Mul(*radicands))  # log det S = Σ 2 log L_ii = log Π d_i: one logarithm
+    # log det S = 2 log Π L_ii: one logarithm, of the product of the pivots' square roots (that of
+    # the pivots d_i themselves overflowed for m = 3 and S ~ 1e103, where the reference is finite;
+    # found by review)
+    logdet = 2 * sp.log(sp.Mul(*[L[i, i] for i in range(m)]))
     loglik = b.let(-sp.Rational(1, 2) * (nis + logdet + m * sp.log(2 * sp.pi)), "ll")
     xp = [b.let(xm[c] + _fold(K[c, i] * innov[i] for i in range(m)), "xp") for c in range(n)]
     xp = [b.let(Wrap(e), "xp") if c in angles_x else e for c, e in enumerate(xp)]
