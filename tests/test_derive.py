@@ -3,8 +3,6 @@ derivatives of m(xi_t(t), xi_ego(t)) along integrated global trajectories."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import sympy as sp
@@ -228,13 +226,17 @@ def test_translation_variant_model_is_refused():
 
 
 def test_derivation_is_cached_on_disk(tmp_path, monkeypatch):
+    """A second derivation of the same model reads the fields from the cache folder: it derives
+    nothing (the fields' properties fail if touched), and the fields are those derived."""
     monkeypatch.setenv("EGOTRACK_CACHE_DIR", str(tmp_path))
-    t0 = time.perf_counter()
     cold = derived_fields(et.derive("A"))
-    t_cold = time.perf_counter() - t0
     assert list(tmp_path.glob("*-fields.json"))
-    t0 = time.perf_counter()
-    warm = derived_fields(et.derive("A"))
-    t_warm = time.perf_counter() - t0
+    dyn = et.derive("A")
+
+    def derives(*_args, **_kwargs):
+        pytest.fail("the fields were derived again: the cache missed")
+
+    monkeypatch.setattr(type(dyn), "field_general", property(derives))
+    monkeypatch.setattr(type(dyn), "field_along_ego", derives)
+    warm = derived_fields(dyn)
     assert all(canonical(a - b) == 0 for k in cold for a, b in zip(cold[k], warm[k], strict=True))
-    assert t_warm < t_cold  # a hit parses text; a miss derives and simplifies

@@ -345,8 +345,8 @@ def test_an_empty_scan_is_a_scan_of_misses(model_c):
 
 def test_ten_thousand_clutter_points_cost_a_bounded_time(model_c):
     """One scan with 10⁴ clutter points among 20 tracked targets: no crash, the targets keep their
-    tracks, births are capped, and the scan's time is measured (gating is O(T·D), association
-    sees only the gated pairs)."""
+    tracks, births are capped, and association sees only the gated pairs, a small share of the
+    T·D that gating looks at (its time is printed, not asserted: speed lives in bench/tracker.py)."""
     rng = np.random.default_rng(10)
     tracker = _tracker(model_c, max_births_per_scan=50)
     targets = np.column_stack([np.linspace(10, 70, 20), np.tile([-6.0, 6.0], 10)])
@@ -360,7 +360,7 @@ def test_ten_thousand_clutter_points_cost_a_bounded_time(model_c):
     seconds = time.perf_counter() - tic
     print(f"scan with {z.shape[0]} detections and {tracker.n_tracks} tracks: {seconds * 1e3:.1f} ms, "
           f"{res.gated_pairs} gated pairs")
-    assert seconds < 10.0
+    assert res.gated_pairs < 0.01 * tracker.n_tracks * z.shape[0]  # measured: 334 of 20 x 10 020
     assert res.births <= 50
     for k in range(11, 16):
         res = tracker.step(k * DT, _scan(rng, targets), X_EGO, P_EGO)
