@@ -13,7 +13,9 @@ measurements drawn once and shared), all with the Joseph-form covariance update:
   ``compile_sensor`` position sensor; per step one fused ``ekf.step`` call for all N tracks — one
   compiled kernel that predicts, updates, and returns innovations, S, NIS, the log-likelihood and
   a status per track. Each call checks what it is handed (shapes, finiteness of z in the kernel)
-  and trusts the estimate it produced itself. Timed at N = 1, 100, 1000, 10⁴.
+  and trusts the estimate it produced itself; the initial estimate is validated once before
+  timing (``Gaussian.validated``), as a user's loop validates its start once, so that a timed
+  call is its K steps alone. Timed at N = 1, 100, 1000, 10⁴.
 * ``egotrack numpy backend``: the same kernel printed as NumPy structure-of-arrays code (one (N,)
   array per scalar; ``EGOTRACK_BACKEND=numpy``).
 * ``FilterPy KalmanFilter`` / ``ExtendedKalmanFilter``: one filter object per track (built before
@@ -41,10 +43,15 @@ relative CTRA target with a CTRA ego input and its covariance P_ego, relative-po
 runs through egotrack at the same N values, its ego estimate handed in per step as a checked
 ``Gaussian`` (as the ego estimator's output is; validated before timing). A breakdown splits one
 call at N = 1 and N = 10⁴ into the input checks, the output allocation, the compiled kernel and
-the result objects; the memory line compares the kernel's bytes per track-step with a measured
-copy bandwidth. ``first_call_compile_s`` and ``cached_load_s`` are measured in fresh processes
-with an empty and then a warm cache folder. A sanity check prints the largest difference of F and
-Q against egotrack's, and of the final means and covariances of every method against egotrack.
+the result objects. The memory lines compare the kernel's bytes per track-step with copy
+bandwidths timed among the cases: main memory (a 200 MB copy), and for N >= 1000 a copy of the
+step's own bytes, the ceiling that applies where the step's working set stays in cache (it does
+at N = 10⁴: 7.8 MB within a 32 MB L3; a copy of that size ran 3-4x faster than main memory, found
+by review). ``first_call_compile_s`` and ``cached_load_s`` are measured in fresh processes: as on
+a fresh install (egotrack's cache folder and numba's cache of the package's compiled functions
+empty), then with both warm. A sanity check prints the largest difference of F and Q against
+egotrack's, and of the final means and covariances of every method against egotrack; where any
+exceeds ``AGREEMENT_RTOL`` of the largest value the script says so and exits with status 1.
 
 Timing: ``time.perf_counter``; each sample runs a method enough times to last a minimum time;
 the methods are interleaved within each repeat and the *best* sample of the repeats is reported
@@ -120,9 +127,13 @@ QUICK = Settings(sizes=(1, 100, 1000, 10_000), steps=10, repeats=3, min_time=0.0
                  stonesoup_tracks=4)
 #: The parts of one fused step that the breakdown times alone.
 PARTS = ("checks", "allocation", "kernel", "result")
-#: Bytes one WNJ track-step moves through the kernel: x (6) and P (36) read and written, z (2)
-#: and the mask read, innovation (2), S (4), NIS, log-likelihood and status written; float64.
-BYTES_PER_TRACK_STEP = 8 * (2 * 6 + 2 * 36 + 2 + 1 + 2 + 4 + 3)
+#: Bytes one WNJ track-step moves through the kernel: x (6) and P (36) read and written, the
+#: track's dt, z (2) and the mask read, innovation (2), S (4), NIS, log-likelihood and status
+#: written; float64.
+BYTES_PER_TRACK_STEP = 8 * (2 * 6 + 2 * 36 + 1 + 2 + 1 + 2 + 4 + 3)
+#: Relative tolerance of the sanity check: every method's final means and covariances against
+#: egotrack's, as a fraction of the largest |mean| and |covariance entry| (measured: 1e-13 and below).
+AGREEMENT_RTOL = 1e-9
 
 
 # --- the model, written out for the peers -------------------------------------------------------
@@ -210,8 +221,14 @@ def make_c_data(m, rng: np.random.Generator, n: int, k: int) -> DataC:
 # --- the methods: each runs K steps over the first n tracks and returns the final (x, P) ---------
 
 
-def run_egotrack(ekf, sensor, data: Data, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-    state = Gaussian(data.x0[:n], data.P0[:n])
+def starts(x0: np.ndarray, P0: np.ndarray, sizes) -> dict[int, Gaussian]:
+    """The initial estimate of the first n tracks, validated once before timing (as a user's loop
+    validates its start once): per call, the timed steps alone."""
+    return {n: Gaussian(x0[:n], P0[:n]).validated() for n in sizes}
+
+
+def run_egotrack(ekf, sensor, start: Gaussian, data: Data, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    state = start
     z = data.z[:, :n]
     for j in range(1, k + 1):
         state = ekf.step(state, DT, z[j], sensor).state
@@ -220,12 +237,14 @@ def run_egotrack(ekf, sensor, data: Data, n: int, k: int) -> tuple[np.ndarray, n
 
 def c_egos(data: DataC, n: int) -> list[Gaussian]:
     """The ego estimate per step as the ego estimator hands it over: a checked Gaussian (here the
-    simulated ego with the fixed P_EGO, validated once before timing)."""
+    simulated ego with the fixed P_EGO, one row broadcast to every target and validated once
+    before timing; ``validated`` keeps the broadcast, so the kernel reads the one row in place)."""
     return [Gaussian(np.broadcast_to(e, (n, 6)), np.broadcast_to(P_EGO, (n, 6, 6))).validated() for e in data.ego]
 
 
-def run_egotrack_c(ekf, sensor, data: DataC, egos: list, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-    state = Gaussian(data.x0[:n], data.P0[:n])
+def run_egotrack_c(ekf, sensor, start: Gaussian, data: DataC, egos: list, n: int, k: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    state = start
     z = data.z[:, :n]
     for j in range(1, k + 1):
         state = ekf.step(state, DT, z[j], sensor, egos[j - 1]).state
@@ -417,9 +436,11 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
         ekf._time_inputs(state, h, None, None)
         ekf._measurement_inputs(sensor, z, ekf._all_tracks(n).floats, None, None)
 
+    x_out, P_out = np.empty((n, 6)), np.empty((n, 6, 6))  # made once: their allocation is the part above
+
     def result():  # what _run_pair does after a kernel that reports no failed track
-        x, P = np.empty((n, 6)), np.empty((n, 6, 6))
-        return _update_result(frozen(x, P), outs[2], outs[3], outs[4], outs[5], mask, ekf._all_tracks(n).codes)
+        return _update_result(frozen(x_out, P_out), outs[2], outs[3], outs[4], outs[5], mask,
+                              ekf._all_tracks(n).codes)
 
     return {"one_step": Case("one fused step (ekf.step)", lambda: ekf.step(state, DT, z, sensor), n),
             "checks": Case("input checks", checks, n),
@@ -428,16 +449,52 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
             "result": Case("result objects (x, P read-only; Update)", result, n)}
 
 
-def copy_bandwidth() -> float:
-    """Bytes per second of a large array copy (read + write), best of 5."""
-    a = np.ones(25_000_000)
+#: The copy that measures main memory: 200 MB read and written, far beyond any cache.
+DRAM_COPY_BYTES = 200_000_000
+
+
+def copy_sizes(sizes) -> dict[str, int]:
+    """The array copies timed beside the filters (bytes of the array copied): one of
+    :data:`DRAM_COPY_BYTES` for main memory, and for each N >= 1000 one whose source and
+    destination together are the bytes one step at that N moves (N x BYTES_PER_TRACK_STEP),
+    repeated as the steps repeat theirs. A step's inputs are the previous step's outputs, so its
+    working set stays in cache where it fits (7.8 MB at N = 10⁴, within this machine's L3), and the
+    copy of the same size is the bandwidth that bounds it there."""
+    return {"dram": DRAM_COPY_BYTES, **{str(n): n * BYTES_PER_TRACK_STEP // 2 for n in sizes if n >= 1000}}
+
+
+def copy_case(key: str, n_bytes: int) -> Case:
+    """``np.copyto`` of an array of *n_bytes* bytes; its units are the bytes moved (read + write)."""
+    a = np.ones(n_bytes // 8)
     b = np.empty_like(a)
-    best = np.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        np.copyto(b, a)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * a.nbytes / best
+    return Case(f"copy of {n_bytes / 1e6:.1f} MB", functools.partial(np.copyto, b, a), 2 * a.nbytes)
+
+
+def memory_figures(cases: dict, per_n: dict, sizes) -> dict:
+    """Bandwidths of the copies (bytes/s, best sample) and egotrack's fraction of the ceiling
+    each sets: main memory at the largest N, and the copy of the step's own working set at each N
+    >= 1000 (the one that applies)."""
+    bandwidth = {key: cases["copy", key].units / cases["copy", key].best() for key in copy_sizes(sizes)}
+    big = str(max(sizes))
+    rate = {n: per_n[n]["egotrack"]["track_steps_per_s"] for n in per_n}
+    return {"bytes_per_track_step": BYTES_PER_TRACK_STEP,
+            "copy_bandwidth_bytes_per_s": bandwidth["dram"],
+            "ceiling_track_steps_per_s": bandwidth["dram"] / BYTES_PER_TRACK_STEP,
+            "fraction_of_ceiling_at_largest_n": rate[big] * BYTES_PER_TRACK_STEP / bandwidth["dram"],
+            "working_set_copy_bandwidth_bytes_per_s": {n: bandwidth[n] for n in bandwidth if n != "dram"},
+            "fraction_of_working_set_ceiling": {n: rate[n] * BYTES_PER_TRACK_STEP / bandwidth[n]
+                                                for n in bandwidth if n != "dram"}}
+
+
+def agrees(matrices: dict, agreement: dict, scale: dict) -> list[str]:
+    """What disagrees beyond :data:`AGREEMENT_RTOL` (empty: everything agrees): the peers' F and Q
+    against egotrack's, and every method's final means and covariances."""
+    bad = [f"{key}: max |{key} - {key}_egotrack| = {matrices[key]:.2e}" for key, ref in
+           (("F", 1.0), ("Q", matrices["max_abs_Q"]), ("F_mean", scale["x"])) if matrices[key] > AGREEMENT_RTOL * ref]
+    for method, a in agreement.items():
+        bad += [f"{method}: final {what} differ by {a[key]:.2e}" for key, what in (("x", "means"), ("P", "covariances"))
+                if not a[key] <= AGREEMENT_RTOL * scale[key]]
+    return bad
 
 
 _COMPILE_PROBE = r"""
@@ -456,22 +513,27 @@ print(t1 - t0, time.perf_counter() - t1)
 
 
 def compile_times() -> dict:
-    """The first call of a fused WNJ step in a fresh process with an empty cache folder (IR, code
-    generation and numba compilation), then in another fresh process with that folder warm (numba's
-    cache loaded from disk)."""
+    """The first call of a fused WNJ step in fresh processes: as on a fresh install (egotrack's
+    cache folder and numba's cache of the package's own compiled functions both empty: IR, code
+    generation and every numba compilation the step needs), then with both warm (numba's caches
+    loaded from disk), then with egotrack's folder empty but the package's functions cached (the
+    kernels alone compiled: a new model, or the first run after a change of the generator)."""
     import subprocess
     import tempfile
 
-    with tempfile.TemporaryDirectory(prefix="egotrack-bench-cache-") as folder:
-        env = dict(os.environ, EGOTRACK_CACHE_DIR=folder)
+    def probe(**folders) -> tuple[float, float]:
+        env = dict(os.environ, **folders)
         env.pop("EGOTRACK_BACKEND", None)
-        runs = []
-        for _ in range(2):
-            out = subprocess.run([sys.executable, "-c", _COMPILE_PROBE], env=env, capture_output=True, text=True,
-                                 check=True).stdout.split()
-            runs.append((float(out[0]), float(out[1])))
-    return {"first_call_compile_s": runs[0][1], "cached_load_s": runs[1][1], "setup_cold_s": runs[0][0],
-            "setup_warm_s": runs[1][0]}
+        out = subprocess.run([sys.executable, "-c", _COMPILE_PROBE], env=env, capture_output=True, text=True,
+                             check=True).stdout.split()
+        return float(out[0]), float(out[1])
+
+    with tempfile.TemporaryDirectory(prefix="egotrack-bench-cache-") as folder:
+        fresh = {"EGOTRACK_CACHE_DIR": f"{folder}/egotrack", "NUMBA_CACHE_DIR": f"{folder}/numba"}
+        cold, warm = probe(**fresh), probe(**fresh)
+        kernels = probe(EGOTRACK_CACHE_DIR=f"{folder}/kernels-only")  # numba's own cache folder as set here
+    return {"first_call_compile_s": cold[1], "cached_load_s": warm[1], "setup_cold_s": cold[0],
+            "setup_warm_s": warm[0], "first_call_compile_kernels_only_s": kernels[1]}
 
 
 # --- timing -------------------------------------------------------------------------------------
@@ -510,6 +572,7 @@ def bench(settings: Settings) -> dict:
     data = make_wnj_data(rng, n_max, k)
     data_c = make_c_data(et.relative_model("C", backend="numpy"), rng, n_max, k)
     egos = {n: c_egos(data_c, n) for n in settings.sizes}
+    start, start_c = starts(data.x0, data.P0, settings.sizes), starts(data_c.x0, data_c.P0, settings.sizes)
 
     # same matrices?
     F, _, Q = wnj_matrices(DT)
@@ -531,26 +594,28 @@ def bench(settings: Settings) -> dict:
     }
     cases: dict = dict(peers)
     for n in settings.sizes:
-        cases["ego", n] = Case(f"egotrack (numba), N = {n}", functools.partial(run_egotrack, ekf, sensor, data, n, k),
-                               n * k)
+        cases["ego", n] = Case(f"egotrack (numba), N = {n}",
+                               functools.partial(run_egotrack, ekf, sensor, start[n], data, n, k), n * k)
         cases["np", n] = Case(f"egotrack numpy backend, N = {n}",
-                              functools.partial(run_egotrack, ekf_np, sensor, data, n, k), n * k)
+                              functools.partial(run_egotrack, ekf_np, sensor, start[n], data, n, k), n * k)
         cases["ref", n] = Case(f"NumPy batched, N = {n}", functools.partial(run_numpy_batched, data, n, k), n * k)
         cases["soa", n] = Case(f"NumPy SoA hand-written, N = {n}", functools.partial(run_numpy_soa, data, n, k),
                                n * k)
         cases["soa_simple", n] = Case(f"NumPy SoA simple form, N = {n}",
                                       functools.partial(run_numpy_soa, data, n, k, False), n * k)
-        cases["c", n] = Case(f"egotrack model C, N = {n}",
-                             functools.partial(run_egotrack_c, ekf_c, sensor_c, data_c, egos[n], n, k), n * k)
+        cases["c", n] = Case(f"egotrack model C, N = {n}", functools.partial(
+            run_egotrack_c, ekf_c, sensor_c, start_c[n], data_c, egos[n], n, k), n * k)
     parts_at = [n for n in (1, 10_000) if n in settings.sizes]
+    for key, n_bytes in copy_sizes(settings.sizes).items():
+        cases["copy", key] = copy_case(key, n_bytes)
     for n in parts_at:
         for key, case in breakdown(ekf, sensor, data, n).items():
             cases["part", n, key] = case
     run_cases(cases, settings.repeats, settings.min_time, collect=True)  # gc between repeats: Stone Soup's objects
 
     # sanity check: final estimates after K steps vs egotrack on the same tracks
-    x_ego, P_ego = run_egotrack(ekf, sensor, data, n_max, k)
-    x_np, P_np = run_egotrack(ekf_np, sensor, data, n_max, k)
+    x_ego, P_ego = run_egotrack(ekf, sensor, start[n_max], data, n_max, k)
+    x_np, P_np = run_egotrack(ekf_np, sensor, start[n_max], data, n_max, k)
     finals = {
         "filterpy_kf": (run_filterpy(fp["kf"], "kf", data, k), n_fp),
         "filterpy_ekf": (run_filterpy(fp["ekf"], "ekf", data, k), n_fp),
@@ -581,9 +646,8 @@ def bench(settings: Settings) -> dict:
                          "numpy_soa_simple_speedup_vs_filterpy": simple["track_steps_per_s"] / fp_rate}
     parts = {str(n): {key: figures(cases["part", n, key]) for key in ("one_step", "checks", "allocation", "kernel",
                                                                        "result")} for n in parts_at}
-    bandwidth = copy_bandwidth()
-    ceiling = bandwidth / BYTES_PER_TRACK_STEP
-    big = str(max(settings.sizes))
+    memory = memory_figures(cases, per_n, settings.sizes)
+    disagreements = agrees(matrices, agreement, scale)
     return {
         "peers": {key: figures(c, extrapolated=True) for key, c in peers.items()},
         "peer_tracks": {"filterpy": n_fp, "numpy_loop": n_fp, "stonesoup": n_ss},
@@ -595,13 +659,14 @@ def bench(settings: Settings) -> dict:
         "model_c_speedup_vs_filterpy": {str(n): per_n[str(n)]["model_c_speedup_vs_filterpy"]
                                         for n in settings.sizes},
         "breakdown": parts,
-        "memory": {"copy_bandwidth_bytes_per_s": bandwidth, "bytes_per_track_step": BYTES_PER_TRACK_STEP,
-                   "ceiling_track_steps_per_s": ceiling,
-                   "fraction_of_ceiling_at_largest_n": per_n[big]["egotrack"]["track_steps_per_s"] / ceiling},
+        "memory": memory,
         **compile_times(),
         "matrices_max_abs_diff_vs_egotrack": matrices,
         "final_estimates_max_abs_diff_vs_egotrack": agreement,
         "final_estimates_max_abs_value": scale,
+        "agreement_rtol": AGREEMENT_RTOL,
+        "all_agree": not disagreements,
+        "disagreements": disagreements,
     }
 
 
@@ -618,7 +683,8 @@ def report(res: dict, settings: Settings) -> None:
     print("egotrack filter-step benchmark: one predict + update per track-step, dt = "
           f"{DT} s, 6-state white-noise jerk (q = {Q_JERK} m²/s⁶), 2-D position (σ = {SIGMA_POS} m)")
     print(f"K = {settings.steps} steps per timed call; timing: time.perf_counter, best of {settings.repeats} "
-          f"interleaved repeats (median in --json), each sample >= {settings.min_time * 1e3:.0f} ms of calls")
+          f"interleaved repeats (median in --json), each sample calibrated to about "
+          f"{settings.min_time * 1e3:.0f} ms of calls")
     print(f"python {platform.python_version()}, numpy {np.__version__}, filterpy {filterpy.__version__}, "
           f"stonesoup {stonesoup.__version__}, {platform.machine()}, {os.cpu_count()} CPUs")
     mat = res["matrices_max_abs_diff_vs_egotrack"]
@@ -656,6 +722,12 @@ def report(res: dict, settings: Settings) -> None:
     for key, a in res["final_estimates_max_abs_diff_vs_egotrack"].items():
         print(f"  {labels[key]:<32}{a['tracks']:>6} tracks   mean {a['x']:.1e}   covariance {a['P']:.1e}")
     print(f"  (largest |mean| {sc['x']:.1e}, largest |covariance entry| {sc['P']:.1e})")
+    if res["disagreements"]:
+        print(f"  DISAGREE beyond {res['agreement_rtol']:.0e} of the largest value:")
+        for line in res["disagreements"]:
+            print("    " + line)
+    else:
+        print(f"  all agree to {res['agreement_rtol']:.0e} of the largest value (F, Q and every final estimate)")
 
     if res["breakdown"]:
         print("\nwhere the time of one fused step goes (parts timed alone, per call):")
@@ -668,13 +740,20 @@ def report(res: dict, settings: Settings) -> None:
                 for p in res["breakdown"].values()]
         print(f"  {'the rest (calls between the parts; < 0: noise)':<44}" + "".join(f"{fmt_time(r):>13}" for r in rest))
     mem = res["memory"]
-    print(f"\nmemory: {mem['bytes_per_track_step']} B per track-step through the kernel, measured copy bandwidth "
-          f"{mem['copy_bandwidth_bytes_per_s'] / 1e9:.1f} GB/s -> ceiling {fmt_rate(mem['ceiling_track_steps_per_s'])};"
-          f" egotrack at the largest N reaches {mem['fraction_of_ceiling_at_largest_n']:.0%} of it")
-    print(f"compilation: first call in a fresh process with an empty cache {res['first_call_compile_s']:.2f} s "
-          f"(IR, code, numba), with the cache warm {res['cached_load_s']:.3f} s; the setup before it (imports, "
-          f"model, sensor, filter: numba is imported there when the filter checks V) {res['setup_cold_s']:.2f} s "
-          f"cold, {res['setup_warm_s']:.2f} s warm")
+    print(f"\nmemory: {mem['bytes_per_track_step']} B per track-step through the kernel; main memory (a "
+          f"{DRAM_COPY_BYTES / 1e6:.0f} MB copy) {mem['copy_bandwidth_bytes_per_s'] / 1e9:.1f} GB/s -> ceiling "
+          f"{fmt_rate(mem['ceiling_track_steps_per_s'])}, egotrack's step at the largest N reaches "
+          f"{mem['fraction_of_ceiling_at_largest_n']:.0%} of it; but a step's working set stays in cache, so the "
+          "ceiling that applies is a copy of the same bytes:")
+    for n, bw in mem["working_set_copy_bandwidth_bytes_per_s"].items():
+        print(f"  N = {n:>6}: {int(n) * mem['bytes_per_track_step'] / 1e6:5.2f} MB per step, copied at {bw / 1e9:5.1f} "
+              f"GB/s -> ceiling {fmt_rate(bw / mem['bytes_per_track_step'])}, egotrack's step reaches "
+              f"{mem['fraction_of_working_set_ceiling'][n]:.0%} of it")
+    print(f"compilation: first call in a fresh process as on a fresh install (egotrack's and numba's caches empty) "
+          f"{res['first_call_compile_s']:.2f} s (IR, code, numba), with both warm {res['cached_load_s']:.3f} s, with "
+          f"only egotrack's folder empty (the kernels alone) {res['first_call_compile_kernels_only_s']:.2f} s; the "
+          f"setup before it (imports, model, sensor, filter: numba is imported there when the filter checks V) "
+          f"{res['setup_cold_s']:.2f} s cold, {res['setup_warm_s']:.2f} s warm")
 
     print("\nspeed-up per track-step over FilterPy KalmanFilter, same run (the headline):")
     print(f"  {'N':>7}{'WNJ':>11}{'WNJ numpy':>12}{'model C':>11}{'NumPy batched ref.':>21}"
@@ -706,6 +785,7 @@ def main(argv: list[str] | None = None) -> int:
     res = bench(settings)
     report(res, settings)
     print(f"\n(benchmark wall time {time.perf_counter() - t0:.0f} s)")
+    status = 0 if res["all_agree"] else 1  # a peer that computes something else voids the ratios
     if args.json:
         doc = {"model": WHITE_NOISE_JERK.name, "model_c": "C", "dt": DT, "seed": SEED, "q_jerk": Q_JERK,
                "sigma_pos": SIGMA_POS, "settings": asdict(settings),
@@ -714,7 +794,7 @@ def main(argv: list[str] | None = None) -> int:
                "machine": platform.machine(), "cpus": os.cpu_count(), "argv": sys.argv[1:], **res}
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(doc, fh, indent=2)
-    return 0
+    return status
 
 
 if __name__ == "__main__":

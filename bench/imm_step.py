@@ -23,7 +23,9 @@ Methods, timed in the same run on the same measurements:
   reported per track-step.
 
 A sanity check prints the largest difference of the combined means and mode probabilities
-between egotrack and FilterPy after the last step. Timing as in ``bench/filter_step.py`` (best
+between egotrack and FilterPy after the last step, and the script exits with status 1 where they
+differ by more than ``AGREEMENT_RTOL`` of the largest value. The initial states are made and
+checked before timing: a timed call is its steps alone. Timing as in ``bench/filter_step.py`` (best
 of the repeats, methods interleaved); this machine is noisy, so read the ratios.
 
 Run (from the repository root)::
@@ -36,7 +38,9 @@ Run (from the repository root)::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import os
 import platform
 import sys
 
@@ -56,6 +60,8 @@ Q_LEVELS = (0.5, 200.0)
 MARKOV = np.array([[0.95, 0.05], [0.05, 0.95]])
 MU0 = np.array([0.5, 0.5])
 SIGMA = 0.2
+#: The sanity check's tolerance, relative to the largest |mean| (measured: 5e-14 in means, 2e-14 in μ).
+AGREEMENT_RTOL = 1e-9
 P0 = np.diag([0.2, 0.2, 2.0, 2.0, 1.0, 1.0]) ** 2
 EGO_AT_REST = np.array([0.0, 0.0, 0.3, 0.0, 0.0, 0.0])  # (x, y, psi, psi_dot, v, a): standing still
 
@@ -73,12 +79,17 @@ def egotrack_imm(backend: str) -> tuple[InteractingMultipleModel, object]:
     return InteractingMultipleModel(modes, MARKOV, MU0), sensors.relative_position(B, SIGMA)
 
 
-def run_egotrack(imm, sensor, x0, z, n: int):
-    k = z.shape[0]
-    xe = np.broadcast_to(EGO_AT_REST, (n, 6)).copy()
-    pe = Gaussian(xe, np.zeros((n, 6, 6))).validated()  # the ego as the estimator hands it on: checked
-    state = imm.initial_state(Gaussian(x0[:n], np.broadcast_to(P0, (n, 6, 6)).copy()), x_ego=xe, P_ego=pe.P)
-    for j in range(1, k):
+def start(imm, x0, n: int) -> tuple:
+    """The IMM's initial state of the first n tracks and the ego (at rest; checked, as the ego
+    estimator hands it on), made once before timing, as a user's loop makes them once: per call,
+    the timed steps alone."""
+    pe = Gaussian(np.broadcast_to(EGO_AT_REST, (n, 6)), np.zeros((n, 6, 6))).validated()
+    return imm.initial_state(Gaussian(x0[:n], np.broadcast_to(P0, (n, 6, 6))), x_ego=pe.x, P_ego=pe.P), pe
+
+
+def run_egotrack(imm, sensor, begin: tuple, z, n: int):
+    state, pe = begin
+    for j in range(1, z.shape[0]):
         state = imm.step(state, DT, z[j, :n], sensor, pe).state
     return state
 
@@ -136,19 +147,19 @@ def main(argv=None) -> int:
 
     cases = {"filterpy": Case("FilterPy IMMEstimator", lambda: run_filterpy(fps, x0, z), n_fp * (k - 1))}
     for n in sizes:
-        cases["egotrack", n] = Case(f"egotrack, N = {n}", lambda n=n: run_egotrack(imm, sensor, x0, z, n),
-                                    n * (k - 1))
-        cases["numpy_match", n] = Case(f"egotrack, NumPy mixture steps, N = {n}",
-                                       lambda n=n: run_egotrack(imm_numpy_match, sensor, x0, z, n), n * (k - 1))
-        cases["numpy", n] = Case(f"egotrack numpy backend, N = {n}",
-                                 lambda n=n: run_egotrack(imm_np, sensor_np, x0, z, n), n * (k - 1))
+        for key, label, f, sen in (("egotrack", "egotrack", imm, sensor),
+                                   ("numpy_match", "egotrack, NumPy mixture steps", imm_numpy_match, sensor),
+                                   ("numpy", "egotrack numpy backend", imm_np, sensor_np)):
+            cases[key, n] = Case(f"{label}, N = {n}", functools.partial(run_egotrack, f, sen, start(f, x0, n), z, n),
+                                 n * (k - 1))
     run_cases(cases, repeats, min_time)
 
     # sanity: the same IMM as FilterPy's
     fp_x, fp_mu = run_filterpy(fps, x0, z)
-    st = run_egotrack(imm, sensor, x0, z, n_fp)
+    st = run_egotrack(imm, sensor, start(imm, x0, n_fp), z, n_fp)
     dx = float(np.max(np.abs(st.x - fp_x)))
     dmu = float(np.max(np.abs(st.mode_probabilities - fp_mu)))
+    agree = dx <= AGREEMENT_RTOL * float(np.max(np.abs(fp_x))) and dmu <= AGREEMENT_RTOL
 
     fp_rate = cases["filterpy"].units / cases["filterpy"].best()
     print(f"IMM step of two white-noise-jerk modes, {k - 1} steps per call; best of {repeats} repeats "
@@ -157,20 +168,26 @@ def main(argv=None) -> int:
     print(f"  {cases['filterpy'].label:<48}{fmt_rate(fp_rate):>16}{1.0:>13.2f}x")
     out = {"filterpy_track_steps_per_s": fp_rate, "speedup_vs_filterpy": {}, "numpy_matching_speedup_vs_filterpy": {},
            "numpy_backend_speedup_vs_filterpy": {}, "max_abs_mean_difference_vs_filterpy": dx,
-           "max_abs_mode_probability_difference_vs_filterpy": dmu, "steps": k - 1}
+           "max_abs_mode_probability_difference_vs_filterpy": dmu, "agreement_rtol": AGREEMENT_RTOL,
+           "agrees_with_filterpy": agree, "steps": k - 1, "track_steps_per_s": {},
+           "settings": {"quick": args.quick, "sizes": sizes, "repeats": repeats, "min_time_s": min_time,
+                        "filterpy_tracks": n_fp}, "statistic": "best of repeats",
+           "python": platform.python_version(), "numpy": np.__version__, "filterpy": filterpy.__version__,
+           "machine": platform.machine(), "cpus": os.cpu_count()}
     for n in sizes:
         for key, field in (("egotrack", "speedup_vs_filterpy"), ("numpy_match", "numpy_matching_speedup_vs_filterpy"),
                            ("numpy", "numpy_backend_speedup_vs_filterpy")):
             c = cases[key, n]
             rate = c.units / c.best()
             out[field][str(n)] = rate / fp_rate
+            out["track_steps_per_s"].setdefault(key, {})[str(n)] = rate
             print(f"  {c.label:<48}{fmt_rate(rate):>16}{rate / fp_rate:>13.2f}x")
     print(f"  sanity: egotrack against FilterPy after the last step, {n_fp} tracks: max |Δx| {dx:.2e}, "
-          f"max |Δμ| {dmu:.2e}")
+          f"max |Δμ| {dmu:.2e}: {'agree' if agree else 'DISAGREE'} to {AGREEMENT_RTOL:.0e} of the largest value")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=2)
-    return 0
+    return 0 if agree else 1  # a peer that computes something else voids the ratios
 
 
 if __name__ == "__main__":
