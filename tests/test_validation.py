@@ -116,12 +116,17 @@ def test_read_only_and_strided_stacks_are_screened():
     assert validation.covariance("P", P[::2], 6, 4).shape == (4, 6, 6)
 
 
-def test_a_broadcast_stack_is_checked_once_and_stays_a_view():
-    """One matrix broadcast to N tracks is checked as that one matrix (its fault named at track 0,
-    the first bad one), and what passes is returned as the same broadcast view of it."""
+def test_a_broadcast_stack_is_checked_once_and_stays_a_view(monkeypatch):
+    """One matrix broadcast to N tracks is checked as that one matrix (the screen sees one; its
+    fault is named at track 0, the first bad one), and what passes is returned as the same
+    broadcast view of it."""
     good = _stack(3, 1, 4, "none", 0)
     view = np.broadcast_to(good, (7, 4, 4))
+    seen = []
+    real = validation._screen_passes
+    monkeypatch.setattr(validation, "_screen_passes", lambda arr, *a: seen.append(arr.shape[0]) or real(arr, *a))
     got = validation.covariance("P", view, 4, 7)
+    assert seen == [1]
     assert got.strides[0] == 0 and np.shares_memory(got, good)
     np.testing.assert_array_equal(got, view)
     for fault, message in (("indefinite", "not positive semi-definite"), ("nan", "non-finite")):
@@ -134,7 +139,7 @@ def test_a_broadcast_stack_is_checked_once_and_stays_a_view():
                                             ("indefinite", "not positive semi-definite"), ("nan", "non-finite")])
 def test_the_first_bad_matrix_is_named_not_the_worst(fault, message):
     """Faults at tracks 1 and 3, the later one worse: track 1 is named (the asymmetry and the
-    eigenvalue tests named the worst, found by review)."""
+    eigenvalue tests named the worst, found by review; the NaN case held before)."""
     P = _stack(5, 6, 3, "none", 0)
     for k, size in ((1, 1e-3), (3, 1e-1)):
         scale = np.abs(P[k]).max()
@@ -146,3 +151,27 @@ def test_the_first_bad_matrix_is_named_not_the_worst(fault, message):
             P[k, 2, 0] = np.nan
     with pytest.raises(InputError, match=f"P: covariance of track 1 .*{message}"):
         validation.covariance("P", P, 3, 6)
+
+
+@pytest.mark.parametrize("n", [2, 3, 64, 1000])
+def test_the_first_bad_matrix_is_named_whatever_its_fault(n):
+    """Faults of different kinds: the first matrix with any fault is named, with its own fault
+    (each kind was searched in turn, so an indefinite track 0 was reported as track 1's asymmetry,
+    found by review). Faults at random places among n, and the indefinite one found by bisection
+    at either end."""
+    rng = np.random.default_rng(n)
+    kinds = {"indefinite": "not positive semi-definite", "asymmetric": "not symmetric", "nan": "non-finite"}
+    for _ in range(6):
+        P = _stack(int(rng.integers(1 << 30)), n, 3, "none", 0)
+        where = np.sort(rng.choice(n, size=min(n, 3), replace=False))
+        order = rng.permutation(list(kinds))
+        for k, fault in zip(where, order, strict=False):
+            P[k] = _stack(int(rng.integers(1 << 30)), 1, 3, fault, 0)[0]
+        first = order[0]
+        with pytest.raises(InputError, match=f"P: covariance of track {where[0]} .*{kinds[first]}"):
+            validation.covariance("P", P, 3, n)
+    for k in (0, n - 1):
+        P = _stack(9, n, 3, "none", 0)
+        P[k] = _stack(10, 1, 3, "indefinite", 0)[0]
+        with pytest.raises(InputError, match=f"P: covariance of track {k} is not positive semi-definite"):
+            validation.covariance("P", P, 3, n)

@@ -61,16 +61,29 @@ def batch(name: str, value, width: int, n: int | None = None) -> np.ndarray:
 MAX_STEP_S = 1000.0
 
 
+def _holds_bool(value) -> bool:
+    if isinstance(value, bool | np.bool_):
+        return True
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind == "b"
+    return isinstance(value, list | tuple) and any(_holds_bool(v) for v in value)
+
+
+def _seconds(name: str, value, expected: str) -> np.ndarray:
+    """*value* as a float array; strings, booleans (True is not 1 s) and ragged nestings refused."""
+    if isinstance(value, str | bytes) or _holds_bool(value):
+        raise InputError(f"{name}: expected {expected}, got {value!r}")
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected {expected}, got {type(value).__name__}") from None
+
+
 def steps(name: str, value, n: int) -> np.ndarray:
     """Time steps as an ``(N,)`` array of finite seconds in (0, MAX_STEP_S]."""
     if type(value) is float and 0.0 < value <= MAX_STEP_S:  # the common case, checked in a few ns
         return np.full(n, value)
-    if isinstance(value, str | bytes) or np.asarray(value).dtype.kind == "b":  # (True is not 1 s)
-        raise InputError(f"{name}: expected a number of seconds, got {value!r}")
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a number of seconds or an array of them, got {value!r}") from None
+    arr = _seconds(name, value, "a number of seconds or an array of them")
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
@@ -123,48 +136,66 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
     shift = -DEFINITE_MARGIN if definite else tol
     if _screen_passes(arr, tol, shift):
         return arr
+    # the first matrix with any fault is named, with its fault: not finite, not symmetric, not PSD
+    count = arr.shape[0]
     finite = np.isfinite(arr).all(axis=(1, 2))
-    if not np.all(finite):
-        raise InputError(f"{name}: covariance {label(int(np.flatnonzero(~finite)[0]))} has non-finite entries")
+    first_nonfinite = _first(~finite, count)
     scale = np.maximum(np.max(np.abs(arr), axis=(1, 2)), 1e-300)
-    asym = np.max(np.abs(arr - np.swapaxes(arr, 1, 2)), axis=(1, 2)) / scale
-    if np.any(asym > tol):
-        i = int(np.flatnonzero(asym > tol)[0])  # the first, as for every fault named here
+    with np.errstate(invalid="ignore"):  # (NaN entries: their asymmetry is NaN, not > tol)
+        asym = np.max(np.abs(arr - np.swapaxes(arr, 1, 2)), axis=(1, 2)) / scale
+    first_asym = _first(asym > tol, count)
+    clean = min(first_nonfinite, first_asym)  # the matrices before both are finite and symmetric
+    first_indefinite = _first_not_factorized(arr[:clean] + (shift * scale[:clean])[:, None, None] * np.eye(dim))
+    i = min(first_nonfinite, first_asym, first_indefinite)
+    if i == count:  # (the screen refused, by rounding at the tolerance's edge; these checks accept)
+        return arr
+    if i == first_nonfinite:
+        raise InputError(f"{name}: covariance {label(i)} has non-finite entries")
+    if i == first_asym:
         raise InputError(f"{name}: covariance {label(i)} is not symmetric (relative asymmetry {asym[i]:.2e})")
-    shifted = arr + (shift * scale)[:, None, None] * np.eye(dim)
-    try:
-        np.linalg.cholesky(shifted)
-    except np.linalg.LinAlgError:
-        # the first that fails (one at a time, as the batch was factorised: only on this error path)
-        i = next((i for i in range(arr.shape[0]) if not _factorizes(shifted[i])), 0)
-        kind = "positive definite" if definite else "positive semi-definite"
-        raise InputError(f"{name}: covariance {label(i)} is not {kind} "
-                         f"(smallest eigenvalue {np.linalg.eigvalsh(arr[i]).min():.3e})") from None
-    return arr
+    kind = "positive definite" if definite else "positive semi-definite"
+    raise InputError(f"{name}: covariance {label(i)} is not {kind} "
+                     f"(smallest eigenvalue {np.linalg.eigvalsh(arr[i]).min():.3e})")
 
 
-def _factorizes(matrix: np.ndarray) -> bool:
+def _first(flags: np.ndarray, none: int) -> int:
+    """The index of the first True in *flags*, *none* if there is none."""
+    hits = np.flatnonzero(flags)
+    return int(hits[0]) if hits.size else none
+
+
+def _factorizes(stack: np.ndarray) -> bool:
     try:
-        np.linalg.cholesky(matrix)
+        np.linalg.cholesky(stack)
         return True
     except np.linalg.LinAlgError:
         return False
+
+
+def _first_not_factorized(stack: np.ndarray) -> int:
+    """The index of the first matrix of *stack* whose Cholesky factorisation fails (its length if
+    none does): one batched factorisation, and where it fails a bisection over halves of the
+    part still in question (about twice the work of one factorisation of the whole stack)."""
+    lo, hi = 0, stack.shape[0]
+    if _factorizes(stack):
+        return hi
+    while hi - lo > 1:  # the first failure lies in [lo, hi)
+        mid = (lo + hi) // 2
+        if _factorizes(stack[lo:mid]):
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 def steps_per_step(name: str, value, k: int, n: int) -> np.ndarray:
     """A run's time steps, ``(K,)`` or ``(K, N)``, as a C-contiguous ``(K, N)`` array; steps 1 .. K-1
     finite seconds in (0, MAX_STEP_S] (step 0 is the initial estimate's and is not used), a fault
     named by its step and track."""
-    if isinstance(value, str | bytes) or np.asarray(value).dtype.kind == "b":
-        raise InputError(f"{name}: expected seconds of shape ({k},) or ({k}, {n}), got {value!r}")
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected seconds of shape ({k},) or ({k}, {n}), got {type(value).__name__}"
-                         ) from None
+    arr = _seconds(name, value, f"seconds of shape ({k},) or ({k}, {n})")
     if arr.shape not in ((k,), (k, n)):
         raise InputError(f"{name}: expected shape ({k},) or ({k}, {n}), got {arr.shape}")
-    arr = np.ascontiguousarray(np.broadcast_to(arr.reshape(k, -1), (k, n)))
+    arr = np.ascontiguousarray(np.broadcast_to(arr[:, None] if arr.ndim == 1 else arr, (k, n)))
     bad = ~(np.isfinite(arr[1:]) & (arr[1:] > 0) & (arr[1:] <= MAX_STEP_S))
     if np.any(bad):
         k, i = (int(v[0]) for v in np.nonzero(bad))  # the first bad one: steps counted from 1
@@ -173,13 +204,35 @@ def steps_per_step(name: str, value, k: int, n: int) -> np.ndarray:
     return arr
 
 
-def measurements_per_step(name: str, z: np.ndarray, masks: np.ndarray) -> None:
-    """Refuse a run's non-finite measurement (z (K, N, m)) at steps 1 .. K-1 where the mask (K, N)
-    is on, named by its step and track (a masked one may be anything)."""
+def run_inputs(dt, z, mask, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A run's time steps, measurements and mask, checked as one (the filters' ``run``): z
+    ``(K, N, dim)`` with K >= 1 (step 0 is the initial estimate's), dt as :func:`steps_per_step`,
+    the mask ``(K, N)`` boolean (default all True), and every measurement of steps 1 .. K-1 that
+    the mask keeps finite (a masked one may be anything); a fault named by its step and track.
+
+    Returns
+    -------
+    (dt, z, mask)
+        ``(K, N)``, ``(K, N, dim)`` and ``(K, N)`` arrays.
+    """
+    try:
+        z = np.asarray(z, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"z: expected an array of numbers of shape (K, N, {dim})") from None
+    if z.ndim != 3 or z.shape[2] != dim:
+        raise InputError(f"z: expected shape (K, N, {dim}), got {z.shape}")
+    k, n, _ = z.shape
+    if k < 1:
+        raise InputError("z: expected at least one step (K >= 1; step 0 is the initial estimate)")
+    dts = steps_per_step("dt", dt, k, n)
+    masks = np.ones((k, n), dtype=bool) if mask is None else np.asarray(mask)
+    if masks.shape != (k, n) or masks.dtype != bool:
+        raise InputError(f"mask: expected a boolean array of shape ({k}, {n}), got {masks.dtype} {masks.shape}")
     finite = np.isfinite(z).all(axis=2)
     if not np.all(finite[1:][masks[1:]]):
-        k, i = (int(v[0]) for v in np.nonzero(~finite[1:] & masks[1:]))
-        raise InputError(f"{name}: non-finite measurement at step {k + 1}, track {i}; mark it missing with mask")
+        s, i = (int(v[0]) for v in np.nonzero(~finite[1:] & masks[1:]))
+        raise InputError(f"z: non-finite measurement at step {s + 1}, track {i}; mark it missing with mask")
+    return dts, z, masks
 
 
 def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.ndarray:
