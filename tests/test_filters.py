@@ -25,6 +25,7 @@ from egotrack.compiled.global_model import GlobalTransition
 from egotrack.defaults import PAPER_CTRA_NOISE
 from egotrack.filters import (
     EgoEstimator,
+    ExtendedKalmanFilter,
     Gaussian,
     initialize_paper,
     initialize_two_point,
@@ -313,7 +314,7 @@ class TestBadInputMore:
                        sensors.relative_position(m), x_ego=ego, P_ego=p_ego)
 
 
-    def test_run_filter_names_the_step_and_track_of_a_bad_dt_or_z_before_any_step(self):
+    def test_run_filter_names_the_step_and_track_of_a_bad_dt_or_z_before_any_step(self, monkeypatch):
         """A bad time step or measurement in a sequence is named by its step and track, for the EKF
         and the IMM alike, before anything runs. The EKF named a flat index as the track ("track 4"
         of 3), the IMM the track without the step, after running the steps before it (found by
@@ -337,16 +338,39 @@ class TestBadInputMore:
         bad_z = z.copy()
         bad_z[3, 2, 0] = np.inf
         calls = []
+        for name in ("_run_pair", "_run_predict"):  # every kernel call of a step (EKF or IMM mode): none may run
+            real = getattr(ExtendedKalmanFilter, name)
+            monkeypatch.setattr(ExtendedKalmanFilter, name,
+                                lambda *a, real=real, **kw: calls.append(1) or real(*a, **kw))
+        ragged = [DT, [DT, DT], DT, DT]
         for f in (ekf, imm):
-            real = f.step
-            f.step = lambda *a, real=real, **kw: calls.append(1) or real(*a, **kw)  # nothing may run first
             for dt, zz, message in ((bad_dt, z, r"dt: .*step 2, track 1 has -1.0"),
                                     (flat, z, r"dt: .*step 3, track 0 has nan"),
                                     (np.full(k, DT), bad_z, r"z: non-finite measurement at step 3, track 2"),
-                                    (np.full((k, n), True), z, r"dt: expected seconds")):
+                                    (np.full((k, n), True), z, r"dt: expected seconds"),
+                                    ([DT, True, DT, DT], z, r"dt: expected seconds"),
+                                    (ragged, z, r"dt: expected seconds"),
+                                    (np.full(0, DT), z[:0], r"z: expected at least one step")):
                 with pytest.raises(et.InputError, match=message):
-                    run_filter(f, init, dt, zz, sensor, x_ego=ego, P_ego=p_ego)
+                    run_filter(f, init, dt, zz, sensor, x_ego=ego[:len(zz)], P_ego=p_ego[:len(zz)])
         assert not calls
+        run_filter(ekf, init, np.full(k, DT), z, sensor, x_ego=ego, P_ego=p_ego)
+        assert calls  # (the patch sees the kernels' calls)
+        with pytest.raises(et.InputError, match="dt: expected a number of seconds"):
+            ekf.predict(init, [DT, [DT]], ego[0], p_ego[0])  # a ragged dt was a bare ValueError (review)
+
+    def test_an_imm_runs_no_tracks_with_one_step_for_all(self):
+        """N = 0 with a (K,) dt: an empty history, as the EKF gives (the IMM raised IndexError)."""
+        from egotrack.filters.imm import InteractingMultipleModel
+
+        m = et.relative_model("B")
+        imm = InteractingMultipleModel([relative_ekf(m, np.eye(4)), relative_ekf(m, 10 * np.eye(4))],
+                                       [[0.9, 0.1], [0.1, 0.9]])
+        empty = Gaussian(np.zeros((0, 6)), np.zeros((0, 6, 6)))
+        for f in (imm, imm.filters[0]):
+            hist = run_filter(f, empty, np.full(3, DT), np.zeros((3, 0, 2)), sensors.relative_position(m),
+                              x_ego=np.zeros((3, 0, 6)), P_ego=np.zeros((3, 0, 6, 6)))
+            assert hist.x.shape == (3, 0, 6)
 
 
 class TestBadInput:

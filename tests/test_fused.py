@@ -4,6 +4,7 @@ log-likelihoods to 1e-10, for every model and sensor, both backends, masks, per-
 across ±π and N = 0, 1, 7, 1000; and the guards: bad input is refused by name and changes
 nothing, a track that cannot be updated is left at its prior with the reason."""
 
+import copy
 import zlib
 
 import numpy as np
@@ -332,20 +333,27 @@ class TestGuards:
         np.testing.assert_array_equal(ekf.predict(one, 0.04, xe, P_EGO).P, ekf.predict(full, 0.04, xe, P_EGO).P)
         with pytest.raises(et.InputError, match="dt: expected a number of seconds"):
             ekf.predict(state, True, xe, P_EGO)
+        # a deep copy or a concatenation of the kept broadcast: full C-order arrays, trusted as they are
+        # (they came out Fortran-ordered and marked checked, so every call checked them again; review)
+        for twin in (copy.deepcopy(one), Gaussian.concatenate([one, one])):
+            assert twin.checked and twin.x.flags.c_contiguous and twin.P.flags.c_contiguous
+            assert ekf.check_state(twin) is twin
 
     @pytest.mark.parametrize("backend", BACKENDS)
     def test_a_huge_innovation_covariance_keeps_a_finite_log_likelihood(self, backend):
-        """A radar update (m = 3) of covariances scaled by 1e105: det S (about 1e315) is beyond
-        double precision, its logarithm is not. The kernels took the log of the product of the
-        Cholesky pivots, which overflowed: every track was left at its prior ("not finite")
-        where the reference updates it (found by review)."""
+        """Radar updates (m = 3) of covariances scaled by 1e105 and 1e210: det S (about 1e315 and
+        1e630) is beyond double precision, its logarithm is not. The kernels took the log of the
+        product of the Cholesky pivots, which overflowed at the first (every track left at its
+        prior, "not finite", where the reference updates it), then of their square roots' product,
+        which overflowed at the second (found by two reviews)."""
         m, ekf, state, xe = self._setup(backend)
         sensor = sensors.radar(m)
         z = sensor.h(state.x, xe) + 0.01
-        huge = Gaussian(state.x, state.P * 1e105)
-        got = ekf.update(huge, z, sensor, xe)
-        assert np.all(got.status == 0) and np.all(np.isfinite(got.log_likelihood))
-        _same_update(got, reference_step(ekf, huge, None, z, sensor, xe, update_only=True))
+        for scale in (1e105, 1e210):
+            huge = Gaussian(state.x, state.P * scale)
+            got = ekf.update(huge, z, sensor, xe)
+            assert np.all(got.status == 0) and np.all(np.isfinite(got.log_likelihood))
+            _same_update(got, reference_step(ekf, huge, None, z, sensor, xe, update_only=True))
 
     def test_a_state_marked_checked_by_hand_is_validated_as_any_users(self):
         """``checked=True`` given to the constructor is dropped (only the filter's own estimates

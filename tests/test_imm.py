@@ -798,6 +798,9 @@ def test_bad_arguments_are_refused_by_name_and_change_nothing():
     np.testing.assert_array_equal(imm.predict(twin, DT, xe, P_EGO).x, imm.predict(state, DT, xe, P_EGO).x)
     with pytest.raises(InputError, match="dt"):
         imm.predict(state, -1.0, xe, P_EGO)
+    with pytest.raises(InputError, match="P_ego_z: given without x_ego_z"):  # was dropped silently (review)
+        imm.step(state, DT, z0, imm.sensor(lambda m: sensors.relative_position(m, 0.3)), xe, P_EGO,
+                 P_ego_z=10 * P_EGO)
     assert np.array_equal(state.x, before)
     # A's conversion depends on the ego's motion: without x_ego there is nothing to convert with
     A = et.relative_model("A")

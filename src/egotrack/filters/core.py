@@ -97,10 +97,13 @@ class Gaussian:
     def __setstate__(self, state: dict) -> None:
         """A copy or an unpickled estimate stays checked only with its arrays read-only, as the
         filter's own are: they are frozen here (``copy.deepcopy`` and pickle freeze their new
-        arrays; ``copy.copy`` shares the originals, which a checked estimate has frozen already)."""
+        arrays, in C order, which the filters trust; ``copy.copy`` shares the originals, which a
+        checked estimate has frozen already)."""
         if state.get("checked"):
-            for value in state.values():
+            for key, value in state.items():
                 if isinstance(value, np.ndarray):
+                    if not value.flags.c_contiguous:  # (a deep copy of a broadcast comes in another order)
+                        value = state[key] = np.ascontiguousarray(value)
                     value.setflags(write=False)
         self.__dict__.update(state)
 
@@ -111,7 +114,10 @@ class Gaussian:
     def validated(self) -> Gaussian:
         """This estimate checked once (x finite (N, n), P (N, n, n) symmetric positive
         semi-definite) and marked checked, so that filters take it without checking again: the
-        way to hand an ego estimate that does not change to many calls.
+        way to hand an ego estimate that does not change to many calls. The arrays are copied
+        (C-contiguous); one ego broadcast to every target stays a broadcast, of a copy of its row,
+        which the kernels read in place. Such a broadcast handed to a filter as the targets' own
+        estimate is checked again there (the kernels need the targets' arrays in full).
 
         Raises
         ------
@@ -133,8 +139,8 @@ class Gaussian:
     @classmethod
     def concatenate(cls, states: Sequence[Gaussian]) -> Gaussian:
         """The tracks of *states*, one after the other (all of the same state dimension)."""
-        x = np.concatenate([s.x for s in states])
-        P = np.concatenate([s.P for s in states])
+        x = np.ascontiguousarray(np.concatenate([s.x for s in states]))  # (broadcasts come out in another order)
+        P = np.ascontiguousarray(np.concatenate([s.P for s in states]))
         return frozen(x, P) if all(s.checked for s in states) else Gaussian(x, P)
 
 

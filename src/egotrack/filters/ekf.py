@@ -194,6 +194,13 @@ def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
 
+def refuse_lone_covariance(x_ego_z, P_ego_z) -> None:
+    """A step's ego at the measurement is both or neither: ``P_ego_z`` alone would be dropped."""
+    if P_ego_z is not None and x_ego_z is None:
+        raise InputError("P_ego_z: given without x_ego_z; give the ego at the measurement as both, or neither "
+                         "(then x_ego and P_ego are used)")
+
+
 def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True,
                names: tuple[str, str] = ("x_ego", "P_ego")):
     """(x_ego, P_ego) checked: arrays, or one Gaussian (the ego estimate) in *x_ego*; *names*:
@@ -544,9 +551,7 @@ class ExtendedKalmanFilter:
         h = self._steps(dt, n)
         xe, pe = self.process.check_ego(x_ego, P_ego, n)
         z_arr, m = self._check_measurements(z, mask, sensor, n)
-        if P_ego_z is not None and x_ego_z is None:
-            raise InputError("P_ego_z: given without x_ego_z; give the ego at the measurement as both, or neither "
-                             "(then x_ego and P_ego are used)")
+        refuse_lone_covariance(x_ego_z, P_ego_z)
         xu = pu = None
         if sensor.n_aux:
             names = ("x_ego_z", "P_ego_z")
@@ -598,27 +603,11 @@ class ExtendedKalmanFilter:
         """A whole sequence (see :func:`egotrack.filters.run_filter`): inputs checked once, then
         one fused step per time step, with no checks inside the loop."""
         self._check_sensor(sensor)
-        try:
-            z = np.asarray(z, dtype=float)
-        except (TypeError, ValueError):
-            raise InputError("z: expected an array of numbers of shape (K, N, m)") from None
-        if z.ndim != 3 or z.shape[2] != sensor.dim:
-            raise InputError(f"z: expected shape (K, N, {sensor.dim}), got {z.shape}")
+        dts, z, masks = check.run_inputs(dt, z, mask, sensor.dim)
         k_steps, n, mdim = z.shape
-        if k_steps < 1:
-            raise InputError("z: expected at least one step (K >= 1; step 0 is the initial estimate)")
         state = self.check_state(initial)
         if state.n_tracks != n:
             raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")
-        dts = check.steps_per_step("dt", dt, k_steps, n)
-        if mask is None:
-            masks = np.ones((k_steps, n), dtype=bool)
-        else:
-            masks = np.asarray(mask)
-            if masks.shape != (k_steps, n) or masks.dtype != bool:
-                raise InputError(f"mask: expected a boolean array of shape ({k_steps}, {n}), got {masks.dtype} "
-                                 f"{masks.shape}")
-        check.measurements_per_step("z", z, masks)
         z = np.where(masks[..., None], z, 0.0)
         ne = self.process.n_ego or sensor.n_aux
         xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, ne, k_steps, n)

@@ -57,7 +57,7 @@ from ..sensors import Sensor
 from . import _imm_update
 from .conversion import StateConversion, state_conversion
 from .core import Gaussian, History, Update, frozen, trusted
-from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays
+from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays, refuse_lone_covariance
 from .mixture import components, heading_symmetry, moment_match
 
 #: Rows of a Markov matrix and probability vectors must sum to one within this.
@@ -645,6 +645,7 @@ class InteractingMultipleModel:
         state = self.check_state(state, x_ego, P_ego)
         n = state.n_tracks
         xp, pp = self._checked_ego(x_ego, P_ego, n)
+        refuse_lone_covariance(x_ego_z, P_ego_z)
         xu, pu = (xp, pp) if x_ego_z is None else self._checked_ego(x_ego_z, P_ego_z, n, ("x_ego_z", "P_ego_z"))
         c, modes = self._predicted_modes(state, dt, xp, pp)
         return self._update(modes, c, z, sensors, xu, pu, mask)
@@ -668,19 +669,8 @@ class InteractingMultipleModel:
         InputError
             For malformed sequences (per-step arguments are checked by predict and update).
         """
-        try:
-            z = np.asarray(z, dtype=float)
-        except (TypeError, ValueError):
-            raise InputError("z: expected an array of numbers of shape (K, N, m)") from None
-        if z.ndim != 3:
-            raise InputError(f"z: expected shape (K, N, m), got {z.shape}")
+        dts, z, masks = check.run_inputs(dt, z, mask, self._mode_sensors(sensor)[0].dim)
         k_steps, n, mdim = z.shape
-        dts = check.steps_per_step("dt", dt, k_steps, n)
-        masks = np.ones((k_steps, n), dtype=bool) if mask is None else np.asarray(mask)
-        if masks.shape != (k_steps, n) or masks.dtype != bool:
-            raise InputError(f"mask: expected a boolean array of shape ({k_steps}, {n}), got {masks.dtype} "
-                             f"{masks.shape}")
-        check.measurements_per_step("z", z, masks)
         for name, arr in (("x_ego", x_ego), ("P_ego", P_ego)):
             if arr is not None and (np.ndim(arr) < 3 or np.shape(arr)[:2] != (k_steps, n)):
                 raise InputError(f"{name}: expected one entry per step and track, shape ({k_steps}, {n}, ...), "
@@ -693,7 +683,7 @@ class InteractingMultipleModel:
                 egos = [trusted(x_ego[k], P_ego[k]) for k in range(k_steps)]
                 x_ego, P_ego = egos, None
         if np.ndim(dt) == 1:  # one step for every track: a float per step (the filters' scalar path)
-            dts = [float(v) for v in dts[:, 0]]
+            dts = [float(v) for v in np.asarray(dt, dtype=float)]
         state = self.check_state(initial, None if x_ego is None else x_ego[0], None if P_ego is None else P_ego[0])
         if state.n_tracks != n:
             raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")

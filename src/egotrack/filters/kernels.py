@@ -222,10 +222,12 @@ def _update(b: KernelBuilder, sen: SensorSpec, n: int, angles_x: tuple[int, ...]
             K[c, i] = kt[i]
     wv = forward(innov)
     nis = b.let(_fold(w * w for w in wv), "nis")
-    # log det S = 2 log Π L_ii: one logarithm, of the product of the pivots' square roots (that of
-    # the pivots d_i themselves overflowed for m = 3 and S ~ 1e103, where the reference is finite;
-    # found by review)
-    logdet = 2 * sp.log(sp.Mul(*[L[i, i] for i in range(m)]))
+    # log det S = 2 Σ log L_ii, the logarithms taken of pairs' products: a product of two square
+    # roots of finite pivots cannot overflow, so ceil(m/2) logarithms (one for a position, two for
+    # a radar's m = 3). One logarithm of the pivots' product overflowed at S ~ 1e103 (m = 3), one
+    # of the square roots' product at S ~ 1e205, where the reference is finite (found by reviews).
+    roots = [L[i, i] for i in range(m)]
+    logdet = 2 * sp.Add(*[sp.log(sp.Mul(*roots[i:i + 2])) for i in range(0, m, 2)])
     loglik = b.let(-sp.Rational(1, 2) * (nis + logdet + m * sp.log(2 * sp.pi)), "ll")
     xp = [b.let(xm[c] + _fold(K[c, i] * innov[i] for i in range(m)), "xp") for c in range(n)]
     xp = [b.let(Wrap(e), "xp") if c in angles_x else e for c, e in enumerate(xp)]
