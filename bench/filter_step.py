@@ -19,7 +19,8 @@ measurements drawn once and shared), all with the Joseph-form covariance update:
 * ``egotrack numpy backend``: the same kernel printed as NumPy structure-of-arrays code (one (N,)
   array per scalar; ``EGOTRACK_BACKEND=numpy``).
 * ``FilterPy KalmanFilter`` / ``ExtendedKalmanFilter``: one filter object per track (built before
-  timing, state reset inside the timed call), per step ``predict()`` then ``update(z)``
+  timing, state reset inside the timed call: array copies, a little in egotrack's favour, whose
+  start is made before timing), per step ``predict()`` then ``update(z)``
   (``update(z, HJacobian, Hx)`` for the EKF). Both use the Joseph form.
 * ``Stone Soup Kalman`` / ``Extended Kalman``: ``KalmanPredictor``/``KalmanUpdater`` and
   ``ExtendedKalmanPredictor``/``ExtendedKalmanUpdater`` with ``use_joseph_cov=True``; the
@@ -489,8 +490,9 @@ def memory_figures(cases: dict, per_n: dict, sizes) -> dict:
 def agrees(matrices: dict, agreement: dict, scale: dict) -> list[str]:
     """What disagrees beyond :data:`AGREEMENT_RTOL` (empty: everything agrees): the peers' F and Q
     against egotrack's, and every method's final means and covariances."""
-    bad = [f"{key}: max |{key} - {key}_egotrack| = {matrices[key]:.2e}" for key, ref in
-           (("F", 1.0), ("Q", matrices["max_abs_Q"]), ("F_mean", scale["x"])) if matrices[key] > AGREEMENT_RTOL * ref]
+    refs = (("F", 1.0), ("Q", matrices["max_abs_Q"]), ("F_mean", scale["x"]))
+    bad = [f"{key}: max |{key} - {key}_egotrack| = {matrices[key]:.2e}" for key, ref in refs
+           if not matrices[key] <= AGREEMENT_RTOL * ref]  # (written so: a NaN is not <= anything)
     for method, a in agreement.items():
         bad += [f"{method}: final {what} differ by {a[key]:.2e}" for key, what in (("x", "means"), ("P", "covariances"))
                 if not a[key] <= AGREEMENT_RTOL * scale[key]]
@@ -533,7 +535,10 @@ def compile_times() -> dict:
         cold, warm = probe(**fresh), probe(**fresh)
         kernels = probe(EGOTRACK_CACHE_DIR=f"{folder}/kernels-only")  # numba's own cache folder as set here
     return {"first_call_compile_s": cold[1], "cached_load_s": warm[1], "setup_cold_s": cold[0],
-            "setup_warm_s": warm[0], "first_call_compile_kernels_only_s": kernels[1]}
+            "setup_warm_s": warm[0], "first_call_compile_kernels_only_s": kernels[1],
+            # numba compiles some of the package's functions while the filter is built (checking V):
+            # a fresh install's compile time is the first call's and the setup's excess over warm
+            "fresh_install_compile_s": cold[1] + cold[0] - warm[0]}
 
 
 # --- timing -------------------------------------------------------------------------------------
@@ -752,8 +757,9 @@ def report(res: dict, settings: Settings) -> None:
     print(f"compilation: first call in a fresh process as on a fresh install (egotrack's and numba's caches empty) "
           f"{res['first_call_compile_s']:.2f} s (IR, code, numba), with both warm {res['cached_load_s']:.3f} s, with "
           f"only egotrack's folder empty (the kernels alone) {res['first_call_compile_kernels_only_s']:.2f} s; the "
-          f"setup before it (imports, model, sensor, filter: numba is imported there when the filter checks V) "
-          f"{res['setup_cold_s']:.2f} s cold, {res['setup_warm_s']:.2f} s warm")
+          f"setup before it (imports, model, sensor, filter: numba is imported, and compiles the package's checks, "
+          f"when the filter checks V) {res['setup_cold_s']:.2f} s cold, {res['setup_warm_s']:.2f} s warm; so a fresh "
+          f"install compiles for about {res['fresh_install_compile_s']:.2f} s before its first step returns")
 
     print("\nspeed-up per track-step over FilterPy KalmanFilter, same run (the headline):")
     print(f"  {'N':>7}{'WNJ':>11}{'WNJ numpy':>12}{'model C':>11}{'NumPy batched ref.':>21}"
