@@ -195,6 +195,39 @@ def test_stonesoup_measurement_model_pieces():
         EgoSensorMeasurementModel(sensor=sens["radar"]).function(state)
 
 
+def test_stonesoup_adapters_refuse_what_egotrack_refuses():
+    """The Stone Soup adapters refuse, by name, what egotrack's filters refuse, where they had
+    computed with it (found by review): a prediction backwards in time (an out-of-sequence
+    detection) or over more than 1000 s, a NaN in the prior state, a measurement that is not
+    finite or not of the sensor's size. numpy timestamps' intervals are read in seconds (one of
+    0.1 s had been read as 1e8 s: float() of a timedelta64 is its count of its units, here ns)."""
+    pytest.importorskip("stonesoup")
+    from stonesoup.types.state import GaussianState, State
+
+    from egotrack.interop.stonesoup import EgoRelativeTransitionModel, EgoSensorMeasurementModel
+
+    model, _, _, ego_est, x0, _, sens = scenario("ahead")
+    ego = GaussianState(ego_est[0, 0], P_EGO, timestamp=T0)
+    tm = EgoRelativeTransitionModel(model=model, noise_covar=V_C, ego=ego)
+    prior = State(x0[0], timestamp=T0)
+    want = np.asarray(tm.function(prior, time_interval=STEP), dtype=float)
+    start = np.datetime64("2024-01-01T00:00:00", "ns")
+    numpy_step = (start + np.timedelta64(STEP.microseconds, "us")) - start  # timedelta64 in ns
+    np.testing.assert_array_equal(np.asarray(tm.function(prior, time_interval=numpy_step), dtype=float), want)
+    for interval in (-STEP, datetime.timedelta(seconds=1001), float("nan")):
+        with pytest.raises(et.InputError, match="time_interval: .*forward only"):
+            tm.function(prior, time_interval=interval)
+    bad = x0[0].copy()
+    bad[3] = np.nan
+    with pytest.raises(et.InputError, match="state vector: non-finite entry"):
+        tm.function(State(bad, timestamp=T0), time_interval=STEP)
+    radar = EgoSensorMeasurementModel(sensor=sens["radar"], ego=ego)
+    with pytest.raises(et.InputError, match="z: non-finite entry"):
+        radar.measurement_vector([np.nan, 0.1, 1.0])
+    with pytest.raises(et.InputError, match="z: sensor 'radar' measures 3 components"):
+        radar.measurement_vector([20.0, 0.1])
+
+
 # --- FilterPy --------------------------------------------------------------------------------
 
 def filterpy_ekf_run(kind: str, sensor_name: str, j: int):
@@ -240,6 +273,32 @@ def test_filterpy_pieces():
     np.testing.assert_allclose(mean[2], -np.pi + 0.01, atol=1e-12)
     with pytest.raises(et.InputError, match="depends on the ego"):
         fm.hx(x0[0])
+
+
+def test_filterpy_adapters_refuse_what_egotrack_refuses():
+    """FilterPy's helpers refuse, by name, a step that is not in (0, 1000] s (one backwards was
+    predicted backwards), a measurement that is not finite or not of the sensor's size (a NaN
+    gave an all-NaN posterior; a short one a broadcasting error), and a missing P_ego (found by
+    review); the filter is left as it was."""
+    pytest.importorskip("filterpy")
+    from egotrack.interop.filterpy import FilterPyModel, ekf_predict, ekf_update
+
+    model, _, _, ego_est, x0, _, sens = scenario("ahead")
+    fm = FilterPyModel(model, V_C, sens["radar"])
+    kf = fm.ekf(x0[0], P0)
+    before = kf.x.copy(), kf.P.copy()
+    for dt in (-DT, 0.0, 1e4, np.nan):
+        with pytest.raises(et.InputError, match="dt: time steps must be finite, > 0 and <= 1000 s"):
+            ekf_predict(kf, fm, dt, ego_est[0, 0], P_EGO)
+    with pytest.raises(et.InputError, match="P_ego: the prediction's covariance needs the ego's"):
+        ekf_predict(kf, fm, DT, ego_est[0, 0], None)
+    for z, message in (([np.nan, 0.1, 1.0], "z: non-finite entry"), ([20.0, 0.1], "z: expected 3 components")):
+        with pytest.raises(et.InputError, match=message):
+            ekf_update(kf, fm, z, ego_est[0, 0], P_EGO)
+    np.testing.assert_array_equal(kf.x, before[0])
+    np.testing.assert_array_equal(kf.P, before[1])
+    with pytest.raises(et.InputError, match="x: non-finite entry"):
+        fm.fx(np.full(6, np.nan), DT, ego_est[0, 0])
 
 
 def test_filterpy_ukf_is_consistent():

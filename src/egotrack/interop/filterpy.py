@@ -32,6 +32,7 @@ from collections.abc import Sequence
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
+from .. import validation as check
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..filters.ekf import RelativeProcess
@@ -40,10 +41,19 @@ from ..sensors import Sensor
 
 
 def _row(x, width: int, name: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=float)
+    """*x* (width components, any layout) as one finite (1, width) row."""
+    try:
+        arr = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected {width} numbers, got {type(x).__name__}") from None
     if arr.size != width:
         raise InputError(f"{name}: expected {width} components, got shape {arr.shape}")
-    return arr.reshape(1, width)
+    return check.batch(name, arr.reshape(1, width), width)
+
+
+def _step(dt) -> float:
+    """One time step in seconds, as egotrack's filters take it: finite, in (0, MAX_STEP_S]."""
+    return float(check.steps("dt", dt, 1)[0])
 
 
 def _wrap_parts(d: np.ndarray, indices: Sequence[int]) -> np.ndarray:
@@ -86,7 +96,10 @@ class FilterPyModel:
         """(mean (n,), A (n, n), Q (n, n)): egotrack's EKF prediction terms at ``x``."""
         xr = _row(x, self.n, "x")
         xe = _row(x_ego, self.model.n_ego, "x_ego")
-        F, A, Q = self.process.terms(xr, np.array([float(dt)]), xe, np.asarray(P_ego, dtype=float))
+        if P_ego is None:
+            raise InputError("P_ego: the prediction's covariance needs the ego's (zeros where the ego is known "
+                             "exactly)")
+        F, A, Q = self.process.terms(xr, np.array([_step(dt)]), xe, P_ego)
         return _wrap_parts(F[0], self.angle_indices), A[0], Q[0]
 
     def fx(self, x, dt: float, x_ego) -> np.ndarray:
@@ -97,6 +110,7 @@ class FilterPyModel:
         """``fx`` for k points at once: sigmas (k, n) -> (k, n), one egotrack call."""
         xr = np.asarray(sigmas, dtype=float).reshape(-1, self.n)
         xe = np.broadcast_to(_row(x_ego, self.model.n_ego, "x_ego"), (xr.shape[0], self.model.n_ego))
+        dt = _step(dt)
         if self.process.second_order:
             zeros = np.zeros((self.model.n_ego, self.model.n_ego))
             f = self.process.terms(xr, np.full(xr.shape[0], float(dt)), xe, zeros)[0]
@@ -106,7 +120,7 @@ class FilterPyModel:
 
     def F_jacobian(self, x, dt: float, x_ego) -> np.ndarray:
         """egotrack's analytic A_k (n, n)."""
-        return self.model.jacobians(_row(x, self.n, "x"), _row(x_ego, self.model.n_ego, "x_ego"), dt)[0][0]
+        return self.model.jacobians(_row(x, self.n, "x"), _row(x_ego, self.model.n_ego, "x_ego"), _step(dt))[0][0]
 
     def Q(self, x, dt: float, x_ego, P_ego) -> np.ndarray:
         """B_k P_ego B_k^T + G_k V G_k^T (n, n) at ``x``."""
@@ -222,7 +236,7 @@ def ekf_update(kf: ExtendedKalmanFilter, fm: FilterPyModel, z, x_ego=None, P_ego
     """One EKF measurement update (FilterPy's Joseph form) with the sensor's Jacobian, the
     ego-augmented R and the wrapped innovation; psi_rel is wrapped afterwards, as egotrack does."""
     R = fm.R(kf.x, x_ego, P_ego)
-    kf.update(np.asarray(z, dtype=float).reshape(-1, 1), fm.H_jacobian, fm.hx, R=R, args=(x_ego,),
+    kf.update(_row(z, fm._sensor().dim, "z").reshape(-1, 1), fm.H_jacobian, fm.hx, R=R, args=(x_ego,),
               hx_args=(x_ego,), residual=fm.residual_z)
     kf.x = _wrap_parts(kf.x, fm.angle_indices)
     kf.x_post = kf.x.copy()
@@ -241,10 +255,11 @@ def ukf_predict(kf: UnscentedKalmanFilter, fm: FilterPyModel, dt: float, x_ego, 
 def ukf_update(kf: UnscentedKalmanFilter, fm: FilterPyModel, z, x_ego=None, P_ego=None) -> None:
     """One UKF measurement update with this ego (and the ego-augmented R for radar)."""
     R = fm.R(kf.x, x_ego, P_ego)
+    z = _row(z, fm._sensor().dim, "z")[0]
     if fm.sensor is not None and fm.sensor.n_aux:
-        kf.update(np.asarray(z, dtype=float), R=R, x_ego=np.asarray(x_ego, dtype=float))
+        kf.update(z, R=R, x_ego=np.asarray(x_ego, dtype=float))
     else:
-        kf.update(np.asarray(z, dtype=float), R=R)
+        kf.update(z, R=R)
     kf.x = _wrap_parts(kf.x, fm.angle_indices)  # FilterPy adds K y unwrapped (2.0 has state_add, 1.4.5 not)
     kf.x_post = kf.x.copy()
 

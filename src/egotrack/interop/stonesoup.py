@@ -52,6 +52,7 @@ from stonesoup.types.array import CovarianceMatrix, StateVector, StateVectors
 from stonesoup.types.numeric import Probability
 from stonesoup.types.state import State
 
+from .. import validation as check
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..filters.ekf import RelativeProcess
@@ -101,17 +102,31 @@ def resolve_ego(source, timestamp: datetime.datetime | None, kwargs: dict, n_ego
 
 
 def _seconds(time_interval) -> float:
+    """A Stone Soup time interval (``datetime.timedelta``, ``numpy.timedelta64`` or seconds) in
+    seconds, in [0, MAX_STEP_S]: 0 predicts nothing, and egotrack predicts forward only."""
     if time_interval is None:
         raise InputError("the transition needs time_interval: give the prior a timestamp and predict to a timestamp")
     if isinstance(time_interval, datetime.timedelta):
-        return time_interval.total_seconds()
-    return float(time_interval)
+        dt = time_interval.total_seconds()
+    elif isinstance(time_interval, np.timedelta64):  # (numpy timestamps: float() of one is its count of units)
+        dt = float(time_interval / np.timedelta64(1, "s"))
+    else:
+        try:
+            dt = float(time_interval)
+        except (TypeError, ValueError):
+            raise InputError(f"time_interval: expected a timedelta or seconds, got {time_interval!r}") from None
+    if not 0.0 <= dt <= check.MAX_STEP_S:  # (NaN fails too)
+        raise InputError(f"time_interval: {dt!r} s; egotrack predicts forward only, over at most "
+                         f"{check.MAX_STEP_S:g} s (a detection older than the track's state cannot be predicted to)")
+    return dt
 
 
 def _columns(state) -> np.ndarray:
-    """A State's (n, m) state vector(s) as (m, n) float rows (Stone Soup angle types become floats)."""
+    """A State's (n, m) state vector(s) as (m, n) float rows (Stone Soup angle types become floats),
+    finite."""
     sv = state.state_vector if isinstance(state, State) else state
-    return np.asarray(sv, dtype=float).reshape(np.shape(sv)[0], -1).T
+    rows = np.asarray(sv, dtype=float).reshape(np.shape(sv)[0], -1).T
+    return check.batch("state vector", rows, rows.shape[1])
 
 
 def _vectors(rows: np.ndarray, angles: Sequence[int] = ()):
@@ -339,9 +354,16 @@ class EgoSensorMeasurementModel(MeasurementModel, GaussianModel):
         return Probability.from_log_ufunc(self.logpdf(state1, state2, **kwargs))
 
     def measurement_vector(self, z) -> StateVector:
-        """A measurement (dim,) as a StateVector for a ``Detection``, angle components as Bearing."""
-        rows = np.asarray(z, dtype=float).reshape(1, self.sensor.dim)
-        return _vectors(rows, self.sensor.angle_components)
+        """A measurement (dim,) as a StateVector for a ``Detection``, angle components as Bearing;
+        finite, of the sensor's dimension."""
+        try:
+            rows = np.asarray(z, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"z: expected {self.sensor.dim} numbers, got {z!r}") from None
+        if rows.size != self.sensor.dim:
+            raise InputError(f"z: sensor {self.sensor.name!r} measures {self.sensor.dim} components, got shape "
+                             f"{rows.shape}")
+        return _vectors(check.batch("z", rows.reshape(1, -1), self.sensor.dim), self.sensor.angle_components)
 
 
 def as_linear_gaussian(sensor: Sensor) -> LinearGaussian:
