@@ -18,7 +18,8 @@ Trackers, on the same detections and ego estimates (``egotrack.experiments.track
 
 Time per scan is taken per scan (``time.perf_counter`` around ``Tracker.step`` and around one
 iteration of Stone Soup's tracker); each egotrack tracker runs ``--repeats`` times on fresh trackers
-(Stone Soup's ``--stonesoup-repeats`` times: it takes seconds per scan) and the best run's median
+(Stone Soup's ``--stonesoup-repeats`` times: it takes seconds per scan), the trackers' runs
+interleaved (round r runs every tracker that has an r-th run), and the best run's median
 over the timed scans is reported, with the ratio to egotrack-gnn. The machine is
 shared and noisy: read the ratios, measured in the same run, not the absolute times.
 
@@ -102,13 +103,17 @@ def main(argv=None) -> int:
     prep = scene(args.warmup + scans)
     names = ["egotrack-gnn", "egotrack-jpda"] + ([] if args.no_stonesoup else
                                                  ["stonesoup-naive-cv", "stonesoup-egotrack-model"])
+    reps = {name: repeats if name.startswith("egotrack-") else args.stonesoup_repeats for name in names}
+    runs: dict[str, list] = {name: [] for name in names}
+    for r in range(max(reps.values())):  # the trackers' runs interleaved, so that a phase of the machine hits all
+        for name in names:
+            if r < reps[name]:
+                runs[name].append(timed(name, prep, cfg, args.warmup))
     out = {}
     for name in names:
-        reps = repeats if name.startswith("egotrack-") else args.stonesoup_repeats
-        runs = [timed(name, prep, cfg, args.warmup) for _ in range(reps)]
-        best = min(runs)
+        best = min(runs[name])
         out[name] = {"ms_per_scan": 1e3 * best[0], "confirmed_tracks": best[1],
-                     "runs_ms": [1e3 * r[0] for r in runs]}
+                     "runs_ms": [1e3 * r[0] for r in runs[name]]}
     ref = out["egotrack-gnn"]["ms_per_scan"]
     print(f"{TRACKS} targets, {DETECTIONS} detections per scan, {scans} timed scans after {args.warmup}, "
           f"best of {repeats} run(s) (Stone Soup: {args.stonesoup_repeats}); "
