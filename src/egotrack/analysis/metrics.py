@@ -93,11 +93,14 @@ def anees_interval(samples_per_sequence, dim: int, level: float = 0.95) -> tuple
     sequences (trajectories, tracks) whose NEES values are correlated in time.
 
     Within a sequence the values are taken as fully correlated (the conservative end: the
-    interval is that of one sample per sequence, never narrower than the truth), so ANEES is a
+    interval is that of one sample per sequence), so ANEES is a
     weighted mean of independent chi-square(dim) variables with weights L_i (the number of
     values sequence i contributed). Matching its variance (Welch-Satterthwaite) gives
     M_eff = (Σ L_i)² / Σ L_i² sequences and the interval chi2(M_eff dim) / M_eff; for equal
-    lengths M_eff = M, the per-step interval of the paper's study (tests/test_filters.py).
+    lengths M_eff = M, the exact per-step interval of the paper's study (tests/test_filters.py).
+    For unequal lengths the moment match is an approximation: a review's Monte Carlo draws of the
+    fully correlated model covered 95.1-96.8 % (lengths 5 to 2000), and an end can sit slightly
+    inside the exact quantile (6.757 against 6.82 for lengths 10, 100, 1000 and 5).
 
     Parameters
     ----------

@@ -412,8 +412,10 @@ def analyze(model: Any, x_rel: Any, x_ego: Any, dt: Any, H: Any, W: Any = None, 
         trajectories (K, N, n) and (K, N, n_ego), the states at steps 0 … K-1; the report has
         batch shape (K - blocks + 1, N) (see :func:`time_varying_observability_matrix`).
     dt : float or array_like
-        The step (s): scalar or (N,) (local); scalar, (K,) or (K, N) (time-varying: the step
-        from k to k + 1).
+        The step (s): scalar or (N,) (local); scalar, (K,) or (K, N) (time-varying: ``dt[k]``
+        is the step from k to k + 1, one index earlier than the filters' ``run_filter`` and
+        :func:`~egotrack.analysis.bounds.pcrb`, whose ``dt[k]`` is the step into k: pass their
+        ``dt[1:]`` here, padded with any last value).
     H : array_like or Sensor
         A (m, n) measurement matrix, (N, m, n) per track (local form), or a
         :class:`~egotrack.sensors.Sensor` whose Jacobian is evaluated at the states (with the ego
