@@ -180,6 +180,41 @@ def test_pairing_is_nearest_first_and_one_to_one():
     assert len(ip) == 200 and np.all(ip == ic)
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_k_d_tree_pairing_is_the_brute_force_one(seed, monkeypatch):
+    """Beyond ``BRUTE_FORCE_PAIRS`` candidate pairs a k-d tree finds them: the same pairs, in the
+    same order, as the brute force, in a dense case and with ties (integer positions). It asked
+    for the 4 nearest only, with a strict bound, and found 58 pairs where the brute force finds 69
+    (found by review)."""
+    from egotrack.tracking import birth
+
+    rng = np.random.default_rng(seed)
+    cases = [(rng.uniform(0, 10, (70, 2)), rng.uniform(0, 10, (70, 2)), 6.0),
+             (rng.integers(0, 8, (90, 2)).astype(float), rng.integers(0, 8, (90, 2)).astype(float), 2.0)]
+    for prev, cur, radius in cases:
+        assert prev.shape[0] * cur.shape[0] > birth.BRUTE_FORCE_PAIRS  # the tree's path
+        tree = pair_detections(prev, cur, radius)
+        monkeypatch.setattr(birth, "BRUTE_FORCE_PAIRS", 10**9)
+        brute = pair_detections(prev, cur, radius)
+        monkeypatch.undo()
+        np.testing.assert_array_equal(tree[0], brute[0])
+        np.testing.assert_array_equal(tree[1], brute[1])
+
+
+def test_a_scan_after_a_long_gap_pairs_with_nothing_before_it(model_c):
+    """A gap of more than MAX_STEP_S ends every track and the scan starts afresh: its detections do
+    not pair with the scan before it, with tracks alive or not (its leftovers had started a track
+    from a pair 1500 s apart, with a confident, wrong motion; review)."""
+    for with_track in (True, False):
+        tracker = _tracker(model_c)
+        first = [[20.0, 1.0], [50.0, -10.0]] if with_track else [[50.0, -10.0]]
+        for k in range(3):
+            tracker.step(0.1 * k, np.array(first if k == 2 else first[:1]) + 0.01 * k, X_EGO, P_EGO)
+        res = tracker.step(1500.2, np.array([[30.0, 20.0]]), X_EGO, P_EGO)
+        assert res.births == 0 and tracker.n_tracks == 0
+        assert tracker.step(1500.3, np.array([[30.1, 20.0]]), X_EGO, P_EGO).births == 1  # afresh: pairs again
+
+
 # -- the tracker on hand-built scenes ---------------------------------------------------------
 
 @pytest.mark.parametrize("association", ["gnn", "jpda"])

@@ -58,6 +58,19 @@ def test_gospa_and_ospa_equal_stone_soup_on_random_sets(seed):
     assert ours.distance**2 == pytest.approx(ours.localisation + ours.missed + ours.false)
 
 
+@pytest.mark.parametrize("p", [1.0, 1.5, 2.0, 3.0])
+def test_a_pair_beyond_the_cut_off_is_never_matched(p):
+    """A truth and an estimate farther apart than c are one missed and one false target, for every
+    exponent and cut-off: the pair test compared costs, c**p against NumPy's min(d, c)**p, which
+    differ by an ulp for about 5 % of cut-offs at p = 3 (found by review: localisation 28.56 where
+    it must be 0)."""
+    rng = np.random.default_rng(int(p * 10))
+    for c in np.concatenate([[3.0567642507156956], rng.uniform(0.5, 9.5, 300)]):
+        g = gospa([[0.0, 0.0]], [[10.0, 0.0]], c=float(c), p=p)
+        assert g.localisation == 0.0 and list(g.assignment) == [-1]
+        assert g.missed == g.false == c**p / 2
+
+
 def test_gospa_by_hand_and_bad_input():
     g = gospa([[0.0, 0.0], [10.0, 0.0]], [[0.0, 1.0], [30.0, 30.0]], c=5.0)
     assert (g.localisation, g.missed, g.false) == (1.0, 12.5, 12.5)

@@ -62,11 +62,10 @@ def _check(c: float, p: float) -> None:
         raise InputError(f"p: expected an exponent 1 <= p < inf, got {p!r}")
 
 
-def _cost(X: np.ndarray, Y: np.ndarray, c: float, p: float) -> np.ndarray:
+def _distances(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     if X.shape[1] != Y.shape[1]:
         raise InputError(f"truth and estimates: points of different dimension ({X.shape[1]} and {Y.shape[1]})")
-    d = np.sqrt(np.sum((X[:, None, :] - Y[None, :, :]) ** 2, axis=2))
-    return np.minimum(d, c) ** p
+    return np.sqrt(np.sum((X[:, None, :] - Y[None, :, :]) ** 2, axis=2))
 
 
 def gospa(truth, estimates, c: float, p: float = 2.0) -> GOSPA:
@@ -106,9 +105,12 @@ def gospa(truth, estimates, c: float, p: float = 2.0) -> GOSPA:
     if X.shape[0] == 0 or Y.shape[0] == 0:
         missed, false, loc = half * X.shape[0], half * Y.shape[0], 0.0
     else:
-        cost = _cost(X, Y, c, p)
+        d = _distances(X, Y)
+        cost = np.minimum(d, c) ** p
         rows, cols = linear_sum_assignment(cost)
-        paired = cost[rows, cols] < c**p
+        # paired: nearer than c. (Testing cost < c**p let a pair at d >= c through where NumPy's
+        # power and Python's differ by an ulp: 5 % of cut-offs at p = 3, found by review.)
+        paired = d[rows, cols] < c
         assignment[rows[paired]] = cols[paired]
         n_pairs = int(np.sum(paired))
         loc = float(np.sum(cost[rows[paired], cols[paired]]))
@@ -126,7 +128,7 @@ def ospa(truth, estimates, c: float, p: float = 2.0) -> float:
         return 0.0
     if min(X.shape[0], Y.shape[0]) == 0:
         return float(c)
-    cost = _cost(X, Y, c, p)
+    cost = np.minimum(_distances(X, Y), c) ** p
     rows, cols = linear_sum_assignment(cost)
     return float(((np.sum(cost[rows, cols]) + c**p * (n - rows.size)) / n) ** (1 / p))
 

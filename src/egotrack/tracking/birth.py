@@ -63,15 +63,17 @@ def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float) ->
         d = np.hypot(current[:, None, 0] - previous[None, :, 0], current[:, None, 1] - previous[None, :, 1])
         cur, idx = np.nonzero(d <= radius)
         dist = d[cur, idx]
-    else:
+    else:  # the same candidate pairs, in the same order, found by a k-d tree
         from scipy.spatial import cKDTree
 
-        tree = cKDTree(previous)
-        dist, idx = tree.query(current, k=min(4, previous.shape[0]), distance_upper_bound=radius)
-        dist, idx = dist.reshape(current.shape[0], -1), idx.reshape(current.shape[0], -1)
-        cur = np.repeat(np.arange(current.shape[0]), dist.shape[1])
-        dist, idx = dist.ravel(), idx.ravel()
-        ok = np.isfinite(dist)
+        # every previous position within the radius (a hair more: the tree's distances may round
+        # otherwise), then the brute force's own distances and test. The 4 nearest alone, and a
+        # strict bound, had found fewer pairs (58 of 69 in a dense case; review).
+        near = cKDTree(previous).query_ball_point(current, r=radius * (1 + 1e-9), return_sorted=True)
+        cur = np.repeat(np.arange(current.shape[0]), [len(v) for v in near])
+        idx = np.fromiter((i for v in near for i in v), dtype=np.intp, count=cur.size)
+        dist = np.hypot(current[cur, 0] - previous[idx, 0], current[cur, 1] - previous[idx, 1])
+        ok = dist <= radius
         cur, dist, idx = cur[ok], dist[ok], idx[ok]
     used_prev, used_cur = set(), set()
     out_p, out_c = [], []

@@ -327,7 +327,8 @@ class Tracker:
             If the scan is out of time order, its detections are malformed or non-finite, or the
             ego estimate is malformed (shape, non-finite, P_ego not positive semi-definite); the
             tracker is then unchanged. A gap of more than ``MAX_STEP_S`` since the previous scan
-            ends every track (they cannot be predicted that far) and the scan starts afresh.
+            ends every track (they cannot be predicted that far) and the scan starts afresh: its
+            detections pair with none of the scan before.
         """
         tic = time.perf_counter()
         t, z, ego = self._check_scan(t, detections, x_ego, P_ego)
@@ -549,7 +550,9 @@ class Tracker:
         init = self.initiator
         if init.two_point:
             positions, covariances = detection_positions(self.sensor, z)
-            if self._t is None:  # nothing to pair with yet
+            if self._t is None or t - self._t > MAX_STEP_S:
+                # nothing to pair with: the first scan, or one after a gap too long to predict over
+                # (its leftovers had made pairs 1500 s apart, a confident wrong motion; review)
                 return 0, 0, state, book, positions[~used]
             i_prev, i_now, pending, found = self._pair_births(positions, used, t - self._t, room)
             dropped = max(0, found - room)
