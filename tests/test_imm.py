@@ -988,7 +988,8 @@ def test_the_imm_smoothers_gain_of_a_row_does_not_depend_on_the_other_rows():
     pseudo-inverse for their own rows only, a bounded gain with G P = C; a regular but poorly
     conditioned neighbour (1e-9) keeps its solve, the same bits as alone; a non-finite row gives
     NaN (the study's results must not depend on how its trajectories are split into tasks)."""
-    from egotrack.filters.imm_smoother import SINGULAR_RTOL, _gain
+    from egotrack.filters.smoother import SINGULAR_RTOL
+    from egotrack.filters.smoother import smoother_gain as _gain
 
     rng = np.random.default_rng(8)
     u = np.linalg.qr(rng.normal(size=(4, 4)))[0]

@@ -216,6 +216,68 @@ def test_bad_arguments_are_named_and_one_step_passes_through():
     np.testing.assert_array_equal(s.x, hist.x[:1])
 
 
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_an_exactly_singular_prediction_is_smoothed_with_the_pseudo_inverse(backend):
+    """Components known exactly (accelerations of variance 0, no noise): the predicted covariances
+    are singular, and the RTS smoother, whose solve raised LinAlgError (found by review), takes
+    the pseudo-inverse's gain. The reference is the same smoother from a start of variance 1e-12
+    instead of 0, whose solves go through: the two agree to that size."""
+    K, N = 12, 2
+    _, _, xe, x, sensor, z, mask, _ = linear_case("B", K, N, seed=3)
+    model = et.relative_model("B", backend=backend)
+    ekf = relative_ekf(model, np.zeros((4, 4)))  # no noise: the accelerations stay known exactly
+    P0 = np.diag([0.25, 0.49, 64.0, 4.0, 0.0, 0.0])
+    p_ego = np.zeros((K, N, 6, 6))
+    hist = run_filter(ekf, Gaussian(x[0], np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                      x_ego=xe, P_ego=p_ego, mask=mask)
+    got = rts_smoother(ekf, hist, DT, x_ego=xe, P_ego=p_ego)
+    assert np.all(np.isfinite(got.x)) and np.all(np.isfinite(got.P))
+    near = np.diag([0.25, 0.49, 64.0, 4.0, 1e-12, 1e-12])
+    ref_hist = run_filter(ekf, Gaussian(x[0], np.broadcast_to(near, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                          x_ego=xe, P_ego=p_ego, mask=mask)
+    ref = rts_smoother(ekf, ref_hist, DT, x_ego=xe, P_ego=p_ego)
+    np.testing.assert_allclose(got.x, ref.x, atol=1e-5)
+    np.testing.assert_allclose(got.P, ref.P, atol=1e-5)
+    np.testing.assert_array_equal(got.P[:, :, 4:, 4:], 0.0)  # known exactly throughout
+
+
+def test_the_smoothers_name_a_fault_by_step_and_track():
+    """A bad dt or history mean is named by its step and track, not by a row of the flattened
+    (K - 1) N steps (found by review: "track 4" for step 3, track 0); iterations=True is refused."""
+    K, N = 6, 2
+    model, V, xe, x, sensor, z, _, P0 = linear_case("B", K, N, seed=1)
+    ekf = relative_ekf(model, V)
+    p_ego = np.zeros((K, N, 6, 6))
+    hist = run_filter(ekf, Gaussian(x[0], np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
+                      x_ego=xe, P_ego=p_ego)
+    dt = np.full(K, DT)
+    dt[3] = np.nan
+    with pytest.raises(InputError, match=r"dt: .*step 3, track 0 has nan"):
+        rts_smoother(ekf, hist, dt, x_ego=xe, P_ego=p_ego)
+    bad = np.array(hist.x)
+    bad[2, 1, 0] = np.nan
+    with pytest.raises(InputError, match=r"history.x: non-finite entry nan at step 2, track 1"):
+        rts_smoother(ekf, History(bad, hist.P, hist.nis, hist.log_likelihood, hist.innovation), DT, x_ego=xe,
+                     P_ego=p_ego)
+    with pytest.raises(InputError, match="iterations"):
+        iterated_rts_smoother(ekf, Gaussian(x[0], np.broadcast_to(P0, (N, 6, 6))), DT, z, sensor, x_ego=xe,
+                              P_ego=p_ego, iterations=True)
+
+
+def test_the_ego_estimator_starts_an_unmeasured_channel_at_its_prior():
+    """Without a speed channel the speed starts at 0 with the unmeasured prior's 30 m/s, not the
+    measured channel's 1 m/s (a NEES of 400 at 20 m/s, found by review); a sensor of another model
+    is refused when the estimator is made, not at its first update."""
+    from egotrack.defaults import EGO_INITIAL_SIGMA, unmeasured_sigma
+
+    est = EgoEstimator(et.sensors.proprioceptive(speed=None))
+    sigma = np.sqrt(np.diag(est.initial_state(np.array([[0.1, 0.0, 2.0]])).P[0]))
+    assert sigma[4] == unmeasured_sigma("v") and sigma[3] == EGO_INITIAL_SIGMA["psi_dot"]
+    assert np.sqrt(EgoEstimator().initial_state(np.array([[0.1, 20.0, 0.0, 2.0]])).P[0, 4, 4]) == EGO_INITIAL_SIGMA["v"]
+    with pytest.raises(InputError, match="built for another model"):
+        EgoEstimator(et.sensors.relative_position(et.relative_model("C")))
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.integers(1, 6), st.integers(0, 5), st.integers(0, 2**32 - 1), st.booleans())
 def test_compiled_backward_recursion_is_the_numpy_form(K, N, seed, means):

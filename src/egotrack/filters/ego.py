@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import validation as check
-from ..defaults import EGO_INITIAL_SIGMA, EGO_POSE_SIGMA, PAPER_CTRA_NOISE
+from ..defaults import EGO_INITIAL_SIGMA, EGO_POSE_SIGMA, PAPER_CTRA_NOISE, unmeasured_sigma
 from ..errors import InputError
 from ..sensors import Sensor, proprioceptive
 from .core import Gaussian, Update
@@ -26,19 +26,23 @@ class EgoEstimator:
     def __init__(self, sensor: Sensor | None = None, V=None):
         self.sensor = sensor if sensor is not None else proprioceptive()
         self.ekf: ExtendedKalmanFilter = global_ekf("ctra", np.diag(PAPER_CTRA_NOISE) if V is None else V)
+        self.ekf._check_sensor(self.sensor)  # a sensor of another model: refused here, not at the first update
 
     def initial_state(self, z, *, speed_sigma: float = EGO_INITIAL_SIGMA["v"],
                       yaw_rate_sigma: float = EGO_INITIAL_SIGMA["psi_dot"],
                       acc_sigma: float = EGO_INITIAL_SIGMA["a"]) -> Gaussian:
         """Start at the origin, heading 0 (the global pose is arbitrary and unobservable),
-        with yaw rate, speed and acceleration from the first measurement where measured.
+        with yaw rate, speed and acceleration from the first measurement where measured, and at
+        0 with the unmeasured prior (:func:`egotrack.defaults.unmeasured_sigma`) where the sensor
+        has no such channel.
 
         Parameters
         ----------
         z : array_like, shape (N, m)
             The first proprioceptive measurement of each track (the sensor's m channels).
         speed_sigma, yaw_rate_sigma, acc_sigma : float
-            Initial standard deviations around the measured values (m/s, rad/s, m/s^2).
+            Initial standard deviations around the measured values (m/s, rad/s, m/s^2); a
+            channel the sensor lacks starts at its unmeasured prior instead.
 
         Returns
         -------
@@ -58,11 +62,13 @@ class EgoEstimator:
                 raise InputError(f"{name}: expected a finite standard deviation > 0, got {value!r}")
         n = z.shape[0]
         x = np.zeros((n, 6))
+        sig = np.array([EGO_POSE_SIGMA] * 3 + [yaw_rate_sigma, speed_sigma, acc_sigma])
         names = self.sensor.component_names
-        for name, col in (("yaw_rate", 3), ("speed", 4), ("longitudinal_acceleration", 5)):
+        for name, col, state in (("yaw_rate", 3, "psi_dot"), ("speed", 4, "v"), ("longitudinal_acceleration", 5, "a")):
             if name in names:
                 x[:, col] = z[:, names.index(name)]
-        sig = np.array([EGO_POSE_SIGMA] * 3 + [yaw_rate_sigma, speed_sigma, acc_sigma])
+            else:  # (it started at 0 with the measured channel's tight sigma: speed 0 +- 1 m/s; review)
+                sig[col] = unmeasured_sigma(state)
         return Gaussian(x, np.broadcast_to(np.diag(sig**2), (n, 6, 6)).copy())
 
     def predict(self, state: Gaussian, dt) -> Gaussian:

@@ -50,13 +50,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation as check
-from .._batched_solve import solve as batched_solve
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _kim_backward
 from .core import Gaussian, predict, symmetric
 from .imm import IMMHistory, InteractingMultipleModel
 from .mixture import align_branch, components, difference, moment_match
+from .smoother import smoother_gain
 
 
 @dataclass(frozen=True)
@@ -86,39 +86,6 @@ def _pair_predictions(imm: InteractingMultipleModel, i: int, j: int, x: np.ndarr
     F, A, Q = imm.filters[j].process.terms(y, dt, xe, pe)
     prediction = predict(F, A, Py, Q, imm.models[j].angle_indices)
     return prediction.x, prediction.P, cross @ np.swapaxes(A, 1, 2)
-
-
-#: A predicted covariance whose smallest eigenvalue is below this fraction of its largest counts as
-#: singular (:func:`_gain`). Rounding leaves the zero eigenvalue of a rank-deficient converted
-#: prediction near zero, of either sign (measured in the study, six trajectories: -2e-19 to 4e-19
-#: of the largest, and the smallest regular ones 6e-6).
-SINGULAR_RTOL = 1e-12
-
-
-def _gain(C: np.ndarray, P_pred: np.ndarray, compiled: bool = False) -> np.ndarray:
-    """G = C P_pred^-1 from the solve P_pred G^T = C^T (P_pred symmetric); where P_pred is singular
-    (a converted prediction can be: at zero speed C's velocity converts to a B velocity of rank
-    one) its pseudo-inverse, which is exact there because C lies in the range of P_pred.
-
-    Singular means numerically: the smallest eigenvalue below ``SINGULAR_RTOL`` of the largest.
-    A solve with such a matrix does not fail but returns a gain of rounding noise (entries up to
-    5.6e4, and a smoothed error of 30 m at step 0 where the filter had 1.6 m, in the study's IMM
-    smoother). Row by row: no row's gain depends on the other rows of the batch. Rows that are not
-    finite get NaN. ``compiled``: the solves in one compiled loop (:mod:`egotrack._batched_solve`,
-    for an IMM on the numba backend)."""
-    finite = np.isfinite(P_pred).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2))
-    regular = np.zeros(len(P_pred), dtype=bool)
-    if np.any(finite):
-        w = np.linalg.eigvalsh(P_pred[finite])  # ascending
-        regular[finite] = w[:, 0] > SINGULAR_RTOL * np.abs(w[:, -1])
-    Ct = np.swapaxes(C, 1, 2)
-    if np.all(regular):
-        return np.swapaxes(batched_solve(P_pred, Ct, compiled), 1, 2)
-    G = np.full(C.shape, np.nan)
-    G[regular] = np.swapaxes(batched_solve(P_pred[regular], Ct[regular], compiled), 1, 2)
-    singular = finite & ~regular
-    G[singular] = C[singular] @ np.linalg.pinv(P_pred[singular], rtol=SINGULAR_RTOL, hermitian=True)
-    return G
 
 
 def _pair_probabilities(imm: InteractingMultipleModel, mu: np.ndarray, mu_next: np.ndarray) -> np.ndarray:
@@ -161,10 +128,7 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
     if m != imm.n_modes or any(mx.shape[:2] != (k_steps, n) for mx in history.mode_x):
         raise InputError(f"history: {m} modes over ({k_steps}, {n}) steps and tracks do not fit this IMM's "
                          f"{imm.n_modes} modes")
-    dts = np.asarray(dt, dtype=float)
-    if dts.shape not in ((k_steps,), (k_steps, n)):
-        raise InputError(f"dt: expected shape ({k_steps},) or ({k_steps}, {n}), got {dts.shape}")
-    dts = np.broadcast_to(dts.reshape(k_steps, -1), (k_steps, n))
+    dts = check.steps_per_step("dt", dt, k_steps, n)  # a fault named by step and track
     ne = imm.model.n_ego
     if x_ego is None or P_ego is None:
         raise InputError("x_ego, P_ego: the relative models' predictions need the ego estimates of the forward run")
@@ -176,9 +140,9 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
     if k_steps < 2:
         return IMMSmoothed(history.x.copy(), history.P.copy(), mu.copy(), tuple(xs), tuple(Ps))
     rows = (k_steps - 1) * n
-    h = check.steps("dt", dts[1:].reshape(rows), rows)
-    xe = check.batch("x_ego", np.reshape(x_ego, (k_steps * n, ne))[:rows], ne)
-    pe = check.covariance("P_ego", np.reshape(P_ego, (k_steps * n, ne, ne))[:rows], ne, rows)
+    h = dts[1:].reshape(rows)
+    xe = check.batch_per_step("x_ego", x_ego, ne, k_steps, n).reshape(k_steps * n, ne)[:rows]
+    pe = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n).reshape(k_steps * n, ne, ne)[:rows]
     dims = [mm.n for mm in imm.models]
     pred = {}
     for i in range(m):
@@ -187,7 +151,7 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
             xp, Pp, C = _pair_predictions(imm, i, j, xf, Pf, h, xe, pe, xs[j][:-1].reshape(rows, dims[j]))
             # the gains depend on the forward run only: one batched solve per pair for every step
             pred[i, j] = (xp.reshape(k_steps - 1, n, dims[j]), Pp.reshape(k_steps - 1, n, dims[j], dims[j]),
-                          _gain(C, Pp, imm.compiled).reshape(k_steps - 1, n, dims[i], dims[j]))
+                          smoother_gain(C, Pp, imm.compiled).reshape(k_steps - 1, n, dims[i], dims[j]))
     xs, Ps, mu_s = (_backward_compiled if imm.compiled else _backward)(imm, mu, xs, Ps, pred)
     out_x, out_P = np.empty_like(history.x), np.empty_like(history.P)
     out_x[-1], out_P[-1] = history.x[-1], history.P[-1]

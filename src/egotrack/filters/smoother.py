@@ -44,6 +44,40 @@ class Smoothed:
     P: np.ndarray
 
 
+#: A predicted covariance whose smallest eigenvalue is below this fraction of its largest counts as
+#: singular (:func:`smoother_gain`). Rounding leaves the zero eigenvalue of a rank-deficient converted
+#: prediction near zero, of either sign (measured in the study, six trajectories: -2e-19 to 4e-19
+#: of the largest, and the smallest regular ones 6e-6).
+SINGULAR_RTOL = 1e-12
+
+
+def smoother_gain(C: np.ndarray, P_pred: np.ndarray, compiled: bool = False) -> np.ndarray:
+    """G = C P_pred^-1 from the solve P_pred G^T = C^T (P_pred symmetric); where P_pred is singular
+    (a converted prediction can be: at zero speed C's velocity converts to a B velocity of rank
+    one) its pseudo-inverse, which is exact there because C lies in the range of P_pred.
+
+    Singular means numerically: the smallest eigenvalue below ``SINGULAR_RTOL`` of the largest.
+    A solve with such a matrix does not fail but returns a gain of rounding noise (entries up to
+    5.6e4, and a smoothed error of 30 m at step 0 where the filter had 1.6 m, in the study's IMM
+    smoother). Row by row: no row's gain depends on the other rows of the batch. Rows that are not
+    finite get NaN. ``compiled``: the solves in one compiled loop (:mod:`egotrack._batched_solve`,
+    on the numba backend). The IMM smoother's gains; the RTS smoother's where a solve finds a
+    prediction exactly singular (a component known exactly: it raised, found by review)."""
+    finite = np.isfinite(P_pred).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2))
+    regular = np.zeros(len(P_pred), dtype=bool)
+    if np.any(finite):
+        w = np.linalg.eigvalsh(P_pred[finite])  # ascending
+        regular[finite] = w[:, 0] > SINGULAR_RTOL * np.abs(w[:, -1])
+    Ct = np.swapaxes(C, 1, 2)
+    if np.all(regular):
+        return np.swapaxes(batched_solve(P_pred, Ct, compiled), 1, 2)
+    G = np.full(C.shape, np.nan)
+    G[regular] = np.swapaxes(batched_solve(P_pred[regular], Ct[regular], compiled), 1, 2)
+    singular = finite & ~regular
+    G[singular] = C[singular] @ np.linalg.pinv(P_pred[singular], rtol=SINGULAR_RTOL, hermitian=True)
+    return G
+
+
 def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray | None = None,
                  x_pred: np.ndarray | None = None, angle_indices: Sequence[int] | np.ndarray = (), *,
                  compiled: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
@@ -78,7 +112,11 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
         angles = mask
     wrap = bool(np.any(angles))
     # C_k = P_k A^T P_pred^-1 = (P_pred^-1 A P_k)^T, P_pred symmetric: one batched solve.
-    gain = np.swapaxes(batched_solve(P_pred, A @ P[:-1], compiled), -1, -2)
+    try:
+        gain = np.swapaxes(batched_solve(P_pred, A @ P[:-1], compiled), -1, -2)
+    except np.linalg.LinAlgError:  # a prediction exactly singular: its pseudo-inverse, row by row where needed
+        cross, P_pred = np.broadcast_arrays(P[:-1] @ np.swapaxes(A, -1, -2), P_pred)
+        gain = smoother_gain(cross.reshape(-1, n, n), P_pred.reshape(-1, n, n), compiled).reshape(cross.shape)
     if compiled:  # the arrays at their full shapes: the compiled loop checks nothing
         N = P.shape[1]
         means = [np.zeros((0, 0, 0))] * 2 if x is None else \
@@ -153,8 +191,8 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
     if K < 2:
         return x, P, x[:0], P[:0], P[:0]
     m = (K - 1) * N
-    h = check.steps("dt", steps[1:].reshape(m), m)
-    flat = check.batch("history.x", x[:-1].reshape(m, n), n)
+    h = check.steps_per_step("dt", steps, K, N)[1:].reshape(m)  # a fault named by step and track
+    flat = check.batch_per_step("history.x", x, n, K, N)[:-1].reshape(m, n)
     F, A, Q = ekf.process.terms(flat, h, *_ego_rows(xe, pe, m))
     pred = predict(F, A, P[:-1].reshape(m, n, n), Q, ekf.angle_indices)
     return x, P, pred.x.reshape(K - 1, N, n), pred.P.reshape(K - 1, N, n, n), A.reshape(K - 1, N, n, n)
@@ -234,7 +272,7 @@ def check_trajectory(name: str, value, ekf: ExtendedKalmanFilter) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.ndim != 3 or arr.shape[2] != ekf.n or arr.shape[0] < 1:
         raise InputError(f"{name}: expected shape (K, N, {ekf.n}), got {arr.shape}")
-    check.batch(name, arr.reshape(-1, ekf.n), ekf.n)
+    check.batch_per_step(name, arr, ekf.n, arr.shape[0], arr.shape[1])  # a fault named by step and track
     return arr
 
 
@@ -318,7 +356,7 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     A = np.empty((max(K - 1, 0), N, n, n))
     if K > 1:
         m = (K - 1) * N
-        h = check.steps("dt", steps[1:].reshape(m), m)
+        h = check.steps_per_step("dt", steps, K, N)[1:].reshape(m)
         F_flat, A_flat, Q_flat = ekf.process.terms(flat[:m], h, *_ego_rows(xe, pe, m))
         F, A, Q = F_flat.reshape(K - 1, N, n), A_flat.reshape(K - 1, N, n, n), Q_flat.reshape(K - 1, N, n, n)
     angles = ekf.angle_indices
@@ -356,7 +394,7 @@ def iterated_rts_smoother(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, s
     InputError
         For ``iterations < 0`` or malformed arrays.
     """
-    if not isinstance(iterations, int | np.integer) or iterations < 0:
+    if isinstance(iterations, bool) or not isinstance(iterations, int | np.integer) or iterations < 0:
         raise InputError(f"iterations: expected an integer >= 0, got {iterations!r}")
     if start is None:
         if np.ndim(z) != 3:
