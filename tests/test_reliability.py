@@ -596,6 +596,46 @@ def test_ctrl_c_on_a_real_run_exits_130_without_a_traceback(tmp_path):
         assert published(tmp_path / workers, "reproduce") is None
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_ctrl_c_to_the_group_prints_no_traceback_and_a_killed_run_leaves_no_worker(tmp_path):
+    """A terminal's Ctrl-C reaches the whole process group, pool workers too: exit 130, one line,
+    no worker's traceback (4 of 5 tries printed one, found by review). And a run killed outright
+    (SIGKILL) leaves no worker behind: they had sat idle, re-parented, for as long as one looked."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import egotrack.cli"], env=_env(), check=True)
+    wait = max(4.0, 3.0 * (time.perf_counter() - t0))  # past the imports (see the test above)
+    command = [sys.executable, "-m", "egotrack.cli", "reproduce", "--trajectories", "200", "--workers", "2", "--quiet"]
+    p = subprocess.Popen([*command, "--out", str(tmp_path / "int")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=_env(), start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    time.sleep(wait)
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "egotrack: interrupted" in err and "Traceback" not in err
+    p = subprocess.Popen([*command, "--out", str(tmp_path / "kill")], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, env=_env())
+    time.sleep(wait)
+    children = Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()
+    assert children, "the run had no workers to test with"
+    p.kill()
+    p.wait(timeout=30)
+    deadline = time.perf_counter() + 30
+    alive = [int(c) for c in children]
+    while alive and time.perf_counter() < deadline:
+        time.sleep(0.2)
+        alive = [c for c in alive if Path(f"/proc/{c}").exists() and "Z" not in _state(c)]
+    assert not alive, f"workers {alive} outlived their killed parent"
+
+
+def _state(pid: int) -> str:
+    """A process's state letter (Z: a zombie, gone but for its entry), "" if it is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return ""
+
+
 # --- 4. loaders leak raw exceptions ------------------------------------------------------------------
 
 def _comma_copy(tmp_path: Path) -> Path:

@@ -27,9 +27,11 @@ still one result. Dask is imported only here, and only when asked for.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import gc
 import logging
 import os
+import signal
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from typing import Any
@@ -86,8 +88,31 @@ def task_pool(executor: Executor | None = None, workers: int = 1) -> Iterator[Ex
         pool.shutdown(cancel_futures=True)
 
 
+#: Linux's prctl option: the signal a process gets when the thread that forked it ends.
+_PR_SET_PDEATHSIG = 1
+
+
+def _quiet_exit(signum: int, _frame) -> None:
+    os._exit(128 + signum)
+
+
+def _start_worker(parent: int) -> None:
+    """A pool worker's start (:func:`process_pool`): ``gc.freeze()``; a Ctrl-C, which a terminal
+    sends to every process of its group, ends the worker without a word (the main process reports
+    it; a worker's KeyboardInterrupt printed its traceback); and on Linux the worker ends with its
+    parent (a SIGTERM from the kernel: a killed ``egotrack`` left its idle workers running, found
+    by review)."""
+    gc.freeze()
+    signal.signal(signal.SIGINT, _quiet_exit)
+    with contextlib.suppress(OSError, AttributeError, TypeError):  # (no prctl: not Linux)
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent:  # the parent ended before the signal was asked for
+        os._exit(1)
+
+
 def process_pool(workers: int) -> ProcessPoolExecutor:
-    """A local pool of *workers* processes whose workers never collect what they inherited.
+    """A local pool of *workers* processes whose workers never collect what they inherited, end on
+    a Ctrl-C without a traceback and, on Linux, end with this process (:func:`_start_worker`).
 
     Each worker starts with ``gc.freeze()`` (the ``gc`` module's advice for forked children): the
     objects copied from this process (SymPy's and numba's, hundreds of thousands) move to the
@@ -104,7 +129,7 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     -------
     concurrent.futures.ProcessPoolExecutor
     """
-    return ProcessPoolExecutor(max_workers=workers, initializer=gc.freeze)
+    return ProcessPoolExecutor(max_workers=workers, initializer=_start_worker, initargs=(os.getpid(),))
 
 
 EXECUTORS = ("process", "dask")
