@@ -477,6 +477,44 @@ def test_hard_kill_between_renames_is_flagged_and_cleaned_up(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["errors.csv", "reproduce-manifest.json", "results.json"]
 
 
+def test_a_writer_killed_while_it_wrote_leaves_a_folder_the_next_run_removes(tmp_path):
+    """A hard kill in the first step (the files written into .partial-<family>-<pid>-*, no
+    manifest touched yet) leaves that folder; the next run into the output folder removes it,
+    since its writer has ended (it stayed for good, found by review), and leaves alone one of a
+    live writer and one without a process id in its name."""
+    out = tmp_path / "out"
+    _publish(out, "reproduce", {"errors.csv": "old", "results.json": "old"})
+    r = _python(f"""
+        import os
+        from pathlib import Path
+        import egotrack.experiments.outputs as o
+        def write(tmp):
+            (tmp / "results.json").write_text("half")
+            os._exit(9)
+        o.write_atomically(Path({str(out)!r}), write, "reproduce")
+        """)
+    assert r.returncode == 9, r.stderr
+    left = list(out.glob(".partial-reproduce-*"))
+    assert len(left) == 1 and (left[0] / "results.json").is_file()
+    live = out / f".partial-reproduce-{os.getppid()}-abc"  # (the test's parent: a live process)
+    old_style = out / ".partial-reproduce-abc"
+    live.mkdir()
+    old_style.mkdir()
+    _publish(out, "reproduce", {"errors.csv": "new", "results.json": "new"})
+    assert not left[0].exists() and live.is_dir() and old_style.is_dir()
+    assert set(published(out, "reproduce")) == {"errors.csv", "results.json"}
+
+
+def test_a_blocked_name_is_refused_before_any_work(tmp_path):
+    """A folder where a file of the run is to go is found when the folder is checked, before the
+    run (it was found only when publishing, after the whole study; review)."""
+    out = tmp_path / "out"
+    (out / "results.json").mkdir(parents=True)
+    with pytest.raises(OutputError, match=r"--out .*results.json in the way \(not a plain file\)"):
+        outputs.check_output_dir(out, "reproduce", ("results.json", "*.png"))
+    outputs.check_output_dir(out, "evaluate", ("tracks.json",))  # a name this run does not write: no matter
+
+
 def test_rerun_without_figures_removes_the_old_figures(tmp_path):
     out = tmp_path / "out"
     (tmp_path / "out").mkdir()

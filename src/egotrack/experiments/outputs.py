@@ -8,10 +8,11 @@ Several commands may share one output folder (``reproduce`` and ``observability`
 a set only when its manifest says ``"complete": true`` and the hashes match (:func:`published`).
 :func:`write_atomically` publishes like this:
 
-1. the files are written into a fresh hidden folder ``.partial-<family>-*`` inside the output
-   folder; every name is checked to be one plain file name, and every target name not to be
-   blocked (a folder in the way) nor to belong to another family's set, before anything in the
-   output folder changes;
+1. the files are written into a fresh hidden folder ``.partial-<family>-<pid>-*`` inside the
+   output folder (a folder left by a writer that has ended, killed while it wrote, is removed by
+   the next run that writes into that output folder); every name is checked to be one plain file
+   name, and every target name not to be blocked (a folder in the way) nor to belong to another
+   family's set, before anything in the output folder changes;
 2. the manifest is replaced by one that says ``"complete": false`` and lists the old and the new
    names, then each file is moved into place, the old one moved aside first; the files of the
    previous set of the family that this run does not write (old figures after
@@ -124,16 +125,47 @@ def _conflicts(out: Path, family: str, names: Iterable[str]) -> str | None:
     return None
 
 
+def _remove_orphans(out: Path) -> None:
+    """Delete the ``.partial-<family>-<pid>-*`` folders in *out* whose writing process has ended: a
+    hard kill while its files were written (before the manifest named the folder) left them for
+    good, each a set of complete-looking files (found by review). A folder of a live process, or
+    of an older name without a process id, is left alone."""
+    for entry in out.glob(".partial-*-*-*"):
+        match = re.fullmatch(r"\.partial-[A-Za-z0-9_.]+-(\d+)-[A-Za-z0-9_]+", entry.name)
+        if match is None or not entry.is_dir() or entry.is_symlink():
+            continue
+        pid = int(match.group(1))
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)  # (signal 0: only whether the process exists)
+        except ProcessLookupError:
+            shutil.rmtree(entry, ignore_errors=True)
+        except (PermissionError, OverflowError):  # another user's live process, or no such pid at all
+            continue
+
+
+def _blocked(path: Path, names: Iterable[str]) -> list[str]:
+    """The entries of *path* matching one of *names* (file names or glob patterns) that are not
+    plain files: a folder or a link where a file is to be published."""
+    patterns = list(names)
+    return sorted(e.name for e in path.iterdir() if any(fnmatch.fnmatchcase(e.name, p) for p in patterns)
+                  and (e.is_symlink() or not e.is_file()))
+
+
 def check_output_dir(out: str | Path, family: str | None = None, names: Iterable[str] = ()) -> Path:
     """Create *out* if needed and prove it writable, before any work is done.
 
     With *family* and the *names* (file names or glob patterns) its run may write, also refuse a
-    folder where another family's published set holds one of those names.
+    folder where another family's published set holds one of those names, or where something
+    that is not a plain file stands in the way of one (found only when publishing, after the
+    whole run, before).
 
     Raises
     ------
     OutputError
-        If *out* is empty, cannot be created or written, or holds another family's files."""
+        If *out* is empty, cannot be created or written, holds another family's files or has a
+        name blocked."""
     if not str(out).strip():
         raise OutputError("--out: empty folder name; give a folder (e.g. --out results)")
     path = Path(out)
@@ -145,6 +177,9 @@ def check_output_dir(out: str | Path, family: str | None = None, names: Iterable
         raise OutputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     if family is not None and (problem := _conflicts(path, family, names)):
         raise OutputError(f"--out {out}: {problem}")
+    if family is not None and (blocked := _blocked(path, names)):
+        raise OutputError(f"--out {out}: {', '.join(blocked)} in the way (not a plain file); move or delete "
+                          f"{'it' if len(blocked) == 1 else 'them'}")
     return path
 
 
@@ -199,7 +234,9 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
     if family is not None and safe_name(family, "") != family:
         raise OutputError(f"output family {family!r}: expected a plain name such as 'reproduce'")
     out = check_output_dir(out)
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".partial-{family or 'run'}-"))
+    _remove_orphans(out)
+    # the writer's process id in the name: a folder whose writer is gone is an orphan (_remove_orphans)
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".partial-{family or 'run'}-{os.getpid()}-"))
     try:
         names = list(write(tmp))
         family = family or safe_name(Path(names[-1]).stem if names else "", "outputs")
