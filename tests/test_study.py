@@ -249,6 +249,16 @@ def test_bad_config_values_are_named(tmp_path, edit, message):
         load_config(path)
 
 
+def test_a_section_wide_fault_names_its_section_once(tmp_path):
+    """Every proprioceptive channel off: "[sensors]: ...", not "sensors.sensors: ..." (review)."""
+    path = tmp_path / "off.toml"
+    path.write_text("[sensors]\n" + "".join(f"{k} = 0\n" for k in ("yaw_rate_std_radps", "speed_std_mps",
+                                                                    "longitudinal_acceleration_std_mps2",
+                                                                    "lateral_acceleration_std_mps2")))
+    with pytest.raises(ConfigError, match=r"^\[sensors\]: at least one proprioceptive channel must be on"):
+        load_config(path)
+
+
 def _cli(*args, cwd=None):
     env = dict(os.environ)
     return subprocess.run([sys.executable, "-m", "egotrack.cli", *args], capture_output=True, text=True, env=env,
@@ -275,6 +285,37 @@ def test_cli_errors_exit_2_and_write_nothing(tmp_path):
         locked.chmod(0o700)
     r = _cli("derive", "Z")
     assert r.returncode == 2 and "valid paper models: A, B, C" in r.stderr
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_refused_write_to_standard_output_is_one_line_not_a_traceback():
+    """--print-config into a full device: exit 1 and one line (a Python traceback before; review)."""
+    with open("/dev/full", "w") as full:
+        r = subprocess.run([sys.executable, "-m", "egotrack.cli", "reproduce", "--print-config"], stdout=full,
+                           stderr=subprocess.PIPE, text=True, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip() == "egotrack: error: No space left on device"
+
+
+def test_observability_keeps_the_configurations_trajectory_count(tmp_path, monkeypatch):
+    """``egotrack observability --config`` runs the configuration's trajectories unless
+    --trajectories says otherwise; without a configuration its default is 10 (the default had
+    overridden every configuration's count; review)."""
+    from egotrack.experiments import observability_study
+
+    class SeenError(Exception):
+        pass
+
+    def run(cfg, **_kwargs):
+        raise SeenError(cfg.trajectories)
+
+    monkeypatch.setattr(observability_study, "run_observability", run)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("trajectories = 3\n")
+    for args, want in (([], 10), (["--config", str(cfg)], 3), (["--config", str(cfg), "--trajectories", "5"], 5)):
+        with pytest.raises(SeenError) as seen:
+            main(["observability", *args, "--out", str(tmp_path / "out"), "--quiet", "--workers", "1"])
+        assert seen.value.args[0] == want
 
 
 def test_unwritable_output_is_refused_before_any_work(tmp_path):

@@ -62,8 +62,9 @@ def test_values_are_typed_like_toml_with_a_documented_shorthand():
     ("seed=1,2", "--seeds"),
     ("sensors=1", "unknown configuration field"),
     ("trajectories", "NAME=V1,V2"),
-    ("trajectories=5,", "empty value"),
-    ("filters.jerk_noise=[1,", "unbalanced"),
+    ("trajectories=5,", r"--param trajectories: empty value"),
+    ("filters.jerk_noise=[1,", r"--param filters.jerk_noise: unbalanced brackets"),  # (not named before; review)
+    ('scenario.targets="followed', r"--param scenario.targets: unbalanced quote"),
 ])
 def test_bad_param_specs_are_rejected(spec, message):
     with pytest.raises(SweepError, match=message):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import os
@@ -101,12 +102,18 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Trajectories per part of ``egotrack observability`` without --config or --trajectories.
+OBSERVABILITY_TRAJECTORIES = 10
+
+
 def _observability(args: argparse.Namespace) -> int:
     from .experiments.config import load_config
     from .experiments.observability_study import FILES, run_observability, table, write
     from .experiments.outputs import check_output_dir
 
-    cfg = load_config(args.config, seed=args.seed, trajectories=args.trajectories)
+    # a configuration's own count is kept where no --trajectories is given (it was overridden by 10; review)
+    trajectories = args.trajectories if args.trajectories is not None or args.config else OBSERVABILITY_TRAJECTORIES
+    cfg = load_config(args.config, seed=args.seed, trajectories=trajectories)
     check_executor(args.executor, args.workers, args.scheduler)
     check_output_dir(args.out, "observability", FILES)
     with make_executor(args.executor, args.workers, args.scheduler) as executor:
@@ -267,11 +274,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="det of the observability Gramian along the study, a stopping target, and "
                                    "the global-frame baseline's covariance growth.")
     o.add_argument("--config", help="TOML configuration (default: the paper's setup)")
-    o.add_argument("--seed", type=int)
-    o.add_argument("--trajectories", type=int, default=10, help="trajectories per part (default 10)")
-    o.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    o.add_argument("--seed", type=int, help="random seed (overrides the configuration)")
+    o.add_argument("--trajectories", type=int, default=None,
+                   help=f"trajectories per part (default: the configuration's with --config, else "
+                        f"{OBSERVABILITY_TRAJECTORIES})")
+    o.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="worker processes (default: up to 2)")
     o.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
-    o.add_argument("--quiet", action="store_true")
+    o.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_executor_arguments(o)
     o.set_defaults(func=_observability)
     e = sub.add_parser("evaluate", help="evaluate models A, B, C on a real recording (AV2, comma2k19, CommonRoad)",
@@ -352,10 +362,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # (a refused write to standard output shows here, not as a traceback at exit)
+        return code
     except EgotrackError as exc:
         print(f"egotrack: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (egotrack ... | head): nothing more to say
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except OSError as exc:  # (after egotrack's own, some of which are OSErrors) a write refused: a full device
+        print(f"egotrack: error: {exc.strerror or exc}{f': {exc.filename}' if exc.filename else ''}",
+              file=sys.stderr)
+        with contextlib.suppress(OSError):  # (what is left in stdout's buffer would fail again at exit)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except KeyboardInterrupt:  # Ctrl-C: a message, not a traceback; 130 = 128 + SIGINT, as shells do
         return _interrupted()
     except SystemError as exc:  # numba's dispatcher reports a Ctrl-C that came while it loaded code so

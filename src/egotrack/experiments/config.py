@@ -63,7 +63,7 @@ class SensorConfig(Settings):
 
     def validate(self) -> None:
         if all(getattr(self, k) == 0 for k in _PROPRIOCEPTIVE):
-            raise ConfigError("sensors: at least one proprioceptive channel must be on (std > 0)")
+            raise ConfigError("[sensors]: at least one proprioceptive channel must be on (std > 0)")
 
     def proprioceptive_sigmas(self) -> dict[str, float | None]:
         """The ego sensor's channels and their noise (None: off), as :func:`egotrack.sensors.proprioceptive`

@@ -142,10 +142,10 @@ def parse_param(spec: str, base: StudyConfig | None = None) -> tuple[str, list[A
     if not sep or not name:
         raise SweepError(f"--param {spec!r}: expected NAME=V1,V2,... (e.g. sensors.position_std_m=0.5,1,2)")
     check_name(name)
-    texts = [t for chunk in _split_top(rest) for t in chunk.split(";")] if ";" in rest else _split_top(rest)
-    if not rest.strip() or any(not t.strip() for t in texts):
-        raise SweepError(f"--param {spec!r}: empty value in the list (expected NAME=V1,V2,...)")
-    try:
+    try:  # (the splitting inside too: an unbalanced bracket or quote had not named the --param)
+        texts = [t for chunk in _split_top(rest) for t in chunk.split(";")] if ";" in rest else _split_top(rest)
+        if not rest.strip() or any(not t.strip() for t in texts):
+            raise SweepError("empty value in the list (expected NAME=V1,V2,...)")
         values = [_expand(parse_value(t), _get(base, name)) for t in texts]
     except SweepError as exc:
         raise SweepError(f"--param {name}: {exc}") from None
