@@ -189,13 +189,19 @@ def test_smoothing_the_ego_estimator_a_global_process():
     assert np.all(smooth.P[:-1, :, 4, 4] < hist.P[:-1, :, 4, 4])
 
 
-def test_bad_arguments_are_named_and_one_step_passes_through():
-    K, N = 10, 2
+def _forward_pass(K: int, N: int):
+    """The linear case of model B (seed 1) run forward: (ekf, x, xe, p_ego, sensor, z, P0, history)."""
     model, V, xe, x, sensor, z, _, P0 = linear_case("B", K, N, seed=1)
     ekf = relative_ekf(model, V)
     p_ego = np.zeros((K, N, 6, 6))
     hist = run_filter(ekf, Gaussian(x[0], np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
                       x_ego=xe, P_ego=p_ego)
+    return ekf, x, xe, p_ego, sensor, z, P0, hist
+
+
+def test_bad_arguments_are_named_and_one_step_passes_through():
+    K, N = 10, 2
+    ekf, _, xe, p_ego, _, _, _, hist = _forward_pass(K, N)
     with pytest.raises(InputError, match="record_covariance"):
         rts_smoother(ekf, History(hist.x, None, hist.nis, hist.log_likelihood, hist.innovation), DT, x_ego=xe,
                      P_ego=p_ego)
@@ -245,11 +251,7 @@ def test_the_smoothers_name_a_fault_by_step_and_track():
     """A bad dt or history mean is named by its step and track, not by a row of the flattened
     (K - 1) N steps (found by review: "track 4" for step 3, track 0); iterations=True is refused."""
     K, N = 6, 2
-    model, V, xe, x, sensor, z, _, P0 = linear_case("B", K, N, seed=1)
-    ekf = relative_ekf(model, V)
-    p_ego = np.zeros((K, N, 6, 6))
-    hist = run_filter(ekf, Gaussian(x[0], np.broadcast_to(P0, (N, 6, 6)).copy()), np.full(K, DT), z, sensor,
-                      x_ego=xe, P_ego=p_ego)
+    ekf, x, xe, p_ego, sensor, z, P0, hist = _forward_pass(K, N)
     dt = np.full(K, DT)
     dt[3] = np.nan
     with pytest.raises(InputError, match=r"dt: .*step 3, track 0 has nan"):
