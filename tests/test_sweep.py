@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import gc
 import importlib.util
+import json
 import os
 import signal
 import threading
@@ -108,6 +109,19 @@ def test_table_has_one_row_per_point_model_variant(base, reference):
     for r in rows:
         assert r["av_max_error_m_min"] <= r["av_max_error_m_mean"] <= r["av_max_error_m_max"]
         assert r["av_max_error_m_std"] >= 0 and r["seeds"] == SEEDS
+
+
+def test_sweep_json_depends_on_the_values_not_their_spelling(base):
+    """``=1,2`` and ``=1.0,2.0`` are one grid: sweep.json holds the validated values (it held them
+    as spelled, found by review)."""
+    texts = []
+    for grid in ({"sensors.position_std_m": [1, 2], "filters.jerk_noise": ["estimate", 325]},
+                 {"sensors.position_std_m": [1.0, [2, 2.0]], "filters.jerk_noise": ["estimate", 325.0]}):
+        points, cfgs = grid_configs(base, grid)
+        texts.append(json.dumps(sweep_mod.SweepResult(base, grid, 1, points, cfgs, {}).summary()["grid"]))
+    assert texts[0] == texts[1]
+    assert json.loads(texts[0]) == {"sensors.position_std_m": [[1.0, 1.0], [2.0, 2.0]],
+                                    "filters.jerk_noise": ["estimate", 325.0]}
 
 
 def test_writes_csv_parquet_json_and_figures(reference, tmp_path):

@@ -278,9 +278,14 @@ class SweepResult:
         pq.write_table(pa.table({c: [r.get(c) for r in rows] for c in cols}), str(path))
         return Path(path)
 
+    def grid_values(self, name: str) -> list[Any]:
+        """The validated values of *name* in the grid's order (as the configurations hold them, so
+        that ``1`` and ``1.0`` are one value)."""
+        return list({repr(p[name]): p[name] for p in self.points}.values())
+
     def summary(self) -> dict[str, Any]:
-        return {"grid": {n: [_display(v) if not isinstance(v, list) else v for v in vals]
-                         for n, vals in self.grid.items()},
+        # the grid as validated: as given, `=1,2` and `=1.0,2.0` wrote different sweep.json (review)
+        return {"grid": {n: [list(v) if isinstance(v, tuple) else v for v in self.grid_values(n)] for n in self.names},
                 "seeds": list(range(self.seeds)), "points": len(self.points), "base_config": self.base.to_dict(),
                 "metrics": list(METRICS), "stats": list(STATS), "std_ddof": 1}
 
