@@ -2,6 +2,7 @@
 after it. Each reproducer now gives a clear error, a rebuild with a warning, or the right result —
 never a traceback, never a silent wrong number. docs/reliability.md describes the rules."""
 
+import contextlib
 import importlib.util
 import json
 import math
@@ -477,11 +478,12 @@ def test_hard_kill_between_renames_is_flagged_and_cleaned_up(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["errors.csv", "reproduce-manifest.json", "results.json"]
 
 
+@pytest.mark.skipif(os.name == "nt", reason="fcntl locks")
 def test_a_writer_killed_while_it_wrote_leaves_a_folder_the_next_run_removes(tmp_path):
     """A hard kill in the first step (the files written into .partial-<family>-<pid>-*, no
     manifest touched yet) leaves that folder; the next run into the output folder removes it,
-    since its writer has ended (it stayed for good, found by review), and leaves alone one of a
-    live writer and one without a process id in its name."""
+    since its writer has ended (it stayed for good, found by review), and leaves alone one whose
+    writer lives and one without a writer's lock (an older egotrack's)."""
     out = tmp_path / "out"
     _publish(out, "reproduce", {"errors.csv": "old", "results.json": "old"})
     r = _python(f"""
@@ -496,13 +498,48 @@ def test_a_writer_killed_while_it_wrote_leaves_a_folder_the_next_run_removes(tmp
     assert r.returncode == 9, r.stderr
     left = list(out.glob(".partial-reproduce-*"))
     assert len(left) == 1 and (left[0] / "results.json").is_file()
-    live = out / f".partial-reproduce-{os.getppid()}-abc"  # (the test's parent: a live process)
     old_style = out / ".partial-reproduce-abc"
-    live.mkdir()
     old_style.mkdir()
-    _publish(out, "reproduce", {"errors.csv": "new", "results.json": "new"})
-    assert not left[0].exists() and live.is_dir() and old_style.is_dir()
+    with _live_writer(out / ".partial-reproduce-1-abc") as live:  # (its pid in the name says nothing)
+        _publish(out, "reproduce", {"errors.csv": "new", "results.json": "new"})
+        assert not left[0].exists() and live.is_dir() and old_style.is_dir()
     assert set(published(out, "reproduce")) == {"errors.csv", "results.json"}
+
+
+@contextlib.contextmanager
+def _live_writer(folder: Path):
+    """*folder* as a live writer's .partial folder, its lock held by another process: a writer in
+    another PID namespace (a container, or another host over NFS), where the pid in its name is
+    any number (the pid test removed such a folder mid-write, found by review)."""
+    folder.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, os, sys
+        fd = os.open({str(folder / outputs.WRITER_LOCK)!r}, os.O_RDWR | os.O_CREAT)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        print("locked", flush=True)
+        sys.stdin.read()
+        """)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        yield folder
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+
+
+@pytest.mark.skipif(os.name == "nt", reason="fcntl locks")
+def test_a_live_writers_folder_survives_another_family_publishing_and_goes_after_it_ends(tmp_path):
+    """Two runs into one folder: the other family's publish leaves the live writer's folder, and
+    its files reach their place (they were deleted under it, and its publish failed after the
+    whole run: 'not a plain file name that was written'; review)."""
+    out = tmp_path / "out"
+    out.mkdir()
+    with _live_writer(out / ".partial-evaluate-99999999-abc") as live:
+        (live / "tracks.json").write_text("{}")
+        _publish(out, "reproduce", {"results.json": "new"})
+        assert (live / "tracks.json").is_file()
+    _publish(out, "reproduce", {"results.json": "newer"})
+    assert not live.exists()
 
 
 def test_a_blocked_name_is_refused_before_any_work(tmp_path):

@@ -42,6 +42,11 @@ import numpy as np
 from .._files import sha256_of
 from ..errors import EgotrackError
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: no folder is taken for an orphan
+    fcntl = None
+
 MANIFEST_SUFFIX = "-manifest.json"
 _MAX_NAME = 100
 
@@ -125,24 +130,55 @@ def _conflicts(out: Path, family: str, names: Iterable[str]) -> str | None:
     return None
 
 
+#: The file in a ``.partial-*`` folder that its writer holds locked while it lives.
+WRITER_LOCK = ".writer.lock"
+
+
+def _lock_writer(folder: Path) -> int | None:
+    """An exclusive lock on *folder*'s ``WRITER_LOCK``, held by this process until the returned
+    descriptor is closed; the kernel lets go of it when the process ends, however it ends. None
+    where no lock can be had (no ``fcntl``: not POSIX; a file system without locks): the folder is
+    then never taken for an orphan."""
+    if fcntl is None:
+        return None
+    try:
+        fd = os.open(folder / WRITER_LOCK, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
 def _remove_orphans(out: Path) -> None:
-    """Delete the ``.partial-<family>-<pid>-*`` folders in *out* whose writing process has ended: a
-    hard kill while its files were written (before the manifest named the folder) left them for
-    good, each a set of complete-looking files (found by review). A folder of a live process, or
-    of an older name without a process id, is left alone."""
-    for entry in out.glob(".partial-*-*-*"):
-        match = re.fullmatch(r"\.partial-[A-Za-z0-9_.]+-(\d+)-[A-Za-z0-9_]+", entry.name)
-        if match is None or not entry.is_dir() or entry.is_symlink():
-            continue
-        pid = int(match.group(1))
-        if pid == os.getpid():
-            continue
+    """Delete the ``.partial-*`` folders in *out* whose writer has ended: a hard kill while its
+    files were written (before the manifest named the folder) left them for good, each a set of
+    complete-looking files (found by review). A writer holds its folder's ``WRITER_LOCK`` locked
+    while it lives, so a folder is an orphan where that lock can be taken. A process id in the
+    name was the first test; it fails across PID namespaces (containers, or hosts sharing the
+    folder over NFS, whose locks the server keeps) and on Windows (review). A folder without the
+    lock file (an older egotrack's, or one whose writer has not yet made it) is left alone."""
+    for entry in out.glob(".partial-*"):
+        if not entry.is_symlink() and entry.is_dir():
+            _remove_if_ended(entry, unlocked=False)
+
+
+def _remove_if_ended(folder: Path, *, unlocked: bool) -> None:
+    """Delete *folder* unless its writer lives (holds its ``WRITER_LOCK``). A folder without the
+    lock file, or anywhere without ``fcntl``, is deleted only if *unlocked*."""
+    if fcntl is None or not (folder / WRITER_LOCK).is_file():
+        if unlocked:
+            shutil.rmtree(folder, ignore_errors=True)
+        return
+    fd = _lock_writer(folder)
+    if fd is not None:  # taken: its writer has ended (it is removed while this process holds the lock)
         try:
-            os.kill(pid, 0)  # (signal 0: only whether the process exists)
-        except ProcessLookupError:
-            shutil.rmtree(entry, ignore_errors=True)
-        except (PermissionError, OverflowError):  # another user's live process, or no such pid at all
-            continue
+            shutil.rmtree(folder, ignore_errors=True)
+        finally:
+            os.close(fd)
 
 
 def _blocked(path: Path, names: Iterable[str]) -> list[str]:
@@ -235,8 +271,8 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
         raise OutputError(f"output family {family!r}: expected a plain name such as 'reproduce'")
     out = check_output_dir(out)
     _remove_orphans(out)
-    # the writer's process id in the name: a folder whose writer is gone is an orphan (_remove_orphans)
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".partial-{family or 'run'}-{os.getpid()}-"))
+    lock = _lock_writer(tmp)  # held until the folder is gone: while it is held, the folder is no orphan
     try:
         names = list(write(tmp))
         family = family or safe_name(Path(names[-1]).stem if names else "", "outputs")
@@ -245,7 +281,7 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
         if old is not None and old.get("complete") is not True and isinstance(old.get("partial"), str):
             left = out / old["partial"]  # what an interrupted run of this family left behind
             if re.fullmatch(r"\.partial-[A-Za-z0-9_.-]+", old["partial"]) and left.is_dir() and left != tmp:
-                shutil.rmtree(left, ignore_errors=True)
+                _remove_if_ended(left, unlocked=True)  # (not while a writer of it lives)
         for name in names:
             if safe_name(name, "") != name or not (tmp / name).is_file() or name == manifest.name:
                 raise OutputError(f"output file name {name!r}: not a plain file name that was written")
@@ -269,6 +305,8 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
         raise OutputError(f"writing results to {out} failed: {exc}") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        if lock is not None:
+            os.close(lock)
 
 
 def _publish(out: Path, family: str, tmp: Path, names: list[str], stale: list[str], digests: dict[str, str],
