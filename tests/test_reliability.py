@@ -671,7 +671,7 @@ def test_ctrl_c_on_a_real_run_exits_130_without_a_traceback(tmp_path):
         assert published(tmp_path / workers, "reproduce") is None
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_ctrl_c_to_the_group_prints_no_traceback_and_a_killed_run_leaves_no_worker(tmp_path):
     """A terminal's Ctrl-C reaches the whole process group, pool workers too: exit 130, one line,
     no worker's traceback (4 of 5 tries printed one, found by review). And a run killed outright
@@ -701,6 +701,64 @@ def test_a_ctrl_c_to_the_group_prints_no_traceback_and_a_killed_run_leaves_no_wo
         time.sleep(0.2)
         alive = [c for c in alive if Path(f"/proc/{c}").exists() and "Z" not in _state(c)]
     assert not alive, f"workers {alive} outlived their killed parent"
+
+
+@pytest.mark.skipif(os.name == "nt", reason="fork and forkserver are POSIX start methods")
+@pytest.mark.parametrize("method", ["fork", "spawn", "forkserver"])
+def test_a_pool_works_under_every_start_method(method):
+    """Under forkserver (Python 3.14's default on Linux) a worker's parent is the fork server, not
+    egotrack: the check that egotrack lives had ended every worker as it started
+    (BrokenProcessPool; review)."""
+    r = _python(f"""
+        import multiprocessing
+        if __name__ == "__main__":
+            multiprocessing.set_start_method({method!r})
+            from egotrack.experiments.executors import process_pool
+            with process_pool(2) as pool:
+                print(list(pool.map(abs, [-1, -2, -3])))
+        """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[1, 2, 3]"
+
+
+@pytest.mark.skipif(os.name == "nt", reason="POSIX signals")
+def test_a_worker_started_with_ctrl_c_ignored_keeps_it_ignored():
+    """A run started as a background job (Ctrl-C ignored) went on through a Ctrl-C to its group,
+    but its workers, given egotrack's quiet exit, ended and the run failed (review)."""
+    r = _python("""
+        import multiprocessing, os, signal
+        def poke(x):
+            os.kill(os.getpid(), signal.SIGINT)  # (as a Ctrl-C to the group reaches each worker)
+            return x
+        if __name__ == "__main__":
+            multiprocessing.set_start_method("fork")
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            from egotrack.experiments.executors import process_pool
+            with process_pool(1) as pool:
+                print(list(pool.map(poke, [1, 2])))
+        """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[1, 2]"
+
+
+@pytest.mark.skipif(os.name == "nt", reason="fork")
+def test_a_pool_first_used_from_a_thread_outlives_that_thread():
+    """Workers are forked by the thread that first submits. Linux's parent-death signal, which
+    fires when that thread ends, had ended them (BrokenProcessPool on the next task; review)."""
+    r = _python("""
+        import multiprocessing, threading, time
+        if __name__ == "__main__":
+            multiprocessing.set_start_method("fork")
+            from egotrack.experiments.executors import process_pool
+            with process_pool(1) as pool:
+                t = threading.Thread(target=lambda: print(pool.submit(abs, -1).result(), flush=True))
+                t.start()
+                t.join()
+                time.sleep(1.0)
+                print(pool.submit(abs, -2).result())
+        """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["1", "2"]
 
 
 def _state(pid: int) -> str:

@@ -27,11 +27,13 @@ still one result. Dask is imported only here, and only when asked for.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import gc
 import logging
+import multiprocessing
 import os
 import signal
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from typing import Any
@@ -88,31 +90,47 @@ def task_pool(executor: Executor | None = None, workers: int = 1) -> Iterator[Ex
         pool.shutdown(cancel_futures=True)
 
 
-#: Linux's prctl option: the signal a process gets when the thread that forked it ends.
-_PR_SET_PDEATHSIG = 1
+#: How often a pool worker looks whether its parent has ended (seconds).
+PARENT_POLL_S = 0.5
 
 
 def _quiet_exit(signum: int, _frame) -> None:
     os._exit(128 + signum)
 
 
-def _start_worker(parent: int) -> None:
-    """A pool worker's start (:func:`process_pool`): ``gc.freeze()``; a Ctrl-C, which a terminal
-    sends to every process of its group, ends the worker without a word (the main process reports
-    it; a worker's KeyboardInterrupt printed its traceback); and on Linux the worker ends with its
-    parent (a SIGTERM from the kernel: a killed ``egotrack`` left its idle workers running, found
-    by review)."""
+def _watch_parent(parent: int) -> None:
+    """End this worker once its parent has ended (it is then re-parented, so ``getppid`` changes)."""
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL_S)
+    os._exit(1)
+
+
+def _start_worker(parent: int, start_method: str) -> None:
+    """A pool worker's start (:func:`process_pool`).
+
+    * ``gc.freeze()``.
+    * A Ctrl-C, which a terminal sends to every process of its group, ends the worker without a
+      word: the main process reports it, where a worker's KeyboardInterrupt printed its traceback.
+      A worker that starts with Ctrl-C ignored (a run started as a background job) keeps it
+      ignored, as its parent does.
+    * The worker ends within ``PARENT_POLL_S`` of its parent: a killed ``egotrack`` left its idle
+      workers running, re-parented, found by review. A thread watches ``getppid``. Linux's
+      parent-death signal was tried first; it fires when the *thread* that forked the worker ends,
+      which broke a pool first used from a thread (review).
+    * The parent is egotrack for ``fork`` and ``spawn``, and the fork server for ``forkserver``
+      (Python 3.14's default on Linux). The fork server ends with egotrack, so watching it serves too.
+    """
     gc.freeze()
-    signal.signal(signal.SIGINT, _quiet_exit)
-    with contextlib.suppress(OSError, AttributeError, TypeError):  # (no prctl: not Linux)
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    if os.getppid() != parent:  # the parent ended before the signal was asked for
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, _quiet_exit)
+    if start_method != "forkserver" and os.getppid() != parent:  # egotrack ended before this worker started
         os._exit(1)
+    threading.Thread(target=_watch_parent, args=(os.getppid(),), name="egotrack-parent-watch", daemon=True).start()
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
     """A local pool of *workers* processes whose workers never collect what they inherited, end on
-    a Ctrl-C without a traceback and, on Linux, end with this process (:func:`_start_worker`).
+    a Ctrl-C without a traceback and end with this process (:func:`_start_worker`).
 
     Each worker starts with ``gc.freeze()`` (the ``gc`` module's advice for forked children): the
     objects copied from this process (SymPy's and numba's, hundreds of thousands) move to the
@@ -129,7 +147,9 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     -------
     concurrent.futures.ProcessPoolExecutor
     """
-    return ProcessPoolExecutor(max_workers=workers, initializer=_start_worker, initargs=(os.getpid(),))
+    context = multiprocessing.get_context()  # the start method in force (fork, spawn or forkserver)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_start_worker,
+                               initargs=(os.getpid(), context.get_start_method()))
 
 
 EXECUTORS = ("process", "dask")
