@@ -154,6 +154,25 @@ def test_the_compiled_birth_pairs_equal_the_reference(seed, n_prev, n_cur, radiu
         np.testing.assert_array_equal(jc, ic)
 
 
+@settings(max_examples=20, deadline=None)
+@given(seeds, st.integers(70, 130), st.integers(70, 130), st.sampled_from([1.0, 3.0, 50.0]))
+def test_the_compiled_choice_among_many_candidates_equals_the_reference(seed, n_prev, n_cur, radius):
+    """Beyond BRUTE_FORCE_PAIRS (the k-d tree's candidates) the tracker's numba path chooses with
+    greedy_pairs: the same pairs as the Python loop, ties included (integer positions), up to a
+    radius over the whole field. The Python loop had taken about 1 s for 10⁶ candidates (review)."""
+    from egotrack.tracking.birth import BRUTE_FORCE_PAIRS
+
+    rng = np.random.default_rng(seed)
+    prev = rng.integers(0, 10, (n_prev, 2)).astype(float)
+    cur = rng.integers(0, 10, (n_cur, 2)).astype(float)
+    assert n_prev * n_cur > BRUTE_FORCE_PAIRS
+    ip, ic = pair_detections(prev, cur, radius)
+    jp, jc = pair_detections(prev, cur, radius, compiled=True)
+    assert ip.size == min(n_prev, n_cur) or radius < 50.0  # (the whole field: everything pairs)
+    np.testing.assert_array_equal(jp, ip)
+    np.testing.assert_array_equal(jc, ic)
+
+
 @pytest.mark.parametrize("association", ["gnn", "jpda"])
 def test_a_run_gives_the_same_tracks_compiled_or_not(association):
     from egotrack.experiments.setup import NoiseModel, tracking_filter

@@ -53,10 +53,20 @@ def detection_positions(sensor: Sensor, z: np.ndarray) -> tuple[np.ndarray, np.n
                      f"(range, azimuth, ...), got {sensor.component_names}")
 
 
-def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float, *,
+                    compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Indices (i_previous, i_current) of position pairs at most *radius* apart, nearest first,
-    each position used at most once (compiled: :func:`.compiled.nearest_pairs`, up to
-    ``BRUTE_FORCE_PAIRS`` pairs)."""
+    each position used at most once.
+
+    Up to ``BRUTE_FORCE_PAIRS`` position pairs the candidates come from every distance, beyond
+    it from a k-d tree (the same candidates in the same order). The choice among them is a loop
+    over the candidates, nearest first: in Python here, the reference, or compiled where
+    *compiled* (:func:`.compiled.greedy_pairs`, the tracker's numba path). After a gap of tens of
+    seconds the radius covers the whole field: 1000 × 1000 positions, 10⁶ candidates, took
+    about 1 s in the Python loop and take about 0.3 s compiled, where the candidates' sort is
+    most of it (found by review; the candidates had come from the 4 nearest, too few). The
+    tracker's numba path for few pairs is :func:`.compiled.birth_pairs`.
+    """
     if previous.shape[0] == 0 or current.shape[0] == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     if previous.shape[0] * current.shape[0] <= BRUTE_FORCE_PAIRS:
@@ -69,12 +79,17 @@ def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float) ->
         # every previous position within the radius (a hair more: the tree's distances may round
         # otherwise), then the brute force's own distances and test. The 4 nearest alone, and a
         # strict bound, had found fewer pairs (58 of 69 in a dense case; review).
-        near = cKDTree(previous).query_ball_point(current, r=radius * (1 + 1e-9), return_sorted=True)
-        cur = np.repeat(np.arange(current.shape[0]), [len(v) for v in near])
-        idx = np.fromiter((i for v in near for i in v), dtype=np.intp, count=cur.size)
+        near = cKDTree(current).sparse_distance_matrix(cKDTree(previous), radius * (1 + 1e-9), output_type="ndarray")
+        key = np.sort(near["i"].astype(np.intp) * previous.shape[0] + near["j"])  # the order current, then previous
+        cur, idx = np.divmod(key, previous.shape[0])
         dist = np.hypot(current[cur, 0] - previous[idx, 0], current[cur, 1] - previous[idx, 1])
         ok = dist <= radius
         cur, dist, idx = cur[ok], dist[ok], idx[ok]
+    if compiled:
+        from .compiled import greedy_pairs
+
+        return greedy_pairs(idx.astype(np.intp), cur.astype(np.intp), np.ascontiguousarray(dist, dtype=float),
+                            previous.shape[0], current.shape[0])
     used_prev, used_cur = set(), set()
     out_p, out_c = [], []
     for j in np.argsort(dist, kind="stable"):

@@ -516,7 +516,20 @@ def nearest_pairs(previous, current, radius):  # pragma: no cover - compiled
             if d <= radius:
                 cur[g], prev[g], dist[g] = c, p, d
                 g += 1
-    order = np.argsort(dist[:g], kind="mergesort")
+    return greedy_pairs(prev[:g], cur[:g], dist[:g], n_prev, n_cur)
+
+
+@_jit
+def greedy_pairs(prev, cur, dist, n_prev, n_cur):  # pragma: no cover - compiled
+    """The candidate pairs (rows *prev* of the previous positions, *cur* of the current ones, at
+    distances *dist*, in the order current, then previous) taken nearest first, ties in that
+    order, each position used once: :func:`.birth.pair_detections`'s choice.
+
+    Returns
+    -------
+    (i_previous, i_current)
+    """
+    order = np.argsort(dist, kind="mergesort")
     used_prev = np.zeros(n_prev, np.bool_)
     used_cur = np.zeros(n_cur, np.bool_)
     out_p = np.empty(min(n_prev, n_cur), np.intp)
@@ -529,6 +542,8 @@ def nearest_pairs(previous, current, radius):  # pragma: no cover - compiled
         used_prev[p] = used_cur[c] = True
         out_p[k], out_c[k] = p, c
         k += 1
+        if k == out_p.size:  # every position of the smaller side is paired
+            break
     return out_p[:k], out_c[:k]
 
 
@@ -566,5 +581,5 @@ def sorted_by_track(track):  # pragma: no cover - compiled
 
 
 __all__ = ["assignment_outcome", "birth_pairs", "cluster_assignment", "cluster_labels", "cluster_marginals",
-           "gate_pairs", "jpda_outcome", "lone_assignment", "lone_marginals", "manage", "nearest_pairs", "outside",
-           "pda_merge", "sorted_by_track"]
+           "gate_pairs", "greedy_pairs", "jpda_outcome", "lone_assignment", "lone_marginals", "manage", "nearest_pairs",
+           "outside", "pda_merge", "sorted_by_track"]

@@ -539,7 +539,7 @@ class Tracker:
         if self._compiled and previous.shape[0] * (used.size - np.count_nonzero(used)) <= BRUTE_FORCE_PAIRS:
             return birth_pairs(np.ascontiguousarray(positions), used, previous, radius, room)
         free = np.flatnonzero(~used)
-        i_prev, i_cur = pair_detections(previous, positions[free], radius)
+        i_prev, i_cur = pair_detections(previous, positions[free], radius, compiled=self._compiled)
         paired = np.zeros(free.size, dtype=bool)
         paired[i_cur[:room]] = True
         return i_prev[:room], free[i_cur[:room]], positions[free[~paired]], i_prev.size
