@@ -15,6 +15,7 @@ from typing import NoReturn
 
 import sympy as sp
 
+from .defaults import PAPER_TRAJECTORIES
 from .errors import EgotrackError, InputError
 from .experiments.executors import EXECUTORS, check_executor, make_executor
 from .symbolic.coordinates import COORDINATE_MAPS
@@ -276,8 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--config", help="TOML configuration (default: the paper's setup)")
     o.add_argument("--seed", type=int, help="random seed (overrides the configuration)")
     o.add_argument("--trajectories", type=int, default=None,
-                   help=f"trajectories per part (default: the configuration's with --config, else "
-                        f"{OBSERVABILITY_TRAJECTORIES})")
+                   help=f"trajectories per part (default: with --config the configuration's, which is the "
+                        f"paper's {PAPER_TRAJECTORIES} where it sets none; without it {OBSERVABILITY_TRAJECTORIES})")
     o.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="worker processes (default: up to 2)")
     o.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
