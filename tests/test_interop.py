@@ -200,7 +200,8 @@ def test_stonesoup_adapters_refuse_what_egotrack_refuses():
     computed with it (found by review): a prediction backwards in time (an out-of-sequence
     detection) or over more than 1000 s, a NaN in the prior state, a measurement that is not
     finite or not of the sensor's size. numpy timestamps' intervals are read in seconds (one of
-    0.1 s had been read as 1e8 s: float() of a timedelta64 is its count of its units, here ns)."""
+    0.1 s had been read as 1e8 s: float() of a timedelta64 is its count of its units, here ns);
+    one without a unit, or in months or years, is refused (5 s, and a TypeError; review)."""
     pytest.importorskip("stonesoup")
     from stonesoup.types.state import GaussianState, State
 
@@ -216,6 +217,9 @@ def test_stonesoup_adapters_refuse_what_egotrack_refuses():
     np.testing.assert_array_equal(np.asarray(tm.function(prior, time_interval=numpy_step), dtype=float), want)
     for interval in (-STEP, datetime.timedelta(seconds=1001), float("nan")):
         with pytest.raises(et.InputError, match="time_interval: .*forward only"):
+            tm.function(prior, time_interval=interval)
+    for interval in (np.timedelta64(5), np.timedelta64(1, "M"), np.timedelta64(1, "Y")):  # (review)
+        with pytest.raises(et.InputError, match="time_interval: .*no fixed length in seconds"):
             tm.function(prior, time_interval=interval)
     bad = x0[0].copy()
     bad[3] = np.nan

@@ -109,6 +109,10 @@ def _seconds(time_interval) -> float:
     if isinstance(time_interval, datetime.timedelta):
         dt = time_interval.total_seconds()
     elif isinstance(time_interval, np.timedelta64):  # (numpy timestamps: float() of one is its count of units)
+        unit = np.datetime_data(time_interval.dtype)[0]
+        if unit in ("generic", "Y", "M"):  # no unit, or years and months, which have no fixed length
+            raise InputError(f"time_interval: {time_interval!r} has no fixed length in seconds (unit {unit!r}); "
+                             "give it in s, ms, us or another fixed unit")
         dt = float(time_interval / np.timedelta64(1, "s"))
     else:
         try:
