@@ -542,6 +542,35 @@ def test_a_live_writers_folder_survives_another_family_publishing_and_goes_after
     assert not live.exists()
 
 
+@pytest.mark.skipif(os.name == "nt", reason="fcntl locks")
+def test_no_cleaner_finds_a_writers_lock_file_before_it_is_locked(tmp_path, monkeypatch):
+    """A cleaner that runs between the writer's making its lock file and locking it (here: from
+    inside the writer's first flock call) had found the file unlocked and deleted the live
+    writer's folder (review). The file is made under another name and renamed once locked."""
+    import fcntl
+    import types
+
+    out = tmp_path / "out"
+    out.mkdir()
+    calls = []
+
+    def flock(fd, op):
+        if not calls:
+            calls.append(op)
+            outputs._remove_orphans(out)  # another run into the folder, at the worst moment
+        return fcntl.flock(fd, op)
+
+    monkeypatch.setattr(outputs, "fcntl", types.SimpleNamespace(flock=flock, LOCK_EX=fcntl.LOCK_EX,
+                                                                LOCK_NB=fcntl.LOCK_NB))
+
+    def write(tmp):
+        (tmp / "tracks.json").write_text("{}")
+        return ["tracks.json"]
+
+    write_atomically(out, write, "evaluate")
+    assert calls and set(published(out, "evaluate")) == {"tracks.json"}
+
+
 def test_a_blocked_name_is_refused_before_any_work(tmp_path):
     """A folder where a file of the run is to go is found when the folder is checked, before the
     run (it was found only when publishing, after the whole study; review)."""
@@ -719,6 +748,43 @@ def test_a_pool_works_under_every_start_method(method):
         """)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[1, 2, 3]"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("method", ["fork", "spawn", "forkserver"])
+def test_a_killed_parent_leaves_no_worker_under_any_start_method(tmp_path, method):
+    """Under forkserver a worker's parent is the fork server, which waits for its workers: a
+    worker that watched getppid waited for it in turn, and a killed egotrack left both running
+    for good (review). The workers now wait on multiprocessing's sentinel of egotrack."""
+    script = tmp_path / "pool.py"
+    script.write_text(textwrap.dedent(f"""
+        import multiprocessing, os, time
+        def pid(_):
+            time.sleep(0.2)
+            return os.getpid()
+        if __name__ == "__main__":
+            multiprocessing.set_start_method({method!r})
+            from egotrack.experiments.executors import process_pool
+            pool = process_pool(2)
+            print(*sorted(set(pool.map(pid, range(8)))), flush=True)
+            time.sleep(600)
+        """))
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=_env())
+    try:
+        workers = [int(w) for w in p.stdout.readline().split()]
+    finally:
+        p.kill()
+        p.wait(timeout=30)
+    assert workers, "the pool ran no task"
+    deadline = time.perf_counter() + 15
+    alive = workers
+    while alive and time.perf_counter() < deadline:
+        time.sleep(0.1)
+        alive = [w for w in alive if Path(f"/proc/{w}").exists() and "Z" not in _state(w)]
+    for w in alive:  # (not left running after a failure)
+        with contextlib.suppress(OSError):
+            os.kill(w, signal.SIGKILL)
+    assert not alive, f"workers {alive} outlived their killed parent ({method})"
 
 
 @pytest.mark.skipif(os.name == "nt", reason="POSIX signals")

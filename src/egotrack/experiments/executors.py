@@ -30,10 +30,10 @@ import contextlib
 import gc
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import threading
-import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from typing import Any
@@ -90,7 +90,7 @@ def task_pool(executor: Executor | None = None, workers: int = 1) -> Iterator[Ex
         pool.shutdown(cancel_futures=True)
 
 
-#: How often a pool worker looks whether its parent has ended (seconds).
+#: How often a pool worker looks at its parent's process id, besides waiting on its sentinel (seconds).
 PARENT_POLL_S = 0.5
 
 
@@ -98,10 +98,13 @@ def _quiet_exit(signum: int, _frame) -> None:
     os._exit(128 + signum)
 
 
-def _watch_parent(parent: int) -> None:
-    """End this worker once its parent has ended (it is then re-parented, so ``getppid`` changes)."""
-    while os.getppid() == parent:
-        time.sleep(PARENT_POLL_S)
+def _watch_parent(sentinel, parent: int | None) -> None:
+    """End this worker once egotrack has ended: its sentinel (multiprocessing's handle on the
+    parent, which becomes ready when egotrack ends, under every start method and on Windows) or,
+    where *parent* is egotrack's pid (fork, spawn), a change of ``getppid`` (re-parented)."""
+    while not multiprocessing.connection.wait([sentinel], timeout=PARENT_POLL_S):
+        if parent is not None and os.getppid() != parent:
+            break
     os._exit(1)
 
 
@@ -113,19 +116,27 @@ def _start_worker(parent: int, start_method: str) -> None:
       word: the main process reports it, where a worker's KeyboardInterrupt printed its traceback.
       A worker that starts with Ctrl-C ignored (a run started as a background job) keeps it
       ignored, as its parent does.
-    * The worker ends within ``PARENT_POLL_S`` of its parent: a killed ``egotrack`` left its idle
-      workers running, re-parented, found by review. A thread watches ``getppid``. Linux's
-      parent-death signal was tried first; it fires when the *thread* that forked the worker ends,
-      which broke a pool first used from a thread (review).
-    * The parent is egotrack for ``fork`` and ``spawn``, and the fork server for ``forkserver``
-      (Python 3.14's default on Linux). The fork server ends with egotrack, so watching it serves too.
+    * The worker ends with egotrack: a killed ``egotrack`` left its idle workers running,
+      re-parented (review). A thread waits on multiprocessing's sentinel of the parent process.
+      Two earlier forms failed, both found by review:
+      - Linux's parent-death signal fires when the *thread* that forked the worker ends, which
+        broke a pool first used from a thread.
+      - Watching ``getppid`` alone fails under ``forkserver`` (Python 3.14's default on Linux).
+        There the worker's parent is the fork server, which waits for its workers, and they
+        waited for it.
+    * Under ``fork`` and ``spawn`` the parent is egotrack itself. A worker whose parent has
+      already ended at its start ends at once.
     """
     gc.freeze()
     if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         signal.signal(signal.SIGINT, _quiet_exit)
-    if start_method != "forkserver" and os.getppid() != parent:  # egotrack ended before this worker started
+    direct = start_method != "forkserver"  # (under forkserver the parent is the fork server)
+    if direct and os.getppid() != parent:  # egotrack ended before this worker started
         os._exit(1)
-    threading.Thread(target=_watch_parent, args=(os.getppid(),), name="egotrack-parent-watch", daemon=True).start()
+    process = multiprocessing.parent_process()
+    if process is not None and process.sentinel is not None:
+        threading.Thread(target=_watch_parent, args=(process.sentinel, parent if direct else None),
+                         name="egotrack-parent-watch", daemon=True).start()
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
