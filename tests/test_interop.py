@@ -221,6 +221,8 @@ def test_stonesoup_adapters_refuse_what_egotrack_refuses():
     for interval in (np.timedelta64(5), np.timedelta64(1, "M"), np.timedelta64(1, "Y")):  # (review)
         with pytest.raises(et.InputError, match="time_interval: .*no fixed length in seconds"):
             tm.function(prior, time_interval=interval)
+    with pytest.raises(et.InputError, match="time_interval: .*cannot be read in seconds"):
+        tm.function(prior, time_interval=np.timedelta64(10**17, "as"))
     bad = x0[0].copy()
     bad[3] = np.nan
     with pytest.raises(et.InputError, match="state vector: non-finite entry"):

@@ -134,15 +134,36 @@ def _conflicts(out: Path, family: str, names: Iterable[str]) -> str | None:
 WRITER_LOCK = ".writer.lock"
 
 
-def _lock_writer(folder: Path) -> int | None:
-    """An exclusive lock on *folder*'s ``WRITER_LOCK``, held by this process until the returned
-    descriptor is closed; the kernel lets go of it when the process ends, however it ends. None
-    where no lock can be had (no ``fcntl``: not POSIX; a file system without locks): the folder is
-    then never taken for an orphan."""
+def _hold_writer_lock(folder: Path) -> int | None:
+    """Lock *folder* as its writer's: an exclusive ``flock`` on a new file, renamed to
+    ``WRITER_LOCK`` once held (the lock stays with the file), so that no other process finds the
+    file unlocked (a cleaner had, between the creation and the lock; review). Returns the
+    descriptor, held until closed (the kernel lets go of it when the process ends, however it
+    ends), or None where no lock can be had (no ``fcntl``; a file system without locks): then
+    the folder is never taken for an orphan."""
+    if fcntl is None:
+        return None
+    fresh = folder / (WRITER_LOCK + ".new")
+    try:
+        fd = os.open(fresh, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        os.replace(fresh, folder / WRITER_LOCK)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _take_writer_lock(folder: Path) -> int | None:
+    """The lock of *folder*'s ``WRITER_LOCK`` where its writer has ended (nobody holds it), else
+    None (a live writer; no lock file; no ``fcntl``)."""
     if fcntl is None:
         return None
     try:
-        fd = os.open(folder / WRITER_LOCK, os.O_RDWR | os.O_CREAT, 0o600)
+        fd = os.open(folder / WRITER_LOCK, os.O_RDWR)
     except OSError:
         return None
     try:
@@ -173,7 +194,7 @@ def _remove_if_ended(folder: Path, *, unlocked: bool) -> None:
         if unlocked:
             shutil.rmtree(folder, ignore_errors=True)
         return
-    fd = _lock_writer(folder)
+    fd = _take_writer_lock(folder)
     if fd is not None:  # taken: its writer has ended (it is removed while this process holds the lock)
         try:
             shutil.rmtree(folder, ignore_errors=True)
@@ -272,8 +293,9 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
     out = check_output_dir(out)
     _remove_orphans(out)
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".partial-{family or 'run'}-{os.getpid()}-"))
-    lock = _lock_writer(tmp)  # held until the folder is gone: while it is held, the folder is no orphan
+    lock = None
     try:
+        lock = _hold_writer_lock(tmp)  # held until the folder is gone: while it is held, it is no orphan
         names = list(write(tmp))
         family = family or safe_name(Path(names[-1]).stem if names else "", "outputs")
         manifest = _manifest_path(out, family)
@@ -304,9 +326,11 @@ def write_atomically(out: str | Path, write: Callable[[Path], list[str]], family
             raise
         raise OutputError(f"writing results to {out} failed: {exc}") from None
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if lock is not None:
-            os.close(lock)
+        try:
+            shutil.rmtree(tmp, ignore_errors=True)
+        finally:
+            if lock is not None:
+                os.close(lock)
 
 
 def _publish(out: Path, family: str, tmp: Path, names: list[str], stale: list[str], digests: dict[str, str],

@@ -113,7 +113,11 @@ def _seconds(time_interval) -> float:
         if unit in ("generic", "Y", "M"):  # no unit, or years and months, which have no fixed length
             raise InputError(f"time_interval: {time_interval!r} has no fixed length in seconds (unit {unit!r}); "
                              "give it in s, ms, us or another fixed unit")
-        dt = float(time_interval / np.timedelta64(1, "s"))
+        try:
+            dt = float(time_interval / np.timedelta64(1, "s"))
+        except (OverflowError, TypeError):  # (attoseconds: numpy cannot convert them)
+            raise InputError(f"time_interval: {time_interval!r} cannot be read in seconds; give it in s, ms, "
+                             "us or ns") from None
     else:
         try:
             dt = float(time_interval)
