@@ -10,8 +10,9 @@ import pytest
 from egotrack.cli import main
 from egotrack.experiments.config import TrackingConfig
 from egotrack.experiments.executors import make_executor
+from egotrack.experiments.setup import MIN_SIGMA_M
 from egotrack.experiments.tracking import run_tracking
-from egotrack.experiments.tracking_report import table, write_tracking
+from egotrack.experiments.tracking_report import report_text, table, write_tracking
 from egotrack.recordings import load
 from shared_data import AV2_LOGS, COMMA, HAS_PYARROW, NGSIM_DIR
 
@@ -117,6 +118,24 @@ def test_comma2k19_radar_objects_are_the_detections(path):
     assert not s["scene"]["ground_truth"] and r["gospa_mean"] is None
     assert r["tracks_confirmed"] >= 3 and r["track_lifetime_mean_s"] > 2.0
     assert r["nis"]["samples"] > 100 and 0.1 < r["nis"]["nis_mean"] < 20
+    # what the tracker assumed, not the simulator's settings, which it does not use (review)
+    st = s["settings"]
+    noise = res.prepared[0].scene.meta["position_noise"]
+    assert st["detections"] == "real" and st["clutter_per_scan"] is None
+    assert (st["pd"], st["clutter_density"]) == (TrackingConfig().tracker.detection_probability,
+                                                 TrackingConfig().tracker.clutter_density)
+    assert st["position_std_m"] == max(MIN_SIGMA_M, noise["sigma_x_m"], noise["sigma_y_m"])
+    assert "real detections" in report_text(res, [], None) and "clutter per scan" not in report_text(res, [], None)
+
+
+@pytest.mark.parametrize("path", [pytest.param(COMMA, marks=_needs(COMMA), id="comma2k19")])
+def test_the_command_refuses_simulation_options_on_real_detections(path, tmp_path, capsys):
+    """--pd, --clutter, --sensor and --position-std set the detection simulator; on comma2k19's
+    real detections they were echoed in the report and changed nothing (review)."""
+    for option in (["--pd", "0.5"], ["--clutter", "20"], ["--position-std", "2.0"], ["--sensor", "radar"]):
+        assert main(["track", str(path), *option, "--out", str(tmp_path / "x"), "--quiet"]) == 2
+        assert f"{option[0]}: set the simulated detections" in capsys.readouterr().err
+    assert not (tmp_path / "x" / "results.json").exists()
 
 
 def test_the_command_writes_its_outputs_and_refuses_bad_input(tmp_path, capsys):

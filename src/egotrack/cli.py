@@ -188,6 +188,7 @@ def _track(args: argparse.Namespace) -> int:
     from .experiments.tracking import run_tracking
     from .experiments.tracking_report import FILES, report_text, write_tracking
     from .recordings import load
+    from .simulation.scenes import REAL_DETECTION_FORMATS
 
     if (args.path is None) == (args.scene is None):
         raise InputError("egotrack track needs a recording PATH or --scene NAME (not both)")
@@ -205,6 +206,13 @@ def _track(args: argparse.Namespace) -> int:
     if args.out is not None:  # an explicit folder (even '') is checked before the recording is read
         check_output_dir(args.out, "track", FILES)
     rec = load(args.path) if args.path is not None else None
+    if rec is not None and rec.format in REAL_DETECTION_FORMATS:  # (they had been echoed in the report, unused)
+        unused = [f"--{n}" for n, v in (("pd", args.pd), ("clutter", args.clutter), ("sensor", args.sensor),
+                                        ("position-std", args.position_std)) if v is not None]
+        if unused:
+            raise InputError(f"{', '.join(unused)}: set the simulated detections, but {rec.name} has real ones "
+                             f"({rec.format}'s radar): the tracker takes them with its own P_D and clutter density "
+                             "and the noise estimated from the recording; leave them out")
     out = args.out if args.out is not None else \
         str(Path("egotrack-results") / "track" / safe_name(rec.name if rec else args.scene))
     check_output_dir(out, "track", FILES)

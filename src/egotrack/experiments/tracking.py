@@ -289,6 +289,19 @@ class TrackingResult:
                 tp.append(run.positions(k))
         return clear_mot_hota(gi, gp, ti, tp, self.config.gospa_cutoff_m)
 
+    def used_detection_settings(self) -> dict:
+        """What the trackers assumed of the detections: on simulated ones the simulator's P_D,
+        clutter and σ; on real ones (comma2k19's radar) the tracker's own P_D and clutter density
+        and the σ estimated from the recording (the simulator's values had been reported there,
+        though unused; review)."""
+        d, real = self.config.detections, not self.ground_truth
+        t = tracker_config(self.config, "gnn", real)
+        stds = sorted({p.position_std_m for p in self.prepared if p.position_std_m is not None})
+        std = (stds[0] if len(stds) == 1 else stds) if real and stds else d.position_std_m
+        return {"detections": "real" if real else "simulated", "pd": t.detection_probability if real else d.pd,
+                "clutter_per_scan": None if real else d.clutter_per_scan, "clutter_density": t.clutter_density,
+                "position_std_m": std}
+
     def summary(self) -> dict:
         d = self.config.detections
         scans = sum(p.scene.steps for p in self.prepared)
@@ -301,8 +314,8 @@ class TrackingResult:
                       "turning_scans": int(sum(int(p.turning.sum()) for p in self.prepared)),
                       "detections_per_scan": float(np.mean(dets)) if dets else 0.0,
                       "clutter_per_scan_measured": float(np.mean(clutter)) if clutter else None},
-            "settings": {"pd": d.pd, "clutter_per_scan": d.clutter_per_scan, "position_std_m": d.position_std_m,
-                         "sensor": d.sensor, "fov_deg": d.fov_deg, "range_m": d.range_m, "model": self.config.model,
+            "settings": {**self.used_detection_settings(), "sensor": d.sensor, "fov_deg": d.fov_deg,
+                         "range_m": d.range_m, "model": self.config.model,
                          "variant": self.config.variant, "seed": self.config.seed,
                          "gospa_cutoff_m": self.config.gospa_cutoff_m, "gospa_p": 2, "gospa_alpha": 2,
                          "turning_yaw_rate_radps": self.config.turning_yaw_rate_radps,

@@ -127,13 +127,22 @@ def _figures(res: TrackingResult, folder: Path) -> list[str]:
     return [*out, "gospa_over_time.png"]
 
 
+def _detections(st: dict) -> str:
+    """The detections' line of the report: what the trackers assumed (``used_detection_settings``)."""
+    lam = f"clutter density {st['clutter_density']:.3g} /m²"
+    if st["detections"] == "real":
+        return (f"real detections (the recording's), tracker P_D {st['pd']}, {lam}, σ {st['position_std_m']} m "
+                "(estimated from the recording)")
+    return (f"sensor {st['sensor']}, P_D {st['pd']}, {st['clutter_per_scan']} clutter per scan ({lam}), "
+            f"σ {st['position_std_m']} m")
+
+
 def report_text(res: TrackingResult, figures: list[str], table_name: str | None) -> str:
     s = res.summary()
     st = s["settings"]
     lines = [f"# egotrack track: {s['scene']['source']}", "",
              f"Scenes: {', '.join(s['scene']['scenes'])} — {s['scene']['scans']} scans, "
-             f"{s['scene']['turning_scans']} with the ego turning; sensor {st['sensor']}, P_D {st['pd']}, "
-             f"{st['clutter_per_scan']} clutter per scan, σ {st['position_std_m']} m, field of view "
+             f"{s['scene']['turning_scans']} with the ego turning; {_detections(st)}, field of view "
              f"{st['fov_deg']}° / {st['range_m']} m; model {st['model']} ({st['variant']}); seed {st['seed']}.", "",
              "| tracker | GOSPA | turning | straight | loc. [m²] | missed [m²] | false [m²] | OSPA | ms/scan | "
              "confirmed | id switches |", "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -253,6 +253,10 @@ def _longest_vehicles(rec: Recording, count: int) -> list[str]:
     return [tid for _, _, tid in sorted(cand)[:count]]
 
 
+#: Recording formats whose scenes carry real detections (no truth): comma2k19's radar object list.
+REAL_DETECTION_FORMATS = ("comma2k19",)
+
+
 def recording_scenes(rec: Recording, *, egos: int = 1, dt_s: float = 0.1, max_gap_s: float = 0.15) -> list[Scene]:
     """The tracker's scenes of a recording (module docstring).
 
@@ -290,7 +294,7 @@ def recording_scenes(rec: Recording, *, egos: int = 1, dt_s: float = 0.1, max_ga
     scenes = []
     for tid, r in pairs:
         name = rec.name if tid == "ego" else f"{rec.name}>{tid}"
-        if rec.format == "comma2k19":
+        if rec.format in REAL_DETECTION_FORMATS:
             grid = np.arange(r.ego.t[0], r.ego.t[-1] + 1e-9, dt_s)
             ids, pos, _ = _truth(r.targets, grid, max_gap_s)
             dets = [pos[k][np.isfinite(pos[k, :, 0])] for k in range(grid.size)]
