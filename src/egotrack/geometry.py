@@ -34,6 +34,8 @@ def wrap_angle(angle):
 
     Examples
     --------
+    >>> import numpy as np
+    >>> from egotrack.geometry import wrap_angle
     >>> float(wrap_angle(3 * np.pi / 2))
     -1.5707963267948966
     """
@@ -83,6 +85,8 @@ def global_to_ego(x, y, ego_x, ego_y, ego_yaw) -> tuple[np.ndarray, np.ndarray]:
 
     Examples
     --------
+    >>> import numpy as np
+    >>> from egotrack.geometry import global_to_ego
     >>> [round(float(v), 12) for v in global_to_ego(0.0, 5.0, 0.0, 0.0, np.pi / 2)]
     [5.0, 0.0]
     """

@@ -118,6 +118,7 @@ def anees_interval(samples_per_sequence, dim: int, level: float = 0.95) -> tuple
 
     Examples
     --------
+    >>> from egotrack.analysis.metrics import anees_interval
     >>> lo, hi = anees_interval([100] * 4, 2)   # 4 tracks of 100 steps: chi2(8) / 4
     >>> round(lo, 3), round(hi, 3)
     (0.545, 4.384)
@@ -128,7 +129,7 @@ def anees_interval(samples_per_sequence, dim: int, level: float = 0.95) -> tuple
         return float("nan"), float("nan")
     m_eff = L.sum() ** 2 / np.sum(L**2)
     lo, hi = chi2_interval(m_eff * dim, level)
-    return lo / m_eff, hi / m_eff
+    return float(lo / m_eff), float(hi / m_eff)
 
 
 def error_metrics(delta: np.ndarray) -> dict:

@@ -94,6 +94,7 @@ def gospa(truth, estimates, c: float, p: float = 2.0) -> GOSPA:
 
     Examples
     --------
+    >>> from egotrack.analysis.multitarget import gospa
     >>> g = gospa([[0.0, 0.0], [10.0, 0.0]], [[0.0, 1.0]], c=5.0)
     >>> round(g.distance ** 2, 6), g.localisation, g.missed, g.false
     (13.5, 1.0, 12.5, 0.0)

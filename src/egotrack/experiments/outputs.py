@@ -63,6 +63,7 @@ def safe_name(text: object, fallback: str = "recording") -> str:
     the result is never ``.``, ``..`` or hidden; an empty result is *fallback*. At most 100
     characters.
 
+    >>> from egotrack.experiments.outputs import safe_name
     >>> safe_name("../../etc"), safe_name(".."), safe_name("route/segment 40")
     ('etc', 'recording', 'route_segment_40')
     """

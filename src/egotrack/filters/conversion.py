@@ -310,6 +310,7 @@ def state_conversion(source: RelativeModel, target: RelativeModel) -> StateConve
     Examples
     --------
     >>> import egotrack as et
+    >>> from egotrack.filters.conversion import state_conversion
     >>> to_c = state_conversion(et.relative_model("B"), et.relative_model("C"))
     >>> to_c.convert([[20.0, 1.0, 3.0, 4.0, 0.0, 0.0]], [[0, 0, 0, 0, 10.0, 0]]).round(3).tolist()
     [[20.0, 1.0, 0.927, 0.0, 5.0, 0.0]]

@@ -273,8 +273,10 @@ class InteractingMultipleModel:
 
     Examples
     --------
+    >>> import numpy as np
     >>> import egotrack as et
     >>> from egotrack.filters import relative_ekf
+    >>> from egotrack.filters.imm import InteractingMultipleModel
     >>> C = et.relative_model("C")
     >>> quiet, agile = (relative_ekf(C, np.diag([s, 25 * s, 1.0, 25.0])) for s in (0.1, 1.0))
     >>> imm = InteractingMultipleModel([quiet, agile], [[0.95, 0.05], [0.05, 0.95]])

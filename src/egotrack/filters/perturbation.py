@@ -120,6 +120,7 @@ class PerturbationNoise:
 
     >>> import numpy as np, egotrack as et
     >>> from egotrack.filters import ExtendedKalmanFilter, RelativeProcess
+    >>> from egotrack.filters.perturbation import PerturbationNoise
     >>> model = et.relative_model("C")
     >>> noise = PerturbationNoise(model, target={"heading": 8e-4**2}, ego={"heading": 8e-4**2})
     >>> ekf = ExtendedKalmanFilter(RelativeProcess(model, np.diag([1.0, 25, 1, 25]), extra_noise=noise))

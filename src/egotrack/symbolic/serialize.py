@@ -10,6 +10,7 @@ it comes back equal, and nothing stored is computed. Nothing in the text is exec
 fail to parse (:class:`~egotrack.errors.ModelError`), never run code.
 
 >>> import sympy as sp
+>>> from egotrack.symbolic.serialize import dumps, loads
 >>> x = sp.Symbol("x", real=True)
 >>> loads(dumps(sp.sin(x) ** 2 + sp.Rational(1, 3))) == sp.sin(x) ** 2 + sp.Rational(1, 3)
 True
