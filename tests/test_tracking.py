@@ -500,6 +500,38 @@ def test_the_tracker_refuses_what_is_not_a_filter_sensor_or_initiator(model_c):
         Initiator(m, sensor, "three_point")
 
 
+def test_run_takes_one_ego_covariance_for_every_scan_and_names_the_egos_shapes(model_c):
+    """run's P_ego may be one (n_ego, n_ego) for every scan, as the tracker's step and the
+    filters take one for every track: the same tracks as per scan. A wrong ego shape is named
+    by the run's shapes (one per scan), and a step's by the scan's: a (6, 6) for every scan had
+    been refused as 'expected shape (6, 6) or (1, 6, 6), got (6,)', a scan's ego as '(N, 6)' and
+    'track 0' (walkthrough review)."""
+    rng = np.random.default_rng(4)
+    K = 6
+    times = DT * np.arange(K)
+    scans = [_scan(rng, [[20.0 + 0.2 * k, 1.0]]) for k in range(K)]
+    xe = np.tile(X_EGO, (K, 1))
+    one = _tracker(model_c).run(times, scans, xe, P_EGO)
+    each = _tracker(model_c).run(times, scans, xe, np.tile(P_EGO, (K, 1, 1)))
+    assert len(one) == K and one[-1].ids.size >= 1
+    for a, b in zip(one, each, strict=True):
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.P, b.P)
+    with pytest.raises(InputError, match=r"x_ego: expected one ego state per scan, shape \(6, 6\), got \(6,\)"):
+        _tracker(model_c).run(times, scans, X_EGO, P_EGO)
+    with pytest.raises(InputError, match=r"P_ego: expected one ego covariance per scan, shape \(6, 6, 6\), or one "
+                                         r"for every scan, \(6, 6\); got \(5, 6, 6\)"):
+        _tracker(model_c).run(times, scans, xe, np.tile(P_EGO, (5, 1, 1)))
+    tr = _tracker(model_c)
+    with pytest.raises(InputError, match=r"x_ego: expected the scan's ego state, shape \(6,\), got \(2, 6\)"):
+        tr.step(0.0, scans[0], np.tile(X_EGO, (2, 1)), P_EGO)
+    with pytest.raises(InputError, match=r"x_ego: non-finite entry in the scan's ego state"):
+        tr.step(0.0, scans[0], np.full(6, np.nan), P_EGO)
+    with pytest.raises(InputError, match=r"P_ego: expected the scan's ego covariance, shape \(6, 6\), got \(6,\)"):
+        tr.step(0.0, scans[0], X_EGO, np.ones(6))
+    assert tr.n_tracks == 0
+
+
 def test_a_bad_ego_estimate_is_refused_and_the_tracker_goes_on(model_c):
     """A scan whose ego estimate has the wrong width or a P_ego that is not PSD is refused by name
     and changes nothing; a reused ego buffer does not change a later prediction; a gap longer

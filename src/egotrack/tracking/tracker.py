@@ -295,12 +295,21 @@ class Tracker:
                              f"{int(np.flatnonzero(bad)[0])}: {z[bad][0].tolist()}; the scan was rejected")
         n_ego = self._n_ego
         if x_ego is not None:  # checked as the filter will use it
-            x_ego = check.batch("x_ego", check.numbers("x_ego", x_ego).reshape(1, -1), n_ego)[0]
+            x_ego = check.numbers("x_ego", x_ego)
+            if x_ego.shape not in ((n_ego,), (1, n_ego)):  # (the scan's one ego, not one per track)
+                raise InputError(f"x_ego: expected the scan's ego state, shape ({n_ego},), got {x_ego.shape}")
+            if not np.isfinite(x_ego).all():
+                raise InputError(f"x_ego: non-finite entry in the scan's ego state {x_ego.ravel().tolist()}; "
+                                 "the scan was rejected")
+            x_ego = x_ego.reshape(n_ego).copy()
         elif n_ego:
             raise InputError(f"x_ego: the filter needs the ego estimate ({n_ego} components) with every scan")
         if P_ego is not None:
             P_ego = check.numbers("P_ego", P_ego)
-            P_ego = check.covariance("P_ego", P_ego[None] if P_ego.ndim == 2 else P_ego, n_ego, 1)[0]
+            if P_ego.shape not in ((n_ego, n_ego), (1, n_ego, n_ego)):
+                raise InputError(f"P_ego: expected the scan's ego covariance, shape ({n_ego}, {n_ego}), "
+                                 f"got {P_ego.shape}")
+            P_ego = check.covariance("P_ego", P_ego.reshape(1, n_ego, n_ego), n_ego, 1)[0]
         return t, z, _Ego(x_ego, P_ego)
 
     def step(self, t: float, detections, x_ego=None, P_ego=None) -> ScanResult:
@@ -366,10 +375,38 @@ class Tracker:
 
     def run(self, times: Sequence[float], detections: Sequence, x_ego=None, P_ego=None,
             progress: Callable[[int, int], None] | None = None) -> list[ScanResult]:
-        """:meth:`step` over a sequence of scans; ``x_ego`` (K, n_ego) and ``P_ego`` (K, n_ego,
-        n_ego) per scan, or None."""
+        """:meth:`step` over a sequence of K scans.
+
+        Parameters
+        ----------
+        times, detections
+            The scans' times (s, increasing) and detections, (D_k, m) each.
+        x_ego : array_like (K, n_ego), optional
+            The ego estimate at each scan.
+        P_ego : array_like (K, n_ego, n_ego) or (n_ego, n_ego), optional
+            Its covariance at each scan, or one for every scan.
+        progress : callable, optional
+            Called as ``progress(k, K)`` after each scan.
+
+        Returns
+        -------
+        list of ScanResult
+            One per scan.
+        """
         if len(times) != len(detections):
             raise InputError(f"times, detections: {len(times)} times but {len(detections)} scans")
+        K, n_ego = len(times), self._n_ego
+        if x_ego is not None:
+            x_ego = check.numbers("x_ego", x_ego)
+            if x_ego.ndim != 2 or x_ego.shape[0] != K:
+                raise InputError(f"x_ego: expected one ego state per scan, shape ({K}, {n_ego}), got {x_ego.shape}")
+        if P_ego is not None:
+            P_ego = check.numbers("P_ego", P_ego)
+            if P_ego.shape == (n_ego, n_ego):  # one covariance for every scan
+                P_ego = np.broadcast_to(P_ego, (K, n_ego, n_ego))
+            elif P_ego.ndim != 3 or P_ego.shape[0] != K:
+                raise InputError(f"P_ego: expected one ego covariance per scan, shape ({K}, {n_ego}, {n_ego}), or "
+                                 f"one for every scan, ({n_ego}, {n_ego}); got {P_ego.shape}")
         out = []
         for k, (t, z) in enumerate(zip(times, detections, strict=True)):
             out.append(self.step(t, z, None if x_ego is None else x_ego[k], None if P_ego is None else P_ego[k]))
