@@ -540,3 +540,60 @@ def test_anees_interval_covers_pooled_correlated_sequences_of_unequal_length():
     # equal lengths: exactly the per-step interval chi2(M n) / M of the study
     np.testing.assert_allclose(anees_interval([50] * 6, 4), chi2_interval(4 * 6, 6), rtol=1e-12)
     assert all(np.isnan(anees_interval([0, 0], 2)))
+
+
+def test_one_ego_for_every_track_is_the_same_as_the_ego_tiled_per_track():
+    """The ego estimate is one for all targets. The step takes x_ego (n_ego,) and P_ego
+    (n_ego, n_ego) for every track; run_filter, the RTS smoother and the IMM's run take one per
+    step, (K, n_ego) and (K, n_ego, n_ego) or one (n_ego, n_ego), as a per-track (K, N, ...)
+    tiling had to be spelled out before (144 MB of P_ego for 1000 tracks over 500 steps;
+    walkthrough review). Each gives the numbers of the tiled arrays to the bit; a fault is named
+    by its step."""
+    from egotrack.filters.imm import InteractingMultipleModel
+    from egotrack.filters.smoother import rts_smoother
+
+    rng = np.random.default_rng(5)
+    model = et.relative_model("C")
+    ekf = relative_ekf(model, np.diag([0.3, 4.0, 1.0, 25.0]))
+    sensor = sensors.radar(model)
+    n, k = 4, 12
+    rel, _ = initial_truth("C", n, rng)
+    ego = np.array([0.0, 0.0, 0.1, 0.02, 15.0, 0.3]) + np.arange(k)[:, None] * np.array([0.6, 0, 0, 0, 0.01, 0])
+    z = np.stack([sensor.h(rel, np.repeat(ego[j][None], n, axis=0)) for j in range(k)])
+    z = z + rng.normal(size=z.shape) * np.sqrt(np.diag(sensor.R))
+    init = initialize_paper(model, rel[:, :2] + 0.1, R_POS)
+    xe_tiled, pe_tiled = np.repeat(ego[:, None], n, axis=1), np.broadcast_to(P_EGO, (k, n, 6, 6)).copy()
+    # one step
+    one = ekf.step(init, DT, z[1], sensor, ego[0], P_EGO, x_ego_z=ego[1])
+    tiled = ekf.step(init, DT, z[1], sensor, xe_tiled[0], pe_tiled[0], x_ego_z=xe_tiled[1])
+    np.testing.assert_array_equal(one.state.x, tiled.state.x)
+    np.testing.assert_array_equal(one.state.P, tiled.state.P)
+    np.testing.assert_array_equal(one.log_likelihood, tiled.log_likelihood)
+    # a run, and its smoother
+    ref = run_filter(ekf, init, np.full(k, DT), z, sensor, x_ego=xe_tiled, P_ego=pe_tiled)
+    for pe in (P_EGO, np.broadcast_to(P_EGO, (k, 6, 6))):
+        hist = run_filter(ekf, init, np.full(k, DT), z, sensor, x_ego=ego, P_ego=pe)
+        for name in ("x", "P", "nis", "log_likelihood"):
+            np.testing.assert_array_equal(getattr(hist, name), getattr(ref, name), err_msg=name)
+        smooth, smooth_ref = (rts_smoother(ekf, h, np.full(k, DT), x_ego=xe, P_ego=p)
+                              for h, xe, p in ((hist, ego, pe), (ref, xe_tiled, pe_tiled)))
+        np.testing.assert_array_equal(smooth.x, smooth_ref.x)
+        np.testing.assert_array_equal(smooth.P, smooth_ref.P)
+    imm = InteractingMultipleModel([ekf, relative_ekf(model, np.diag([3.0, 40.0, 1.0, 25.0]))],
+                                   [[0.95, 0.05], [0.05, 0.95]])
+    start = imm.initial_state(init)
+    a = imm.run(start, np.full(k, DT), z, sensor, x_ego=ego, P_ego=P_EGO)
+    b = imm.run(start, np.full(k, DT), z, sensor, x_ego=xe_tiled, P_ego=pe_tiled)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.P, b.P)
+    # faults named by their step
+    bad = ego.copy()
+    bad[7, 4] = np.nan
+    with pytest.raises(et.InputError, match=r"x_ego: non-finite entry nan at step 7 \(for every track\)"):
+        run_filter(ekf, init, np.full(k, DT), z, sensor, x_ego=bad, P_ego=P_EGO)
+    bad_p = np.broadcast_to(P_EGO, (k, 6, 6)).copy()
+    bad_p[3] = -np.eye(6)
+    with pytest.raises(et.InputError, match=r"P_ego: .*at step 3 \(for every track\)"):
+        run_filter(ekf, init, np.full(k, DT), z, sensor, x_ego=ego, P_ego=bad_p)
+    with pytest.raises(et.InputError, match=r"x_ego: expected 4 rows"):  # (1, 6): a per-track array short of rows
+        ekf.step(init, DT, z[1], sensor, ego[:1], P_EGO)

@@ -214,7 +214,10 @@ def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True
         return check.batch(xn, x_ego.x, n_ego, n), check.covariance(pn, x_ego.P, n_ego, n)
     if x_ego is None or (P_ego is None and need_covariance):
         raise InputError(f"a relative model needs the ego estimate: {xn} and {pn} (or a Gaussian in {xn})")
-    xe = check.batch(xn, x_ego, n_ego, n)
+    if np.shape(x_ego) == (n_ego,):  # one ego for every track (as P_ego may be one for all): a read-only view
+        xe = np.broadcast_to(check.batch(xn, np.reshape(x_ego, (1, n_ego)), n_ego, 1), (n, n_ego))
+    else:  # (a (1, n_ego) for N > 1 tracks stays an error: a per-track array with rows missing)
+        xe = check.batch(xn, x_ego, n_ego, n)
     return xe, None if P_ego is None else check.covariance(pn, P_ego, n_ego, n)
 
 
@@ -464,8 +467,8 @@ class ExtendedKalmanFilter:
         dt : float or array_like of shape (N,)
             The step of each track (s), in (0, 1000].
         x_ego, P_ego : array_like, optional
-            The ego estimate at the start of the step, (N, n_ego) and (N, n_ego, n_ego) or one
-            (n_ego, n_ego) for all (relative models need them).
+            The ego estimate at the start of the step, (N, n_ego) and (N, n_ego, n_ego), or one
+            for every track, (n_ego,) and (n_ego, n_ego) (relative models need them).
 
         Returns
         -------
@@ -610,8 +613,9 @@ class ExtendedKalmanFilter:
             raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")
         z = np.where(masks[..., None], z, 0.0)
         ne = self.process.n_ego or sensor.n_aux
-        xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, ne, k_steps, n)
-        pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, ne, k_steps, n)
+        xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, ne, k_steps, n, one_for_all=True)
+        pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, ne, k_steps, n,
+                                                                             one_for_all=True)
         if self.process.n_ego and (xe is None or pe is None):
             raise InputError("a relative model needs the ego estimate: x_ego and P_ego")
         if sensor.n_aux and xe is None:

@@ -673,15 +673,11 @@ class InteractingMultipleModel:
         """
         dts, z, masks = check.run_inputs(dt, z, mask, self._mode_sensors(sensor)[0].dim)
         k_steps, n, mdim = z.shape
-        for name, arr in (("x_ego", x_ego), ("P_ego", P_ego)):
-            if arr is not None and (np.ndim(arr) < 3 or np.shape(arr)[:2] != (k_steps, n)):
-                raise InputError(f"{name}: expected one entry per step and track, shape ({k_steps}, {n}, ...), "
-                                 f"got {np.shape(arr)}")
         if x_ego is not None:  # the whole ego sequence checked once; each step then gets a checked Gaussian
-            ne = np.shape(x_ego)[2]
-            x_ego = check.batch_per_step("x_ego", x_ego, ne, k_steps, n)
+            ne = self.n_ego
+            x_ego = check.batch_per_step("x_ego", x_ego, ne, k_steps, n, one_for_all=True)
             if P_ego is not None:
-                P_ego = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n)
+                P_ego = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n, one_for_all=True)
                 egos = [trusted(x_ego[k], P_ego[k]) for k in range(k_steps)]
                 x_ego, P_ego = egos, None
         if np.ndim(dt) == 1:  # one step for every track: a float per step (the filters' scalar path)

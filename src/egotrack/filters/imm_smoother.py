@@ -108,8 +108,9 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
     dt : array_like, shape (K,) or (K, N)
         The steps of the forward run (``dt[k]``: from k - 1 to k).
     x_ego, P_ego : array_like
-        The ego estimates of the forward run, (K, N, n_ego) and (K, N, n_ego, n_ego): index k is
-        the start of the step into k + 1.
+        The ego estimates of the forward run, (K, N, n_ego) and (K, N, n_ego, n_ego), or one per
+        step for every track as ``run_filter`` takes them: index k is the start of the step into
+        k + 1.
 
     Returns
     -------
@@ -141,8 +142,8 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
         return IMMSmoothed(history.x.copy(), history.P.copy(), mu.copy(), tuple(xs), tuple(Ps))
     rows = (k_steps - 1) * n
     h = dts[1:].reshape(rows)
-    xe = check.batch_per_step("x_ego", x_ego, ne, k_steps, n).reshape(k_steps * n, ne)[:rows]
-    pe = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n).reshape(k_steps * n, ne, ne)[:rows]
+    xe = check.batch_per_step("x_ego", x_ego, ne, k_steps, n, one_for_all=True).reshape(k_steps * n, ne)[:rows]
+    pe = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n, one_for_all=True).reshape(k_steps * n, ne, ne)[:rows]
     dims = [mm.n for mm in imm.models]
     pred = {}
     for i in range(m):

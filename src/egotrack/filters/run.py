@@ -25,8 +25,10 @@ def run_filter(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, sensor: Sens
     sensor : Sensor
         A sensor built for the filter's model.
     x_ego, P_ego : array_like, optional
-        The ego estimate per step and track, (K, N, n_ego) and (K, N, n_ego, n_ego): index
-        k - 1 is used to predict into step k, and index k for the update at step k.
+        The ego estimate per step and track, (K, N, n_ego) and (K, N, n_ego, n_ego), or one per
+        step for every track, (K, n_ego) and (K, n_ego, n_ego), and P_ego also one
+        (n_ego, n_ego) for all: index k - 1 is used to predict into step k, and index k for the
+        update at step k.
     mask : array_like of bool, shape (K, N), optional
         True where a track has a measurement (default: all).
     record_covariance : bool

@@ -161,8 +161,10 @@ def _egos(ekf: ExtendedKalmanFilter, x_ego, P_ego, K: int, N: int) -> tuple[np.n
         if (x_ego is not None and np.size(x_ego)) or (P_ego is not None and np.size(P_ego)):
             raise InputError("x_ego, P_ego: this filter's process takes no ego state (a global model); pass neither")
         return None, None
-    xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, n_ego, K, N).reshape(K * N, n_ego)
-    pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, n_ego, K, N).reshape(K * N, n_ego, n_ego)
+    xe = None if x_ego is None else \
+        check.batch_per_step("x_ego", x_ego, n_ego, K, N, one_for_all=True).reshape(K * N, n_ego)
+    pe = None if P_ego is None else \
+        check.covariance_per_step("P_ego", P_ego, n_ego, K, N, one_for_all=True).reshape(K * N, n_ego, n_ego)
     return xe, pe
 
 
@@ -212,6 +214,8 @@ def rts_smoother(ekf: ExtendedKalmanFilter, history: History, dt, *, x_ego=None,
         The steps the forward pass used (``dt[k]`` predicts into step k; ``dt[0]`` is unused).
     x_ego, P_ego : array_like (K, N, n_ego) and (K, N, n_ego, n_ego), optional
         The ego estimate the forward pass used (relative models): index k predicts out of step k.
+        One per step for every track, (K, n_ego) and (K, n_ego, n_ego), or one P_ego
+        (n_ego, n_ego) for all, as :func:`~egotrack.filters.run_filter` takes them.
 
     Returns
     -------
@@ -315,7 +319,8 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     z : array_like (K, N, m), optional
         Measurements (non-finite allowed where *mask* is False); None: zero innovations.
     x_ego, P_ego : array_like (K, N, n_ego) and (K, N, n_ego, n_ego), optional
-        The ego states the Jacobians are evaluated at and the ego covariance (relative models).
+        The ego states the Jacobians are evaluated at and the ego covariance (relative models);
+        also one per step for every track, as :func:`rts_smoother` takes them.
     mask : array_like (K, N) of bool, optional
         Steps that have a measurement (default all).
 
