@@ -550,6 +550,7 @@ def test_one_ego_for_every_track_is_the_same_as_the_ego_tiled_per_track():
     walkthrough review). Each gives the numbers of the tiled arrays to the bit; a fault is named
     by its step."""
     from egotrack.filters.imm import InteractingMultipleModel
+    from egotrack.filters.imm_smoother import smooth_imm
     from egotrack.filters.smoother import rts_smoother
 
     rng = np.random.default_rng(5)
@@ -586,6 +587,12 @@ def test_one_ego_for_every_track_is_the_same_as_the_ego_tiled_per_track():
     b = imm.run(start, np.full(k, DT), z, sensor, x_ego=xe_tiled, P_ego=pe_tiled)
     np.testing.assert_array_equal(a.x, b.x)
     np.testing.assert_array_equal(a.P, b.P)
+    sa = smooth_imm(imm, a, np.full(k, DT), x_ego=ego, P_ego=P_EGO)  # (its shape check had refused these; review)
+    sb = smooth_imm(imm, b, np.full(k, DT), x_ego=xe_tiled, P_ego=pe_tiled)
+    np.testing.assert_array_equal(sa.x, sb.x)
+    np.testing.assert_array_equal(sa.P, sb.P)
+    with pytest.raises(et.InputError, match="P_ego: given without x_ego"):
+        imm.run(start, np.full(k, DT), z, sensor, P_ego=P_EGO)
     # faults named by their step
     bad = ego.copy()
     bad[7, 4] = np.nan

@@ -50,6 +50,9 @@ def test_results_json_has_every_tracker_and_setting(tmp_path):
     assert cm is None or (0 <= cm["HOTA"] <= 1 and cm["MOTA"] <= 1 and cm["IDSW"] >= 0)
     st = s["settings"]
     assert (st["pd"], st["clutter_per_scan"], st["position_std_m"]) == (0.9, 5.0, 0.5)
+    # what the trackers assumed: the simulator's P_D and its clutter as a density (the configuration's
+    # tracker section says 1e-3, which simulated runs replace; review)
+    assert (st["tracker_pd"], st["tracker_clutter_density"]) == (0.9, SHORT.detections.clutter_density)
     written = write_tracking(res, tmp_path)
     names = {p.name for p in written}
     assert {"results.json", "report.md", "tracks_ego_frame.png", "gospa_over_time.png"} <= names
@@ -121,21 +124,38 @@ def test_comma2k19_radar_objects_are_the_detections(path):
     # what the tracker assumed, not the simulator's settings, which it does not use (review)
     st = s["settings"]
     noise = res.prepared[0].scene.meta["position_noise"]
-    assert st["detections"] == "real" and st["clutter_per_scan"] is None
-    assert (st["pd"], st["clutter_density"]) == (TrackingConfig().tracker.detection_probability,
-                                                 TrackingConfig().tracker.clutter_density)
+    assert st["detections"] == "real" and st["pd"] is None and st["clutter_per_scan"] is None
+    assert (st["tracker_pd"], st["tracker_clutter_density"]) == (TrackingConfig().tracker.detection_probability,
+                                                                 TrackingConfig().tracker.clutter_density)
     assert st["position_std_m"] == max(MIN_SIGMA_M, noise["sigma_x_m"], noise["sigma_y_m"])
-    assert "real detections" in report_text(res, [], None) and "clutter per scan" not in report_text(res, [], None)
+    assert st["position_std_source"] == "estimated"
+    text = report_text(res, [], None)
+    assert "real detections" in text and "estimated from the recording" in text and "clutter per scan" not in text
 
 
 @pytest.mark.parametrize("path", [pytest.param(COMMA, marks=_needs(COMMA), id="comma2k19")])
-def test_the_command_refuses_simulation_options_on_real_detections(path, tmp_path, capsys):
-    """--pd, --clutter, --sensor and --position-std set the detection simulator; on comma2k19's
-    real detections they were echoed in the report and changed nothing (review)."""
-    for option in (["--pd", "0.5"], ["--clutter", "20"], ["--position-std", "2.0"], ["--sensor", "radar"]):
+def test_on_real_detections_the_simulators_options_are_refused_and_position_std_is_the_trackers(path, tmp_path,
+                                                                                                capsys):
+    """--pd, --clutter and --sensor set the detection simulator; on comma2k19's real detections
+    they were echoed in the report and changed nothing (review): refused. --position-std had been
+    ignored where the recording's noise could be estimated: it now sets the noise every tracker
+    assumes, Stone Soup's too (it had taken the configured 0.5 m beside egotrack's estimate)."""
+    for option in (["--pd", "0.5"], ["--clutter", "20"], ["--sensor", "radar"]):
         assert main(["track", str(path), *option, "--out", str(tmp_path / "x"), "--quiet"]) == 2
         assert f"{option[0]}: set the simulated detections" in capsys.readouterr().err
     assert not (tmp_path / "x" / "results.json").exists()
+    runs = {}
+    for std in (None, 2.0):
+        cfg = TrackingConfig(associations=("gnn",), real_position_std_m=std)
+        runs[std] = run_tracking(cfg, load(path)).summary()
+    assert runs[2.0]["settings"]["position_std_m"] == 2.0 and runs[2.0]["settings"]["position_std_source"] == \
+        "configured"
+    assert runs[2.0]["trackers"]["egotrack-gnn"]["nis"]["nis_mean"] != runs[None]["trackers"]["egotrack-gnn"]["nis"][
+        "nis_mean"]
+    out = tmp_path / "y"
+    assert main(["track", str(path), "--position-std", "2.0", "--association", "gnn", "--no-figures", "--out",
+                 str(out), "--quiet"]) == 0
+    assert json.loads((out / "results.json").read_text())["settings"]["position_std_m"] == 2.0
 
 
 def test_the_command_writes_its_outputs_and_refuses_bad_input(tmp_path, capsys):

@@ -207,12 +207,14 @@ def _track(args: argparse.Namespace) -> int:
         check_output_dir(args.out, "track", FILES)
     rec = load(args.path) if args.path is not None else None
     if rec is not None and rec.format in REAL_DETECTION_FORMATS:  # (they had been echoed in the report, unused)
-        unused = [f"--{n}" for n, v in (("pd", args.pd), ("clutter", args.clutter), ("sensor", args.sensor),
-                                        ("position-std", args.position_std)) if v is not None]
+        unused = [f"--{n}" for n, v in (("pd", args.pd), ("clutter", args.clutter), ("sensor", args.sensor))
+                  if v is not None]
         if unused:
             raise InputError(f"{', '.join(unused)}: set the simulated detections, but {rec.name} has real ones "
-                             f"({rec.format}'s radar): the tracker takes them with its own P_D and clutter density "
-                             "and the noise estimated from the recording; leave them out")
+                             f"({rec.format}'s radar): the trackers take them with their own P_D and clutter "
+                             "density; leave them out")
+        if args.position_std is not None:  # the noise the trackers assume, in place of the recording's estimate
+            cfg = cfg.replace(real_position_std_m=args.position_std)
     out = args.out if args.out is not None else \
         str(Path("egotrack-results") / "track" / safe_name(rec.name if rec else args.scene))
     check_output_dir(out, "track", FILES)

@@ -304,6 +304,9 @@ class TrackingConfig(Settings):
                                     positive(allow_zero=True))
     ego_heading_std_rad: float = setting(0.005, "global-frame table: the recording's ego heading uncertainty",
                                          positive(allow_zero=True))
+    real_position_std_m: float | None = setting(
+        None, "real detections (comma2k19): the noise every tracker assumes; None: estimated from the recording "
+        "(detections.position_std_m where too few samples)", optional(positive()))
     detections: DetectionSettings = setting(DetectionSettings, "")
     tracker: TrackerConfig = setting(TrackerConfig, "")
 

@@ -76,7 +76,8 @@ class PreparedScene:
     visible: list[np.ndarray]
     turning: np.ndarray
     ego_nis: dict = field(default_factory=dict)
-    position_std_m: float | None = None  # real detections: the noise the tracker assumes (estimated)
+    position_std_m: float | None = None  # real detections: the noise the trackers assume
+    position_std_source: str | None = None  # real detections: "estimated" (from the recording) or "configured"
 
 
 @dataclass(frozen=True)
@@ -128,9 +129,14 @@ def prepare(scene: Scene, cfg: TrackingConfig, seed: int) -> PreparedScene:
     if not scene.ground_truth:
         noise = scene.meta.get("position_noise", {})
         sig = [noise.get("sigma_x_m"), noise.get("sigma_y_m")]
-        std = max(MIN_SIGMA_M, *sig) if None not in sig else cfg.detections.position_std_m
+        if cfg.real_position_std_m is not None:
+            std, source = cfg.real_position_std_m, "configured"
+        elif None not in sig:
+            std, source = max(MIN_SIGMA_M, *sig), "estimated"
+        else:  # too few samples to estimate it
+            std, source = cfg.detections.position_std_m, "configured"
         return PreparedScene(scene, [np.asarray(d, dtype=float) for d in scene.detections], None, x_ego, P_ego,
-                             [np.zeros(0, dtype=np.intp)] * scene.steps, turning, ego_nis, float(std))
+                             [np.zeros(0, dtype=np.intp)] * scene.steps, turning, ego_nis, float(std), source)
     zs, origins, visible = [], [], []
     radar = cfg.detections.sensor == "radar"
     for k in range(scene.steps):
@@ -298,9 +304,12 @@ class TrackingResult:
         t = tracker_config(self.config, "gnn", real)
         stds = sorted({p.position_std_m for p in self.prepared if p.position_std_m is not None})
         std = (stds[0] if len(stds) == 1 else stds) if real and stds else d.position_std_m
-        return {"detections": "real" if real else "simulated", "pd": t.detection_probability if real else d.pd,
-                "clutter_per_scan": None if real else d.clutter_per_scan, "clutter_density": t.clutter_density,
-                "position_std_m": std}
+        sources = sorted({p.position_std_source for p in self.prepared if p.position_std_source})
+        return {"detections": "real" if real else "simulated",
+                # the simulator's (None on real detections), then what the trackers assume
+                "pd": None if real else d.pd, "clutter_per_scan": None if real else d.clutter_per_scan,
+                "tracker_pd": t.detection_probability, "tracker_clutter_density": t.clutter_density,
+                "position_std_m": std, "position_std_source": "/".join(sources) if real else "configured"}
 
     def summary(self) -> dict:
         d = self.config.detections

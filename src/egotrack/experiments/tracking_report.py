@@ -128,13 +128,14 @@ def _figures(res: TrackingResult, folder: Path) -> list[str]:
 
 
 def _detections(st: dict) -> str:
-    """The detections' line of the report: what the trackers assumed (``used_detection_settings``)."""
-    lam = f"clutter density {st['clutter_density']:.3g} /m²"
+    """The detections' line of the report: the simulator's settings (simulated detections) and
+    what the trackers assumed (``used_detection_settings``)."""
+    assumed = (f"the trackers assume P_D {st['tracker_pd']:g}, clutter density {st['tracker_clutter_density']:.3g} "
+               f"/m², σ {st['position_std_m']} m")
     if st["detections"] == "real":
-        return (f"real detections (the recording's), tracker P_D {st['pd']}, {lam}, σ {st['position_std_m']} m "
-                "(estimated from the recording)")
-    return (f"sensor {st['sensor']}, P_D {st['pd']}, {st['clutter_per_scan']} clutter per scan ({lam}), "
-            f"σ {st['position_std_m']} m")
+        how = "estimated from the recording" if st["position_std_source"] == "estimated" else "configured"
+        return f"real detections (the recording's); {assumed} ({how})"
+    return f"sensor {st['sensor']}, P_D {st['pd']}, {st['clutter_per_scan']} clutter per scan; {assumed}"
 
 
 def report_text(res: TrackingResult, figures: list[str], table_name: str | None) -> str:

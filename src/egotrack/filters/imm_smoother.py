@@ -133,17 +133,17 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
     ne = imm.model.n_ego
     if x_ego is None or P_ego is None:
         raise InputError("x_ego, P_ego: the relative models' predictions need the ego estimates of the forward run")
-    if np.shape(x_ego) != (k_steps, n, ne) or np.shape(P_ego) != (k_steps, n, ne, ne):
-        raise InputError(f"x_ego, P_ego: expected shapes ({k_steps}, {n}, {ne}) and ({k_steps}, {n}, {ne}, {ne}), "
-                         f"got {np.shape(x_ego)} and {np.shape(P_ego)}")
+    # per step and track, or one per step for every track (as run_filter takes them): checked once
+    x_ego = check.batch_per_step("x_ego", x_ego, ne, k_steps, n, one_for_all=True)
+    P_ego = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n, one_for_all=True)
     xs = [np.array(a) for a in history.mode_x]
     Ps = [np.array(a) for a in history.mode_cov]
     if k_steps < 2:
         return IMMSmoothed(history.x.copy(), history.P.copy(), mu.copy(), tuple(xs), tuple(Ps))
     rows = (k_steps - 1) * n
     h = dts[1:].reshape(rows)
-    xe = check.batch_per_step("x_ego", x_ego, ne, k_steps, n, one_for_all=True).reshape(k_steps * n, ne)[:rows]
-    pe = check.covariance_per_step("P_ego", P_ego, ne, k_steps, n, one_for_all=True).reshape(k_steps * n, ne, ne)[:rows]
+    xe = x_ego[:-1].reshape(rows, ne)
+    pe = P_ego[:-1].reshape(rows, ne, ne)
     dims = [mm.n for mm in imm.models]
     pred = {}
     for i in range(m):

@@ -309,7 +309,8 @@ class Tracker:
             if P_ego.shape not in ((n_ego, n_ego), (1, n_ego, n_ego)):
                 raise InputError(f"P_ego: expected the scan's ego covariance, shape ({n_ego}, {n_ego}), "
                                  f"got {P_ego.shape}")
-            P_ego = check.covariance("P_ego", P_ego.reshape(1, n_ego, n_ego), n_ego, 1)[0]
+            P_ego = check.covariance("P_ego", P_ego.reshape(1, n_ego, n_ego), n_ego, 1,
+                                     where=lambda _: "of the scan's ego")[0]
         return t, z, _Ego(x_ego, P_ego)
 
     def step(self, t: float, detections, x_ego=None, P_ego=None) -> ScanResult:
@@ -396,15 +397,17 @@ class Tracker:
         if len(times) != len(detections):
             raise InputError(f"times, detections: {len(times)} times but {len(detections)} scans")
         K, n_ego = len(times), self._n_ego
-        if x_ego is not None:
+        if K == 0:
+            return []
+        if x_ego is not None:  # (each scan's entry is checked as step checks it)
             x_ego = check.numbers("x_ego", x_ego)
-            if x_ego.ndim != 2 or x_ego.shape[0] != K:
+            if x_ego.ndim not in (2, 3) or x_ego.shape[0] != K:
                 raise InputError(f"x_ego: expected one ego state per scan, shape ({K}, {n_ego}), got {x_ego.shape}")
         if P_ego is not None:
             P_ego = check.numbers("P_ego", P_ego)
             if P_ego.shape == (n_ego, n_ego):  # one covariance for every scan
                 P_ego = np.broadcast_to(P_ego, (K, n_ego, n_ego))
-            elif P_ego.ndim != 3 or P_ego.shape[0] != K:
+            elif P_ego.ndim not in (3, 4) or P_ego.shape[0] != K:
                 raise InputError(f"P_ego: expected one ego covariance per scan, shape ({K}, {n_ego}, {n_ego}), or "
                                  f"one for every scan, ({n_ego}, {n_ego}); got {P_ego.shape}")
         out = []
