@@ -514,9 +514,12 @@ def test_run_takes_one_ego_covariance_for_every_scan_and_names_the_egos_shapes(m
     one = _tracker(model_c).run(times, scans, xe, P_EGO)
     each = _tracker(model_c).run(times, scans, xe, np.tile(P_EGO, (K, 1, 1)))
     assert len(one) == K and one[-1].ids.size >= 1
-    for a, b in zip(one, each, strict=True):
+    rows = _tracker(model_c).run(times, scans, xe[:, None], np.tile(P_EGO, (K, 1, 1, 1)))  # (K, 1, ...): as before
+    for a, b, c in zip(one, each, rows, strict=True):
         np.testing.assert_array_equal(a.x, b.x)
         np.testing.assert_array_equal(a.P, b.P)
+        np.testing.assert_array_equal(a.x, c.x)
+    assert _tracker(model_c).run([], [], [], []) == []
     with pytest.raises(InputError, match=r"x_ego: expected one ego state per scan, shape \(6, 6\), got \(6,\)"):
         _tracker(model_c).run(times, scans, X_EGO, P_EGO)
     with pytest.raises(InputError, match=r"P_ego: expected one ego covariance per scan, shape \(6, 6, 6\), or one "
