@@ -97,3 +97,40 @@ def test_definitions_are_made_once_and_do_not_change_equality():
     text = mixed.definition(CTRA)
     assert mixed.definition(CTRA) is text and text == mixed._definition(CTRA)
     assert mixed.definition(copy) is text  # keyed by the target's definition, not its identity
+
+
+def test_one_ego_for_every_target_is_the_ego_tiled_and_ragged_input_is_named():
+    """The model API takes the ego as (n_ego,) for every target, as the filters do: the same
+    numbers as the ego tiled per target. A ragged x_ego is an InputError naming it (the one-ego
+    shape test had let NumPy's ValueError through, for a moment; review of the day's change)."""
+    import egotrack as et
+    from egotrack.filters import initialize_paper, relative_ekf, run_filter
+
+    m = et.relative_model("C")
+    rng = np.random.default_rng(2)
+    x = np.column_stack([rng.uniform(10, 40, 5), rng.uniform(-5, 5, 5), rng.uniform(-1, 1, 5),
+                         rng.normal(0, 0.1, 5), rng.uniform(5, 20, 5), rng.normal(0, 1, 5)])
+    ego = np.array([3.0, -1.0, 0.2, 0.05, 14.0, 0.4])
+    tiled = np.tile(ego, (5, 1))
+    np.testing.assert_array_equal(m.transition(x, ego, 0.1), m.transition(x, tiled, 0.1))
+    for a, b in zip(m.linearize(x, ego, 0.1), m.linearize(x, tiled, 0.1), strict=True):
+        np.testing.assert_array_equal(a, b)
+    P_ego, V = np.diag([0.1, 0.1, 1e-4, 1e-4, 0.01, 0.01]), np.diag([0.3, 4.0, 1.0, 25.0])
+    for a, b in zip(m.noise_covariances(x, ego, 0.1, P_ego, V), m.noise_covariances(x, tiled, 0.1, P_ego, V),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    g = m.to_global(x, ego)
+    np.testing.assert_array_equal(g, m.to_global(x, tiled))
+    np.testing.assert_allclose(m.to_relative(g, ego), x, atol=1e-12)
+    with pytest.raises(et.InputError, match=r"x_ego: expected 5 rows"):
+        m.transition(x, ego[None], 0.1)  # (1, n_ego) for 5 targets: rows missing, not one ego
+    ekf = relative_ekf(m, V)
+    sensor = et.sensors.relative_position(m, 0.3)
+    start = initialize_paper(m, x[:, :2], 0.09 * np.eye(2))
+    pair = initialize_paper(m, x[:2, :2], 0.09 * np.eye(2))
+    ragged = [[0.0] * 6, [0.0] * 5]
+    for call in (lambda: m.transition(x[:2], ragged, 0.1), lambda: ekf.predict(pair, 0.1, ragged, P_ego),
+                 lambda: run_filter(ekf, start, np.full(3, 0.1), np.zeros((3, 5, 2)), sensor, x_ego=[ragged] * 3,
+                                    P_ego=P_ego)):
+        with pytest.raises(et.InputError, match="x_ego"):
+            call()

@@ -37,6 +37,29 @@ def _describe(value) -> str:
     return text if len(text) <= 80 else f"{type(value).__name__} {text[:60]}..."
 
 
+def shape_of(value) -> tuple[int, ...] | None:
+    """``np.shape(value)``, or None where *value* has none (ragged nesting, which NumPy refuses
+    with a ValueError): the shape tests before a conversion, which then names the fault."""
+    try:
+        return np.shape(value)
+    except ValueError:
+        return None
+
+
+def ego_rows(name: str, value, width: int, n: int) -> np.ndarray:
+    """The ego state for *n* tracks: ``(n, width)`` as :func:`batch` checks it, or one
+    ``(width,)`` for every track (one ego, many targets), returned as a read-only broadcast view
+    of a private copy. A ``(1, width)`` for n > 1 stays an error: it reads as a per-track array
+    with rows missing."""
+    if shape_of(value) == (width,):
+        row = numbers(name, value)
+        if not np.isfinite(row).all():
+            i = int(np.flatnonzero(~np.isfinite(row))[0])
+            raise InputError(f"{name}: non-finite entry {row[i]} at index {i} of the ego state (one for every track)")
+        return np.broadcast_to(row[None], (n, width))
+    return batch(name, value, width, n)
+
+
 def batch(name: str, value, width: int, n: int | None = None) -> np.ndarray:
     """An ``(N, width)`` float array; a 1-D ``(width,)`` input is not accepted (be explicit)."""
     try:
@@ -248,7 +271,7 @@ def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.nd
 def _one_for_every_track(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.ndarray | None:
     """*value* as a ``(K, *entry)`` array where it holds one entry per step for every track (an
     ego estimate: one ego, many targets), else None."""
-    shape = np.shape(value)
+    shape = shape_of(value)
     if shape != (k, *entry) or len(shape) == 0:
         return None
     try:
@@ -267,7 +290,7 @@ def batch_per_step(name: str, value, width: int, k: int, n: int, *, one_for_all:
             bad = tuple(int(i) for i in np.argwhere(~np.isfinite(per))[0])
             raise InputError(f"{name}: non-finite entry {per[bad]} at step {bad[0]} (for every track)")
         return np.broadcast_to(per[:, None], (k, n, width))
-    if one_for_all and np.shape(value) == (k, width):  # n == 1: the same as one row per track
+    if one_for_all and shape_of(value) == (k, width):  # n == 1: the same as one row per track
         value = np.asarray(value, dtype=float)[:, None]
     arr = _per_step(name, value, k, n, (width,))
     if not np.all(np.isfinite(arr)):
@@ -281,7 +304,7 @@ def covariance_per_step(name: str, value, dim: int, k: int, n: int, *, one_for_a
     :func:`covariance` checks them (in one pass over all K·N); a fault is named by its step and track.
     With *one_for_all* also ``(K, dim, dim)``, one per step for every track, or ``(dim, dim)`` for
     every step and track, each checked once and returned as a read-only broadcast view."""
-    if one_for_all and np.shape(value) in ((k, dim, dim), (dim, dim)):
+    if one_for_all and shape_of(value) in ((k, dim, dim), (dim, dim)):
         per = np.asarray(value, dtype=float).reshape(-1, dim, dim)
         where = (lambda i: f"at step {i} (for every track)") if per.shape[0] == k and np.ndim(value) == 3 else \
             (lambda i: "(for every step and track)")

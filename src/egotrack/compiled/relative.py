@@ -107,7 +107,7 @@ class RelativeModel:
 
     def _args(self, x_rel, x_ego, dt):
         xr = check.batch("x_rel", x_rel, self.n)
-        xe = check.batch("x_ego", x_ego, self.n_ego, xr.shape[0])
+        xe = check.ego_rows("x_ego", x_ego, self.n_ego, xr.shape[0])
         return xr, xe, check.steps("dt", dt, xr.shape[0])
 
     def transition(self, x_rel, x_ego, dt, noise=None) -> np.ndarray:
@@ -117,8 +117,9 @@ class RelativeModel:
         ----------
         x_rel : array_like, shape (N, n)
             Relative states (``state_names``).
-        x_ego : array_like, shape (N, n_ego)
-            The ego's global states at the start of the step (``ego_state_names``).
+        x_ego : array_like, shape (N, n_ego) or (n_ego,)
+            The ego's global states at the start of the step (``ego_state_names``): one per
+            track, or one for every track.
         dt : float or array_like of shape (N,)
             The step (s), in (0, 1000].
         noise : array_like, shape (N, n_noise), optional
@@ -216,7 +217,7 @@ class RelativeModel:
         ----------
         x_target : array_like, shape (N, n_target)
             Global target states in the target model's own coordinates (``target_state_names``).
-        x_ego : array_like, shape (N, n_ego)
+        x_ego : array_like, shape (N, n_ego) or (n_ego,)
             The ego's global states.
 
         Returns
@@ -230,7 +231,7 @@ class RelativeModel:
             For a wrong shape or a non-finite entry.
         """
         xt = check.batch("x_target", x_target, len(self.target_state_names))
-        return self.kernels.to_relative(xt, check.batch("x_ego", x_ego, self.n_ego, xt.shape[0]))[0]
+        return self.kernels.to_relative(xt, check.ego_rows("x_ego", x_ego, self.n_ego, xt.shape[0]))[0]
 
     def to_global(self, x_rel, x_ego) -> np.ndarray:
         """The inverse map m⁻¹(ξ_rel, ξ_ego): relative states to global target states.
@@ -239,7 +240,7 @@ class RelativeModel:
         ----------
         x_rel : array_like, shape (N, n)
             Relative states.
-        x_ego : array_like, shape (N, n_ego)
+        x_ego : array_like, shape (N, n_ego) or (n_ego,)
             The ego's global states.
 
         Returns
@@ -253,7 +254,7 @@ class RelativeModel:
             For a wrong shape or a non-finite entry.
         """
         xr = check.batch("x_rel", x_rel, self.n)
-        return self.kernels.to_global(xr, check.batch("x_ego", x_ego, self.n_ego, xr.shape[0]))[0]
+        return self.kernels.to_global(xr, check.ego_rows("x_ego", x_ego, self.n_ego, xr.shape[0]))[0]
 
     def index(self, name: str) -> int:
         """Position of the relative state component *name*."""

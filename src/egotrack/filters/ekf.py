@@ -214,14 +214,7 @@ def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True
         return check.batch(xn, x_ego.x, n_ego, n), check.covariance(pn, x_ego.P, n_ego, n)
     if x_ego is None or (P_ego is None and need_covariance):
         raise InputError(f"a relative model needs the ego estimate: {xn} and {pn} (or a Gaussian in {xn})")
-    if np.shape(x_ego) == (n_ego,):  # one ego for every track (as P_ego may be one for all): a read-only view
-        row = check.numbers(xn, x_ego)
-        if not np.isfinite(row).all():
-            i = int(np.flatnonzero(~np.isfinite(row))[0])
-            raise InputError(f"{xn}: non-finite entry {row[i]} at index {i} of the ego state (one for every track)")
-        xe = np.broadcast_to(row[None], (n, n_ego))
-    else:  # (a (1, n_ego) for N > 1 tracks stays an error: a per-track array with rows missing)
-        xe = check.batch(xn, x_ego, n_ego, n)
+    xe = check.ego_rows(xn, x_ego, n_ego, n)  # (N, n_ego), or one (n_ego,) for every track, as P_ego may be
     return xe, None if P_ego is None else check.covariance(pn, P_ego, n_ego, n)
 
 
