@@ -369,6 +369,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _discard_stdout() -> None:
+    """Standard output to the null device: what is left in its buffer would fail again at exit."""
+    with contextlib.suppress(OSError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -380,14 +386,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"egotrack: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # the reader went away (egotrack ... | head): nothing more to say
-        with contextlib.suppress(OSError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _discard_stdout()
         return 1
     except OSError as exc:  # (after egotrack's own, some of which are OSErrors) a write refused: a full device
         print(f"egotrack: error: {exc.strerror or exc}{f': {exc.filename}' if exc.filename else ''}",
               file=sys.stderr)
-        with contextlib.suppress(OSError):  # (what is left in stdout's buffer would fail again at exit)
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _discard_stdout()
         return 1
     except KeyboardInterrupt:  # Ctrl-C: a message, not a traceback; 130 = 128 + SIGINT, as shells do
         return _interrupted()

@@ -268,30 +268,17 @@ def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.nd
     return arr
 
 
-def _one_for_every_track(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.ndarray | None:
-    """*value* as a ``(K, *entry)`` array where it holds one entry per step for every track (an
-    ego estimate: one ego, many targets), else None."""
-    shape = shape_of(value)
-    if shape != (k, *entry) or len(shape) == 0:
-        return None
-    try:
-        return np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
-
-
 def batch_per_step(name: str, value, width: int, k: int, n: int, *, one_for_all: bool = False) -> np.ndarray:
     """A ``(K, N, width)`` float array, one row per step and track, finite; a fault is named by
     its step and track. With *one_for_all* also ``(K, width)``, one row per step for every track,
     which comes back as a read-only broadcast view (the ego estimate: the kernels read its one
     row in place for every track)."""
-    if one_for_all and (per := _one_for_every_track(name, value, k, n, (width,))) is not None and n != 1:
+    if one_for_all and shape_of(value) == (k, width):
+        per = numbers(name, value)
         if not np.all(np.isfinite(per)):
             bad = tuple(int(i) for i in np.argwhere(~np.isfinite(per))[0])
             raise InputError(f"{name}: non-finite entry {per[bad]} at step {bad[0]} (for every track)")
         return np.broadcast_to(per[:, None], (k, n, width))
-    if one_for_all and shape_of(value) == (k, width):  # n == 1: the same as one row per track
-        value = np.asarray(value, dtype=float)[:, None]
     arr = _per_step(name, value, k, n, (width,))
     if not np.all(np.isfinite(arr)):
         bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
@@ -304,12 +291,13 @@ def covariance_per_step(name: str, value, dim: int, k: int, n: int, *, one_for_a
     :func:`covariance` checks them (in one pass over all K·N); a fault is named by its step and track.
     With *one_for_all* also ``(K, dim, dim)``, one per step for every track, or ``(dim, dim)`` for
     every step and track, each checked once and returned as a read-only broadcast view."""
-    if one_for_all and shape_of(value) in ((k, dim, dim), (dim, dim)):
-        per = np.asarray(value, dtype=float).reshape(-1, dim, dim)
-        where = (lambda i: f"at step {i} (for every track)") if per.shape[0] == k and np.ndim(value) == 3 else \
-            (lambda i: "(for every step and track)")
-        per = covariance(name, per, dim, per.shape[0], where=where)
-        return np.broadcast_to(np.broadcast_to(per, (k, dim, dim))[:, None], (k, n, dim, dim))
+    shape = shape_of(value) if one_for_all else None
+    if shape == (k, dim, dim):  # one per step for every track
+        per = covariance(name, numbers(name, value), dim, k, where=lambda i: f"at step {i} (for every track)")
+        return np.broadcast_to(per[:, None], (k, n, dim, dim))
+    if shape == (dim, dim):  # one for every step and track
+        one = covariance(name, numbers(name, value)[None], dim, 1, where=lambda _: "(for every step and track)")
+        return np.broadcast_to(one, (k, n, dim, dim))
     arr = _per_step(name, value, k, n, (dim, dim))
     flat = covariance(name, arr.reshape(k * n, dim, dim), dim, k * n,
                       where=lambda i: f"at step {i // n}, track {i % n}")

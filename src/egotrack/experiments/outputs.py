@@ -135,6 +135,23 @@ def _conflicts(out: Path, family: str, names: Iterable[str]) -> str | None:
 WRITER_LOCK = ".writer.lock"
 
 
+def _locked(path: Path, flags: int) -> int | None:
+    """A descriptor of *path* (opened with *flags*) that holds its exclusive ``flock``, or None
+    where it cannot be opened or locked now (held by another; no ``fcntl``; no locks there)."""
+    if fcntl is None:
+        return None
+    try:
+        fd = os.open(path, flags, 0o600)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
 def _hold_writer_lock(folder: Path) -> int | None:
     """Lock *folder* as its writer's: an exclusive ``flock`` on a new file, renamed to
     ``WRITER_LOCK`` once held (the lock stays with the file), so that no other process finds the
@@ -142,37 +159,21 @@ def _hold_writer_lock(folder: Path) -> int | None:
     descriptor, held until closed (the kernel lets go of it when the process ends, however it
     ends), or None where no lock can be had (no ``fcntl``; a file system without locks): then
     the folder is never taken for an orphan."""
-    if fcntl is None:
-        return None
     fresh = folder / (WRITER_LOCK + ".new")
-    try:
-        fd = os.open(fresh, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        os.replace(fresh, folder / WRITER_LOCK)
-    except OSError:
-        os.close(fd)
-        return None
+    fd = _locked(fresh, os.O_RDWR | os.O_CREAT | os.O_EXCL)
+    if fd is not None:
+        try:
+            os.replace(fresh, folder / WRITER_LOCK)
+        except OSError:
+            os.close(fd)
+            return None
     return fd
 
 
 def _take_writer_lock(folder: Path) -> int | None:
     """The lock of *folder*'s ``WRITER_LOCK`` where its writer has ended (nobody holds it), else
     None (a live writer; no lock file; no ``fcntl``)."""
-    if fcntl is None:
-        return None
-    try:
-        fd = os.open(folder / WRITER_LOCK, os.O_RDWR)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        return None
-    return fd
+    return _locked(folder / WRITER_LOCK, os.O_RDWR)
 
 
 def _remove_orphans(out: Path) -> None:

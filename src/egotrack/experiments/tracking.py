@@ -43,7 +43,7 @@ from ..analysis.multitarget import clear_mot_hota, gospa, identity_switches, osp
 from ..errors import EgotrackError
 from ..filters import run_filter
 from ..recordings import Recording
-from ..simulation.detections import simulate_scan
+from ..simulation.detections import DetectionSettings, simulate_scan
 from ..simulation.scenes import Scene, recording_scenes, synthetic_recording
 from ..tracking import Initiator, ScanResult, Tracker
 from .config import TrackingConfig
@@ -78,6 +78,13 @@ class PreparedScene:
     ego_nis: dict = field(default_factory=dict)
     position_std_m: float | None = None  # real detections: the noise the trackers assume
     position_std_source: str | None = None  # real detections: "estimated" (from the recording) or "configured"
+
+    def detection_settings(self, cfg: TrackingConfig) -> DetectionSettings:
+        """*cfg*'s detection settings with the noise every tracker of this scene assumes (on real
+        detections its ``position_std_m``; egotrack's and Stone Soup's trackers alike)."""
+        if self.position_std_m is None:
+            return cfg.detections
+        return cfg.detections.replace(position_std_m=self.position_std_m)
 
 
 @dataclass(frozen=True)
@@ -162,9 +169,7 @@ def tracker_config(cfg: TrackingConfig, association: str, real_detections: bool)
 def run_egotrack(prepared: PreparedScene, cfg: TrackingConfig, association: str,
                  progress: Callable[[int, int], None] | None = None) -> TrackerRun:
     """egotrack's tracker (*association* gnn or jpda) on a prepared scene."""
-    det = cfg.detections if prepared.position_std_m is None else \
-        cfg.detections.replace(position_std_m=prepared.position_std_m)
-    m, ekf, sensor = tracking_filter(cfg.model, cfg.variant, NOISE, det)
+    m, ekf, sensor = tracking_filter(cfg.model, cfg.variant, NOISE, prepared.detection_settings(cfg))
     tcfg = tracker_config(cfg, association, not prepared.scene.ground_truth)
     def make() -> Tracker:
         return Tracker(ekf, sensor, Initiator(m, sensor, tcfg.initiation), tcfg, coverage=cfg.detections.field_of_view)
@@ -296,10 +301,10 @@ class TrackingResult:
         return clear_mot_hota(gi, gp, ti, tp, self.config.gospa_cutoff_m)
 
     def used_detection_settings(self) -> dict:
-        """What the trackers assumed of the detections: on simulated ones the simulator's P_D,
-        clutter and σ; on real ones (comma2k19's radar) the tracker's own P_D and clutter density
-        and the σ estimated from the recording (the simulator's values had been reported there,
-        though unused; review)."""
+        """The simulator's P_D and clutter (None on real detections), and what the trackers
+        assumed: P_D, clutter density, and σ, which on real ones (comma2k19's radar) is estimated
+        from the recording or configured (``position_std_source``). The simulator's values had
+        been reported on real detections, though unused (review)."""
         d, real = self.config.detections, not self.ground_truth
         t = tracker_config(self.config, "gnn", real)
         stds = sorted({p.position_std_m for p in self.prepared if p.position_std_m is not None})

@@ -87,8 +87,7 @@ def run_stonesoup(prepared: PreparedScene, cfg: TrackingConfig, name: str) -> Tr
     from stonesoup.types.detection import Detection
     from stonesoup.types.state import GaussianState
 
-    if prepared.position_std_m is not None:  # real detections: the noise egotrack's trackers assume too
-        cfg = cfg.replace(detections=cfg.detections.replace(position_std_m=prepared.position_std_m))
+    cfg = cfg.replace(detections=prepared.detection_settings(cfg))  # (real detections: egotrack's sigma)
     predictor, updater, measurement, prior, pos, ego = _components(cfg, name)
     scene = prepared.scene
     stamps = [_EPOCH + datetime.timedelta(seconds=float(t - scene.t[0])) for t in scene.t]

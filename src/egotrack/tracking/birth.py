@@ -88,8 +88,7 @@ def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float, *,
     if compiled:
         from .compiled import greedy_pairs
 
-        return greedy_pairs(idx.astype(np.intp), cur.astype(np.intp), np.ascontiguousarray(dist, dtype=float),
-                            previous.shape[0], current.shape[0])
+        return greedy_pairs(idx, cur, dist, previous.shape[0], current.shape[0])  # (intp, float64, contiguous)
     used_prev, used_cur = set(), set()
     out_p, out_c = [], []
     for j in np.argsort(dist, kind="stable"):

@@ -301,7 +301,7 @@ class Tracker:
             if not np.isfinite(x_ego).all():
                 raise InputError(f"x_ego: non-finite entry in the scan's ego state {x_ego.ravel().tolist()}; "
                                  "the scan was rejected")
-            x_ego = x_ego.reshape(n_ego).copy()
+            x_ego = x_ego.reshape(n_ego)  # (numbers made it a copy)
         elif n_ego:
             raise InputError(f"x_ego: the filter needs the ego estimate ({n_ego} components) with every scan")
         if P_ego is not None:
