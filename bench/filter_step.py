@@ -48,10 +48,16 @@ the result objects. The memory lines compare the kernel's bytes per track-step w
 bandwidths timed among the cases: main memory (a 200 MB copy), and for N >= 1000 a copy of the
 step's own bytes, the ceiling that applies where the step's working set stays in cache (it does
 at N = 10⁴: 7.8 MB within a 32 MB L3; a copy of that size ran 3-4x faster than main memory, found
-by review). ``first_call_compile_s`` and ``cached_load_s`` are measured in fresh processes: as on
-a fresh install (egotrack's cache folder and numba's cache of the package's compiled functions
-empty), then with both warm. A sanity check prints the largest difference of F and Q against
-egotrack's, and of the final means and covariances of every method against egotrack; where any
+by review). NumPy's own limit (``numpy_limit``): at N = 1000 an ndarray subclass counts the
+NumPy calls and element operations (every ufunc and ``where``; output elements) of one step of
+the NumPy backend's kernel and of the hand-written steps, and ``np.add`` is timed on a (1000,)
+row and on a (36, 1000) block among the cases; the block's time per element times a step's
+element operations is the fastest any NumPy code making those operations could run, were a call
+free (the *ceiling* column, against FilterPy). ``first_call_compile_s`` and ``cached_load_s``
+are measured in fresh processes: as on a fresh install (egotrack's cache folder and numba's
+cache of the package's compiled functions empty), then with both warm. A sanity check prints the
+largest difference of F and Q against egotrack's, and of the final means and covariances of
+every method against egotrack; where any
 exceeds ``AGREEMENT_RTOL`` of the largest value the script says so and exits with status 1.
 
 Timing: ``time.perf_counter``; each sample runs a method enough times to last a minimum time;
@@ -76,6 +82,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
+from typing import ClassVar
 
 import filterpy
 import numpy as np
@@ -269,16 +276,18 @@ def run_numpy_batched(data: Data, n: int, k: int) -> tuple[np.ndarray, np.ndarra
     return x, P
 
 
-def run_numpy_soa(data: Data, n: int, k: int, joseph: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def run_numpy_soa(data: Data, n: int, k: int, joseph: bool = True, blocks=np.ascontiguousarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """The step hand-written on structure-of-arrays blocks, x (6, n) and P (6, 6, n), with F's
     2×2-block structure (F = [[I, dt I, dt²/2 I], [0, I, dt I], [0, 0, I]]) and H = [I 0 0] used
-    block by block; *joseph*: the Joseph form plus NIS and log-likelihood, else P − K H P only."""
+    block by block; *joseph*: the Joseph form plus NIS and log-likelihood, else P − K H P only.
+    *blocks* makes the contiguous blocks of the inputs (:func:`numpy_work` counts through it)."""
     dt, l1 = DT, DT * DT / 2
     Q = wnj_matrices(DT)[2][:, :, None]
     r00, r01, r11 = R_POS[0, 0], R_POS[0, 1], R_POS[1, 1]
-    x = np.ascontiguousarray(data.x0[:n].T)
-    P = np.ascontiguousarray(np.moveaxis(data.P0[:n], 0, -1))
-    z = np.ascontiguousarray(np.swapaxes(data.z[:, :n], 1, 2))  # (K + 1, 2, n)
+    x = blocks(data.x0[:n].T)
+    P = blocks(np.moveaxis(data.P0[:n], 0, -1))
+    z = blocks(np.swapaxes(data.z[:, :n], 1, 2))  # (K + 1, 2, n)
     FP, Pm, xm = np.empty_like(P), np.empty_like(P), np.empty_like(x)
     for j in range(1, k + 1):
         FP[0:2] = P[0:2] + dt * P[2:4] + l1 * P[4:6]  # F P, row blocks
@@ -450,6 +459,103 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
             "result": Case("result objects (x, P read-only; Update)", result, n)}
 
 
+# --- NumPy's own limit: how many element operations a step makes, and at what cost --------------
+
+
+class _Counted(np.ndarray):
+    """An array that tallies the NumPy work done on it: each ufunc call (and ``numpy.where``) as
+    one call, and its output's elements as element operations; what it hands back counts on."""
+
+    tally: ClassVar[dict[str, int]] = {"calls": 0, "elements": 0}
+
+    @staticmethod
+    def _plain(a):
+        if isinstance(a, _Counted):
+            return a.view(np.ndarray)
+        if isinstance(a, (list, tuple)):
+            return type(a)(_Counted._plain(b) for b in a)
+        return a
+
+    @classmethod
+    def _counted(cls, result):
+        if isinstance(result, np.ndarray):
+            cls.tally["calls"] += 1
+            cls.tally["elements"] += result.size
+            return result.view(cls)
+        return result
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        kwargs = {key: self._plain(v) for key, v in kwargs.items()}
+        return self._counted(getattr(ufunc, method)(*self._plain(inputs), **kwargs))
+
+    def __array_function__(self, func, types, args, kwargs):
+        result = func(*self._plain(args), **{key: self._plain(v) for key, v in kwargs.items()})
+        if func is np.where:
+            return self._counted(result)
+        return result.view(_Counted) if isinstance(result, np.ndarray) else result
+
+
+def counted(a):
+    """*a* as a :class:`_Counted` view (anything else unchanged)."""
+    return a.view(_Counted) if isinstance(a, np.ndarray) else a
+
+
+def numpy_work(fn, n: int) -> dict:
+    """NumPy calls and element operations per track-step of one call of *fn* (which runs one step
+    of n tracks on counted inputs). Index copies and output writes are not counted: the figure is
+    the arithmetic a step makes NumPy do."""
+    _Counted.tally.update(calls=0, elements=0)
+    fn()
+    return {"calls_per_step": _Counted.tally["calls"], "element_ops_per_track_step": _Counted.tally["elements"] / n}
+
+
+def numpy_work_cases(ekf_np, sensor, data: Data, n: int) -> dict[str, dict]:
+    """:func:`numpy_work` of the NumPy backend's fused kernel (called as ``ekf.step`` calls it) and
+    of the hand-written structure-of-arrays steps, one step of n tracks each."""
+    state = ekf_np.step(Gaussian(data.x0[:n].copy(), data.P0[:n].copy()), DT, data.z[1, :n], sensor).state
+    fn = ekf_np._pair_kernels(sensor, False)["step"]
+    tracks = ekf_np._all_tracks(n)
+    args = [*ekf_np._time_inputs(state, ekf_np._steps(DT, n), None, None),
+            *ekf_np._measurement_inputs(sensor, data.z[2, :n].copy(), tracks.floats, None, None)]
+    outs = (np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n),
+            np.empty(n), np.empty(n))
+
+    def blocks(a):
+        return counted(np.ascontiguousarray(a))
+
+    return {"numpy_backend": numpy_work(lambda: fn(*map(counted, args), *outs), n),
+            "numpy_soa": numpy_work(lambda: run_numpy_soa(data, n, 1, True, blocks), n),
+            "numpy_soa_simple": numpy_work(lambda: run_numpy_soa(data, n, 1, False, blocks), n)}
+
+
+#: Rows of the block whose elementwise throughput sets the NumPy ceiling (the hand-written
+#: step's blocks are (2, 6, N) and (6, 6, N)).
+BLOCK_ROWS = 36
+
+
+def elementwise_cases(n: int) -> dict[str, Case]:
+    """``np.add(a, b, out=c)`` on one (n,) row and on a (BLOCK_ROWS, n) block; units: elements."""
+    cases = {}
+    for key, shape in (("row", (n,)), ("block", (BLOCK_ROWS, n))):
+        a, b = np.ones(shape), np.ones(shape)
+        c = np.empty(shape)
+        cases[key] = Case(f"np.add, {shape}", functools.partial(np.add, a, b, out=c), a.size)
+    return cases
+
+
+def numpy_limit(cases: dict, work: dict, n: int, fp_rate: float) -> dict:
+    """Per step form: the rate NumPy could at best give its element operations (at the block's
+    measured throughput, as if no call cost anything) and at the (n,) row's, against FilterPy."""
+    per_element = {key: cases["elementwise", key].best() / cases["elementwise", key].units for key in ("row", "block")}
+    out = {"n": n, "block_rows": BLOCK_ROWS, "s_per_element": per_element, "steps": {}}
+    for key, w in work.items():
+        best = 1.0 / (w["element_ops_per_track_step"] * per_element["block"])
+        rows = 1.0 / (w["element_ops_per_track_step"] * per_element["row"])
+        out["steps"][key] = {**w, "ceiling_track_steps_per_s": best, "ceiling_speedup_vs_filterpy": best / fp_rate,
+                             "row_rate_track_steps_per_s": rows, "row_rate_speedup_vs_filterpy": rows / fp_rate}
+    return out
+
+
 #: The copy that measures main memory: 200 MB read and written, far beyond any cache.
 DRAM_COPY_BYTES = 200_000_000
 
@@ -613,6 +719,10 @@ def bench(settings: Settings) -> dict:
     parts_at = [n for n in (1, 10_000) if n in settings.sizes]
     for key, n_bytes in copy_sizes(settings.sizes).items():
         cases["copy", key] = copy_case(key, n_bytes)
+    n_work = 1000 if 1000 in settings.sizes else n_max  # the NumPy backend's aim is at N = 1000
+    work = numpy_work_cases(ekf_np, sensor, data, n_work)
+    for key, case in elementwise_cases(n_work).items():
+        cases["elementwise", key] = case
     for n in parts_at:
         for key, case in breakdown(ekf, sensor, data, n).items():
             cases["part", n, key] = case
@@ -665,6 +775,7 @@ def bench(settings: Settings) -> dict:
                                         for n in settings.sizes},
         "breakdown": parts,
         "memory": memory,
+        "numpy_limit": numpy_limit(cases, work, n_work, fp_rate),
         **compile_times(),
         "matrices_max_abs_diff_vs_egotrack": matrices,
         "final_estimates_max_abs_diff_vs_egotrack": agreement,
@@ -754,6 +865,23 @@ def report(res: dict, settings: Settings) -> None:
         print(f"  N = {n:>6}: {int(n) * mem['bytes_per_track_step'] / 1e6:5.2f} MB per step, copied at {bw / 1e9:5.1f} "
               f"GB/s -> ceiling {fmt_rate(bw / mem['bytes_per_track_step'])}, egotrack's step reaches "
               f"{mem['fraction_of_working_set_ceiling'][n]:.0%} of it")
+    lim = res["numpy_limit"]
+    per = lim["s_per_element"]
+    print(f"\nNumPy's own limit at N = {lim['n']}: element operations per track-step counted in one step (an "
+          f"ndarray subclass tallies every ufunc and where), np.add timed in this run at {per['row'] * 1e9:.2f} ns "
+          f"per element on ({lim['n']},) rows and {per['block'] * 1e9:.2f} ns on a ({lim['block_rows']}, {lim['n']}) "
+          "block; "
+          "the ceiling is the block rate with no cost per call:")
+    print(f"  {'step':<34}{'NumPy calls':>12}{'element ops':>13}{'at row rate':>13}{'ceiling':>11}{'measured':>10}")
+    measured = {"numpy_backend": res["numpy_backend_speedup_vs_filterpy"].get(str(lim["n"])),
+                "numpy_soa": res["sizes"][str(lim["n"])]["numpy_soa_speedup_vs_filterpy"],
+                "numpy_soa_simple": res["sizes"][str(lim["n"])]["numpy_soa_simple_speedup_vs_filterpy"]}
+    names = {"numpy_backend": "egotrack numpy backend", "numpy_soa": "hand-written SoA (Joseph, NIS)",
+             "numpy_soa_simple": "hand-written SoA simple form"}
+    for key, w in lim["steps"].items():
+        print(f"  {names[key]:<34}{w['calls_per_step']:>12}{w['element_ops_per_track_step']:>13.0f}"
+              f"{w['row_rate_speedup_vs_filterpy']:>12.1f}x{w['ceiling_speedup_vs_filterpy']:>10.1f}x"
+              f"{measured[key]:>9.1f}x")
     print(f"compilation: first call in a fresh process as on a fresh install (egotrack's and numba's caches empty) "
           f"{res['first_call_compile_s']:.2f} s (IR, code, numba), with both warm {res['cached_load_s']:.3f} s, with "
           f"only egotrack's folder empty (the kernels alone) {res['first_call_compile_kernels_only_s']:.2f} s; the "
