@@ -57,8 +57,8 @@ free (the *ceiling* column, against FilterPy). ``first_call_compile_s`` and ``ca
 are measured in fresh processes: as on a fresh install (egotrack's cache folder and numba's
 cache of the package's compiled functions empty), then with both warm. A sanity check prints the
 largest difference of F and Q against egotrack's, and of the final means and covariances of
-every method against egotrack; where any
-exceeds ``AGREEMENT_RTOL`` of the largest value the script says so and exits with status 1.
+every method against egotrack; where any exceeds ``AGREEMENT_RTOL`` of the largest value the
+script says so and exits with status 1.
 
 Timing: ``time.perf_counter``; each sample runs a method enough times to last a minimum time;
 the methods are interleaved within each repeat and the *best* sample of the repeats is reported
