@@ -457,14 +457,32 @@ def test_conversion_jacobians_match_finite_differences(pair):
             assert np.allclose(jac[:, :, i], fd, rtol=1e-6, atol=1e-6), (pair, arg, i)
 
 
+def _fd_hessians(conv, x, xe, h=1e-5):
+    """d²(x_T)_k/dz², z = (x_S, x_ego), per track (N, n_target, q, q): central differences of the
+    conversion's Jacobians (themselves held to finite differences of the map above)."""
+    n_s = x.shape[1]
+    q = n_s + xe.shape[1]
+    H = np.empty((x.shape[0], conv.n_target, q, q))
+    for i in range(q):
+        step = np.zeros(q)
+        step[i] = h
+        plus = conv.jacobians(x + step[:n_s], xe + step[n_s:])
+        minus = conv.jacobians(x - step[:n_s], xe - step[n_s:])
+        H[:, :, :, i] = (np.concatenate(plus, axis=2) - np.concatenate(minus, axis=2)) / (2 * h)
+    return (H + np.swapaxes(H, 2, 3)) / 2
+
+
+@pytest.mark.parametrize("order", [1, 2])
 @pytest.mark.parametrize("pair", ["BC", "CB", "AC", "CA"])
-def test_conversion_moments_kernel_is_the_first_order_formula(pair):
+def test_conversion_moments_kernel_is_the_formula_of_its_order(pair, order):
     """The one-kernel moments (the IMM's hot path) against J P Jᵀ + J_ego P_ego J_egoᵀ and P Jᵀ
-    from the conversion's Jacobians (checked against finite differences above), per track."""
+    from the conversion's Jacobians (checked against finite differences above), per track, and
+    to second order ½ tr(H_k P_z) and ½ tr(H_k P_z H_l P_z) with the Hessians over z = (x, x_ego)
+    taken by finite differences of those Jacobians."""
     rng = np.random.default_rng(5)
     xb, xe = random_states(rng, 7)
     src, dst = (et.relative_model(m) for m in pair)
-    conv = state_conversion(src, dst)
+    conv = state_conversion(src, dst, order)
     x = xb if pair[0] != "C" else state_conversion(et.relative_model("B"), src).convert(xb, xe)
     L = rng.standard_normal((7, 6, 6)) * 0.03  # small enough that nothing is reset to its prior
     P = L @ np.swapaxes(L, 1, 2) + 1e-3 * np.eye(6)
@@ -472,38 +490,123 @@ def test_conversion_moments_kernel_is_the_first_order_formula(pair):
     J, Je = conv.jacobians(x, xe)
     y, Py, C = conv.moments(x, P, xe, Pe, cross=True)
     want = J @ P @ np.swapaxes(J, 1, 2) + (Je @ Pe @ np.swapaxes(Je, 1, 2) if conv.needs_ego else 0.0)
+    want_mean, tol = conv.convert(x, xe), 1e-12
+    if order == 2:
+        Pz = np.zeros((7, 12, 12))
+        Pz[:, :6, :6] = P
+        if conv.needs_ego:
+            Pz[:, 6:, 6:] = Pe
+        HP = _fd_hessians(conv, x, xe) @ Pz[:, None]
+        want_mean = want_mean + 0.5 * np.trace(HP, axis1=2, axis2=3)
+        want = want + 0.5 * np.einsum("nkac,nlca->nkl", HP, HP)
+        tol = 1e-7  # the differences' error
+        for i in dst.angle_indices:
+            want_mean[:, i] = wrap_angle(want_mean[:, i])
     # the components the conversion cannot determine here are reset to their prior, as the formula's would be
-    want_y, want, reset = reset_to_prior(conv.convert(x, xe), (want + np.swapaxes(want, 1, 2)) / 2, conv._cap,
-                                         conv._prior)
-    assert np.allclose(y, want_y, rtol=1e-13, atol=1e-13)
+    want_y, want, reset = reset_to_prior(want_mean, (want + np.swapaxes(want, 1, 2)) / 2, conv._cap, conv._prior)
+    assert np.allclose(y, want_y, rtol=max(tol, 1e-13), atol=max(tol, 1e-13))
     assert np.array_equal(Py, np.swapaxes(Py, 1, 2))  # symmetric by construction
-    assert np.allclose(Py, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    assert np.allclose(Py, want, rtol=tol, atol=tol * np.abs(want).max())
     assert np.allclose(C, np.where(reset[:, None, :], 0.0, P @ np.swapaxes(J, 1, 2)), rtol=1e-12, atol=1e-12)
     assert conv.needs_ego == (pair[0] == "A" or pair[1] == "A")
     if conv.needs_ego:  # the ego's covariance enters; without one the kernel gets zeros
         assert not np.allclose(conv.moments(x, P, xe, None)[1], Py)
+    if order == 2 and not reset.all():  # the second-order terms are there (not a first-order kernel)
+        first = state_conversion(src, dst, 1).moments(x, P, xe, Pe)
+        assert not np.allclose(first[1], Py, rtol=1e-9, atol=0)
 
 
-def test_first_order_conversion_against_a_monte_carlo_of_the_map():
-    """B -> C at 15 m/s with a velocity known to 0.3 m/s: the linearised moments agree with the
-    sample moments of 200 000 exactly converted draws (the first-order error, O(sigma^2 / v^2),
-    is far below the tolerances here); docs/imm.md shows where it stops agreeing."""
+def _monte_carlo(conv, x, xe, P, n, rng):
+    """Sample mean and covariance of *n* exactly converted draws of N(x, P), with their standard
+    errors."""
+    draws = conv.convert(x + rng.normal(size=(n, x.shape[1])) @ np.linalg.cholesky(P).T, np.repeat(xe, n, axis=0))
+    mc_mean, mc_cov = draws.mean(axis=0), np.cov(draws.T)
+    sd = np.sqrt(np.diag(mc_cov))
+    return mc_mean, mc_cov, sd / np.sqrt(n), np.sqrt((np.outer(sd, sd) ** 2 + mc_cov**2) / n)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_conversion_against_a_monte_carlo_of_the_map(order):
+    """B -> C at 15 m/s with a velocity known to 0.3 m/s: the moments of either order agree with
+    the sample moments of 200 000 exactly converted draws (the first-order error, O(sigma^2 /
+    v^2), is far below the tolerances here); docs/imm.md shows where they stop agreeing."""
     rng = np.random.default_rng(8)
-    B, C = et.relative_model("B"), et.relative_model("C")
-    conv = state_conversion(B, C)
+    conv = state_conversion(et.relative_model("B"), et.relative_model("C"), order)
     x = np.array([[25.0, 3.0, 12.0, 9.0, 0.5, -0.3]])
     xe = np.array([[0.0, 0.0, 0.4, 0.05, 14.0, 0.2]])
     P = np.diag([0.5, 0.5, 0.3, 0.3, 0.2, 0.2]) ** 2
     g = conv.gaussian(Gaussian(x, P[None]), xe)
-    n = 200_000
-    draws = conv.convert(x + rng.normal(size=(n, 6)) @ np.linalg.cholesky(P).T, np.repeat(xe, n, axis=0))
-    mc_mean, mc_cov = draws.mean(axis=0), np.cov(draws.T)
+    mc_mean, mc_cov, se_mean, se_cov = _monte_carlo(conv, x, xe, P, 200_000, rng)
     sd = np.sqrt(np.diag(mc_cov))
-    se_mean = sd / np.sqrt(n)
-    se_cov = np.sqrt((np.outer(sd, sd) ** 2 + mc_cov**2) / n)  # standard error of a sample covariance
     # the first-order map misses O(sigma^2 / v^2) of the moments: 1 % of each standard deviation here
     assert np.all(np.abs(g.x[0] - mc_mean) < 5 * se_mean + 0.01 * sd)
     assert np.all(np.abs(g.P[0] - mc_cov) < 5 * se_cov + 0.01 * np.outer(sd, sd))
+
+
+def test_second_order_conversion_is_closer_to_the_monte_carlo_where_the_speed_is_low():
+    """B -> C at 1 m/s with the velocity known to 0.3 m/s (sigma_v / v = 0.3, where docs/imm.md
+    finds the first order 25 % short on the yaw rate's spread): the second-order mean of the
+    speed and the spreads of heading and yaw rate are nearer the Monte Carlo's than the first
+    order's, and the speed's mean within the sampling error."""
+    rng = np.random.default_rng(9)
+    B, C = et.relative_model("B"), et.relative_model("C")
+    x = np.array([[25.0, 3.0, 0.8, 0.6, 0.5, -0.3]])
+    xe = np.array([[0.0, 0.0, 0.4, 0.05, 14.0, 0.2]])
+    P = np.diag([0.5, 0.5, 0.3, 0.3, 0.2, 0.2]) ** 2
+    first, second = (state_conversion(B, C, k).gaussian(Gaussian(x, P[None]), xe) for k in (1, 2))
+    mc_mean, mc_cov, se_mean, _ = _monte_carlo(state_conversion(B, C), x, xe, P, 200_000, rng)
+    v, psi, psi_dot = 4, 2, 3
+    assert abs(second.x[0, v] - mc_mean[v]) < 5 * se_mean[v] < abs(first.x[0, v] - mc_mean[v])
+    for i in (psi, psi_dot):
+        mc_sd = np.sqrt(mc_cov[i, i])
+        assert abs(np.sqrt(second.P[0, i, i]) - mc_sd) < abs(np.sqrt(first.P[0, i, i]) - mc_sd)
+
+
+def test_second_order_conversion_gives_a_still_target_a_velocity_across_its_heading():
+    """C -> B at zero speed: the velocity over ground v (cos psi, sin psi) is flat in psi there,
+    so the first-order covariance of the B velocity has rank one; the second order adds the
+    product's variance P_vv P_psipsi across the heading (closed form for independent v and psi),
+    and the Monte Carlo of the map, sigma_v^2 (1 - exp(-2 sigma_psi^2)) / 2, is near it."""
+    rng = np.random.default_rng(10)
+    B, C = et.relative_model("B"), et.relative_model("C")
+    psi = 0.3
+    x = np.array([[20.0, 1.0, psi, 0.02, 0.0, 0.1]])
+    xe = np.array([[0.0, 0.0, 0.0, 0.0, 8.0, 0.0]])
+    sd = np.array([0.3, 0.3, 0.3, 0.05, 0.5, 0.5])
+    P = np.diag(sd**2)[None]
+    across = np.array([-np.sin(psi), np.cos(psi)])
+    first, second = (state_conversion(C, B, k).gaussian(Gaussian(x, P), xe) for k in (1, 2))
+    assert across @ first.P[0, 2:4, 2:4] @ across == pytest.approx(0.0, abs=1e-15)
+    assert across @ second.P[0, 2:4, 2:4] @ across == pytest.approx(sd[4] ** 2 * sd[2] ** 2, rel=1e-12)
+    _, mc_cov, _, _ = _monte_carlo(state_conversion(C, B), x, xe, P[0], 200_000, rng)
+    exact = sd[4] ** 2 * (1 - np.exp(-2 * sd[2] ** 2)) / 2
+    assert across @ mc_cov[2:4, 2:4] @ across == pytest.approx(exact, rel=0.03)
+    assert np.all(np.linalg.eigvalsh(second.P[0]) > 0)
+
+
+def test_conversion_order_is_checked():
+    B, C = et.relative_model("B"), et.relative_model("C")
+    for bad in (0, 3, 1.5, True, "2"):
+        with pytest.raises(InputError, match="order"):
+            state_conversion(B, C, bad)
+    assert state_conversion(B, C, np.int64(1)).order == 1
+    assert state_conversion(B, C) is state_conversion(B, C, 2)
+    modes = [relative_ekf(C, np.diag([0.3, 4.0, 1.0, 25.0])), relative_ekf(B, np.diag([2.0, 2.0, 1.0, 25.0]))]
+    for bad in (0, 3, None):
+        with pytest.raises(InputError, match="conversion_order"):
+            InteractingMultipleModel(modes, [[0.9, 0.1], [0.1, 0.9]], conversion_order=bad)
+    # a new track from one C estimate at rest: its B mode's velocity has variance across the
+    # heading to second order (none to first)
+    x = np.array([[20.0, 1.0, 0.3, 0.02, 0.0, 0.1]])
+    P = np.diag([0.3, 0.3, 0.3, 0.05, 0.5, 0.5])[None] ** 2
+    xe = np.array([[0.0, 0.0, 0.0, 0.0, 8.0, 0.0]])
+    smallest = {}
+    for k in (1, 2):
+        imm = InteractingMultipleModel(modes, [[0.9, 0.1], [0.1, 0.9]], conversion_order=k)
+        assert imm.conversion(0, 1).order == k
+        smallest[k] = np.linalg.eigvalsh(imm.initial_state(Gaussian(x, P), x_ego=xe).modes[1].P[0, 2:4, 2:4])[0]
+    assert smallest[1] == pytest.approx(0.0, abs=1e-15)
+    assert smallest[2] == pytest.approx(0.5**2 * 0.3**2, rel=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
@@ -555,7 +658,14 @@ def test_conversion_at_zero_speed_resets_the_undefined_heading_to_its_prior():
     y, Py = state_conversion(B, C).moments(slow, np.eye(6)[None], np.array([[0, 0, 0, 0, 10.0, 0]]), None,
                                            reference=ref)
     assert y[0, 2] == ref[0, 2] and Py[0, 2, 2] == unmeasured_sigma("psi_rel") ** 2
-    assert np.isclose(y[0, 4], np.hypot(0.3, 0.2))  # the speed is determined
+    # the speed is determined; known worse than it is large, its second-order mean is nearer the
+    # sample mean of the speed than the first order's |v| and its spread the wider (conservative)
+    y1, P1 = state_conversion(B, C, 1).moments(slow, np.eye(6)[None], np.array([[0, 0, 0, 0, 10.0, 0]]), None,
+                                               reference=ref)
+    assert np.isclose(y1[0, 4], np.hypot(0.3, 0.2))
+    speeds = np.hypot(*(slow[0, 2:4, None] + np.random.default_rng(11).normal(size=(2, 200_000))))
+    assert abs(y[0, 4] - speeds.mean()) < abs(y1[0, 4] - speeds.mean())
+    assert Py[0, 4, 4] > P1[0, 4, 4] > speeds.var()
 
 
 def test_conversion_refuses_what_it_cannot_convert():
@@ -896,9 +1006,11 @@ def test_imm_configuration_is_validated_by_field():
                        ({"initial_probabilities": [0.6, 0.6]}, "imm.initial_probabilities"),
                        ({"models": ["B", "D"]}, r"imm.models\[1\]"),
                        ({"noise_scales": [0.1, -1.0]}, r"imm.noise_scales\[1\]"),
-                       ({"output": 2}, "imm.output"), ({"colour": 1}, "unknown")):
+                       ({"output": 2}, "imm.output"), ({"conversion_order": 3}, "imm.conversion_order"),
+                       ({"colour": 1}, "unknown")):
         with pytest.raises(ConfigError, match=field):
             parse_config({"imm": bad})
+    assert parse_config({"imm": {"conversion_order": 1}}).imm.conversion_order == 1
     same_space = parse_config({"imm": {"models": ["C", "C", "C"], "noise_scales": [0.1, 1, 10], "output": 0,
                                        "markov": [[0.9, 0.05, 0.05]] * 3, "initial_probabilities": [1, 0, 0]}})
     assert same_space.imm.models == ("C", "C", "C")
@@ -921,6 +1033,8 @@ def test_the_study_adds_the_imm_and_changes_nothing_else():
     assert np.isclose(sum(imm["mode_probability_mean"]), 1.0) and imm["modes"] == ["B x0.1", "C x1"]
     assert set(imm["by_kind"]) == {"followed", "oncoming", "crossing"}
     assert np.isfinite(imm["rmse_m"]) and imm["rmse_m"] < 3.0  # 1 m measurement noise, 1 s
+    first = run_study(replace(cfg, imm=replace(cfg.imm, conversion_order=1))).summary()["imm"]
+    assert first["anees"] != imm["anees"]  # the order reaches the study's IMM
 
 
 def test_evaluate_runs_the_imm_on_a_recording():

@@ -156,6 +156,8 @@ class IMMConfig(Settings):
     initial_probabilities: tuple[float, ...] = setting((0.5, 0.5), "mode probabilities of a new track", _numbers)
     output: int = setting(1, "the mode whose state space the IMM's estimate is given in (0-based)", integer(0, 7))
     variant: str = setting("exact", "the modes' transition variant", choice(_VARIANT_NAMES))
+    conversion_order: int = setting(2, "order of the moments of an estimate converted between the modes' state "
+                                       "spaces (docs/imm.md; 1: first order)", integer(1, 2))
 
     def validate(self) -> None:
         m = len(self.models)

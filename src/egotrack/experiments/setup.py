@@ -180,14 +180,16 @@ def imm_filter(cfg, noise: NoiseModel, position_std, *, second_order: bool = Fal
     is :func:`relative_filter` of ``cfg.models[j]`` (variant ``cfg.variant``) with the target
     noise of *noise* scaled by ``cfg.noise_scales[j]``, measured by its own relative position
     sensor (standard deviations *position_std*, m); ``cfg.markov``, ``cfg.initial_probabilities``
-    and ``cfg.output`` as :class:`~egotrack.filters.imm.InteractingMultipleModel` takes them."""
+    ``cfg.output`` and ``cfg.conversion_order`` as
+    :class:`~egotrack.filters.imm.InteractingMultipleModel` takes them."""
     filters, sensors = [], []
     for name, scale in zip(cfg.models, cfg.noise_scales, strict=True):
         _, ekf, sensor = relative_filter(name, cfg.variant, noise.scaled_target(scale), position_std,
                                          second_order=second_order)
         filters.append(ekf)
         sensors.append(sensor)
-    imm = InteractingMultipleModel(filters, cfg.markov, cfg.initial_probabilities, output=cfg.output)
+    imm = InteractingMultipleModel(filters, cfg.markov, cfg.initial_probabilities, output=cfg.output,
+                                   conversion_order=cfg.conversion_order)
     return imm, ModeSensors(tuple(sensors))
 
 

@@ -19,18 +19,30 @@ those kinematics (:func:`state_from_kinematics`):
 Between model B (white-noise jerk, mixed coordinates) and model C (CTRA, mixed CTRA
 coordinates) both directions are exact bijections wherever the speed is not zero: velocity
 and acceleration over ground are (v, psi) and (a, v psi_dot) in polar form. What is
-approximate is the Gaussian: :meth:`StateConversion.gaussian` maps the mean through T and the
-covariance to first order, ``P_T = J P_S J^T + J_ego P_ego J_ego^T``, with the Jacobians
-``J = dx_T/dx_S`` and ``J_ego = dx_T/dx_ego`` derived symbolically from the models'
-``dynamics`` and compiled by :mod:`egotrack.codegen`. The error of that linearisation grows
-with the ratio of the velocity uncertainty to the speed (the heading of a velocity known to
-+-1 m/s at 15 m/s is known to about 0.07 rad, and the linearisation is good; at 0.5 m/s it
-is not), and at zero speed the heading and yaw rate are undefined: a converted component
+approximate is the Gaussian. :meth:`StateConversion.gaussian` gives its moments to second order
+(``order=2``, the default; the Gaussian second-order filter's moments, Bar-Shalom, Li and
+Kirubarajan 2001, 10.3.3): with z = (x_S, x_ego) of covariance blockdiag(P_S, P_ego),
+Jacobians ``J_z = dx_T/dz`` and Hessians ``H_k = d²(x_T)_k/dz²``,
+
+    mean_k  = T_k(z) + ½ tr(H_k P_z),
+    P_T,kl  = (J_z P_z J_zᵀ)_kl + ½ tr(H_k P_z H_l P_z),
+    C       = P_S Jᵀ                      (the cross-covariance; no second-order term for a Gaussian),
+
+exact for a map quadratic in z; ``order=1`` keeps the first-order form
+``P_T = J P_S J^T + J_ego P_ego J_ego^T`` and the mapped mean. The Jacobians and Hessians are
+derived symbolically from the models' ``dynamics`` and compiled by :mod:`egotrack.codegen`.
+The second-order terms matter where the velocity's uncertainty is not small against the speed:
+at zero speed a C estimate converts to a B velocity whose first-order covariance has rank one
+(the direction across the heading gets no variance, v (cos psi, sin psi) being flat in psi
+there), while the second-order term gives it P_vv P_psipsi + P_vpsi², the product's variance.
+The error of either form grows with the ratio of the velocity uncertainty to the speed (the
+heading of a velocity known to +-1 m/s at 15 m/s is known to about 0.07 rad, and both are good;
+at 0.5 m/s neither is), and at zero speed the heading and yaw rate are undefined: a converted component
 whose variance is not finite or exceeds its unmeasured prior
 (:func:`egotrack.defaults.unmeasured_sigma`) is reset to that prior, uncorrelated, with a
 zero mean where the mean is not finite (as two-point initialisation does). The ego's
 uncertainty enters as if independent of the relative state's, as in the filters' input noise
-B P_ego B^T. ``docs/imm.md`` measures the approximation against a Monte Carlo of the map.
+B P_ego B^T. ``docs/imm.md`` measures both orders against a Monte Carlo of the map.
 """
 
 from __future__ import annotations
@@ -122,39 +134,57 @@ def conversion_expression(source: RelativeDynamics, target: RelativeDynamics) ->
     return target.coordinates.forward(target.target, xt_new, ego)
 
 
-def _moments_kernel(source: RelativeDynamics, target: RelativeDynamics, x_new: sp.Matrix) -> Kernel:
-    """The Gaussian through the conversion in one kernel (:meth:`StateConversion.moments`): x_T
-    (angles wrapped), P_T = J P Jᵀ (+ J_ego P_ego J_egoᵀ where the map uses the ego state) and the
-    cross-covariance P Jᵀ, the structural zeros of J expanded away."""
+def _moments_kernel(source: RelativeDynamics, target: RelativeDynamics, x_new: sp.Matrix, order: int) -> Kernel:
+    """The Gaussian through the conversion in one kernel (:meth:`StateConversion.moments`): the
+    mean (angles wrapped), the covariance and the cross-covariance P Jᵀ of the module docstring,
+    to first or second *order*, the structural zeros of J and H expanded away."""
     b = KernelBuilder("moments")
     xs = b.input("xs", "rows", len(source.state))
     P = b.input_matrix(b.input("P", "matrix", len(source.state), symmetric=True))
     xe = b.input("xe", "rows", len(source.ego_state))
+    uses_ego = bool(x_new.free_symbols & set(source.ego_state))  # not between B and C
+    Pe = b.input_matrix(b.input("P_ego", "matrix", len(source.ego_state), symmetric=True)) if uses_ego else None
+    z = [*source.state, *source.ego_state] if uses_ego else list(source.state)
     J, Je = x_new.jacobian(source.state), x_new.jacobian(source.ego_state)
+    hessians = [sp.hessian(e, z) for e in x_new] if order == 2 else []
     rename = dict(zip([*source.state, *source.ego_state], [*xs.symbols, *xe.symbols], strict=True))
-    n = x_new.shape[0]
-    reduced = b.cse([sp.sympify(e).xreplace(rename) for e in (*x_new, *J, *Je)], "c")
-    angles = {i for i, name in enumerate(target.state_names) if is_angle_name(name)}
-    mean = [b.let(Wrap(e) if i in angles else e, "y") for i, e in enumerate(reduced[:n])]
-    J = b.let_matrix(sp.Matrix(n, J.shape[1], reduced[n:n + J.shape[0] * J.shape[1]]), "j")
+    n, ns, ne = x_new.shape[0], len(source.state), len(source.ego_state)
+    reduced = b.cse([sp.sympify(e).xreplace(rename) for e in (*x_new, *J, *Je, *(e for H in hessians for e in H))],
+                    "c")
+    J = b.let_matrix(sp.Matrix(n, ns, reduced[n:n + n * ns]), "j")
     JP = b.let_matrix(J * P, "jp")
     Py = sym_product_of(JP, J)
-    Je = b.let_matrix(sp.Matrix(n, Je.shape[1], reduced[n + J.shape[0] * J.shape[1]:]), "je")
-    if x_new.free_symbols & set(source.ego_state):  # the map uses the ego state (not between B and C)
-        Pe = b.input_matrix(b.input("P_ego", "matrix", Je.shape[1], symmetric=True))
+    if uses_ego:
+        Je = b.let_matrix(sp.Matrix(n, ne, reduced[n + n * ns:n + n * (ns + ne)]), "je")
         Py = Py + sym_product_of(b.let_matrix(Je * Pe, "jep"), Je)
+    mean = list(reduced[:n])
+    if order == 2:  # ½ tr(H_k P_z) and ½ tr(H_k P_z H_l P_z), P_z = blockdiag(P, P_ego)
+        Pz = sp.diag(P, Pe) if uses_ego else P
+        q, start = len(z), n * (1 + ns + ne)
+        H = [b.let_matrix(sp.Matrix(q, q, reduced[start + k * q * q:start + (k + 1) * q * q]), "h", symmetric=True)
+             for k in range(n)]
+        HP = [b.let_matrix(Hk * Pz, "hp") for Hk in H]
+        mean = [mean[k] + sp.Rational(1, 2) * sum((HP[k][a, a] for a in range(q)), sp.S.Zero) for k in range(n)]
+        Py = sp.Matrix(Py)
+        for k in range(n):
+            for m in range(k, n):
+                Py[k, m] += sp.Rational(1, 2) * sum((HP[k][a, c] * HP[m][c, a] for a in range(q) for c in range(q)),
+                                                    sp.S.Zero)
+                Py[m, k] = Py[k, m]
+    angles = {i for i, name in enumerate(target.state_names) if is_angle_name(name)}
+    mean = [b.let(Wrap(e) if i in angles else e, "y") for i, e in enumerate(mean)]
     b.output("y", mean, (n,))
     b.output_matrix("P_y", b.let_matrix(Py, "py", symmetric=True), symmetric=True)
     b.output_matrix("C", JP.T)
     return b.build()
 
 
-def _build(source: RelativeDynamics, target: RelativeDynamics) -> list:
+def _build(source: RelativeDynamics, target: RelativeDynamics, order: int) -> list:
     x_new = conversion_expression(source, target)
     inputs = [("xs", list(source.state)), ("xe", list(source.ego_state))]
     return [kernel("convert", inputs, [("x", x_new), ("J", x_new.jacobian(source.state)),
                                        ("Je", x_new.jacobian(source.ego_state))]),
-            _moments_kernel(source, target, x_new)]
+            _moments_kernel(source, target, x_new, order)]
 
 
 class StateConversion:
@@ -164,11 +194,11 @@ class StateConversion:
     state space (then nothing is computed).
 
     Attributes: ``source``, ``target`` (the RelativeModels), ``n_source``, ``n_target``,
-    ``identity``, ``needs_ego``.
+    ``identity``, ``needs_ego``, ``order`` (of the Gaussian's moments, 1 or 2).
     """
 
-    def __init__(self, source: RelativeModel, target: RelativeModel):
-        self.source, self.target = source, target
+    def __init__(self, source: RelativeModel, target: RelativeModel, order: int = 2):
+        self.source, self.target, self.order = source, target, order
         self.n_source, self.n_target = source.n, target.n
         self.identity = source.state_space == target.state_space
         self._kernel = self._moments = None
@@ -177,12 +207,12 @@ class StateConversion:
         if not self.identity:
             expr = conversion_expression(source.dynamics, target.dynamics)  # cheap: no derivatives
             self.needs_ego = bool(expr.free_symbols & set(source.dynamics.ego_state))
-            text = "\n".join([DERIVATION_VERSION, "conversion", "moments", source.dynamics.definition(),
-                              target.dynamics.definition()])
+            text = "\n".join([DERIVATION_VERSION, "conversion", f"moments of order {order}",
+                              source.dynamics.definition(), target.dynamics.definition()])
             key = "conversion-" + hashlib.sha256(text.encode()).hexdigest()[:20]
             # NumPy semantics in both backends (inf/nan, no exception) where the map is undefined:
             # zero speed into a heading model; such rows are reset to the prior (module docstring).
-            fns = cached_functions(key, lambda: _build(source.dynamics, target.dynamics), ("convert", "moments"))
+            fns = cached_functions(key, lambda: _build(source.dynamics, target.dynamics, order), ("convert", "moments"))
             self._kernel, self._moments = fns["convert"], fns["moments"]
         #: A converted component is reset to its unmeasured prior (``_prior``) where it is not
         #: finite or its variance exceeds ``_cap``: the prior of the components that
@@ -198,7 +228,7 @@ class StateConversion:
         self._reset = _reset.reset if not self.identity and default_backend() == "numba" else reset_to_prior
 
     def __repr__(self) -> str:
-        return f"StateConversion({self.source.name!r} -> {self.target.name!r})"
+        return f"StateConversion({self.source.name!r} -> {self.target.name!r}, order={self.order})"
 
     def apply(self, x: np.ndarray, x_ego: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x_T, J, J_ego) on validated arrays, angles of x_T wrapped; NaN where undefined."""
@@ -227,8 +257,8 @@ class StateConversion:
 
     def moments(self, x: np.ndarray, P: np.ndarray, x_ego: np.ndarray, P_ego: np.ndarray | None, *,
                 cross: bool = False, reference: np.ndarray | None = None):
-        """Mean and first-order covariance in the target space, on validated arrays (the IMM's
-        hot path), with the reset to the unmeasured prior (module docstring). A reset component
+        """Mean and covariance in the target space (to :attr:`order`), on validated arrays (the
+        IMM's hot path), with the reset to the unmeasured prior (module docstring). A reset component
         takes its mean from *reference* (N, n_target) where given (the estimate it is mixed
         with: a component the conversion cannot determine then adds only variance), else keeps
         a finite mean or 0. With ``cross`` also the cross-covariance of the source state with
@@ -264,8 +294,9 @@ class StateConversion:
         Returns
         -------
         Gaussian
-            ``T(x)`` and ``J P J^T (+ J_ego P_ego J_ego^T)``, components beyond their unmeasured
-            prior reset to it.
+            The moments of the module docstring to :attr:`order` (first order: ``T(x)`` and
+            ``J P J^T (+ J_ego P_ego J_ego^T)``), components beyond their unmeasured prior reset
+            to it.
 
         Raises
         ------
@@ -281,18 +312,32 @@ class StateConversion:
         return Gaussian(np.array(y), np.array(Py))
 
 
+#: The orders of the Gaussian's moments a conversion can give (module docstring).
+CONVERSION_ORDERS = (1, 2)
+
+
 @cache
-def _conversion(source: RelativeModel, target: RelativeModel) -> StateConversion:
-    return StateConversion(source, target)
+def _conversion(source: RelativeModel, target: RelativeModel, order: int) -> StateConversion:
+    return StateConversion(source, target, order)
 
 
-def state_conversion(source: RelativeModel, target: RelativeModel) -> StateConversion:
-    """The conversion from *source*'s state space into *target*'s (built once per pair).
+def conversion_order(name: str, order) -> int:
+    """*order* checked: 1 or 2 (an InputError naming *name* otherwise)."""
+    if isinstance(order, bool) or not isinstance(order, int | np.integer) or int(order) not in CONVERSION_ORDERS:
+        raise InputError(f"{name}: the order of a state conversion's moments is 1 or 2, got {order!r}")
+    return int(order)
+
+
+def state_conversion(source: RelativeModel, target: RelativeModel, order: int = 2) -> StateConversion:
+    """The conversion from *source*'s state space into *target*'s (built once per pair and order).
 
     Parameters
     ----------
     source, target : RelativeModel
         Compiled relative models with the same ego model.
+    order : int
+        Of the converted Gaussian's moments: 2 (default) adds the second-order terms of the
+        module docstring to the first-order mean and covariance (1).
 
     Returns
     -------
@@ -303,7 +348,7 @@ def state_conversion(source: RelativeModel, target: RelativeModel) -> StateConve
     Raises
     ------
     InputError
-        If either is not a RelativeModel.
+        If either is not a RelativeModel, or on an order other than 1 or 2.
     ModelError
         If the ego models differ or the target's state is not determined by kinematics.
 
@@ -318,8 +363,8 @@ def state_conversion(source: RelativeModel, target: RelativeModel) -> StateConve
     for name, m in (("source", source), ("target", target)):
         if not isinstance(m, RelativeModel):
             raise InputError(f"{name}: expected a RelativeModel, got {type(m).__name__}")
-    return _conversion(source, target)
+    return _conversion(source, target, conversion_order("order", order))
 
 
-__all__ = ["ANGLE_STD_LIMIT", "HEADING_COMPONENTS", "StateConversion", "conversion_expression", "state_conversion",
-           "state_from_kinematics"]
+__all__ = ["ANGLE_STD_LIMIT", "CONVERSION_ORDERS", "HEADING_COMPONENTS", "StateConversion", "conversion_expression",
+           "conversion_order", "state_conversion", "state_from_kinematics"]

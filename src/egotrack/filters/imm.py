@@ -56,6 +56,7 @@ from ..geometry import angle_mask, wrap_angle
 from ..sensors import Sensor
 from . import _imm_update
 from .conversion import StateConversion, state_conversion
+from .conversion import conversion_order as conversion_order_checked
 from .core import Gaussian, History, Update, frozen, trusted
 from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays, refuse_lone_covariance
 from .mixture import components, heading_symmetry, moment_match
@@ -263,11 +264,15 @@ class InteractingMultipleModel:
         The mode probabilities a new track starts with (default: uniform).
     output : int
         The mode whose state space the combined estimate is given in (default 0).
+    conversion_order : int
+        The order of the moments of an estimate converted between modes' state spaces
+        (:func:`~egotrack.filters.conversion.state_conversion`): 2 (default) or 1.
 
     Raises
     ------
     InputError
-        On a filter that is not a relative-model EKF, or a bad matrix or probability vector.
+        On a filter that is not a relative-model EKF, a bad matrix or probability vector, or a
+        conversion order other than 1 or 2.
     ModelError
         If two modes' state spaces cannot be converted into each other.
 
@@ -285,7 +290,7 @@ class InteractingMultipleModel:
     """
 
     def __init__(self, filters: Sequence[ExtendedKalmanFilter], markov, initial_probabilities=None, *,
-                 output: int = 0):
+                 output: int = 0, conversion_order: int = 2):
         self.filters = tuple(filters)
         if not self.filters:
             raise InputError("filters: expected at least one mode (an ExtendedKalmanFilter over a relative model)")
@@ -309,9 +314,11 @@ class InteractingMultipleModel:
         self.n_ego = self.model.n_ego
         self.angle_indices = self.model.angle_indices
         self.state_space = self.model.state_space
+        #: The order of the conversions' moments between state spaces (1 or 2).
+        self.conversion_order = conversion_order_checked("conversion_order", conversion_order)
         # conversions[i][j]: mode i's state space into mode j's (identity within a state space)
         self._conversions: tuple[tuple[StateConversion, ...], ...] = tuple(
-            tuple(state_conversion(a, b) for b in self.models) for a in self.models)
+            tuple(state_conversion(a, b, self.conversion_order) for b in self.models) for a in self.models)
         #: Each mode's heading symmetry (:func:`~egotrack.filters.mixture.heading_symmetry`), or None.
         self.symmetries = tuple(heading_symmetry(mm.state_names) for mm in self.models)
         #: Moment matching, and the update's mixture step (:mod:`._imm_update`), in one compiled call
