@@ -210,6 +210,25 @@ def test_the_console_command_exits_with_mains_code(tmp_path):
     bad = subprocess.run([sys.executable, "-c", code, "reproduce", "--workers", "0", "--out", str(tmp_path / "o")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--workers" in bad.stderr
+    many = subprocess.run([sys.executable, "-c", code, "reproduce", "--workers", "100000", "--out",
+                           str(tmp_path / "m")], capture_output=True, text=True)
+    assert many.returncode == 2 and "--workers: at most" in many.stderr and not (tmp_path / "m").exists()
+
+
+def test_worker_counts_beyond_the_machine_are_refused_before_any_process_starts():
+    from egotrack.experiments.executors import ExecutorError, check_executor, max_local_workers, process_pool, task_pool
+
+    limit = max_local_workers()
+    assert limit >= 8 and limit >= 4 * (os.cpu_count() or 1)
+    assert check_executor("process", limit)[1] == limit
+    for kind in ("process", "dask"):
+        with pytest.raises(ExecutorError, match="--workers: at most"):
+            check_executor(kind, limit + 1)
+    assert check_executor("dask", limit + 1, "tcp://host:8786")[1] == limit + 1  # the cluster decides there
+    with pytest.raises(ExecutorError, match="workers: at most"):
+        process_pool(limit + 1)
+    with pytest.raises(ExecutorError, match="workers: at most"), task_pool(None, limit + 1):
+        pass
 
 
 def test_print_config_round_trips(capsys):

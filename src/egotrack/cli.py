@@ -17,7 +17,7 @@ import sympy as sp
 
 from .defaults import PAPER_TRAJECTORIES
 from .errors import EgotrackError, InputError
-from .experiments.executors import EXECUTORS, check_executor, make_executor
+from .experiments.executors import EXECUTORS, check_executor, make_executor, max_local_workers
 from .symbolic.coordinates import COORDINATE_MAPS
 from .symbolic.derive import PAPER_MODELS, derive, derived_fields
 from .symbolic.models import MODELS
@@ -227,6 +227,12 @@ def _track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_workers_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help=f"worker processes (default: up to 2; at most {max_local_workers()} here: 4 per CPU, at "
+                        "least 8)")
+
+
 def _add_executor_arguments(parser: argparse.ArgumentParser) -> None:
     """``--executor {process,dask}`` and ``--scheduler ADDRESS`` (egotrack.experiments.executors)."""
     parser.add_argument("--executor", choices=EXECUTORS, default=None,
@@ -274,8 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
     r.add_argument("--seed", type=int, help="random seed (overrides the configuration)")
     r.add_argument("--trajectories", type=int, help="number of trajectories (overrides the configuration)")
-    r.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="worker processes (default: up to 2)")
+    _add_workers_argument(r)
     r.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -289,8 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--trajectories", type=int, default=None,
                    help=f"trajectories per part (default: with --config the configuration's, which is the "
                         f"paper's {PAPER_TRAJECTORIES} where it sets none; without it {OBSERVABILITY_TRAJECTORIES})")
-    o.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="worker processes (default: up to 2)")
+    _add_workers_argument(o)
     o.add_argument("--out", default="egotrack-results", help="output folder (default egotrack-results/)")
     o.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_executor_arguments(o)
@@ -323,8 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per grid point (default 3)")
     w.add_argument("--config", help="base TOML configuration (default: the paper's setup)")
     w.add_argument("--trajectories", type=int, help="trajectories per study (overrides the configuration)")
-    w.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="worker processes (default: up to 2)")
+    _add_workers_argument(w)
     _add_executor_arguments(w)
     w.add_argument("--out", default="egotrack-sweep", help="output folder (default egotrack-sweep/)")
     w.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -352,8 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--seed", type=int, default=0, help="seed of the detections and noise (default 0)")
     k.add_argument("--compare", choices=("stonesoup",), default=None,
                    help="also run Stone Soup's MultiTargetTracker on the same detections")
-    k.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="worker processes (default: up to 2)")
+    _add_workers_argument(k)
     _add_executor_arguments(k)
     k.add_argument("--out", default=None, help="output folder (default egotrack-results/track/<scene>)")
     k.add_argument("--no-figures", action="store_true", help="skip the figures")

@@ -157,7 +157,13 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     Returns
     -------
     concurrent.futures.ProcessPoolExecutor
+
+    Raises
+    ------
+    ExecutorError
+        For more workers than :func:`max_local_workers`.
     """
+    check_local_workers("workers", workers)
     context = multiprocessing.get_context()  # the start method in force (fork, spawn or forkserver)
     return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_start_worker,
                                initargs=(os.getpid(), context.get_start_method()))
@@ -187,7 +193,24 @@ def check_executor(kind: str | None = None, workers: int | None = None,
         workers = min(2, os.cpu_count() or 1)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ExecutorError(f"--workers: expected an integer >= 1, got {workers!r}")
+    if scheduler is None:  # local processes (a cluster's scheduler decides its own)
+        check_local_workers("--workers", workers)
     return kind, workers, scheduler
+
+
+def max_local_workers() -> int:
+    """The most worker processes egotrack starts on this machine: 4 per CPU (at least 8). Each
+    worker loads its own compiled kernels, so far more workers than CPUs only use up memory; a
+    mistyped count should not start thousands of processes."""
+    return max(8, 4 * (os.cpu_count() or 1))
+
+
+def check_local_workers(name: str, workers: int) -> None:
+    """Raise :class:`ExecutorError` naming *name* where *workers* exceeds :func:`max_local_workers`."""
+    limit = max_local_workers()
+    if workers > limit:
+        raise ExecutorError(f"{name}: at most {limit} worker processes on this machine (4 per CPU, at least 8; "
+                            f"{os.cpu_count()} CPUs), got {workers}")
 
 
 @contextlib.contextmanager
