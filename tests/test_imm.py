@@ -1345,3 +1345,38 @@ def test_compiled_mixture_update_is_the_numpy_form(n, m_modes, m, seed, from_inn
     assert np.array_equal(got[4], np.swapaxes(got[4], 1, 2), equal_nan=True)
     if singular and n and want[6][-1]:  # the singular track, measured: NaN NIS (the other tracks' as they are)
         assert np.isnan(got[5][-1])
+
+
+def test_imm_smoother_checks_a_users_history_in_full():
+    """An IMMHistory not made by a run is checked once (mode probabilities, every mode's means and
+    covariances, the combined estimate), a fault named by its array, step and track; checked, it
+    smooths as the run's own."""
+    import dataclasses
+
+    rng = np.random.default_rng(13)
+    k, n = 6, 3
+    xe, pe = ego_track(k, n, rng)
+    B = et.relative_model("B")
+    imm = InteractingMultipleModel([relative_ekf(B, np.diag([2.0, 2.0, *np.diag(V_EGO)])), c_filter()],
+                                   [[0.95, 0.05], [0.05, 0.95]], output=1)
+    sens = imm.sensor(lambda mm: sensors.relative_position(mm, 0.3))
+    z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
+    start = [initialize_paper(mm, z[0], sens.R) for mm in imm.models]
+    h = imm.run(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), np.full(k, DT), z, sens, x_ego=xe, P_ego=pe)
+    want = smooth_imm(imm, h, np.full(k, DT), x_ego=xe, P_ego=pe)
+    same = smooth_imm(imm, dataclasses.replace(h), np.full(k, DT), x_ego=xe, P_ego=pe)
+    np.testing.assert_array_equal(same.x, want.x)
+    np.testing.assert_array_equal(same.P, want.P)
+    mu = h.mode_probabilities.copy()
+    mu[2, 1] = [0.7, 0.7]
+    cov = [c.copy() for c in h.mode_cov]
+    cov[1][4, 2] = -cov[1][4, 2]  # negative definite
+    xs = [a.copy() for a in h.mode_x]
+    xs[0][k - 1, 0, 3] = np.inf
+    for change, match in (({"mode_probabilities": mu}, r"history\.mode_probabilities: at step 2, track 1"),
+                          ({"mode_probabilities": mu[..., :1]}, r"history\.mode_probabilities: expected \(K, N, 2\)"),
+                          ({"mode_cov": tuple(cov)}, r"history\.mode_cov\[1\].*step 4, track 2"),
+                          ({"mode_x": tuple(xs)}, rf"history\.mode_x\[0\].*step {k - 1}, track 0"),
+                          ({"mode_x": h.mode_x[:1]}, "mode_x and mode_cov of 2 modes")):
+        with pytest.raises(InputError, match=match):
+            smooth_imm(imm, dataclasses.replace(h, **change), np.full(k, DT), x_ego=xe, P_ego=pe)

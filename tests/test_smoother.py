@@ -350,3 +350,33 @@ def test_a_global_models_smoother_refuses_an_ego_and_names_ego_faults_by_step_an
     bad[1, 2, 0, 0] = -1.0
     with pytest.raises(InputError, match="P_ego.*step 1, track 2"):
         rts_smoother(rel, h, DT, x_ego=xe, P_ego=bad)
+
+
+def test_a_users_history_is_checked_in_full_and_a_runs_own_is_taken_as_it_is():
+    """A History that did not come from a run (built by hand, or a dataclasses.replace of a run's)
+    is checked like any estimate a user hands in: a non-finite mean or a covariance that is not
+    symmetric positive semi-definite is an InputError naming the array, step and track, and the
+    history is left as it was; the same arrays in a run's own history smooth as they are."""
+    import dataclasses
+
+    from egotrack.filters.core import is_produced
+
+    K, N = 8, 3
+    ekf, _, xe, p_ego, _, _, _, hist = _forward_pass(K, N)
+    assert is_produced(hist)
+    want = rts_smoother(ekf, hist, DT, x_ego=xe, P_ego=p_ego)
+    copy = dataclasses.replace(hist)
+    assert not is_produced(copy)
+    same = rts_smoother(ekf, copy, DT, x_ego=xe, P_ego=p_ego)  # checked, and smoothed alike
+    np.testing.assert_array_equal(same.x, want.x)
+    np.testing.assert_array_equal(same.P, want.P)
+    bad_P = hist.P.copy()
+    bad_P[3, 1, 0, 0] = -1.0  # not positive semi-definite
+    bad_x = hist.x.copy()
+    bad_x[K - 1, 2, 4] = np.nan  # the last step: the predictions never read it
+    for field, value, where in (("P", bad_P, "step 3, track 1"), ("x", bad_x, f"step {K - 1}, track 2")):
+        before = value.copy()
+        user = dataclasses.replace(hist, **{field: value})
+        with pytest.raises(InputError, match=rf"history\.{field}.*{where}"):
+            rts_smoother(ekf, user, DT, x_ego=xe, P_ego=p_ego)
+        np.testing.assert_array_equal(value, before)

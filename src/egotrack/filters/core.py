@@ -159,6 +159,19 @@ class History:
     status: np.ndarray | None = None
 
 
+def produced(history):
+    """*history*, marked as a run's own (its arrays made from checked inputs by the filter): the
+    smoothers take it as it is. Any other History, a user's or a ``dataclasses.replace`` of a
+    run's, is checked in full by the smoother it is handed to."""
+    object.__setattr__(history, "_produced", True)  # not a field: replace() and copies drop it
+    return history
+
+
+def is_produced(history) -> bool:
+    """Whether *history* came from a run as it is (:func:`produced`)."""
+    return bool(getattr(history, "__dict__", {}).get("_produced", False))
+
+
 def frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
     """A checked estimate of the filter's own arrays, made read-only (so they stay valid)."""
     x.setflags(write=False)  # (half the cost of flags.writeable = False: this runs every step)

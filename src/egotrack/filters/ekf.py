@@ -34,7 +34,7 @@ from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..sensors import Sensor
 from . import kernels
-from .core import Gaussian, History, Update, _update_result, frozen, predict, update
+from .core import Gaussian, History, Update, _update_result, frozen, predict, produced, update
 
 
 class FilterWarning(UserWarning):
@@ -636,7 +636,7 @@ class ExtendedKalmanFilter:
             xs[k], nis[k], ll[k], innov[k], status[k] = state.x, up.nis, up.log_likelihood, up.innovation, up.status
             if Ps is not None:
                 Ps[k] = state.P
-        return History(xs, Ps, nis, ll, innov, status)
+        return produced(History(xs, Ps, nis, ll, innov, status))
 
 
 def reference_step(ekf: ExtendedKalmanFilter, state: Gaussian, dt, z, sensor: Sensor, x_ego=None, P_ego=None,

@@ -57,7 +57,7 @@ from ..sensors import Sensor
 from . import _imm_update
 from .conversion import StateConversion, state_conversion
 from .conversion import conversion_order as conversion_order_checked
-from .core import Gaussian, History, Update, frozen, trusted
+from .core import Gaussian, History, Update, frozen, produced, trusted
 from .ekf import ExtendedKalmanFilter, MeasurementPrediction, RelativeProcess, ego_arrays, refuse_lone_covariance
 from .mixture import components, heading_symmetry, moment_match
 
@@ -721,7 +721,8 @@ class InteractingMultipleModel:
             state = up.state
             record(k, state)
             nis[k], ll[k], innov[k], status[k] = up.nis, up.log_likelihood, up.innovation, up.status
-        return IMMHistory(xs, Ps, nis, ll, innov, status, mode_probabilities=mu, mode_x=mode_x, mode_cov=mode_cov)
+        return produced(IMMHistory(xs, Ps, nis, ll, innov, status, mode_probabilities=mu, mode_x=mode_x,
+                                   mode_cov=mode_cov))
 
 
 __all__ = ["PROBABILITY_TOLERANCE", "IMMHistory", "IMMState", "IMMUpdate", "InteractingMultipleModel", "ModeSensors",

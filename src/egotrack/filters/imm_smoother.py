@@ -45,7 +45,7 @@ in one compiled call for an IMM on the numba backend (:mod:`._kim_backward`; the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -53,8 +53,8 @@ from .. import validation as check
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _kim_backward
-from .core import Gaussian, predict, symmetric
-from .imm import IMMHistory, InteractingMultipleModel
+from .core import Gaussian, is_produced, predict, symmetric
+from .imm import PROBABILITY_TOLERANCE, IMMHistory, InteractingMultipleModel
 from .mixture import align_branch, components, difference, moment_match
 from .smoother import smoother_gain
 
@@ -96,6 +96,34 @@ def _pair_probabilities(imm: InteractingMultipleModel, mu: np.ndarray, mu_next: 
     return mu[:, :, None] * imm.markov[None] * ratio[:, None, :]
 
 
+def _checked_history(imm: InteractingMultipleModel, history: IMMHistory) -> IMMHistory:
+    """*history* (not a run's own) checked in full: mode probabilities (K, N, M) finite, in
+    [0, 1] and summing to one, every mean finite and every covariance symmetric positive
+    semi-definite, a fault named by its array, step and track."""
+    mu = check.numbers("history.mode_probabilities", history.mode_probabilities)
+    if mu.ndim != 3 or mu.shape[2] != imm.n_modes:
+        raise InputError(f"history.mode_probabilities: expected (K, N, {imm.n_modes}) for this IMM's "
+                         f"{imm.n_modes} modes, got shape {mu.shape}")
+    k_steps, n, m = mu.shape
+    bad = ~np.all(np.isfinite(mu) & (mu >= 0) & (mu <= 1), axis=2)
+    bad |= ~(np.abs(np.where(bad[..., None], 0.0, mu).sum(axis=2) - 1.0) <= PROBABILITY_TOLERANCE)
+    if bad.any():
+        k, i = (int(v) for v in np.argwhere(bad)[0])
+        raise InputError(f"history.mode_probabilities: at step {k}, track {i}: expected finite probabilities in "
+                         f"[0, 1] summing to 1, got {mu[k, i].tolist()}")
+    if len(history.mode_x) != m or len(history.mode_cov) != m:
+        raise InputError(f"history: expected mode_x and mode_cov of {m} modes, got {len(history.mode_x)} and "
+                         f"{len(history.mode_cov)}")
+    dims = [mm.n for mm in imm.models]
+    mode_x = tuple(check.batch_per_step(f"history.mode_x[{j}]", a, dims[j], k_steps, n)
+                   for j, a in enumerate(history.mode_x))
+    mode_cov = tuple(check.covariance_per_step(f"history.mode_cov[{j}]", a, dims[j], k_steps, n)
+                     for j, a in enumerate(history.mode_cov))
+    return replace(history, x=check.batch_per_step("history.x", history.x, imm.n, k_steps, n),
+                   P=check.covariance_per_step("history.P", history.P, imm.n, k_steps, n),
+                   mode_probabilities=mu, mode_x=mode_x, mode_cov=mode_cov)
+
+
 def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=None, P_ego=None) -> IMMSmoothed:
     """The fixed-interval IMM smoother (module docstring) over a forward run.
 
@@ -124,6 +152,8 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
     """
     if not isinstance(history, IMMHistory) or history.mode_cov is None:
         raise InputError("history: expected an IMMHistory with covariances (run with record_covariance=True)")
+    if not is_produced(history):  # a user's history: checked once, as any estimate a user hands in
+        history = _checked_history(imm, history)
     mu = history.mode_probabilities
     k_steps, n, m = mu.shape
     if m != imm.n_modes or any(mx.shape[:2] != (k_steps, n) for mx in history.mode_x):

@@ -30,7 +30,7 @@ from .._batched_solve import solve as batched_solve
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _rts_backward
-from .core import Gaussian, full_array, predict, symmetric, trusted, update
+from .core import Gaussian, full_array, is_produced, predict, symmetric, trusted, update
 from .ekf import ExtendedKalmanFilter
 from .mixture import difference
 from .run import History, run_filter
@@ -188,6 +188,9 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
         raise InputError(f"history: expected x (K, N, {ekf.n}) and P (K, N, {ekf.n}, {ekf.n}), "
                          f"got {x.shape} and {P.shape}")
     K, N, n = x.shape
+    if not is_produced(history):  # a user's history: checked once, as any estimate a user hands in
+        x = check.batch_per_step("history.x", x, n, K, N)
+        P = check.covariance_per_step("history.P", P, n, K, N)
     steps = step_grid(dt, K, N)
     xe, pe = _egos(ekf, x_ego, P_ego, K, N)
     if K < 2:
