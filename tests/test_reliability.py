@@ -701,6 +701,53 @@ def test_ctrl_c_on_a_real_run_exits_130_without_a_traceback(tmp_path):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_ends_a_run_as_a_ctrl_c_does_with_143(tmp_path):
+    """``kill`` (SIGTERM) on a running study: Python's default ended the process on the spot,
+    with no line said and no cleanup of its own; now it is taken as an interrupt: one line, exit
+    status 143 (128 + 15), no traceback, nothing published, and no worker left behind."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import egotrack.cli"], env=_env(), check=True)
+    wait = max(4.0, 3.0 * (time.perf_counter() - t0))  # past the imports (see the tests above)
+    p = subprocess.Popen([sys.executable, "-m", "egotrack.cli", "reproduce", "--trajectories", "200", "--workers", "2",
+                          "--out", str(tmp_path / "out"), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=_env())
+    time.sleep(wait)
+    children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
+    assert children, "the run had no workers to test with"
+    p.terminate()
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143, err
+    assert "egotrack: terminated (SIGTERM)" in err and "Traceback" not in err
+    assert published(tmp_path / "out", "reproduce") is None
+    deadline = time.perf_counter() + 30
+    alive = children
+    while alive and time.perf_counter() < deadline:
+        time.sleep(0.2)
+        alive = [c for c in alive if Path(f"/proc/{c}").exists() and "Z" not in _state(c)]
+    assert not alive, f"workers {alive} outlived the terminated run"
+
+
+def test_main_leaves_a_programs_own_sigterm_handler_alone():
+    """Called from a program that handles SIGTERM itself, main keeps that handler (and restores
+    Python's default after a command where it set its own)."""
+    from egotrack.cli import main
+
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert main(["reproduce", "--print-config"]) == 0
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+    def own(signum, frame):
+        pass
+
+    signal.signal(signal.SIGTERM, own)
+    try:
+        assert main(["reproduce", "--print-config"]) == 0
+        assert signal.getsignal(signal.SIGTERM) is own
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_ctrl_c_to_the_group_prints_no_traceback_and_a_killed_run_leaves_no_worker(tmp_path):
     """A terminal's Ctrl-C reaches the whole process group, pool workers too: exit 130, one line,
     no worker's traceback (4 of 5 tries printed one, found by review). And a run killed outright

@@ -7,7 +7,9 @@ import contextlib
 import gc
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -380,6 +382,7 @@ def _discard_stdout() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = _catch_sigterm()
     try:
         code = args.func(args)
         sys.stdout.flush()  # (a refused write to standard output shows here, not as a traceback at exit)
@@ -395,28 +398,57 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         _discard_stdout()
         return 1
-    except KeyboardInterrupt:  # Ctrl-C: a message, not a traceback; 130 = 128 + SIGINT, as shells do
-        return _interrupted()
+    except KeyboardInterrupt as exc:  # Ctrl-C (or SIGTERM): a message, not a traceback
+        return _interrupted(exc)
     except SystemError as exc:  # numba's dispatcher reports a Ctrl-C that came while it loaded code so
-        if not _from_interrupt(exc):
+        interrupt = _from_interrupt(exc)
+        if interrupt is None:
             raise
-        return _interrupted()
+        return _interrupted(interrupt)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
-def _interrupted() -> int:
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a job scheduler, a container stopping), raised as an interrupt so that
+    everything a Ctrl-C cleans up (a half-written output set, the worker pool) is cleaned up too."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
+def _catch_sigterm():
+    """Take SIGTERM as :class:`Terminated` while a command runs, where it would otherwise end the
+    process on the spot (Python's default) and this is the main thread; returns the handler to
+    restore, or None where nothing was changed (a program that handles SIGTERM itself keeps
+    its handler)."""
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        return None
+    return signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def _interrupted(interrupt: KeyboardInterrupt) -> int:
+    """The one line for an interrupt, and the exit status a shell gives its signal (128 + n)."""
+    if isinstance(interrupt, Terminated):
+        print("egotrack: terminated (SIGTERM); output folders keep whole sets only (docs/reliability.md)",
+              file=sys.stderr)
+        return 128 + signal.SIGTERM
     print("egotrack: interrupted (Ctrl-C); output folders keep whole sets only (docs/reliability.md)", file=sys.stderr)
-    return 130
+    return 128 + signal.SIGINT
 
 
-def _from_interrupt(exc: BaseException) -> bool:
-    """Whether *exc* was raised because of a KeyboardInterrupt (its causes and contexts)."""
+def _from_interrupt(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt *exc* was raised because of (among its causes and contexts), or None."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, KeyboardInterrupt):
-            return True
+            return exc
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
-    return False
+    return None
 
 
 def run() -> NoReturn:
