@@ -39,3 +39,37 @@ def test_global_tracking_covariance_grows_relative_stays_bounded():
     assert pos_rel[late].mean() < 1.5 * pos_rel[mid].mean()  # bounded
     assert pos_glob[late].mean() > 5 * pos_rel[late].mean()
     assert np.all(np.isfinite(glob.x))
+
+
+def test_a_global_models_time_update_refuses_an_ego_and_its_sensor_takes_one():
+    """A global model's time update has no ego input: an ego handed to predict, or to step with a
+    sensor that does not use it, is refused by name (it had been ignored: the caller meant a
+    relative model). A sensor that depends on the ego takes it in step (as x_ego, or x_ego_z)."""
+    import pytest
+    import sympy as sp
+
+    from egotrack.errors import InputError
+    from egotrack.filters import global_ekf
+    from egotrack.sensors import compile_sensor
+    from egotrack.symbolic.models import WHITE_NOISE_JERK
+
+    x_syms, _ = WHITE_NOISE_JERK.symbols()
+    ex, ey = sp.symbols("ego_x ego_y", real=True)
+    R = 0.09 * np.eye(2)
+    plain = compile_sensor("position", ("x", "y"), [x_syms[0], x_syms[1]], list(x_syms), [], R)
+    offset = compile_sensor("offset", ("dx", "dy"), [x_syms[0] - ex, x_syms[1] - ey], list(x_syms), [ex, ey], R)
+    ekf = global_ekf(WHITE_NOISE_JERK, V=np.eye(2))
+    st = Gaussian(np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1)))
+    xe, pe = np.ones((2, 2)), np.zeros((2, 2, 2))
+    for kwargs, name in (({"x_ego": xe}, "x_ego"), ({"P_ego": pe}, "P_ego")):
+        with pytest.raises(InputError, match=f"{name}: a global model's time update"):
+            ekf.predict(st, 0.1, **kwargs)
+    with pytest.raises(InputError, match="x_ego: a global model's time update"):
+        ekf.step(st, 0.1, np.zeros((2, 2)), plain, x_ego=xe)
+    with pytest.raises(InputError, match="x_ego: a global model's time update"):  # x_ego_z is the sensor's
+        ekf.step(st, 0.1, np.zeros((2, 2)), offset, x_ego=xe, x_ego_z=xe)
+    z = np.full((2, 2), 0.5)
+    by_default = ekf.step(st, 0.1, z, offset, x_ego=xe)
+    explicit = ekf.step(st, 0.1, z, offset, x_ego_z=xe)
+    np.testing.assert_array_equal(by_default.innovation, explicit.innovation)
+    np.testing.assert_allclose(by_default.innovation, z - (0.0 - 1.0))  # z - (x - ego)

@@ -169,6 +169,12 @@ class GlobalProcess:
         return self._spec[0]
 
     def check_ego(self, x_ego, P_ego, n: int) -> tuple[None, None]:
+        """A global model's time update has no ego input: an ego handed to it is refused (the
+        caller meant a relative model, or the ego of a sensor: ``update``/``step`` take that)."""
+        for name, value in (("x_ego", x_ego), ("P_ego", P_ego)):
+            if value is not None:
+                raise InputError(f"{name}: a global model's time update does not use the ego estimate (a relative "
+                                 "model's filter does; a sensor that depends on the ego takes it in update or step)")
         return None, None
 
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
@@ -549,7 +555,10 @@ class ExtendedKalmanFilter:
         state = self.check_state(state)
         n = state.n_tracks
         h = self._steps(dt, n)
-        xe, pe = self.process.check_ego(x_ego, P_ego, n)
+        if self.process.n_ego or not (sensor.n_aux and x_ego_z is None):
+            xe, pe = self.process.check_ego(x_ego, P_ego, n)
+        else:  # a global model: the ego given is the sensor's alone (below)
+            xe = pe = None
         z_arr, m = self._check_measurements(z, mask, sensor, n)
         refuse_lone_covariance(x_ego_z, P_ego_z)
         xu = pu = None
