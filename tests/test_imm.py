@@ -1225,25 +1225,34 @@ def test_compiled_kim_backward_pass_is_the_numpy_form(dims, n, k, seed, dead, na
         assert np.array_equal(got_P[i], np.swapaxes(got_P[i], -1, -2), equal_nan=True)
 
 
+def _with_c_run(first: str, q: float, k: int, n: int, seed: int, dropouts: bool = False):
+    """An IMM of model *first* (jerk variance *q*) and C, run over k steps of n tracks measured by
+    relative position (every fourth measurement dropped, about, with *dropouts*): (imm, history,
+    x_ego, P_ego)."""
+    rng = np.random.default_rng(seed)
+    xe, pe = ego_track(k, n, rng)
+    imm = InteractingMultipleModel([relative_ekf(et.relative_model(first), np.diag([q, q, *np.diag(V_EGO)])),
+                                    c_filter()], [[0.95, 0.05], [0.05, 0.95]], output=1)
+    sens = imm.sensor(lambda mm: sensors.relative_position(mm, 0.3))
+    z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
+    mask = None
+    if dropouts:
+        mask = rng.uniform(size=(k, n)) > 0.25
+        mask[0] = True
+        z[~mask] = np.nan
+    start = [initialize_paper(mm, z[0], sens.R) for mm in imm.models]
+    h = imm.run(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), np.full(k, DT), z, sens, x_ego=xe, P_ego=pe,
+                mask=mask)
+    return imm, h, xe, pe
+
+
 def test_imm_smoother_combines_each_step_with_its_own_ego():
     """The combined smoothed estimate, formed for all steps in one call, against the combination
     of the smoother's own mode estimates step by step with that step's ego, on an IMM of A and C
     (whose conversions depend on the ego), with dropouts."""
-    rng = np.random.default_rng(12)
-    k, n = 25, 3
-    xe, pe = ego_track(k, n, rng)
-    A = et.relative_model("A")
-    imm = InteractingMultipleModel([relative_ekf(A, np.diag([30.0, 30.0, *np.diag(V_EGO)])), c_filter()],
-                                   [[0.95, 0.05], [0.05, 0.95]], output=1)
+    imm, h, xe, pe = _with_c_run("A", 30.0, 25, 3, 12, dropouts=True)
+    k = h.x.shape[0]
     assert imm.conversion(0, 1).needs_ego
-    sens = imm.sensor(lambda mm: sensors.relative_position(mm, 0.3))
-    z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
-    mask = rng.uniform(size=(k, n)) > 0.25
-    mask[0] = True
-    z[~mask] = np.nan
-    start = [initialize_paper(mm, z[0], sens.R) for mm in imm.models]
-    h = imm.run(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), np.full(k, DT), z, sens, x_ego=xe, P_ego=pe,
-                mask=mask)
     s = smooth_imm(imm, h, np.full(k, DT), x_ego=xe, P_ego=pe)
     for step in range(k - 1):
         x, P = imm.combine([Gaussian(s.mode_x[i][step], s.mode_cov[i][step]) for i in range(2)],
@@ -1353,16 +1362,8 @@ def test_imm_smoother_checks_a_users_history_in_full():
     smooths as the run's own."""
     import dataclasses
 
-    rng = np.random.default_rng(13)
-    k, n = 6, 3
-    xe, pe = ego_track(k, n, rng)
-    B = et.relative_model("B")
-    imm = InteractingMultipleModel([relative_ekf(B, np.diag([2.0, 2.0, *np.diag(V_EGO)])), c_filter()],
-                                   [[0.95, 0.05], [0.05, 0.95]], output=1)
-    sens = imm.sensor(lambda mm: sensors.relative_position(mm, 0.3))
-    z = np.cumsum(rng.normal(0, 0.3, size=(k, n, 2)), axis=0) + np.array([25.0, 1.0])
-    start = [initialize_paper(mm, z[0], sens.R) for mm in imm.models]
-    h = imm.run(imm.initial_state(start, x_ego=xe[0], P_ego=pe[0]), np.full(k, DT), z, sens, x_ego=xe, P_ego=pe)
+    k = 6
+    imm, h, xe, pe = _with_c_run("B", 2.0, k, 3, 13)
     want = smooth_imm(imm, h, np.full(k, DT), x_ego=xe, P_ego=pe)
     same = smooth_imm(imm, dataclasses.replace(h), np.full(k, DT), x_ego=xe, P_ego=pe)
     np.testing.assert_array_equal(same.x, want.x)
