@@ -268,6 +268,19 @@ def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.nd
     return arr
 
 
+def one_row(name: str, value, width: int, count: str | None = None) -> np.ndarray:
+    """*value*, *width* numbers in any layout ((width,), (width, 1), (1, width), a Stone Soup
+    StateVector), as one finite (1, width) row; an InputError naming *name* otherwise (*count*
+    says how many are expected, default "width components")."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected {width} numbers, got {type(value).__name__}") from None
+    if arr.size != width:
+        raise InputError(f"{name}: {count or f'expected {width} components'}, got shape {arr.shape}")
+    return batch(name, arr.reshape(1, width), width)
+
+
 def batch_per_step(name: str, value, width: int, k: int, n: int, *, one_for_all: bool = False) -> np.ndarray:
     """A ``(K, N, width)`` float array, one row per step and track, finite; a fault is named by
     its step and track. With *one_for_all* also ``(K, width)``, one row per step for every track,

@@ -200,11 +200,14 @@ def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
 
-def refuse_lone_covariance(x_ego_z, P_ego_z) -> None:
-    """A step's ego at the measurement is both or neither: ``P_ego_z`` alone would be dropped."""
-    if P_ego_z is not None and x_ego_z is None:
-        raise InputError("P_ego_z: given without x_ego_z; give the ego at the measurement as both, or neither "
-                         "(then x_ego and P_ego are used)")
+def refuse_lone_covariance(x_ego, P_ego, names: tuple[str, str] = ("x_ego_z", "P_ego_z"),
+                           what: str = "the ego at the measurement as both, or neither (then x_ego and P_ego are "
+                                       "used)") -> None:
+    """An ego estimate is its mean and covariance, or neither: a covariance alone would be
+    dropped. *names* are the arguments' (default: a step's ego at the measurement), *what* how
+    to give them."""
+    if P_ego is not None and x_ego is None:
+        raise InputError(f"{names[1]}: given without {names[0]}; give {what}")
 
 
 def ego_arrays(x_ego, P_ego, n_ego: int, n: int, *, need_covariance: bool = True,

@@ -680,8 +680,7 @@ class InteractingMultipleModel:
         """
         dts, z, masks = check.run_inputs(dt, z, mask, self._mode_sensors(sensor)[0].dim)
         k_steps, n, mdim = z.shape
-        if P_ego is not None and x_ego is None:
-            raise InputError("P_ego: given without x_ego; give the ego estimate as both (or neither)")
+        refuse_lone_covariance(x_ego, P_ego, ("x_ego", "P_ego"), "the ego estimate as both (or neither)")
         if x_ego is not None:  # the whole ego sequence checked once; each step then gets a checked Gaussian
             ne = self.n_ego
             x_ego = check.batch_per_step("x_ego", x_ego, ne, k_steps, n, one_for_all=True)

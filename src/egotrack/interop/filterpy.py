@@ -40,17 +40,6 @@ from ..geometry import wrap_angle as wrap
 from ..sensors import Sensor
 
 
-def _row(x, width: int, name: str) -> np.ndarray:
-    """*x* (width components, any layout) as one finite (1, width) row."""
-    try:
-        arr = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected {width} numbers, got {type(x).__name__}") from None
-    if arr.size != width:
-        raise InputError(f"{name}: expected {width} components, got shape {arr.shape}")
-    return check.batch(name, arr.reshape(1, width), width)
-
-
 def _step(dt) -> float:
     """One time step in seconds, as egotrack's filters take it: finite, in (0, MAX_STEP_S]."""
     return float(check.steps("dt", dt, 1)[0])
@@ -94,8 +83,8 @@ class FilterPyModel:
     # --- transition -------------------------------------------------------------------------
     def predict_terms(self, x, dt: float, x_ego, P_ego) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(mean (n,), A (n, n), Q (n, n)): egotrack's EKF prediction terms at ``x``."""
-        xr = _row(x, self.n, "x")
-        xe = _row(x_ego, self.model.n_ego, "x_ego")
+        xr = check.one_row("x", x, self.n)
+        xe = check.one_row("x_ego", x_ego, self.model.n_ego)
         if P_ego is None:
             raise InputError("P_ego: the prediction's covariance needs the ego's (zeros where the ego is known "
                              "exactly)")
@@ -104,12 +93,12 @@ class FilterPyModel:
 
     def fx(self, x, dt: float, x_ego) -> np.ndarray:
         """Predicted mean F_rel(x, x_ego, dt) (zero noise, psi_rel wrapped), in ``x``'s layout."""
-        return self.fx_batch(_row(x, self.n, "x"), dt, x_ego).reshape(np.shape(x))
+        return self.fx_batch(check.one_row("x", x, self.n), dt, x_ego).reshape(np.shape(x))
 
     def fx_batch(self, sigmas, dt: float, x_ego) -> np.ndarray:
         """``fx`` for k points at once: sigmas (k, n) -> (k, n), one egotrack call."""
         xr = np.asarray(sigmas, dtype=float).reshape(-1, self.n)
-        xe = np.broadcast_to(_row(x_ego, self.model.n_ego, "x_ego"), (xr.shape[0], self.model.n_ego))
+        xe = np.broadcast_to(check.one_row("x_ego", x_ego, self.model.n_ego), (xr.shape[0], self.model.n_ego))
         dt = _step(dt)
         if self.process.second_order:
             zeros = np.zeros((self.model.n_ego, self.model.n_ego))
@@ -120,7 +109,8 @@ class FilterPyModel:
 
     def F_jacobian(self, x, dt: float, x_ego) -> np.ndarray:
         """egotrack's analytic A_k (n, n)."""
-        return self.model.jacobians(_row(x, self.n, "x"), _row(x_ego, self.model.n_ego, "x_ego"), _step(dt))[0][0]
+        xe = check.one_row("x_ego", x_ego, self.model.n_ego)
+        return self.model.jacobians(check.one_row("x", x, self.n), xe, _step(dt))[0][0]
 
     def Q(self, x, dt: float, x_ego, P_ego) -> np.ndarray:
         """B_k P_ego B_k^T + G_k V G_k^T (n, n) at ``x``."""
@@ -138,8 +128,8 @@ class FilterPyModel:
         if s.n_aux:
             if x_ego is None:
                 raise InputError(f"sensor {s.name!r} depends on the ego: pass x_ego")
-            aux = _row(x_ego, s.n_aux, "x_ego")
-        return s.evaluate(_row(x, self.n, "x"), aux)
+            aux = check.one_row("x_ego", x_ego, s.n_aux)
+        return s.evaluate(check.one_row("x", x, self.n), aux)
 
     def hx(self, x, x_ego=None) -> np.ndarray:
         """Predicted measurement h(x, x_ego): (dim,) for an (n,) x, (dim, 1) for an (n, 1) x."""
@@ -236,7 +226,7 @@ def ekf_update(kf: ExtendedKalmanFilter, fm: FilterPyModel, z, x_ego=None, P_ego
     """One EKF measurement update (FilterPy's Joseph form) with the sensor's Jacobian, the
     ego-augmented R and the wrapped innovation; psi_rel is wrapped afterwards, as egotrack does."""
     R = fm.R(kf.x, x_ego, P_ego)
-    kf.update(_row(z, fm._sensor().dim, "z").reshape(-1, 1), fm.H_jacobian, fm.hx, R=R, args=(x_ego,),
+    kf.update(check.one_row("z", z, fm._sensor().dim).reshape(-1, 1), fm.H_jacobian, fm.hx, R=R, args=(x_ego,),
               hx_args=(x_ego,), residual=fm.residual_z)
     kf.x = _wrap_parts(kf.x, fm.angle_indices)
     kf.x_post = kf.x.copy()
@@ -255,7 +245,7 @@ def ukf_predict(kf: UnscentedKalmanFilter, fm: FilterPyModel, dt: float, x_ego, 
 def ukf_update(kf: UnscentedKalmanFilter, fm: FilterPyModel, z, x_ego=None, P_ego=None) -> None:
     """One UKF measurement update with this ego (and the ego-augmented R for radar)."""
     R = fm.R(kf.x, x_ego, P_ego)
-    z = _row(z, fm._sensor().dim, "z")[0]
+    z = check.one_row("z", z, fm._sensor().dim)[0]
     if fm.sensor is not None and fm.sensor.n_aux:
         kf.update(z, R=R, x_ego=np.asarray(x_ego, dtype=float))
     else:

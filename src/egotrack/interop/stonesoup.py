@@ -364,14 +364,9 @@ class EgoSensorMeasurementModel(MeasurementModel, GaussianModel):
     def measurement_vector(self, z) -> StateVector:
         """A measurement (dim,) as a StateVector for a ``Detection``, angle components as Bearing;
         finite, of the sensor's dimension."""
-        try:
-            rows = np.asarray(z, dtype=float)
-        except (TypeError, ValueError):
-            raise InputError(f"z: expected {self.sensor.dim} numbers, got {z!r}") from None
-        if rows.size != self.sensor.dim:
-            raise InputError(f"z: sensor {self.sensor.name!r} measures {self.sensor.dim} components, got shape "
-                             f"{rows.shape}")
-        return _vectors(check.batch("z", rows.reshape(1, -1), self.sensor.dim), self.sensor.angle_components)
+        dim = self.sensor.dim
+        row = check.one_row("z", z, dim, f"sensor {self.sensor.name!r} measures {dim} components")
+        return _vectors(row, self.sensor.angle_components)
 
 
 def as_linear_gaussian(sensor: Sensor) -> LinearGaussian:
