@@ -225,3 +225,37 @@ def test_av2_velocities_from_the_labels(path):
     # the slowest target over ground at each scan moves at about the ego's speed relative to it
     rel = np.nanmin(np.abs(speed - ego_speed[:, None]), axis=1)
     assert np.nanmedian(rel) < 0.5
+
+
+@pytest.mark.parametrize("path", [pytest.param(COMMA, marks=_needs(COMMA), id="comma2k19")])
+@pytest.mark.parametrize("std", [None, 2.0])
+def test_stone_soup_assumes_egotracks_noise_on_real_detections(path, std, monkeypatch):
+    """On real detections both Stone Soup peers' measurement models and priors take the noise
+    egotrack's tracker assumes (estimated from the recording, or --position-std), not the
+    configured simulator's 0.5 m. Stone Soup is stopped once its models are built: tracking a
+    whole recording with it takes far too long for a test."""
+    pytest.importorskip("stonesoup")
+    from egotrack.experiments import tracking_stonesoup
+    from egotrack.experiments.tracking import prepare, scenes_of
+
+    cfg = TrackingConfig(associations=("gnn",), compare_stonesoup=True, real_position_std_m=std)
+    prepared = prepare(scenes_of(cfg, load(path))[0], cfg, 0)
+    want = prepared.position_std_m
+    assert want == std if std is not None else want != cfg.detections.position_std_m
+    built = {}
+
+    class BuiltError(Exception):  # (raised to stop Stone Soup once its models are built)
+        pass
+
+    def components(c, name):
+        built[name] = tracking_stonesoup_components(c, name)
+        raise BuiltError
+
+    tracking_stonesoup_components = tracking_stonesoup._components
+    monkeypatch.setattr(tracking_stonesoup, "_components", components)
+    for name in ("stonesoup-naive-cv", "stonesoup-egotrack-model"):
+        with pytest.raises(BuiltError):
+            tracking_stonesoup.run_stonesoup(prepared, cfg, name)
+        _, _, measurement, prior, pos, _ = built[name]
+        np.testing.assert_allclose(np.asarray(measurement.noise_covar), want**2 * np.eye(2))
+        np.testing.assert_allclose(np.asarray(prior.covar)[np.ix_(pos, pos)], want**2 * np.eye(2))
