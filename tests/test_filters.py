@@ -604,3 +604,52 @@ def test_one_ego_for_every_track_is_the_same_as_the_ego_tiled_per_track():
         run_filter(ekf, init, np.full(k, DT), z, sensor, x_ego=ego, P_ego=bad_p)
     with pytest.raises(et.InputError, match=r"x_ego: expected 4 rows"):  # (1, 6): a per-track array short of rows
         ekf.step(init, DT, z[1], sensor, ego[:1], P_EGO)
+
+
+def test_an_estimate_of_another_models_state_space_is_refused():
+    """Models A and B both have six components, in different coordinates: an estimate of one
+    handed to the other's filter (or to the other's IMM mode) was taken silently. Estimates now
+    carry their state space where it is known (the filters', the initialisations', the
+    conversions'); one of another space is refused by name, and a user's own arrays (space
+    unknown) are taken as before. take, validated, pickling and concatenate keep the space, and
+    estimates of two spaces are not concatenated."""
+    import pickle
+
+    from egotrack.filters.conversion import state_conversion
+    from egotrack.filters.imm import InteractingMultipleModel
+
+    A, B, C = (et.relative_model(m) for m in "ABC")
+    xe, pe = np.zeros((2, 6)), np.zeros((2, 6, 6))
+    xe[:, 4] = 10.0
+    fa, fb = relative_ekf(A, np.diag([1.0, 1.0, 0.1, 0.1])), relative_ekf(B, np.diag([1.0, 1.0, 0.1, 0.1]))
+    z = np.array([[20.0, 1.0], [30.0, -2.0]])
+    start_a = initialize_paper(A, z, np.eye(2))
+    assert start_a.state_space == A.state_space != B.state_space
+    sensor_b = sensors.relative_position(B, 0.5)
+    for call in (lambda: fb.predict(start_a, 0.1, xe, pe), lambda: fb.update(start_a, z, sensor_b),
+                 lambda: fb.step(start_a, 0.1, z, sensor_b, xe, pe),
+                 lambda: run_filter(fb, start_a, np.full(3, 0.1), np.repeat(z[None], 3, axis=0), sensor_b,
+                                    x_ego=np.repeat(xe[None], 3, axis=0), P_ego=np.repeat(pe[None], 3, axis=0))):
+        with pytest.raises(et.InputError, match=r"state: an estimate in another model's state space.*model is 'B'"):
+            call()
+    own = fa.predict(start_a, 0.1, xe, pe)
+    assert own.state_space == A.state_space
+    with pytest.raises(et.InputError, match="another model's state space"):
+        fb.predict(own, 0.1, xe, pe)
+    anonymous = Gaussian(np.array(start_a.x), np.array(start_a.P))  # a user's arrays: the space is unknown
+    assert fb.predict(anonymous, 0.1, xe, pe).state_space == B.state_space
+    for kept in (own.take([1]), start_a.take([0]), start_a.validated(), pickle.loads(pickle.dumps(own)),
+                 Gaussian.concatenate([own, start_a]), Gaussian.concatenate([anonymous, own])):
+        assert kept.state_space == A.state_space
+    with pytest.raises(et.InputError, match="different state spaces"):
+        Gaussian.concatenate([start_a, initialize_paper(B, z, np.eye(2))])
+    converted = state_conversion(B, C).gaussian(initialize_paper(B, z, np.eye(2)), xe)
+    assert converted.state_space == C.state_space
+    # an IMM's modes: each mode's own estimate, in its own space (B's and A's swapped: refused)
+    imm = InteractingMultipleModel([fa, fb], [[0.9, 0.1], [0.1, 0.9]])
+    starts = [initialize_paper(A, z, np.eye(2)), initialize_paper(B, z, np.eye(2))]
+    state = imm.initial_state(starts, x_ego=xe, P_ego=pe)
+    assert [g.state_space for g in state.modes] == [A.state_space, B.state_space]
+    assert state.state_space == A.state_space  # the output mode's
+    with pytest.raises(et.InputError, match="another model's state space"):
+        imm.initial_state(starts[::-1], x_ego=xe, P_ego=pe)

@@ -309,7 +309,7 @@ class StateConversion:
         xe = check.batch("x_ego", x_ego, self.source.n_ego, n)
         pe = None if P_ego is None else check.covariance("P_ego", P_ego, self.source.n_ego, n)
         y, Py = self.moments(x, P, xe, pe)
-        return Gaussian(np.array(y), np.array(Py))
+        return Gaussian(np.array(y), np.array(Py), state_space=self.target.state_space)
 
 
 #: The orders of the Gaussian's moments a conversion can give (module docstring).

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import validation as check
+from ..errors import InputError
 from ..geometry import wrap_angle
 
 
@@ -89,6 +90,11 @@ class Gaussian:
     #: ``checked=True`` given to the constructor, or kept by ``dataclasses.replace`` (which
     #: passes it on with the new arrays), is dropped; ``validated()`` is the way to check once.
     checked: bool = field(default=False, compare=False, repr=False)
+    #: The state space the estimate is in (a model's ``state_space``), where known: a filter
+    #: refuses an estimate of another space (model A's in model B's filter: both have 6
+    #: components). Set on the filters' estimates, the initialisations' and the conversions';
+    #: None (a user's arrays) is taken as the filter's own.
+    state_space: str | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.checked:  # (the filter's own estimates are made past __init__: frozen, trusted)
@@ -128,20 +134,28 @@ class Gaussian:
             return self
         x = check.batch("x", self.x, np.shape(self.x)[-1] if np.ndim(self.x) == 2 else -1)
         P = check.covariance("P", self.P, x.shape[1], x.shape[0])
-        return frozen(owned_copy(x), owned_copy(P))
+        return frozen(owned_copy(x), owned_copy(P), self.state_space)
 
     def take(self, index) -> Gaussian:
         """The tracks at *index* (integer indices or a boolean mask), as a new estimate; a subset
         of a checked estimate stays checked."""
         x, P = self.x[index], self.P[index]
-        return frozen(np.array(x), np.array(P)) if self.checked else Gaussian(x, P)
+        if self.checked:
+            return frozen(np.array(x), np.array(P), self.state_space)
+        return Gaussian(x, P, state_space=self.state_space)
 
     @classmethod
     def concatenate(cls, states: Sequence[Gaussian]) -> Gaussian:
-        """The tracks of *states*, one after the other (all of the same state dimension)."""
+        """The tracks of *states*, one after the other (all of the same state dimension and, where
+        known, state space: estimates of two spaces raise InputError)."""
+        spaces = {s.state_space for s in states} - {None}
+        if len(spaces) > 1:
+            raise InputError(f"states: estimates in different state spaces ({', '.join(sorted(spaces))}) cannot be "
+                             "concatenated")
+        space = spaces.pop() if spaces else None
         x = np.ascontiguousarray(np.concatenate([s.x for s in states]))  # (broadcasts come out in another order)
         P = np.ascontiguousarray(np.concatenate([s.P for s in states]))
-        return frozen(x, P) if all(s.checked for s in states) else Gaussian(x, P)
+        return frozen(x, P, space) if all(s.checked for s in states) else Gaussian(x, P, state_space=space)
 
 
 @dataclass(frozen=True)
@@ -172,19 +186,20 @@ def is_produced(history) -> bool:
     return bool(getattr(history, "__dict__", {}).get("_produced", False))
 
 
-def frozen(x: np.ndarray, P: np.ndarray) -> Gaussian:
-    """A checked estimate of the filter's own arrays, made read-only (so they stay valid)."""
+def frozen(x: np.ndarray, P: np.ndarray, state_space: str | None = None) -> Gaussian:
+    """A checked estimate of the filter's own arrays, made read-only (so they stay valid), in
+    *state_space* where known."""
     x.setflags(write=False)  # (half the cost of flags.writeable = False: this runs every step)
     P.setflags(write=False)
-    return trusted(x, P)
+    return trusted(x, P, state_space)
 
 
-def trusted(x: np.ndarray, P: np.ndarray) -> Gaussian:
+def trusted(x: np.ndarray, P: np.ndarray, state_space: str | None = None) -> Gaussian:
     """A checked estimate of arrays the caller has just checked (or made), as they are: for the
     filter's own use within one call (a user's arrays, checked at the boundary, handed on)."""
     g = object.__new__(Gaussian)  # the fields directly, item by item: the filter's per-call hot path
     d = g.__dict__
-    d["x"], d["P"], d["checked"] = x, P, True
+    d["x"], d["P"], d["checked"], d["state_space"] = x, P, True, state_space
     return g
 
 

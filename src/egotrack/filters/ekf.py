@@ -263,6 +263,11 @@ class ExtendedKalmanFilter:
         self._last_dt: tuple | None = None
         self._fns: dict = {}
         self._accepted: Sensor | None = None
+        #: The state space of the process's model: its estimates carry it, and one of another
+        #: space is refused.
+        self.state_space = process.state_space
+        model = getattr(process, "model", None) or process.transition.model
+        self._model_name = repr(model.name)
 
     # -- checks at the boundary -------------------------------------------------------------
 
@@ -272,6 +277,11 @@ class ExtendedKalmanFilter:
         dtypes, shapes and C order confirmed (cheaply: the kernels take them past numba's type
         dispatch); a checked state of other arrays (a broadcast that ``validated`` kept) is checked
         again, as a user's."""
+        space = getattr(state, "state_space", None)
+        if space is not None and space is not self.state_space and space != self.state_space:
+            raise InputError(f"state: an estimate in another model's state space (state space {space}), made by a "
+                             f"filter or initialisation of another model; this filter's model is {self._model_name} "
+                             f"(state space {self.state_space})")
         if state.checked:
             x, P = state.x, state.P
             # float64 as the filter's own arrays are: the one dtype object, or an equal one on a
@@ -290,7 +300,7 @@ class ExtendedKalmanFilter:
             raise InputError(f"state: expected a Gaussian, got {type(state).__name__}")
         x = check.batch("state.x", state.x, self.n)
         P = check.covariance("state.P", state.P, self.n, x.shape[0])
-        return Gaussian(x, P)
+        return Gaussian(x, P, state_space=self.state_space)
 
     def _check_sensor(self, sensor: Sensor) -> None:
         if sensor is self._accepted:
@@ -430,7 +440,7 @@ class ExtendedKalmanFilter:
         x, P, status = np.empty((n, self.n)), np.empty((n, self.n, self.n)), np.empty(n)
         if self._predict_kernel()(*self._time_inputs(state, h, xe, pe), x, P, status):  # tracks that failed
             self._failed(state, x, P, status)
-        return frozen(x, P)
+        return frozen(x, P, self.state_space)
 
     def _run_pair(self, which: str, state: Gaussian, sensor: Sensor, z, m, xu, pu, time_args=None) -> Update:
         """One update or step kernel over every track, and its results (the per-call path: one
@@ -459,7 +469,7 @@ class ExtendedKalmanFilter:
         else:
             codes = every.codes if every is not None else self._all_tracks(n).codes
         # a mask the caller gave is copied (the caller may reuse it)
-        return _update_result(frozen(x, P), innov, S, nis, ll, m if shared else np.array(m), codes)
+        return _update_result(frozen(x, P, self.state_space), innov, S, nis, ll, m if shared else np.array(m), codes)
 
     # -- the public steps -------------------------------------------------------------------
 

@@ -133,7 +133,7 @@ class IMMState(Gaussian):
         """The tracks at *index* (integer indices or a boolean mask)."""
         mu = np.array(self.mode_probabilities[index])
         return _state(np.array(self.x[index]), np.array(self.P[index]), tuple(m.take(index) for m in self.modes),
-                      mu, self.checked)
+                      mu, self.checked, self.state_space)
 
     @classmethod
     def concatenate(cls, states: Sequence[IMMState]) -> IMMState:
@@ -143,12 +143,15 @@ class IMMState(Gaussian):
                 or len({len(s.modes) for s in states}) != 1:
             raise InputError("states: expected a non-empty sequence of IMMStates with the same modes")
         modes = tuple(Gaussian.concatenate([s.modes[j] for s in states]) for j in range(len(states[0].modes)))
-        return _state(np.concatenate([s.x for s in states]), np.concatenate([s.P for s in states]), modes,
-                      np.concatenate([s.mode_probabilities for s in states]), all(s.checked for s in states))
+        combined = Gaussian.concatenate(states)  # (refuses estimates of two state spaces)
+        return _state(np.array(combined.x), np.array(combined.P), modes,
+                      np.concatenate([s.mode_probabilities for s in states]), all(s.checked for s in states),
+                      combined.state_space)
 
 
-def _state(x, P, modes, mu, checked: bool) -> IMMState:
-    state = IMMState(x, P, modes=tuple(modes), mode_probabilities=mu)
+def _state(x, P, modes, mu, checked: bool, space: str | None = None) -> IMMState:
+    """An IMMState of these arrays in the output state space *space*; *checked*: the IMM's own."""
+    state = IMMState(x, P, modes=tuple(modes), mode_probabilities=mu, state_space=space)
     if checked:  # the IMM's own arrays: frozen and trusted (the constructor drops a checked flag)
         for a in (x, P, mu):
             a.flags.writeable = False
@@ -414,13 +417,13 @@ class InteractingMultipleModel:
             modes = []
             for j in range(m):
                 x, P = self._convert(self.output, j, base, xe, pe)
-                modes.append(frozen(np.array(x), np.array(P)))
+                modes.append(frozen(np.array(x), np.array(P), self.models[j].state_space))
         else:
             ests = list(estimate)
             if len(ests) != m:
                 raise InputError(f"estimate: expected one Gaussian per mode ({m}), got {len(ests)}")
-            modes = [frozen(np.array(g.x), np.array(g.P)) for g in
-                     (f.check_state(e) for f, e in zip(self.filters, ests, strict=True))]
+            modes = [frozen(np.array(g.x), np.array(g.P), f.state_space) for f, g in
+                     ((f, f.check_state(e)) for f, e in zip(self.filters, ests, strict=True))]
             n = modes[0].n_tracks
             if any(g.n_tracks != n for g in modes):
                 raise InputError(f"estimate: the modes' estimates have different numbers of tracks "
@@ -430,7 +433,7 @@ class InteractingMultipleModel:
             mode_probabilities("probabilities", probabilities, m, n)
         mu = np.array(np.broadcast_to(mu, (n, m)))
         x, P = self.combine(modes, mu, xe, pe)
-        return _state(x, P, modes, mu, True)
+        return _state(x, P, modes, mu, True, self.state_space)
 
     def check_state(self, state: Gaussian, x_ego=None, P_ego=None) -> IMMState:
         """*state* as a validated IMM state; a plain Gaussian in the output space is taken as new
@@ -452,7 +455,7 @@ class InteractingMultipleModel:
             raise InputError(f"state.mode_probabilities: expected shape ({n}, {m}), got {mu.shape}")
         x = check.batch("state.x", state.x, self.n, n)
         P = check.covariance("state.P", state.P, self.n, n)
-        return IMMState(x, P, modes=modes, mode_probabilities=mu)
+        return IMMState(x, P, modes=modes, mode_probabilities=mu, state_space=self.state_space)
 
     # -- the cycle -------------------------------------------------------------------------
 
@@ -476,7 +479,7 @@ class InteractingMultipleModel:
             x0, P0 = moment_match(w[:, :, j], components([p[0] for p in parts]),
                                   components([p[1] for p in parts]), angle_indices=self.models[j].angle_indices,
                                   symmetry=self.symmetries[j], reference=np.full(n, j), compiled=self.compiled)
-            mixed.append(frozen(x0, P0))
+            mixed.append(frozen(x0, P0, self.models[j].state_space))
         return c, tuple(mixed)
 
     def predict(self, state: Gaussian, dt, x_ego=None, P_ego=None) -> IMMState:
@@ -487,7 +490,7 @@ class InteractingMultipleModel:
         c, modes = self._predicted_modes(state, dt, x_ego, P_ego)
         xe, pe = self._ego(x_ego, P_ego, state.n_tracks, self._needs_ego((i, self.output) for i in range(self.n_modes)))
         x, P = self.combine(modes, c, xe, pe)
-        return _state(x, P, modes, c, True)
+        return _state(x, P, modes, c, True, self.state_space)
 
     def _predicted_modes(self, state: IMMState, dt, x_ego, P_ego) -> tuple[np.ndarray, tuple[Gaussian, ...]]:
         """The predicted mode probabilities c and each mode's prediction from its mixed initial
@@ -587,7 +590,8 @@ class InteractingMultipleModel:
         modes = tuple(u.state for u in ups)
         xe, pe = self._ego(x_ego, P_ego, n, self._needs_ego((i, self.output) for i in range(m)))
         x, P = self.combine(modes, mu, xe, pe)
-        return IMMUpdate(_state(x, P, modes, mu, True), innov, S, nis, log_likelihood, used, status, modes=ups)
+        return IMMUpdate(_state(x, P, modes, mu, True, self.state_space), innov, S, nis, log_likelihood, used, status,
+                         modes=ups)
 
     def merge(self, components: IMMState, weights, counts, x_ego=None, P_ego=None) -> IMMState:
         """N tracks' alternatives merged into one IMM state each (the JPDA combination of
@@ -639,11 +643,11 @@ class InteractingMultipleModel:
                 wj = np.where(mu[:, j:j + 1] > 0, joint[:, :, j] / mu[:, j:j + 1], beta)
             x, P = moment_match(wj, g.x[index], g.P[index], angle_indices=self.models[j].angle_indices,
                                 symmetry=self.symmetries[j], reference=np.zeros(n, dtype=int), compiled=self.compiled)
-            modes.append(frozen(x, P))
+            modes.append(frozen(x, P, self.models[j].state_space))
         mu = mu / mu.sum(axis=1, keepdims=True)
         xe, pe = self._ego(x_ego, P_ego, n, self._needs_ego((i, self.output) for i in range(self.n_modes)))
         x, P = self.combine(modes, mu, xe, pe)
-        return _state(x, P, modes, mu, True)
+        return _state(x, P, modes, mu, True, self.state_space)
 
     def step(self, state: Gaussian, dt, z, sensor, x_ego=None, P_ego=None, *, x_ego_z=None, P_ego_z=None,
              mask=None) -> IMMUpdate:

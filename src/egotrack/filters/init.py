@@ -72,7 +72,7 @@ def initialize_paper(model: RelativeModel, z, R) -> Gaussian:
     P[:, :2, :2] = R
     for i, name in enumerate(model.state_names[2:], start=2):
         P[:, i, i] = unmeasured_sigma(name) ** 2
-    return Gaussian(x, P)
+    return Gaussian(x, P, state_space=model.state_space)
 
 
 def initialize_two_point(model: RelativeModel, z0, z1, dt: float, x_ego, R) -> Gaussian:
@@ -133,7 +133,7 @@ def two_point_estimate(model: RelativeModel, z0: np.ndarray, z1: np.ndarray, dt:
     if model.backend == "numba":  # the algebra below in one compiled call
         x, P = two_point_covariance(x, J, M, np.ascontiguousarray(R, dtype=float), dt, priors.unmeasured,
                                     priors.unmeasured_variance, priors.cap, priors.prior)
-        return Gaussian(x, P)
+        return Gaussian(x, P, state_space=model.state_space)
     # cov of (z1, v = (z1 - z0)/dt) with z0, z1 independent, each with covariance R
     C = np.empty((4, 4))
     C[:2, :2] = R
@@ -144,7 +144,7 @@ def two_point_estimate(model: RelativeModel, z0: np.ndarray, z1: np.ndarray, dt:
         Mu = M[:, :, priors.unmeasured]
         P = P + Mu @ np.diag(priors.unmeasured_variance) @ np.swapaxes(Mu, 1, 2)
     x, P, _ = reset_to_prior(x, symmetric(P), priors.cap, priors.prior)
-    return Gaussian(x, P)
+    return Gaussian(x, P, state_space=model.state_space)
 
 
 class _Priors(NamedTuple):

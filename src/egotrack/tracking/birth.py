@@ -177,9 +177,10 @@ class Initiator:
                                                             xe[i:i + 1], covariances[i]) for i in range(b)])
         # finite and positive semi-definite by construction (reset_to_prior): marked checked, so
         # the filter takes the tracks without checking every one of them again next scan
+        born = frozen(born.x, born.P, self.model.state_space)
         if self._to_state_takes_ego and x_ego is not None:
-            return self.to_state(frozen(born.x, born.P), x_ego=x_ego, P_ego=P_ego)
-        return self.to_state(frozen(born.x, born.P))
+            return self.to_state(born, x_ego=x_ego, P_ego=P_ego)
+        return self.to_state(born)
 
 
 __all__ = ["Initiator", "detection_positions", "pair_detections"]
