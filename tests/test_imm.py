@@ -484,7 +484,7 @@ def test_conversion_moments_kernel_is_the_formula_of_its_order(pair, order):
     src, dst = (et.relative_model(m) for m in pair)
     conv = state_conversion(src, dst, order)
     x = xb if pair[0] != "C" else state_conversion(et.relative_model("B"), src).convert(xb, xe)
-    L = rng.standard_normal((7, 6, 6)) * 0.03  # small enough that nothing is reset to its prior
+    L = rng.standard_normal((7, 6, 6)) * 0.03  # (components reset to their prior: compared as reset)
     P = L @ np.swapaxes(L, 1, 2) + 1e-3 * np.eye(6)
     Pe = np.diag([0.1, 0.01, 0.3, 0.2, 0.01, 0.02])
     J, Je = conv.jacobians(x, xe)
@@ -497,8 +497,12 @@ def test_conversion_moments_kernel_is_the_formula_of_its_order(pair, order):
         if conv.needs_ego:
             Pz[:, 6:, 6:] = Pe
         HP = _fd_hessians(conv, x, xe) @ Pz[:, None]
-        want_mean = want_mean + 0.5 * np.trace(HP, axis1=2, axis2=3)
-        want = want + 0.5 * np.einsum("nkac,nlca->nkl", HP, HP)
+        shift = 0.5 * np.trace(HP, axis1=2, axis2=3)
+        # a component keeps its second-order terms where its shift is within its first-order spread
+        keep = np.isfinite(shift) & (shift**2 <= np.diagonal(want, axis1=1, axis2=2))
+        assert keep.mean() > 0.5  # (most do here)
+        want_mean = want_mean + np.where(keep, shift, 0.0)
+        want = want + 0.5 * np.einsum("nkac,nlca->nkl", HP, HP) * (keep[:, :, None] & keep[:, None, :])
         tol = 1e-7  # the differences' error
         for i in dst.angle_indices:
             want_mean[:, i] = wrap_angle(want_mean[:, i])
@@ -658,14 +662,23 @@ def test_conversion_at_zero_speed_resets_the_undefined_heading_to_its_prior():
     y, Py = state_conversion(B, C).moments(slow, np.eye(6)[None], np.array([[0, 0, 0, 0, 10.0, 0]]), None,
                                            reference=ref)
     assert y[0, 2] == ref[0, 2] and Py[0, 2, 2] == unmeasured_sigma("psi_rel") ** 2
-    # the speed is determined; known worse than it is large, its second-order mean is nearer the
-    # sample mean of the speed than the first order's |v| and its spread the wider (conservative)
+    # the speed is determined, |v|; known worse than it is large, its second-order shift (½ σ²/|v|,
+    # 1.4 m/s here) exceeds its first-order spread, the series does not converge, and it stays
+    # first order (it had come out at 1.75 m/s, and at 10 m/s for 0.05 m/s known to 1: review)
     y1, P1 = state_conversion(B, C, 1).moments(slow, np.eye(6)[None], np.array([[0, 0, 0, 0, 10.0, 0]]), None,
                                                reference=ref)
     assert np.isclose(y1[0, 4], np.hypot(0.3, 0.2))
-    speeds = np.hypot(*(slow[0, 2:4, None] + np.random.default_rng(11).normal(size=(2, 200_000))))
-    assert abs(y[0, 4] - speeds.mean()) < abs(y1[0, 4] - speeds.mean())
-    assert Py[0, 4, 4] > P1[0, 4, 4] > speeds.var()
+    assert y[0, 4] == pytest.approx(y1[0, 4], rel=1e-12) and Py[0, 4, 4] == pytest.approx(P1[0, 4, 4], rel=1e-12)
+    for sigma, speed in ((1.0, 0.05), (0.5, 0.02), (0.3, 0.1)):  # sigma / |v| > 2: first order
+        x = np.array([[20.0, 1.0, 0.8 * speed, 0.6 * speed, 0.0, 0.0]])
+        P = np.diag([0.5, 0.5, sigma, sigma, 0.2, 0.2])[None] ** 2
+        xe = np.array([[0, 0, 0, 0, 10.0, 0]])
+        second, first = (state_conversion(B, C, k).moments(x, P, xe, None) for k in (2, 1))
+        assert second[0][0, 4] == pytest.approx(first[0][0, 4], rel=1e-12) == speed
+    x = np.array([[20.0, 1.0, 0.8, 0.6, 0.0, 0.0]])  # sigma / |v| = 0.3: second order, ½ σ²/|v| above |v|
+    y2 = state_conversion(B, C).moments(x, np.diag([0.5, 0.5, 0.3, 0.3, 0.2, 0.2])[None] ** 2,
+                                        np.array([[0, 0, 0, 0, 10.0, 0]]), None)[0]
+    assert y2[0, 4] == pytest.approx(1.0 + 0.5 * 0.3**2 / 1.0, rel=1e-9)
 
 
 def test_conversion_refuses_what_it_cannot_convert():

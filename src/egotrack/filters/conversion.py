@@ -28,7 +28,10 @@ Jacobians ``J_z = dx_T/dz`` and Hessians ``H_k = d²(x_T)_k/dz²``,
     P_T,kl  = (J_z P_z J_zᵀ)_kl + ½ tr(H_k P_z H_l P_z),
     C       = P_S Jᵀ                      (the cross-covariance; no second-order term for a Gaussian),
 
-exact for a map quadratic in z; ``order=1`` keeps the first-order form
+exact for a map quadratic in z. A component keeps its second-order terms only where its mean
+shift is finite and within its first-order standard deviation: past that the series does not
+converge (the speed of a velocity known worse than it is large, whose shift grows as
+sigma_v²/|v|), and the component stays first order. ``order=1`` keeps the first-order form
 ``P_T = J P_S J^T + J_ego P_ego J_ego^T`` and the mapped mean. The Jacobians and Hessians are
 derived symbolically from the models' ``dynamics`` and compiled by :mod:`egotrack.codegen`.
 The second-order terms matter where the velocity's uncertainty is not small against the speed:
@@ -56,7 +59,7 @@ import sympy as sp
 from .. import validation as check
 from ..codegen import cached_functions, kernel
 from ..codegen.generate import default_backend
-from ..codegen.ir import Kernel, KernelBuilder, Wrap
+from ..codegen.ir import Finite, Kernel, KernelBuilder, Positive, Wrap
 from ..compiled.relative import RelativeModel
 from ..defaults import UNMEASURED_SIGMA, unmeasured_sigma
 from ..errors import InputError, ModelError
@@ -70,7 +73,7 @@ from .kernels import sym_product_of
 
 #: Heading-model states that :func:`state_from_kinematics` can fill, by name (after x, y, psi).
 HEADING_COMPONENTS = ("psi_dot", "v", "a")
-#: A converted angle whose first-order standard deviation exceeds this (rad) is taken as unknown:
+#: A converted angle whose standard deviation exceeds this (rad) is taken as unknown:
 #: the linearisation of the heading of an uncertain velocity, atan2(v_y, v_x), means nothing
 #: once the velocity's uncertainty is comparable with the speed.
 ANGLE_STD_LIMIT = 1.0
@@ -164,13 +167,21 @@ def _moments_kernel(source: RelativeDynamics, target: RelativeDynamics, x_new: s
         H = [b.let_matrix(sp.Matrix(q, q, reduced[start + k * q * q:start + (k + 1) * q * q]), "h", symmetric=True)
              for k in range(n)]
         HP = [b.let_matrix(Hk * Pz, "hp") for Hk in H]
-        mean = [mean[k] + sp.Rational(1, 2) * sum((HP[k][a, a] for a in range(q)), sp.S.Zero) for k in range(n)]
-        Py = sp.Matrix(Py)
+        first = b.let_matrix(sp.Matrix(Py), "p1", symmetric=True)
+        shift = [b.let(sp.Rational(1, 2) * sum((HP[k][a, a] for a in range(q)), sp.S.Zero), "sh") for k in range(n)]
+        # a component keeps its second-order terms where its mean shift is finite and within its
+        # first-order standard deviation; past that the series does not converge (the speed of a
+        # velocity known worse than it is large: the shift grows as sigma²/|v|) and the component
+        # stays first order (module docstring)
+        keep = [sp.S.One if e.is_Number and e.is_finite else
+                b.let(Finite(e) * (1 - Positive(e * e - first[k, k])), "keep") for k, e in enumerate(shift)]
+        mean = [mean[k] + keep[k] * shift[k] for k in range(n)]
+        Py = sp.Matrix(first)
         for k in range(n):
             for m in range(k, n):
-                Py[k, m] += sp.Rational(1, 2) * sum((HP[k][a, c] * HP[m][c, a] for a in range(q) for c in range(q)),
-                                                    sp.S.Zero)
-                Py[m, k] = Py[k, m]
+                term = sp.Rational(1, 2) * sum((HP[k][a, c] * HP[m][c, a] for a in range(q) for c in range(q)),
+                                               sp.S.Zero)
+                Py[k, m] = Py[m, k] = first[k, m] + keep[k] * keep[m] * term
     angles = {i for i, name in enumerate(target.state_names) if is_angle_name(name)}
     mean = [b.let(Wrap(e) if i in angles else e, "y") for i, e in enumerate(mean)]
     b.output("y", mean, (n,))
@@ -198,7 +209,7 @@ class StateConversion:
     """
 
     def __init__(self, source: RelativeModel, target: RelativeModel, order: int = 2):
-        self.source, self.target, self.order = source, target, order
+        self.source, self.target, self.order = source, target, conversion_order("order", order)
         self.n_source, self.n_target = source.n, target.n
         self.identity = source.state_space == target.state_space
         self._kernel = self._moments = None
