@@ -727,6 +727,39 @@ def test_sigterm_ends_a_run_as_a_ctrl_c_does_with_143(tmp_path):
     assert not alive, f"workers {alive} outlived the terminated run"
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_second_sigterm_ends_at_once_and_a_killed_worker_is_one_line(tmp_path):
+    """A second SIGTERM 50 ms after the first had left egotrack waiting for its pool forever
+    (review: the interrupt came inside the pool's shutdown); it now ends the process at once.
+    A worker killed alone (SIGTERM to it, or the OOM killer's SIGKILL) had come back as the run
+    "terminated" (the worker had inherited the command's handler) or as BrokenProcessPool's
+    traceback: the worker now ends on SIGTERM, and the run says so in one line, exit 1."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import egotrack.cli"], env=_env(), check=True)
+    wait = max(4.0, 3.0 * (time.perf_counter() - t0))  # past the imports (see the tests above)
+    command = [sys.executable, "-m", "egotrack.cli", "reproduce", "--trajectories", "200", "--workers", "2", "--quiet"]
+    p = subprocess.Popen([*command, "--out", str(tmp_path / "twice")], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True, env=_env())
+    time.sleep(wait)
+    p.terminate()
+    time.sleep(0.05)
+    p.terminate()
+    p.communicate(timeout=60)  # (it had hung here)
+    assert p.returncode in (143, -signal.SIGTERM)
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        out = tmp_path / f"worker-{sig}"
+        p = subprocess.Popen([*command, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             text=True, env=_env())
+        time.sleep(wait)
+        children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
+        assert children, "the run had no workers to test with"
+        os.kill(children[0], sig)
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 1, err
+        assert "egotrack: error: a worker process ended abruptly" in err and "Traceback" not in err
+        assert published(out, "reproduce") is None
+
+
 def test_main_leaves_a_programs_own_sigterm_handler_alone():
     """Called from a program that handles SIGTERM itself, main keeps that handler (and restores
     Python's default after a command where it set its own)."""

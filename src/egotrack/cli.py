@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import NoReturn
 
@@ -382,14 +383,19 @@ def _discard_stdout() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    previous = _catch_sigterm()
+    previous = None
     try:
+        previous = _catch_sigterm()  # (inside the try: a SIGTERM right after it is handled below)
         code = args.func(args)
         sys.stdout.flush()  # (a refused write to standard output shows here, not as a traceback at exit)
         return code
     except EgotrackError as exc:
         print(f"egotrack: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenProcessPool:  # a worker was killed (by the OOM killer, a signal to it alone)
+        print("egotrack: error: a worker process ended abruptly (killed, or out of memory?); output folders keep "
+              "whole sets only (docs/reliability.md)", file=sys.stderr)
+        return 1
     except BrokenPipeError:  # the reader went away (egotrack ... | head): nothing more to say
         _discard_stdout()
         return 1
@@ -416,6 +422,9 @@ class Terminated(KeyboardInterrupt):
 
 
 def _on_sigterm(signum, frame) -> None:
+    """The first SIGTERM: an interrupt, and SIGTERM back to its default, so that a second one
+    ends the process at once (as before) even while the first one's cleanup waits on something."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     raise Terminated()
 
 

@@ -130,6 +130,10 @@ def _start_worker(parent: int, start_method: str) -> None:
     gc.freeze()
     if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         signal.signal(signal.SIGINT, _quiet_exit)
+    # a worker forked from the command inherits its SIGTERM handler (egotrack.cli), which would
+    # raise an interrupt inside a task and report the run terminated: a worker ends on SIGTERM
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
     direct = start_method != "forkserver"  # (under forkserver the parent is the fork server)
     if direct and os.getppid() != parent:  # egotrack ended before this worker started
         os._exit(1)
