@@ -463,8 +463,10 @@ def breakdown(ekf, sensor, data: Data, n: int) -> dict[str, Case]:
 
 
 class _Counted(np.ndarray):
-    """An array that tallies the NumPy work done on it: each ufunc call (and ``numpy.where``) as
-    one call, and its output's elements as element operations; what it hands back counts on."""
+    """An array that tallies the NumPy work done on it: each elementwise ufunc call (and
+    ``numpy.where``, ``all``, ``any``, ``count_nonzero``) as one call, and its output's (or
+    input's) elements as element operations; what it hands back counts on. Reductions, matrix
+    products and other array functions raise: their work is not their output's size."""
 
     tally: ClassVar[dict[str, int]] = {"calls": 0, "elements": 0}
 
@@ -485,14 +487,28 @@ class _Counted(np.ndarray):
         return result
 
     def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        if method != "__call__" or ufunc is np.matmul:  # work not proportional to the output: not counted
+            raise NotImplementedError(f"the counter does not count {ufunc.__name__}.{method}")
         kwargs = {key: self._plain(v) for key, v in kwargs.items()}
         return self._counted(getattr(ufunc, method)(*self._plain(inputs), **kwargs))
 
     def __array_function__(self, func, types, args, kwargs):
-        result = func(*self._plain(args), **{key: self._plain(v) for key, v in kwargs.items()})
-        if func is np.where:
-            return self._counted(result)
+        if func not in _COUNTED and func not in _PASSED:  # (a sum, an einsum: work the tally would miss)
+            raise NotImplementedError(f"the counter does not count numpy.{func.__name__}")
+        plain = self._plain(args)
+        result = func(*plain, **{key: self._plain(v) for key, v in kwargs.items()})
+        if func in _COUNTED:
+            _Counted.tally["calls"] += 1
+            _Counted.tally["elements"] += max(np.asarray(plain[0]).size, np.asarray(result).size)
         return result.view(_Counted) if isinstance(result, np.ndarray) else result
+
+
+#: Array functions the counter tallies (one pass over their first argument or their output), and
+#: those that move or view data without arithmetic; any other raises, so that a kernel using one
+#: is not silently undercounted.
+_COUNTED = {np.where, np.all, np.any, np.count_nonzero}
+_PASSED = {np.ascontiguousarray, np.moveaxis, np.swapaxes, np.broadcast_to, np.reshape, np.transpose, np.empty_like,
+           np.zeros_like, np.copy}
 
 
 def counted(a):

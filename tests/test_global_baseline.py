@@ -68,6 +68,10 @@ def test_a_global_models_time_update_refuses_an_ego_and_its_sensor_takes_one():
         ekf.step(st, 0.1, np.zeros((2, 2)), plain, x_ego=xe)
     with pytest.raises(InputError, match="x_ego: a global model's time update"):  # x_ego_z is the sensor's
         ekf.step(st, 0.1, np.zeros((2, 2)), offset, x_ego=xe, x_ego_z=xe)
+    from egotrack.filters import run_filter as run
+
+    with pytest.raises(InputError, match="x_ego: a global model's time update"):  # (had been a shape message)
+        run(ekf, st, np.full(3, 0.1), np.zeros((3, 2, 2)), plain, x_ego=np.zeros((3, 2, 6)))
     z = np.full((2, 2), 0.5)
     by_default = ekf.step(st, 0.1, z, offset, x_ego=xe)
     explicit = ekf.step(st, 0.1, z, offset, x_ego_z=xe)

@@ -1379,8 +1379,9 @@ def test_imm_smoother_checks_a_users_history_in_full():
     imm, h, xe, pe = _with_c_run("B", 2.0, k, 3, 13)
     want = smooth_imm(imm, h, np.full(k, DT), x_ego=xe, P_ego=pe)
     same = smooth_imm(imm, dataclasses.replace(h), np.full(k, DT), x_ego=xe, P_ego=pe)
-    np.testing.assert_array_equal(same.x, want.x)
-    np.testing.assert_array_equal(same.P, want.P)
+    # (the check renormalises the mode probabilities: equal to rounding)
+    np.testing.assert_allclose(same.x, want.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(same.P, want.P, rtol=1e-12, atol=1e-12)
     mu = h.mode_probabilities.copy()
     mu[2, 1] = [0.7, 0.7]
     cov = [c.copy() for c in h.mode_cov]

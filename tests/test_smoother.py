@@ -352,22 +352,39 @@ def test_a_global_models_smoother_refuses_an_ego_and_names_ego_faults_by_step_an
         rts_smoother(rel, h, DT, x_ego=xe, P_ego=bad)
 
 
-def test_a_users_history_is_checked_in_full_and_a_runs_own_is_taken_as_it_is():
+def test_a_users_history_is_checked_in_full_and_a_runs_own_is_taken_as_it_is(monkeypatch):
     """A History that did not come from a run (built by hand, or a dataclasses.replace of a run's)
     is checked like any estimate a user hands in: a non-finite mean or a covariance that is not
     symmetric positive semi-definite is an InputError naming the array, step and track, and the
     history is left as it was; the same arrays in a run's own history smooth as they are."""
+    import copy as copying
     import dataclasses
+    import pickle
 
+    from egotrack import validation
     from egotrack.filters.core import is_produced
 
     K, N = 8, 3
     ekf, _, xe, p_ego, _, _, _, hist = _forward_pass(K, N)
-    assert is_produced(hist)
+    assert is_produced(hist) and is_produced(copying.copy(hist))  # (the same read-only arrays)
+    with pytest.raises(ValueError, match="read-only"):  # a run's own cannot be changed in place (review)
+        hist.P[3, 1, 0, 0] = -1.0
+    for other in (copying.deepcopy(hist), pickle.loads(pickle.dumps(hist))):  # writable arrays: checked
+        assert not is_produced(other)
+    checked = []
+    real = validation.covariance_per_step
+
+    def recording(name, *args, **kwargs):
+        checked.append(name)
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(validation, "covariance_per_step", recording)
     want = rts_smoother(ekf, hist, DT, x_ego=xe, P_ego=p_ego)
+    assert "history.P" not in checked  # a run's own history is taken as it is
     copy = dataclasses.replace(hist)
     assert not is_produced(copy)
     same = rts_smoother(ekf, copy, DT, x_ego=xe, P_ego=p_ego)  # checked, and smoothed alike
+    assert "history.P" in checked
     np.testing.assert_array_equal(same.x, want.x)
     np.testing.assert_array_equal(same.P, want.P)
     bad_P = hist.P.copy()

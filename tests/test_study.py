@@ -219,7 +219,7 @@ def test_worker_counts_beyond_the_machine_are_refused_before_any_process_starts(
     from egotrack.experiments.executors import ExecutorError, check_executor, max_local_workers, process_pool, task_pool
 
     limit = max_local_workers()
-    assert limit >= 8 and limit >= 4 * (os.cpu_count() or 1)
+    assert limit >= 8 and limit >= 4 * len(os.sched_getaffinity(0))
     assert check_executor("process", limit)[1] == limit
     for kind in ("process", "dask"):
         with pytest.raises(ExecutorError, match="--workers: at most"):

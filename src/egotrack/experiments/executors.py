@@ -206,7 +206,15 @@ def max_local_workers() -> int:
     """The most worker processes egotrack starts on this machine: 4 per CPU (at least 8). Each
     worker loads its own compiled kernels, so far more workers than CPUs only use up memory; a
     mistyped count should not start thousands of processes."""
-    return max(8, 4 * (os.cpu_count() or 1))
+    return max(8, 4 * cpus())
+
+
+def cpus() -> int:
+    """The CPUs this process may run on (its affinity, which a container's CPU limit sets where
+    the platform has one; else the machine's count)."""
+    with contextlib.suppress(AttributeError, OSError):
+        return len(os.sched_getaffinity(0)) or 1
+    return os.cpu_count() or 1
 
 
 def check_local_workers(name: str, workers: int) -> None:
@@ -214,7 +222,7 @@ def check_local_workers(name: str, workers: int) -> None:
     limit = max_local_workers()
     if workers > limit:
         raise ExecutorError(f"{name}: at most {limit} worker processes on this machine (4 per CPU, at least 8; "
-                            f"{os.cpu_count()} CPUs), got {workers}")
+                            f"{cpus()} CPUs), got {workers}")
 
 
 @contextlib.contextmanager

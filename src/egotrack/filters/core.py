@@ -12,7 +12,7 @@ their state and covariance and report NaN NIS.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -173,17 +173,34 @@ class History:
     status: np.ndarray | None = None
 
 
+def _arrays(history) -> list[np.ndarray]:
+    """Every array of a history (its fields', and those of fields that are tuples of arrays)."""
+    out = []
+    for f in fields(history):
+        value = getattr(history, f.name)
+        for a in (value if isinstance(value, tuple) else (value,)):
+            if isinstance(a, np.ndarray):
+                out.append(a)
+    return out
+
+
 def produced(history):
-    """*history*, marked as a run's own (its arrays made from checked inputs by the filter): the
-    smoothers take it as it is. Any other History, a user's or a ``dataclasses.replace`` of a
-    run's, is checked in full by the smoother it is handed to."""
-    object.__setattr__(history, "_produced", True)  # not a field: replace() and copies drop it
+    """*history*, marked as a run's own (its arrays made from checked inputs by the filter, and
+    made read-only here): the smoothers take it as it is. Any other History, a user's, a
+    ``dataclasses.replace`` of a run's, or a deep copy or unpickled one (writable arrays), is
+    checked in full by the smoother it is handed to."""
+    for a in _arrays(history):
+        a.setflags(write=False)
+    object.__setattr__(history, "_produced", True)  # not a field: replace() drops it
     return history
 
 
 def is_produced(history) -> bool:
-    """Whether *history* came from a run as it is (:func:`produced`)."""
-    return bool(getattr(history, "__dict__", {}).get("_produced", False))
+    """Whether *history* came from a run as it is (:func:`produced`): marked, every array still
+    read-only."""
+    if not getattr(history, "__dict__", {}).get("_produced", False):
+        return False
+    return not any(a.flags.writeable for a in _arrays(history))
 
 
 def frozen(x: np.ndarray, P: np.ndarray, state_space: str | None = None) -> Gaussian:

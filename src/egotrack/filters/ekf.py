@@ -632,6 +632,8 @@ class ExtendedKalmanFilter:
             raise InputError(f"initial: {state.n_tracks} tracks, but z has {n}")
         z = np.where(masks[..., None], z, 0.0)
         ne = self.process.n_ego or sensor.n_aux
+        if not ne:
+            self.process.check_ego(x_ego, P_ego, n)  # neither the model nor the sensor uses an ego: refused by name
         xe = None if x_ego is None else check.batch_per_step("x_ego", x_ego, ne, k_steps, n, one_for_all=True)
         pe = None if P_ego is None else check.covariance_per_step("P_ego", P_ego, ne, k_steps, n,
                                                                              one_for_all=True)

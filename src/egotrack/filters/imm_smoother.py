@@ -111,6 +111,7 @@ def _checked_history(imm: InteractingMultipleModel, history: IMMHistory) -> IMMH
         k, i = (int(v) for v in np.argwhere(bad)[0])
         raise InputError(f"history.mode_probabilities: at step {k}, track {i}: expected finite probabilities in "
                          f"[0, 1] summing to 1, got {mu[k, i].tolist()}")
+    mu = mu / mu.sum(axis=2, keepdims=True)  # (renormalised, as mode_probabilities does)
     if len(history.mode_x) != m or len(history.mode_cov) != m:
         raise InputError(f"history: expected mode_x and mode_cov of {m} modes, got {len(history.mode_x)} and "
                          f"{len(history.mode_cov)}")

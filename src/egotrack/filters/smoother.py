@@ -197,7 +197,7 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
         return x, P, x[:0], P[:0], P[:0]
     m = (K - 1) * N
     h = check.steps_per_step("dt", steps, K, N)[1:].reshape(m)  # a fault named by step and track
-    flat = check.batch_per_step("history.x", x, n, K, N)[:-1].reshape(m, n)
+    flat = np.ascontiguousarray(x[:-1]).reshape(m, n)  # (finite: a run's own, or checked above)
     F, A, Q = ekf.process.terms(flat, h, *_ego_rows(xe, pe, m))
     pred = predict(F, A, P[:-1].reshape(m, n, n), Q, ekf.angle_indices)
     return x, P, pred.x.reshape(K - 1, N, n), pred.P.reshape(K - 1, N, n, n), A.reshape(K - 1, N, n, n)
