@@ -487,7 +487,7 @@ class _Counted(np.ndarray):
         return result
 
     def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
-        if method != "__call__" or ufunc is np.matmul:  # work not proportional to the output: not counted
+        if method != "__call__" or ufunc is np.matmul or ufunc.nout > 1:  # (work the tally would not see)
             raise NotImplementedError(f"the counter does not count {ufunc.__name__}.{method}")
         kwargs = {key: self._plain(v) for key, v in kwargs.items()}
         return self._counted(getattr(ufunc, method)(*self._plain(inputs), **kwargs))

@@ -653,3 +653,16 @@ def test_an_estimate_of_another_models_state_space_is_refused():
     assert state.state_space == A.state_space  # the output mode's
     with pytest.raises(et.InputError, match="another model's state space"):
         imm.initial_state(starts[::-1], x_ego=xe, P_ego=pe)
+    # another IMM's state, its modes in the other order: the checked state's fast path had taken
+    # it (review), and it came out tagged as this IMM's
+    swapped = InteractingMultipleModel([fb, fa], [[0.9, 0.1], [0.1, 0.9]], output=1)
+    with pytest.raises(et.InputError, match="state space"):
+        swapped.predict(state, 0.1, xe, pe)
+    # a target's estimate handed as the ego (six components too); the ego estimator's is the ego
+    with pytest.raises(et.InputError, match="x_ego: an estimate in state space .* not the ego model's"):
+        fa.predict(own, 0.1, x_ego=own)
+    from egotrack.filters import EgoEstimator
+
+    ego = EgoEstimator()
+    ego_state = ego.ekf.predict(Gaussian(xe[:1], np.eye(6)[None] * 0.01), 0.1)
+    assert fa.predict(start_a.take([0]), 0.1, x_ego=ego_state).state_space == A.state_space

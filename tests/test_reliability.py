@@ -715,7 +715,10 @@ def test_sigterm_ends_a_run_as_a_ctrl_c_does_with_143(tmp_path):
     children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
     assert children, "the run had no workers to test with"
     p.terminate()
+    t_signal = time.perf_counter()
     _, err = p.communicate(timeout=120)
+    # promptly: the running tasks are not waited for (it took 6-13 s, review; a container's stop gives 10 s)
+    assert time.perf_counter() - t_signal < 5.0
     assert p.returncode == 143, err
     assert "egotrack: terminated (SIGTERM)" in err and "Traceback" not in err
     assert published(tmp_path / "out", "reproduce") is None
@@ -758,6 +761,20 @@ def test_a_second_sigterm_ends_at_once_and_a_killed_worker_is_one_line(tmp_path)
         assert p.returncode == 1, err
         assert "egotrack: error: a worker process ended abruptly" in err and "Traceback" not in err
         assert published(out, "reproduce") is None
+
+
+def test_a_broken_pool_says_whether_a_worker_ended_or_its_result_could_not_be_read():
+    """BrokenProcessPool also comes from a result the parent cannot unpickle (review): then the
+    line gives that cause, not "killed"."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from egotrack.cli import _broken_pool
+
+    assert "ended abruptly" in _broken_pool(BrokenProcessPool("gone"))
+    exc = BrokenProcessPool("gone")
+    exc.__cause__ = RuntimeError("Traceback ...\nTypeError: __init__() missing 1 required positional argument")
+    text = _broken_pool(exc)
+    assert "could not be read back" in text and "TypeError: __init__() missing" in text and "killed" not in text
 
 
 def test_main_leaves_a_programs_own_sigterm_handler_alone():

@@ -392,9 +392,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EgotrackError as exc:
         print(f"egotrack: error: {exc}", file=sys.stderr)
         return 2
-    except BrokenProcessPool:  # a worker was killed (by the OOM killer, a signal to it alone)
-        print("egotrack: error: a worker process ended abruptly (killed, or out of memory?); output folders keep "
-              "whole sets only (docs/reliability.md)", file=sys.stderr)
+    except BrokenProcessPool as exc:  # a worker was killed (the OOM killer, a signal to it alone), or its
+        print(f"egotrack: error: {_broken_pool(exc)}; output folders keep whole sets only (docs/reliability.md)",
+              file=sys.stderr)        # result could not be read back (then the cause says why)
         return 1
     except BrokenPipeError:  # the reader went away (egotrack ... | head): nothing more to say
         _discard_stdout()
@@ -414,6 +414,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _broken_pool(exc: BrokenProcessPool) -> str:
+    """What broke the pool: a worker that ended (no cause), or a result it could not hand back."""
+    cause = exc.__cause__
+    if cause is None:
+        return "a worker process ended abruptly (killed, or out of memory?)"
+    text = str(cause).strip()
+    return f"a worker's result could not be read back ({text.splitlines()[-1] if text else type(cause).__name__})"
 
 
 class Terminated(KeyboardInterrupt):

@@ -86,8 +86,20 @@ def task_pool(executor: Executor | None = None, workers: int = 1) -> Iterator[Ex
     pool = process_pool(workers)
     try:
         yield pool
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM (egotrack.cli): the running tasks are not waited for
+        _stop_workers(pool)
+        raise
     finally:
         pool.shutdown(cancel_futures=True)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """End the pool's worker processes now (SIGTERM: a worker ends on it), so that its shutdown
+    does not wait for the tasks they are running (a SIGTERM to egotrack alone had waited 6-13 s
+    for them, review; a container's stop gives 10 s)."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            process.terminate()
 
 
 #: How often a pool worker looks at its parent's process id, besides waiting on its sentinel (seconds).

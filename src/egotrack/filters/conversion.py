@@ -59,7 +59,7 @@ import sympy as sp
 from .. import validation as check
 from ..codegen import cached_functions, kernel
 from ..codegen.generate import default_backend
-from ..codegen.ir import Finite, Kernel, KernelBuilder, Positive, Wrap
+from ..codegen.ir import Finite, Kernel, KernelBuilder, Positive, Select, Wrap
 from ..compiled.relative import RelativeModel
 from ..defaults import UNMEASURED_SIGMA, unmeasured_sigma
 from ..errors import InputError, ModelError
@@ -175,13 +175,14 @@ def _moments_kernel(source: RelativeDynamics, target: RelativeDynamics, x_new: s
         # stays first order (module docstring)
         keep = [sp.S.One if e.is_Number and e.is_finite else
                 b.let(Finite(e) * (1 - Positive(e * e - first[k, k])), "keep") for k, e in enumerate(shift)]
-        mean = [mean[k] + keep[k] * shift[k] for k in range(n)]
+        # Select, not a product: a dropped term that is not finite must not reach the result (0 * NaN)
+        mean = [mean[k] + Select(keep[k], shift[k], 0) for k in range(n)]
         Py = sp.Matrix(first)
         for k in range(n):
             for m in range(k, n):
                 term = sp.Rational(1, 2) * sum((HP[k][a, c] * HP[m][c, a] for a in range(q) for c in range(q)),
                                                sp.S.Zero)
-                Py[k, m] = Py[m, k] = first[k, m] + keep[k] * keep[m] * term
+                Py[k, m] = Py[m, k] = first[k, m] + Select(keep[k] * keep[m], term, 0)
     angles = {i for i, name in enumerate(target.state_names) if is_angle_name(name)}
     mean = [b.let(Wrap(e) if i in angles else e, "y") for i, e in enumerate(mean)]
     b.output("y", mean, (n,))

@@ -71,6 +71,7 @@ class RelativeProcess:
     second_order: bool = False
     extra_noise: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
     _spec: list = field(default_factory=list, init=False, repr=False, compare=False)
+    _spec_ego: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "V", check.covariance("V", self.V, self.model.n_noise, 1)[0].copy())
@@ -108,8 +109,21 @@ class RelativeProcess:
     def check_ego(self, x_ego, P_ego, n: int) -> tuple[np.ndarray, np.ndarray]:
         """x_ego (N, n_ego) and P_ego (N, n_ego, n_ego) (or one (n_ego, n_ego) for all), checked;
         or the ego estimate as a Gaussian in ``x_ego`` (``P_ego`` None), taken as it is when a
-        filter produced it (or ``Gaussian.validated()`` checked it)."""
+        filter produced it (or ``Gaussian.validated()`` checked it); a Gaussian of another state
+        space than the ego model's (a target's estimate: model A's has six components too) is
+        refused."""
+        space = getattr(x_ego, "state_space", None)
+        if space is not None and space != self._ego_space:
+            raise InputError(f"x_ego: an estimate in state space {space}, not the ego model's ({self._ego_space}): "
+                             "a target's estimate handed as the ego?")
         return ego_arrays(x_ego, P_ego, self.model.n_ego, n)
+
+    @property
+    def _ego_space(self) -> str:
+        """The ego model's state space (computed once: it hashes the model's definition)."""
+        if not self._spec_ego:
+            self._spec_ego.append(self.model.dynamics.ego.key())
+        return self._spec_ego[0]
 
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         """The reference time update's (F, A, Q) on a validated state: the stacked-matrix form of

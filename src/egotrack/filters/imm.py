@@ -149,6 +149,13 @@ class IMMState(Gaussian):
                       combined.state_space)
 
 
+def _in_spaces(state: IMMState, imm: InteractingMultipleModel) -> bool:
+    """Whether *state*'s combined estimate and modes are in *imm*'s state spaces (or unknown ones)."""
+    if state.state_space not in (None, imm.state_space):
+        return False
+    return all(g.state_space in (None, mm.state_space) for g, mm in zip(state.modes, imm.models, strict=True))
+
+
 def _state(x, P, modes, mu, checked: bool, space: str | None = None) -> IMMState:
     """An IMMState of these arrays in the output state space *space*; *checked*: the IMM's own."""
     state = IMMState(x, P, modes=tuple(modes), mode_probabilities=mu, state_space=space)
@@ -443,8 +450,11 @@ class InteractingMultipleModel:
         m = self.n_modes
         if len(state.modes) != m:
             raise InputError(f"state: an IMM state of {len(state.modes)} modes, this IMM has {m}")
-        if state.checked and state.x.shape[1:] == (self.n,):
+        if state.checked and state.x.shape[1:] == (self.n,) and _in_spaces(state, self):
             return state
+        if state.state_space not in (None, self.state_space):
+            raise InputError(f"state: an IMM state of another IMM (its estimate in state space {state.state_space}, "
+                             f"this IMM's {self.state_space})")
         modes = tuple(f.check_state(g) for f, g in zip(self.filters, state.modes, strict=True))
         n = modes[0].n_tracks
         if any(g.n_tracks != n for g in modes):

@@ -165,14 +165,14 @@ class _Ego:
         return None if self.x is None else np.repeat(self.x[None], n, axis=0)
 
 
-def _merged(mean: np.ndarray, cov: np.ndarray) -> Gaussian:
+def _merged(mean: np.ndarray, cov: np.ndarray, state_space: str | None = None) -> Gaussian:
     """JPDA's moment-matched tracks: marked checked where finite (a mixture of the filter's own
     estimates with non-negative weights is positive semi-definite by construction), so that the
     next prediction takes them as the filter's own; anything not finite is left for that
     prediction's checks to refuse."""
     if np.isfinite(mean).all() and np.isfinite(cov).all():
-        return frozen(mean, cov)
-    return Gaussian(mean, cov)
+        return frozen(mean, cov, state_space)
+    return Gaussian(mean, cov, state_space=state_space)
 
 
 class Tracker:
@@ -501,7 +501,8 @@ class Tracker:
         merge = getattr(self.filter, "merge", None)
         if merge is None and self._compiled and type(prior) is Gaussian:
             angles = angle_mask(self.filter.n, tuple(getattr(self.filter, "angle_indices", ())))
-            return _merged(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles))
+            return _merged(*pda_merge(prior.x, prior.P, res.beta_missed, posts.x, posts.P, tr, res.beta[keep], angles),
+                           prior.state_space)
         counts = 1 + np.bincount(tr, minlength=n)
         # alternatives track after track: the prediction first, then its updates
         owner = np.concatenate([np.arange(n), tr])
@@ -528,7 +529,7 @@ class Tracker:
         w[owner[order], slot] = weights
         mean, cov = moment_match(w, both.x[index], both.P[index],
                                  angle_indices=getattr(self.filter, "angle_indices", ()), reference=np.zeros(n, int))
-        return _merged(mean, cov)
+        return _merged(mean, cov, prior.state_space)
 
     def _manage(self, state, book: _Book, hit: np.ndarray, gain: np.ndarray, nis: np.ndarray
                 ) -> tuple[_Book, np.ndarray]:
