@@ -754,7 +754,7 @@ def test_a_second_sigterm_ends_at_once_and_a_killed_worker_is_one_line(tmp_path)
         p = subprocess.Popen([*command, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                              text=True, env=_env())
         time.sleep(wait)
-        children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
+        children = _pool_workers(p.pid)
         assert children, "the run had no workers to test with"
         os.kill(children[0], sig)
         _, err = p.communicate(timeout=120)
@@ -922,6 +922,18 @@ def test_a_pool_first_used_from_a_thread_outlives_that_thread():
         """)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["1", "2"]
+
+
+def _pool_workers(pid: int) -> list[int]:
+    """The pool workers among process *pid*'s children: not multiprocessing's resource tracker,
+    which a run starts too (a test that killed it, taking it for a worker, waited for a whole
+    run: it had been the first child listed once in CI)."""
+    workers = []
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        with contextlib.suppress(OSError):
+            if b"resource_tracker" not in Path(f"/proc/{child}/cmdline").read_bytes():
+                workers.append(int(child))
+    return workers
 
 
 def _state(pid: int) -> str:

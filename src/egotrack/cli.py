@@ -395,6 +395,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenProcessPool as exc:  # a worker was killed (the OOM killer, a signal to it alone), or its
         print(f"egotrack: error: {_broken_pool(exc)}; output folders keep whole sets only (docs/reliability.md)",
               file=sys.stderr)        # result could not be read back (then the cause says why)
+        _EXIT_AT_ONCE.append(True)  # (run: past the exit handlers, which would join the broken pool)
         return 1
     except BrokenPipeError:  # the reader went away (egotrack ... | head): nothing more to say
         _discard_stdout()
@@ -414,6 +415,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+#: Set when a command ends on a broken pool: :func:`run` then ends the process without the exit
+#: handlers (every output is written or removed by then).
+_EXIT_AT_ONCE: list[bool] = []
 
 
 def _broken_pool(exc: BrokenProcessPool) -> str:
@@ -474,6 +480,10 @@ def run() -> NoReturn:
     garbage collector's last pass over every object left (``gc.freeze``; about 0.3 s of a warm
     ``egotrack reproduce``, measured). Every file is written and every pool shut down by then."""
     code = main()
+    if _EXIT_AT_ONCE:  # a broken pool: CPython's exit handler joins its manager thread, which can block
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     gc.freeze()
     sys.exit(code)
 

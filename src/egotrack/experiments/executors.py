@@ -86,11 +86,11 @@ def task_pool(executor: Executor | None = None, workers: int = 1) -> Iterator[Ex
     pool = process_pool(workers)
     try:
         yield pool
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM (egotrack.cli): the running tasks are not waited for
-        _stop_workers(pool)
+    except BaseException:  # Ctrl-C, SIGTERM (egotrack.cli), a broken pool, any failure: the running
+        _stop_workers(pool)  # tasks are not waited for, and a pool whose worker died is not joined
+        pool.shutdown(wait=False, cancel_futures=True)  # (CPython's cleanup of it can block for good)
         raise
-    finally:
-        pool.shutdown(cancel_futures=True)
+    pool.shutdown(cancel_futures=True)
 
 
 def _stop_workers(pool: ProcessPoolExecutor) -> None:
