@@ -20,7 +20,7 @@ import sympy as sp
 
 from .defaults import PAPER_TRAJECTORIES
 from .errors import EgotrackError, InputError
-from .experiments.executors import EXECUTORS, check_executor, make_executor, max_local_workers
+from .experiments.executors import EXECUTORS, check_executor, default_workers, make_executor, max_local_workers
 from .symbolic.coordinates import COORDINATE_MAPS
 from .symbolic.derive import PAPER_MODELS, derive, derived_fields
 from .symbolic.models import MODELS
@@ -231,7 +231,7 @@ def _track(args: argparse.Namespace) -> int:
 
 
 def _add_workers_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+    p.add_argument("--workers", type=int, default=default_workers(),
                    help=f"worker processes (default: up to 2; at most {max_local_workers()} here: 4 per CPU, at "
                         "least 8)")
 

@@ -206,12 +206,17 @@ def check_executor(kind: str | None = None, workers: int | None = None,
     if scheduler is not None and (not isinstance(scheduler, str) or not scheduler.strip()):
         raise ExecutorError(f"--scheduler: expected an address such as tcp://host:8786, got {scheduler!r}")
     if workers is None:
-        workers = min(2, os.cpu_count() or 1)
+        workers = default_workers()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ExecutorError(f"--workers: expected an integer >= 1, got {workers!r}")
     if scheduler is None:  # local processes (a cluster's scheduler decides its own)
         check_local_workers("--workers", workers)
     return kind, workers, scheduler
+
+
+def default_workers() -> int:
+    """The worker count a command takes where none is given: up to 2."""
+    return min(2, os.cpu_count() or 1)
 
 
 def max_local_workers() -> int:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -71,7 +72,6 @@ class RelativeProcess:
     second_order: bool = False
     extra_noise: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
     _spec: list = field(default_factory=list, init=False, repr=False, compare=False)
-    _spec_ego: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "V", check.covariance("V", self.V, self.model.n_noise, 1)[0].copy())
@@ -118,12 +118,10 @@ class RelativeProcess:
                              "a target's estimate handed as the ego?")
         return ego_arrays(x_ego, P_ego, self.model.n_ego, n)
 
-    @property
+    @cached_property
     def _ego_space(self) -> str:
         """The ego model's state space (computed once: it hashes the model's definition)."""
-        if not self._spec_ego:
-            self._spec_ego.append(self.model.dynamics.ego.key())
-        return self._spec_ego[0]
+        return self.model.dynamics.ego.key()
 
     def terms(self, x: np.ndarray, dt: np.ndarray, x_ego=None, P_ego=None):
         """The reference time update's (F, A, Q) on a validated state: the stacked-matrix form of

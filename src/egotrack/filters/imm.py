@@ -92,7 +92,7 @@ def markov_matrix(name: str, value, modes: int) -> np.ndarray:
         raise InputError(f"{name}: expected a ({modes}, {modes}) Markov matrix (one row and column per mode), "
                          f"got shape {arr.shape}")
     for i, row in enumerate(arr):
-        _probabilities(f"{name}[{i}]", row)
+        check_probabilities(f"{name}[{i}]", row)
     arr = arr / arr.sum(axis=1, keepdims=True)
     arr.flags.writeable = False
     return arr
@@ -107,12 +107,25 @@ def mode_probabilities(name: str, value, modes: int, n: int | None = None) -> np
     if arr.shape != (modes,) and (n is None or arr.shape != (n, modes)):
         want = f"({modes},)" + ("" if n is None else f" or ({n}, {modes})")
         raise InputError(f"{name}: expected mode probabilities of shape {want}, got {arr.shape}")
-    for i, row in enumerate(np.atleast_2d(arr)):
-        _probabilities(name if arr.ndim == 1 else f"{name}[{i}]", row)
+    rows = np.atleast_2d(arr)
+    bad = first_bad_probabilities(rows)
+    if bad is not None:
+        check_probabilities(name if arr.ndim == 1 else f"{name}[{bad[0]}]", rows[bad])
     return arr / arr.sum(axis=-1, keepdims=True)
 
 
-def _probabilities(name: str, row: np.ndarray) -> None:
+def first_bad_probabilities(rows: np.ndarray) -> tuple[int, ...] | None:
+    """The index (over the leading axes) of the first row of *rows* (..., M) that the rule of
+    :func:`mode_probabilities` refuses (finite, in [0, 1], summing to one), or None: the rule
+    applied to every row at once; :func:`check_probabilities` then says what is wrong with that row."""
+    ok = np.all(np.isfinite(rows) & (rows >= 0) & (rows <= 1), axis=-1)
+    ok &= np.abs(np.where(ok[..., None], rows, 0.0).sum(axis=-1) - 1.0) <= PROBABILITY_TOLERANCE
+    bad = np.argwhere(~ok)
+    return None if not bad.size else tuple(int(v) for v in bad[0])
+
+
+def check_probabilities(name: str, row: np.ndarray) -> None:
+    """Raise InputError naming *name* unless *row* is finite probabilities in [0, 1] summing to one."""
     if not np.all(np.isfinite(row)) or np.any(row < 0) or np.any(row > 1):
         raise InputError(f"{name}: probabilities must be finite and in [0, 1], got {row.tolist()}")
     if abs(row.sum() - 1.0) > PROBABILITY_TOLERANCE:
@@ -143,8 +156,8 @@ class IMMState(Gaussian):
                 or len({len(s.modes) for s in states}) != 1:
             raise InputError("states: expected a non-empty sequence of IMMStates with the same modes")
         modes = tuple(Gaussian.concatenate([s.modes[j] for s in states]) for j in range(len(states[0].modes)))
-        combined = Gaussian.concatenate(states)  # (refuses estimates of two state spaces)
-        return _state(np.array(combined.x), np.array(combined.P), modes,
+        combined = Gaussian.concatenate(states)  # (new arrays; refuses estimates of two state spaces)
+        return _state(combined.x, combined.P, modes,
                       np.concatenate([s.mode_probabilities for s in states]), all(s.checked for s in states),
                       combined.state_space)
 

@@ -54,7 +54,7 @@ from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _kim_backward
 from .core import Gaussian, is_produced, predict, symmetric
-from .imm import PROBABILITY_TOLERANCE, IMMHistory, InteractingMultipleModel
+from .imm import IMMHistory, InteractingMultipleModel, check_probabilities, first_bad_probabilities
 from .mixture import align_branch, components, difference, moment_match
 from .smoother import smoother_gain
 
@@ -105,12 +105,9 @@ def _checked_history(imm: InteractingMultipleModel, history: IMMHistory) -> IMMH
         raise InputError(f"history.mode_probabilities: expected (K, N, {imm.n_modes}) for this IMM's "
                          f"{imm.n_modes} modes, got shape {mu.shape}")
     k_steps, n, m = mu.shape
-    bad = ~np.all(np.isfinite(mu) & (mu >= 0) & (mu <= 1), axis=2)
-    bad |= ~(np.abs(np.where(bad[..., None], 0.0, mu).sum(axis=2) - 1.0) <= PROBABILITY_TOLERANCE)
-    if bad.any():
-        k, i = (int(v) for v in np.argwhere(bad)[0])
-        raise InputError(f"history.mode_probabilities: at step {k}, track {i}: expected finite probabilities in "
-                         f"[0, 1] summing to 1, got {mu[k, i].tolist()}")
+    bad = first_bad_probabilities(mu)  # (the rule mode_probabilities applies, named by step and track)
+    if bad is not None:
+        check_probabilities(f"history.mode_probabilities: at step {bad[0]}, track {bad[1]}", mu[bad])
     mu = mu / mu.sum(axis=2, keepdims=True)  # (renormalised, as mode_probabilities does)
     if len(history.mode_x) != m or len(history.mode_cov) != m:
         raise InputError(f"history: expected mode_x and mode_cov of {m} modes, got {len(history.mode_x)} and "
