@@ -183,6 +183,8 @@ class GlobalProcess:
     def check_ego(self, x_ego, P_ego, n: int) -> tuple[None, None]:
         """A global model's time update has no ego input: an ego handed to it is refused (the
         caller meant a relative model, or the ego of a sensor: ``update``/``step`` take that)."""
+        if x_ego is None and P_ego is None:  # (every step of a global model: the common case first)
+            return None, None
         for name, value in (("x_ego", x_ego), ("P_ego", P_ego)):
             if value is not None:
                 raise InputError(f"{name}: a global model's time update does not use the ego estimate (a relative "
@@ -290,7 +292,7 @@ class ExtendedKalmanFilter:
         dispatch); a checked state of other arrays (a broadcast that ``validated`` kept) is checked
         again, as a user's."""
         space = getattr(state, "state_space", None)
-        if space is not None and space is not self.state_space and space != self.state_space:
+        if space is not self.state_space and space is not None and space != self.state_space:
             raise InputError(f"state: an estimate in another model's state space (state space {space}), made by a "
                              f"filter or initialisation of another model; this filter's model is {self._model_name} "
                              f"(state space {self.state_space})")
@@ -585,7 +587,8 @@ class ExtendedKalmanFilter:
         else:  # a global model: the ego given is the sensor's alone (below)
             xe = pe = None
         z_arr, m = self._check_measurements(z, mask, sensor, n)
-        refuse_lone_covariance(x_ego_z, P_ego_z)
+        if P_ego_z is not None:
+            refuse_lone_covariance(x_ego_z, P_ego_z)
         xu = pu = None
         if sensor.n_aux:
             names = ("x_ego_z", "P_ego_z")
