@@ -14,8 +14,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "egotrack"
 #: or lower. The library is everything below "experiments".
 RANKS = {
     "errors": 0, "defaults": 0,
-    "validation": 1, "_covariance_screen": 1, "_batched_solve": 1, "_jit": 1, "_files": 1, "_wrap": 1, "geometry": 1,
-    "settings": 1,
+    "validation": 1, "_covariance_screen": 1, "_batched_solve": 1, "_jit": 1, "_files": 1, "_records": 1, "_wrap": 1,
+    "geometry": 1, "settings": 1,
     "codegen.cache": 2,
     "symbolic": 3,
     "codegen": 4,

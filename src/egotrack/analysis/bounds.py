@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation as check
+from .._records import ArrayRecord
 from ..errors import InputError
 from ..filters.core import Gaussian
 from ..filters.ekf import ExtendedKalmanFilter
@@ -52,8 +53,8 @@ from ..filters.smoother import check_trajectory, linearized_pass, rts_backward
 from ..sensors import Sensor
 
 
-@dataclass(frozen=True)
-class Bound:
+@dataclass(frozen=True, eq=False)
+class Bound(ArrayRecord):
     """The bound along K steps of N true trajectories (the PCRB of a linear-Gaussian model; the
     module docstring says what it is for a nonlinear one).
 

@@ -28,11 +28,12 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from .. import validation as check
+from .._records import ArrayRecord
 from ..errors import EgotrackError, InputError
 
 
-@dataclass(frozen=True)
-class GOSPA:
+@dataclass(frozen=True, eq=False)
+class GOSPA(ArrayRecord):
     """GOSPA at one time: ``distance`` (m), its p-th power split into ``localisation``, ``missed`` and
     ``false`` (m^p), and ``assignment`` (n,): for each truth the index of its estimate, -1 if none."""
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .._batched_solve import compiled_pass as batched_solve_pass
+from .._records import ArrayRecord
 from ..analysis._singular_values import compiled_pass as singular_values_pass
 from ..analysis.bounds import pcrb
 from ..analysis.metrics import anees_interval, canonical_heading, nees, position_error, summarize
@@ -292,8 +293,8 @@ def _study_task(cfg: StudyConfig, lo: int, hi: int, jerk_noise: float, keep_exam
     return out
 
 
-@dataclass
-class StudyResult:
+@dataclass(eq=False)
+class StudyResult(ArrayRecord):
     """Everything the study measured; :meth:`summary` is the content of results.json."""
 
     config: StudyConfig

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._records import ArrayRecord
 from ..analysis.metrics import nis_metrics
 from ..analysis.multitarget import clear_mot_hota, gospa, identity_switches, ospa
 from ..errors import EgotrackError
@@ -61,8 +62,8 @@ class TrackingError(EgotrackError, ValueError):
     """A tracking run cannot be made (no scene, nothing to track)."""
 
 
-@dataclass(frozen=True)
-class PreparedScene:
+@dataclass(frozen=True, eq=False)
+class PreparedScene(ArrayRecord):
     """A scene with what every tracker gets: detections ``z`` (per scan (D_k, m)), their ``origin``
     (index of the true target, -1 clutter; None for real detections), the ego estimate ``x_ego``
     (K, 6), ``P_ego`` (K, 6, 6), and per scan the targets inside the field of view (``visible``,
@@ -193,8 +194,8 @@ def _task(prepared: PreparedScene, cfg: TrackingConfig, name: str) -> TrackerRun
 
 # -- scoring --------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class Scores:
+@dataclass(frozen=True, eq=False)
+class Scores(ArrayRecord):
     """Per-scan scores of one run: ``gospa`` (K,), its ``localisation``, ``missed``, ``false`` parts
     (K,) (m²), ``ospa`` (K,), ``confirmed`` (K,), ``seconds`` (K,), ``id_switches``; NaN GOSPA
     for scenes without truth."""

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from .. import validation as check
+from .._records import ArrayRecord
 from ..errors import InputError
 from ..geometry import wrap_angle
 
@@ -79,8 +80,8 @@ def reset_to_prior(x: np.ndarray, P: np.ndarray, cap: np.ndarray, prior: np.ndar
     return x, P, reset
 
 
-@dataclass(frozen=True)
-class Gaussian:
+@dataclass(frozen=True, eq=False)
+class Gaussian(ArrayRecord):
     """Batched Gaussian estimate: mean (N, n), covariance (N, n, n)."""
 
     x: np.ndarray
@@ -158,8 +159,8 @@ class Gaussian:
         return frozen(x, P, space) if all(s.checked for s in states) else Gaussian(x, P, state_space=space)
 
 
-@dataclass(frozen=True)
-class History:
+@dataclass(frozen=True, eq=False)
+class History(ArrayRecord):
     """Estimates over K steps for N tracks: x (K, N, n), P (K, N, n, n) (None if not recorded),
     nis and log_likelihood (K, N) (NaN at step 0 and where no measurement was used),
     innovation (K, N, m), status (K, N) (0 where the step went through, else the reason code of
@@ -229,8 +230,8 @@ def _update_result(state, innovation, S, nis, log_likelihood, mask, status) -> U
     return u
 
 
-@dataclass(frozen=True)
-class Update:
+@dataclass(frozen=True, eq=False)
+class Update(ArrayRecord):
     """Result of a measurement update (or of a fused predict + update step).
 
     ``state``: the updated estimate; ``innovation`` (N, m), angles wrapped, NaN where masked;

@@ -29,6 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import validation as check
+from .._records import ArrayRecord
 from ..codegen.generate import entry_point, track_rows
 from ..compiled.global_model import GlobalTransition
 from ..compiled.relative import RelativeModel
@@ -43,8 +44,8 @@ class FilterWarning(UserWarning):
     at their prior; the message lists them with the reason."""
 
 
-@dataclass(frozen=True)
-class MeasurementPrediction:
+@dataclass(frozen=True, eq=False)
+class MeasurementPrediction(ArrayRecord):
     """What a sensor is expected to see: ``z`` (N, m), its innovation covariance ``S`` (N, m, m)
     and the measurement Jacobian ``H`` (N, m, n)."""
 
@@ -53,8 +54,8 @@ class MeasurementPrediction:
     H: np.ndarray
 
 
-@dataclass(frozen=True)
-class RelativeProcess:
+@dataclass(frozen=True, eq=False)
+class RelativeProcess(ArrayRecord):
     """Relative target dynamics with ego input noise (eq_discrete_time_solution).
 
     Attributes: ``model`` (a RelativeModel), ``V`` (n_noise, n_noise) the noise covariance
@@ -143,8 +144,8 @@ class RelativeProcess:
         return F, A, Q
 
 
-@dataclass(frozen=True)
-class GlobalProcess:
+@dataclass(frozen=True, eq=False)
+class GlobalProcess(ArrayRecord):
     """A global model (the ego's CTRA, the joint baseline) with process noise only."""
 
     transition: GlobalTransition

@@ -50,6 +50,7 @@ import numpy as np
 
 from .. import validation as check
 from .._batched_solve import quadratic_forms
+from .._records import ArrayRecord
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..geometry import angle_mask, wrap_angle
@@ -132,8 +133,8 @@ def check_probabilities(name: str, row: np.ndarray) -> None:
         raise InputError(f"{name}: probabilities must sum to 1, got {row.tolist()} (sum {row.sum():.12g})")
 
 
-@dataclass(frozen=True, kw_only=True)
-class IMMState(Gaussian):
+@dataclass(frozen=True, kw_only=True, eq=False)
+class IMMState(Gaussian, ArrayRecord):
     """N tracks of an IMM: the combined estimate ``x`` (N, n), ``P`` (N, n, n) in the output
     state space (a :class:`Gaussian`, so it goes wherever an estimate goes), the modes' own
     estimates ``modes`` (M Gaussians, each in its mode's state space) and
@@ -209,8 +210,8 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
     return True, mu, log_likelihood, innov, S, nis, used, status_modes.max(axis=1).astype(np.int8)
 
 
-@dataclass(frozen=True, kw_only=True)
-class IMMUpdate(Update):
+@dataclass(frozen=True, kw_only=True, eq=False)
+class IMMUpdate(Update, ArrayRecord):
     """An :class:`~egotrack.filters.Update` whose ``state`` is an :class:`IMMState`; the
     measurement fields describe the mixture (module docstring); ``modes`` are the M modes' own
     updates."""
@@ -218,8 +219,8 @@ class IMMUpdate(Update):
     modes: tuple[Update, ...] = field(repr=False)
 
 
-@dataclass(frozen=True, kw_only=True)
-class IMMHistory(History):
+@dataclass(frozen=True, kw_only=True, eq=False)
+class IMMHistory(History, ArrayRecord):
     """A :class:`~egotrack.filters.History` of the combined estimates, with the mode probabilities
     ``mode_probabilities`` (K, N, M) and each mode's own estimates ``mode_x`` (M arrays
     (K, N, n_j)) and ``mode_cov`` (M arrays (K, N, n_j, n_j), None if not recorded)."""

@@ -50,6 +50,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .. import validation as check
+from .._records import ArrayRecord
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _kim_backward
@@ -59,8 +60,8 @@ from .mixture import align_branch, components, difference, moment_match
 from .smoother import smoother_gain
 
 
-@dataclass(frozen=True)
-class IMMSmoothed:
+@dataclass(frozen=True, eq=False)
+class IMMSmoothed(ArrayRecord):
     """Smoothed IMM estimates over K steps for N tracks: the combined ``x`` (K, N, n) and ``P``
     (K, N, n, n) in the output state space, ``mode_probabilities`` (K, N, M) and each mode's
     smoothed estimates ``mode_x`` (M arrays (K, N, n_j)) and ``mode_cov`` (M arrays

@@ -27,6 +27,7 @@ import numpy as np
 
 from .. import validation as check
 from .._batched_solve import solve as batched_solve
+from .._records import ArrayRecord
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _rts_backward
@@ -36,8 +37,8 @@ from .mixture import difference
 from .run import History, run_filter
 
 
-@dataclass(frozen=True)
-class Smoothed:
+@dataclass(frozen=True, eq=False)
+class Smoothed(ArrayRecord):
     """Smoothed estimates over K steps for N tracks: x (K, N, n), P (K, N, n, n)."""
 
     x: np.ndarray
@@ -283,8 +284,8 @@ def check_trajectory(name: str, value, ekf: ExtendedKalmanFilter) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True)
-class LinearizedPass:
+@dataclass(frozen=True, eq=False)
+class LinearizedPass(ArrayRecord):
     """A Kalman filter linearised about a nominal trajectory, K steps, N tracks: filtered ``x``
     (K, N, n) and ``P`` (K, N, n, n), predicted ``x_pred`` and ``P_pred`` (K - 1, N, ...; row k is
     step k + 1) and the Jacobians ``A`` (K - 1, N, n, n) of each step at the nominal."""

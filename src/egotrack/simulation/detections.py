@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._records import ArrayRecord
 from ..errors import InputError
 from ..geometry import wrap_angle
 from ..settings import Settings, choice, positive, setting
@@ -122,8 +123,8 @@ class FieldOfView:
         return np.column_stack([r * np.cos(phi), r * np.sin(phi)])
 
 
-@dataclass(frozen=True)
-class Detections:
+@dataclass(frozen=True, eq=False)
+class Detections(ArrayRecord):
     """One scan's detections: ``z`` (D, m) and ``origin`` (D,), the index of the true target a
     detection came from (into the scan's truth), -1 for clutter."""
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._records import ArrayRecord
 from ..compiled.global_model import GlobalTransition
 from ..defaults import PAPER_CTRA_NOISE
 from ..settings import Settings, choice, names, pair, positive, setting
@@ -67,8 +68,8 @@ def _ctra() -> GlobalTransition:
     return _CTRA
 
 
-@dataclass(frozen=True)
-class Trajectories:
+@dataclass(frozen=True, eq=False)
+class Trajectories(ArrayRecord):
     """Global CTRA states (x, y, psi, psi_dot, v, a): ego (K, N, 6), target (K, N, 6)."""
 
     ego: np.ndarray

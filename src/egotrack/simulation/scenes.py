@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._records import ArrayRecord
 from ..analysis.metrics import estimate_position_noise
 from ..errors import InputError
 from ..recordings import VEHICLE_CATEGORIES, EgoMotion, Recording, Track
@@ -39,8 +40,8 @@ SCENE_TARGET_KINDS = ("followed", "oncoming", "crossing", "stopping")
 STAMP_TOL = 1e-6
 
 
-@dataclass(frozen=True)
-class Scene:
+@dataclass(frozen=True, eq=False)
+class Scene(ArrayRecord):
     """Scans, the ego's motion and the targets' truth (module docstring)."""
 
     name: str

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._records import ArrayRecord
 from .compiled import (
     cluster_assignment,
     cluster_labels,
@@ -57,8 +58,8 @@ def pair_log_ratio(gating: Gating, detection_probability: float, gate_probabilit
     return math.log(pd) + gating.log_g - math.log(clutter_density) - math.log1p(-pd * gate_probability)
 
 
-@dataclass(frozen=True)
-class Clusters:
+@dataclass(frozen=True, eq=False)
+class Clusters(ArrayRecord):
     """``track_label`` (T,): the cluster of each track; ``size`` (C,): tracks per cluster."""
 
     track_label: np.ndarray
@@ -179,8 +180,8 @@ def _assign_cluster(gating: Gating, r: np.ndarray, tracks: np.ndarray, pairs: np
     pair[tracks[rows[real]]] = index[rows[real], cols[real]]
 
 
-@dataclass(frozen=True)
-class JPDAResult:
+@dataclass(frozen=True, eq=False)
+class JPDAResult(ArrayRecord):
     """``beta`` (G,): P(pair's detection is the track's), ``beta_missed`` (T,): P(track undetected),
     ``approximated`` — clusters solved by cheap JPDA, ``largest_cluster`` (tracks);
     ``log_ratio`` (T,): log(1 + Σ_j e^r_ij), the log-likelihood ratio of the scan for each track

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation as check
+from .._records import ArrayRecord
 from ..codegen.generate import default_backend
 from ..errors import InputError
 from ..filters import Gaussian
@@ -69,8 +70,8 @@ def _popcount(bits: np.ndarray) -> np.ndarray:
     return np.bitwise_count(bits).astype(np.int64)
 
 
-@dataclass(frozen=True)
-class ScanResult:
+@dataclass(frozen=True, eq=False)
+class ScanResult(ArrayRecord):
     """What one scan produced.
 
     ``t``; the confirmed tracks after the scan: ``ids`` (C,), ``x`` (C, n), ``P`` (C, n, n);

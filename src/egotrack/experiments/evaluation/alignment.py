@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..._records import ArrayRecord
 from ...recordings import VEHICLE_CATEGORIES, Track
 
 #: Grid stamps match label stamps within this tolerance (s).
@@ -54,8 +55,8 @@ def _grid_speed(track: Track, grid: np.ndarray) -> np.ndarray:
     return spd
 
 
-@dataclass(frozen=True)
-class AlignedTargets:
+@dataclass(frozen=True, eq=False)
+class AlignedTargets(ArrayRecord):
     """Columns of target tracks aligned on their first in-range sample.
 
     ``ids`` (N,); ``grid_index`` (K, N): the grid step of row j in column n (clamped at the

@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ..._records import ArrayRecord
 from ...analysis.metrics import anees_interval, error_metrics, nis_metrics
 from ...symbolic.derive import PAPER_MODELS
 from ..config import EvaluationConfig, top_variant
@@ -15,8 +16,8 @@ from ..setup import BOUND_MODEL
 SLOW_TARGET_MPS = 2.0
 
 
-@dataclass
-class EvaluationResult:
+@dataclass(eq=False)
+class EvaluationResult(ArrayRecord):
     """Everything one recording's evaluation measured; :meth:`summary` is results.json."""
 
     format: str

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..._records import ArrayRecord
 from ...analysis.bounds import pcrb
 from ...analysis.metrics import estimate_position_noise, nees, nis_metrics, position_error
 from ...errors import EgotrackError
@@ -44,8 +45,8 @@ class EvaluationError(EgotrackError, ValueError):
     """A recording cannot be evaluated (no ego, no suitable target)."""
 
 
-@dataclass
-class _Run:
+@dataclass(eq=False)
+class _Run(ArrayRecord):
     """Aligned arrays of one ego's targets: step j of column n is grid step k0[n] + j."""
 
     ids: list[str]
