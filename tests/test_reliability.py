@@ -777,6 +777,39 @@ def test_a_broken_pool_says_whether_a_worker_ended_or_its_result_could_not_be_re
     assert "could not be read back" in text and "TypeError: __init__() missing" in text and "killed" not in text
 
 
+def _die() -> None:
+    os._exit(1)  # (a Dask worker killed while it runs its task)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="dask.distributed is not installed")
+@pytest.mark.slow
+def test_a_dask_worker_that_dies_running_a_task_is_one_line(monkeypatch, capsys):
+    """Dask gives up on a task whose workers all died (KilledWorker): the command says so in one
+    line, exit 1, not Dask's traceback (with its paragraph and link)."""
+    import dask
+
+    from egotrack import cli
+    from egotrack.experiments.executors import make_executor, map_tasks
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), \
+            make_executor("dask", 1) as executor, pytest.raises(Exception) as info:
+        map_tasks(_die, [()], executor=executor)
+    assert type(info.value).__name__ == "KilledWorker"
+
+    def sweep(args):
+        raise info.value
+
+    monkeypatch.setattr(cli, "_sweep", sweep)
+    assert cli.main(["sweep", "--param", "sensors.position_std_m=1"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert err.startswith("egotrack: error: Dask gave up on a task after 1 worker died running it")
+    assert "tcp://" in err and "https://" not in err
+    monkeypatch.setattr(cli, "_sweep", lambda args: 1 / 0)  # any other error stays a traceback
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["sweep", "--param", "sensors.position_std_m=1"])
+
+
 def test_main_leaves_a_programs_own_sigterm_handler_alone():
     """Called from a program that handles SIGTERM itself, main keeps that handler (and restores
     Python's default after a command where it set its own)."""

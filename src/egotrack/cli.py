@@ -412,6 +412,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if interrupt is None:
             raise
         return _interrupted(interrupt)
+    except Exception as exc:
+        lost = _killed_dask_worker(exc)
+        if lost is None:
+            raise
+        print(f"egotrack: error: {lost}; output folders keep whole sets only (docs/reliability.md)", file=sys.stderr)
+        return 1
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
@@ -429,6 +435,21 @@ def _broken_pool(exc: BrokenProcessPool) -> str:
         return "a worker process ended abruptly (killed, or out of memory?)"
     text = str(cause).strip()
     return f"a worker's result could not be read back ({text.splitlines()[-1] if text else type(cause).__name__})"
+
+
+def _killed_dask_worker(exc: BaseException) -> str | None:
+    """One line for Dask's ``KilledWorker`` (every worker that ran a task died: killed, or out of
+    memory; the cluster gave up on it), None for any other error (Dask is an optional extra: the
+    class is known by its module and name, not imported)."""
+    cls = type(exc)
+    if cls.__name__ != "KilledWorker" or not cls.__module__.startswith("distributed"):
+        return None
+    args = exc.args
+    tries = args[2] + 1 if len(args) > 2 and isinstance(args[2], int) else None
+    worker = getattr(args[1], "address", None) if len(args) > 1 else None
+    died = "its workers died" if tries is None else f"{tries} worker{'s' if tries > 1 else ''} died"
+    return (f"Dask gave up on a task after {died} running it (killed, or out of memory?)"
+            f"{f'; the last was {worker}, whose log says why' if worker else ''}")
 
 
 class Terminated(KeyboardInterrupt):
