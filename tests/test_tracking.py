@@ -500,6 +500,43 @@ def test_the_tracker_refuses_what_is_not_a_filter_sensor_or_initiator(model_c):
         Initiator(m, sensor, "three_point")
 
 
+def test_position_indices_are_two_components_of_the_state(model_c):
+    """The compiled management reads P at the position indices without bounds checks: (0, 10**6)
+    had crashed the process and (0, 9) read stray memory (review)."""
+    m, ekf, sensor = model_c
+    for bad in [(0, 10**6), (0, 6), (-1, 1), (1, 1), (0,), (0, 1, 2), (0.0, 1), (True, 1), "xy", 3]:
+        with pytest.raises(InputError, match="position_indices"):
+            Tracker(ekf, sensor, Initiator(m, sensor), position_indices=bad)
+    assert Tracker(ekf, sensor, Initiator(m, sensor), position_indices=(np.int64(1), 0)).position_indices == (1, 0)
+
+
+def test_a_run_with_a_bad_scan_changes_nothing(model_c):
+    """Tracker.run checks its scans one by one as step does: one refused had left the tracker at
+    the scans before it (review); it is now as it was before the run, and the error names the scan."""
+    rng = np.random.default_rng(5)
+    K = 8
+    times = DT * np.arange(K)
+    scans = [_scan(rng, [[20.0 + 0.2 * k, 1.0]], clutter=1.0) for k in range(2 * K)]
+    xe = np.tile(X_EGO, (K, 1))
+    tracker = _tracker(model_c)
+    tracker.run(times, scans[:K], xe, P_EGO)  # tracks to keep
+    before = _snapshot(tracker)
+    bad = [s.copy() for s in scans[K:]]
+    bad[5][0, 0] = np.nan
+    refused = r"^scan 5: detections: 1 non-finite detection.*the tracker is as it was before it$"
+    with pytest.raises(InputError, match=refused):
+        tracker.run(times + K * DT, bad, xe, P_EGO)
+    _same(before, _snapshot(tracker))
+    with pytest.raises(InputError, match=r"^scan 0: t: .*time order"):
+        tracker.run(times, scans[K:], xe, P_EGO)  # times before the tracker's last scan
+    _same(before, _snapshot(tracker))
+    fresh = _tracker(model_c)
+    fresh.run(times, scans[:K], xe, P_EGO)
+    a = tracker.run(times + K * DT, scans[K:], xe, P_EGO)  # goes on as if the bad runs never came
+    b = fresh.run(times + K * DT, scans[K:], xe, P_EGO)
+    assert a == b
+
+
 def test_run_takes_one_ego_covariance_for_every_scan_and_names_the_egos_shapes(model_c):
     """run's P_ego may be one (n_ego, n_ego) for every scan, as the tracker's step and the
     filters take one for every track: the same tracks as per scan. A wrong ego shape is named

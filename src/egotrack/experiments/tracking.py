@@ -206,7 +206,7 @@ class Scores(ArrayRecord):
     false: np.ndarray
     ospa: np.ndarray
     confirmed: np.ndarray
-    seconds: np.ndarray
+    seconds: np.ndarray = field(compare=False)  # (a wall time: two equal results may differ in it)
     id_switches: int
 
 

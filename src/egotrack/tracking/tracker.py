@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -91,7 +91,7 @@ class ScanResult(ArrayRecord):
     births: int
     deaths: int
     births_dropped: int
-    seconds: float
+    seconds: float = field(compare=False)  # (a wall time: two equal results may differ in it)
     approximated_clusters: int = 0
     gated_pairs: int = 0
     nis: np.ndarray | None = None
@@ -135,6 +135,23 @@ class _Book:
 
     def append(self, other: _Book) -> _Book:
         return _Book(np.concatenate([self.rows, other.rows]))
+
+
+def _position_indices(indices, n: int) -> tuple[int, int]:
+    """*indices* checked: two distinct state components in [0, n) (the compiled management reads
+    the covariance at them without bounds checks)."""
+    try:
+        pair = tuple(indices)
+    except TypeError:
+        pair = None
+    if pair is None or len(pair) != 2 or not all(isinstance(i, (int, np.integer)) and not isinstance(i, bool)
+                                                 for i in pair):
+        raise InputError(f"position_indices: expected two integers (the state's x and y components), got {indices!r}")
+    i, j = (int(v) for v in pair)
+    if not (0 <= i < n and 0 <= j < n) or i == j:
+        raise InputError(f"position_indices: expected two distinct components of the filter's {n}-component state, "
+                         f"0 to {n - 1}, got ({i}, {j})")
+    return i, j
 
 
 class _Ego:
@@ -198,7 +215,8 @@ class Tracker:
     Raises
     ------
     InputError
-        If the filter lacks the interface, or the sensor, initiator or config is of another kind.
+        If the filter lacks the interface, the sensor, initiator or config is of another kind, or
+        the position indices are not two distinct components of the filter's state.
 
     Examples
     --------
@@ -222,7 +240,7 @@ class Tracker:
         self.filter, self.sensor, self.initiator = filter, sensor, initiator
         self._config = config or TrackerConfig()
         self.coverage = coverage
-        self.position_indices = tuple(position_indices)
+        self.position_indices = _position_indices(position_indices, filter.n)
         self.gate = gate_threshold(self.config.gate_probability, sensor.dim)
         #: The per-scan bookkeeping runs compiled (:mod:`.compiled`) with a numba-backend filter.
         self._compiled = (getattr(filter, "backend", None) or default_backend()) == "numba"
@@ -246,6 +264,13 @@ class Tracker:
         self._next_id = 0
 
     # -- what it holds ---------------------------------------------------------------------------
+
+    def _held(self) -> tuple:
+        """What the scans change (each scan replaces these objects, never changes them in place)."""
+        return self._state, self._book, self._t, self._ego, self._pending, self._next_id
+
+    def _restore(self, held: tuple) -> None:
+        self._state, self._book, self._t, self._ego, self._pending, self._next_id = held
 
     @property
     def config(self) -> TrackerConfig:
@@ -394,6 +419,11 @@ class Tracker:
         -------
         list of ScanResult
             One per scan.
+
+        Raises
+        ------
+        InputError
+            As :meth:`step`, for any scan (named); the tracker is then as it was before the run.
         """
         if len(times) != len(detections):
             raise InputError(f"times, detections: {len(times)} times but {len(detections)} scans")
@@ -412,10 +442,19 @@ class Tracker:
                 raise InputError(f"P_ego: expected one ego covariance per scan, shape ({K}, {n_ego}, {n_ego}), or "
                                  f"one for every scan, ({n_ego}, {n_ego}); got {P_ego.shape}")
         out = []
-        for k, (t, z) in enumerate(zip(times, detections, strict=True)):
-            out.append(self.step(t, z, None if x_ego is None else x_ego[k], None if P_ego is None else P_ego[k]))
-            if progress is not None:
-                progress(k + 1, len(times))
+        before = self._held()
+        k = 0
+        try:
+            for k, (t, z) in enumerate(zip(times, detections, strict=True)):
+                out.append(self.step(t, z, None if x_ego is None else x_ego[k], None if P_ego is None else P_ego[k]))
+                if progress is not None:
+                    progress(k + 1, len(times))
+        except InputError as exc:  # a scan refused: named, and the tracker as it was before the run
+            self._restore(before)
+            raise InputError(f"scan {k}: {exc}; the run was refused: the tracker is as it was before it") from None
+        except Exception:  # any other failure: the tracker as it was before the run too
+            self._restore(before)
+            raise
         return out
 
     # -- the parts ---------------------------------------------------------------------------------
