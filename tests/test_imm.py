@@ -1282,6 +1282,20 @@ def test_imm_smoother_combines_each_step_with_its_own_ego():
     np.testing.assert_array_equal(s.x[-1], h.x[-1])
 
 
+def test_the_imm_smoother_refuses_a_run_of_another_imm():
+    """A run of an IMM of A and C handed with an IMM of B and C (the same widths, output C) had
+    been smoothed into wrong numbers (review): the run carries its IMM's state spaces."""
+    imm, h, xe, pe = _with_c_run("A", 30.0, 6, 2, 3)
+    other = InteractingMultipleModel([relative_ekf(et.relative_model("B"), np.diag([30.0, 30.0, *np.diag(V_EGO)])),
+                                      c_filter()], [[0.95, 0.05], [0.05, 0.95]], output=1)
+    assert other.state_space == imm.state_space  # the combined estimate alike: the modes tell them apart
+    with pytest.raises(InputError, match="history: a run of another IMM"):
+        smooth_imm(other, h, np.full(6, DT), x_ego=xe, P_ego=pe)
+    with pytest.raises(InputError, match="history: a run of another model's filter"):
+        rts_smoother(imm.filters[0], h, np.full(6, DT), x_ego=xe, P_ego=pe)  # the combined estimate is C's
+    smooth_imm(imm, copy.copy(h), np.full(6, DT), x_ego=xe, P_ego=pe)  # its own run (a copy shares the arrays)
+
+
 def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():
     """The whole smoother of an IMM of B and C (a state conversion each way, C's heading
     symmetry): its compiled backward pass and gains against the NumPy forms."""

@@ -222,6 +222,21 @@ def test_bad_arguments_are_named_and_one_step_passes_through():
     np.testing.assert_array_equal(s.x, hist.x[:1])
 
 
+def test_a_run_of_another_models_filter_is_refused():
+    """Model B's run smoothed with model A's filter (both six components) had given wrong numbers
+    silently (review); a run carries its filter's state space. A user's History of the same
+    arrays is the user's to vouch for, as a user's Gaussian is."""
+    K, N = 6, 2
+    ekf, _, xe, p_ego, _, _, _, hist = _forward_pass(K, N)
+    model_a = et.relative_model("A")
+    other = relative_ekf(model_a, np.eye(model_a.n_noise))
+    with pytest.raises(InputError, match=r"history: a run of another model's filter \(state space"):
+        rts_smoother(other, hist, DT, x_ego=xe, P_ego=p_ego)
+    users = History(hist.x, hist.P, hist.nis, hist.log_likelihood, hist.innovation)
+    assert rts_smoother(other, users, DT, x_ego=xe, P_ego=p_ego).x.shape == hist.x.shape
+    rts_smoother(ekf, hist, DT, x_ego=xe, P_ego=p_ego)
+
+
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
 def test_an_exactly_singular_prediction_is_smoothed_with_the_pseudo_inverse(backend):
     """Components known exactly (accelerations of variance 0, no noise): the predicted covariances

@@ -185,15 +185,23 @@ def _arrays(history) -> list[np.ndarray]:
     return out
 
 
-def produced(history):
+def produced(history, space=None):
     """*history*, marked as a run's own (its arrays made from checked inputs by the filter, and
-    made read-only here): the smoothers take it as it is. Any other History, a user's, a
-    ``dataclasses.replace`` of a run's, or a deep copy or unpickled one (writable arrays), is
-    checked in full by the smoother it is handed to."""
+    made read-only here), of the filter whose state space (or, for an IMM, whose spaces) is
+    *space*: the smoothers take it as it is, and refuse it for a filter of another space. Any
+    other History, a user's, a ``dataclasses.replace`` of a run's, or a deep copy or unpickled
+    one (writable arrays), is checked in full by the smoother it is handed to."""
     for a in _arrays(history):
         a.setflags(write=False)
-    object.__setattr__(history, "_produced", True)  # not a field: replace() drops it
+    object.__setattr__(history, "_produced", True)  # not fields: replace() drops them
+    object.__setattr__(history, "_space", space)
     return history
+
+
+def run_space(history):
+    """The state space (or spaces) of the filter whose run made *history* (:func:`produced`),
+    None for any other history."""
+    return getattr(history, "__dict__", {}).get("_space")
 
 
 def is_produced(history) -> bool:

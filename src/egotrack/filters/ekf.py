@@ -676,7 +676,7 @@ class ExtendedKalmanFilter:
             xs[k], nis[k], ll[k], innov[k], status[k] = state.x, up.nis, up.log_likelihood, up.innovation, up.status
             if Ps is not None:
                 Ps[k] = state.P
-        return produced(History(xs, Ps, nis, ll, innov, status))
+        return produced(History(xs, Ps, nis, ll, innov, status), self.state_space)
 
 
 def reference_step(ekf: ExtendedKalmanFilter, state: Gaussian, dt, z, sensor: Sensor, x_ego=None, P_ego=None,

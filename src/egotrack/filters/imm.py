@@ -50,7 +50,6 @@ import numpy as np
 
 from .. import validation as check
 from .._batched_solve import quadratic_forms
-from .._records import ArrayRecord
 from ..compiled.relative import RelativeModel
 from ..errors import InputError
 from ..geometry import angle_mask, wrap_angle
@@ -134,7 +133,7 @@ def check_probabilities(name: str, row: np.ndarray) -> None:
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
-class IMMState(Gaussian, ArrayRecord):
+class IMMState(Gaussian):
     """N tracks of an IMM: the combined estimate ``x`` (N, n), ``P`` (N, n, n) in the output
     state space (a :class:`Gaussian`, so it goes wherever an estimate goes), the modes' own
     estimates ``modes`` (M Gaussians, each in its mode's state space) and
@@ -211,7 +210,7 @@ def _mixture_update(c, ll, mask, z, pred, S_modes, status_modes, angles, from_in
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
-class IMMUpdate(Update, ArrayRecord):
+class IMMUpdate(Update):
     """An :class:`~egotrack.filters.Update` whose ``state`` is an :class:`IMMState`; the
     measurement fields describe the mixture (module docstring); ``modes`` are the M modes' own
     updates."""
@@ -220,7 +219,7 @@ class IMMUpdate(Update, ArrayRecord):
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
-class IMMHistory(History, ArrayRecord):
+class IMMHistory(History):
     """A :class:`~egotrack.filters.History` of the combined estimates, with the mode probabilities
     ``mode_probabilities`` (K, N, M) and each mode's own estimates ``mode_x`` (M arrays
     (K, N, n_j)) and ``mode_cov`` (M arrays (K, N, n_j, n_j), None if not recorded)."""
@@ -338,6 +337,8 @@ class InteractingMultipleModel:
         self.n_ego = self.model.n_ego
         self.angle_indices = self.model.angle_indices
         self.state_space = self.model.state_space
+        #: The combined estimate's state space and each mode's: what a run of this IMM carries.
+        self.spaces = (self.state_space, tuple(mm.state_space for mm in self.models))
         #: The order of the conversions' moments between state spaces (1 or 2).
         self.conversion_order = conversion_order_checked("conversion_order", conversion_order)
         # conversions[i][j]: mode i's state space into mode j's (identity within a state space)
@@ -749,7 +750,7 @@ class InteractingMultipleModel:
             record(k, state)
             nis[k], ll[k], innov[k], status[k] = up.nis, up.log_likelihood, up.innovation, up.status
         return produced(IMMHistory(xs, Ps, nis, ll, innov, status, mode_probabilities=mu, mode_x=mode_x,
-                                   mode_cov=mode_cov))
+                                   mode_cov=mode_cov), self.spaces)
 
 
 __all__ = ["PROBABILITY_TOLERANCE", "IMMHistory", "IMMState", "IMMUpdate", "InteractingMultipleModel", "ModeSensors",

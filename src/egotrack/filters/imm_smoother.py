@@ -54,7 +54,7 @@ from .._records import ArrayRecord
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _kim_backward
-from .core import Gaussian, is_produced, predict, symmetric
+from .core import Gaussian, is_produced, predict, run_space, symmetric
 from .imm import IMMHistory, InteractingMultipleModel, check_probabilities, first_bad_probabilities
 from .mixture import align_branch, components, difference, moment_match
 from .smoother import smoother_gain
@@ -151,6 +151,9 @@ def smooth_imm(imm: InteractingMultipleModel, history: IMMHistory, dt, *, x_ego=
     """
     if not isinstance(history, IMMHistory) or history.mode_cov is None:
         raise InputError("history: expected an IMMHistory with covariances (run with record_covariance=True)")
+    space = run_space(history)
+    if space is not None and space != imm.spaces:
+        raise InputError(f"history: a run of another IMM (state spaces {space}); this IMM's are {imm.spaces}")
     if not is_produced(history):  # a user's history: checked once, as any estimate a user hands in
         history = _checked_history(imm, history)
     mu = history.mode_probabilities

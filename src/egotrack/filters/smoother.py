@@ -31,7 +31,7 @@ from .._records import ArrayRecord
 from ..errors import InputError
 from ..geometry import wrap_angle
 from . import _rts_backward
-from .core import Gaussian, full_array, is_produced, predict, symmetric, trusted, update
+from .core import Gaussian, full_array, is_produced, predict, run_space, symmetric, trusted, update
 from .ekf import ExtendedKalmanFilter
 from .mixture import difference
 from .run import History, run_filter
@@ -189,6 +189,10 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
         raise InputError(f"history: expected x (K, N, {ekf.n}) and P (K, N, {ekf.n}, {ekf.n}), "
                          f"got {x.shape} and {P.shape}")
     K, N, n = x.shape
+    space = run_space(history)
+    if space is not None and space != ekf.state_space:
+        raise InputError(f"history: a run of another model's filter (state space {space}); this filter's is "
+                         f"{ekf.state_space}")
     if not is_produced(history):  # a user's history: checked once, as any estimate a user hands in
         x = check.batch_per_step("history.x", x, n, K, N)
         P = check.covariance_per_step("history.P", P, n, K, N)
