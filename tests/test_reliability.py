@@ -787,6 +787,7 @@ def test_a_dask_worker_that_dies_running_a_task_is_one_line(monkeypatch, capsys)
     """Dask gives up on a task whose workers all died (KilledWorker): the command says so in one
     line, exit 1, not Dask's traceback (with its paragraph and link)."""
     import dask
+    import distributed  # noqa: F401  (its defaults in dask's config first: set() below restores only what it changed)
 
     from egotrack import cli
     from egotrack.experiments.executors import make_executor, map_tasks
