@@ -961,6 +961,16 @@ def test_merge_of_alternatives_is_the_mixture_per_mode():
     assert np.allclose(merged.x[1], prior.x[1])
     with pytest.raises(InputError, match="counts"):
         one.merge(IMMState.concatenate(alternatives), w, np.array([2, 1]))
+    comps = IMMState.concatenate(alternatives)
+    for bad, match in (([np.nan, 0.5, 0.5, 1.0], "finite weights >= 0, got nan for component 0"),
+                       ([-0.2, 0.9, 0.3, 1.0], "finite weights >= 0, got -0.2"),
+                       ([0.3, 0.3, 0.3, 1.0], "track 0's sum to 0.9"),
+                       ([0.2, 0.5, 0.3, 1j], "expected real numbers"),
+                       (["a", "b", "c", "d"], "weights: expected an array of numbers")):
+        with pytest.raises(InputError, match=match):  # a fuzzing review: all had merged into NaN or a wrong mixture
+            one.merge(comps, bad, np.array([3, 1]))
+    with pytest.raises(InputError, match="counts: expected integers"):
+        one.merge(comps, w, np.array([3.0, 1.0]))
 
 
 @pytest.mark.parametrize("association", ["gnn", "jpda"])

@@ -175,3 +175,39 @@ def test_the_first_bad_matrix_is_named_whatever_its_fault(n):
         P[k] = _stack(10, 1, 3, "indefinite", 0)[0]
         with pytest.raises(InputError, match=f"P: covariance of track {k} is not positive semi-definite"):
             validation.covariance("P", P, 3, n)
+
+
+def test_complex_numbers_and_text_are_refused_not_cut_to_their_real_part():
+    """A cast to float keeps a complex number's real part with only a ComplexWarning, and parses
+    text: a fuzzing review found a filter step, a model's transition and an initialisation running
+    on the real parts of complex inputs. Every conversion of the checks refuses them by name."""
+    import warnings
+
+    import egotrack as et
+    from egotrack.filters import Gaussian, initialize_paper, relative_ekf
+
+    row, P = np.zeros((1, 3)), np.eye(3)[None]
+    checks = [(lambda v: validation.numbers("a", v), row), (lambda v: validation.batch("a", v, 3), row),
+              (lambda v: validation.covariance("a", v, 3, 1), P), (lambda v: validation.steps("a", v, 3), row[0] + 1),
+              (lambda v: validation.one_row("a", v, 3), row),
+              (lambda v: validation.batch_per_step("a", v, 3, 1, 1), row[None])]
+    for check, value in checks:
+        check(value)  # real numbers pass
+        with pytest.raises(InputError, match="a: expected real numbers, got complex"):
+            check(value + 1j)
+        with pytest.raises(InputError, match="a: expected an array of numbers"):
+            check(value.astype(str))
+    m = et.relative_model("C")
+    ekf = relative_ekf(m, np.diag([1.0, 25.0, 1.0, 25.0]))
+    sensor = et.sensors.relative_position(m, 0.5)
+    xe, pe = np.array([0, 0, 0, 0.05, 15.0, 0]), 1e-4 * np.eye(6)
+    state = initialize_paper(m, [[20.0, 1.5]], sensor.R)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # (no ComplexWarning either: refused before any cast)
+        for call, match in ((lambda: ekf.step(state, 0.1, np.array([[20.3 + 100j, 1.6]]), sensor, xe, pe), "z:"),
+                            (lambda: ekf.step(state, 0.1, [[20.3, 1.6]], sensor, xe + 1j, pe), "x_ego:"),
+                            (lambda: ekf.predict(Gaussian(state.x + 5j, state.P), 0.1, xe, pe), "state.x:"),
+                            (lambda: m.transition(state.x + 1e3j, xe[None], 0.1), "x"),
+                            (lambda: initialize_paper(m, [[20.0 + 1j, 1.5]], sensor.R), "z")):
+            with pytest.raises(InputError, match=rf"{match}.*expected real numbers"):
+                call()

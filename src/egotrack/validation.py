@@ -14,13 +14,29 @@ import numpy as np
 from .errors import InputError
 
 
+def real(name: str, value, *, copy: bool = False) -> np.ndarray:
+    """*value* as a float64 array (a copy with *copy*, else where needed). Complex numbers are
+    refused by name (a cast to float keeps their real part with only a ``ComplexWarning``), and so
+    is text (NumPy would parse ``"1.5"``); NumPy's ``TypeError`` or ``ValueError`` for what is not
+    numbers at all (ragged nesting, None) is left to the caller, whose message says what it wants."""
+    arr = value if isinstance(value, np.ndarray) else np.asarray(value)
+    kind = arr.dtype.kind
+    if kind == "c":
+        raise InputError(f"{name}: expected real numbers, got complex ones ({arr.dtype})")
+    if kind in "USV":
+        raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}")
+    return np.array(arr, dtype=float) if copy else np.asarray(arr, dtype=float)
+
+
 def numbers(name: str, value) -> np.ndarray:
     """*value* as a float array (a copy), or an :class:`InputError` naming *name* if it is not an
-    array of numbers (strings, ragged nesting, None)."""
+    array of real numbers (strings, complex numbers, ragged nesting, None)."""
     if isinstance(value, str | bytes):
         raise InputError(f"{name}: expected numbers, got {value!r}")
     try:
-        return np.array(value, dtype=float)
+        return real(name, value, copy=True)
+    except InputError:  # (complex numbers or text: named by real)
+        raise
     except (TypeError, ValueError):
         raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}") from None
 
@@ -63,7 +79,9 @@ def ego_rows(name: str, value, width: int, n: int) -> np.ndarray:
 def batch(name: str, value, width: int, n: int | None = None) -> np.ndarray:
     """An ``(N, width)`` float array; a 1-D ``(width,)`` input is not accepted (be explicit)."""
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = real(name, value)
+    except InputError:  # (complex numbers or text: named by real)
+        raise
     except (TypeError, ValueError):
         raise InputError(f"{name}: expected an array of numbers of shape (N, {width}), got {type(value).__name__}"
                          ) from None
@@ -97,7 +115,9 @@ def _seconds(name: str, value, expected: str) -> np.ndarray:
     if isinstance(value, str | bytes) or _holds_bool(value):
         raise InputError(f"{name}: expected {expected}, got {value!r}")
     try:
-        return np.asarray(value, dtype=float)
+        return real(name, value)
+    except InputError:  # (complex numbers or text: named by real)
+        raise
     except (TypeError, ValueError):
         raise InputError(f"{name}: expected {expected}, got {type(value).__name__}") from None
 
@@ -147,7 +167,9 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
     NumPy checks alone). A fault names the matrix: "of track i", or ``where(i)``."""
     label = where or (lambda i: f"of track {i}")
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = real(name, value)
+    except InputError:  # (complex numbers or text: named by real)
+        raise
     except (TypeError, ValueError):
         raise InputError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
     if arr.shape == (dim, dim):  # one matrix for every track: check it once, then broadcast
@@ -239,7 +261,9 @@ def run_inputs(dt, z, mask, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
         ``(K, N)``, ``(K, N, dim)`` and ``(K, N)`` arrays.
     """
     try:
-        z = np.asarray(z, dtype=float)
+        z = real("z", z)
+    except InputError:  # (complex numbers or text: named by real)
+        raise
     except (TypeError, ValueError):
         raise InputError(f"z: expected an array of numbers of shape (K, N, {dim})") from None
     if z.ndim != 3 or z.shape[2] != dim:
@@ -260,7 +284,9 @@ def run_inputs(dt, z, mask, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.ndarray:
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = real(name, value)
+    except InputError:  # (complex numbers or text: named by real)
+        raise
     except (TypeError, ValueError):
         raise InputError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
     if arr.shape != (k, n, *entry):
@@ -273,7 +299,9 @@ def one_row(name: str, value, width: int, count: str | None = None) -> np.ndarra
     StateVector), as one finite (1, width) row; an InputError naming *name* otherwise (*count*
     says how many are expected, default "width components")."""
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = real(name, value)
+    except InputError:  # (complex numbers or text: named by real)
+        raise
     except (TypeError, ValueError):
         raise InputError(f"{name}: expected {width} numbers, got {type(value).__name__}") from None
     if arr.size != width:

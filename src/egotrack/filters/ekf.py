@@ -335,7 +335,9 @@ class ExtendedKalmanFilter:
             z_arr = z
         else:
             try:
-                z_arr = np.asarray(z, dtype=float)
+                z_arr = check.real("z", z)
+            except InputError:  # (complex numbers or text: named by real)
+                raise
             except (TypeError, ValueError):
                 raise InputError(f"z: expected an array of numbers of shape ({n}, {sensor.dim})") from None
         if z_arr.shape != (n, sensor.dim):

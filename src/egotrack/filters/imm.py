@@ -599,7 +599,7 @@ class InteractingMultipleModel:
         per_mode = list(zip(self.filters, priors, sensors, strict=True))
         ups = tuple(f.update(g, z, s, x_ego, P_ego, mask) for f, g, s in per_mode)
         mask = ups[0].mask
-        z_arr = np.asarray(z, dtype=float)  # validated by the modes' updates
+        z_arr = np.asarray(z, dtype=float)  # validated by the modes' updates (complex refused there)
         ll = np.stack([u.log_likelihood for u in ups], axis=1)  # (N, M); NaN where a mode left its prior
         S_modes = components([u.S for u in ups])
         status_modes = np.stack([np.zeros(n, dtype=np.int8) if u.status is None else u.status for u in ups], axis=1)
@@ -643,15 +643,27 @@ class InteractingMultipleModel:
         Raises
         ------
         InputError
-            If the shapes do not fit.
+            If the shapes do not fit, the counts are not integers, or the weights are not finite,
+            >= 0 and summing to 1 per track.
         """
         comps = self.check_state(components)
         cnt = np.asarray(counts)
-        w = np.asarray(weights, dtype=float)
+        if cnt.dtype.kind not in "iu":
+            raise InputError(f"counts: expected integers (each track's number of alternatives), got {cnt.dtype}")
+        w = check.numbers("weights", weights)
         if cnt.ndim != 1 or np.any(cnt < 1) or cnt.sum() != comps.n_tracks or w.shape != (comps.n_tracks,):
             raise InputError(f"counts, weights: expected counts >= 1 summing to the {comps.n_tracks} components and "
                              f"one weight each, got counts of shape {cnt.shape} (sum {cnt.sum()}) and weights "
                              f"{w.shape}")
+        bad = np.flatnonzero(~(np.isfinite(w) & (w >= 0)))
+        if bad.size:
+            raise InputError(f"weights: expected finite weights >= 0, got {float(w[bad[0]])!r} for component "
+                             f"{int(bad[0])}")
+        sums = np.add.reduceat(w, np.r_[0, np.cumsum(cnt)[:-1]]) if cnt.size else np.zeros(0)
+        off = np.flatnonzero(np.abs(sums - 1.0) > PROBABILITY_TOLERANCE * cnt)
+        if off.size:
+            raise InputError(f"weights: expected each track's weights to sum to 1, track {int(off[0])}'s sum to "
+                             f"{float(sums[off[0]]):.12g}")
         n, k = cnt.size, int(cnt.max())
         starts = np.r_[0, np.cumsum(cnt)[:-1]]
         owner = np.repeat(np.arange(n), cnt)
