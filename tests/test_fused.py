@@ -27,6 +27,7 @@ from egotrack.filters import (
 from egotrack.filters.global_baseline import joint_sensor, pair_model
 from egotrack.filters.imm import InteractingMultipleModel
 from egotrack.filters.perturbation import heading_perturbation
+from egotrack.geometry import wrap_angle
 
 BACKENDS = ("numba", "numpy")
 P_EGO = np.diag([0.0, 0.0, 1e-4, 1e-4, 1e-2, 4e-2])
@@ -147,6 +148,36 @@ def test_fused_step_equals_the_reference_equations(name, sensor_kind, backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", ["A", "C", "unicycle"])
+def test_a_radar_azimuth_across_pi_is_wrapped_in_the_innovation(name, backend):
+    """Targets behind the ego measured just across ±π from their predicted azimuth: the raw
+    difference is near 2π, the innovation the small angle. The test above never had a raw
+    difference beyond π (its targets drift off ±π before they are measured; an audit removed the
+    kernels' azimuth wrap and it still passed), so this one builds z from the prediction itself."""
+    rng = np.random.default_rng(zlib.crc32(f"azimuth/{name}".encode()))
+    m, ekf = _filter(name, backend)
+    sensor = sensors.radar(m, 0.5, 0.01, 0.3)
+    (az,) = sensor.angle_components
+    n = 60
+    state = _states(m, n, rng)
+    x_ego, x_ego_z = _ego(n, rng), _ego(n, rng)
+    dt = rng.uniform(0.01, 0.2, n)
+    prior = ekf.predict(state, dt, x_ego, P_EGO)
+    predicted = sensor.h(prior.x, x_ego_z)
+    z = predicted + rng.normal(size=(n, sensor.dim)) * 0.05
+    near = np.abs(predicted[:, az]) > 2.5
+    past = (np.pi - np.abs(predicted[near, az]) + rng.uniform(0.005, 0.05, near.sum())) * np.sign(predicted[near, az])
+    z[near, az] = wrap_angle(predicted[near, az] + past)  # just across ±π
+    assert np.sum(np.abs(z[:, az] - predicted[:, az]) > np.pi) >= 10  # the case this test is for
+    fused = ekf.step(state, dt, z, sensor, x_ego, P_EGO, x_ego_z=x_ego_z, P_ego_z=P_EGO)
+    ref = reference_step(ekf, state, dt, z, sensor, x_ego, P_EGO, x_ego_z, P_EGO)
+    _same_update(fused, ref)
+    assert np.all(np.abs(fused.innovation[near, az]) < 1.0)  # the angle across ±π, not 2π less it
+    apart = ekf.update(prior, z, sensor, x_ego_z, P_EGO)
+    _same_update(apart, reference_step(ekf, prior, None, z, sensor, x_ego_z, P_EGO, update_only=True))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("sensor_kind", ["position", "radar"])
 def test_one_ego_for_every_target_is_read_in_place_with_the_same_numbers(sensor_kind, backend):
     """The tracker's case: one ego estimate (a broadcast view, and one P_ego) for all N targets.
@@ -200,6 +231,13 @@ def test_global_baseline_and_ego_estimator_kernels_equal_the_reference(backend):
             z = sensor.h(x) + rng.normal(size=(n, sensor.dim)) * 0.1
             _same_update(ekf.step(state, dt, z, sensor, mask=mask), reference_step(ekf, state, dt, z, sensor,
                                                                                     mask=mask))
+            prior = ekf.predict(state, dt)  # predict-only and update-only kernels too (an audit's gap)
+            F, A, Q = ekf.process.terms(state.x, dt)
+            ref_prior = core.predict(F, A, state.P, Q, ekf.angle_indices)
+            _close(prior.x, ref_prior.x, "predicted x")
+            _close(prior.P, ref_prior.P, "predicted P")
+            _same_update(ekf.update(prior, z, sensor, mask=mask),
+                         reference_step(ekf, prior, None, z, sensor, mask=mask, update_only=True))
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
