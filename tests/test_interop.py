@@ -232,6 +232,19 @@ def test_stonesoup_adapters_refuse_what_egotrack_refuses():
         radar.measurement_vector([np.nan, 0.1, 1.0])
     with pytest.raises(et.InputError, match="z: sensor 'radar' measures 3 components"):
         radar.measurement_vector([20.0, 0.1])
+    # a state of another length, an ego covariance that is not PSD or not finite (a fuzzing review:
+    # a raw kernel error, a silently truncated state, a negative R)
+    for wrong in (np.arange(7.0) + 1, np.arange(5.0) + 1):
+        with pytest.raises(et.InputError, match=r"state vector: expected 6 components \(the model's\)"):
+            tm.function(State(wrong, timestamp=T0), time_interval=STEP)
+    for covar, match in ((-np.eye(6), "ego covariance: .*positive semi-definite"),
+                         (np.full((6, 6), np.nan), "ego covariance: .*non-finite entries")):
+        with pytest.raises(et.InputError, match=match):
+            radar.covar(linearisation_point=prior, ego=(ego_est[0, 0], covar))
+        with pytest.raises(et.InputError, match=match):
+            tm.function(prior, time_interval=STEP, ego=(ego_est[0, 0], covar))
+    with pytest.raises(et.InputError, match="ego state: expected 6 components"):
+        tm.function(prior, time_interval=STEP, ego=(ego_est[0, 0][:5], P_EGO))
 
 
 # --- FilterPy --------------------------------------------------------------------------------
@@ -301,10 +314,23 @@ def test_filterpy_adapters_refuse_what_egotrack_refuses():
     for z, message in (([np.nan, 0.1, 1.0], "z: non-finite entry"), ([20.0, 0.1], "z: expected 3 components")):
         with pytest.raises(et.InputError, match=message):
             ekf_update(kf, fm, z, ego_est[0, 0], P_EGO)
+    for P_ego, match in ((-100 * np.eye(6), "P_ego: .*positive semi-definite"), (np.full((6, 6), np.nan),
+                                                                                 "P_ego: .*non-finite entries")):
+        with pytest.raises(et.InputError, match=match):  # (had updated the filter with a negative R; review)
+            ekf_update(kf, fm, [20.0, 0.1, 1.0], ego_est[0, 0], P_ego)
+        with pytest.raises(et.InputError, match=match):
+            fm.R(x0[0], ego_est[0, 0], P_ego)
     np.testing.assert_array_equal(kf.x, before[0])
     np.testing.assert_array_equal(kf.P, before[1])
     with pytest.raises(et.InputError, match="x: non-finite entry"):
         fm.fx(np.full(6, np.nan), DT, ego_est[0, 0])
+    for start in (fm.ekf, lambda x, P: fm.ukf(x, P, DT)):
+        with pytest.raises(et.InputError, match="P0: .*positive semi-definite"):
+            start(x0[0], -np.eye(6))
+        with pytest.raises(et.InputError, match="P0: .*non-finite entries"):
+            start(x0[0], np.full((6, 6), np.nan))
+        with pytest.raises(et.InputError, match="x0: expected 6 components"):
+            start(x0[0][:5], P0)
 
 
 def test_filterpy_ukf_is_consistent():

@@ -147,7 +147,7 @@ class FilterPyModel:
         if not s.n_aux or P_ego is None:
             return np.array(s.R)
         H_aux = self._evaluate(x, x_ego)[2][0]
-        return s.R + H_aux @ np.asarray(P_ego, dtype=float) @ H_aux.T
+        return s.R + H_aux @ check.covariance("P_ego", P_ego, s.n_aux, 1)[0] @ H_aux.T
 
     # --- angles -----------------------------------------------------------------------------
     def residual_x(self, a, b) -> np.ndarray:
@@ -166,11 +166,15 @@ class FilterPyModel:
         return _angle_mean(sigmas, Wm, self.angle_components)
 
     # --- FilterPy filters -------------------------------------------------------------------
+    def _start(self, x0, P0) -> tuple[np.ndarray, np.ndarray]:
+        """(x0 (n,), P0 (n, n)) checked (finite; P0 symmetric positive semi-definite), as copies."""
+        return check.one_row("x0", x0, self.n)[0].copy(), np.array(check.covariance("P0", P0, self.n, 1)[0])
+
     def ekf(self, x0, P0) -> ExtendedKalmanFilter:
         """A FilterPy ExtendedKalmanFilter at (x0, P0), for :func:`ekf_predict` / :func:`ekf_update`."""
         kf = ExtendedKalmanFilter(dim_x=self.n, dim_z=self._sensor().dim)
-        kf.x = np.array(x0, dtype=float).reshape(self.n, 1)
-        kf.P = np.array(P0, dtype=float)
+        kf.x, kf.P = self._start(x0, P0)
+        kf.x = kf.x.reshape(self.n, 1)
         kf.R = np.array(self._sensor().R)
         return kf
 
@@ -183,8 +187,7 @@ class FilterPyModel:
         kf = RelativeUnscentedKalmanFilter(
             dim_x=self.n, dim_z=self._sensor().dim, dt=dt, hx=self.hx, fx=self.fx, points=points,
             x_mean_fn=self.x_mean, z_mean_fn=self.z_mean, residual_x=self.residual_x, residual_z=self.residual_z)
-        kf.x = np.array(x0, dtype=float).reshape(self.n)
-        kf.P = np.array(P0, dtype=float)
+        kf.x, kf.P = self._start(x0, P0)
         kf.R = np.array(self._sensor().R)
         return kf
 

@@ -70,10 +70,8 @@ def _ego_value(value, n_ego: int) -> tuple[np.ndarray, np.ndarray | None]:
         x, P = value
     else:
         x, P = value, None
-    x = np.asarray(x, dtype=float).reshape(-1)
-    if x.shape != (n_ego,):
-        raise InputError(f"ego state: expected {n_ego} components, got {x.shape}")
-    return x, None if P is None else np.asarray(P, dtype=float)
+    x = check.one_row("ego state", x, n_ego)[0]
+    return x, None if P is None else check.covariance("ego covariance", P, n_ego, 1)[0]
 
 
 def resolve_ego(source, timestamp: datetime.datetime | None, kwargs: dict, n_ego: int):
@@ -129,12 +127,19 @@ def _seconds(time_interval) -> float:
     return dt
 
 
-def _columns(state) -> np.ndarray:
+def _columns(state, n: int) -> np.ndarray:
     """A State's (n, m) state vector(s) as (m, n) float rows (Stone Soup angle types become floats),
-    finite."""
+    finite, of the model's *n* components."""
     sv = state.state_vector if isinstance(state, State) else state
-    rows = np.asarray(sv, dtype=float).reshape(np.shape(sv)[0], -1).T
-    return check.batch("state vector", rows, rows.shape[1])
+    try:
+        rows = check.real("state vector", sv)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"state vector: expected {n} numbers per column, got {type(sv).__name__}") from None
+    if rows.ndim not in (1, 2) or rows.shape[0] != n:
+        raise InputError(f"state vector: expected {n} components (the model's), got shape {rows.shape}")
+    return check.batch("state vector", rows.reshape(n, -1).T, n)
 
 
 def _vectors(rows: np.ndarray, angles: Sequence[int] = ()):
@@ -163,7 +168,7 @@ def _add_noise(mean_rows: np.ndarray, noise, covs_fn, random_state) -> np.ndarra
         return mean_rows
     if isinstance(noise, bool):
         return mean_rows + _draw(covs_fn(), random_state)
-    return mean_rows + _columns(noise)
+    return mean_rows + _columns(noise, mean_rows.shape[1])
 
 
 class EgoRelativeTransitionModel(TransitionModel, GaussianModel, TimeVariantModel):
@@ -211,7 +216,7 @@ class EgoRelativeTransitionModel(TransitionModel, GaussianModel, TimeVariantMode
 
     def terms(self, state: State, time_interval, need_covariance: bool = True, **kwargs):
         """(F (m, n), A (m, n, n), Q (m, n, n)) at the state's m column(s), from egotrack."""
-        x = _columns(state)
+        x = _columns(state, self.model.n)
         dt = _seconds(time_interval)
         m, n = x.shape
         if dt == 0:
@@ -259,7 +264,7 @@ class EgoRelativeTransitionModel(TransitionModel, GaussianModel, TimeVariantMode
         """log N(state1; f(state2), Q(state2)), Q evaluated at ``state2``."""
         kw = {k: v for k, v in kwargs.items() if k != "linearisation_point"}
         F, _, Q = self.terms(state2, kw.pop("time_interval", None), True, **kw)
-        d = _columns(state1) - F[0]
+        d = _columns(state1, self.model.n) - F[0]
         for i in self.model.angle_indices:
             d[:, i] = wrap(d[:, i])
         ll = np.atleast_1d(multivariate_normal.logpdf(d, cov=Q[0], allow_singular=True))
@@ -316,7 +321,7 @@ class EgoSensorMeasurementModel(MeasurementModel, GaussianModel):
 
     def evaluate(self, state, **kwargs):
         """(h (m, dim), H (m, dim, n), R (m, dim, dim)) at the state's m column(s)."""
-        x = _columns(state)
+        x = _columns(state, self.sensor.n_state)
         m = x.shape[0]
         ego = self._ego(state, {k: v for k, v in kwargs.items() if k in _EGO_KEYS})
         aux = None if ego is None else np.broadcast_to(ego[0], (m, ego[0].size))
@@ -352,7 +357,7 @@ class EgoSensorMeasurementModel(MeasurementModel, GaussianModel):
     def logpdf(self, state1, state2, **kwargs):
         """log N(state1; h(state2), R(state2)), angle components wrapped."""
         h, _, R = self.evaluate(state2, **kwargs)
-        d = _columns(state1) - h[0]
+        d = _columns(state1, self.sensor.dim) - h[0]
         for i in self.sensor.angle_components:
             d[:, i] = wrap(d[:, i])
         ll = np.atleast_1d(multivariate_normal.logpdf(d, cov=R[0]))
