@@ -307,16 +307,21 @@ class TestGuards:
         x_before, P_before = state.x.copy(), state.P.copy()
         bad_z = z.copy()
         bad_z[3, 1] = np.inf
+        bad_z[4, 0] = np.nan  # (two bad tracks: the first is named; an audit's point)
         with pytest.raises(et.InputError, match="z: non-finite measurement for track 3"):
             ekf.step(state, 0.04, bad_z, sensor, xe, P_EGO)
         bad_xe = xe.copy()
         bad_xe[2, 4] = np.nan
+        bad_xe[4, 0] = np.inf
         with pytest.raises(et.InputError, match="x_ego: non-finite entry nan for track 2"):
             ekf.step(state, 0.04, z, sensor, bad_xe, P_EGO)
         bad_pe = np.tile(P_EGO, (5, 1, 1))
         bad_pe[4, 3, 3] = np.nan
-        with pytest.raises(et.InputError, match="P_ego: covariance of track 4 has non-finite entries"):
-            ekf.predict(state, 0.04, xe, bad_pe)
+        bad_pe[1, 2, 2] = np.inf
+        for call in (lambda: ekf.predict(state, 0.04, xe, bad_pe), lambda: ekf.step(state, 0.04, z, sensor, xe, bad_pe),
+                     lambda: ekf.step(state, 0.04, z, sensor, xe, P_EGO, x_ego_z=xe, P_ego_z=bad_pe)):
+            with pytest.raises(et.InputError, match="P_ego(_z)?: covariance of track 1 has non-finite entries"):
+                call()
         with pytest.raises(et.InputError, match="dt: time steps must be finite.*track 1"):
             ekf.step(state, np.array([0.04, -1, 0.04, 0.04, 0.04]), z, sensor, xe, P_EGO)
         with pytest.raises(et.InputError, match="<= 1000"):

@@ -476,3 +476,44 @@ def test_fuzz_budget_is_documented():
     text = inspect.getsource(inspect.getmodule(test_fuzz_budget_is_documented))
     total = sum(int(n) for n in re.findall(r"^@fuzz\((\d+)\)", text, flags=re.M))
     assert f"about {total} cases" in __doc__, total
+
+
+def test_the_wrong_kind_of_argument_is_refused_by_name():
+    """None, a tuple for a Gaussian, text and booleans for noise levels, text for steps: each an
+    InputError naming the argument, where a fuzzing review had found AttributeError, TypeError and
+    ValueError from deep inside (and True taken as a 1 m standard deviation)."""
+    from egotrack.filters import initialize_paper, initialize_two_point, run_filter
+    from egotrack.filters.imm import InteractingMultipleModel
+    from egotrack.filters.smoother import step_grid
+    from egotrack.tracking import Initiator, Tracker
+
+    m = et.relative_model("C")
+    ekf = relative_ekf(m, np.diag([1.0, 25.0, 1.0, 25.0]))
+    pos = relative_position(m, 0.5)
+    xe, pe = np.array([0, 0, 0, 0.05, 15.0, 0]), 1e-4 * np.eye(6)
+    other = et.relative_model("B")
+    calls = [
+        (lambda: ekf.predict(None, 0.1, xe, pe), "state: expected a Gaussian, got NoneType"),
+        (lambda: ekf.step((np.zeros((1, 6)), np.eye(6)[None]), 0.1, [[1.0, 2.0]], pos, xe, pe),
+         "state: expected a Gaussian, got tuple"),
+        (lambda: relative_ekf(None, np.eye(4)), "model: expected a RelativeModel"),
+        (lambda: initialize_paper(None, [[1.0, 2.0]], np.eye(2)), "model: expected a RelativeModel"),
+        (lambda: initialize_two_point(m, [[1.0, 2.0]], [[1.5, 2.0]], 1e300, xe[None], np.eye(2)),
+         r"dt: expected one finite number of seconds in \(0, 1000\]"),
+        (lambda: run_filter(None, None, [0.1], np.zeros((1, 1, 2)), pos), "ekf: expected a filter"),
+        (lambda: InteractingMultipleModel([ekf], [[1.0]]).initial_state(None), "estimate: expected a Gaussian"),
+        (lambda: InteractingMultipleModel(None, [[1.0]]), "filters: expected a sequence"),
+        (lambda: Initiator(m, None), "sensor: expected an egotrack Sensor"),
+        (lambda: Initiator(m, relative_position(other, 0.5)), "sensor: 'relative_position' was built for another"),
+        (lambda: Tracker(ekf, relative_position(other, 0.5), Initiator(m, pos)), "sensor: built for another model"),
+        (lambda: relative_position(m, "a"), "sigma: expected an array of numbers"),
+        (lambda: relative_position(m, None), "sigma: noise standard deviations must be finite and > 0"),
+        (lambda: relative_position(m, True), "sigma: noise standard deviations must be numbers"),
+        (lambda: radar(m, sigma_range="x"), "sigma: expected an array of numbers"),
+        (lambda: et.sensors.proprioceptive("x"), "sigma: expected an array of numbers"),
+        (lambda: step_grid("a", 3, 1), "dt: expected a number of seconds"),
+        (lambda: step_grid(True, 3, 1), "dt: expected a number of seconds"),
+    ]
+    for call, message in calls:
+        with pytest.raises(et.InputError, match=message):
+            call()

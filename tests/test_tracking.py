@@ -588,6 +588,14 @@ def test_a_bad_ego_estimate_is_refused_and_the_tracker_goes_on(model_c):
     for k in range(4):
         tr.step(DT * k, det + np.array([DT * k, 0.0]), X_EGO, P_EGO)  # goes on normally afterwards
     assert tr.n_tracks >= 1
+    before = _snapshot(tr)  # with live tracks too (an audit's point: only the empty tracker was tested)
+    bad_x, bad_P = X_EGO.copy(), P_EGO.copy()
+    bad_x[4], bad_P[5, 5] = np.nan, np.inf
+    for x_ego, P_ego, match in ((bad_x, P_EGO, "x_ego: non-finite"), (X_EGO, bad_P, "P_ego: .*non-finite"),
+                                (X_EGO, -np.eye(6), "P_ego: .*positive semi-definite")):
+        with pytest.raises(InputError, match=match):
+            tr.step(4 * DT, det + np.array([4 * DT, 0.0]), x_ego, P_ego)
+        _same(before, _snapshot(tr))
     # the same scans with one ego buffer refilled in place: the same tracks
     a, b = _tracker(model_c), _tracker(model_c)
     buf = X_EGO.copy()

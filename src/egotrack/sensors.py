@@ -111,7 +111,9 @@ class Sensor:
 
 def diagonal_covariance(name: str, sigmas: Sequence[float]) -> np.ndarray:
     """diag(sigmas^2) after checking that every standard deviation is finite and > 0."""
-    s = np.asarray(sigmas, dtype=float)
+    if any(isinstance(v, bool | np.bool_) for v in (sigmas if isinstance(sigmas, list | tuple) else [sigmas])):
+        raise InputError(f"{name}: noise standard deviations must be numbers, got {sigmas!r}")
+    s = check.numbers(name, sigmas)
     if s.ndim != 1 or not np.all(np.isfinite(s)) or np.any(s <= 0):
         raise InputError(f"{name}: noise standard deviations must be finite and > 0, got {sigmas!r}")
     return np.diag(s**2)
@@ -206,7 +208,7 @@ def relative_position(model, sigma: float | Sequence[float] = 0.5) -> Sensor:
     [[20.0, 1.5]]
     """
     dyn = _model_dynamics(model)
-    sig = [float(sigma)] * 2 if np.ndim(sigma) == 0 else list(np.asarray(sigma, dtype=float))
+    sig = [sigma] * 2 if np.ndim(sigma) == 0 else list(sigma)  # (checked by diagonal_covariance)
     if len(sig) != 2:
         raise InputError(f"sigma: expected one value or two (x, y), got {len(sig)}")
     p, _ = relative_kinematics(dyn)

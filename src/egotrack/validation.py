@@ -110,7 +110,7 @@ def _holds_bool(value) -> bool:
     return isinstance(value, list | tuple) and any(_holds_bool(v) for v in value)
 
 
-def _seconds(name: str, value, expected: str) -> np.ndarray:
+def seconds(name: str, value, expected: str) -> np.ndarray:
     """*value* as a float array; strings, booleans (True is not 1 s) and ragged nestings refused."""
     if isinstance(value, str | bytes) or _holds_bool(value):
         raise InputError(f"{name}: expected {expected}, got {value!r}")
@@ -126,7 +126,7 @@ def steps(name: str, value, n: int) -> np.ndarray:
     """Time steps as an ``(N,)`` array of finite seconds in (0, MAX_STEP_S]."""
     if type(value) is float and 0.0 < value <= MAX_STEP_S:  # the common case, checked in a few ns
         return np.full(n, value)
-    arr = _seconds(name, value, "a number of seconds or an array of them")
+    arr = seconds(name, value, "a number of seconds or an array of them")
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
@@ -237,7 +237,7 @@ def steps_per_step(name: str, value, k: int, n: int) -> np.ndarray:
     """A run's time steps, ``(K,)`` or ``(K, N)``, as a C-contiguous ``(K, N)`` array; steps 1 .. K-1
     finite seconds in (0, MAX_STEP_S] (step 0 is the initial estimate's and is not used), a fault
     named by its step and track."""
-    arr = _seconds(name, value, f"seconds of shape ({k},) or ({k}, {n})")
+    arr = seconds(name, value, f"seconds of shape ({k},) or ({k}, {n})")
     if arr.shape not in ((k,), (k, n)):
         raise InputError(f"{name}: expected shape ({k},) or ({k}, {n}), got {arr.shape}")
     arr = np.ascontiguousarray(np.broadcast_to(arr[:, None] if arr.ndim == 1 else arr, (k, n)))

@@ -61,6 +61,14 @@ def _motion_components(dyn: RelativeDynamics) -> tuple[int, ...]:
 _KERNELS = ("transition", "mean", "linearize", "noise_hessian", "to_relative", "to_global")
 
 
+def checked_model(value, name: str = "model") -> RelativeModel:
+    """*value* if it is a :class:`RelativeModel`, else an :class:`InputError` naming *name*."""
+    if not isinstance(value, RelativeModel):
+        raise InputError(f"{name}: expected a RelativeModel (egotrack.relative_model(...)), got "
+                         f"{type(value).__name__}")
+    return value
+
+
 class RelativeModel:
     """Discrete relative target dynamics with Jacobians and noise covariances, batched.
 
@@ -317,4 +325,4 @@ def _named_model(model, target, ego, coordinates, variant, backend) -> RelativeM
     return RelativeModel(derive(model, target=target, ego=ego, coordinates=coordinates), variant, backend)
 
 
-__all__ = ["RelativeModel", "relative_model"]
+__all__ = ["RelativeModel", "checked_model", "relative_model"]

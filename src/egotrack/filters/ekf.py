@@ -32,7 +32,7 @@ from .. import validation as check
 from .._records import ArrayRecord
 from ..codegen.generate import entry_point, track_rows
 from ..compiled.global_model import GlobalTransition
-from ..compiled.relative import RelativeModel
+from ..compiled.relative import RelativeModel, checked_model
 from ..errors import InputError
 from ..sensors import Sensor
 from . import kernels
@@ -75,6 +75,7 @@ class RelativeProcess(ArrayRecord):
     _spec: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        checked_model(self.model)
         object.__setattr__(self, "V", check.covariance("V", self.V, self.model.n_noise, 1)[0].copy())
 
     @property
@@ -297,7 +298,11 @@ class ExtendedKalmanFilter:
             raise InputError(f"state: an estimate in another model's state space (state space {space}), made by a "
                              f"filter or initialisation of another model; this filter's model is {self._model_name} "
                              f"(state space {self.state_space})")
-        if state.checked:
+        try:
+            checked = state.checked
+        except AttributeError:  # (not a Gaussian: None, an (x, P) tuple)
+            checked = False
+        if checked:
             x, P = state.x, state.P
             # float64 as the filter's own arrays are: the one dtype object, or an equal one on a
             # read-only array (numba functions loaded from its disk cache return arrays with a dtype

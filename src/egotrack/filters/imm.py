@@ -314,7 +314,11 @@ class InteractingMultipleModel:
 
     def __init__(self, filters: Sequence[ExtendedKalmanFilter], markov, initial_probabilities=None, *,
                  output: int = 0, conversion_order: int = 2):
-        self.filters = tuple(filters)
+        try:
+            self.filters = tuple(filters)
+        except TypeError:
+            raise InputError(f"filters: expected a sequence of ExtendedKalmanFilters, got {type(filters).__name__}"
+                             ) from None
         if not self.filters:
             raise InputError("filters: expected at least one mode (an ExtendedKalmanFilter over a relative model)")
         for j, f in enumerate(self.filters):
@@ -441,7 +445,11 @@ class InteractingMultipleModel:
                 x, P = self._convert(self.output, j, base, xe, pe)
                 modes.append(frozen(np.array(x), np.array(P), self.models[j].state_space))
         else:
-            ests = list(estimate)
+            try:
+                ests = list(estimate)
+            except TypeError:
+                raise InputError(f"estimate: expected a Gaussian or one per mode, got {type(estimate).__name__}"
+                                 ) from None
             if len(ests) != m:
                 raise InputError(f"estimate: expected one Gaussian per mode ({m}), got {len(ests)}")
             modes = [frozen(np.array(g.x), np.array(g.P), f.state_space) for f, g in

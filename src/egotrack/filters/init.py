@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import validation as check
-from ..compiled.relative import RelativeModel
+from ..compiled.relative import RelativeModel, checked_model
 from ..defaults import unmeasured_sigma
 from ..errors import InputError, ModelError
 from ._two_point import two_point_covariance
@@ -64,6 +64,7 @@ def initialize_paper(model: RelativeModel, z, R) -> Gaussian:
     >>> start.x.round(1).tolist()
     [[20.0, 1.5, 0.0, 0.0, 0.0, 0.0]]
     """
+    checked_model(model)
     z, R = _position_only(z, R)
     n = z.shape[0]
     x = np.zeros((n, model.n))
@@ -109,13 +110,14 @@ def initialize_two_point(model: RelativeModel, z0, z1, dt: float, x_ego, R) -> G
     ModelError
         If the target model defines no ``from_motion``.
     """
+    checked_model(model)
     z0, R = _position_only(z0, R, "z0")
     z1, _ = _position_only(z1, R, "z1")
     if z0.shape != z1.shape:
         raise InputError(f"z0, z1: expected the same shape (one row per track), got {z0.shape} and {z1.shape}")
     if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating | np.integer) or not np.isfinite(dt) \
-            or not dt > 0:
-        raise InputError(f"dt: expected one finite number of seconds > 0, got {dt!r}")
+            or not 0 < dt <= check.MAX_STEP_S:
+        raise InputError(f"dt: expected one finite number of seconds in (0, {check.MAX_STEP_S:g}], got {dt!r}")
     if not hasattr(model.kernels, "from_motion"):
         raise ModelError(f"two-point initialisation needs the target model {model.dynamics.target.name!r} to "
                          "define from_motion (the state for a position and velocity over ground)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..errors import InputError
 from ..sensors import Sensor
 from .core import Gaussian, History
 from .ekf import ExtendedKalmanFilter
@@ -45,4 +46,7 @@ def run_filter(ekf: ExtendedKalmanFilter, initial: Gaussian, dt, z, sensor: Sens
         For malformed or non-finite inputs (the argument, and the step and track, named); nothing
         is run.
     """
+    if not callable(getattr(ekf, "run", None)):
+        raise InputError(f"ekf: expected a filter (an ExtendedKalmanFilter from relative_ekf or global_ekf, or an "
+                         f"InteractingMultipleModel), got {type(ekf).__name__}")
     return ekf.run(initial, dt, z, sensor, x_ego=x_ego, P_ego=P_ego, mask=mask, record_covariance=record_covariance)

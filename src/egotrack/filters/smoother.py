@@ -147,7 +147,7 @@ def rts_backward(P: np.ndarray, P_pred: np.ndarray, A: np.ndarray, x: np.ndarray
 def step_grid(dt, K: int, N: int) -> np.ndarray:
     """The steps *dt* (a scalar, (K,) or (K, N), seconds) as a (K, N) array; ``dt[k]`` leads into
     step k, as in ``run_filter``. Values are checked where they are used (``dt[1:]``)."""
-    dts = np.asarray(dt, dtype=float)
+    dts = check.seconds("dt", dt, f"a number of seconds, or seconds of shape ({K},) or ({K}, {N})")
     if dts.shape not in ((), (K,), (K, N)):
         raise InputError(f"dt: expected a scalar or shape ({K},) or ({K}, {N}), got {dts.shape}")
     return np.broadcast_to(dts if dts.ndim == 2 else dts.reshape((K, 1) if dts.ndim else ()), (K, N))

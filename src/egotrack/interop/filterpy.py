@@ -75,7 +75,7 @@ class FilterPyModel:
                  second_order: bool = False):
         self.model = model
         self.sensor = sensor
-        self.process = RelativeProcess(model, np.asarray(V, dtype=float), input_noise, second_order)
+        self.process = RelativeProcess(model, V, input_noise, second_order)  # (model and V checked there)
         self.n = model.n
         self.angle_indices = tuple(model.angle_indices)
         self.angle_components = tuple(sensor.angle_components) if sensor is not None else ()

@@ -198,8 +198,8 @@ class EgoRelativeTransitionModel(TransitionModel, GaussianModel, TimeVariantMode
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        self._process = RelativeProcess(self.model, np.asarray(self.noise_covar, dtype=float), self.input_noise,
-                                        self.second_order)
+        self._process = RelativeProcess(self.model, self.noise_covar, self.input_noise,
+                                        self.second_order)  # (the model and V checked there)
         self._pending = None  # (dt, Q) from the last jacobian() call, for the next covar() call
 
     @property

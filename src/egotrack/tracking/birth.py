@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .. import validation as check
-from ..compiled.relative import RelativeModel
+from ..compiled.relative import RelativeModel, checked_model
 from ..errors import InputError, ModelError
 from ..filters import Gaussian, initialize_paper
 from ..filters.core import frozen
@@ -122,6 +122,11 @@ class Initiator:
 
     def __init__(self, model: RelativeModel, sensor: Sensor, method: str = "two_point",
                  to_state: Callable[[Gaussian], object] | None = None):
+        checked_model(model)
+        if not isinstance(sensor, Sensor):
+            raise InputError(f"sensor: expected an egotrack Sensor, got {type(sensor).__name__}")
+        if sensor.state_space is not None and sensor.state_space != model.state_space:
+            raise InputError(f"sensor: {sensor.name!r} was built for another model than {model.name!r}")
         if method not in INITIATIONS:
             raise InputError(f"method: expected one of {', '.join(INITIATIONS)}, got {method!r}")
         detection_positions(sensor, np.zeros((0, sensor.dim)))  # refuses a sensor without a position

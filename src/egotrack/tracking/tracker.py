@@ -237,6 +237,12 @@ class Tracker:
             raise InputError(f"initiator: expected an egotrack.tracking.Initiator, got {type(initiator).__name__}")
         if config is not None and not isinstance(config, TrackerConfig):
             raise InputError(f"config: expected a TrackerConfig, got {type(config).__name__}")
+        space = getattr(filter, "state_space", None)  # (every scan after the first births had refused them)
+        for what, other in (("sensor", getattr(sensor, "state_space", None)),
+                            ("initiator", initiator.model.state_space)):
+            if space is not None and other is not None and other != space:
+                raise InputError(f"{what}: built for another model than the filter's (state space {other}, the "
+                                 f"filter's {space})")
         self.filter, self.sensor, self.initiator = filter, sensor, initiator
         self._config = config or TrackerConfig()
         self.coverage = coverage
