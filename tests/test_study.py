@@ -379,3 +379,41 @@ def test_the_imm_smoother_improves_on_the_filter_at_the_first_step():
     assert np.all(np.isfinite(smooth))
     assert np.all(smooth[:-1] < filt[:-1]), (smooth[:5], filt[:5])
     assert smooth[-1] == filt[-1]
+
+
+def test_the_numpy_backend_gives_the_studys_numbers(monkeypatch):
+    """The study end to end on both backends (an audit: CI ran the filters' tests on the NumPy
+    backend, never the study): every array of the results alike to 1e-9 relative."""
+    cfg = small(duration_s=2.0, trajectories=3)
+    fields = dataclasses_fields(study.StudyResult)
+    monkeypatch.setenv("EGOTRACK_BACKEND", "numba")
+    compiled = run_study(cfg, workers=1)
+    monkeypatch.setenv("EGOTRACK_BACKEND", "numpy")
+    plain = run_study(cfg, workers=1)
+    compared = differs = 0
+    for f in fields:
+        a, b = getattr(compiled, f), getattr(plain, f)
+        for key, x, y in _arrays_of(f, a, b):
+            if f == "condition":  # beyond 1/eps a Gramian is singular to working precision: inf or 1e22 alike
+                x, y = (np.where(v > 1e15, np.inf, v) for v in (x, y))
+            np.testing.assert_allclose(y, x, rtol=1e-9, atol=1e-12, err_msg=key)
+            compared += 1
+            differs += not np.array_equal(x, y, equal_nan=True)
+    assert compared >= 10
+    assert differs, "the two runs are bit-identical: did both run on one backend?"  # (numba fuses multiply-adds)
+
+
+def dataclasses_fields(cls):
+    import dataclasses
+
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+def _arrays_of(key, a, b):
+    """(key, a, b) for every float array inside two results' field values (dicts by key)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), key
+        for k in a:
+            yield from _arrays_of(f"{key}.{k}", a[k], b[k])
+    elif isinstance(a, np.ndarray) and a.dtype.kind == "f":
+        yield key, a, b
