@@ -101,6 +101,17 @@ def test_iterated_smoother_on_a_linear_case_is_the_rts_smoother():
     np.testing.assert_allclose(it.P, plain.P, atol=1e-9 * np.abs(plain.P).max())
     with pytest.raises(InputError, match="iterations"):
         iterated_rts_smoother(ekf, start, DT, z, sensor, x_ego=xe, P_ego=p_ego, iterations=-1)
+    # z[0] is not used, as in run_filter (it had been refused when NaN; a fuzzing review); a bad
+    # later measurement is named by its step and track
+    unused = z.copy()
+    unused[0] = np.nan
+    again = iterated_rts_smoother(ekf, start, DT, unused, sensor, x_ego=xe, P_ego=p_ego, mask=mask, iterations=2)
+    np.testing.assert_array_equal(again.x, it.x)
+    bad = z.copy()
+    bad[5, 2, 1] = np.inf
+    bad[7, 0, 0] = np.nan
+    with pytest.raises(InputError, match="z: non-finite measurement at step 5, track 2"):
+        linearized_pass(ekf, x, DT, sensor, start, z=bad, x_ego=xe, P_ego=p_ego)
 
 
 def test_batched_equals_one_track_at_a_time_and_a_scalar_step_equals_the_array():
@@ -217,6 +228,9 @@ def test_bad_arguments_are_named_and_one_step_passes_through():
         rts_smoother("ekf", hist, DT)
     with pytest.raises(InputError, match="dt"):
         step_grid(np.ones((K, N + 1)), K, N)
+    lists = History(hist.x.tolist(), hist.P.tolist(), hist.nis, hist.log_likelihood, hist.innovation)
+    np.testing.assert_array_equal(rts_smoother(ekf, lists, DT, x_ego=xe, P_ego=p_ego).x,  # (an AttributeError; review)
+                                  rts_smoother(ekf, hist, DT, x_ego=xe, P_ego=p_ego).x)
     one = History(hist.x[:1], hist.P[:1], hist.nis[:1], hist.log_likelihood[:1], hist.innovation[:1])
     s = rts_smoother(ekf, one, DT, x_ego=xe[:1], P_ego=p_ego[:1])
     np.testing.assert_array_equal(s.x, hist.x[:1])

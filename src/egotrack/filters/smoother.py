@@ -185,6 +185,9 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
     if not isinstance(history, History) or history.P is None:
         raise InputError("history: expected a run_filter History with covariances (record_covariance=True)")
     x, P = history.x, history.P
+    produced = is_produced(history)
+    if not produced:  # a user's: any array-like (lists too), as numbers first
+        x, P = check.numbers("history.x", x), check.numbers("history.P", P)
     if x.ndim != 3 or x.shape[2] != ekf.n or P.shape != (*x.shape, ekf.n):
         raise InputError(f"history: expected x (K, N, {ekf.n}) and P (K, N, {ekf.n}, {ekf.n}), "
                          f"got {x.shape} and {P.shape}")
@@ -193,7 +196,7 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
     if space is not None and space != ekf.state_space:
         raise InputError(f"history: a run of another model's filter (state space {space}); this filter's is "
                          f"{ekf.state_space}")
-    if not is_produced(history):  # a user's history: checked once, as any estimate a user hands in
+    if not produced:  # a user's history: checked once, as any estimate a user hands in
         x = check.batch_per_step("history.x", x, n, K, N)
         P = check.covariance_per_step("history.P", P, n, K, N)
     steps = step_grid(dt, K, N)
@@ -357,11 +360,14 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     H = meas.H.reshape(K, N, -1, n)
     R = meas.S.reshape(K, N, *meas.S.shape[1:])  # H 0 H^T + R (+ the ego's part): the effective R
     if z is not None:
-        zz = np.asarray(z, dtype=float)
+        zz = check.numbers("z", z)
         if zz.shape != hz.shape:
             raise InputError(f"z: expected shape {hz.shape}, got {zz.shape}")
-        if not np.all(np.isfinite(zz[masks])):
-            raise InputError("z: non-finite measurement where mask is True")
+        bad = masks & ~np.isfinite(zz).all(axis=2)
+        bad[0] = False  # z[0] is not used (step 0 is the initial estimate), as in run_filter
+        if bad.any():
+            s, i = (int(v[0]) for v in np.nonzero(bad))
+            raise InputError(f"z: non-finite measurement at step {s}, track {i}; mark it missing with mask")
         zz = np.where(masks[..., None], zz, 0.0)
     xs, Ps = np.empty((K, N, n)), np.empty((K, N, n, n))
     xs[0], Ps[0] = start.x, start.P
