@@ -510,6 +510,31 @@ def test_predicted_measurement_is_what_the_update_uses_and_tracks_can_be_taken_a
         ekf.predict_measurement(pred, sensors.radar(et.relative_model("B")), ego, P_EGO)
 
 
+def test_the_consistency_statistics_refuse_what_they_cannot_mean():
+    """NEES of a covariance that is not positive definite, of mismatched shapes, chi-square
+    intervals of no degrees of freedom or a coverage outside (0, 1): each an InputError, where a
+    fuzzing review had found -2, (nan, nan) and raw errors."""
+    from egotrack.analysis.metrics import anees_interval, chi2_interval, chi2_quantile
+    from egotrack.analysis.metrics import nees as metric_nees
+
+    t, e = np.array([[1.0, 2.0]]), np.zeros((1, 2))
+    assert metric_nees(t, e, np.eye(2)[None])[0] == pytest.approx(5.0)
+    for P, match in ((-np.eye(2)[None], r"P: not positive definite at index \(0,\)"),
+                     (np.zeros((1, 2, 2)), "P: a singular covariance")):
+        with pytest.raises(et.InputError, match=match):
+            metric_nees(t, e, P)
+    with pytest.raises(et.InputError, match="truth, estimate, P: expected"):
+        metric_nees(t, e[:, :1], np.eye(2)[None])
+    assert np.isnan(metric_nees(np.full((1, 2), np.nan), e, np.eye(2)[None])[0])  # (unknown truth: NaN, as before)
+    for call, match in ((lambda: chi2_interval(0), "dim: expected degrees of freedom > 0"),
+                        (lambda: chi2_interval(2, 1.5), r"level: expected a coverage in \(0, 1\)"),
+                        (lambda: anees_interval([10], 2, 5.0), "level"),
+                        (lambda: anees_interval([10, -1], 2), "samples_per_sequence: expected counts >= 0"),
+                        (lambda: chi2_quantile(2.0, 3), "probability")):
+        with pytest.raises(et.InputError, match=match):
+            call()
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.floats(1e-9, 1 - 1e-9), st.floats(0.5, 1e5))
 def test_chi2_quantile_is_scipy_stats_chi2_ppf_to_the_bit(probability, dim):

@@ -90,6 +90,9 @@ def test_gospa_by_hand_and_bad_input():
         gospa([[0, 0]], [[0, 0]], c="5")
     with pytest.raises(InputError, match="p: expected a number"):
         ospa([[0, 0]], [[0, 0]], c=1.0, p=None)
+    for c, p in ((1e200, 2.0), (10.0, 2000.0)):  # (an OverflowError from inside; a fuzzing review)
+        with pytest.raises(InputError, match=r"c, p: c\*\*p .* beyond double precision"):
+            gospa([[0, 0]], [[0, 0]], c=c, p=p)
 
 
 def test_identity_switches_count_changes_of_the_matched_track():

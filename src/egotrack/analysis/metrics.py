@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import validation as check
 from .._batched_solve import solve as batched_solve
 from ..codegen.generate import default_backend
+from ..errors import InputError
 from ..geometry import wrap_angle
 from ..symbolic.models import is_angle_name
 
@@ -26,12 +28,24 @@ def nees(truth: np.ndarray, estimate: np.ndarray, P: np.ndarray, angle_indices=(
     """Normalised estimation error squared e^T P^-1 e, angles wrapped; (..., n) -> (...).
     ``compiled``: the solves in one compiled loop (:mod:`egotrack._batched_solve`), default on
     the numba backend (:func:`~egotrack.codegen.generate.default_backend`)."""
+    truth, estimate, P = (check.numbers(name, v) for name, v in (("truth", truth), ("estimate", estimate), ("P", P)))
+    if truth.shape != estimate.shape or truth.ndim < 1 or P.shape != (*truth.shape, truth.shape[-1]):
+        raise InputError(f"truth, estimate, P: expected (..., n), (..., n) and (..., n, n), got {truth.shape}, "
+                         f"{estimate.shape} and {P.shape}")
     e = truth - estimate
     for i in angle_indices:
         e[..., i] = wrap_angle(e[..., i])
     if compiled is None:
         compiled = default_backend() == "numba"
-    return np.einsum("...i,...i->...", e, batched_solve(P, e[..., None], compiled)[..., 0])
+    try:
+        out = np.einsum("...i,...i->...", e, batched_solve(P, e[..., None], compiled)[..., 0])
+    except np.linalg.LinAlgError:
+        raise InputError("P: a singular covariance (NEES needs P positive definite)") from None
+    negative = np.argwhere(out < -1e-9)
+    if negative.size:  # (e P⁻¹ e < 0, beyond rounding: P is not positive definite there)
+        raise InputError(f"P: not positive definite at index {tuple(int(i) for i in negative[0])} (its NEES is "
+                         f"{float(out[tuple(negative[0])]):.3g})")
+    return out
 
 
 def canonical_heading(x: np.ndarray, P: np.ndarray | None, state_names) -> tuple[np.ndarray, np.ndarray | None]:
@@ -74,6 +88,9 @@ def summarize(delta: np.ndarray, nees_values: np.ndarray | None = None, nis: np.
 
 def chi2_interval(dim: float, level: float = 0.95) -> tuple[float, float]:
     """The two-sided *level* interval of a chi-square variable with *dim* degrees of freedom."""
+    level = check.number("level", level)
+    if not 0 < level < 1:
+        raise InputError(f"level: expected a coverage in (0, 1), got {level!r}")
     a = (1 - level) / 2
     return chi2_quantile(a, dim), chi2_quantile(1 - a, dim)
 
@@ -85,6 +102,11 @@ def chi2_quantile(probability: float, dim: float) -> float:
     ``scipy.stats`` takes about half a second, a tenth of a warm ``egotrack reproduce``."""
     from scipy.special import gammaincinv
 
+    dim, probability = check.number("dim", dim), check.number("probability", probability)
+    if not (np.isfinite(dim) and dim > 0):
+        raise InputError(f"dim: expected degrees of freedom > 0, got {dim!r}")
+    if not 0 <= probability <= 1:
+        raise InputError(f"probability: expected a probability in [0, 1], got {probability!r}")
     return float(2 * gammaincinv(dim / 2, probability))
 
 
@@ -123,7 +145,9 @@ def anees_interval(samples_per_sequence, dim: int, level: float = 0.95) -> tuple
     >>> round(lo, 3), round(hi, 3)
     (0.545, 4.384)
     """
-    L = np.asarray(samples_per_sequence, dtype=float).ravel()
+    L = check.numbers("samples_per_sequence", samples_per_sequence).ravel()
+    if not np.all(np.isfinite(L) & (L >= 0)):
+        raise InputError(f"samples_per_sequence: expected counts >= 0, got {samples_per_sequence!r}")
     L = L[L > 0]
     if L.size == 0:
         return float("nan"), float("nan")

@@ -61,6 +61,8 @@ def _check(c: float, p: float) -> None:
         raise InputError(f"c: expected a cut-off distance > 0, got {c!r}")
     if not (np.isfinite(p) and p >= 1):
         raise InputError(f"p: expected an exponent 1 <= p < inf, got {p!r}")
+    if p * np.log(c) > 700:  # (c**p beyond double precision: an OverflowError had come from inside)
+        raise InputError(f"c, p: c**p = {c!r}**{p!r} is beyond double precision")
 
 
 def _distances(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
