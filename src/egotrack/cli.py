@@ -423,8 +423,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
-#: Set when a command ends on a broken pool: :func:`run` then ends the process without the exit
-#: handlers (every output is written or removed by then).
+#: Set when a command ends on a broken pool or an interrupt: :func:`run` then ends the process
+#: without the exit handlers (every output is written or removed by then).
 _EXIT_AT_ONCE: list[bool] = []
 
 
@@ -476,7 +476,11 @@ def _catch_sigterm():
 
 
 def _interrupted(interrupt: KeyboardInterrupt) -> int:
-    """The one line for an interrupt, and the exit status a shell gives its signal (128 + n)."""
+    """The one line for an interrupt, and the exit status a shell gives its signal (128 + n).
+    The command then leaves past the exit handlers, as after a broken pool: the interrupt ended
+    the pool's workers, and CPython's exit handler, which joins the pool's manager thread, can
+    block on such a pool (a SIGTERM'd run did not end in 120 s, once in a full test run)."""
+    _EXIT_AT_ONCE.append(True)
     if isinstance(interrupt, Terminated):
         print("egotrack: terminated (SIGTERM); output folders keep whole sets only (docs/reliability.md)",
               file=sys.stderr)
@@ -501,7 +505,8 @@ def run() -> NoReturn:
     garbage collector's last pass over every object left (``gc.freeze``; about 0.3 s of a warm
     ``egotrack reproduce``, measured). Every file is written and every pool shut down by then."""
     code = main()
-    if _EXIT_AT_ONCE:  # a broken pool: CPython's exit handler joins its manager thread, which can block
+    if _EXIT_AT_ONCE:  # a broken pool or an interrupt: CPython's exit handler joins the pool's manager
+        # thread, which can block
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
