@@ -537,6 +537,26 @@ def test_a_run_with_a_bad_scan_changes_nothing(model_c):
     assert a == b
 
 
+@pytest.mark.parametrize("method", ["paper", "two_point"])
+def test_a_radar_detection_at_range_zero_starts_no_track_and_refuses_no_scan(model_c, method):
+    """At range 0 a radar's position covariance J R Jᵀ is singular: such a detection (or one at a
+    negative range) starts no track, and the scan goes on; it had refused the whole scan with a
+    message about R (a fuzzing review)."""
+    from egotrack.sensors import radar
+    from egotrack.tracking.birth import can_start
+
+    m, ekf, _ = model_c
+    sensor = radar(m, 0.5, 0.01, 0.3)
+    assert can_start(sensor, np.array([[0.0, 0.0, 0.0], [1e-4, 0.0, 0.0], [-2.0, 0.1, 0.0], [1.0, 0.1, 0.0]])
+                     ).tolist() == [False, False, False, True]
+    tracker = Tracker(ekf, sensor, Initiator(m, sensor, method))
+    for k in range(3):
+        scan = np.array([[0.0, 0.0, 0.0], [20.0 + 0.2 * k, 0.05, -1.0], [-3.0, 0.2, 0.0]])
+        result = tracker.step(DT * k, scan, X_EGO, P_EGO)
+    assert tracker.n_tracks == 1 and result.births_dropped == 0
+    assert np.hypot(*tracker.state.x[0, :2]) == pytest.approx(20.4, abs=1.0)
+
+
 def test_run_takes_one_ego_covariance_for_every_scan_and_names_the_egos_shapes(model_c):
     """run's P_ego may be one (n_ego, n_ego) for every scan, as the tracker's step and the
     filters take one for every track: the same tracks as per scan. A wrong ego shape is named

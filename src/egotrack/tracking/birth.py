@@ -53,6 +53,22 @@ def detection_positions(sensor: Sensor, z: np.ndarray) -> tuple[np.ndarray, np.n
                      f"(range, azimuth, ...), got {sensor.component_names}")
 
 
+#: A radar detection starts a track only where its position's cross-range standard deviation,
+#: range x sigma_azimuth, is above this fraction of sigma_range: at range 0 the position covariance
+#: J R Jᵀ is singular (the azimuth moves nothing), and near it no start is positive definite.
+MIN_CROSS_RANGE_FRACTION = 1e-5
+
+
+def can_start(sensor: Sensor, z: np.ndarray) -> np.ndarray:
+    """Which detections *z* (D, m) give a position to start a track from (D,): every one of a
+    Cartesian sensor, a radar's where range x sigma_azimuth > MIN_CROSS_RANGE_FRACTION x
+    sigma_range (not at or next to range 0, nor at a negative range)."""
+    if tuple(sensor.component_names[:2]) != ("range", "azimuth"):
+        return np.ones(z.shape[0], dtype=bool)
+    sigma_range, sigma_azimuth = np.sqrt(np.diag(sensor.R)[:2])
+    return z[:, 0] * sigma_azimuth > MIN_CROSS_RANGE_FRACTION * sigma_range
+
+
 def pair_detections(previous: np.ndarray, current: np.ndarray, radius: float, *,
                     compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Indices (i_previous, i_current) of position pairs at most *radius* apart, nearest first,
@@ -188,4 +204,4 @@ class Initiator:
         return self.to_state(born)
 
 
-__all__ = ["Initiator", "detection_positions", "pair_detections"]
+__all__ = ["MIN_CROSS_RANGE_FRACTION", "Initiator", "can_start", "detection_positions", "pair_detections"]

@@ -52,7 +52,7 @@ from ..geometry import angle_mask
 from ..simulation.detections import FieldOfView
 from ..validation import MAX_STEP_S
 from .association import gnn_pairs, jpda, pair_log_ratio
-from .birth import BRUTE_FORCE_PAIRS, Initiator, detection_positions, pair_detections
+from .birth import BRUTE_FORCE_PAIRS, Initiator, can_start, detection_positions, pair_detections
 from .compiled import assignment_outcome, birth_pairs, jpda_outcome, manage, outside, pda_merge
 from .config import TrackerConfig
 from .gating import gate, gate_threshold
@@ -632,6 +632,7 @@ class Tracker:
         return i_prev[:room], free[i_cur[:room]], positions[free[~paired]], i_prev.size
 
     def _births(self, state, book: _Book, z, used, t, ego: _Ego):
+        used = used | ~can_start(self.sensor, z)  # (a radar detection at range 0 gives no position to start from)
         cfg = self.config
         room = max(0, min(cfg.max_births_per_scan, cfg.max_tracks - int(book.ids.size)))
         init = self.initiator
