@@ -251,6 +251,7 @@ BAD_EDITS = [
     (('kind = "paper"', 'kind = "sunny"'), "scenario.kind"),
     (("dt_s = 0.04", "dt_s = -0.04"), "dt_s"),
     (("duration_s = 20.0", "duration_s = 20.01"), "whole number of steps"),
+    (("duration_s = 20.0", "duration_s = 1e300"), r"^duration_s, dt_s: 1e\+300 s in steps of 0.04 s"),  # (review)
     (("position_std_m = [1.0, 1.0]", "position_std_m = [1.0]"), "sensors.position_std_m"),
     (('jerk_noise = "estimate"', 'jerk_noise = "guess"'), "filters.jerk_noise"),
     (("seed = 0", "seed = 0\ncolour = 3"), "unknown field.*colour"),

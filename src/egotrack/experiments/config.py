@@ -196,7 +196,7 @@ class StudyConfig(Settings):
         if duration < 2 * dt:
             raise ConfigError(f"duration_s: must cover at least two steps of dt_s = {dt}, got {duration}")
         if duration / dt > MAX_STEPS:
-            raise ConfigError(f"dt_s: {duration:g} s in steps of {dt:g} s are {duration / dt:.3g} steps; "
+            raise ConfigError(f"duration_s, dt_s: {duration:g} s in steps of {dt:g} s are {duration / dt:.3g} steps; "
                               f"at most {MAX_STEPS} are allowed")
         if abs(duration / dt - round(duration / dt)) > 1e-9 * duration / dt:
             raise ConfigError(f"duration_s: must be a whole number of steps of dt_s = {dt}, got {duration}")
