@@ -158,6 +158,18 @@ def test_bad_arguments_are_named():
     b = pcrb(ekf, x, DT, sensor, P0, smoother=False, **ok)
     with pytest.raises(InputError, match="smoother=False"):
         b.position_mse(smoothed=True)
+    # a truth through a radar's own position: its range rate and azimuth have no derivative there;
+    # named by step and track (the bound had gone NaN from that step on; a fuzzing review), or masked
+    from egotrack.sensors import radar
+
+    radar_b = radar(model, 0.5, 0.01, 0.3)
+    through = x.copy()
+    through[6, 1, :2] = 0.0
+    with pytest.raises(InputError, match=r"truth: the measurement and its Jacobian are not finite at step 6, track 1"):
+        pcrb(ekf, through, DT, radar_b, P0, **ok)
+    skip = np.ones((K, N), dtype=bool)
+    skip[6, 1] = False
+    assert np.isfinite(pcrb(ekf, through, DT, radar_b, P0, mask=skip, smoother=False, **ok).P).all()
     # the extra noise (here the heading perturbation) must give PSD matrices: it does
     ekf_p = relative_ekf(model, V, extra_noise=heading_perturbation(model, 1e-6))
     assert pcrb(ekf_p, x, DT, sensor, P0, **ok).position_rmse() >= b.position_rmse()

@@ -143,7 +143,7 @@ def pcrb(ekf: ExtendedKalmanFilter, truth, dt, sensor: Sensor, P0, *, x_ego=None
     """
     tr = check_trajectory("truth", truth, ekf)
     prior = Gaussian(tr[0], check.covariance("P0", P0, ekf.n, tr.shape[1]))
-    lp = linearized_pass(ekf, tr, dt, sensor, prior, x_ego=x_ego, P_ego=P_ego, mask=mask)
+    lp = linearized_pass(ekf, tr, dt, sensor, prior, x_ego=x_ego, P_ego=P_ego, mask=mask, _nominal="truth")
     Ps, P_pred = lp.P, lp.P_pred
     if state_names is not None and len(state_names) != ekf.n:
         raise InputError(f"state_names: expected {ekf.n} names (the filter's state), got {len(state_names)}")

@@ -305,7 +305,7 @@ class LinearizedPass(ArrayRecord):
 
 
 def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gaussian, *, z=None, x_ego=None,
-                    P_ego=None, mask=None) -> LinearizedPass:
+                    P_ego=None, mask=None, _nominal: str = "nominal") -> LinearizedPass:
     """The filter *ekf* with every Jacobian, Q_k and R_k evaluated along the *nominal* trajectory.
 
     The time update is ``x_{k+1|k} = F(xbar_k) + A(xbar_k) (x_k - xbar_k)``, ``P_{k+1|k} = A P A^T +
@@ -359,6 +359,15 @@ def linearized_pass(ekf: ExtendedKalmanFilter, nominal, dt, sensor, initial: Gau
     hz = meas.z.reshape(K, N, -1)
     H = meas.H.reshape(K, N, -1, n)
     R = meas.S.reshape(K, N, *meas.S.shape[1:])  # H 0 H^T + R (+ the ego's part): the effective R
+    defined = np.isfinite(hz).all(axis=2) & np.isfinite(H).all(axis=(2, 3)) & np.isfinite(R).all(axis=(2, 3))
+    undefined = masks & ~defined
+    undefined[0] = False  # (no update at step 0)
+    if undefined.any():  # a radar at range 0: a NaN bound or estimate from there on, without a word
+        s, i = (int(v[0]) for v in np.nonzero(undefined))
+        raise InputError(f"{_nominal}: the measurement and its Jacobian are not finite at step {s}, track {i} (a "
+                         "radar at range 0?); mask that measurement out")
+    if not defined.all():  # masked there (above): neutral rows, which the update does not use
+        hz[~defined], H[~defined], R[~defined] = 0.0, 0.0, np.eye(R.shape[-1])
     if z is not None:
         zz = check.numbers("z", z)
         if zz.shape != hz.shape:
