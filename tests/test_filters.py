@@ -524,7 +524,10 @@ def test_the_consistency_statistics_refuse_what_they_cannot_mean():
         with pytest.raises(et.InputError, match=match):
             metric_nees(t, e, P)
     with pytest.raises(et.InputError, match="truth, estimate, P: expected"):
-        metric_nees(t, e[:, :1], np.eye(2)[None])
+        metric_nees(t, np.zeros((1, 3)), np.eye(2)[None])
+    np.testing.assert_array_equal(metric_nees(np.zeros(2), np.ones((3, 2)), np.eye(2)), [2.0, 2.0, 2.0])  # broadcast
+    np.testing.assert_array_equal(metric_nees(np.ones((3, 2)), np.zeros((3, 2)), np.eye(2)[None].repeat(3, 0)),
+                                  [2.0, 2.0, 2.0])
     assert np.isnan(metric_nees(np.full((1, 2), np.nan), e, np.eye(2)[None])[0])  # (unknown truth: NaN, as before)
     for call, match in ((lambda: chi2_interval(0), "dim: expected degrees of freedom > 0"),
                         (lambda: chi2_interval(2, 1.5), r"level: expected a coverage in \(0, 1\)"),

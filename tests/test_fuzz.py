@@ -509,8 +509,11 @@ def test_the_wrong_kind_of_argument_is_refused_by_name():
         (lambda: relative_position(m, "a"), "sigma: expected an array of numbers"),
         (lambda: relative_position(m, None), "sigma: noise standard deviations must be finite and > 0"),
         (lambda: relative_position(m, True), "sigma: noise standard deviations must be numbers"),
-        (lambda: radar(m, sigma_range="x"), "sigma: expected an array of numbers"),
-        (lambda: et.sensors.proprioceptive("x"), "sigma: expected an array of numbers"),
+        (lambda: radar(m, sigma_range="x"), "sigma_range, sigma_azimuth, sigma_range_rate: expected an array of"),
+        (lambda: radar(m, sigma_azimuth=True, sigma_range_rate=None), "sigma_range, sigma_azimuth: noise standard "
+                                                                      "deviations must be numbers"),
+        (lambda: et.sensors.proprioceptive("x"), "yaw_rate, speed, longitudinal_acceleration, lateral_acceleration: "
+                                                 "expected an array of numbers"),
         (lambda: step_grid("a", 3, 1), "dt: expected a number of seconds"),
         (lambda: step_grid(True, 3, 1), "dt: expected a number of seconds"),
     ]

@@ -1304,6 +1304,22 @@ def test_the_imm_smoother_refuses_a_run_of_another_imm():
     with pytest.raises(InputError, match="history: a run of another model's filter"):
         rts_smoother(imm.filters[0], h, np.full(6, DT), x_ego=xe, P_ego=pe)  # the combined estimate is C's
     smooth_imm(imm, copy.copy(h), np.full(6, DT), x_ego=xe, P_ego=pe)  # its own run (a copy shares the arrays)
+    # its output mode's filter smooths the combined estimate, as before the runs carried spaces (review)
+    assert rts_smoother(imm.filters[imm.output], h, np.full(6, DT), x_ego=xe, P_ego=pe).x.shape == h.x.shape
+
+
+def test_an_initiator_takes_the_imms_mode_sensors():
+    """The docs pass one ModeSensors to the tracker and its initiator; the initiator's new sensor
+    check had refused it (review)."""
+    from egotrack.tracking import Initiator, Tracker
+
+    imm = mixed_imm()
+    sens = imm.sensor(lambda m: sensors.relative_position(m, 0.3))
+    tracker = Tracker(imm, sens, Initiator(imm.model, sens, to_state=imm.initial_state))
+    xe, pe = np.array([0.0, 0.0, 0.0, 0.0, 15.0, 0.0]), np.diag([0, 0, 0, 1e-4, 0.01, 0.01])
+    for k in range(6):
+        res = tracker.step(0.1 * k, np.array([[30.0 - 0.3 * k, 1.0]]), xe, pe)
+    assert res.ids.size == 1
 
 
 def test_imm_smoother_compiled_and_numpy_forms_agree_on_b_and_c():

@@ -29,9 +29,8 @@ def _dataclasses_with_arrays():
 def test_every_dataclass_with_arrays_compares_without_raising():
     classes = _dataclasses_with_arrays()
     assert len(classes) >= 20  # the walk found the package's records
-    generated = [c.__qualname__ for c in classes
-                 if not issubclass(c, ArrayRecord) and c.__eq__ is not object.__eq__]
-    assert generated == [], f"a dataclass's generated == raises on arrays: {generated}"
+    generated = [c.__qualname__ for c in classes if c.__eq__ not in (object.__eq__, ArrayRecord.__eq__)]
+    assert generated == [], f"a dataclass's generated == raises on arrays: {generated}"  # (subclasses too: review)
 
 
 def test_gaussians_equal_by_value_with_nan_equal():
@@ -73,3 +72,17 @@ def test_same_compares_containers_item_by_item():
     assert not same({"a": 1}, {"b": 1})
     assert not same(np.ones(2), np.ones(3))
     assert same(np.array(["a", "b"]), np.array(["a", "b"]))  # no NaN test on strings
+
+
+def test_a_subclass_declared_with_the_generated_eq_is_flagged():
+    """The walk's rule holds subclasses to it too: a Gaussian subclass declared with a plain
+    @dataclass gets a generated == again (review)."""
+    import dataclasses
+
+    @dataclasses.dataclass(frozen=True)
+    class Tagged(Gaussian):
+        tag: str = ""
+
+    assert Tagged.__eq__ not in (object.__eq__, ArrayRecord.__eq__)
+    with pytest.raises(ValueError, match="ambiguous"):
+        Tagged(np.zeros((1, 2)), np.eye(2)[None]) == Tagged(np.zeros((1, 2)), np.eye(2)[None])  # noqa: B015

@@ -211,3 +211,16 @@ def test_complex_numbers_and_text_are_refused_not_cut_to_their_real_part():
                             (lambda: initialize_paper(m, [[20.0 + 1j, 1.5]], sensor.R), "z")):
             with pytest.raises(InputError, match=rf"{match}.*expected real numbers"):
                 call()
+
+
+def test_a_zero_dimensional_number_is_a_number_and_text_in_object_arrays_is_not():
+    """Review: chi2_quantile(np.array(0.5), 2) had worked and was refused; text inside an object
+    array was still parsed as numbers."""
+    assert validation.number("a", np.array(0.5)) == 0.5
+    with pytest.raises(InputError, match="a: expected a number"):
+        validation.number("a", np.array([0.5]))
+    with pytest.raises(InputError, match="a: expected an array of numbers"):
+        validation.numbers("a", np.array(["1.5", 2.0], dtype=object))
+    np.testing.assert_array_equal(validation.numbers("a", np.array([1.5, 2], dtype=object)), [1.5, 2.0])
+    z = np.ones((2, 3))
+    assert validation.real("a", z) is z and validation.real("a", z, copy=True) is not z

@@ -264,7 +264,8 @@ def radar(model, sigma_range: float = 0.5, sigma_azimuth: float = 0.01,
         names.append("range_rate")
         exprs.append((p[0] * dv[0] + p[1] * dv[1]) / rho)
         sig.append(sigma_range_rate)
-    return compile_sensor("radar", names, exprs, dyn.state, dyn.ego_state, diagonal_covariance("sigma", sig),
+    label = ", ".join(f"sigma_{c}" for c in names)  # (the parameters' names, for a refusal)
+    return compile_sensor("radar", names, exprs, dyn.state, dyn.ego_state, diagonal_covariance(label, sig),
                           angle_components=(1,), key_extra=dyn.key(), state_space=dyn.state_space)
 
 
@@ -308,4 +309,4 @@ def proprioceptive(yaw_rate: float | None = 0.01, speed: float | None = 0.1,
     if not used:
         raise InputError("proprioceptive: at least one channel is needed")
     return compile_sensor("proprioceptive", used, [channels[c] for c in used], list(x), [],
-                          diagonal_covariance("sigma", [sig[c] for c in used]), state_space=ego.key())
+                          diagonal_covariance(", ".join(used), [sig[c] for c in used]), state_space=ego.key())

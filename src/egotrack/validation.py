@@ -13,17 +13,21 @@ import numpy as np
 
 from .errors import InputError
 
+_FLOAT64 = np.dtype(np.float64)
+
 
 def real(name: str, value, *, copy: bool = False) -> np.ndarray:
     """*value* as a float64 array (a copy with *copy*, else where needed). Complex numbers are
     refused by name (a cast to float keeps their real part with only a ``ComplexWarning``), and so
     is text (NumPy would parse ``"1.5"``); NumPy's ``TypeError`` or ``ValueError`` for what is not
     numbers at all (ragged nesting, None) is left to the caller, whose message says what it wants."""
+    if type(value) is np.ndarray and value.dtype is _FLOAT64:  # the common case, in about 0.1 µs
+        return value.copy() if copy else value
     arr = value if isinstance(value, np.ndarray) else np.asarray(value)
     kind = arr.dtype.kind
     if kind == "c":
         raise InputError(f"{name}: expected real numbers, got complex ones ({arr.dtype})")
-    if kind in "USV":
+    if kind in "USV" or (kind == "O" and any(isinstance(v, str | bytes) for v in arr.flat)):
         raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}")
     return np.array(arr, dtype=float) if copy else np.asarray(arr, dtype=float)
 
@@ -43,6 +47,8 @@ def numbers(name: str, value) -> np.ndarray:
 
 def number(name: str, value) -> float:
     """*value* as one float (finite or not: the caller bounds it), or an :class:`InputError`."""
+    if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf":
+        value = value[()]  # (a 0-d array of a number: the number)
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise InputError(f"{name}: expected a number, got {_describe(value)}")
     return float(value)

@@ -29,10 +29,16 @@ def nees(truth: np.ndarray, estimate: np.ndarray, P: np.ndarray, angle_indices=(
     ``compiled``: the solves in one compiled loop (:mod:`egotrack._batched_solve`), default on
     the numba backend (:func:`~egotrack.codegen.generate.default_backend`)."""
     truth, estimate, P = (check.numbers(name, v) for name, v in (("truth", truth), ("estimate", estimate), ("P", P)))
-    if truth.shape != estimate.shape or truth.ndim < 1 or P.shape != (*truth.shape, truth.shape[-1]):
-        raise InputError(f"truth, estimate, P: expected (..., n), (..., n) and (..., n, n), got {truth.shape}, "
-                         f"{estimate.shape} and {P.shape}")
-    e = truth - estimate
+    try:  # (broadcast, as NumPy's arithmetic does: one truth for many estimates, one P for all)
+        e = truth - estimate
+        if e.ndim < 1 or P.ndim < 2 or P.shape[-2:] != (e.shape[-1],) * 2:
+            raise ValueError
+        shape = np.broadcast_shapes(e.shape, P.shape[:-1])
+        e = np.array(np.broadcast_to(e, shape))
+        P = np.broadcast_to(P, (*shape, shape[-1]))
+    except ValueError:
+        raise InputError(f"truth, estimate, P: expected (..., n), (..., n) and (..., n, n) that broadcast, got "
+                         f"{truth.shape}, {estimate.shape} and {P.shape}") from None
     for i in angle_indices:
         e[..., i] = wrap_angle(e[..., i])
     if compiled is None:

@@ -193,6 +193,8 @@ def _predictions(ekf: ExtendedKalmanFilter, history: History, dt, x_ego, P_ego):
                          f"got {x.shape} and {P.shape}")
     K, N, n = x.shape
     space = run_space(history)
+    if isinstance(space, tuple):  # an IMM's run: its combined estimate's space (the output mode's)
+        space = space[0]
     if space is not None and space != ekf.state_space:
         raise InputError(f"history: a run of another model's filter (state space {space}); this filter's is "
                          f"{ekf.state_space}")

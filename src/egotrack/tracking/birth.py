@@ -139,9 +139,11 @@ class Initiator:
     def __init__(self, model: RelativeModel, sensor: Sensor, method: str = "two_point",
                  to_state: Callable[[Gaussian], object] | None = None):
         checked_model(model)
-        if not isinstance(sensor, Sensor):
-            raise InputError(f"sensor: expected an egotrack Sensor, got {type(sensor).__name__}")
-        if sensor.state_space is not None and sensor.state_space != model.state_space:
+        if not all(hasattr(sensor, a) for a in ("dim", "component_names", "R")):  # (a Sensor, an IMM's ModeSensors)
+            raise InputError(f"sensor: expected an egotrack Sensor (or an IMM's ModeSensors), got "
+                             f"{type(sensor).__name__}")
+        space = getattr(sensor, "state_space", None)
+        if space is not None and space != model.state_space:
             raise InputError(f"sensor: {sensor.name!r} was built for another model than {model.name!r}")
         if method not in INITIATIONS:
             raise InputError(f"method: expected one of {', '.join(INITIATIONS)}, got {method!r}")

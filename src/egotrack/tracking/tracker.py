@@ -429,7 +429,8 @@ class Tracker:
         Raises
         ------
         InputError
-            As :meth:`step`, for any scan (named); the tracker is then as it was before the run.
+            As :meth:`step`, for any scan (named); the tracker is then as it was before the run
+            (as it is after an interruption, Ctrl-C, during the run).
         """
         if len(times) != len(detections):
             raise InputError(f"times, detections: {len(times)} times but {len(detections)} scans")
@@ -458,7 +459,7 @@ class Tracker:
         except InputError as exc:  # a scan refused: named, and the tracker as it was before the run
             self._restore(before)
             raise InputError(f"scan {k}: {exc}; the run was refused: the tracker is as it was before it") from None
-        except Exception:  # any other failure: the tracker as it was before the run too
+        except BaseException:  # any other failure, or Ctrl-C: the tracker as it was before the run too
             self._restore(before)
             raise
         return out
