@@ -16,20 +16,31 @@ from .errors import InputError
 _FLOAT64 = np.dtype(np.float64)
 
 
+class NotNumbersError(Exception):
+    """What :func:`real` raises where NumPy cannot read a value as numbers at all (ragged nesting,
+    None, other objects): the caller names the argument and what it expects. Not a ValueError,
+    so that a caller's handler cannot take :func:`real`'s own InputError for it."""
+
+
 def real(name: str, value, *, copy: bool = False) -> np.ndarray:
     """*value* as a float64 array (a copy with *copy*, else where needed). Complex numbers are
     refused by name (a cast to float keeps their real part with only a ``ComplexWarning``), and so
-    is text (NumPy would parse ``"1.5"``); NumPy's ``TypeError`` or ``ValueError`` for what is not
-    numbers at all (ragged nesting, None) is left to the caller, whose message says what it wants."""
+    is text (NumPy would parse ``"1.5"``); what is not numbers at all (ragged nesting, None) raises
+    :class:`NotNumbersError`, for the caller, whose message says what it wants."""
     if type(value) is np.ndarray and value.dtype is _FLOAT64:  # the common case, in about 0.1 µs
         return value.copy() if copy else value
-    arr = value if isinstance(value, np.ndarray) else np.asarray(value)
-    kind = arr.dtype.kind
-    if kind == "c":
-        raise InputError(f"{name}: expected real numbers, got complex ones ({arr.dtype})")
-    if kind in "USV" or (kind == "O" and any(isinstance(v, str | bytes) for v in arr.flat)):
-        raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}")
-    return np.array(arr, dtype=float) if copy else np.asarray(arr, dtype=float)
+    try:
+        arr = value if isinstance(value, np.ndarray) else np.asarray(value)
+        kind = arr.dtype.kind
+        if kind == "c":
+            raise InputError(f"{name}: expected real numbers, got complex ones ({arr.dtype})")
+        if kind in "USV" or (kind == "O" and any(isinstance(v, str | bytes) for v in arr.flat)):
+            raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}")
+        return np.array(arr, dtype=float) if copy else np.asarray(arr, dtype=float)
+    except InputError:
+        raise
+    except (TypeError, ValueError):
+        raise NotNumbersError from None
 
 
 def numbers(name: str, value) -> np.ndarray:
@@ -39,9 +50,7 @@ def numbers(name: str, value) -> np.ndarray:
         raise InputError(f"{name}: expected numbers, got {value!r}")
     try:
         return real(name, value, copy=True)
-    except InputError:  # (complex numbers or text: named by real)
-        raise
-    except (TypeError, ValueError):
+    except NotNumbersError:
         raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}") from None
 
 
@@ -86,9 +95,7 @@ def batch(name: str, value, width: int, n: int | None = None) -> np.ndarray:
     """An ``(N, width)`` float array; a 1-D ``(width,)`` input is not accepted (be explicit)."""
     try:
         arr = real(name, value)
-    except InputError:  # (complex numbers or text: named by real)
-        raise
-    except (TypeError, ValueError):
+    except NotNumbersError:
         raise InputError(f"{name}: expected an array of numbers of shape (N, {width}), got {type(value).__name__}"
                          ) from None
     if arr.ndim != 2 or arr.shape[1] != width:
@@ -122,9 +129,7 @@ def seconds(name: str, value, expected: str) -> np.ndarray:
         raise InputError(f"{name}: expected {expected}, got {value!r}")
     try:
         return real(name, value)
-    except InputError:  # (complex numbers or text: named by real)
-        raise
-    except (TypeError, ValueError):
+    except NotNumbersError:
         raise InputError(f"{name}: expected {expected}, got {type(value).__name__}") from None
 
 
@@ -174,9 +179,7 @@ def covariance(name: str, value, dim: int, n: int, *, tol: float = 1e-9, definit
     label = where or (lambda i: f"of track {i}")
     try:
         arr = real(name, value)
-    except InputError:  # (complex numbers or text: named by real)
-        raise
-    except (TypeError, ValueError):
+    except NotNumbersError:
         raise InputError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
     if arr.shape == (dim, dim):  # one matrix for every track: check it once, then broadcast
         return np.broadcast_to(covariance(name, arr[None], dim, 1, tol=tol, definite=definite)[0], (n, dim, dim))
@@ -268,9 +271,7 @@ def run_inputs(dt, z, mask, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     """
     try:
         z = real("z", z)
-    except InputError:  # (complex numbers or text: named by real)
-        raise
-    except (TypeError, ValueError):
+    except NotNumbersError:
         raise InputError(f"z: expected an array of numbers of shape (K, N, {dim})") from None
     if z.ndim != 3 or z.shape[2] != dim:
         raise InputError(f"z: expected shape (K, N, {dim}), got {z.shape}")
@@ -291,9 +292,7 @@ def run_inputs(dt, z, mask, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
 def _per_step(name: str, value, k: int, n: int, entry: tuple[int, ...]) -> np.ndarray:
     try:
         arr = real(name, value)
-    except InputError:  # (complex numbers or text: named by real)
-        raise
-    except (TypeError, ValueError):
+    except NotNumbersError:
         raise InputError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
     if arr.shape != (k, n, *entry):
         raise InputError(f"{name}: expected one entry per step and track, shape {(k, n, *entry)}, got {arr.shape}")
@@ -306,9 +305,7 @@ def one_row(name: str, value, width: int, count: str | None = None) -> np.ndarra
     says how many are expected, default "width components")."""
     try:
         arr = real(name, value)
-    except InputError:  # (complex numbers or text: named by real)
-        raise
-    except (TypeError, ValueError):
+    except NotNumbersError:
         raise InputError(f"{name}: expected {width} numbers, got {type(value).__name__}") from None
     if arr.size != width:
         raise InputError(f"{name}: {count or f'expected {width} components'}, got shape {arr.shape}")

@@ -341,9 +341,7 @@ class ExtendedKalmanFilter:
         else:
             try:
                 z_arr = check.real("z", z)
-            except InputError:  # (complex numbers or text: named by real)
-                raise
-            except (TypeError, ValueError):
+            except check.NotNumbersError:
                 raise InputError(f"z: expected an array of numbers of shape ({n}, {sensor.dim})") from None
         if z_arr.shape != (n, sensor.dim):
             raise InputError(f"z: expected shape ({n}, {sensor.dim}), got {z_arr.shape}")

@@ -133,9 +133,7 @@ def _columns(state, n: int) -> np.ndarray:
     sv = state.state_vector if isinstance(state, State) else state
     try:
         rows = check.real("state vector", sv)
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
+    except check.NotNumbersError:
         raise InputError(f"state vector: expected {n} numbers per column, got {type(sv).__name__}") from None
     if rows.ndim not in (1, 2) or rows.shape[0] != n:
         raise InputError(f"state vector: expected {n} components (the model's), got shape {rows.shape}")
