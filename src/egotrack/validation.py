@@ -43,13 +43,14 @@ def real(name: str, value, *, copy: bool = False) -> np.ndarray:
         raise NotNumbersError from None
 
 
-def numbers(name: str, value) -> np.ndarray:
-    """*value* as a float array (a copy), or an :class:`InputError` naming *name* if it is not an
-    array of real numbers (strings, complex numbers, ragged nesting, None)."""
+def numbers(name: str, value, *, copy: bool = True) -> np.ndarray:
+    """*value* as a float array (a copy, unless *copy* is False and it is one already), or an
+    :class:`InputError` naming *name* if it is not an array of real numbers (strings, complex
+    numbers, ragged nesting, None)."""
     if isinstance(value, str | bytes):
         raise InputError(f"{name}: expected numbers, got {value!r}")
     try:
-        return real(name, value, copy=True)
+        return real(name, value, copy=copy)
     except NotNumbersError:
         raise InputError(f"{name}: expected an array of numbers, got {_describe(value)}") from None
 

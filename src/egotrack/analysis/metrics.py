@@ -28,13 +28,15 @@ def nees(truth: np.ndarray, estimate: np.ndarray, P: np.ndarray, angle_indices=(
     """Normalised estimation error squared e^T P^-1 e, angles wrapped; (..., n) -> (...).
     ``compiled``: the solves in one compiled loop (:mod:`egotrack._batched_solve`), default on
     the numba backend (:func:`~egotrack.codegen.generate.default_backend`)."""
-    truth, estimate, P = (check.numbers(name, v) for name, v in (("truth", truth), ("estimate", estimate), ("P", P)))
+    truth, estimate, P = (check.numbers(name, v, copy=False)  # (read only: e below is new)
+                          for name, v in (("truth", truth), ("estimate", estimate), ("P", P)))
     try:  # (broadcast, as NumPy's arithmetic does: one truth for many estimates, one P for all)
         e = truth - estimate
         if e.ndim < 1 or P.ndim < 2 or P.shape[-2:] != (e.shape[-1],) * 2:
             raise ValueError
         shape = np.broadcast_shapes(e.shape, P.shape[:-1])
-        e = np.array(np.broadcast_to(e, shape))
+        if e.shape != shape:  # (a copy of the broadcast: the angles are wrapped in place below)
+            e = np.array(np.broadcast_to(e, shape))
         P = np.broadcast_to(P, (*shape, shape[-1]))
     except ValueError:
         raise InputError(f"truth, estimate, P: expected (..., n), (..., n) and (..., n, n) that broadcast, got "
