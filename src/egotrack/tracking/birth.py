@@ -26,7 +26,7 @@ from ..filters.core import frozen
 from ..filters.init import two_point_estimate
 from ..sensors import Sensor
 from .config import INITIATIONS
-from .protocol import takes_ego
+from .protocol import is_sensor, takes_ego
 
 #: Up to this many (previous, current) pairs the distances are computed directly; beyond, a k-d tree.
 BRUTE_FORCE_PAIRS = 4096
@@ -139,7 +139,7 @@ class Initiator:
     def __init__(self, model: RelativeModel, sensor: Sensor, method: str = "two_point",
                  to_state: Callable[[Gaussian], object] | None = None):
         checked_model(model)
-        if not all(hasattr(sensor, a) for a in ("dim", "component_names", "R")):  # (a Sensor, an IMM's ModeSensors)
+        if not is_sensor(sensor):
             raise InputError(f"sensor: expected an egotrack Sensor (or an IMM's ModeSensors), got "
                              f"{type(sensor).__name__}")
         space = getattr(sensor, "state_space", None)

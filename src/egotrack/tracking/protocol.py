@@ -72,6 +72,16 @@ class TrackFilter(Protocol):
     def update(self, state: Any, z, sensor: Any, x_ego=None, P_ego=None, mask=None) -> Any: ...
 
 
+#: What the tracker and its initiator read of a sensor (an egotrack Sensor, or an IMM's
+#: ModeSensors, which carries one per mode).
+SENSOR_ATTRIBUTES = ("dim", "component_names", "angle_components", "R")
+
+
+def is_sensor(obj: Any) -> bool:
+    """Whether *obj* has what the tracker reads of a sensor (:data:`SENSOR_ATTRIBUTES`)."""
+    return all(hasattr(obj, a) for a in SENSOR_ATTRIBUTES)
+
+
 def takes_ego(fn: Any) -> bool:
     """Whether the optional hook *fn* (``merge``, an initiator's ``to_state``) takes the ego
     estimate: an ``x_ego`` keyword (and then ``P_ego``); a callable whose signature cannot be
@@ -82,4 +92,4 @@ def takes_ego(fn: Any) -> bool:
         return False
 
 
-__all__ = ["TrackFilter", "TrackState", "takes_ego"]
+__all__ = ["SENSOR_ATTRIBUTES", "TrackFilter", "TrackState", "is_sensor", "takes_ego"]

@@ -56,7 +56,7 @@ from .birth import BRUTE_FORCE_PAIRS, Initiator, can_start, detection_positions,
 from .compiled import assignment_outcome, birth_pairs, jpda_outcome, manage, outside, pda_merge
 from .config import TrackerConfig
 from .gating import gate, gate_threshold
-from .protocol import TrackFilter, takes_ego
+from .protocol import TrackFilter, is_sensor, takes_ego
 
 TENTATIVE, CONFIRMED = 0, 1
 _ALL_BITS = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -230,7 +230,7 @@ class Tracker:
         if not isinstance(filter, TrackFilter):
             raise InputError(f"filter: expected a filter with n, predict, predict_measurement and update (the "
                              f"interface of egotrack.filters.ExtendedKalmanFilter), got {type(filter).__name__}")
-        if not all(hasattr(sensor, a) for a in ("dim", "component_names", "angle_components", "R")):
+        if not is_sensor(sensor):
             raise InputError(f"sensor: expected an egotrack Sensor (dim, component_names, angle_components, R), "
                              f"got {type(sensor).__name__}")
         if not isinstance(initiator, Initiator):
